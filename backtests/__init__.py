@@ -1,0 +1,1 @@
+"""PnL (paper Eq. 6) and metrics from positions and returns; shift sweeps; seed tables."""

@@ -1,0 +1,149 @@
+"""`MarketPanel`: the typed hand-over from the data pipeline to the env and the backtester.
+
+All pairs share one time grid of bars (e.g. hourly). A pair listed later, or missing bars
+during an exchange outage, has ``available == False`` there; its features and returns are 0
+there, so downstream code never meets a NaN.
+
+Timing (see DESIGN.md): bar t is labelled by its open time; ``features[t]`` use data up to
+bar t's close only; ``returns[t] = C_{t+1} / C_t - 1`` is what a position chosen after bar t
+closes earns. ``available[t]`` is True only when both bar t and bar t+1 exist, so the last
+bar of the grid is never available.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+FEATURE_NAMES: tuple[str, ...] = ("high_pct", "low_pct", "close_pct")
+
+
+@dataclass(frozen=True)
+class MarketPanel:
+    """Bars and features of P pairs over T bars.
+
+    Attributes:
+        timestamps: (T,) datetime64[ns], bar open times (UTC), strictly increasing.
+        pairs: the P pair names, e.g. ``("BTC/USDT", ...)``.
+        close: (T, P) float64 close prices; NaN where the pair has no bar.
+        features: (T, P, F) float32, z-scored with training statistics and clipped; 0 where
+            not available. F = len(FEATURE_NAMES) = 3.
+        returns: (T, P) float64 simple return of the next bar, C_{t+1}/C_t - 1; 0 where not
+            available.
+        available: (T, P) bool, bar t and t+1 both exist (features and return are valid).
+        train_end: first timestamp of the test period (train is ``timestamps < train_end``).
+        timeframe: bar size, e.g. '1h'.
+        shift_minutes: offset k of the bars from the hour, -15..15.
+        synthetic: True for the built-in synthetic market (shown wherever results appear).
+    """
+
+    timestamps: np.ndarray
+    pairs: tuple[str, ...]
+    close: np.ndarray
+    features: np.ndarray
+    returns: np.ndarray
+    available: np.ndarray
+    train_end: np.datetime64
+    timeframe: str = "1h"
+    shift_minutes: int = 0
+    synthetic: bool = False
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        t, p = len(self.timestamps), len(self.pairs)
+        for name, arr, shape in (
+            ("close", self.close, (t, p)),
+            ("returns", self.returns, (t, p)),
+            ("available", self.available, (t, p)),
+        ):
+            if arr.shape != shape:
+                raise ValueError(f"MarketPanel.{name} has shape {arr.shape}, expected {shape}")
+        if self.features.shape[:2] != (t, p) or self.features.ndim != 3:
+            raise ValueError(f"MarketPanel.features has shape {self.features.shape}, "
+                             f"expected ({t}, {p}, F)")
+        if t > 1 and not np.all(np.diff(self.timestamps) > np.timedelta64(0)):
+            raise ValueError("MarketPanel.timestamps must be strictly increasing")
+
+    @property
+    def n_bars(self) -> int:
+        return len(self.timestamps)
+
+    @property
+    def n_pairs(self) -> int:
+        return len(self.pairs)
+
+    @property
+    def train_mask(self) -> np.ndarray:
+        """(T,) bool, bars of the training period."""
+        return self.timestamps < self.train_end
+
+    def split(self, name: str) -> MarketPanel:
+        """The 'train' or 'test' part of the panel (a time slice; 'all' returns self)."""
+        if name == "all":
+            return self
+        if name not in ("train", "test"):
+            raise ValueError(f"unknown split {name!r}: use train, test or all")
+        mask = self.train_mask if name == "train" else ~self.train_mask
+        idx = np.flatnonzero(mask)
+        sl = slice(idx[0], idx[-1] + 1) if len(idx) else slice(0, 0)
+        return self.slice_bars(sl)
+
+    def slice_bars(self, sl: slice) -> MarketPanel:
+        """Bars ``sl`` of the panel (availability of the last kept bar is unchanged: its
+        return still refers to the next bar, which exists in the data)."""
+        return MarketPanel(
+            timestamps=self.timestamps[sl], pairs=self.pairs, close=self.close[sl],
+            features=self.features[sl], returns=self.returns[sl], available=self.available[sl],
+            train_end=self.train_end, timeframe=self.timeframe,
+            shift_minutes=self.shift_minutes, synthetic=self.synthetic, meta=dict(self.meta),
+        )
+
+    def fingerprint(self) -> str:
+        """Short hash of the panel's content, for tracing results back to their data."""
+        h = hashlib.sha256()
+        for arr in (self.timestamps.astype("int64"), self.close, self.features, self.returns,
+                    self.available):
+            h.update(np.ascontiguousarray(arr).tobytes())
+        h.update(json.dumps([self.pairs, str(self.train_end), self.timeframe,
+                             self.shift_minutes]).encode())
+        return h.hexdigest()[:16]
+
+    def save(self, path: str | Path) -> Path:
+        """Write the panel to one ``.npz`` file atomically (temp file + rename)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        header = {"pairs": list(self.pairs), "train_end": str(self.train_end),
+                  "timeframe": self.timeframe, "shift_minutes": self.shift_minutes,
+                  "synthetic": self.synthetic, "meta": self.meta}
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(
+                fh, timestamps=self.timestamps.astype("datetime64[ns]").astype("int64"),
+                close=self.close, features=self.features, returns=self.returns,
+                available=self.available, header=np.frombuffer(
+                    json.dumps(header).encode(), dtype=np.uint8),
+            )
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> MarketPanel:
+        """Read a panel written by :meth:`save`."""
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"no market panel at {path}; build one with "
+                                    "`tradelab data build`")
+        with np.load(path, allow_pickle=False) as z:
+            header = json.loads(z["header"].tobytes().decode())
+            return cls(
+                timestamps=z["timestamps"].astype("datetime64[ns]"),
+                pairs=tuple(header["pairs"]), close=z["close"], features=z["features"],
+                returns=z["returns"], available=z["available"],
+                train_end=np.datetime64(header["train_end"], "ns"),
+                timeframe=header["timeframe"], shift_minutes=int(header["shift_minutes"]),
+                synthetic=bool(header["synthetic"]), meta=header.get("meta", {}),
+            )

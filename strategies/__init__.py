@@ -1,0 +1,1 @@
+"""Agents: recurrent PPO with the contractive loss, networks, checkpoints, baselines."""

@@ -1,0 +1,49 @@
+"""The ``tradelab`` command line: subcommands grouped by stage."""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from tradelab.commands import backtest, data, download, train
+from tradelab.logs import setup_logging
+
+app = typer.Typer(
+    help="tradelab: crypto market data, recurrent PPO with a contractive loss, backtests "
+    "and dashboards.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+data_app = typer.Typer(help="Market data: download, import, inspect, synthesise, build features.",
+                       no_args_is_help=True)
+app.add_typer(data_app, name="data")
+
+
+@app.callback()
+def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug logging.")) -> None:
+    setup_logging(verbose)
+
+
+download.register(data_app)
+data.register(data_app)
+backtest.register(app)
+train.register(app)
+
+
+def main() -> None:
+    """Entry point: known error types become one red line and a non-zero exit."""
+    from tradelab.errors import ERROR_TYPES
+
+    try:
+        app()
+    except ERROR_TYPES as exc:
+        from tradelab.logs import console
+
+        console.print(f"[bold red]error:[/] {exc}")
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,5 @@
+"""CLI commands, one module per stage; each exposes ``register(app)``.
+
+Heavy imports (torch, ccxt, plotly) happen inside the command functions so that
+``tradelab --help`` stays fast.
+"""
