@@ -147,3 +147,9 @@ class MarketPanel:
                 timeframe=header["timeframe"], shift_minutes=int(header["shift_minutes"]),
                 synthetic=bool(header["synthetic"]), meta=header.get("meta", {}),
             )
+
+
+def panel_path(features_dir: str | Path, timeframe: str = "1h", shift_minutes: int = 0) -> Path:
+    """Where `tradelab data build` puts the panel of one timeframe and shift,
+    e.g. ``features/1h_shift+0.npz``."""
+    return Path(features_dir) / f"{timeframe}_shift{shift_minutes:+d}.npz"

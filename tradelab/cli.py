@@ -6,7 +6,7 @@ import sys
 
 import typer
 
-from tradelab.commands import backtest, data, download, train
+from tradelab.commands import backtest, data, download, market, train
 from tradelab.logs import setup_logging
 
 app = typer.Typer(
@@ -28,6 +28,7 @@ def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug log
 
 download.register(data_app)
 data.register(data_app)
+market.register(data_app)
 backtest.register(app)
 train.register(app)
 
