@@ -1,0 +1,152 @@
+"""Self-contained HTML pages of Plotly figures: plotly.js embedded once, no remote scripts.
+
+Pages stay light: curves are decimated with :func:`downsample` (min/max per bucket, so
+spikes and drawdowns survive) and drawn as WebGL ``scattergl`` traces; numeric arrays are
+stored as typed (base64) arrays and time axes as epoch milliseconds.
+
+A small script on the page records JavaScript errors and marks each figure once Plotly has
+drawn it (``data-rendered="1"``), so a headless browser can check the page (see
+:func:`dashboards.browser.check_page`).
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import plotly.graph_objects as go
+
+
+@dataclass(frozen=True)
+class Section:
+    """One figure of a page with its heading and a short explanation."""
+
+    title: str
+    figure: go.Figure
+    note: str = ""
+
+
+def downsample(x: np.ndarray, y: np.ndarray, max_points: int = 2000) -> tuple[np.ndarray,
+                                                                                np.ndarray]:
+    """Min/max decimation of a curve to at most ~``max_points`` points.
+
+    Each of ``max_points // 2`` buckets keeps its minimum and maximum (in time order), so
+    the drawn envelope is the true one. Returns (x, y) unchanged when already short.
+    """
+    n = len(y)
+    if n <= max_points:
+        return np.asarray(x), np.asarray(y)
+    buckets = max(max_points // 2, 1)
+    size = int(np.ceil(n / buckets))
+    pad = buckets * size - n
+    yy = np.concatenate([y, np.full(pad, np.nan)]).reshape(buckets, size)
+    filled = np.where(np.isnan(yy), np.inf, yy)
+    lo = np.argmin(filled, axis=1)
+    hi = np.argmax(np.where(np.isnan(yy), -np.inf, yy), axis=1)
+    first, second = np.minimum(lo, hi), np.maximum(lo, hi)
+    base = np.arange(buckets) * size
+    idx = np.stack([base + first, base + second], axis=1).ravel()
+    idx = np.unique(np.clip(idx, 0, n - 1))
+    return np.asarray(x)[idx], np.asarray(y)[idx]
+
+
+def epoch_ms(timestamps) -> np.ndarray:
+    """Timestamps -> float64 epoch milliseconds (Plotly date axes accept these)."""
+    ts = np.asarray(timestamps)
+    if np.issubdtype(ts.dtype, np.datetime64):
+        return ts.astype("datetime64[ms]").astype("int64").astype(np.float64)
+    return ts.astype(np.float64)
+
+
+_PAGE = """<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8">
+<title>{title}</title>
+<script>
+window.tradelabErrors = [];
+function tradelabError(msg) {{
+  window.tradelabErrors.push(String(msg));
+  var s = document.getElementById('tradelab-status');
+  if (s) {{ s.setAttribute('data-errors', window.tradelabErrors.join(' | ')); }}
+}}
+window.addEventListener('error', function (e) {{ tradelabError(e.message); }});
+</script>
+<script>{plotlyjs}</script>
+<style>
+body {{ font-family: system-ui, sans-serif; margin: 1.5em auto; max-width: 1400px; color: #222; }}
+h1 {{ font-size: 1.5em; }} h2 {{ font-size: 1.15em; margin-top: 2em; }}
+.note {{ color: #555; font-size: 0.9em; }} .banner {{ background: #fff3cd; padding: .5em 1em; }}
+</style></head>
+<body>
+<h1>{title}</h1>
+{banner}
+{body}
+<div id="tradelab-status" data-figures="{n}" data-rendered="0" data-errors=""></div>
+<script>
+(function () {{
+  var figs = {figures};
+  var done = 0, status = document.getElementById('tradelab-status');
+  figs.forEach(function (f) {{
+    var el = document.getElementById(f.id);
+    Plotly.newPlot(el, f.fig.data, f.fig.layout, {{responsive: true, displaylogo: false}})
+      .then(function () {{ el.setAttribute('data-rendered', '1'); done += 1;
+                           status.setAttribute('data-rendered', String(done)); }})
+      .catch(function (e) {{ tradelabError(e); }});
+  }});
+  if (window.tradelabErrors.length) {{ tradelabError('(errors before render)'); }}
+}})();
+</script>
+</body></html>
+"""
+
+
+def render_page(sections: list[Section], title: str, banner: str = "") -> str:
+    """The HTML text of a page with ``sections`` in order."""
+    import plotly.offline
+
+    parts, figures = [], []
+    for i, section in enumerate(sections):
+        fid = f"fig{i}"
+        parts.append(f"<h2>{html.escape(section.title)}</h2>")
+        if section.note:
+            parts.append(f'<p class="note">{html.escape(section.note)}</p>')
+        parts.append(f'<div id="{fid}" class="figure" data-rendered="0"></div>')
+        figures.append(f'{{"id": "{fid}", "fig": {section.figure.to_json()}}}')
+    return _PAGE.format(
+        title=html.escape(title),
+        plotlyjs=plotly.offline.get_plotlyjs(),
+        banner=f'<p class="banner">{html.escape(banner)}</p>' if banner else "",
+        body="\n".join(parts),
+        n=len(sections),
+        figures="[" + ",\n".join(figures) + "]",
+    )
+
+
+def write_page(sections: list[Section], path: str | Path, title: str, banner: str = "") -> Path:
+    """Write the page atomically (temp file + rename); returns its path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(render_page(sections, title, banner), encoding="utf-8")
+    os.replace(tmp, path)
+    return path
+
+
+def table_figure(rows: list[dict], title: str = "") -> go.Figure:
+    """A Plotly table of ``rows`` (dicts with the same keys); floats shown to 4 digits."""
+    if not rows:
+        return go.Figure(layout={"title": title or "no rows"})
+    keys = list(rows[0])
+
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        return v if isinstance(v, str) else json.dumps(v)
+
+    cells = [[fmt(r.get(k)) for r in rows] for k in keys]
+    fig = go.Figure(go.Table(header={"values": keys}, cells={"values": cells}))
+    fig.update_layout(title=title, height=80 + 28 * len(rows), margin={"t": 40, "b": 10})
+    return fig
