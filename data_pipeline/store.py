@@ -1,0 +1,404 @@
+"""The Parquet candle store: one series per (timeframe, pair), partitioned by month.
+
+Layout::
+
+    root/<timeframe>/<PAIR-KEY>/<YYYY-MM>.parquet      e.g. store/1m/BTC-USDT/2018-02.parquet
+
+Each file holds the candles whose bar *opens* in that UTC month, in the schema of
+:mod:`data_pipeline.validate` (``timestamp`` stored as ``timestamp[ms, UTC]``, prices and
+volume float64, zstd compression), sorted and unique by timestamp. Monthly partitions keep
+appends cheap: a download that adds the newest minutes rewrites only the last month.
+
+Crash safety: every file is written to a temporary file in the same folder, flushed to disk
+and moved over the old one with ``os.replace`` (atomic), so a kill -9 at any moment leaves
+each file either old or new. A write spanning several months writes the oldest month first;
+interrupted, it leaves a valid store holding a prefix of the new data, and rerunning the same
+write gives exactly the final data. Leftover ``*.tmp`` files are never read and are removed
+by the next write to that series. One writer per series at a time (no locking).
+
+:meth:`CandleStore.read` returns ``timestamp`` as ``datetime64[ns, UTC]``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from data_pipeline.pairs import key_to_pair, pair_to_key
+from data_pipeline.timeframes import timeframe_ms
+from data_pipeline.validate import (
+    CANDLE_COLUMNS,
+    TIMESTAMP_DTYPE,
+    VALUE_COLUMNS,
+    CandleError,
+    normalize_candles,
+    validate_candles,
+)
+
+log = logging.getLogger(__name__)
+
+_MONTH_FILE = re.compile(r"^(\d{4})-(\d{2})\.parquet$")
+_SCHEMA = pa.schema(
+    [pa.field("timestamp", pa.timestamp("ms", tz="UTC"), nullable=False)]
+    + [pa.field(c, pa.float64(), nullable=False) for c in VALUE_COLUMNS]
+)
+_NS_PER_MS = 1_000_000
+
+
+class SeriesNotFoundError(CandleError):
+    """The store has no data for the requested pair and timeframe."""
+
+
+class CandleConflictError(CandleError):
+    """New candles disagree with stored ones at the same timestamp."""
+
+
+@dataclass(frozen=True)
+class SeriesInfo:
+    """Summary of one stored series.
+
+    ``gaps`` lists holes as ``(start, end, missing_bars)``: ``start`` is the open time of the
+    first missing bar, ``end`` the open time of the first bar after the hole (half-open, like
+    :meth:`CandleStore.read`), ``missing_bars = (end - start) / bar``.
+    """
+
+    pair: str
+    timeframe: str
+    first: pd.Timestamp
+    last: pd.Timestamp
+    rows: int
+    gaps: list[tuple[pd.Timestamp, pd.Timestamp, int]] = field(default_factory=list)
+
+    @property
+    def missing_bars(self) -> int:
+        return sum(g[2] for g in self.gaps)
+
+
+def empty_candles() -> pd.DataFrame:
+    """A zero-row frame in the candle schema."""
+    return pd.DataFrame(
+        {"timestamp": pd.Series([], dtype=TIMESTAMP_DTYPE),
+         **{c: pd.Series([], dtype=np.float64) for c in VALUE_COLUMNS}}
+    )
+
+
+def _month_key(ts_ns: np.ndarray) -> np.ndarray:
+    """int64 epoch ns -> 'YYYY-MM' strings (one per element)."""
+    return np.datetime_as_string(ts_ns.astype("datetime64[ns]").astype("datetime64[M]"))
+
+
+def _to_ns(ts: object) -> int:
+    """A timestamp-like (str, datetime, pd.Timestamp; naive = UTC) -> epoch ns."""
+    t = pd.Timestamp(ts)
+    t = t.tz_localize("UTC") if t.tzinfo is None else t.tz_convert("UTC")
+    return int(t.as_unit("ns").value)
+
+
+class CandleStore:
+    """Candles on disk, per timeframe and pair; see the module docstring for the layout."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+
+    # ----------------------------------------------------------------------------- paths
+    def series_dir(self, pair: str, timeframe: str) -> Path:
+        timeframe_ms(timeframe)  # reject bad timeframes early, with the helpful message
+        return self.root / timeframe / pair_to_key(pair)
+
+    def _month_files(self, pair: str, timeframe: str) -> list[Path]:
+        folder = self.series_dir(pair, timeframe)
+        if not folder.is_dir():
+            return []
+        return sorted(p for p in folder.iterdir() if _MONTH_FILE.match(p.name))
+
+    # ------------------------------------------------------------------------- reading
+    def _read_file(self, path: Path, columns: list[str] | None = None) -> pd.DataFrame:
+        try:
+            table = pq.read_table(path, columns=columns)
+        except (OSError, pa.ArrowException) as exc:
+            raise CandleError(
+                f"{path}: cannot read this Parquet file ({exc}); it is corrupt or not a "
+                "candle file: delete it and download or import that month again"
+            ) from None
+        want = list(columns or CANDLE_COLUMNS)
+        missing = [c for c in want if c not in table.column_names]
+        if missing:
+            raise CandleError(f"{path}: missing column(s) {', '.join(missing)}")
+        table = table.select(want)
+        if table.num_rows and any(table.column(c).null_count for c in want):
+            raise CandleError(f"{path}: contains null values")
+        df = table.to_pandas()
+        if "timestamp" in df:
+            ts = df["timestamp"]
+            if not isinstance(ts.dtype, pd.DatetimeTZDtype):
+                raise CandleError(f"{path}: column 'timestamp' has type {ts.dtype}, expected "
+                                  "a UTC timestamp")
+            df["timestamp"] = ts.astype(TIMESTAMP_DTYPE)
+        for c in want:
+            if c != "timestamp":
+                df[c] = df[c].astype(np.float64)
+        return df
+
+    def _read_month(self, path: Path, timeframe: str) -> pd.DataFrame:
+        df = self._read_file(path)
+        validate_candles(df, timeframe, source=str(path))
+        months = _month_key(df["timestamp"].to_numpy(dtype="datetime64[ns]").view(np.int64))
+        stray = np.flatnonzero(months != path.stem)
+        if len(stray):
+            raise CandleError(f"{path}: row {stray[0]} (timestamp {df['timestamp'].iloc[stray[0]]})"
+                              f" belongs to month {months[stray[0]]}, not {path.stem}")
+        return df
+
+    def _require_series(self, pair: str, timeframe: str) -> list[Path]:
+        files = self._month_files(pair, timeframe)
+        if files:
+            return files
+        have = [f"{s.pair} {s.timeframe}" for s in self._series_list()]
+        listing = ", ".join(have) if have else "nothing yet"
+        raise SeriesNotFoundError(
+            f"the store at {self.root} has no {timeframe} candles for {pair}; it has: {listing}"
+            " (download or import them first: tradelab data download / tradelab data import)"
+        )
+
+    def read(
+        self,
+        pair: str,
+        timeframe: str,
+        start: object | None = None,
+        end: object | None = None,
+    ) -> pd.DataFrame:
+        """Candles of ``pair`` at ``timeframe`` with ``start <= timestamp < end``.
+
+        ``start``/``end``: anything ``pd.Timestamp`` accepts (naive means UTC), or None for
+        unbounded. Returns columns :data:`CANDLE_COLUMNS`, ``timestamp`` as
+        ``datetime64[ns, UTC]``, values float64, a default RangeIndex; validated.
+        Raises :class:`SeriesNotFoundError` (listing what the store has) for an unknown
+        series, :class:`CandleError` naming the file for a corrupt or invalid file.
+        """
+        files = self._require_series(pair, timeframe)
+        lo = None if start is None else _to_ns(start)
+        hi = None if end is None else _to_ns(end)
+        if lo is not None:
+            first_month = str(np.datetime64(lo, "ns").astype("datetime64[M]"))
+            files = [f for f in files if f.stem >= first_month]
+        if hi is not None:
+            last_month = str(np.datetime64(hi - 1, "ns").astype("datetime64[M]"))
+            files = [f for f in files if f.stem <= last_month]
+        parts = [self._read_month(f, timeframe) for f in files]
+        if not parts:
+            return empty_candles()
+        df = pd.concat(parts, ignore_index=True) if len(parts) > 1 else parts[0]
+        if lo is not None or hi is not None:
+            t = df["timestamp"].to_numpy(dtype="datetime64[ns]").view(np.int64)
+            keep = np.ones(len(df), dtype=bool)
+            if lo is not None:
+                keep &= t >= lo
+            if hi is not None:
+                keep &= t < hi
+            df = df.loc[keep]
+        df = df.reset_index(drop=True)
+        # Month files are each valid; this catches files that overlap or are out of order.
+        validate_candles(df, timeframe, source=f"{self.series_dir(pair, timeframe)}")
+        return df
+
+    def _timestamps(self, path: Path) -> np.ndarray:
+        df = self._read_file(path, columns=["timestamp"])
+        return df["timestamp"].to_numpy(dtype="datetime64[ns]").view(np.int64)
+
+    def last_timestamp(self, pair: str, timeframe: str) -> pd.Timestamp | None:
+        """Open time of the newest stored bar (UTC), or None if the series is empty."""
+        for path in reversed(self._month_files(pair, timeframe)):
+            ts = self._timestamps(path)
+            if len(ts):
+                return pd.Timestamp(int(ts.max()), unit="ns", tz="UTC")
+        return None
+
+    def _series_list(self) -> list[_Series]:
+        out = []
+        if not self.root.is_dir():
+            return out
+        for tf_dir in self.root.iterdir():
+            try:
+                timeframe_ms(tf_dir.name)
+            except ValueError:
+                continue
+            for pair_dir in tf_dir.iterdir():
+                if not pair_dir.is_dir() or "-" not in pair_dir.name:
+                    continue
+                if any(_MONTH_FILE.match(p.name) for p in pair_dir.iterdir()):
+                    out.append(_Series(key_to_pair(pair_dir.name), tf_dir.name))
+        return sorted(out, key=lambda s: (s.pair, timeframe_ms(s.timeframe)))
+
+    def pairs(self, timeframe: str | None = None) -> list[str]:
+        """Sorted pairs with stored candles (at ``timeframe``, or at any timeframe)."""
+        return sorted({s.pair for s in self._series_list()
+                       if timeframe is None or s.timeframe == timeframe})
+
+    def timeframes(self, pair: str) -> list[str]:
+        """Timeframes stored for ``pair``, shortest bar first."""
+        pair = key_to_pair(pair_to_key(pair))
+        return [s.timeframe for s in self._series_list() if s.pair == pair]
+
+    def series_info(self, pair: str, timeframe: str) -> SeriesInfo:
+        """Range, row count and holes of one series (reads only the timestamp column)."""
+        files = self._require_series(pair, timeframe)
+        ts = np.concatenate([self._timestamps(f) for f in files])
+        bar = timeframe_ms(timeframe) * _NS_PER_MS
+        pair = key_to_pair(pair_to_key(pair))
+        if not len(ts):
+            nat = pd.Timestamp("NaT")
+            return SeriesInfo(pair, timeframe, nat, nat, 0, [])
+        d = np.diff(ts)
+        holes = np.flatnonzero(d > bar)
+        gaps = [
+            (pd.Timestamp(int(ts[i] + bar), unit="ns", tz="UTC"),
+             pd.Timestamp(int(ts[i + 1]), unit="ns", tz="UTC"),
+             int(d[i] // bar - 1))
+            for i in holes
+        ]
+        return SeriesInfo(
+            pair=pair,
+            timeframe=timeframe,
+            first=pd.Timestamp(int(ts[0]), unit="ns", tz="UTC"),
+            last=pd.Timestamp(int(ts[-1]), unit="ns", tz="UTC"),
+            rows=len(ts),
+            gaps=gaps,
+        )
+
+    def info(self) -> list[SeriesInfo]:
+        """One :class:`SeriesInfo` per stored series, sorted by pair then bar size."""
+        return [self.series_info(s.pair, s.timeframe) for s in self._series_list()]
+
+    # ------------------------------------------------------------------------- writing
+    def write(
+        self,
+        pair: str,
+        timeframe: str,
+        candles: pd.DataFrame,
+        *,
+        overwrite: bool = False,
+    ) -> int:
+        """Validate ``candles`` and merge them into the series; return the number of new rows.
+
+        ``candles``: columns :data:`CANDLE_COLUMNS` (extra ones dropped); ``timestamp`` as
+        UTC datetimes, naive datetimes (taken as UTC) or epoch numbers (unit by magnitude).
+        Rows may come in any month order but must be sorted and unique themselves.
+        A timestamp that is already stored must carry identical values, else
+        :class:`CandleConflictError` unless ``overwrite=True`` (then the new values win).
+        Everything is checked before any file changes, so a failed write leaves the store
+        untouched; months are then written oldest first, each atomically.
+        """
+        source = f"{pair} {timeframe}"
+        folder = self.series_dir(pair, timeframe)
+        new = normalize_candles(candles, source=source)
+        validate_candles(new, timeframe, source=source)
+        if new.empty:
+            return 0
+        new = new.reset_index(drop=True)
+        new_ts = new["timestamp"].to_numpy(dtype="datetime64[ns]").view(np.int64)
+        months = _month_key(new_ts)
+        existing = {p.stem: p for p in self._month_files(pair, timeframe)}
+
+        # Phase 1: build every merged month in memory; nothing is written yet.
+        plan: list[tuple[Path, pd.DataFrame]] = []
+        added = 0
+        for month in np.unique(months):
+            part = new.loc[months == month]
+            path = folder / f"{month}.parquet"
+            if month in existing:
+                old = self._read_month(existing[month], timeframe)
+                merged, n_new, changed = _merge(old, part, overwrite, source)
+                if n_new == 0 and not changed:
+                    continue  # identical rows already stored: leave the file alone
+            else:
+                merged, n_new = part.reset_index(drop=True), len(part)
+            validate_candles(merged, timeframe, source=f"{path} (after merge)")
+            plan.append((path, merged))
+            added += n_new
+
+        # Phase 2: write, oldest month first, each file atomically.
+        folder.mkdir(parents=True, exist_ok=True)
+        for stale in folder.glob("*.tmp"):
+            stale.unlink(missing_ok=True)
+        for path, merged in plan:
+            _atomic_write_parquet(merged, path)
+        if plan:
+            log.debug("%s: wrote %d new rows in %d month file(s)", source, added, len(plan))
+        return added
+
+
+@dataclass(frozen=True)
+class _Series:
+    pair: str
+    timeframe: str
+
+
+def _merge(
+    old: pd.DataFrame, new: pd.DataFrame, overwrite: bool, source: str
+) -> tuple[pd.DataFrame, int, bool]:
+    """Merge sorted-unique ``new`` into sorted-unique ``old``.
+
+    Returns (merged frame, rows whose timestamp was not stored, whether stored values change).
+    """
+    old_ts = old["timestamp"].to_numpy(dtype="datetime64[ns]").view(np.int64)
+    new_ts = new["timestamp"].to_numpy(dtype="datetime64[ns]").view(np.int64)
+    pos = np.searchsorted(old_ts, new_ts)
+    pos_c = np.minimum(pos, len(old_ts) - 1)
+    dup = (pos < len(old_ts)) & (old_ts[pos_c] == new_ts)
+    old_vals = old[list(VALUE_COLUMNS)].to_numpy()[pos_c[dup]]
+    new_vals = new[list(VALUE_COLUMNS)].to_numpy()[dup]
+    differs = (old_vals != new_vals).any(axis=1)
+    if differs.any() and not overwrite:
+        k = int(np.argmax(differs))
+        idx = np.flatnonzero(dup)[k]
+        ts = pd.Timestamp(int(new_ts[idx]), unit="ns", tz="UTC")
+        diffs = ", ".join(
+            f"{c} {old_vals[k, j]:g} -> {new_vals[k, j]:g}"
+            for j, c in enumerate(VALUE_COLUMNS) if old_vals[k, j] != new_vals[k, j]
+        )
+        raise CandleConflictError(
+            f"{source}: candle at {ts} is already stored with different values ({diffs}); "
+            f"{int(differs.sum())} conflicting row(s). Nothing was written. Pass overwrite=True "
+            "(CLI: --overwrite) to replace stored candles."
+        )
+    n_new = int((~dup).sum())
+    if n_new == 0 and not differs.any():
+        return old, 0, False
+    if differs.any():
+        drop = np.zeros(len(old_ts), dtype=bool)
+        drop[pos_c[dup]] = True
+        keep_old = old.loc[~drop]
+        merged = pd.concat([keep_old, new], ignore_index=True)
+    else:
+        merged = pd.concat([old, new.loc[~dup]], ignore_index=True)
+    merged = merged.sort_values("timestamp", kind="stable", ignore_index=True)
+    return merged, n_new, bool(differs.any())
+
+
+def _atomic_write_parquet(df: pd.DataFrame, path: Path) -> None:
+    """Write ``df`` to ``path`` via a flushed temp file and ``os.replace``."""
+    ts_ms = df["timestamp"].to_numpy(dtype="datetime64[ns]").view(np.int64) // _NS_PER_MS
+    table = pa.Table.from_arrays(
+        [pa.array(ts_ms, type=pa.int64()).cast(pa.timestamp("ms", tz="UTC"))]
+        + [pa.array(df[c].to_numpy(dtype=np.float64)) for c in VALUE_COLUMNS],
+        schema=_SCHEMA,
+    )
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        with open(tmp, "wb") as fh:
+            pq.write_table(table, fh, compression="zstd")
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

@@ -1,0 +1,274 @@
+"""The Parquet candle store: roundtrip, append, dedupe/conflict, crash safety, info and gaps."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import data_pipeline.store as store_mod
+from data_pipeline.store import CandleConflictError, CandleStore, SeriesNotFoundError
+from data_pipeline.validate import CANDLE_COLUMNS, CandleError
+
+
+def make_candles(start: str, end: str, freq: str = "1min", seed: int = 0) -> pd.DataFrame:
+    """Random-walk candles with bars opening in [start, end)."""
+    ts = pd.date_range(start, end, freq=freq, tz="UTC", inclusive="left").as_unit("ns")
+    rng = np.random.default_rng(seed)
+    n = len(ts)
+    close = 100 * np.exp(np.cumsum(rng.normal(0, 1e-3, n)))
+    open_ = np.r_[100.0, close[:-1]]
+    spread = np.abs(rng.normal(0, 1e-3, n)) * close
+    return pd.DataFrame({
+        "timestamp": ts, "open": open_, "high": np.maximum(open_, close) + spread,
+        "low": np.minimum(open_, close) - spread, "close": close,
+        "volume": rng.exponential(5.0, n),
+    })
+
+
+def tree_hash(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture
+def three_months():
+    return make_candles("2018-01-20", "2018-03-10")
+
+
+def test_roundtrip_layout_and_schema(tmp_path, three_months):
+    store = CandleStore(tmp_path)
+    assert store.write("BTC/USDT", "1m", three_months) == len(three_months)
+    files = sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*.parquet"))
+    assert files == ["1m/BTC-USDT/2018-01.parquet", "1m/BTC-USDT/2018-02.parquet",
+                     "1m/BTC-USDT/2018-03.parquet"]
+    got = store.read("BTC/USDT", "1m")
+    assert list(got.columns) == list(CANDLE_COLUMNS)
+    assert str(got["timestamp"].dtype) == "datetime64[ns, UTC]"
+    assert all(got[c].dtype == np.float64 for c in CANDLE_COLUMNS[1:])
+    assert isinstance(got.index, pd.RangeIndex) and got.index[0] == 0
+    pd.testing.assert_frame_equal(got, three_months)
+
+
+def test_read_window_is_half_open(tmp_path, three_months):
+    store = CandleStore(tmp_path)
+    store.write("BTC/USDT", "1m", three_months)
+    got = store.read("BTC/USDT", "1m", start="2018-01-31 23:58", end="2018-02-01 00:02")
+    assert [t.strftime("%H:%M") for t in got["timestamp"]] == ["23:58", "23:59", "00:00", "00:01"]
+    assert got.index.tolist() == [0, 1, 2, 3]
+    assert len(store.read("BTC/USDT", "1m", start="2019-01-01")) == 0
+    assert len(store.read("BTC/USDT", "1m", end=pd.Timestamp("2018-01-20", tz="UTC"))) == 0
+
+
+def test_accepts_epoch_ms_and_any_datetime_unit(tmp_path):
+    df = make_candles("2020-05-01", "2020-05-01 01:00")
+    as_ms = df.assign(timestamp=df["timestamp"].astype("int64") // 10**6)
+    store = CandleStore(tmp_path)
+    assert store.write("ETH/USDT", "1m", as_ms) == 60
+    as_us = df.assign(timestamp=df["timestamp"].dt.as_unit("us"))
+    assert store.write("ETH/USDT", "1m", as_us) == 0  # identical rows, any unit
+    pd.testing.assert_frame_equal(store.read("ETH/USDT", "1m"), df)
+
+
+def test_append_rewrites_only_the_last_month(tmp_path, three_months):
+    store = CandleStore(tmp_path)
+    first, rest = three_months.iloc[:-100], three_months.iloc[-150:]  # 50 rows overlap
+    store.write("BTC/USDT", "1m", first)
+    before = tree_hash(tmp_path)
+    assert store.write("BTC/USDT", "1m", rest) == 100
+    after = tree_hash(tmp_path)
+    changed = {k for k in after if before.get(k) != after[k]}
+    assert changed == {"1m/BTC-USDT/2018-03.parquet"}
+    pd.testing.assert_frame_equal(store.read("BTC/USDT", "1m"), three_months)
+    assert store.last_timestamp("BTC/USDT", "1m") == three_months["timestamp"].iloc[-1]
+
+
+def test_identical_rewrite_is_a_no_op(tmp_path, three_months):
+    store = CandleStore(tmp_path)
+    store.write("BTC/USDT", "1m", three_months)
+    before = tree_hash(tmp_path)
+    assert store.write("BTC/USDT", "1m", three_months.iloc[1000:5000]) == 0
+    assert tree_hash(tmp_path) == before
+
+
+def test_conflict_fails_cleanly_unless_overwrite(tmp_path, three_months):
+    store = CandleStore(tmp_path)
+    store.write("BTC/USDT", "1m", three_months.iloc[:-10])
+    before = tree_hash(tmp_path)
+    update = three_months.iloc[-20:].copy()  # 10 stored + 10 new rows
+    update.loc[update.index[3], "volume"] += 1.0
+    with pytest.raises(CandleConflictError, match=r"already stored with different values "
+                       r"\(volume .*overwrite=True"):
+        store.write("BTC/USDT", "1m", update)
+    assert tree_hash(tmp_path) == before
+    assert store.write("BTC/USDT", "1m", update, overwrite=True) == 10
+    got = store.read("BTC/USDT", "1m")
+    assert len(got) == len(three_months)
+    assert got["volume"].iloc[-17] == update["volume"].iloc[3]
+    pd.testing.assert_frame_equal(got.iloc[:-17], three_months.iloc[:-17])
+
+
+def test_invalid_write_leaves_store_untouched(tmp_path, three_months):
+    store = CandleStore(tmp_path)
+    store.write("BTC/USDT", "1m", three_months.iloc[:1000])
+    before = tree_hash(tmp_path)
+    bad = make_candles("2018-03-10", "2018-04-10")
+    bad.loc[40_000, "close"] = np.nan
+    with pytest.raises(CandleError, match=r"BTC/USDT 1m: row 40000 .*close is NaN"):
+        store.write("BTC/USDT", "1m", bad)
+    shifted = three_months.iloc[1000:1010].copy()
+    shifted["timestamp"] += pd.Timedelta(seconds=1)
+    with pytest.raises(CandleError, match="not on the 1m grid"):
+        store.write("BTC/USDT", "1m", shifted)
+    assert tree_hash(tmp_path) == before
+
+
+def test_crash_mid_write_then_rerun_gives_exact_data(tmp_path, three_months, monkeypatch):
+    store = CandleStore(tmp_path)
+    store.write("BTC/USDT", "1m", three_months.iloc[:100])  # Jan already partly stored
+    real_replace = os.replace
+    calls = []
+
+    def crash_after_first(src, dst):
+        if calls:
+            raise OSError("simulated crash")
+        calls.append(dst)
+        real_replace(src, dst)
+
+    monkeypatch.setattr(store_mod.os, "replace", crash_after_first)
+    with pytest.raises(OSError, match="simulated crash"):
+        store.write("BTC/USDT", "1m", three_months)
+    monkeypatch.setattr(store_mod.os, "replace", real_replace)
+    assert [Path(p).name for p in calls] == ["2018-01.parquet"]  # oldest month first
+    partial = store.read("BTC/USDT", "1m")  # valid: exactly January
+    jan = three_months[three_months["timestamp"] < pd.Timestamp("2018-02-01", tz="UTC")]
+    pd.testing.assert_frame_equal(partial, jan)
+    assert not list(tmp_path.rglob("*.tmp"))
+    assert store.write("BTC/USDT", "1m", three_months) == len(three_months) - len(jan)
+    pd.testing.assert_frame_equal(store.read("BTC/USDT", "1m"), three_months)
+
+
+def test_leftover_tmp_is_ignored_and_cleaned(tmp_path, three_months):
+    store = CandleStore(tmp_path)
+    store.write("BTC/USDT", "1m", three_months.iloc[:10])
+    junk = tmp_path / "1m" / "BTC-USDT" / "2018-01.parquet.123.abcd.tmp"
+    junk.write_bytes(b"PAR1 half written")
+    assert len(store.read("BTC/USDT", "1m")) == 10
+    store.write("BTC/USDT", "1m", three_months.iloc[10:20])
+    assert not junk.exists()
+
+
+_KILL_SCRIPT = textwrap.dedent("""
+    import sys
+    import numpy as np, pandas as pd
+    sys.path.insert(0, sys.argv[2])
+    from tests.test_store import make_candles
+    from data_pipeline.store import CandleStore
+    truth = make_candles("2018-01-25", "2018-03-05")
+    store = CandleStore(sys.argv[1])
+    print("ready", flush=True)
+    for k in range(0, len(truth), 2000):  # like a downloader: many small appends
+        store.write("BTC/USDT", "1m", truth.iloc[k:k + 2500])
+    print("done", flush=True)
+""")
+
+
+def test_kill_9_leaves_valid_store_and_rerun_completes(tmp_path):
+    truth = make_candles("2018-01-25", "2018-03-05")
+    root = tmp_path / "store"
+    repo = Path(__file__).resolve().parents[1]
+    proc = subprocess.Popen([sys.executable, "-c", _KILL_SCRIPT, str(root), str(repo)],
+                            stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    time.sleep(0.8)  # mid-way through the appends
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    store = CandleStore(root)
+    if store.pairs():  # whatever was written is a valid prefix of the truth
+        got = store.read("BTC/USDT", "1m")
+        pd.testing.assert_frame_equal(got, truth.iloc[:len(got)])
+    store.write("BTC/USDT", "1m", truth)
+    pd.testing.assert_frame_equal(store.read("BTC/USDT", "1m"), truth)
+
+
+def test_corrupt_file_is_named(tmp_path, three_months):
+    store = CandleStore(tmp_path)
+    store.write("BTC/USDT", "1m", three_months)
+    victim = tmp_path / "1m" / "BTC-USDT" / "2018-02.parquet"
+    data = victim.read_bytes()
+    victim.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CandleError, match=r"2018-02\.parquet: cannot read this Parquet file"):
+        store.read("BTC/USDT", "1m")
+    # Months that do not touch the corrupt file still read.
+    assert len(store.read("BTC/USDT", "1m", start="2018-03-01")) == 9 * 1440
+    with pytest.raises(CandleError, match=r"2018-02\.parquet"):
+        store.write("BTC/USDT", "1m", three_months.iloc[20_000:20_010])
+
+
+def test_invalid_stored_file_is_rejected_on_read(tmp_path, three_months):
+    store = CandleStore(tmp_path)
+    store.write("BTC/USDT", "1m", three_months.iloc[:50])
+    path = tmp_path / "1m" / "BTC-USDT" / "2018-01.parquet"
+    bad = three_months.iloc[:50].copy()
+    bad.loc[20, "high"] = 1.0
+    store_mod._atomic_write_parquet(bad, path)  # bypass validation, as a foreign tool might
+    with pytest.raises(CandleError, match=r"2018-01\.parquet: row 20 .*high 1 is below"):
+        store.read("BTC/USDT", "1m")
+
+
+def test_unknown_series_lists_what_the_store_has(tmp_path, three_months):
+    store = CandleStore(tmp_path)
+    with pytest.raises(SeriesNotFoundError, match="has: nothing yet"):
+        store.read("BTC/USDT", "1m")
+    store.write("BTC/USDT", "1m", three_months.iloc[:10])
+    store.write("ETH/USDT", "1h", make_candles("2018-01-01", "2018-01-02", freq="1h"))
+    with pytest.raises(SeriesNotFoundError, match=r"no 5m candles for BTC/USDT; it has: "
+                       r"BTC/USDT 1m, ETH/USDT 1h"):
+        store.read("BTC/USDT", "5m")
+    with pytest.raises(ValueError, match="BASE/QUOTE"):
+        store.read("BTCUSDT", "1m")
+
+
+def test_info_reports_outage_gaps_and_listing_dates(tmp_path):
+    store = CandleStore(tmp_path)
+    btc = make_candles("2018-02-01", "2018-02-15")
+    # Binance's 2018-02-08/09 outage: a hole from 08 00:00 to 09 10:00.
+    hole = (btc["timestamp"] >= pd.Timestamp("2018-02-08", tz="UTC")) & (
+        btc["timestamp"] < pd.Timestamp("2018-02-09 10:00", tz="UTC"))
+    btc = btc.loc[~hole].drop(index=[100, 101, 102]).reset_index(drop=True)
+    store.write("BTC/USDT", "1m", btc)
+    store.write("ADA/USDT", "1m", make_candles("2018-02-10", "2018-02-15", seed=1))  # listed late
+    store.write("BTC/USDT", "1h", make_candles("2018-02-01", "2018-03-01", freq="1h"))
+    assert store.pairs() == ["ADA/USDT", "BTC/USDT"]
+    assert store.pairs("1h") == ["BTC/USDT"]
+    assert store.timeframes("BTC/USDT") == ["1m", "1h"]
+    infos = {(i.pair, i.timeframe): i for i in store.info()}
+    assert set(infos) == {("ADA/USDT", "1m"), ("BTC/USDT", "1m"), ("BTC/USDT", "1h")}
+    b = infos["BTC/USDT", "1m"]
+    assert b.rows == len(btc)
+    assert b.first == pd.Timestamp("2018-02-01", tz="UTC")
+    assert b.last == pd.Timestamp("2018-02-14 23:59", tz="UTC")
+    utc = lambda s: pd.Timestamp(s, tz="UTC")  # noqa: E731
+    assert b.gaps == [
+        (utc("2018-02-01 01:40"), utc("2018-02-01 01:43"), 3),
+        (utc("2018-02-08"), utc("2018-02-09 10:00"), 34 * 60),
+    ]
+    assert b.missing_bars == 3 + 34 * 60
+    a = infos["ADA/USDT", "1m"]
+    assert a.first == utc("2018-02-10") and a.gaps == [] and a.rows == 5 * 1440
+    # A hole's [start, end) reads back empty; the bars around it exist.
+    assert store.read("BTC/USDT", "1m", b.gaps[1][0], b.gaps[1][1]).empty
+
+
+def test_last_timestamp_of_missing_series_is_none(tmp_path):
+    assert CandleStore(tmp_path).last_timestamp("BTC/USDT", "1m") is None
+    assert CandleStore(tmp_path / "nope").info() == []
