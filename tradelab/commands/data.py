@@ -1,7 +1,88 @@
-"""Placeholder: commands are added by their issue."""
+"""`tradelab data import` and `tradelab data info`: candle files into the store; its contents."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
+_STORE_HELP = "Candle store folder (default: $TRADELAB_DATA/store, i.e. ./data/store)."
+
+
+def _store_dir(store: Path | None) -> Path:
+    from tradelab.paths import default_store
+
+    return store if store is not None else default_store()
+
+
+def _fmt_ts(ts) -> str:
+    return ts.strftime("%Y-%m-%d %H:%M")
+
+
+def _console():
+    """Stdout console; wide when piped so the table is not squeezed to 80 columns."""
+    from rich.console import Console
+
+    out = Console()
+    return out if out.is_terminal else Console(width=200)
+
+
+def _gap_text(gaps, top: int) -> str:
+    largest = sorted(gaps, key=lambda g: (-g[2], g[0]))[:top]
+    return "\n".join(f"{_fmt_ts(a)} .. {_fmt_ts(b)} ({n:,} bars)" for a, b, n in largest)
+
+
+def import_command(
+    paths: list[Path] = typer.Argument(..., help="CSV or Parquet candle files (.csv, .gz, "
+                                       ".zip, .parquet), with or without a header."),
+    pair: str = typer.Option(..., "--pair", help="Trading pair, e.g. BTC/USDT."),
+    timeframe: str = typer.Option("1m", "--timeframe",
+                                  help="Bar size of the files: 1m, 5m, 1h, ..."),
+    store: Path | None = typer.Option(None, "--store", help=_STORE_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite",
+                                   help="Replace stored candles that differ from the files."),
+) -> None:
+    """Import candle files into the store (all or nothing: a bad file changes nothing)."""
+    from data_pipeline.importer import import_files
+    from data_pipeline.store import CandleStore
+
+    candles = CandleStore(_store_dir(store))
+    added = import_files(candles, paths, pair, timeframe, overwrite=overwrite)
+    info = candles.series_info(pair, timeframe)
+    _console().print(
+        f"imported [bold]{added:,}[/] new {timeframe} candles for {info.pair} from "
+        f"{len(paths)} file(s) into {candles.root}; the series now has {info.rows:,} rows, "
+        f"{_fmt_ts(info.first)} .. {_fmt_ts(info.last)} UTC, {len(info.gaps)} gap(s)"
+    )
+
+
+def info_command(
+    store: Path | None = typer.Option(None, "--store", help=_STORE_HELP),
+    top: int = typer.Option(3, "--gaps", min=0, help="How many of the largest gaps to list."),
+) -> None:
+    """List the stored series: pair, timeframe, range (UTC), rows and gaps."""
+    from rich.table import Table
+
+    from data_pipeline.store import CandleStore
+
+    candles = CandleStore(_store_dir(store))
+    infos = candles.info()
+    out = _console()
+    if not infos:
+        out.print(f"the store at {candles.root} is empty (tradelab data download / import)")
+        return
+    table = Table(title=f"candle store {candles.root}")
+    for name, justify in (("pair", "left"), ("tf", "left"), ("first (UTC)", "left"),
+                          ("last (UTC)", "left"), ("rows", "right"), ("gaps", "right"),
+                          ("missing bars", "right"), ("largest gaps", "left")):
+        table.add_column(name, justify=justify)
+    for s in infos:
+        table.add_row(s.pair, s.timeframe, _fmt_ts(s.first), _fmt_ts(s.last), f"{s.rows:,}",
+                      f"{len(s.gaps):,}", f"{s.missing_bars:,}", _gap_text(s.gaps, top))
+    out.print(table)
+
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to ``app``."""
+    """Add ``import`` and ``info`` to the ``data`` sub-app."""
+    app.command("import")(import_command)
+    app.command("info")(info_command)
