@@ -1,0 +1,198 @@
+"""The trading env: gymnasium API, reward = Eq. 6, episodes, autoreset, evaluation mode."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from backtests.engine import backtest
+from tests._panels import random_panel
+from tradelab.env import EnvConfig, TradingEnv, TradingVectorEnv, rollout_positions
+
+
+@pytest.fixture(scope="module")
+def panel():
+    # Pair 1 lists at bar 150, pair 2 has an outage at bars 60..69.
+    return random_panel(n_bars=400, n_pairs=3, seed=1, listing=(0, 150, 0), outage=(2, 60, 69))
+
+
+def test_check_env_passes(panel):
+    env = TradingEnv(panel, EnvConfig(episode_length=32))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # any checker warning fails the test
+        warnings.filterwarnings("ignore", message=".*render modes.*")
+        check_env(env, skip_render_check=True)
+
+
+def test_registered_with_gymnasium(panel):
+    env = gymnasium.make("tradelab/Trading-v0", panel=panel, episode_length=16)
+    obs, _ = env.reset(seed=0)
+    assert set(obs) == {"features", "position"}
+    venv = gymnasium.make_vec("tradelab/Trading-v0", num_envs=5, panel=panel,
+                              vectorization_mode="vector_entry_point", episode_length=16)
+    obs, info = venv.reset(seed=0)
+    assert isinstance(venv.unwrapped, TradingVectorEnv)
+    assert obs["features"].shape == (5, 3) and obs["position"].shape == (5, 3)
+    assert venv.metadata["autoreset_mode"] == gymnasium.vector.AutoresetMode.SAME_STEP
+
+
+def _manual_reward(panel, bar, pair, pos, prev, c):
+    return pos * panel.returns[bar, pair] - np.abs(pos - prev) * c
+
+
+def _onehot(pos):
+    out = np.zeros((len(pos), 3), np.float32)
+    out[np.arange(len(pos)), np.select([pos == 0, pos == 1], [0, 1], 2)] = 1
+    return out
+
+
+def test_reward_is_eq6_and_obs_layout(panel):
+    cfg = EnvConfig(episode_length=40, commission=1e-3)
+    env = TradingVectorEnv(panel, 16, cfg, seed=3)
+    obs, info = env.reset()
+    bar, pair = info["bar"], info["pair"]
+    rng = np.random.default_rng(0)
+    prev = np.zeros(16, np.int8)
+    for _ in range(100):
+        # The observation is bar t's features and the one-hot (flat, long, short) of
+        # delta_{t-1}.
+        np.testing.assert_array_equal(obs["features"], panel.features[bar, pair])
+        np.testing.assert_array_equal(obs["position"], _onehot(prev))
+        actions = rng.integers(0, 3, 16)
+        obs, reward, term, trunc, info = env.step(actions)
+        np.testing.assert_array_equal(info["bar"], bar)
+        np.testing.assert_array_equal(info["pair"], pair)
+        np.testing.assert_array_equal(info["position"], actions - 1)
+        want = (actions - 1) * panel.returns[bar, pair] - np.abs(actions - 1 - prev) * 1e-3
+        np.testing.assert_allclose(reward, want, rtol=0, atol=1e-15)
+        assert not term.any()
+        if trunc.any():
+            np.testing.assert_array_equal(info["final_obs"]["features"][trunc],
+                                          panel.features[bar + 1, pair][trunc])
+        prev = np.where(trunc, 0, actions - 1).astype(np.int8)
+        bar = np.where(trunc, env._bar + env.market.offset, bar + 1)
+        pair = env._pair.copy()
+
+
+def test_training_episodes_stay_available_and_truncate(panel):
+    cfg = EnvConfig(episode_length=50)
+    env = TradingVectorEnv(panel, 64, cfg, seed=0)
+    obs, info = env.reset()
+    train_bars = int(panel.train_mask.sum())
+    steps = np.zeros(64, int)
+    for _ in range(160):
+        obs, reward, term, trunc, info = env.step(np.full(64, 2))
+        # Every decision bar of a training episode lies in the split and is available.
+        assert np.all(info["bar"] < train_bars)
+        assert panel.available[info["bar"], info["pair"]].all()
+        steps += 1
+        np.testing.assert_array_equal(trunc, steps == 50)
+        if trunc.any():
+            # Same-step autoreset: the returned obs is a new episode's first (flat, fresh).
+            assert info["_final_obs"].tolist() == trunc.tolist()
+            np.testing.assert_array_equal(obs["position"][trunc], [[1, 0, 0]] * trunc.sum())
+            np.testing.assert_array_equal(info["final_obs"]["position"][trunc],
+                                          [[0, 1, 0]] * trunc.sum())  # was long
+            last = info["bar"][trunc]
+            np.testing.assert_array_equal(info["final_obs"]["features"][trunc],
+                                          panel.features[last + 1, info["pair"][trunc]])
+            assert info["episode_start"][trunc].all()
+            steps[trunc] = 0
+        else:
+            assert not info["episode_start"].any()
+
+
+def test_late_listing_never_drawn_before_listing(panel):
+    env = TradingVectorEnv(panel, 256, EnvConfig(episode_length=30), seed=1)
+    _, info = env.reset()
+    late = info["pair"] == 1
+    assert late.any() and np.all(info["bar"][late] >= 150)
+    # The outage of pair 2 (60..69) is never inside a window.
+    p2 = info["bar"][info["pair"] == 2]
+    assert not np.any((p2 <= 69) & (p2 + 30 > 60))
+
+
+def test_seeded_episodes_are_reproducible(panel):
+    def run(seed):
+        env = TradingVectorEnv(panel, 8, EnvConfig(episode_length=10), seed=seed)
+        _, info = env.reset()
+        out = [info["bar"].copy()]
+        for _ in range(35):
+            _, r, _, _, info = env.step(np.ones(8, int) * 2)
+            out.append(info["bar"].copy())
+            out.append(r)
+        return np.concatenate(out)
+
+    np.testing.assert_array_equal(run(5), run(5))
+    assert not np.array_equal(run(5), run(6))
+    single = [TradingEnv(panel, EnvConfig(episode_length=10)).reset(seed=9)[1]["bar"]
+              for _ in range(2)]
+    assert single[0] == single[1]
+
+
+def test_hold_keeps_position_option(panel):
+    env = TradingVectorEnv(panel, 2, EnvConfig(episode_length=10, hold_keeps_position=True),
+                           seed=0)
+    env.reset()
+    seq = [(2, 0), (1, 1), (0, 1), (1, 2), (1, 1)]
+    want = [(1, -1), (1, -1), (-1, -1), (-1, 1), (-1, 1)]
+    for a, w in zip(seq, want, strict=True):
+        _, _, _, _, info = env.step(np.array(a))
+        assert tuple(info["position"]) == w
+    env2 = TradingVectorEnv(panel, 2, EnvConfig(episode_length=10), seed=0)
+    env2.reset()
+    _, _, _, _, info = env2.step(np.array([1, 1]))
+    assert tuple(info["position"]) == (0, 0)  # default: hold = flat
+
+
+def test_evaluation_matches_backtester(panel):
+    """Cumulative env reward per pair == backtester PnL for the same positions."""
+    for split in ("train", "test"):
+        env = TradingVectorEnv.evaluation(panel, split, EnvConfig(commission=3e-4))
+        part = panel.split(split)
+        assert env.num_envs == panel.n_pairs
+        rng = np.random.default_rng(7)
+        total = np.zeros(panel.n_pairs)
+        starts = []
+        obs, info = env.reset()
+        positions = np.zeros((part.n_bars, panel.n_pairs), np.int8)
+        for step in range(part.n_bars):
+            starts.append(info["episode_start"].copy())
+            obs, reward, term, trunc, info = env.step(rng.integers(0, 3, panel.n_pairs))
+            assert np.all(info["pair"] == np.arange(panel.n_pairs))
+            positions[info["bar"] - env.market.offset, info["pair"]] = info["position"]
+            total += reward
+            assert trunc.all() == (step == part.n_bars - 1)
+        res = backtest(positions, part.returns, 3e-4, available=part.available)
+        np.testing.assert_allclose(total, res.total_per_pair, rtol=0, atol=1e-12)
+        # Forced flat where not available.
+        assert np.all(positions[~part.available] == 0)
+        starts = np.array(starts)
+        if split == "train":
+            # Pair 1 lists at bar 150: a fresh start flag there; pair 2 after its outage.
+            assert starts[150, 1] and not starts[149, 1] and not starts[151, 1]
+            assert starts[70, 2] and starts[0].all()
+
+
+def test_rollout_positions_helper(panel):
+    env = TradingVectorEnv.evaluation(panel, "test")
+    pos = rollout_positions(env, lambda obs, info: np.full(panel.n_pairs, 2))
+    part = panel.split("test")
+    np.testing.assert_array_equal(pos, np.where(part.available, 1, 0))
+
+
+def test_bad_input_is_rejected(panel):
+    with pytest.raises(ValueError, match="episode_length"):
+        TradingVectorEnv(panel, 4, EnvConfig(episode_length=10_000))
+    with pytest.raises(ValueError, match="split"):
+        EnvConfig(split="valid")
+    env = TradingVectorEnv(panel, 4, EnvConfig(episode_length=10))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="actions"):
+        env.step(np.array([0, 1, 2, 3]))
+    with pytest.raises(ValueError, match="not in the panel"):
+        TradingEnv(panel, pair="DOGE/USDT")

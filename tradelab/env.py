@@ -1,0 +1,394 @@
+"""The trading environment: one pair (`TradingEnv`) or N pairs/episodes as one numpy batch
+(`TradingVectorEnv`), both over a :class:`~data_pipeline.panel.MarketPanel`.
+
+Timing (DESIGN.md): the observation at bar t holds the 3 features of bar t (data up to bar
+t's close) and the one-hot of the position delta_{t-1} held into bar t. The action chosen
+after bar t closes sets delta_t, which earns p_{t+1} = C_{t+1}/C_t - 1 (``panel.returns[t]``):
+
+    reward_t = delta_t * p_{t+1} - |delta_t - delta_{t-1}| * c,    delta before an episode = 0
+
+so the sum of an episode's rewards is the paper's Eq. 6 PnL of its positions, identical to
+:func:`backtests.engine.backtest` on the same positions.
+
+Observation (``Dict`` space), per env:
+    ``features``: float32 (3,) ``panel.features[t]`` (high_pct, low_pct, close_pct);
+    ``position``: float32 (3,) one-hot of delta_{t-1} in the order (flat, long, short).
+
+Actions ``Discrete(3)``: 0 sell, 1 hold, 2 buy.
+    ``hold_keeps_position=False`` (default): targets, sell -> short (-1), hold -> flat (0),
+    buy -> long (+1).
+    ``hold_keeps_position=True``: sell -> short, buy -> long, hold keeps delta_{t-1}.
+
+Unavailable bars (``panel.available[t, p]`` False: before a pair is listed, or around an
+exchange outage): the position is forced flat whatever the action (closing a held position
+pays the commission as usual), the return is 0, so the reward is 0 apart from that closing
+cost. ``info["episode_start"]`` is True where the returned observation starts a fresh
+stretch of available bars (after a reset, or at a pair's listing bar / after an outage), so
+a recurrent policy can reset its state there.
+
+Training mode (``TradingVectorEnv(panel, num_envs)``): each env draws a (pair, start bar)
+uniformly among the windows of ``episode_length`` bars inside the split where the pair is
+available on every bar, runs ``episode_length`` steps and auto-resets. Evaluation mode
+(``TradingVectorEnv.evaluation(panel, split)``): env i is pair i, from the split's first
+bar to its last bar, all pairs as one batch; the episode ends (truncated) at the split end.
+Episodes end by time limit, never by a terminal state: ``terminated`` is always False and
+``truncated`` True at the end (bootstrap the value there).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+from data_pipeline.panel import MarketPanel
+
+log = logging.getLogger(__name__)
+
+SELL, HOLD, BUY = 0, 1, 2
+# obs["position"] one-hot order; row index of delta in np.eye(3) is delta itself (-1 -> 2).
+POSITION_NAMES: tuple[str, ...] = ("flat", "long", "short")
+
+
+@dataclass
+class EnvConfig:
+    """Settings of the trading env.
+
+    Attributes:
+        episode_length: bars (steps) per training episode. 512 bars is ~3 weeks of hourly
+            bars: long enough for the LSTM to see several regimes, short enough that 128
+            envs give diverse starts. Ignored in evaluation mode (whole split).
+        commission: c of Eq. 6, charged per unit of position change (a flip long -> short
+            pays 2c).
+        hold_keeps_position: False: actions are targets short/flat/long; True: hold keeps
+            the current position.
+        split: 'train', 'test' or 'all': the part of the panel the env runs on.
+    """
+
+    episode_length: int = 512
+    commission: float = 2e-5
+    hold_keeps_position: bool = False
+    split: str = "train"
+
+    def __post_init__(self) -> None:
+        if int(self.episode_length) < 1:
+            raise ValueError(f"EnvConfig.episode_length must be >= 1, got {self.episode_length}")
+        if not np.isfinite(self.commission) or self.commission < 0:
+            raise ValueError(f"EnvConfig.commission must be >= 0, got {self.commission}")
+        if self.split not in ("train", "test", "all"):
+            raise ValueError(f"EnvConfig.split must be train, test or all, got {self.split!r}")
+
+
+def _observation_space(panel: MarketPanel) -> spaces.Dict:
+    # Features are z-scores clipped by the pipeline (default +-5); the bound covers the panel.
+    bound = max(5.0, float(np.ceil(np.abs(panel.features).max(initial=0.0))))
+    return spaces.Dict({
+        "features": spaces.Box(-bound, bound, shape=(3,), dtype=np.float32),
+        "position": spaces.Box(0.0, 1.0, shape=(3,), dtype=np.float32),
+    })
+
+
+def _resolve_panel(panel: MarketPanel | str | Path | None) -> MarketPanel:
+    if isinstance(panel, MarketPanel):
+        return panel
+    if panel is None:
+        try:
+            from data_pipeline.synthetic import synthetic_panel
+        except ImportError as exc:
+            raise ValueError("TradingEnv needs a panel: pass panel=MarketPanel or a path to "
+                             "a panel .npz (`tradelab data build` writes one)") from exc
+        return synthetic_panel(preset="tiny", seed=0)
+    return MarketPanel.load(panel)
+
+
+class _Market:
+    """The split's arrays, flattened to (bar * P + pair) for one-gather lookups."""
+
+    def __init__(self, panel: MarketPanel, split: str) -> None:
+        full_t = panel.n_bars
+        mask = (np.ones(full_t, bool) if split == "all"
+                else panel.train_mask if split == "train" else ~panel.train_mask)
+        idx = np.flatnonzero(mask)
+        if len(idx) == 0:
+            raise ValueError(f"the panel has no bars in the {split!r} split "
+                             f"(train_end={panel.train_end})")
+        self.offset = int(idx[0])  # panel bar of local bar 0
+        self.n_bars = int(idx[-1] - idx[0] + 1)
+        self.n_pairs = panel.n_pairs
+        sl = slice(self.offset, self.offset + self.n_bars)
+        p = self.n_pairs
+        avail = np.ascontiguousarray(panel.available[sl])
+        self.available = avail                                   # (T, P) bool
+        self.avail_flat = avail.reshape(-1)
+        self.ret_flat = np.where(avail, panel.returns[sl], 0.0).reshape(-1).astype(np.float64)
+        # One extra row: the observation after the split's last bar (next panel bar if any).
+        nxt = self.offset + self.n_bars
+        pad = (panel.features[nxt] if nxt < full_t
+               else np.zeros((p, panel.features.shape[2]), np.float32))
+        feats = np.concatenate([panel.features[sl], pad[None]], axis=0).astype(np.float32)
+        avail_pad = np.concatenate([avail, (panel.available[nxt] if nxt < full_t
+                                            else np.zeros(p, bool))[None]], axis=0)
+        feats[~avail_pad] = 0.0
+        self.feat_flat = np.ascontiguousarray(feats.reshape(-1, feats.shape[2]))
+        prev = np.concatenate([np.zeros((1, p), bool), avail_pad[:-1]], axis=0)
+        self.seg_start_flat = (avail_pad & ~prev).reshape(-1)    # first bar of an available run
+
+
+class TradingVectorEnv(VectorEnv):
+    """N trading envs stepped as one numpy operation (see the module docstring).
+
+    ``step(actions)`` takes int (N,) actions in {0 sell, 1 hold, 2 buy} and returns
+    ``obs`` (dict of float32 (N, 3) arrays), ``reward`` float64 (N,), ``terminated`` and
+    ``truncated`` bool (N,), ``info`` with:
+        ``position`` int8 (N,): delta_t in {-1, 0, 1} after the action (of the finished
+            episode for envs that just auto-reset);
+        ``bar`` int64 (N,): panel bar index t of the step just taken (``returns[t]`` earned);
+        ``pair`` int64 (N,): panel pair index of the step just taken;
+        ``episode_start`` bool (N,): the returned obs starts a fresh stretch (reset it);
+        ``final_obs`` dict like ``obs`` with rows valid where ``_final_obs`` (N,) is True:
+            the last observation of an episode that ended at this step (same-step autoreset:
+            the returned obs of those rows is already the next episode's first).
+    ``reset()`` info has ``bar``/``pair`` of the first observation, ``position`` zeros and
+    ``episode_start`` all True.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+
+    def __init__(self, panel: MarketPanel | str | Path | None = None, num_envs: int = 128,
+                 config: EnvConfig | None = None, seed: int | None = None,
+                 *, _eval: bool = False, **overrides: Any) -> None:
+        panel = _resolve_panel(panel)
+        config = config or EnvConfig()
+        if overrides:  # gymnasium.make_vec(..., episode_length=...) style keyword overrides
+            config = replace(config, **overrides)
+        self.config = config
+        self.panel = panel
+        self.market = m = _Market(panel, config.split)
+        self.eval_mode = _eval
+        if _eval:
+            num_envs = m.n_pairs
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.num_envs = int(num_envs)
+        self.single_observation_space = _observation_space(panel)
+        self.single_action_space = spaces.Discrete(3)
+        self.observation_space = gymnasium.vector.utils.batch_space(
+            self.single_observation_space, self.num_envs)
+        self.action_space = spaces.MultiDiscrete(np.full(self.num_envs, 3))
+        self.render_mode = None
+        self._c = float(config.commission)
+        self._eye = np.eye(3, dtype=np.float32)
+        self._length = m.n_bars if _eval else int(config.episode_length)
+        if not _eval:
+            self._starts = self._valid_starts(m, self._length)
+        self._np_random = np.random.default_rng(seed)
+        self._np_random_seed = seed
+        n = self.num_envs
+        self._pair = np.arange(n, dtype=np.int64) % m.n_pairs
+        self._bar = np.zeros(n, np.int64)      # local bar of the next decision
+        self._t = np.zeros(n, np.int64)        # steps taken in the episode
+        self._pos = np.zeros(n, np.int8)       # delta_{t-1}
+        self._ready = False
+
+    @classmethod
+    def evaluation(cls, panel: MarketPanel, split: str = "test",
+                   config: EnvConfig | None = None) -> TradingVectorEnv:
+        """One env per pair over the whole ``split``, all pairs as one batch (env i = pair
+        i); ``env.market.offset`` is the panel bar of the split's first bar, so the
+        positions of bar ``info["bar"]`` belong at row ``info["bar"] - offset``."""
+        config = replace(config or EnvConfig(), split=split)
+        return cls(panel, config=config, _eval=True)
+
+    @staticmethod
+    def _valid_starts(m: _Market, length: int) -> np.ndarray:
+        avail = m.available
+        if length > m.n_bars:
+            raise ValueError(f"episode_length={length} is longer than the split "
+                             f"({m.n_bars} bars): lower EnvConfig.episode_length")
+        cs = np.concatenate([np.zeros((1, m.n_pairs), np.int64),
+                             np.cumsum(avail, axis=0, dtype=np.int64)], axis=0)
+        full = (cs[length:] - cs[:-length]) == length        # (T - L + 1, P)
+        starts = np.flatnonzero(full.reshape(-1))             # flat bar * P + pair
+        if len(starts) == 0:
+            raise ValueError(f"no pair is available for {length} consecutive bars in the "
+                             "split: lower EnvConfig.episode_length")
+        return starts
+
+    # -- gymnasium API ------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._np_random = np.random.default_rng(seed)
+            self._np_random_seed = seed
+        everyone = np.ones(self.num_envs, bool)
+        self._begin(everyone)
+        self._ready = True
+        obs = self._obs()
+        info = {"bar": self._bar + self.market.offset, "pair": self._pair.copy(),
+                "position": np.zeros(self.num_envs, np.int8),
+                "episode_start": everyone}
+        return obs, info
+
+    def step(self, actions):
+        if not self._ready:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(actions)
+        if a.shape != (self.num_envs,):
+            a = a.reshape(self.num_envs)
+        if a.min() < 0 or a.max() > 2:
+            raise ValueError(f"actions must be in {{0 sell, 1 hold, 2 buy}}, got "
+                             f"min {a.min()} max {a.max()}")
+        m = self.market
+        flat = self._bar * m.n_pairs + self._pair
+        target = a.astype(np.int8) - np.int8(1)
+        if self.config.hold_keeps_position:
+            target = np.where(a == HOLD, self._pos, target)
+        target = target * m.avail_flat[flat]                 # forced flat where unavailable
+        reward = target * m.ret_flat[flat] - np.abs(target - self._pos) * self._c
+        bar_taken = self._bar + m.offset
+        pair_taken = self._pair
+        self._pos = target
+        self._bar = self._bar + 1
+        self._t = self._t + 1
+        done = self._t >= self._length
+        terminated = np.zeros(self.num_envs, bool)
+        info: dict[str, Any] = {"position": target, "bar": bar_taken, "pair": pair_taken}
+        if done.any():
+            info["final_obs"] = self._obs()
+            info["_final_obs"] = done
+            self._begin(done)
+            start = done | m.seg_start_flat[self._bar * m.n_pairs + self._pair]
+        else:
+            start = m.seg_start_flat[self._bar * m.n_pairs + self._pair]
+        info["episode_start"] = start
+        return self._obs(), reward, terminated, done, info
+
+    def close_extras(self, **kwargs: Any) -> None:
+        pass
+
+    # -- internals ----------------------------------------------------------------------
+    def _begin(self, which: np.ndarray) -> None:
+        """Start new episodes in the envs ``which`` (bool (N,))."""
+        k = int(which.sum())
+        if self.eval_mode:
+            self._bar = np.where(which, 0, self._bar)
+        else:
+            flat = self._starts[self._np_random.integers(0, len(self._starts), size=k)]
+            bar = self._bar.copy()
+            pair = self._pair.copy()
+            bar[which] = flat // self.market.n_pairs
+            pair[which] = flat % self.market.n_pairs
+            self._bar, self._pair = bar, pair
+        self._t = np.where(which, 0, self._t)
+        self._pos = np.where(which, np.int8(0), self._pos).astype(np.int8)
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        flat = self._bar * self.market.n_pairs + self._pair
+        return {"features": self.market.feat_flat[flat], "position": self._eye[self._pos]}
+
+
+class TradingEnv(gymnasium.Env):
+    """One trading env over one pair (see the module docstring for obs/actions/reward).
+
+    ``pair``: a pair index or name to trade, or None to draw a pair at every reset.
+    ``evaluation=True`` runs the pair over the whole split from its first bar instead of
+    random windows of ``episode_length`` bars. After ``truncated`` call ``reset()``.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, panel: MarketPanel | str | Path | None = None,
+                 config: EnvConfig | None = None, pair: int | str | None = None,
+                 evaluation: bool = False, render_mode: str | None = None,
+                 **overrides: Any) -> None:
+        panel = _resolve_panel(panel)
+        config = config or EnvConfig()
+        if overrides:
+            config = replace(config, **overrides)
+        if isinstance(pair, str):
+            if pair not in panel.pairs:
+                raise ValueError(f"pair {pair!r} is not in the panel: {list(panel.pairs)}")
+            pair = panel.pairs.index(pair)
+        if pair is not None:
+            if not 0 <= int(pair) < panel.n_pairs:
+                raise ValueError(f"pair index {pair} out of range 0..{panel.n_pairs - 1}")
+            pidx = int(pair)
+            panel = MarketPanel(
+                timestamps=panel.timestamps, pairs=(panel.pairs[pidx],),
+                close=panel.close[:, [pidx]], features=panel.features[:, [pidx]],
+                returns=panel.returns[:, [pidx]], available=panel.available[:, [pidx]],
+                train_end=panel.train_end, timeframe=panel.timeframe,
+                shift_minutes=panel.shift_minutes, synthetic=panel.synthetic,
+                meta=dict(panel.meta))
+        self._pair_offset = 0 if pair is None else int(pair)
+        self._vec = (TradingVectorEnv.evaluation(panel, config.split, config) if evaluation
+                     else TradingVectorEnv(panel, 1, config))
+        if evaluation and self._vec.num_envs != 1:
+            raise ValueError("TradingEnv(evaluation=True) needs a pair")
+        self.config = config
+        self.observation_space = _observation_space(panel)
+        self.action_space = spaces.Discrete(3)
+        self.render_mode = render_mode
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        # Each episode's draw comes from gymnasium's (seeded) generator: same seed, same
+        # episodes.
+        self._vec._np_random = np.random.default_rng(int(self.np_random.integers(2**63 - 1)))
+        obs, info = self._vec.reset()
+        return self._one(obs), self._one_info(info)
+
+    def step(self, action):
+        a = np.asarray([int(action)])
+        obs, reward, terminated, truncated, info = self._vec.step(a)
+        if truncated[0]:
+            obs = info.pop("final_obs")
+            info.pop("_final_obs")
+        info = self._one_info(info)
+        return self._one(obs), float(reward[0]), bool(terminated[0]), bool(truncated[0]), info
+
+    @staticmethod
+    def _one(obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return {k: v[0] for k, v in obs.items()}
+
+    def _one_info(self, info: dict) -> dict:
+        out = {k: (v[0].item() if isinstance(v, np.ndarray) else v) for k, v in info.items()}
+        out["pair"] = out["pair"] + self._pair_offset
+        return out
+
+
+def rollout_positions(env: TradingVectorEnv,
+                      policy: Callable[[dict, dict], np.ndarray]) -> np.ndarray:
+    """Run an evaluation env once over its split and return the positions (T_split, P) int8
+    (row = split bar, column = pair), ready for :func:`backtests.engine.backtest` with
+    ``panel.split(split).returns``. ``policy(obs, info) -> actions (P,)`` sees the info
+    of the previous call (``episode_start`` tells where to reset a recurrent state).
+
+    Loops over bars (a policy is sequential) but not over pairs.
+    """
+    if not env.eval_mode:
+        raise ValueError("rollout_positions needs TradingVectorEnv.evaluation(...)")
+    m = env.market
+    positions = np.zeros((m.n_bars, m.n_pairs), np.int8)
+    obs, info = env.reset()
+    for _ in range(m.n_bars):
+        obs, _, _, trunc, info = env.step(policy(obs, info))
+        positions[info["bar"] - m.offset, info["pair"]] = info["position"]
+        if trunc.all():
+            break
+    return positions
+
+
+def _register() -> None:
+    if "tradelab/Trading-v0" not in gymnasium.registry:
+        gymnasium.register(id="tradelab/Trading-v0", entry_point="tradelab.env:TradingEnv",
+                           vector_entry_point="tradelab.env:TradingVectorEnv")
+
+
+_register()
