@@ -1,0 +1,229 @@
+"""Backtester: Eq. 6 vs a per-bar reference loop, compounded equity vs vectorbt and vs a
+cash/shares loop, metrics on hand-checkable series, the pandas front end, result folders."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from backtests.engine import backtest, backtest_frame, backtest_panel
+from backtests.metrics import METRICS, metrics_table
+from backtests.results import read_result, write_result
+from tests._panels import random_panel
+
+
+def _random_paths(t, p, seed, stay=0.8):
+    """Random position paths with runs (each bar keeps the previous position w.p. stay)."""
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(-1, 2, (t, p))
+    keep = rng.random((t, p)) < stay
+    pos = draws.copy()
+    for i in range(1, t):  # test-only construction loop
+        pos[i] = np.where(keep[i], pos[i - 1], draws[i])
+    return pos.astype(np.int8)
+
+
+def _prices(t, p, seed, vol=0.02):
+    rng = np.random.default_rng(seed + 100)
+    return 50.0 * np.exp(np.cumsum(rng.normal(0, vol, (t + 1, p)), axis=0))
+
+
+def test_eq6_matches_reference_loop():
+    t, p, c = 500, 4, 3e-4
+    pos = _random_paths(t, p, 0, stay=0.5)
+    close = _prices(t, p, 0)
+    ret = close[1:] / close[:-1] - 1
+    avail = np.ones((t, p), bool)
+    avail[:40, 1] = False          # listed later
+    avail[200:210, 3] = False      # outage
+    res = backtest(pos, ret, c, available=avail)
+    ref = np.zeros((t, p))
+    for j in range(p):
+        prev = 0
+        for i in range(t):
+            d = int(pos[i, j]) if avail[i, j] else 0
+            r = ret[i, j] if avail[i, j] else 0.0
+            ref[i, j] = d * r - abs(d - prev) * c
+            prev = d
+    np.testing.assert_allclose(res.pnl, ref, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(res.cum_pnl[-1], ref.sum(axis=0), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(res.total_per_pair, ref.sum(axis=0), rtol=0, atol=1e-12)
+    assert res.total == pytest.approx(ref.sum(), abs=1e-12)
+    np.testing.assert_allclose(res.portfolio_cum_pnl, np.cumsum(ref.sum(axis=1)), atol=1e-12)
+
+
+def _equity_reference(pos, close, f):
+    """Plain cash/shares simulation: trade at C_t to the target share of value, long
+    entries spend all cash on notional + fee, value read at C_{t+1} before trading."""
+    t, p = pos.shape
+    out = np.zeros((t, p))
+    for j in range(p):
+        cash, shares, prev = 1.0, 0.0, 0
+        for i in range(t):
+            c = close[i, j]
+            d = int(pos[i, j])
+            if d != prev:
+                value = cash + shares * c
+                target = d * value / c
+                if target > shares and d == 1:   # buy into full long, cash-limited
+                    spend = cash
+                    bought = spend / (c * (1 + f))
+                    shares, cash = shares + bought, 0.0
+                else:
+                    traded = target - shares
+                    cash -= traded * c + abs(traded) * c * f
+                    shares = target
+            prev = d
+            out[i, j] = cash + shares * close[i + 1, j]
+    return out
+
+
+@pytest.mark.parametrize("fee", [0.0, 2e-5, 1e-3])
+def test_compounded_equity_matches_cash_loop(fee):
+    t, p = 800, 3
+    pos = _random_paths(t, p, 1)
+    close = _prices(t, p, 1)
+    res = backtest(pos, close[1:] / close[:-1] - 1, fee)
+    np.testing.assert_allclose(res.equity, _equity_reference(pos, close, fee),
+                               rtol=1e-10, atol=0)
+
+
+def test_compounded_equity_matches_vectorbt():
+    vbt = pytest.importorskip("vectorbt")
+    t, p = 1500, 5
+    for fee, seed in ((2e-5, 2), (1e-3, 3)):
+        pos = _random_paths(t, p, seed, stay=0.7)
+        close = _prices(t, p, seed)
+        res = backtest(pos, close[1:] / close[:-1] - 1, fee)
+        prev = np.vstack([np.zeros((1, p), np.int8), pos[:-1]])
+        size = np.full((t + 1, p), np.nan)   # NaN = no order: hold until the target changes
+        changed = pos != prev
+        size[:t][changed] = pos[changed]
+        pf = vbt.Portfolio.from_orders(close, size, size_type="targetpercent", fees=fee,
+                                       init_cash=1.0, direction="both", freq="1h")
+        value = pf.value().to_numpy()
+        rec = pf.orders.records
+        fees = np.zeros((t + 1, p))
+        np.add.at(fees, (rec["idx"], rec["col"]), rec["fees"])
+        # vectorbt's value at bar t+1 is after that bar's order; add its fee back to get the
+        # value before trading, which is what equity[t] is.
+        np.testing.assert_allclose(res.equity, (value + fees)[1:], rtol=0, atol=1e-9)
+        assert len(rec) == changed.sum()
+
+
+def test_metrics_on_hand_checkable_series():
+    # One pair, 8 bars.
+    pos = np.array([0, 1, 1, 1, 0, -1, -1, 1])
+    ret = np.array([0.01, 0.02, -0.01, 0.03, 0.05, -0.02, 0.01, 0.04])
+    c = 0.001
+    res = backtest(pos, ret, c, periods_per_year=100)
+    m = res.metrics()
+    pp = m["per_pair"]["pair0"]
+    pnl = np.array([0, .02 - c, -.01, .03, -c, .02 - c, -.01, .04 - 2 * c])
+    np.testing.assert_allclose(res.pnl[:, 0], pnl, atol=1e-15)
+    assert pp["total_pnl"] == pytest.approx(pnl.sum())
+    assert pp["sharpe"] == pytest.approx(pnl.mean() / pnl.std(ddof=1) * 10)
+    assert pp["sortino"] == pytest.approx(
+        pnl.mean() / np.sqrt(np.mean(np.minimum(pnl, 0) ** 2)) * 10)
+    cum = np.cumsum(pnl)
+    mdd = np.max(np.maximum.accumulate(np.maximum(cum, 0)) - cum)
+    assert pp["max_drawdown"] == pytest.approx(mdd) and mdd > 0
+    assert pp["calmar"] == pytest.approx(pnl.mean() * 100 / mdd)
+    assert pp["n_trades"] == 4 and pp["n_reversals"] == 1
+    assert pp["turnover"] == pytest.approx(1 + 1 + 1 + 2)
+    assert pp["cost_drag"] == pytest.approx(5 * c)
+    assert pp["gross_pnl"] == pytest.approx(pnl.sum() + 5 * c)
+    assert pp["flip_rate"] == pytest.approx(4 / 8)
+    assert pp["exposure"] == pytest.approx(6 / 8)
+    assert pp["long_exposure"] == pytest.approx(4 / 8)
+    assert pp["short_exposure"] == pytest.approx(2 / 8)
+    assert pp["hit_rate"] == pytest.approx(4 / 6)      # .02 .03 .02 .04 > 0; -.01 -.01 not
+    assert pp["avg_holding_bars"] == pytest.approx(6 / 3)  # runs: 3 long, 2 short, 1 long
+    assert pp["compounded_return"] == pytest.approx(res.equity[-1, 0] - 1)
+    assert set(m["overall"]) == set(METRICS)
+
+
+def test_overall_metrics_pool_pairs_and_flat_is_undefined():
+    rng = np.random.default_rng(4)
+    ret = rng.normal(0, 0.01, (300, 3))
+    pos = _random_paths(300, 3, 4)
+    pos[:, 2] = 0
+    avail = np.ones((300, 3), bool)
+    avail[:100, 0] = False
+    res = backtest(pos, ret, 2e-5, available=avail)
+    m = res.metrics()
+    ov = m["overall"]
+    assert ov["total_pnl"] == pytest.approx(sum(v["total_pnl"] for v in m["per_pair"].values()))
+    assert ov["n_trades"] == sum(v["n_trades"] for v in m["per_pair"].values())
+    book = res.pnl.sum(axis=1)
+    assert ov["sharpe"] == pytest.approx(book.mean() / book.std(ddof=1) * np.sqrt(8760))
+    # Per-pair stats skip unavailable bars: pair0 counts 200 bars.
+    assert m["per_pair"]["pair0"]["n_bars"] == 200
+    flat = m["per_pair"]["pair2"]
+    assert flat["total_pnl"] == 0 and flat["sharpe"] is None and flat["hit_rate"] is None
+    table = metrics_table(m)
+    assert list(table.index) == ["pair0", "pair1", "pair2", "ALL"]
+
+
+def test_compounded_max_drawdown():
+    # Long through +10 %, -50 %, +20 %: peak 1.1, trough 0.55 -> 50 % drawdown.
+    res = backtest(np.ones(3), np.array([0.1, -0.5, 0.2]), 0.0)
+    np.testing.assert_allclose(res.equity[:, 0], [1.1, 0.55, 0.66])
+    assert res.metrics()["per_pair"]["pair0"]["compounded_max_drawdown"] == pytest.approx(0.5)
+
+
+def test_pandas_front_end():
+    idx = pd.date_range("2021-01-01", periods=50, freq="D")
+    rng = np.random.default_rng(5)
+    ret = pd.DataFrame(rng.normal(0, 0.01, (50, 2)), index=idx, columns=["A/USDT", "B/USDT"])
+    pos = pd.DataFrame(1, index=idx[5:], columns=["B/USDT", "A/USDT"])  # misaligned on purpose
+    res = backtest_frame(pos, ret, commission=0.0)
+    assert res.periods_per_year == pytest.approx(365)  # daily bars
+    assert res.pairs == ("A/USDT", "B/USDT")
+    np.testing.assert_allclose(res.total_per_pair, ret.iloc[5:].sum().to_numpy())
+    frames = res.frames()
+    assert frames["cum_pnl"].index.equals(pd.DatetimeIndex(idx, name="timestamp"))
+    assert list(frames["cum_pnl"].columns) == ["A/USDT", "B/USDT"]
+    hourly = ret.set_axis(pd.date_range("2021-01-01", periods=50, freq="h"))
+    assert backtest_frame(pos * 0, hourly).periods_per_year == pytest.approx(8760)
+
+
+def test_bad_input_is_rejected():
+    with pytest.raises(ValueError, match="differ in shape"):
+        backtest(np.zeros((5, 2)), np.zeros((5, 3)))
+    with pytest.raises(ValueError, match=r"-1 \(short\), 0 \(flat\) or 1 \(long\)"):
+        backtest(np.full((5, 2), 2), np.zeros((5, 2)))
+    with pytest.raises(ValueError, match="NaN"):
+        backtest(np.full((5, 2), np.nan), np.zeros((5, 2)))
+    with pytest.raises(ValueError, match="commission"):
+        backtest(np.zeros(5), np.zeros(5), commission=-1)
+    panel = random_panel(100, 2)
+    with pytest.raises(ValueError, match="split of the panel"):
+        backtest_panel(panel, np.zeros((100, 2)), "test")
+
+
+def test_result_folder_roundtrip(tmp_path):
+    panel = random_panel(120, 3, seed=2, listing=(0, 30, 0))
+    part = panel.split("test")
+    pos = _random_paths(part.n_bars, 3, 2)
+    res = backtest_panel(panel, pos, "test")
+    out = write_result(res, tmp_path / "run", meta={"strategy": "random"})
+    back = read_result(out)
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["meta"]["strategy"] == "random" and doc["meta"]["split"] == "test"
+    assert doc["meta"]["panel_fingerprint"] == panel.fingerprint()
+    assert back.metrics["overall"]["total_pnl"] == pytest.approx(res.total)
+    wide = back.wide("cum_pnl")
+    np.testing.assert_allclose(wide[list(panel.pairs)].to_numpy(), res.cum_pnl)
+    np.testing.assert_allclose(back.portfolio["cum_pnl"], res.portfolio_cum_pnl)
+    assert set(back.curves.columns) >= {"timestamp", "pair", "position", "pnl", "equity"}
+    # Rewriting replaces the files and leaves no temp files behind.
+    write_result(res, out, meta={"strategy": "again"})
+    assert read_result(out).meta["strategy"] == "again"
+    assert sorted(p.name for p in out.iterdir()) == ["curves.parquet", "metrics.json",
+                                                     "portfolio.parquet"]
+    with pytest.raises(FileNotFoundError, match="no backtest result"):
+        read_result(tmp_path / "missing")
