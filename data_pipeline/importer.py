@@ -36,6 +36,7 @@ from data_pipeline.validate import (
     TIMESTAMP_DTYPE,
     VALUE_COLUMNS,
     CandleError,
+    _span,
     epoch_to_ns,
     validate_candles,
 )
@@ -212,7 +213,7 @@ def _check_bar_size(df: pd.DataFrame, timeframe: str, source: str) -> None:
     smallest = int(np.diff(ts).min())
     bar = timeframe_ms(timeframe) * 1_000_000
     if smallest > bar:
-        step = pd.Timedelta(smallest, "ns")
+        step = _span(smallest)
         raise CandleError(
             f"{source}: consecutive bars are never less than {step} apart, but --timeframe is "
             f"{timeframe}; give the file's real bar size (e.g. --timeframe "

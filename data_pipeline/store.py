@@ -91,9 +91,21 @@ def empty_candles() -> pd.DataFrame:
     )
 
 
-def _month_key(ts_ns: np.ndarray) -> np.ndarray:
-    """int64 epoch ns -> 'YYYY-MM' strings (one per element)."""
-    return np.datetime_as_string(ts_ns.astype("datetime64[ns]").astype("datetime64[M]"))
+def _month_index(ts_ns: np.ndarray) -> np.ndarray:
+    """int64 epoch ns -> months since 1970-01 (int64), vectorised."""
+    return ts_ns.astype("datetime64[ns]").astype("datetime64[M]").astype(np.int64)
+
+
+def _month_name(month: int) -> str:
+    """Months since 1970-01 -> 'YYYY-MM'."""
+    return str(np.datetime64(int(month), "M"))
+
+
+def _month_bounds_ns(name: str) -> tuple[int, int]:
+    """'YYYY-MM' -> [first ns of the month, first ns of the next month)."""
+    m = np.datetime64(name, "M")
+    return (int(m.astype("datetime64[ns]").astype(np.int64)),
+            int((m + 1).astype("datetime64[ns]").astype(np.int64)))
 
 
 def _to_ns(ts: object) -> int:
@@ -149,13 +161,18 @@ class CandleStore:
         return df
 
     def _read_month(self, path: Path, timeframe: str) -> pd.DataFrame:
+        """Read and validate one month file; its rows must open in that month."""
         df = self._read_file(path)
         validate_candles(df, timeframe, source=str(path))
-        months = _month_key(df["timestamp"].to_numpy(dtype="datetime64[ns]").view(np.int64))
-        stray = np.flatnonzero(months != path.stem)
-        if len(stray):
-            raise CandleError(f"{path}: row {stray[0]} (timestamp {df['timestamp'].iloc[stray[0]]})"
-                              f" belongs to month {months[stray[0]]}, not {path.stem}")
+        if len(df):
+            lo, hi = _month_bounds_ns(path.stem)
+            ts = df["timestamp"].to_numpy(dtype="datetime64[ns]").view(np.int64)
+            stray = np.flatnonzero((ts < lo) | (ts >= hi))
+            if len(stray):
+                i = int(stray[0])
+                raise CandleError(f"{path}: row {i} (timestamp {df['timestamp'].iloc[i]}) does "
+                                  f"not open in {path.stem}; the file was not written by "
+                                  "this store")
         return df
 
     def _require_series(self, pair: str, timeframe: str) -> list[Path]:
@@ -205,10 +222,8 @@ class CandleStore:
             if hi is not None:
                 keep &= t < hi
             df = df.loc[keep]
-        df = df.reset_index(drop=True)
-        # Month files are each valid; this catches files that overlap or are out of order.
-        validate_candles(df, timeframe, source=f"{self.series_dir(pair, timeframe)}")
-        return df
+        # Each month file is valid and holds only its month, so the whole is sorted+unique.
+        return df.reset_index(drop=True)
 
     def _timestamps(self, path: Path) -> np.ndarray:
         df = self._read_file(path, columns=["timestamp"])
@@ -291,7 +306,7 @@ class CandleStore:
 
         ``candles``: columns :data:`CANDLE_COLUMNS` (extra ones dropped); ``timestamp`` as
         UTC datetimes, naive datetimes (taken as UTC) or epoch numbers (unit by magnitude).
-        Rows may come in any month order but must be sorted and unique themselves.
+        Rows must be sorted and unique; they may overlap stored rows or leave holes.
         A timestamp that is already stored must carry identical values, else
         :class:`CandleConflictError` unless ``overwrite=True`` (then the new values win).
         Everything is checked before any file changes, so a failed write leaves the store
@@ -305,14 +320,18 @@ class CandleStore:
             return 0
         new = new.reset_index(drop=True)
         new_ts = new["timestamp"].to_numpy(dtype="datetime64[ns]").view(np.int64)
-        months = _month_key(new_ts)
+        months = _month_index(new_ts)
+        # new is sorted, so each month is one contiguous slice.
+        cuts = np.flatnonzero(np.diff(months)) + 1
+        starts, stops = np.r_[0, cuts], np.r_[cuts, len(months)]
         existing = {p.stem: p for p in self._month_files(pair, timeframe)}
 
         # Phase 1: build every merged month in memory; nothing is written yet.
         plan: list[tuple[Path, pd.DataFrame]] = []
         added = 0
-        for month in np.unique(months):
-            part = new.loc[months == month]
+        for a, b in zip(starts, stops, strict=True):
+            month = _month_name(months[a])
+            part = new.iloc[a:b]
             path = folder / f"{month}.parquet"
             if month in existing:
                 old = self._read_month(existing[month], timeframe)

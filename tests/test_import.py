@@ -164,7 +164,7 @@ def test_bad_files(tmp_path):
 def test_hourly_file_as_minutes_is_refused(tmp_path):
     path = tmp_path / "hourly.csv"
     truth(freq="1h", n=10).to_csv(path, index=False)
-    with pytest.raises(CandleError, match=r"never less than 0 days 01:00:00 apart.*--timeframe 1h"):
+    with pytest.raises(CandleError, match=r"never less than 1h apart.*--timeframe 1h"):
         read_candle_file(path, "1m")
 
 

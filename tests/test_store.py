@@ -223,6 +223,10 @@ def test_invalid_stored_file_is_rejected_on_read(tmp_path, three_months):
     store_mod._atomic_write_parquet(bad, path)  # bypass validation, as a foreign tool might
     with pytest.raises(CandleError, match=r"2018-01\.parquet: row 20 .*high 1 is below"):
         store.read("BTC/USDT", "1m")
+    path.unlink()
+    store_mod._atomic_write_parquet(three_months.iloc[:50], path.with_name("2018-05.parquet"))
+    with pytest.raises(CandleError, match=r"2018-05\.parquet: row 0 .*does not open in 2018-05"):
+        store.read("BTC/USDT", "1m")
 
 
 def test_unknown_series_lists_what_the_store_has(tmp_path, three_months):
