@@ -9,7 +9,8 @@ from data_pipeline.panel import MarketPanel
 
 def random_panel(n_bars: int = 400, n_pairs: int = 3, seed: int = 0,
                  listing: tuple[int, ...] | None = None, outage: tuple[int, int, int] | None = None,
-                 train_frac: float = 0.6, vol: float = 0.01) -> MarketPanel:
+                 train_frac: float = 0.6, vol: float = 0.01,
+                 shift_minutes: int = 0) -> MarketPanel:
     """Random-walk closes -> MarketPanel with simple z-scored pct-change features.
 
     listing: first bar with a close, per pair (None: all from bar 0).
@@ -41,4 +42,5 @@ def random_panel(n_bars: int = 400, n_pairs: int = 3, seed: int = 0,
     train_end = ts[int(n_bars * train_frac)]
     return MarketPanel(timestamps=ts, pairs=tuple(f"P{i}/USDT" for i in range(n_pairs)),
                        close=close, features=features, returns=returns, available=available,
-                       train_end=train_end, timeframe="1h", synthetic=True)
+                       train_end=train_end, timeframe="1h", synthetic=True,
+                       shift_minutes=shift_minutes)

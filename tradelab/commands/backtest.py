@@ -1,7 +1,131 @@
-"""Placeholder: commands are added by their issue."""
+"""`tradelab backtest`: positions of a baseline or a checkpoint -> metrics table + result folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
+# Columns of the printed table (all metrics go to metrics.json).
+_TABLE = (("total_pnl", "PnL", "{:+.4f}"), ("sharpe", "Sharpe", "{:.2f}"),
+          ("sortino", "Sortino", "{:.2f}"), ("max_drawdown", "MaxDD", "{:.4f}"),
+          ("calmar", "Calmar", "{:.2f}"), ("n_trades", "Trades", "{:,.0f}"),
+          ("flip_rate", "Flip/bar", "{:.3f}"), ("exposure", "Expo", "{:.2f}"),
+          ("long_exposure", "Long", "{:.2f}"), ("short_exposure", "Short", "{:.2f}"),
+          ("hit_rate", "Hit", "{:.3f}"), ("avg_holding_bars", "Hold(bars)", "{:.1f}"),
+          ("cost_drag", "Cost", "{:.4f}"), ("compounded_return", "Compounded", "{:+.2%}"))
+
+
+def _console():
+    from rich.console import Console
+
+    out = Console()
+    return out if out.is_terminal else Console(width=200)
+
+
+def _fmt(value, spec: str) -> str:
+    return "-" if value is None else spec.format(value)
+
+
+def load_panel(features: Path, shift: int, timeframe: str = "1h"):
+    """The MarketPanel `tradelab data build` wrote for ``shift`` (clear error if missing)."""
+    from data_pipeline.panel import MarketPanel, panel_path
+
+    path = panel_path(features, timeframe, shift)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"no {timeframe} market panel for shift {shift:+d} at {path}: run `tradelab data "
+            "synth` (or download/import real candles) and then `tradelab data build`, or "
+            "point --features at the folder that holds it")
+    panel = MarketPanel.load(path)
+    if panel.shift_minutes != shift or panel.timeframe != timeframe:
+        import logging
+
+        logging.getLogger(__name__).warning(
+            "%s holds %s bars with shift %+d, not %s with shift %+d as its name says",
+            path, panel.timeframe, panel.shift_minutes, timeframe, shift)
+    return panel
+
+
+def strategy_positions(strategy: str, panel, seed: int):
+    """Positions (T, P) of a baseline name or a checkpoint path on ``panel``."""
+    from strategies.baselines import BASELINES, baseline_positions
+
+    key = strategy.strip().lower().replace("-", "_")
+    if key in BASELINES:
+        return baseline_positions(key, panel, seed), key
+    path = Path(strategy)
+    if not path.exists():
+        raise ValueError(f"--strategy {strategy!r} is neither a baseline "
+                         f"({', '.join(BASELINES)}) nor an existing checkpoint path")
+    try:
+        from strategies.checkpoint import checkpoint_positions
+    except ModuleNotFoundError as exc:
+        if exc.name not in ("strategies.checkpoint",):
+            raise
+        from tradelab.errors import ConfigError
+
+        raise ConfigError(f"cannot backtest checkpoint {path}: strategies.checkpoint is not "
+                          "available in this install (it comes with the PPO trainer)") from exc
+    return checkpoint_positions(path, panel), str(path)
+
+
+def backtest_command(
+    strategy: str = typer.Option(..., "--strategy", "-s",
+                                 help="Baseline (flat, buy_and_hold, random, "
+                                 "perfect_foresight) or the path of a PPO checkpoint."),
+    split: str = typer.Option("test", "--split", help="Period: train, test or all."),
+    shift: int = typer.Option(0, "--shift", help="Bar offset k in minutes (-15..15) of the "
+                              "panel to use."),
+    features: Path | None = typer.Option(None, "--features", help="Folder of built panels "
+                                         "(default: $TRADELAB_DATA/features)."),
+    out: Path | None = typer.Option(None, "--out", help="Result folder (default: "
+                                    "runs/backtests/<strategy>_<split>_shift<k>)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the random baseline."),
+    commission: float = typer.Option(2e-5, "--commission", help="c of Eq. 6 per unit of "
+                                     "position change."),
+) -> None:
+    """Backtest a strategy on one split of a panel: metrics table and result folder."""
+    from rich.table import Table
+
+    from backtests.engine import backtest_panel
+    from backtests.metrics import metrics_table
+    from backtests.results import write_result
+    from tradelab.paths import default_features, default_runs
+
+    if split not in ("train", "test", "all"):
+        raise ValueError(f"--split must be train, test or all, got {split!r}")
+    if not -15 <= shift <= 15:
+        raise ValueError(f"--shift must be in -15..15 minutes, got {shift}")
+    panel = load_panel(features if features is not None else default_features(), shift)
+    part = panel.split(split)
+    if part.n_bars == 0:
+        raise ValueError(f"the panel has no bars in the {split!r} split")
+    positions, label = strategy_positions(strategy, part, seed)
+    res = backtest_panel(panel, positions, split, commission=commission)
+    metrics = res.metrics()
+    name = Path(label).stem if label not in ("flat", "buy_and_hold", "random",
+                                             "perfect_foresight") else label
+    out_dir = out if out is not None else (
+        default_runs() / "backtests" / f"{name}_{split}_shift{shift:+d}")
+    write_result(res, out_dir, meta={"strategy": label, "seed": seed}, metrics=metrics)
+
+    table = Table(title=f"{label} on {split} ({part.n_bars:,} bars, shift {shift:+d} min"
+                  f"{', SYNTHETIC data' if panel.synthetic else ''})")
+    table.add_column("pair")
+    for _, head, _ in _TABLE:
+        table.add_column(head, justify="right")
+    df = metrics_table(metrics)
+    for row_name, row in df.iterrows():
+        vals = [None if v != v else v for v in (row[k] for k, _, _ in _TABLE)]  # NaN -> -
+        cells = [_fmt(v, spec) for v, (_, _, spec) in zip(vals, _TABLE, strict=True)]
+        table.add_row(str(row_name), *cells, style="bold" if row_name == "ALL" else None)
+    con = _console()
+    con.print(table)
+    con.print(f"total Eq. 6 PnL (sum over pairs): [bold]{res.total:+.4f}[/]; "
+              f"results in {out_dir}")
+
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to ``app``."""
+    """Add ``tradelab backtest`` to the root app."""
+    app.command("backtest")(backtest_command)
