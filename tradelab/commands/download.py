@@ -1,7 +1,134 @@
-"""Placeholder: commands are added by their issue."""
+"""`tradelab data download`: candle history from an exchange (ccxt) or Binance's archive.
+
+Exit codes: 0 every listed pair complete (unlisted pairs are skipped with a warning);
+1 some pair failed after retries (what was stored is a valid prefix: rerun to resume);
+2 bad options/config, or none of the requested pairs is listed.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
 
 import typer
 
+_STORE_HELP = "Candle store folder (default: $TRADELAB_DATA/store, i.e. ./data/store)."
+
+
+def _split_pairs(values: list[str] | None) -> tuple[str, ...] | None:
+    if not values:
+        return None
+    out = [p.strip().upper() for v in values for p in v.replace(" ", ",").split(",")]
+    return tuple(p for p in out if p)
+
+
+def download_command(
+    pairs: list[str] | None = typer.Option(
+        None, "--pairs", "-p",
+        help="Pairs, comma-separated or repeated (default: the paper's 14 USDT pairs)."),
+    since: str | None = typer.Option(None, "--since",
+                                     help="First bar open time, UTC (default 2017-08-17)."),
+    until: str | None = typer.Option(
+        None, "--until", help="End (exclusive), UTC date/time or 'now' (default 2022-02-12)."),
+    timeframe: str | None = typer.Option(None, "--timeframe", help="Bar size (default 1m)."),
+    exchange: str | None = typer.Option(None, "--exchange",
+                                        help="ccxt exchange id (default binance)."),
+    store: Path | None = typer.Option(None, "--store", help=_STORE_HELP),
+    config: Path | None = typer.Option(
+        None, "--config", help="TOML file with 'exchange' and 'download' tables; options "
+        "given here override it."),
+    api_url: str | None = typer.Option(
+        None, "--api-url", help="Replace the exchange's API origin (mirror, proxy, test "
+        "server), e.g. https://data-api.binance.vision."),
+    sandbox: bool | None = typer.Option(None, "--sandbox/--no-sandbox",
+                                        help="Use the exchange's testnet."),
+    timeout_ms: int | None = typer.Option(None, "--timeout-ms",
+                                          help="Per-request timeout in ms (default 30000)."),
+    proxy: str | None = typer.Option(None, "--proxy",
+                                     help="HTTP(S) or socks5 proxy URL for all requests."),
+    rate_limit_ms: float | None = typer.Option(
+        None, "--rate-limit-ms", help="Override ccxt's ms per request-cost unit."),
+    concurrency: int | None = typer.Option(None, "--concurrency",
+                                           help="Requests of one pair in flight (default 8)."),
+    max_retries: int | None = typer.Option(None, "--max-retries",
+                                           help="Retries per request (default 6)."),
+    source: str | None = typer.Option(
+        None, "--source", help="api (ccxt) or archive (Binance bulk archive + ccxt top-up)."),
+    archive_url: str | None = typer.Option(
+        None, "--archive-url", help="Archive base URL (default https://data.binance.vision)."),
+    write_every_rows: int | None = typer.Option(
+        None, "--write-every-rows", help="Rows buffered per store write (default 50000)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress",
+                                  help="Progress bar per pair."),
+) -> None:
+    """Download candles into the store; resumes from the last stored candle."""
+    from data_pipeline.download import DownloadConfig, download_async, exit_code
+    from data_pipeline.exchange import ExchangeConfig, load_toml
+    from data_pipeline.store import CandleStore
+    from tradelab.paths import default_store
+
+    # Other tables ([train], [env], ...) may share the file: only these two are read here.
+    table = load_toml(config) if config is not None else {}
+    ex_table = dict(table.get("exchange", {}))
+    dl_table = dict(table.get("download", {}))
+    store_dir = store or (Path(dl_table.pop("store")) if "store" in dl_table else None)
+    dl_table.pop("store", None)
+    for key, value in (("name", exchange), ("api_url", api_url), ("sandbox", sandbox),
+                       ("timeout_ms", timeout_ms), ("proxy", proxy),
+                       ("rate_limit_ms", rate_limit_ms)):
+        if value is not None:
+            ex_table[key] = value
+    for key, value in (("pairs", _split_pairs(pairs)), ("since", since), ("until", until),
+                       ("timeframe", timeframe), ("source", source),
+                       ("concurrency", concurrency), ("max_retries", max_retries),
+                       ("archive_url", archive_url), ("write_every_rows", write_every_rows)):
+        if value is not None:
+            dl_table[key] = value
+    if isinstance(dl_table.get("pairs"), str):
+        dl_table["pairs"] = _split_pairs([dl_table["pairs"]])
+    where = f"{config} " if config else ""
+    ex_cfg = ExchangeConfig.from_mapping(ex_table, f"{where}[exchange]")
+    dl_cfg = DownloadConfig.from_mapping(dl_table, f"{where}[download]")
+    candles = CandleStore(store_dir or default_store())
+
+    import asyncio
+
+    from tqdm import tqdm
+
+    def bar(pair: str, unit: str, total: int):
+        return tqdm(total=total, desc=pair, unit=unit, file=sys.stderr, leave=True,
+                    dynamic_ncols=True, disable=not progress)
+
+    reports = asyncio.run(download_async(dl_cfg, ex_cfg, candles, bar))
+    _print_summary(reports, dl_cfg, candles.root)
+    code = exit_code(reports)
+    if code:
+        raise typer.Exit(code)
+
+
+def _print_summary(reports, cfg, root: Path) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    out = Console()
+    out = out if out.is_terminal else Console(width=200)
+    table = Table(title=f"download {cfg.timeframe} ({cfg.source}) into {root}")
+    for col in ("pair", "status", "rows added", "from archive", "requests", "retries",
+                "gaps", "missing bars", "last candle", "note"):
+        table.add_column(col, justify="right" if col in (
+            "rows added", "from archive", "requests", "retries", "gaps", "missing bars")
+            else "left")
+    colours = {"ok": "green", "up-to-date": "cyan", "skipped": "yellow", "failed": "red"}
+    for r in reports:
+        table.add_row(
+            r.pair, f"[{colours.get(r.status, 'white')}]{r.status}[/]", f"{r.rows_added:,}",
+            f"{r.archive_rows:,}", f"{r.requests:,}", f"{r.retries:,}", f"{r.gaps:,}",
+            f"{r.missing_bars:,}", "" if r.last is None else r.last.strftime("%Y-%m-%d %H:%M"),
+            r.message)
+    out.print(table)
+
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to ``app``."""
+    """Add ``download`` to the ``data`` sub-app."""
+    app.command("download")(download_command)
+

@@ -1,0 +1,501 @@
+"""Download candle history through ccxt's async API into the :class:`CandleStore`.
+
+For each pair (one after the other, sharing one exchange object and its rate limiter):
+
+1. Check the pair is listed (``load_markets``); an unlisted pair is reported and skipped.
+2. Range: ``[since, until)`` by bar open time, starting after the newest stored candle
+   (resume / incremental), ending before the still-open candle (exchange server time), so
+   an open candle is never stored.
+3. One probe request finds the first candle at or after the start (skips the years before
+   a late listing), then a **precomputed grid** of windows of ``limit`` (1000) bars covers
+   the rest. ``concurrency`` workers fetch windows in grid order; ccxt's throttler
+   (``enableRateLimit``) spaces the requests, so throughput is bounded by the exchange's
+   rate ceiling, not by round-trip latency.
+4. Transient errors (ccxt ``OperationFailed``: ``NetworkError`` with ``RequestTimeout``,
+   ``RateLimitExceeded``/``DDoSProtection``, ``ExchangeNotAvailable``, and ``BadResponse``
+   such as truncated JSON; Binance's code -1000 "unknown error") are retried with bounded
+   exponential back-off; a ``Retry-After`` header pauses all requests for that long.
+5. Windows complete out of order, but only the **contiguous completed prefix** is written
+   (via ``CandleStore.write``, every ``write_every_rows`` rows and at the end), so an
+   interrupted run (kill -9, Ctrl-C, a window that keeps failing) leaves a store that is a
+   gap-free prefix of the history: the rerun resumes from the last stored candle and ends
+   with exactly the data of an uninterrupted run.
+
+Times are epoch milliseconds (UTC) internally; candles are ``[open_ms, o, h, l, c, v]``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import difflib
+import logging
+import random
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field, fields
+from typing import Any, Protocol
+
+import numpy as np
+import pandas as pd
+
+from data_pipeline.exchange import ExchangeConfig, make_exchange
+from data_pipeline.pairs import PAPER_PAIRS
+from data_pipeline.timeframes import timeframe_ms
+from tradelab.errors import ConfigError, DataError
+
+log = logging.getLogger(__name__)
+
+PAPER_SINCE = "2017-08-17"
+PAPER_UNTIL = "2022-02-12"
+
+
+class Progress(Protocol):
+    """What a progress bar must offer (tqdm does)."""
+
+    def update(self, n: int = 1) -> Any: ...
+
+    def close(self) -> Any: ...
+
+
+# (pair, unit, total) -> a progress bar; None = no progress display.
+ProgressFactory = Callable[[str, str, int], Progress]
+
+
+class DownloadError(DataError):
+    """A request kept failing after all retries, or the exchange answered nonsense."""
+
+
+@dataclass
+class DownloadConfig:
+    """What to download and how hard to push.
+
+    Attributes:
+        pairs: unified symbols such as 'BTC/USDT'.
+        since: first bar open time (inclusive), a date/time string (UTC).
+        until: end (exclusive) as a date/time string, or 'now' (all closed candles).
+        timeframe: bar size, e.g. '1m'.
+        source: 'api' (ccxt only) or 'archive' (bulk archive, then topped up by ccxt).
+        limit: candles per request (Binance's maximum is 1000).
+        concurrency: requests of one pair in flight at once (ccxt still rate-limits them).
+        max_retries: retries per request before the pair is given up (partial data kept).
+        backoff_base_s, backoff_max_s: back-off delay is
+            ``min(backoff_max_s, backoff_base_s * 2**attempt)`` times a jitter in [0.5, 1].
+        write_every_rows: rows buffered before a store write (bounds what a kill loses).
+        archive_url: base URL of the Binance bulk archive (``--source archive``).
+        archive_concurrency: monthly files downloaded at once.
+    """
+
+    pairs: tuple[str, ...] = PAPER_PAIRS
+    since: str = PAPER_SINCE
+    until: str = PAPER_UNTIL
+    timeframe: str = "1m"
+    source: str = "api"
+    limit: int = 1000
+    concurrency: int = 8
+    max_retries: int = 6
+    backoff_base_s: float = 0.5
+    backoff_max_s: float = 30.0
+    write_every_rows: int = 50_000
+    archive_url: str = "https://data.binance.vision"
+    archive_concurrency: int = 4
+
+    def __post_init__(self) -> None:
+        self.pairs = tuple(self.pairs)
+        if not self.pairs:
+            raise ConfigError("no pairs to download: give --pairs BTC/USDT,ETH/USDT")
+        timeframe_ms(self.timeframe)
+        if self.source not in ("api", "archive"):
+            raise ConfigError(f"source must be 'api' or 'archive', got {self.source!r}")
+        for name in ("limit", "concurrency", "write_every_rows", "archive_concurrency"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"download {name} must be >= 1, got {getattr(self, name)}")
+        if self.max_retries < 0:
+            raise ConfigError(f"download max_retries must be >= 0, got {self.max_retries}")
+        self.since_ms  # noqa: B018  (parse now: a bad date fails before any request)
+        self.until_ms(now_ms=0)
+
+    @property
+    def since_ms(self) -> int:
+        return parse_time_ms(self.since, "since")
+
+    def until_ms(self, now_ms: int) -> int:
+        if str(self.until).strip().lower() == "now":
+            return now_ms
+        return parse_time_ms(self.until, "until")
+
+    @classmethod
+    def from_mapping(cls, table: dict[str, Any], where: str = "[download]") -> DownloadConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(table) - known)
+        if unknown:
+            raise ConfigError(f"{where}: unknown key(s) {unknown}; known keys: {sorted(known)}")
+        return cls(**table)
+
+
+def parse_time_ms(value: str, what: str) -> int:
+    """'2017-08-17' or '2021-01-01T12:00' (UTC unless an offset is given) -> epoch ms."""
+    try:
+        ts = pd.Timestamp(value)
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"--{what} {value!r} is not a date such as 2017-08-17 or "
+                          f"2021-03-15T12:00") from exc
+    if ts is pd.NaT:
+        raise ConfigError(f"--{what} {value!r} is not a date such as 2017-08-17")
+    ts = ts.tz_localize("UTC") if ts.tzinfo is None else ts.tz_convert("UTC")
+    return int(ts.value // 1_000_000)
+
+
+@dataclass
+class PairReport:
+    """Outcome for one pair.
+
+    status: 'ok' (new rows stored), 'up-to-date' (nothing new), 'skipped' (not listed),
+    'failed' (gave up; what was stored is a valid prefix, rerun to resume).
+    gaps / missing_bars: holes in the newly covered range (including the join with what
+    was stored before): number of holes and bars missing in them.
+    first / last: first new candle, newest stored candle (open times, UTC).
+    """
+
+    pair: str
+    status: str = "ok"
+    rows_added: int = 0
+    archive_rows: int = 0
+    requests: int = 0
+    retries: int = 0
+    gaps: int = 0
+    missing_bars: int = 0
+    first: pd.Timestamp | None = None
+    last: pd.Timestamp | None = None
+    message: str = ""
+    gap_list: list[tuple[pd.Timestamp, pd.Timestamp, int]] = field(default_factory=list)
+
+
+def _ts(ms_value: int) -> pd.Timestamp:
+    return pd.Timestamp(int(ms_value), unit="ms", tz="UTC")
+
+
+def candles_frame(rows: np.ndarray) -> pd.DataFrame:
+    """(N, 6) float64 array [open_ms, o, h, l, c, v] -> a candle DataFrame."""
+    df = pd.DataFrame(rows[:, 1:6], columns=["open", "high", "low", "close", "volume"])
+    df.insert(0, "timestamp",
+              pd.to_datetime(rows[:, 0].astype(np.int64), unit="ms", utc=True).as_unit("ns"))
+    return df
+
+
+class OrderedWriter:
+    """Collects chunks that finish out of order and writes only the contiguous prefix.
+
+    Chunk ``i`` covers grid slot ``i``; ``put(i, rows)`` stores it and writes, in slot
+    order, every chunk whose predecessors are all done, once ``write_every_rows`` rows have
+    accumulated (``flush()`` writes the rest of the prefix). ``put(i, None)`` says the
+    source has no file for slot i: before any data (a later listing) that is an empty
+    chunk; after data it closes the writer at ``closed_at = i`` (nothing from slot i on is
+    written), so a missing piece never becomes a hole that a resume would skip. Holes
+    found between consecutive candles are recorded in ``gaps``. Writes are serialised and
+    run in a worker thread so the event loop keeps requests flowing.
+    """
+
+    def __init__(self, store: Any, pair: str, timeframe: str, write_every_rows: int,
+                 prev_last_ms: int | None) -> None:
+        self.store, self.pair, self.timeframe = store, pair, timeframe
+        self.bar = timeframe_ms(timeframe)
+        self.every = write_every_rows
+        self.done: dict[int, np.ndarray] = {}
+        self.next_slot = 0
+        self.pending: list[np.ndarray] = []
+        self.pending_rows = 0
+        self.rows_added = 0
+        self.prev_ms = prev_last_ms
+        self.first_ms: int | None = None
+        self.gaps: list[tuple[pd.Timestamp, pd.Timestamp, int]] = []
+        self.closed_at: int | None = None
+        self._lock = asyncio.Lock()
+
+    def _account(self, rows: np.ndarray) -> None:
+        if not len(rows):
+            return
+        ts = rows[:, 0].astype(np.int64)
+        if self.first_ms is None:
+            self.first_ms = int(ts[0])
+        joined = ts if self.prev_ms is None else np.concatenate(([self.prev_ms], ts))
+        d = np.diff(joined)
+        for i in np.flatnonzero(d > self.bar):  # holes only: a handful per history
+            self.gaps.append((_ts(joined[i] + self.bar), _ts(joined[i + 1]),
+                              int(d[i] // self.bar - 1)))
+        self.prev_ms = int(ts[-1])
+
+    async def put(self, slot: int, rows: np.ndarray | None) -> None:
+        self.done[slot] = rows
+        await self._drain(final=False)
+
+    async def flush(self) -> None:
+        await self._drain(final=True)
+
+    async def _drain(self, final: bool) -> None:
+        async with self._lock:
+            while self.closed_at is None and self.next_slot in self.done:
+                rows = self.done.pop(self.next_slot)
+                if rows is None:
+                    if self.prev_ms is not None:
+                        self.closed_at = self.next_slot
+                        break
+                    rows = np.empty((0, 6))
+                self.next_slot += 1
+                if len(rows):
+                    self._account(rows)
+                    self.pending.append(rows)
+                    self.pending_rows += len(rows)
+            if self.pending and (final or self.pending_rows >= self.every):
+                df = candles_frame(np.concatenate(self.pending))
+                self.pending, self.pending_rows = [], 0
+                self.rows_added += await asyncio.to_thread(
+                    self.store.write, self.pair, self.timeframe, df)
+
+
+@dataclass
+class _Ctx:
+    exchange: Any
+    cfg: DownloadConfig
+    report: PairReport
+    stop: bool = False
+
+
+# ccxt's OperationFailed = "not your fault, try again": NetworkError (RequestTimeout,
+# RateLimitExceeded, DDoSProtection, ExchangeNotAvailable, OnMaintenance) and BadResponse
+# (e.g. truncated JSON). ExchangeError (bad symbol, bad parameters) is not retried.
+RETRYABLE_NAMES = ("OperationFailed",)
+
+
+def _retryable(ccxt_mod: Any) -> tuple[type[BaseException], ...]:
+    return tuple(getattr(ccxt_mod, n) for n in RETRYABLE_NAMES)
+
+
+async def _pause_for_retry_after(exchange: Any) -> None:
+    wait = getattr(exchange, "retry_after_until", 0.0) - time.time()
+    if wait > 0:
+        await asyncio.sleep(wait)
+
+
+async def fetch_window(ctx: _Ctx, pair: str, since_ms: int, end_ms: int | None,
+                       limit: int) -> np.ndarray:
+    """Candles of ``pair`` with ``since_ms <= open < end_ms`` (at most ``limit``), retried.
+
+    ``end_ms=None`` asks for the first ``limit`` candles from ``since_ms`` on, however late.
+
+    Returns an (N, 6) float64 array sorted by open time. Raises :class:`DownloadError` when
+    the retries are exhausted or the answer is malformed.
+    """
+    import ccxt.async_support as ccxt_async
+
+    retryable = _retryable(ccxt_async)
+    cfg = ctx.cfg
+    for attempt in range(cfg.max_retries + 1):
+        await _pause_for_retry_after(ctx.exchange)
+        ctx.report.requests += 1
+        try:
+            params = {} if end_ms is None else {"until": end_ms - 1}  # Binance: inclusive
+            raw = await ctx.exchange.fetch_ohlcv(pair, cfg.timeframe, since=since_ms,
+                                                 limit=limit, params=params)
+            return _check_rows(raw, pair, since_ms, end_ms, ctx.exchange.id)
+        except retryable as exc:
+            if attempt == cfg.max_retries:
+                raise DownloadError(
+                    f"{pair}: request for candles from {_ts(since_ms)} failed "
+                    f"{cfg.max_retries + 1} times, last error {type(exc).__name__}: "
+                    f"{str(exc)[:200]}. What was stored is kept; rerun to resume."
+                ) from exc
+            ctx.report.retries += 1
+            delay = min(cfg.backoff_max_s, cfg.backoff_base_s * 2**attempt)
+            delay *= random.uniform(0.5, 1.0)
+            delay = max(delay, getattr(ctx.exchange, "retry_after_until", 0.0) - time.time())
+            log.debug("%s: %s (%s), retry %d in %.2f s", pair, type(exc).__name__,
+                      str(exc)[:120], attempt + 1, delay)
+            await asyncio.sleep(delay)
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+def _check_rows(raw: Any, pair: str, since_ms: int, end_ms: int | None,
+                exchange_id: str) -> np.ndarray:
+    if not isinstance(raw, list):
+        raise DownloadError(f"{exchange_id} answered fetch_ohlcv for {pair} with "
+                            f"{type(raw).__name__}, expected a list of candles")
+    if not raw:
+        return np.empty((0, 6))
+    try:
+        rows = np.asarray([r[:6] for r in raw], dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise DownloadError(f"{exchange_id} sent malformed candles for {pair}: {exc}") from exc
+    if rows.ndim != 2 or rows.shape[1] != 6:
+        raise DownloadError(f"{exchange_id} sent candles of shape {rows.shape} for {pair}")
+    ts = rows[:, 0]
+    rows = rows[(ts >= since_ms) & (ts < (end_ms if end_ms is not None else np.inf))]
+    if len(rows) > 1 and not np.all(np.diff(rows[:, 0]) > 0):
+        rows = rows[np.argsort(rows[:, 0], kind="stable")]
+        rows = rows[np.concatenate(([True], np.diff(rows[:, 0]) > 0))]
+    return rows
+
+
+async def server_time_ms(exchange: Any) -> int:
+    """The exchange's clock (ms), falling back to the local clock if it cannot say."""
+    try:
+        if exchange.has.get("fetchTime"):
+            return int(await exchange.fetch_time())
+    except Exception as exc:  # noqa: BLE001 - any failure: use our own clock
+        log.warning("could not read %s server time (%s); using the local clock",
+                    exchange.id, exc)
+    return int(time.time() * 1000)
+
+
+def unlisted_message(pair: str, exchange: Any) -> str:
+    close = difflib.get_close_matches(pair, list(exchange.markets), n=3, cutoff=0.6)
+    hint = f"; similar: {', '.join(close)}" if close else ""
+    return (f"{pair} is not listed on {exchange.id} ({len(exchange.markets)} markets loaded)"
+            f"{hint}. Skipped.")
+
+
+async def download_pair_api(exchange: Any, store: Any, pair: str, cfg: DownloadConfig,
+                            now_ms: int, report: PairReport,
+                            progress: ProgressFactory | None = None) -> PairReport:
+    """Fetch what is missing of ``pair`` through ccxt and store it (see module docstring)."""
+    bar = timeframe_ms(cfg.timeframe)
+    end = min(-(-cfg.until_ms(now_ms) // bar) * bar, (now_ms // bar) * bar)  # closed bars
+    start = -(-cfg.since_ms // bar) * bar
+    last = store.last_timestamp(pair, cfg.timeframe)
+    prev_last = None if last is None else int(last.value // 1_000_000)
+    if prev_last is not None:
+        start = max(start, prev_last + bar)
+    ctx = _Ctx(exchange, cfg, report)
+    if start >= end:
+        return _finish(report, store, pair, cfg)
+    # Probe: the first candle at/after start, so a late listing costs one request, not
+    # thousands of empty windows.
+    probe = await fetch_window(ctx, pair, start, None, 1)
+    if not len(probe) or probe[0, 0] >= end:
+        return _finish(report, store, pair, cfg)
+    start = int(probe[0, 0])
+    grid = np.arange(start, end, cfg.limit * bar, dtype=np.int64)
+    writer = OrderedWriter(store, pair, cfg.timeframe, cfg.write_every_rows, prev_last)
+    bar_ui = progress(pair, "req", len(grid)) if progress else None
+    slots = iter(range(len(grid)))
+    failure: list[BaseException] = []
+
+    async def worker() -> None:
+        for i in slots:  # shared iterator: windows start in grid order
+            if ctx.stop:
+                return
+            w_start = int(grid[i])
+            w_end = min(w_start + cfg.limit * bar, end)
+            try:
+                rows = await fetch_window(ctx, pair, w_start, w_end, cfg.limit)
+            except DownloadError as exc:
+                failure.append(exc)
+                ctx.stop = True
+                return
+            await writer.put(i, rows)
+            if bar_ui is not None:
+                bar_ui.update(1)
+
+    try:
+        await asyncio.gather(*(worker() for _ in range(min(cfg.concurrency, len(grid)))))
+        await writer.flush()  # after a failure this writes the contiguous prefix only
+    finally:
+        if bar_ui is not None:
+            bar_ui.close()
+    report.rows_added += writer.rows_added
+    report.gap_list += writer.gaps
+    if report.first is None and writer.first_ms is not None:
+        report.first = _ts(writer.first_ms)
+    if failure:
+        report.status = "failed"
+        report.message = str(failure[0])
+    return _finish(report, store, pair, cfg)
+
+
+def _finish(report: PairReport, store: Any, pair: str, cfg: DownloadConfig) -> PairReport:
+    report.gaps = len(report.gap_list)
+    report.missing_bars = sum(g[2] for g in report.gap_list)
+    if report.status == "ok" and report.rows_added == 0:
+        report.status = "up-to-date"
+    last = store.last_timestamp(pair, cfg.timeframe)
+    report.last = last
+    return report
+
+
+async def download_async(cfg: DownloadConfig, exchange_cfg: ExchangeConfig, store: Any,
+                         progress: ProgressFactory | None = None) -> list[PairReport]:
+    """Download every pair of ``cfg`` into ``store``; one :class:`PairReport` per pair.
+
+    Raises :class:`DownloadError` only for problems that affect every pair (markets cannot
+    be loaded, the timeframe is unknown); per-pair problems land in the reports.
+    """
+    import ccxt.async_support as ccxt_async
+
+    exchange = make_exchange(exchange_cfg)
+    reports: list[PairReport] = []
+    try:
+        try:
+            await exchange.load_markets()
+        except ccxt_async.BaseError as exc:
+            raise DownloadError(
+                f"cannot load the market list of {exchange.id} from "
+                f"{exchange.urls['api'].get('public', exchange.urls['api'])}: "
+                f"{type(exc).__name__}: {str(exc)[:200]}"
+            ) from exc
+        if exchange.timeframes and cfg.timeframe not in exchange.timeframes:
+            raise ConfigError(f"{exchange.id} has no {cfg.timeframe!r} candles; it offers "
+                              f"{', '.join(exchange.timeframes)}")
+        now_ms = await server_time_ms(exchange)
+        for pair in cfg.pairs:
+            report = PairReport(pair)
+            reports.append(report)
+            if pair not in exchange.markets:
+                report.status, report.message = "skipped", unlisted_message(pair, exchange)
+                log.warning("%s", report.message)
+                continue
+            if exchange.markets[pair].get("active") is False:
+                log.info("%s is delisted/inactive on %s; fetching its history anyway",
+                         pair, exchange.id)
+            try:
+                if cfg.source == "archive":
+                    from data_pipeline.archive import download_pair_archive
+
+                    await download_pair_archive(exchange_cfg, store, pair, cfg, now_ms,
+                                                report, progress)
+                    if report.status == "failed":
+                        continue  # a top-up after a failed month would leave a hole
+                await download_pair_api(exchange, store, pair, cfg, now_ms, report, progress)
+            except (DownloadError, ValueError, ccxt_async.BaseError) as exc:
+                # ValueError covers CandleError from the store: nothing was written then.
+                report.status = "failed"
+                report.message = f"{type(exc).__name__}: {exc}"
+                _finish(report, store, pair, cfg)
+            if report.status == "failed":
+                log.error("%s: %s", pair, report.message)
+    finally:
+        await exchange.close()
+    return reports
+
+
+def download(cfg: DownloadConfig, exchange_cfg: ExchangeConfig | None = None,
+             store: Any = None, progress: ProgressFactory | None = None) -> list[PairReport]:
+    """Synchronous wrapper of :func:`download_async` (``store`` defaults to the default
+    store location)."""
+    if store is None:
+        from data_pipeline.store import CandleStore
+        from tradelab.paths import default_store
+
+        store = CandleStore(default_store())
+    return asyncio.run(download_async(cfg, exchange_cfg or ExchangeConfig(), store, progress))
+
+
+def exit_code(reports: Iterable[PairReport]) -> int:
+    """0: every listed pair is complete (skipped unlisted pairs are warnings);
+    1: some pair failed (partial data kept; rerun to resume);
+    2: none of the requested pairs is listed on the exchange (a user error, like bad
+    options)."""
+    reports = list(reports)
+    if any(r.status == "failed" for r in reports):
+        return 1
+    if reports and all(r.status == "skipped" for r in reports):
+        return 2
+    return 0
