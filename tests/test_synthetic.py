@@ -131,3 +131,58 @@ def test_bad_config_is_refused():
         preset_config("tiny", signal=0.9)
     with pytest.raises(ValueError, match="whole hours"):
         SynthConfig(start="2021-01-01 00:30")
+
+
+def test_cli_synth_then_build(cli, tmp_path):
+    from data_pipeline.features import FeatureStats, stats_path
+    from data_pipeline.panel import MarketPanel, panel_path
+    from data_pipeline.store import CandleStore
+
+    store, out = tmp_path / "store", tmp_path / "features"
+    r = cli("data", "synth", "--preset", "tiny", "--seed", "2", "--store", store)
+    assert r.exit_code == 0, r.stdout + r.stderr
+    assert "SYNTHETIC" in r.stdout
+    st = CandleStore(store)
+    assert st.pairs("1m") == sorted(PRESETS["tiny"].pairs)
+    minutes = generate_minutes(preset_config("tiny"), seed=2)
+    stored = st.read("ETH/USDT", "1m")
+    np.testing.assert_array_equal(stored["close"], minutes["ETH/USDT"]["close"])
+    # Same recipe again: nothing new; another seed: refused unless --overwrite.
+    assert cli("data", "synth", "--preset", "tiny", "--seed", "2", "--store", store).exit_code == 0
+    r = cli("data", "synth", "--preset", "tiny", "--seed", "3", "--store", store)
+    assert r.exit_code == 2 and "--overwrite" in r.stderr + r.stdout
+
+    r = cli("data", "build", "--store", store, "--out", out, "--split-date", "2021-02-15",
+            "--shift", "5")
+    assert r.exit_code == 0, r.stdout + r.stderr
+    assert "SYNTHETIC" in r.stdout
+    p5 = MarketPanel.load(panel_path(out, "1h", 5))
+    assert p5.synthetic and p5.shift_minutes == 5 and p5.meta["synthetic_pairs"]
+    ref = synthetic_panel("tiny", seed=2)
+    stats = FeatureStats.load(stats_path(panel_path(out, "1h", 5)))
+    assert stats.shift_minutes == 0 and list(stats.pairs) == sorted(ref.pairs)
+    r = cli("data", "build", "--store", store, "--out", out, "--split-date", "2021-02-15")
+    assert r.exit_code == 0
+    p0 = MarketPanel.load(panel_path(out, "1h", 0))
+    # The store path gives the same panel as the in-memory path (pairs in sorted order).
+    order = [ref.pairs.index(p) for p in p0.pairs]
+    np.testing.assert_array_equal(p0.features, ref.features[:, order])
+    np.testing.assert_array_equal(p0.available, ref.available[:, order])
+
+
+def test_cli_build_refuses_impossible_shift(cli, tmp_path):
+    from data_pipeline.resample import resample
+    from data_pipeline.store import CandleStore
+
+    store = tmp_path / "store"
+    minutes = generate_minutes(preset_config("tiny", pairs=("BTC/USDT",)), seed=0)
+    CandleStore(store).write("BTC/USDT", "5m", resample(minutes["BTC/USDT"], "5m"))
+    r = cli("data", "build", "--store", store, "--out", tmp_path / "f", "--shift", "3",
+            "--split-date", "2021-02-15")
+    assert r.exit_code == 2
+    assert "needs candles whose size divides" in r.stdout + r.stderr
+    r = cli("data", "build", "--store", store, "--out", tmp_path / "f", "--shift", "10",
+            "--split-date", "2021-02-15")
+    assert r.exit_code == 0, r.stdout + r.stderr
+    r = cli("data", "build", "--store", tmp_path / "empty", "--out", tmp_path / "f")
+    assert r.exit_code == 2 and "empty" in r.stdout + r.stderr

@@ -1,7 +1,228 @@
-"""Placeholder: commands are added by their issue."""
+"""`tradelab data synth` (synthetic candles into the store) and `tradelab data build`
+(store -> shifted bars -> z-scored feature panels)."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
+_STORE_HELP = "Candle store folder (default: $TRADELAB_DATA/store, i.e. ./data/store)."
+
+
+def _console():
+    from rich.console import Console
+
+    out = Console()
+    return out if out.is_terminal else Console(width=200)
+
+
+def _progress():
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from tradelab.logs import console
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TimeElapsedColumn(), console=console, transient=True)
+
+
+def _store(store: Path | None):
+    from data_pipeline.store import CandleStore
+    from tradelab.paths import default_store
+
+    return CandleStore(store if store is not None else default_store())
+
+
+def synth_command(
+    preset: str = typer.Option("demo", "--preset",
+                               help="tiny (4 pairs, 60 days), small (6 pairs, 6 months, late "
+                               "listings and an outage), demo (6 pairs, Sep 2020 - Jun 2021), "
+                               "full (14 pairs, 2017-08-17 .. 2022-02-12)."),
+    seed: int = typer.Option(0, "--seed", help="Random seed: same seed, same market."),
+    signal: float | None = typer.Option(None, "--signal",
+                                        help="Planted hourly momentum strength (default "
+                                        "0.1; tiny 0.15); 0 = pure noise."),
+    store: Path | None = typer.Option(None, "--store", help=_STORE_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite",
+                                   help="Replace synthetic candles made with another seed or "
+                                   "signal (never touches exchange data)."),
+) -> None:
+    """Generate the SYNTHETIC market (1-minute candles) and write it to the store."""
+    import time
+
+    from data_pipeline.synthetic import (
+        iter_minutes,
+        marker_key,
+        preset_config,
+        read_marker,
+        write_marker,
+    )
+    from tradelab.errors import DataError
+
+    cfg = preset_config(preset, signal=signal)
+    candles = _store(store)
+    marker = read_marker(candles.root)["series"]
+    recipe = {"preset": cfg.name, "seed": int(seed), "signal": float(cfg.signal)}
+    # Refuse before writing anything: the store never ends up half old, half new.
+    for pair in cfg.pairs:
+        key = marker_key(pair, "1m")
+        if "1m" in candles.timeframes(pair):
+            if key not in marker:
+                raise DataError(f"the store at {candles.root} already holds 1m candles for "
+                                f"{pair} that are not synthetic; use another --store for the "
+                                "synthetic market")
+            old = {k: marker[key].get(k) for k in recipe}
+            if old != recipe and not overwrite:
+                raise DataError(f"the store at {candles.root} holds synthetic {pair} made "
+                                f"with {old}, not {recipe}; pass --overwrite to replace it "
+                                "or use another --store")
+    out = _console()
+    out.print(f"[bold yellow]SYNTHETIC[/] market '{cfg.name}' (seed {seed}, signal "
+              f"{cfg.signal:g}): {len(cfg.pairs)} pairs, {cfg.start} .. {cfg.end} UTC")
+    t0 = time.perf_counter()
+    rows = {}
+    with _progress() as bar:
+        task = bar.add_task("synthesising", total=len(cfg.pairs))
+        for pair, df in iter_minutes(cfg, seed):
+            bar.update(task, description=f"synthesising {pair}")
+            added = candles.write(pair, "1m", df, overwrite=overwrite)
+            first, last = df["timestamp"].iloc[0], df["timestamp"].iloc[-1]
+            write_marker(candles.root, {marker_key(pair, "1m"): {
+                **recipe, "first": str(first), "last": str(last), "rows": len(df)}})
+            rows[pair] = (len(df), added, first, last)
+            bar.advance(task)
+    from rich.table import Table
+
+    table = Table(title=f"SYNTHETIC 1m candles in {candles.root}")
+    for name in ("pair", "first (UTC)", "last (UTC)", "rows", "new rows"):
+        table.add_column(name, justify="right" if "rows" in name else "left")
+    for pair, (n, added, first, last) in rows.items():
+        table.add_row(pair, first.strftime("%Y-%m-%d %H:%M"), last.strftime("%Y-%m-%d %H:%M"),
+                      f"{n:,}", f"{added:,}")
+    out.print(table)
+    out.print(f"wrote {sum(r[1] for r in rows.values()):,} new candles in "
+              f"{time.perf_counter() - t0:.1f} s (synthetic: labelled in "
+              f"{candles.root / 'SYNTHETIC.json'})")
+
+
+def _source_timeframe(candles, pair: str, timeframe: str, shifts: list[int]) -> str:
+    """The coarsest stored timeframe of ``pair`` that tiles ``timeframe`` bars at every shift
+    (1m always works; 5m for multiples of 5; the timeframe itself for shift 0 only)."""
+    from data_pipeline.resample import check_shift
+    from data_pipeline.timeframes import timeframe_minutes
+    from tradelab.errors import DataError
+
+    stored = candles.timeframes(pair)
+    usable = []
+    for tf in stored:
+        try:
+            for k in shifts:
+                check_shift(timeframe_minutes(tf), timeframe, k)
+        except ValueError:
+            continue
+        usable.append(tf)
+    if not usable:
+        need = [k for k in shifts if k]
+        raise DataError(
+            f"{pair}: no stored timeframe can build {timeframe} bars with shift(s) "
+            f"{need or [0]} (stored: {', '.join(stored) or 'none'}); a shift of k minutes "
+            "needs candles whose size divides k: download or import 1m candles")
+    return max(usable, key=timeframe_minutes)
+
+
+def build_command(
+    timeframe: str = typer.Option("1h", "--timeframe", help="Bar size of the panel."),
+    shift: int = typer.Option(0, "--shift", min=-15, max=15,
+                              help="Shift k of the bars in minutes: [HH:00+k, HH:00+k+60)."),
+    all_shifts: bool = typer.Option(False, "--all-shifts",
+                                    help="Build all 31 shifts -15..+15 in one pass."),
+    store: Path | None = typer.Option(None, "--store", help=_STORE_HELP),
+    out: Path | None = typer.Option(None, "--out",
+                                    help="Output folder (default: $TRADELAB_DATA/features)."),
+    split_date: str = typer.Option("2021-03-15", "--split-date",
+                                   help="Start of the test period (UTC); feature statistics "
+                                   "are fitted on the bars before it."),
+    pairs: list[str] | None = typer.Option(None, "--pair",
+                                           help="Only these pairs (repeatable); default all "
+                                           "stored pairs."),
+    clip: float = typer.Option(5.0, "--clip", min=0.1, help="Bound of the z-scores."),
+) -> None:
+    """Build feature panels (MarketPanel .npz + statistics JSON) from the store."""
+    import time
+
+    import pandas as pd
+    from rich.table import Table
+
+    from data_pipeline.features import build_panel, stats_path
+    from data_pipeline.panel import panel_path
+    from data_pipeline.resample import resample_all_shifts
+    from data_pipeline.synthetic import marker_key, read_marker
+    from data_pipeline.timeframes import timeframe_minutes
+    from tradelab.errors import DataError
+    from tradelab.paths import default_features
+
+    t0 = time.perf_counter()
+    timeframe_minutes(timeframe)
+    try:
+        split = pd.Timestamp(split_date)
+    except ValueError as exc:
+        raise DataError(f"--split-date {split_date!r} is not a date ({exc})") from None
+    candles = _store(store)
+    out_dir = out if out is not None else default_features()
+    names = list(pairs) if pairs else candles.pairs()
+    if not names:
+        raise DataError(f"the store at {candles.root} is empty: run `tradelab data synth` "
+                        "(offline) or `tradelab data download` first")
+    outputs = list(range(-15, 16)) if all_shifts else [shift]
+    shifts = sorted({0, *outputs})  # statistics always come from the unshifted bars
+    sources = {p: _source_timeframe(candles, p, timeframe, shifts) for p in names}
+    marker = read_marker(candles.root)["series"]
+    synthetic = [p for p in names if marker_key(p, sources[p]) in marker]
+
+    bars: dict[int, dict[str, pd.DataFrame]] = {k: {} for k in shifts}
+    with _progress() as bar:
+        task = bar.add_task("resampling", total=len(names))
+        for pair in names:
+            bar.update(task, description=f"resampling {pair} ({sources[pair]})")
+            df = candles.read(pair, sources[pair])
+            for k, b in resample_all_shifts(df, timeframe, shifts, sources[pair]).items():
+                if b.empty:
+                    raise DataError(f"{pair}: no complete {timeframe} bar at shift {k:+d} in "
+                                    f"the store's {sources[pair]} candles")
+                bars[k][pair] = b
+            bar.advance(task)
+
+    meta = {"source": "synthetic" if synthetic else "store", "store": str(candles.root),
+            "source_timeframes": sources, "synthetic_pairs": synthetic}
+    base, stats = build_panel(bars[0], split, clip=clip, timeframe=timeframe,
+                              synthetic=bool(synthetic), meta=meta)
+    table = Table(title=f"{'SYNTHETIC ' if synthetic else ''}feature panels in {out_dir}")
+    for name in ("shift", "bars", "pairs", "first (UTC)", "train bars", "test bars",
+                 "available", "file"):
+        table.add_column(name)
+    for k in outputs:
+        panel = base if k == 0 else build_panel(bars[k], split, stats, timeframe=timeframe,
+                                                synthetic=bool(synthetic), meta=meta)[0]
+        path = panel.save(panel_path(out_dir, timeframe, k))
+        stats.save(stats_path(path))
+        n_train = int(panel.train_mask.sum())
+        table.add_row(f"{k:+d}", f"{panel.n_bars:,}", str(panel.n_pairs),
+                      str(pd.Timestamp(panel.timestamps[0]))[:16], f"{n_train:,}",
+                      f"{panel.n_bars - n_train:,}", f"{100 * panel.available.mean():.1f}%",
+                      str(path))
+    console = _console()
+    if synthetic:
+        console.print(f"[bold yellow]SYNTHETIC[/] data: {', '.join(synthetic)} come from the "
+                      "synthetic market, not an exchange")
+    console.print(table)
+    if base.train_mask.all():  # (no training bars at all is an error in build_panel)
+        console.print(f"[yellow]warning:[/] split date {split_date} is after the last bar: "
+                      "the panels have no test period (use --split-date)")
+    console.print(f"built {len(outputs)} panel(s) of {len(names)} pairs in "
+                  f"{time.perf_counter() - t0:.1f} s")
+
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to ``app``."""
+    """Add ``synth`` and ``build`` to the ``data`` sub-app."""
+    app.command("synth")(synth_command)
+    app.command("build")(build_command)
