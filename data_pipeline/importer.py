@@ -151,17 +151,22 @@ def _read_csv(path: Path) -> tuple[pd.DataFrame, dict[str, object]]:
             "candle files need at least open time, open, high, low, close, volume"
         )
     has_header = not _is_number(peek.iloc[0, 1])
+    if has_header:
+        cols = _pick_columns(list(peek.iloc[0]), source)
+        usecols = list(dict.fromkeys(cols.values()))
+    else:
+        usecols = list(range(6))
     try:
-        # Blank lines are kept (as all-NaN rows) so that index + offset is the file line.
-        raw = pd.read_csv(path, header=0 if has_header else None, dtype=str,
+        # Only the needed columns, types inferred (numbers parse fast; a stray text cell
+        # turns its column to strings, which _to_values reports by line). Blank lines are
+        # kept (as all-NaN rows) so that index + offset is the file line.
+        raw = pd.read_csv(path, header=0 if has_header else None, usecols=usecols,
                           skip_blank_lines=False)
     except (UnicodeDecodeError, pd.errors.ParserError, OSError, ValueError) as exc:
         raise CandleError(f"{source}: cannot read as CSV ({exc})") from None
     raw.index = raw.index + (2 if has_header else 1)
     raw = raw.dropna(how="all")
-    if has_header:
-        cols = _pick_columns(list(raw.columns), source)
-    else:
+    if not has_header:
         cols = dict(zip(CANDLE_COLUMNS, raw.columns[:6], strict=True))
     return raw, cols
 

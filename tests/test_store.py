@@ -178,6 +178,7 @@ _KILL_SCRIPT = textwrap.dedent("""
     print("ready", flush=True)
     for k in range(0, len(truth), 2000):  # like a downloader: many small appends
         store.write("BTC/USDT", "1m", truth.iloc[k:k + 2500])
+        print("wrote", k + 2500, flush=True)
     print("done", flush=True)
 """)
 
@@ -189,15 +190,19 @@ def test_kill_9_leaves_valid_store_and_rerun_completes(tmp_path):
     proc = subprocess.Popen([sys.executable, "-c", _KILL_SCRIPT, str(root), str(repo)],
                             stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "ready"
-    time.sleep(0.8)  # mid-way through the appends
+    for _ in range(5):  # let five appends finish, then kill during the following ones
+        assert proc.stdout.readline().startswith("wrote")
+    time.sleep(np.random.default_rng().uniform(0, 0.05))
     proc.send_signal(signal.SIGKILL)
     proc.wait()
+    assert proc.returncode == -signal.SIGKILL
     store = CandleStore(root)
-    if store.pairs():  # whatever was written is a valid prefix of the truth
-        got = store.read("BTC/USDT", "1m")
-        pd.testing.assert_frame_equal(got, truth.iloc[:len(got)])
+    got = store.read("BTC/USDT", "1m")  # valid, and a prefix of the truth
+    assert len(got) >= 4 * 2000 + 2500
+    pd.testing.assert_frame_equal(got, truth.iloc[:len(got)])
     store.write("BTC/USDT", "1m", truth)
     pd.testing.assert_frame_equal(store.read("BTC/USDT", "1m"), truth)
+    assert not list(root.rglob("*.tmp"))
 
 
 def test_corrupt_file_is_named(tmp_path, three_months):
