@@ -23,7 +23,7 @@ Errors name the file and the line (CSV, 1-based, header included) or row (Parque
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -192,6 +192,8 @@ def read_candle_file(path: str | Path, timeframe: str) -> pd.DataFrame:
     file and line/row, ``FileNotFoundError`` for a missing file.
     """
     path = Path(path)
+    if path.is_dir():
+        raise CandleError(f"{path} is a folder; pass the candle files in it, e.g. {path}/*.csv")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
     timeframe_ms(timeframe)
@@ -241,12 +243,14 @@ def import_files(
     timeframe: str = "1m",
     *,
     overwrite: bool = False,
+    on_file: Callable[[Path], None] | None = None,
 ) -> int:
     """Import candle files into ``store`` as one all-or-nothing write; return new rows.
 
     Every file is read and validated first, then the files are combined (overlaps must
     agree; identical rows are kept once) and checked against each other and against the
     stored candles. Only then is the store written, so any bad file leaves it unchanged.
+    ``on_file(path)`` is called after each file is read (for a progress bar).
     """
     paths = [Path(p) for p in paths]
     if not paths:
@@ -257,6 +261,8 @@ def import_files(
         df = read_candle_file(path, timeframe)
         df["_file"] = str(path)
         frames.append(df)
+        if on_file is not None:
+            on_file(path)
         log.debug("%s: %d candles, %s .. %s", path, len(df), df["timestamp"].iloc[0],
                  df["timestamp"].iloc[-1])
     combined = pd.concat(frames, ignore_index=True).sort_values("timestamp", kind="stable",

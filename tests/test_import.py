@@ -157,6 +157,8 @@ def test_bad_files(tmp_path):
     junk.write_bytes(b"not parquet at all")
     with pytest.raises(CandleError, match="junk.parquet: cannot read as Parquet"):
         read_candle_file(junk, "1m")
+    with pytest.raises(CandleError, match="is a folder; pass the candle files in it"):
+        read_candle_file(tmp_path, "1m")
     with pytest.raises(FileNotFoundError, match="missing.csv"):
         read_candle_file(tmp_path / "missing.csv", "1m")
 
@@ -176,7 +178,9 @@ def test_import_many_files_with_overlap(tmp_path):
         binance_rows(df.iloc[a:b]).to_csv(p, header=False, index=False)
         paths.append(p)
     store = CandleStore(tmp_path / "store")
-    assert import_files(store, paths, "BTC/USDT", "1m") == 300
+    seen = []
+    assert import_files(store, paths, "BTC/USDT", "1m", on_file=seen.append) == 300
+    assert seen == paths
     pd.testing.assert_frame_equal(store.read("BTC/USDT", "1m"), df)
     assert import_files(store, paths[:1], "BTC/USDT", "1m") == 0  # re-import: nothing new
 

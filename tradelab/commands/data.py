@@ -43,11 +43,17 @@ def import_command(
                                    help="Replace stored candles that differ from the files."),
 ) -> None:
     """Import candle files into the store (all or nothing: a bad file changes nothing)."""
+    from rich.progress import Progress
+
     from data_pipeline.importer import import_files
     from data_pipeline.store import CandleStore
+    from tradelab.logs import console
 
     candles = CandleStore(_store_dir(store))
-    added = import_files(candles, paths, pair, timeframe, overwrite=overwrite)
+    with Progress(console=console, transient=True, disable=len(paths) < 2) as progress:
+        task = progress.add_task("reading files", total=len(paths))
+        added = import_files(candles, paths, pair, timeframe, overwrite=overwrite,
+                             on_file=lambda _: progress.advance(task))
     info = candles.series_info(pair, timeframe)
     _console().print(
         f"imported [bold]{added:,}[/] new {timeframe} candles for {info.pair} from "
