@@ -242,6 +242,8 @@ class CandleStore:
         if not self.root.is_dir():
             return out
         for tf_dir in self.root.iterdir():
+            if not tf_dir.is_dir():
+                continue  # e.g. a marker file such as SYNTHETIC.json
             try:
                 timeframe_ms(tf_dir.name)
             except ValueError:
@@ -368,6 +370,8 @@ def _merge(
 
     Returns (merged frame, rows whose timestamp was not stored, whether stored values change).
     """
+    if old.empty:
+        return new.reset_index(drop=True), len(new), False
     old_ts = old["timestamp"].to_numpy(dtype="datetime64[ns]").view(np.int64)
     new_ts = new["timestamp"].to_numpy(dtype="datetime64[ns]").view(np.int64)
     pos = np.searchsorted(old_ts, new_ts)

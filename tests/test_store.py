@@ -278,6 +278,16 @@ def test_info_reports_outage_gaps_and_listing_dates(tmp_path):
     assert store.read("BTC/USDT", "1m", b.gaps[1][0], b.gaps[1][1]).empty
 
 
+def test_foreign_files_in_the_store_are_ignored(tmp_path, three_months):
+    store = CandleStore(tmp_path)
+    store.write("BTC/USDT", "1m", three_months.iloc[:10])
+    (tmp_path / "SYNTHETIC.json").write_text("{}")  # marker files next to the series
+    (tmp_path / "1m" / "README").write_text("x")
+    (tmp_path / "1m" / "BTC-USDT" / "notes.txt").write_text("x")
+    assert store.pairs() == ["BTC/USDT"] and len(store.info()) == 1
+    assert len(store.read("BTC/USDT", "1m")) == 10
+
+
 def test_last_timestamp_of_missing_series_is_none(tmp_path):
     assert CandleStore(tmp_path).last_timestamp("BTC/USDT", "1m") is None
     assert CandleStore(tmp_path / "nope").info() == []
