@@ -133,6 +133,7 @@ class FakeBinance:
         self.faults: list[Fault] = []
         self.requests: list[dict] = []
         self.corrupt_checksums: set[str] = set()
+        self._zips: dict[str, bytes] = {}
         self._lock = threading.Lock()
         self._httpd: ThreadingHTTPServer | None = None
         self._thread: threading.Thread | None = None
@@ -272,7 +273,12 @@ class FakeBinance:
         start_ms, end_ms = int(start.value // 1_000_000), int(end.value // 1_000_000)
         if end_ms > self.now_ms or self.open_times(symbol, start_ms, end_ms).size == 0:
             return 404, b"not found", "text/plain"  # not published yet / before listing
-        blob = self._zip_month(symbol, interval, zip_name, start_ms, end_ms)
+        with self._lock:
+            blob = self._zips.get(zip_name)
+        if blob is None:  # a published month never changes: build it once
+            blob = self._zip_month(symbol, interval, zip_name, start_ms, end_ms)
+            with self._lock:
+                self._zips[zip_name] = blob
         if want_checksum:
             digest = hashlib.sha256(blob).hexdigest()
             if zip_name in self.corrupt_checksums:
@@ -290,7 +296,11 @@ class FakeBinance:
         ]
         buf = io.BytesIO()
         with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
-            zf.writestr(zip_name.replace(".zip", ".csv"), "\n".join(lines) + "\n")
+            # A fixed date keeps the bytes (and so the checksum) the same on every request.
+            info = zipfile.ZipInfo(zip_name.replace(".zip", ".csv"),
+                                   date_time=(2000, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            zf.writestr(info, "\n".join(lines) + "\n")
         return buf.getvalue()
 
     def _take_fault(self, path: str, q: dict[str, str]) -> Fault | None:
