@@ -7,7 +7,8 @@ import logging
 from rich.console import Console
 from rich.logging import RichHandler
 
-console = Console(stderr=True)
+# soft_wrap: error lines stay whole when output is piped or captured.
+console = Console(stderr=True, soft_wrap=True)
 
 
 def setup_logging(verbose: bool = False) -> None:
