@@ -14,9 +14,9 @@ epoch) must tile the target bars, so s must divide both T and k. 1m data allows 
 5m data only multiples of 5; anything else raises ``ValueError`` naming the fix.
 
 :func:`resample_all_shifts` builds many shifts in one pass: the candles are laid on a dense
-(rows = T-bars, cols = candles in a bar) grid; running max/min/sum along each row from the
-left (prefix) and from the right (suffix) make every shifted bar the combination of one
-row's suffix and the next row's prefix, so each extra shift costs O(number of bars).
+grid (candle-in-bar x bar); running max/min/sum over each bar from its start (prefix) and
+to its end (suffix) make every shifted bar the combination of one bar's suffix and the next
+bar's prefix, so each extra shift costs O(number of bars).
 """
 
 from __future__ import annotations
@@ -40,11 +40,16 @@ def _timestamps_minutes(df: pd.DataFrame) -> np.ndarray:
     if "timestamp" not in df.columns:
         raise ValueError("candle frame has no 'timestamp' column "
                          f"(columns: {list(df.columns)})")
-    ts = pd.to_datetime(df["timestamp"], utc=True)
-    ns = np.asarray(ts.dt.tz_convert(None).astype("datetime64[ns]")).view("int64")
-    if (ns % _NS_PER_MIN).any():
+    ts = df["timestamp"]
+    if isinstance(ts.dtype, pd.DatetimeTZDtype):
+        ns = ts.to_numpy(dtype="datetime64[ns]").view("int64")  # UTC epoch, no copy
+    else:
+        ts = pd.to_datetime(ts, utc=True)
+        ns = np.asarray(ts.dt.tz_convert(None).astype("datetime64[ns]")).view("int64")
+    m = ns // _NS_PER_MIN
+    if (m * _NS_PER_MIN != ns).any():
         raise ValueError("candle timestamps must be whole minutes")
-    return ns // _NS_PER_MIN
+    return m
 
 
 def _values(df: pd.DataFrame) -> tuple[np.ndarray, ...]:
@@ -68,7 +73,7 @@ def source_minutes(minutes: np.ndarray, source_timeframe: str | None = None) -> 
         s = int(np.gcd.reduce(np.diff(minutes)))
     else:
         s = 1
-    if len(minutes) and (minutes % s).any():
+    if s > 1 and len(minutes) and (minutes % s).any():
         i = int(np.flatnonzero(minutes % s)[0])
         raise ValueError(f"candle row {i} is not on the {s}m grid (timestamps must be multiples "
                          f"of {s} minutes from the epoch)")
@@ -93,7 +98,9 @@ def check_shift(source_min: int, timeframe: str, shift_minutes: int) -> int:
 
 
 def _frame(labels_min: np.ndarray, o, h, lo, c, v) -> pd.DataFrame:
-    ts = pd.to_datetime(labels_min.astype(np.int64) * _NS_PER_MIN, utc=True)
+    # From datetime64 directly: converting int64 through to_datetime is ~200x slower.
+    ts = pd.DatetimeIndex((labels_min.astype(np.int64) * _NS_PER_MIN).view("datetime64[ns]"))
+    ts = ts.tz_localize("UTC")
     return pd.DataFrame({"timestamp": ts, "open": o, "high": h, "low": lo, "close": c,
                          "volume": v})
 
@@ -132,13 +139,32 @@ def resample(df: pd.DataFrame, timeframe: str = "1h", shift_minutes: int = 0,
     return out
 
 
+def _running(op: np.ufunc, g: np.ndarray, keep_cols, reverse: bool = False) -> dict:
+    """Running ``op`` over the candles of every bar, ``g`` being (n candles, bars): from
+    column 0 forward, or from column n-1 backward when ``reverse``; returns {c: (bars,)} at
+    the columns in ``keep_cols``. A loop over the n columns of a bar, each step vectorised
+    over all bars (5x faster than ``op.accumulate(axis=0)``, which numpy does not vectorise
+    well)."""
+    keep_cols = set(keep_cols)
+    if not keep_cols:
+        return {}
+    n = g.shape[0]
+    order = range(n - 1, min(keep_cols) - 1, -1) if reverse else range(max(keep_cols) + 1)
+    acc, out = None, {}
+    for c in order:
+        acc = g[c].copy() if acc is None else op(acc, g[c], out=acc)
+        if c in keep_cols:
+            out[c] = acc.copy()
+    return out
+
+
 def resample_all_shifts(df: pd.DataFrame, timeframe: str = "1h",
                         shifts: Iterable[int] = range(-15, 16),
                         source_timeframe: str | None = None) -> dict[int, pd.DataFrame]:
     """All shifted bar series of ``df`` in one pass (same result as :func:`resample` per k).
 
-    Cost: one scatter onto a dense grid plus six running reductions over the candles, then
-    O(number of bars) per shift. Volumes are sums in a different order than a left-to-right
+    Cost: a scatter onto a dense grid and running max/min/sum over the candles of each bar,
+    then O(number of bars) per shift. Volumes are sums in a different order than a left-to-right
     sum, so they agree with :func:`resample` to ~1e-15 relative, prices exactly.
 
     Returns:
@@ -153,49 +179,56 @@ def resample_all_shifts(df: pd.DataFrame, timeframe: str = "1h",
     if len(m) == 0 or not shifts:
         return {k: resample(df, timeframe, k, source_timeframe) for k in shifts}
     o, h, lo, c, v = _values(df)
-    n = t // s  # candles per bar = grid columns
+    n = t // s  # candles per bar
     m0 = (m[0] // t) * t
-    rows = int((m[-1] // t) * t - m0) // t + 2  # one spare row: shifted bars reach into it
-    idx = (m - m0) // s
+    rows = int((m[-1] // t) * t - m0) // t + 2  # one spare bar: shifted bars reach into it
+    # Column-major grid (n, rows): grid[c, r] is candle c of bar r. Running reductions then
+    # go along axis 0 over contiguous rows of length `rows` (vectorised across bars).
+    off = m - m0
+    row = off // t
+    col = off - row * t
+    idx = (col if s == 1 else col // s) * rows + row
     size = rows * n
 
     def grid(values: np.ndarray, fill: float) -> np.ndarray:
         g = np.full(size, fill)
         g[idx] = values
-        return g.reshape(rows, n)
+        return g.reshape(n, rows)
 
     g_open, g_close = grid(o, np.nan), grid(c, np.nan)
     g_high, g_low = grid(h, -np.inf), grid(lo, np.inf)
     g_vol = grid(v, 0.0)
-    g_cnt = np.zeros(size, np.int32)
-    g_cnt[idx] = 1
-    g_cnt = g_cnt.reshape(rows, n)
+    present = np.zeros(size, bool)
+    present[idx] = True
+    miss_col, miss_row = np.divmod(np.flatnonzero(~present), rows)
 
-    # Prefix (from the row start) and suffix (to the row end) running reductions.
-    pre_h = np.maximum.accumulate(g_high, axis=1)
-    suf_h = np.maximum.accumulate(g_high[:, ::-1], axis=1)[:, ::-1]
-    pre_l = np.minimum.accumulate(g_low, axis=1)
-    suf_l = np.minimum.accumulate(g_low[:, ::-1], axis=1)[:, ::-1]
-    pre_v = np.cumsum(g_vol, axis=1)
-    suf_v = np.cumsum(g_vol[:, ::-1], axis=1)[:, ::-1]
-    pre_n = np.cumsum(g_cnt, axis=1)
-    suf_n = np.cumsum(g_cnt[:, ::-1], axis=1)[:, ::-1]
+    # Prefix (bar start .. c) and suffix (c .. bar end) reductions, kept only at the columns
+    # the requested shifts need: the bar opening at column j is suffix(j) of bar r plus
+    # prefix(j-1) of bar r+1.
+    cols = sorted({(k // s) % n for k in shifts})
+    pre_cols = {j - 1 for j in cols if j > 0}
+    pre_h, suf_h = _running(np.maximum, g_high, pre_cols), _running(np.maximum, g_high, cols, True)
+    pre_l, suf_l = _running(np.minimum, g_low, pre_cols), _running(np.minimum, g_low, cols, True)
+    pre_v, suf_v = _running(np.add, g_vol, pre_cols), _running(np.add, g_vol, cols, True)
 
     row_start = m0 + np.arange(rows, dtype=np.int64) * t
     out: dict[int, pd.DataFrame] = {}
     for k in shifts:
         j = (k // s) % n  # column where the shifted bar opens
         if j == 0:
-            cnt, hi, low = suf_n[:, 0], suf_h[:, 0], suf_l[:, 0]
-            vol, op, cl = suf_v[:, 0], g_open[:, 0], g_close[:, n - 1]
-            lab = row_start
-        else:  # suffix of row r from column j + prefix of row r+1 up to column j-1
-            cnt = suf_n[:-1, j] + pre_n[1:, j - 1]
-            hi = np.maximum(suf_h[:-1, j], pre_h[1:, j - 1])
-            low = np.minimum(suf_l[:-1, j], pre_l[1:, j - 1])
-            vol = suf_v[:-1, j] + pre_v[1:, j - 1]
-            op, cl = g_open[:-1, j], g_close[1:, j - 1]
-            lab = row_start[:-1] + j * s
-        keep = cnt == n
+            hi, low, vol = suf_h[0], suf_l[0], suf_v[0]
+            op, cl = g_open[0], g_close[n - 1]
+            lab, n_bars = row_start, rows
+            bad = miss_row
+        else:
+            hi = np.maximum(suf_h[j][:-1], pre_h[j - 1][1:])
+            low = np.minimum(suf_l[j][:-1], pre_l[j - 1][1:])
+            vol = suf_v[j][:-1] + pre_v[j - 1][1:]
+            op, cl = g_open[j, :-1], g_close[j - 1, 1:]
+            lab, n_bars = row_start[:-1] + j * s, rows - 1
+            bad = miss_row - (miss_col < j)  # a missing candle before j spoils the bar before
+        keep = np.ones(n_bars, bool)
+        bad = bad[(bad >= 0) & (bad < n_bars)]
+        keep[bad] = False  # incomplete bars are dropped
         out[k] = _frame(lab[keep], op[keep], hi[keep], low[keep], cl[keep], vol[keep])
     return out
