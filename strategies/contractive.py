@@ -83,7 +83,8 @@ def lstm_internals(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor,
                         x.reshape(-1, x.shape[-1]), lstm.weight_ih_l0.T)
     gates = gates.addmm_(h_prev.reshape(-1, h_prev.shape[-1]), lstm.weight_hh_l0.T)
     gates = gates.view(*z.shape[:2], 4, z.shape[-1])
-    i, f, o = torch.sigmoid(gates[:, :, [0, 1, 3]]).unbind(2)
+    sig = torch.sigmoid(gates)  # the g slot is wasted, but one op beats a gather copy
+    i, f, o = sig[:, :, 0], sig[:, :, 1], sig[:, :, 3]
     g = torch.tanh(gates[:, :, 2])
     a = f * keep  # a reset zeroes c_{t-1}
     c = linear_recurrence(a, i * g, c0)
@@ -104,18 +105,24 @@ def contractive_norms(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor,
     tc = torch.tanh(c)
     two_z = 2.0 * z
     dz_dc = two_z * o * (1.0 - tc * tc)  # d(z^2)/dc_t
-    alpha = torch.stack([
+    alphas = (
         dz_dc * g * i * (1.0 - i),            # W_i
         dz_dc * c_prev * f * (1.0 - f),       # W_f
         dz_dc * i * (1.0 - g * g),            # W_g
         two_z * tc * o * (1.0 - o),           # W_o
-    ], dim=-1)  # (T, B, H, 4)
+    )  # each (T, B, H)
     hidden = z.shape[-1]
-    w = lstm.weight_ih_l0.view(4, hidden, -1)  # (4, H, F)
-    jac = torch.einsum("tbhk,khf->tbhf", alpha, w)  # (T, B, H, F)
-    sq = jac.square().sum(dim=(-2, -1))
+    w = lstm.weight_ih_l0.view(4, hidden, -1).transpose(1, 2).contiguous()  # (4, F, H)
+    # One (T, B, H) column of the Jacobian per input feature: F is tiny (3 or 4), and
+    # elementwise multiply-adds with (H,) weight vectors beat a batched matmul of
+    # T*B*H 1x4 @ 4xF products on a CPU.
+    sq = None
+    for j in range(w.shape[1]):
+        col = alphas[0] * w[0, j] + alphas[1] * w[1, j] + alphas[2] * w[2, j] \
+            + alphas[3] * w[3, j]
+        sq = col.square() if sq is None else sq + col.square()
     # The clamp keeps the sqrt's gradient finite where the Jacobian is exactly zero.
-    return sq.clamp_min(1e-20).sqrt()
+    return sq.sum(-1).clamp_min(1e-20).sqrt()
 
 
 def contractive_loss(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor,

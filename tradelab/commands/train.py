@@ -1,7 +1,115 @@
-"""Placeholder: commands are added by their issue."""
+"""`tradelab train`: recurrent PPO with the contractive loss on the trading env."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
 
+def train_command(
+    config: Path | None = typer.Option(None, "--config", help="TOML config (default: the "
+                                       "shipped paper config tradelab/configs/ppo_trading.toml)."),
+    lam: float | None = typer.Option(None, "--lambda", help="Contractive-loss weight "
+                                     "(paper: 0.3; 0 = baseline PPO). Overrides the config."),
+    seed: int | None = typer.Option(None, "--seed", help="Seed of torch, numpy and the envs."),
+    epochs: int | None = typer.Option(None, "--epochs", help="Total epochs (paper: 2000)."),
+    out: Path | None = typer.Option(None, "--out", help="Run folder (default: "
+                                    "runs/train/lambda<L>_seed<S>)."),
+    resume: Path | None = typer.Option(None, "--resume", help="Continue the run in this "
+                                       "folder from its last checkpoint."),
+    features: Path | None = typer.Option(None, "--features", help="Folder of built panels "
+                                         "(default: $TRADELAB_DATA/features)."),
+) -> None:
+    """Train the paper's agent; metrics to CSV + TensorBoard, checkpoints in the run folder."""
+    import json
+
+    import torch
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from data_pipeline.panel import MarketPanel, panel_path
+    from strategies.ppo_config import TrainConfig, load_train_config
+    from strategies.trainer import TrainingRun
+    from tradelab.errors import ConfigError
+    from tradelab.logs import console
+    from tradelab.paths import default_features, default_runs
+
+    torch.set_num_threads(1)  # tiny LSTMs: one thread is fastest and deterministic
+    if resume is not None:
+        if config is not None:
+            raise ConfigError("--resume continues a run with its saved config; drop --config")
+        saved = resume / "config.json"
+        if not saved.exists():
+            raise FileNotFoundError(f"cannot resume: {saved} not found (is {resume} a "
+                                    "`tradelab train` run folder?)")
+        cfg = TrainConfig.from_dict(json.loads(saved.read_text()), source=str(saved))
+        if (lam is not None and lam != cfg.ppo.lam) or (seed is not None
+                                                         and seed != cfg.ppo.seed):
+            raise ConfigError("--lambda/--seed cannot change on --resume (the run was "
+                              f"trained with lambda={cfg.ppo.lam}, seed={cfg.ppo.seed})")
+        out_dir = resume
+    else:
+        cfg = load_train_config(config)
+        changes = {k: v for k, v in (("lam", lam), ("seed", seed)) if v is not None}
+        if changes:
+            cfg = cfg.replace(**changes)
+        out_dir = out if out is not None else (
+            default_runs() / "train" / f"lambda{cfg.ppo.lam:g}_seed{cfg.ppo.seed}")
+    if epochs is not None:
+        if epochs < 1:
+            raise ConfigError(f"--epochs must be >= 1, got {epochs}")
+        cfg = cfg.replace(epochs=epochs)
+
+    feat_dir = features if features is not None else default_features()
+    ppath = panel_path(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
+    if not ppath.exists():
+        raise FileNotFoundError(
+            f"no {cfg.run.timeframe} market panel at {ppath}: run `tradelab data synth` (or "
+            "download/import candles) and `tradelab data build` first, or point --features "
+            "at the folder that holds it")
+    panel = MarketPanel.load(ppath)
+    info: dict = {"path": str(ppath)}
+    try:
+        from data_pipeline.features import stats_path
+
+        spath = stats_path(ppath)
+        if spath.exists():
+            info["feature_stats_json"] = spath.read_text()
+    except ImportError:
+        pass
+
+    run = TrainingRun(out_dir, cfg, panel, panel_info=info, resume=resume is not None)
+    total = cfg.ppo.epochs
+    tag = " [yellow]SYNTHETIC data[/]" if panel.synthetic else ""
+    console.print(f"training lambda={cfg.ppo.lam:g} seed={cfg.ppo.seed} on {ppath} "
+                  f"({panel.n_pairs} pairs, {panel.n_bars:,} bars){tag} -> {out_dir}")
+    with Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.fields[stats]}"), TimeElapsedColumn(),
+                  TimeRemainingColumn(), console=console, transient=False) as bar:
+        task = bar.add_task("train", total=total, completed=run.ppo.epoch, stats="")
+
+        def on_epoch(row: dict) -> None:
+            stats = (f"pnl/ep {row['rollout_pnl']:+.4f} ent {row['entropy']:.3f} "
+                     f"|z| {row['z_abs_mean']:.3f}")
+            if row.get("test_pnl") == row.get("test_pnl"):  # not NaN
+                stats += f" train {row['train_pnl']:+.3f} test {row['test_pnl']:+.3f}"
+            bar.update(task, completed=row["epoch"], stats=stats)
+
+        result = run.run(total, on_epoch)
+    last = result.last_metrics
+    console.print(f"done: {result.epochs} epochs, final checkpoint {result.final_checkpoint}"
+                  + (f"; last rollout PnL per env {last['rollout_pnl']:+.4f}" if last else ""))
+    console.print(f"backtest it: tradelab backtest --strategy {result.final_checkpoint} "
+                  "--split test")
+
+
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to ``app``."""
+    """Add ``tradelab train`` to the root app."""
+    app.command("train")(train_command)

@@ -1,0 +1,111 @@
+"""sb3-style wrapper of a trained recurrent actor: ``predict``, ``save``, ``load``.
+
+>>> agent = RecurrentAgent.load("runs/train/final.pt")
+>>> state, start = None, np.ones(n, bool)
+>>> actions, state = agent.predict(obs, state, episode_start=start, deterministic=True)
+
+``obs`` is a batch (N envs) in the env's format (Dict ``{"features", "position"}`` for the
+trading env, an (N, F) array for Box envs); a single unbatched observation also works.
+``state`` is ``(h, c)``, two float32 arrays (N, H), or None for a zero state; it is zeroed
+where ``episode_start`` is True. The networks run in eval mode: no dropout.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from strategies.networks import NetConfig, RecurrentNet, build_actor_critic
+from strategies.rollout import ObsAdapter
+
+
+class RecurrentAgent:
+    """A recurrent actor (and its critic, for values) ready for inference."""
+
+    def __init__(self, actor: RecurrentNet, critic: RecurrentNet | None, adapter: ObsAdapter,
+                 config: dict | None = None, seed: int = 0):
+        self.actor = actor.eval()
+        self.critic = critic.eval() if critic is not None else None
+        self.adapter = adapter
+        self.config = config or {}
+        self._generator = torch.Generator().manual_seed(seed)
+
+    @property
+    def n_actions(self) -> int:
+        return self.actor.out_dim
+
+    def _batch(self, obs):
+        if isinstance(obs, dict):
+            key = self.adapter.features_key
+            single = np.asarray(obs[key]).ndim == 1
+            return ({k: np.asarray(v)[None] for k, v in obs.items()} if single else obs), single
+        arr = np.asarray(obs)
+        return (arr[None] if arr.ndim == 1 else arr), arr.ndim == 1
+
+    @torch.inference_mode()
+    def predict(self, obs, state: tuple[np.ndarray, np.ndarray] | None = None,
+                episode_start: np.ndarray | None = None, deterministic: bool = False
+                ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+        """Actions (N,) int64 and the new LSTM state ``(h, c)`` (N, H) each.
+
+        ``deterministic=True`` takes the argmax action, else samples from the policy (with
+        the agent's own seeded generator)."""
+        obs, single = self._batch(obs)
+        x, pos = self.adapter(obs)
+        n = x.shape[0]
+        if state is None:
+            h, c = self.actor.initial_state(n)
+        else:
+            h, c = (torch.as_tensor(np.asarray(s, dtype=np.float32)) for s in state)
+            if h.shape != (n, self.actor.hidden_size):
+                raise ValueError(f"state h has shape {tuple(h.shape)}, expected "
+                                 f"({n}, {self.actor.hidden_size})")
+        start = None
+        if episode_start is not None:
+            start = torch.as_tensor(np.asarray(episode_start, dtype=bool).reshape(n))
+        logits, _, (h, c) = self.actor.forward_step(x, pos, (h, c), start)
+        if deterministic:
+            act = logits.argmax(-1)
+        else:
+            act = torch.multinomial(torch.softmax(logits, -1), 1, generator=self._generator)[:, 0]
+        actions = act.numpy().astype(np.int64)
+        return (actions[0] if single else actions), (h.numpy().copy(), c.numpy().copy())
+
+    def save(self, path: str | Path) -> Path:
+        """Write weights and config (a checkpoint without training state) atomically."""
+        from strategies.checkpoint import save_checkpoint
+
+        payload = {
+            "format": "tradelab-ppo-agent-v1",
+            "network": self.actor.config.to_dict(), "n_actions": self.n_actions,
+            "adapter": [self.adapter.features_key, self.adapter.position_key],
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict() if self.critic is not None else {},
+            "config_json": _json(self.config),
+        }
+        return save_checkpoint(path, payload)
+
+    @classmethod
+    def load(cls, path: str | Path) -> RecurrentAgent:
+        """Load an agent from :meth:`save` output or from a training checkpoint (file or
+        run folder)."""
+        from strategies.checkpoint import agent_from_payload, load_checkpoint
+
+        return agent_from_payload(load_checkpoint(path))
+
+    @classmethod
+    def from_networks(cls, net: NetConfig, n_actions: int, actor_sd: dict, critic_sd: dict,
+                      adapter: ObsAdapter, config: dict | None = None) -> RecurrentAgent:
+        actor, critic = build_actor_critic(net, n_actions)
+        actor.load_state_dict(actor_sd)
+        if critic_sd:
+            critic.load_state_dict(critic_sd)
+        return cls(actor, critic if critic_sd else None, adapter, config)
+
+
+def _json(obj) -> str:
+    import json
+
+    return json.dumps(obj, sort_keys=True)

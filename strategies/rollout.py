@@ -1,0 +1,214 @@
+"""Rollouts of recurrent actor/critic on a batched env, and GAE.
+
+The PPO core is env-agnostic: any vector env with gymnasium's SAME_STEP auto-reset works
+(``reset(seed) -> obs, info``; ``step(actions) -> obs, reward, terminated, truncated,
+info`` with ``info["final_obs"]`` at done steps). An :class:`ObsAdapter` turns its
+observations into LSTM features and an optional position one-hot: a Dict observation
+``{"features": (N, F), "position": (N, P)}`` (the trading env) or a Box (N, F) (CartPole).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from strategies.networks import LSTMState, RecurrentNet
+
+
+@dataclass(frozen=True)
+class ObsAdapter:
+    """Splits observations into (features, position) float32 tensors.
+
+    Attributes:
+        features_key: Dict key of the LSTM features; None for Box observations.
+        position_key: Dict key of the position one-hot; None for none.
+    """
+
+    features_key: str | None = None
+    position_key: str | None = None
+
+    @classmethod
+    def trading(cls) -> ObsAdapter:
+        return cls("features", "position")
+
+    @classmethod
+    def box(cls) -> ObsAdapter:
+        return cls(None, None)
+
+    def __call__(self, obs) -> tuple[torch.Tensor, torch.Tensor | None]:
+        if self.features_key is None:
+            return _as_tensor(obs), None
+        x = _as_tensor(obs[self.features_key])
+        pos = _as_tensor(obs[self.position_key]) if self.position_key is not None else None
+        return x, pos
+
+    def final_obs(self, info: dict, done: np.ndarray):
+        """The final observations of the episodes that ended, as a full batch (entries of
+        envs that did not end are whatever the env put there)."""
+        final = info["final_obs"]
+        if isinstance(final, np.ndarray) and final.dtype == object:  # gymnasium Sync/Async
+            idx = int(np.flatnonzero(done)[0])
+            template = final[idx]
+            if isinstance(template, dict):
+                return {k: np.stack([final[j][k] if done[j] else template[k]
+                                     for j in range(len(done))]) for k in template}
+            return np.stack([final[j] if done[j] else template for j in range(len(done))])
+        return final
+
+
+def _as_tensor(a) -> torch.Tensor:
+    t = torch.as_tensor(np.asarray(a))
+    return t if t.dtype == torch.float32 else t.float()
+
+
+@dataclass
+class Rollout:
+    """One rollout of N envs over T steps (time-major).
+
+    Attributes:
+        x: (T, N, F) LSTM features; pos: (T, N, P) or None.
+        starts: (T, N) bool, obs t is an episode's first (LSTM states reset before it).
+        actions: (T, N) long; logp: (T, N) log-probability under the rollout policy.
+        values: (T, N) critic values; rewards: (T, N) scaled rewards.
+        advantages, returns: (T, N) from :func:`compute_gae`.
+        actor_state, critic_state: (h, c) each (N, H), before step 0.
+        raw_reward_sum: (N,) unscaled reward sum over the rollout (the PnL for trading).
+        episode_returns: unscaled returns of the episodes completed in the rollout.
+    """
+
+    x: torch.Tensor
+    pos: torch.Tensor | None
+    starts: torch.Tensor
+    actions: torch.Tensor
+    logp: torch.Tensor
+    values: torch.Tensor
+    rewards: torch.Tensor
+    advantages: torch.Tensor
+    returns: torch.Tensor
+    actor_state: LSTMState
+    critic_state: LSTMState
+    raw_reward_sum: np.ndarray
+    episode_returns: list[float]
+    z_abs_mean: float
+    entropy: float
+
+
+class RolloutWorker:
+    """Steps the env with the current actor/critic, carrying LSTM states (reset at episode
+    starts), and keeps the env/LSTM state between rollouts unless told to reset."""
+
+    def __init__(self, env, actor: RecurrentNet, critic: RecurrentNet, adapter: ObsAdapter):
+        self.env, self.actor, self.critic, self.adapter = env, actor, critic, adapter
+        self.n = int(env.num_envs)
+        self.obs = None
+        self.start = torch.ones(self.n, dtype=torch.bool)
+        self.actor_state = actor.initial_state(self.n)
+        self.critic_state = critic.initial_state(self.n)
+        self.episode_acc = np.zeros(self.n)
+
+    def reset(self, seed: int | None) -> None:
+        """Reset every env (seeded) and the LSTM states."""
+        self.obs, _ = self.env.reset(seed=seed)
+        self.start = torch.ones(self.n, dtype=torch.bool)
+        self.actor_state = self.actor.initial_state(self.n)
+        self.critic_state = self.critic.initial_state(self.n)
+        self.episode_acc = np.zeros(self.n)
+
+    @torch.inference_mode()
+    def collect(self, t_len: int, generator: torch.Generator, reward_scale: float,
+                gamma: float, gae_lambda: float) -> Rollout:
+        """Run ``t_len`` steps of all envs in eval mode (dropout off) and compute GAE."""
+        if self.obs is None:
+            raise RuntimeError("call reset() before collect()")
+        self.actor.eval()
+        self.critic.eval()
+        n = self.n
+        x0, pos0 = self.adapter(self.obs)
+        x = torch.empty(t_len, n, x0.shape[-1])
+        pos = torch.empty(t_len, n, pos0.shape[-1]) if pos0 is not None else None
+        starts = torch.empty(t_len, n, dtype=torch.bool)
+        actions = torch.empty(t_len, n, dtype=torch.long)
+        logp = torch.empty(t_len, n)
+        values = torch.empty(t_len, n)
+        rewards = torch.empty(t_len, n)
+        next_values = torch.zeros(t_len, n)  # V(s_{t+1}) for bootstrapping, 0 if terminal
+        cont = torch.empty(t_len, n)  # 1 where the episode continues after step t
+        a_state0, c_state0 = self.actor_state, self.critic_state
+        a_state, c_state, start = a_state0, c_state0, self.start
+        raw_sum = np.zeros(n)
+        episode_returns: list[float] = []
+        z_abs, entropy = 0.0, 0.0
+        for t in range(t_len):
+            xt, pt = self.adapter(self.obs)
+            x[t] = xt
+            if pos is not None:
+                pos[t] = pt
+            starts[t] = start
+            logits, z, a_state = self.actor.forward_step(xt, pt, a_state, start)
+            v, _, c_state = self.critic.forward_step(xt, pt, c_state, start)
+            log_probs = torch.log_softmax(logits, dim=-1)
+            # Gumbel-max sampling from our own generator (reproducible, one op chain).
+            u = torch.rand(log_probs.shape, generator=generator).clamp_(1e-12, 1.0)
+            act = torch.argmax(log_probs - torch.log(-torch.log(u)), dim=-1)
+            actions[t] = act
+            logp[t] = log_probs.gather(1, act[:, None])[:, 0]
+            values[t] = v[:, 0]
+            z_abs += float(z.abs().mean())
+            entropy += float(-(log_probs.exp() * log_probs).sum(-1).mean())
+            self.obs, reward, term, trunc, info = self.env.step(act.numpy())
+            reward = np.asarray(reward, dtype=np.float64)
+            term = np.asarray(term, dtype=bool)
+            trunc = np.asarray(trunc, dtype=bool) & ~term
+            done = term | trunc
+            rewards[t] = torch.from_numpy(reward * reward_scale)
+            raw_sum += reward
+            self.episode_acc += reward
+            cont[t] = torch.from_numpy((~done).astype(np.float32))
+            if trunc.any():
+                # Time-limit end: bootstrap from the final observation's value, computed
+                # with the critic state before the reset.
+                fx, fp = self.adapter(self.adapter.final_obs(info, done))
+                fv, _, _ = self.critic.forward_step(fx, fp, c_state)
+                next_values[t] = torch.where(torch.from_numpy(trunc), fv[:, 0], 0.0)
+            if done.any():
+                episode_returns.extend(self.episode_acc[done].tolist())
+                self.episode_acc[done] = 0.0
+            # The env may mark more starts than resets (the trading env's fresh stretch of
+            # available bars); an LSTM state is reset at either.
+            env_start = info.get("episode_start")
+            start = torch.from_numpy(done | np.asarray(env_start, dtype=bool)
+                                     if env_start is not None else done)
+        # Bootstrap value of the observation after the last step.
+        xt, pt = self.adapter(self.obs)
+        last_v, _, _ = self.critic.forward_step(xt, pt, c_state, start)
+        self.actor_state, self.critic_state, self.start = a_state, c_state, start
+        # next_values: V(s_{t+1}) where the episode continues, set above for truncations.
+        following = torch.cat([values[1:], last_v[:, 0][None]], 0)
+        next_values = next_values + following * cont
+        advantages = compute_gae(rewards, values, next_values, cont, gamma, gae_lambda)
+        return Rollout(
+            x=x, pos=pos, starts=starts, actions=actions, logp=logp, values=values,
+            rewards=rewards, advantages=advantages, returns=advantages + values,
+            actor_state=a_state0, critic_state=c_state0, raw_reward_sum=raw_sum,
+            episode_returns=episode_returns, z_abs_mean=z_abs / t_len,
+            entropy=entropy / t_len,
+        )
+
+
+def compute_gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor,
+                cont: torch.Tensor, gamma: float, gae_lambda: float) -> torch.Tensor:
+    """Generalised advantage estimates (T, N).
+
+    ``next_values[t]`` is the value of the state after step t (already 0 at a termination
+    and V(final obs) at a truncation); ``cont[t]`` is 0 where an episode ended at step t, so
+    advantages never flow across episodes.
+    """
+    deltas = rewards + gamma * next_values - values
+    adv = torch.zeros_like(rewards)
+    acc = torch.zeros(rewards.shape[1])
+    for t in range(rewards.shape[0] - 1, -1, -1):
+        acc = deltas[t] + gamma * gae_lambda * cont[t] * acc
+        adv[t] = acc
+    return adv

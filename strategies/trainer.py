@@ -1,0 +1,245 @@
+"""A resumable PPO training run on the trading env: metrics CSV, TensorBoard, checkpoints.
+
+Run folder layout::
+
+    DIR/config.json        the TrainConfig of the run
+    DIR/metrics.csv        one row per epoch (see strategies.ppo.EpochMetrics, + eval PnL)
+    DIR/tb/                TensorBoard event files
+    DIR/last.pt            latest checkpoint (every ``run.checkpoint_every`` epochs)
+    DIR/final.pt           checkpoint at the end of the run
+
+``resume`` reloads ``last.pt`` and continues; because the env of epoch e is reset with a
+seed derived from (seed, e) and every RNG state is in the checkpoint, a resumed run ends
+with exactly the weights of an uninterrupted one. A NaN/inf loss stops the run with
+:class:`TrainingDivergedError`; the last good checkpoint stays on disk.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from strategies.checkpoint import FINAL, LAST, load_checkpoint, save_checkpoint
+from strategies.ppo import EpochMetrics, NonFiniteLossError, RecurrentPPO
+from strategies.ppo_config import TrainConfig
+from strategies.rollout import ObsAdapter
+from tradelab.errors import ConfigError, TradelabError
+
+log = logging.getLogger(__name__)
+
+FORMAT = "tradelab-ppo-train-v1"
+
+
+class TrainingDivergedError(TradelabError):
+    """The loss became NaN/inf; training stopped and the last good checkpoint was kept."""
+
+
+def build_trading_ppo(panel, cfg: TrainConfig) -> RecurrentPPO:
+    """Recurrent PPO on a training-mode :class:`tradelab.env.TradingVectorEnv` over the
+    panel's train split."""
+    from tradelab.env import EnvConfig, TradingVectorEnv
+
+    if panel.features.shape[2] != cfg.network.obs_dim:
+        raise ConfigError(f"network.obs_dim = {cfg.network.obs_dim} but the panel has "
+                          f"{panel.features.shape[2]} features per bar")
+    env_cfg = EnvConfig(episode_length=cfg.env.episode_length, commission=cfg.env.commission,
+                        split="train")
+    env = TradingVectorEnv(panel, num_envs=cfg.ppo.n_envs, config=env_cfg, seed=cfg.ppo.seed)
+    return RecurrentPPO(env, cfg.ppo, cfg.network, 3, ObsAdapter.trading())
+
+
+def evaluate_pnl(ppo: RecurrentPPO, panel, commission: float) -> dict[str, float]:
+    """Eq. 6 PnL (sum over pairs) of the deterministic policy on the train and test splits."""
+    from backtests.engine import backtest_panel
+    from strategies.agent import RecurrentAgent
+    from strategies.checkpoint import agent_positions
+
+    agent = RecurrentAgent(ppo.actor, None, ppo.adapter)
+    out = {}
+    for split in ("train", "test"):
+        part = panel.split(split)
+        if part.n_bars < 2:
+            out[f"{split}_pnl"] = math.nan
+            continue
+        pos = agent_positions(agent, part, {"commission": commission})
+        out[f"{split}_pnl"] = backtest_panel(panel, pos, split, commission).total
+    return out
+
+
+@dataclass
+class TrainResult:
+    epochs: int
+    final_checkpoint: Path
+    last_metrics: dict
+
+
+class TrainingRun:
+    """One run folder: fresh or resumed.
+
+    Args:
+        out_dir: the run folder. cfg: the run's config (on resume, must equal the saved
+            one except ``ppo.epochs``). panel: the market panel (on resume, must have the
+            saved fingerprint). panel_info: extra provenance (path, feature stats) to
+            store in checkpoints. resume: continue from ``out_dir/last.pt``.
+    """
+
+    def __init__(self, out_dir: str | Path, cfg: TrainConfig, panel, *,
+                 panel_info: dict | None = None, resume: bool = False):
+        self.out = Path(out_dir)
+        self.cfg, self.panel = cfg, panel
+        self.fingerprint = panel.fingerprint()
+        self.panel_info = {"fingerprint": self.fingerprint,
+                           "meta_json": json.dumps(panel.meta, sort_keys=True, default=str),
+                           **{k: json.dumps(v, default=str) if not isinstance(v, str) else v
+                              for k, v in (panel_info or {}).items()}}
+        self.ppo = build_trading_ppo(panel, cfg)
+        if resume:
+            self._resume()
+        else:
+            if (self.out / LAST).exists() or (self.out / FINAL).exists():
+                raise ConfigError(f"{self.out} already holds a run: pass --resume {self.out} "
+                                  "to continue it or choose another --out")
+            self.out.mkdir(parents=True, exist_ok=True)
+            _atomic_text(self.out / "config.json", json.dumps(cfg.to_dict(), indent=2))
+            if (self.out / "metrics.csv").exists():
+                (self.out / "metrics.csv").unlink()
+
+    def _resume(self) -> None:
+        path = self.out / LAST
+        if not path.exists():
+            raise FileNotFoundError(f"cannot resume: no {LAST} in {self.out}")
+        payload = load_checkpoint(path)
+        saved = json.loads(payload["config_json"])
+        mine = self.cfg.to_dict()
+        saved["ppo"].pop("epochs", None)
+        mine["ppo"].pop("epochs", None)
+        if saved != mine:
+            diff = sorted(f"{sec}.{k}" for sec in mine for k in mine[sec]
+                          if saved.get(sec, {}).get(k) != mine[sec][k])
+            raise ConfigError(f"cannot resume {self.out}: config differs from the saved run "
+                              f"in {diff}")
+        if payload["panel"]["fingerprint"] != self.fingerprint:
+            raise ConfigError(f"cannot resume {self.out}: the market panel differs from the "
+                              f"one it was trained on (fingerprint "
+                              f"{payload['panel']['fingerprint']} vs {self.fingerprint})")
+        self.ppo.load_state_dict(payload["trainer"])
+        _truncate_csv(self.out / "metrics.csv", self.ppo.epoch)
+        log.info("resumed %s at epoch %d", self.out, self.ppo.epoch)
+
+    def payload(self) -> dict:
+        return {
+            "format": FORMAT, "epoch": self.ppo.epoch,
+            "config_json": json.dumps(self.cfg.to_dict(), sort_keys=True),
+            "network": self.cfg.network.to_dict(), "n_actions": 3,
+            "adapter": ["features", "position"], "trainer": self.ppo.state_dict(),
+            "panel": self.panel_info,
+        }
+
+    def checkpoint(self, final: bool = False) -> Path:
+        path = save_checkpoint(self.out / LAST, self.payload())
+        if final:
+            path = save_checkpoint(self.out / FINAL, self.payload())
+        return path
+
+    def run(self, epochs: int | None = None,
+            on_epoch: Callable[[dict], None] | None = None) -> TrainResult:
+        """Train until ``epochs`` epochs in total (default ``cfg.ppo.epochs``)."""
+        total = int(epochs if epochs is not None else self.cfg.ppo.epochs)
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(self.out / "tb"), purge_step=self.ppo.epoch + 1)
+        row: dict = {}
+        every = self.cfg.run.checkpoint_every
+        eval_every = self.cfg.run.eval_every
+        try:
+            while self.ppo.epoch < total:
+                try:
+                    m: EpochMetrics = self.ppo.train_epoch()
+                except NonFiniteLossError as exc:
+                    raise TrainingDivergedError(
+                        f"training stopped: {exc}. The last good checkpoint is "
+                        f"{self.out / LAST} (epoch {_saved_epoch(self.out / LAST)})") from exc
+                row = m.as_dict()
+                row["rollout_pnl"] = row["rollout_reward"]
+                if eval_every and (m.epoch % eval_every == 0 or m.epoch == total):
+                    row.update(evaluate_pnl(self.ppo, self.panel, self.cfg.env.commission))
+                else:
+                    row.update(train_pnl=math.nan, test_pnl=math.nan)
+                _append_csv(self.out / "metrics.csv", row)
+                for key, val in row.items():
+                    if key != "epoch" and isinstance(val, float) and math.isfinite(val):
+                        writer.add_scalar(key, val, m.epoch)
+                if m.epoch % every == 0 and m.epoch < total:
+                    writer.flush()
+                    self.checkpoint()
+                if on_epoch is not None:
+                    on_epoch(row)
+        finally:
+            writer.close()
+        final = self.checkpoint(final=True)
+        return TrainResult(self.ppo.epoch, final, row)
+
+
+def _saved_epoch(path: Path) -> str:
+    if not path.exists():
+        return "none written yet"
+    try:
+        return str(load_checkpoint(path)["epoch"])
+    except ValueError:
+        return "unreadable"
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def _append_csv(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with open(path, "a", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(row))
+        if new:
+            w.writeheader()
+        w.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in row.items()})
+
+
+def _truncate_csv(path: Path, epoch: int) -> None:
+    """Keep only rows of epochs <= ``epoch`` (a killed run may have logged past its last
+    checkpoint)."""
+    if not path.exists():
+        return
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        return
+    keep = [r for r in rows if int(r["epoch"]) <= epoch]
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(keep)
+    tmp.replace(path)
+
+
+def weights_digest(ppo: RecurrentPPO) -> str:
+    """Hash of all actor/critic weights (for determinism checks)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for net in (ppo.actor, ppo.critic):
+        for name, t in sorted(net.state_dict().items()):
+            h.update(name.encode())
+            h.update(np.ascontiguousarray(t.detach().numpy()).tobytes())
+    return h.hexdigest()[:16]
+
+
+__all__ = ["TrainingRun", "TrainingDivergedError", "build_trading_ppo", "evaluate_pnl",
+           "weights_digest"]

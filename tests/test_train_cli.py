@@ -1,0 +1,145 @@
+"""`tradelab train`: run folder, resume == uninterrupted, determinism, errors, backtest."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+import torch
+
+from data_pipeline.panel import panel_path
+from data_pipeline.synthetic import synthetic_panel
+from strategies.checkpoint import checkpoint_positions, load_checkpoint
+
+SMALL = """
+[ppo]
+n_envs = 8
+minibatch_envs = 4
+rollout_len = 48
+ppo_passes = 2
+epochs = 4
+lr = 1e-3
+[env]
+episode_length = 48
+[run]
+checkpoint_every = 2
+eval_every = 2
+"""
+
+
+@pytest.fixture(scope="module")
+def features(tmp_path_factory):
+    root = tmp_path_factory.mktemp("features")
+    synthetic_panel("tiny", seed=0).save(panel_path(root, "1h", 0))
+    return root
+
+
+@pytest.fixture
+def small_config(tmp_path):
+    path = tmp_path / "small.toml"
+    path.write_text(SMALL)
+    return path
+
+
+def _rows(run_dir):
+    with open(run_dir / "metrics.csv", newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _weights(path):
+    tr = load_checkpoint(path)["trainer"]
+    return {f"{net}.{k}": v for net in ("actor", "critic") for k, v in tr[net].items()}
+
+
+def _same(a, b):
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_train_writes_metrics_tensorboard_checkpoints_and_backtests(cli, features,
+                                                                   small_config, tmp_path):
+    out = tmp_path / "run"
+    res = cli("train", "--config", small_config, "--features", features, "--out", out,
+              "--lambda", "0.3", "--seed", "1")
+    assert res.exit_code == 0, res.stderr + res.stdout
+    rows = _rows(out)
+    assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4]
+    for col in ("z_abs_mean", "entropy", "contractive_ratio", "contractive", "rollout_pnl",
+                "train_pnl", "test_pnl"):
+        assert col in rows[0]
+    assert float(rows[-1]["contractive"]) > 0 and float(rows[-1]["z_abs_mean"]) > 0
+    assert any((out / "tb").iterdir())
+    payload = load_checkpoint(out / "final.pt")
+    assert payload["epoch"] == 4 and '"lam": 0.3' in payload["config_json"]
+    assert payload["panel"]["fingerprint"] == synthetic_panel("tiny", seed=0).fingerprint()
+    assert (out / "last.pt").exists()
+
+    res = cli("backtest", "--strategy", out / "final.pt", "--features", features,
+              "--split", "test", "--out", tmp_path / "bt")
+    assert res.exit_code == 0, res.stderr + res.stdout
+    assert "PnL" in res.stdout
+
+
+def test_resume_equals_uninterrupted_and_same_seed_same_result(cli, features, small_config,
+                                                               tmp_path):
+    base = ["train", "--config", small_config, "--features", features]
+    assert cli(*base, "--out", tmp_path / "a").exit_code == 0
+    assert cli(*base, "--out", tmp_path / "b").exit_code == 0
+    # "killed" after 2 epochs (the checkpoint of epoch 2 is the last one), then resumed.
+    assert cli(*base, "--out", tmp_path / "c", "--epochs", "2").exit_code == 0
+    res = cli("train", "--resume", tmp_path / "c", "--features", features, "--epochs", "4")
+    assert res.exit_code == 0, res.stderr + res.stdout
+
+    wa, wb, wc = (_weights(tmp_path / n / "final.pt") for n in "abc")
+    assert _same(wa, wb), "same seed and config must give the same weights"
+    assert _same(wa, wc), "resumed run must end with the uninterrupted run's weights"
+    ra, rc = _rows(tmp_path / "a"), _rows(tmp_path / "c")
+    keys = ("epoch", "loss", "rollout_pnl", "train_pnl", "test_pnl")
+    assert [[r[k] for k in keys] for r in ra] == [[r[k] for k in keys] for r in rc]
+    panel = synthetic_panel("tiny", seed=0).split("test")
+    pa = checkpoint_positions(tmp_path / "a" / "final.pt", panel)
+    pb = checkpoint_positions(tmp_path / "b", panel)  # a run folder works too
+    assert pa.shape == (panel.n_bars, panel.n_pairs) and (pa == pb).all()
+
+    # A different seed gives different weights (the comparison above can fail).
+    assert cli(*base, "--out", tmp_path / "d", "--seed", "5", "--epochs", "1").exit_code == 0
+    assert cli(*base, "--out", tmp_path / "e", "--epochs", "1").exit_code == 0
+    assert not _same(_weights(tmp_path / "d" / "final.pt"), _weights(tmp_path / "e" / "final.pt"))
+
+
+def test_nan_loss_stops_with_message_and_keeps_last_good_checkpoint(cli, features,
+                                                                    small_config, tmp_path,
+                                                                    monkeypatch):
+    from strategies.ppo import RecurrentPPO
+
+    original = RecurrentPPO._minibatch_loss
+
+    def poisoned(self, ro, idx):
+        terms = original(self, ro, idx)
+        if self.epoch >= 2:  # the third epoch diverges
+            terms["loss"] = terms["loss"] * float("nan")
+        return terms
+
+    monkeypatch.setattr(RecurrentPPO, "_minibatch_loss", poisoned)
+    out = tmp_path / "nan"
+    res = cli("train", "--config", small_config, "--features", features, "--out", out)
+    assert res.exit_code == 2
+    assert "non-finite loss" in res.stderr and "last good checkpoint" in res.stderr
+    assert load_checkpoint(out / "last.pt")["epoch"] == 2
+    assert not (out / "final.pt").exists()
+
+
+def test_clear_errors(cli, features, small_config, tmp_path):
+    res = cli("train", "--config", small_config, "--features", tmp_path / "nowhere",
+              "--out", tmp_path / "x")
+    assert res.exit_code == 2 and "no 1h market panel" in res.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[ppo]\nlearning_rate = 1\n")
+    res = cli("train", "--config", bad, "--features", features, "--out", tmp_path / "y")
+    assert res.exit_code == 2 and "learning_rate" in res.stderr
+    bad.write_text("[ppo]\nn_envs = 10\nminibatch_envs = 4\n")
+    res = cli("train", "--config", bad, "--features", features, "--out", tmp_path / "y")
+    assert res.exit_code == 2 and "must divide" in res.stderr
+    res = cli("train", "--resume", tmp_path / "missing", "--features", features)
+    assert res.exit_code == 2 and "cannot resume" in res.stderr
+    res = cli("backtest", "--strategy", small_config, "--features", features)
+    assert res.exit_code == 2 and "not a readable tradelab checkpoint" in res.stderr
