@@ -91,7 +91,7 @@ class DownloadConfig:
     timeframe: str = "1m"
     source: str = "api"
     limit: int = 1000
-    concurrency: int = 8
+    concurrency: int = 16
     max_retries: int = 6
     backoff_base_s: float = 0.5
     backoff_max_s: float = 30.0
@@ -430,6 +430,9 @@ async def download_async(cfg: DownloadConfig, exchange_cfg: ExchangeConfig, stor
     """
     import ccxt.async_support as ccxt_async
 
+    if cfg.source == "archive" and exchange_cfg.name != "binance":
+        raise ConfigError(f"--source archive is Binance's bulk archive; it cannot fill data "
+                          f"for exchange {exchange_cfg.name!r} (use --source api)")
     exchange = make_exchange(exchange_cfg)
     reports: list[PairReport] = []
     try:

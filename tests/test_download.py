@@ -336,3 +336,15 @@ def test_concurrent_requests_overlap(tmp_path):
         # 19 windows of 50 ms each: sequential would need >= 0.95 s of arrivals
         assert len(t) >= 15 and (t[-1] - t[0]) < 0.6
         assert_store_equals_truth(store, srv, "XRP/USDT")
+
+
+def test_api_keys_only_from_the_environment(monkeypatch, caplog):
+    monkeypatch.setenv("TRADELAB_API_KEY", "k-123")
+    monkeypatch.setenv("TRADELAB_API_SECRET", "s-456")
+    with caplog.at_level("DEBUG"):
+        _, ex = asyncio.run(_make_and_close(ExchangeConfig()))
+    assert ex.apiKey == "k-123" and ex.secret == "s-456"
+    assert "k-123" not in caplog.text and "s-456" not in caplog.text
+    monkeypatch.delenv("TRADELAB_API_KEY")
+    _, ex = asyncio.run(_make_and_close(ExchangeConfig()))
+    assert not ex.apiKey

@@ -49,7 +49,7 @@ def download_command(
     rate_limit_ms: float | None = typer.Option(
         None, "--rate-limit-ms", help="Override ccxt's ms per request-cost unit."),
     concurrency: int | None = typer.Option(None, "--concurrency",
-                                           help="Requests of one pair in flight (default 8)."),
+                                           help="Requests of one pair in flight (default 16)."),
     max_retries: int | None = typer.Option(None, "--max-retries",
                                            help="Retries per request (default 6)."),
     source: str | None = typer.Option(
@@ -99,7 +99,14 @@ def download_command(
         return tqdm(total=total, desc=pair, unit=unit, file=sys.stderr, leave=True,
                     dynamic_ncols=True, disable=not progress)
 
-    reports = asyncio.run(download_async(dl_cfg, ex_cfg, candles, bar))
+    try:
+        reports = asyncio.run(download_async(dl_cfg, ex_cfg, candles, bar))
+    except KeyboardInterrupt:
+        from tradelab.logs import console
+
+        console.print("[yellow]interrupted:[/] the store holds a gap-free prefix of what was "
+                      "fetched; run the same command again to resume.")
+        raise typer.Exit(130) from None
     _print_summary(reports, dl_cfg, candles.root)
     code = exit_code(reports)
     if code:
