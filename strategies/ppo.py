@@ -41,9 +41,9 @@ class NonFiniteLossError(FloatingPointError):
 
 
 def seed_everything(seed: int) -> None:
-    """Seed torch's global RNG (dropout, initialisation) and numpy's legacy global RNG."""
+    """Seed torch's global RNG (weight initialisation, dropout). Sampling, shuffling and the
+    envs have generators of their own, seeded from the same integer."""
     torch.manual_seed(seed)
-    np.random.seed(seed % 2**32)
 
 
 @dataclass

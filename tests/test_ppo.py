@@ -1,0 +1,152 @@
+"""Recurrent PPO: sequence replay, GAE, dropout modes, learning on CartPole and on a
+synthetic market with a planted signal (baseline and lambda = 0.3)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from strategies.networks import NetConfig, build_actor_critic, lstm_sequence
+from strategies.ppo import RecurrentPPO
+from strategies.ppo_config import EnvSettings, PPOConfig, TrainConfig
+from strategies.rollout import ObsAdapter, compute_gae
+
+
+def test_sequence_replay_equals_stepwise_rollout_with_resets():
+    torch.manual_seed(0)
+    actor, _ = build_actor_critic(NetConfig.trading(), 3)
+    actor.eval()
+    t_len, b = 12, 5
+    x, pos = torch.randn(t_len, b, 3), torch.eye(3)[torch.randint(0, 3, (t_len, b))]
+    starts = torch.rand(t_len, b) < 0.2
+    state0 = (torch.randn(b, 32), torch.randn(b, 32))
+    state, outs = state0, []
+    for t in range(t_len):
+        logits, _, state = actor.forward_step(x[t], pos[t], state, starts[t])
+        outs.append(logits)
+    replay, _ = actor.forward_sequence(x, pos, state0, starts)
+    torch.testing.assert_close(replay, torch.stack(outs), rtol=1e-5, atol=1e-6)
+    # Without any reset after t = 0 the plain single-call path is taken: same numbers.
+    starts[1:] = False
+    z_plain = lstm_sequence(actor.lstm, x, state0, starts)
+    z_ref, _ = actor.lstm(x, (state0[0][None] * (~starts[0])[None, :, None],
+                              state0[1][None] * (~starts[0])[None, :, None]))
+    torch.testing.assert_close(z_plain, z_ref)
+
+
+def test_gae_matches_naive_sums():
+    rng = np.random.default_rng(0)
+    t_len, n, gamma, lam = 9, 3, 0.9, 0.8
+    r, v, nv = (torch.tensor(rng.normal(size=(t_len, n)), dtype=torch.float32)
+                for _ in range(3))
+    cont = torch.tensor(rng.random((t_len, n)) > 0.3, dtype=torch.float32)
+    adv = compute_gae(r, v, nv, cont, gamma, lam)
+    delta = r + gamma * nv - v
+    for j in range(n):
+        for t in range(t_len):
+            acc, w = 0.0, 1.0
+            for k in range(t, t_len):
+                acc += w * float(delta[k, j])
+                if cont[k, j] == 0:
+                    break
+                w *= gamma * lam
+            assert abs(acc - float(adv[t, j])) < 1e-5
+
+
+def test_dropout_on_in_update_off_in_rollout(monkeypatch):
+    from data_pipeline.synthetic import synthetic_panel
+    from strategies.trainer import build_trading_ppo
+
+    cfg = TrainConfig(ppo=PPOConfig(n_envs=4, minibatch_envs=2, rollout_len=16, ppo_passes=1,
+                                    epochs=1), env=EnvSettings(episode_length=16))
+    ppo = build_trading_ppo(synthetic_panel("tiny", seed=0), cfg)
+    seen = []
+    step = type(ppo.actor).forward_step
+    seq = type(ppo.actor).forward_sequence
+    monkeypatch.setattr(type(ppo.actor), "forward_step",
+                        lambda self, *a, **k: seen.append(("step", self.training))
+                        or step(self, *a, **k))
+    monkeypatch.setattr(type(ppo.actor), "forward_sequence",
+                        lambda self, *a, **k: seen.append(("seq", self.training))
+                        or seq(self, *a, **k))
+    ppo.train_epoch()
+    assert {m for kind, m in seen if kind == "step"} == {False}
+    assert {m for kind, m in seen if kind == "seq"} == {True}
+    dropouts = [m for m in ppo.actor.modules() if isinstance(m, torch.nn.Dropout)]
+    assert [d.p for d in dropouts] == [0.2, 0.2]
+
+
+def _cartpole_eval(ppo: RecurrentPPO, n: int = 8, seed: int = 123) -> float:
+    """Mean return of the first episode of n envs under the deterministic policy."""
+    from strategies.agent import RecurrentAgent
+    from tradelab.cartpole import BatchedCartPole
+
+    env = BatchedCartPole(n, seed=seed)
+    agent = RecurrentAgent(ppo.actor, None, ObsAdapter.box())
+    obs, _ = env.reset(seed=seed)
+    state, start = None, np.ones(n, bool)
+    returns, alive = np.zeros(n), np.ones(n, bool)
+    for _ in range(500):
+        act, state = agent.predict(obs, state, start, deterministic=True)
+        obs, rew, term, trunc, _ = env.step(act)
+        returns += rew * alive
+        start = term | trunc
+        alive &= ~start
+        if not alive.any():
+            break
+    return float(returns.mean())
+
+
+def test_cartpole_learns():
+    """Paper III-B-2 settings (8 envs x 32 steps, Adam 1e-3, c1 0.5, c2 0, lambda 0.3,
+    gamma 0.98 / GAE 0.8 as RL-Zoo) for ~20k steps instead of 100k, with 5 passes instead
+    of 20 to fit the test budget. A random policy lasts ~22 steps; the threshold of 100
+    (4.5x random, a fifth of the maximum) is reached only by a policy that balances."""
+    from tradelab.cartpole import BatchedCartPole
+
+    torch.manual_seed(0)
+    cfg = PPOConfig(n_envs=8, rollout_len=32, epochs=80, ppo_passes=5, minibatch_envs=8,
+                    lr=1e-3, optimizer="adam", gamma=0.98, gae_lambda=0.8, c1=0.5, c2=0.0,
+                    lam=0.3, max_grad_norm=0.5, reset_each_epoch=False, reward_scale=1.0,
+                    seed=0)
+    ppo = RecurrentPPO(BatchedCartPole(8, seed=0), cfg, NetConfig.cartpole(), 2,
+                       ObsAdapter.box())
+    before = _cartpole_eval(ppo)
+    for _ in range(cfg.epochs):
+        m = ppo.train_epoch()
+    after = _cartpole_eval(ppo)
+    assert np.isfinite(m.contractive) and m.contractive > 0
+    assert before < 60
+    print(f"CartPole deterministic return {before:.0f} -> {after:.0f} after {m.env_steps} steps")
+    assert after >= 100, f"CartPole return {after:.0f} after {m.env_steps} steps"
+
+
+def _momentum_pnl(panel, split):
+    from backtests.engine import backtest_panel
+
+    part = panel.split(split)
+    return backtest_panel(panel, np.sign(part.features[:, :, 2]).astype(np.int8), split).total
+
+
+@pytest.mark.parametrize("lam,epochs", [(0.0, 50), (0.3, 80)])
+def test_trading_agent_learns_planted_signal(lam, epochs):
+    """The tiny synthetic market plants hourly momentum; the rule "long after an up bar,
+    short after a down bar" earns ~4.4 on the train split (the flat policy 0). The
+    deterministic policy must earn at least 40% of it after a short run."""
+    from data_pipeline.synthetic import synthetic_panel
+    from strategies.trainer import build_trading_ppo, evaluate_pnl
+
+    panel = synthetic_panel("tiny", seed=0)
+    target = _momentum_pnl(panel, "train")
+    assert target > 2.0  # the planted signal is there
+    cfg = TrainConfig(ppo=PPOConfig(n_envs=16, rollout_len=128, epochs=epochs, ppo_passes=4,
+                                    minibatch_envs=8, lr=2e-3, lam=lam, seed=1),
+                      env=EnvSettings(episode_length=128))
+    ppo = build_trading_ppo(panel, cfg)
+    for _ in range(epochs):
+        m = ppo.train_epoch()
+    pnl = evaluate_pnl(ppo, panel, cfg.env.commission)
+    assert pnl["train_pnl"] >= 0.4 * target, (pnl, target)
+    if lam > 0:
+        assert m.contractive > 0 and m.z_abs_mean > 0
