@@ -226,30 +226,34 @@ class OrderedWriter:
 
     async def put(self, slot: int, rows: np.ndarray | None) -> None:
         self.done[slot] = rows
-        await self._drain(final=False)
+        if not self._lock.locked():  # else the running drain picks it up after its write
+            await self._drain(final=False)
 
     async def flush(self) -> None:
         await self._drain(final=True)
 
     async def _drain(self, final: bool) -> None:
         async with self._lock:
-            while self.closed_at is None and self.next_slot in self.done:
-                rows = self.done.pop(self.next_slot)
-                if rows is None:
-                    if self.prev_ms is not None:
-                        self.closed_at = self.next_slot
-                        break
-                    rows = np.empty((0, 6))
-                self.next_slot += 1
-                if len(rows):
-                    self._account(rows)
-                    self.pending.append(rows)
-                    self.pending_rows += len(rows)
-            if self.pending and (final or self.pending_rows >= self.every):
+            while True:
+                while self.closed_at is None and self.next_slot in self.done:
+                    rows = self.done.pop(self.next_slot)
+                    if rows is None:
+                        if self.prev_ms is not None:
+                            self.closed_at = self.next_slot
+                            break
+                        rows = np.empty((0, 6))
+                    self.next_slot += 1
+                    if len(rows):
+                        self._account(rows)
+                        self.pending.append(rows)
+                        self.pending_rows += len(rows)
+                if not self.pending or not (final or self.pending_rows >= self.every):
+                    return
                 df = candles_frame(np.concatenate(self.pending))
                 self.pending, self.pending_rows = [], 0
                 self.rows_added += await asyncio.to_thread(
                     self.store.write, self.pair, self.timeframe, df)
+                # chunks that finished during the write are collected on the next pass
 
 
 @dataclass

@@ -201,7 +201,21 @@ def _write_config(path: Path, srv: FakeBinance, **download) -> Path:
     return path
 
 
-def test_kill9_midway_then_rerun_equals_uninterrupted(tmp_path):
+def _start_and_interrupt(cmd, srv: FakeBinance, after_requests: int, sig: int):
+    n0 = len(srv.kline_requests())
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    deadline = time.time() + 30
+    while time.time() < deadline and proc.poll() is None and \
+            len(srv.kline_requests()) < n0 + after_requests:
+        time.sleep(0.01)
+    assert proc.poll() is None, f"finished before the signal: {proc.stderr.read()!r}"
+    os.kill(proc.pid, sig)
+    _, err = proc.communicate(timeout=20)
+    return proc.returncode, err
+
+
+def test_kill9_and_ctrl_c_midway_then_rerun_equals_uninterrupted(tmp_path):
     with make_server(latency_s=0.02) as srv:
         cfg = _write_config(tmp_path / "tradelab.toml", srv, limit=100, concurrency=2,
                             write_every_rows=100)
@@ -209,24 +223,20 @@ def test_kill9_midway_then_rerun_equals_uninterrupted(tmp_path):
         cmd = [sys.executable, "-m", "tradelab.cli", "data", "download", "--pairs",
                "XRP/USDT,BTC/USDT", "--since", SINCE, "--until", "now", "--store", str(killed),
                "--config", str(cfg), "--no-progress"]
-        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE, env={**os.environ, "PYTHONPATH": str(ROOT)})
-        deadline = time.time() + 30
-        while time.time() < deadline and proc.poll() is None:
-            n = len(srv.kline_requests())
-            if n >= 20:
-                break
-            time.sleep(0.01)
-        assert proc.poll() is None, f"finished before the kill: {proc.stderr.read()!r}"
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(10)
-        assert proc.returncode == -signal.SIGKILL
         store = CandleStore(killed)
-        partial = store.read("XRP/USDT", "1m")  # the store is valid (reads validate)
         truth = srv.truth("XRP/USDT", SINCE, "2030-01-01")
-        assert len(partial) < len(truth)
+        code, _ = _start_and_interrupt(cmd, srv, 20, signal.SIGKILL)
+        assert code == -signal.SIGKILL
+        partial = store.read("XRP/USDT", "1m")  # the store is valid (reads validate)
+        assert 0 < len(partial) < len(truth)
         pd.testing.assert_frame_equal(partial, truth.iloc[: len(partial)])
-        assert store.pairs() in ([], ["XRP/USDT"])  # BTC not started yet
+        assert store.pairs() == ["XRP/USDT"]  # BTC not started yet
+        # second interruption, Ctrl-C this time: a clean message and exit code 130
+        code, err = _start_and_interrupt(cmd, srv, 10, signal.SIGINT)
+        assert code == 130 and "interrupted" in err, err
+        more = store.read("XRP/USDT", "1m")
+        assert len(partial) < len(more) <= len(truth)
+        pd.testing.assert_frame_equal(more, truth.iloc[: len(more)])
         rerun = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60,
                                env={**os.environ, "PYTHONPATH": str(ROOT)})
         assert rerun.returncode == 0, rerun.stderr
