@@ -145,17 +145,22 @@ def _running(op: np.ufunc, g: np.ndarray, keep_cols, reverse: bool = False) -> d
     the columns in ``keep_cols``. A loop over the n columns of a bar, each step vectorised
     over all bars (5x faster than ``op.accumulate(axis=0)``, which numpy does not vectorise
     well)."""
-    keep_cols = set(keep_cols)
-    if not keep_cols:
+    keep = sorted(set(keep_cols))
+    if not keep:
         return {}
     n = g.shape[0]
-    order = range(n - 1, min(keep_cols) - 1, -1) if reverse else range(max(keep_cols) + 1)
-    acc, out = None, {}
+    order = range(n - 1, keep[0] - 1, -1) if reverse else range(keep[-1] + 1)
+    # One buffer for all kept columns: many separate ~MB arrays would each be a fresh mmap
+    # (page faults) and cost more than the reductions themselves.
+    buf = np.empty((len(keep), g.shape[1]), g.dtype)
+    slot = {c: i for i, c in enumerate(keep)}
+    acc = g[order[0]].copy()
     for c in order:
-        acc = g[c].copy() if acc is None else op(acc, g[c], out=acc)
-        if c in keep_cols:
-            out[c] = acc.copy()
-    return out
+        if c != order[0]:
+            op(acc, g[c], out=acc)
+        if c in slot:
+            buf[slot[c]] = acc
+    return {c: buf[i] for c, i in slot.items()}
 
 
 def resample_all_shifts(df: pd.DataFrame, timeframe: str = "1h",
