@@ -146,6 +146,10 @@ def _grid(bars: dict[str, pd.DataFrame], timeframe: str):
         raise ValueError(f"bars are not on one {timeframe} grid (offsets from the bar "
                          f"boundary in minutes: {phases}); resample all pairs with the same "
                          "timeframe and shift")
+    steps = [int(np.diff(m).min()) for m in mins.values() if len(m) > 1]
+    if steps and min(steps) != t:
+        raise ValueError(f"bars are {min(steps)} minutes apart at the closest, not one "
+                         f"{timeframe} bar: pass the bars' timeframe to build_panel")
     start = min(int(m[0]) for m in mins.values())
     stop = max(int(m[-1]) for m in mins.values())
     n_bars = (stop - start) // t + 1

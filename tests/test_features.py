@@ -157,5 +157,7 @@ def test_bad_inputs():
     mixed = {"AAA/USDT": bars["AAA/USDT"], "SSS/USDT": _bars(shift=5)}
     with pytest.raises(ValueError, match="not on one 1h grid"):
         build_panel(mixed, SPLIT)
+    with pytest.raises(ValueError, match="240 minutes apart"):
+        build_panel({"AAA/USDT": bars["AAA/USDT"].iloc[::4]}, SPLIT)
     with pytest.raises(FileNotFoundError, match="build the unshifted features"):
         FeatureStats.load("/nonexistent/x.stats.json")

@@ -184,5 +184,7 @@ def test_cli_build_refuses_impossible_shift(cli, tmp_path):
     r = cli("data", "build", "--store", store, "--out", tmp_path / "f", "--shift", "10",
             "--split-date", "2021-02-15")
     assert r.exit_code == 0, r.stdout + r.stderr
+    r = cli("data", "build", "--store", store, "--out", tmp_path / "f", "--pair", "DOGE/USDT")
+    assert r.exit_code == 2 and "no candles for DOGE/USDT" in r.stdout + r.stderr
     r = cli("data", "build", "--store", tmp_path / "empty", "--out", tmp_path / "f")
     assert r.exit_code == 2 and "empty" in r.stdout + r.stderr

@@ -113,6 +113,10 @@ def _source_timeframe(candles, pair: str, timeframe: str, shifts: list[int]) -> 
     from tradelab.errors import DataError
 
     stored = candles.timeframes(pair)
+    if not stored:
+        have = ", ".join(candles.pairs()) or "nothing"
+        raise DataError(f"the store at {candles.root} has no candles for {pair} (it has: "
+                        f"{have}); download, import or synthesise them first")
     usable = []
     for tf in stored:
         try:
