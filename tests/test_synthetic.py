@@ -79,7 +79,14 @@ def test_shifted_panel_uses_unshifted_stats():
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_default_signal_is_exploitable(seed):
-    assert _rule_tstat(synthetic_panel("tiny", seed=seed)) > 4.0
+    panel = synthetic_panel("tiny", seed=seed)
+    assert _rule_tstat(panel) > 4.0
+    # Net of the paper's cost c = 2e-5 per unit of position change, on the test period too.
+    for part in (panel, panel.split("test")):
+        pos = np.where(part.available, np.sign(part.features[..., 2]), 0.0)
+        turnover = np.abs(np.diff(pos, axis=0, prepend=0.0))
+        net = (pos * part.returns - turnover * 2e-5).sum(axis=0)  # per pair, over all bars
+        assert net.mean() > 0.05 and (net > 0).sum() >= 3, net
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
@@ -108,6 +115,22 @@ def test_stylised_facts(small_minutes):
     assert (btc["low"] > 0).all()
     assert (btc["high"] >= btc[["open", "close"]].max(axis=1)).all()
     assert (btc["low"] <= btc[["open", "close"]].min(axis=1)).all()
+
+
+def test_regimes_change_volatility():
+    from data_pipeline.synthetic import REGIMES, _market
+
+    cfg = preset_config("small")
+    mk = _market(cfg, seed=3)
+    assert len(mk.blocks) >= 5 and set(mk.regime.tolist()) == set(range(len(REGIMES)))
+    btc = generate_minutes(preset_config("small", pairs=("BTC/USDT",)), seed=3)["BTC/USDT"]
+    hourly = resample(btc, "1h")
+    r = np.abs(np.diff(np.log(hourly["close"].to_numpy())))
+    hour_idx = ((hourly["timestamp"] - pd.Timestamp(cfg.start, tz="UTC"))
+                // pd.Timedelta(hours=1)).to_numpy()[1:]
+    reg = mk.regime[hour_idx]
+    calm, turbulent = r[reg == 0].mean(), r[reg == 2].mean()
+    assert turbulent > 1.5 * calm
 
 
 def test_listing_dates_and_outage(small_minutes):
