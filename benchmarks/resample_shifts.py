@@ -35,6 +35,17 @@ def pandas_shift(df: pd.DataFrame, k: int) -> pd.DataFrame:
     return out[out["n"] == 60].drop(columns="n").reset_index()
 
 
+def best_of(repeat: int, fn):
+    """(result, best wall time) of ``repeat`` calls: first calls in a process pay for fresh
+    memory pages, which says more about the machine than about the method."""
+    best, out = float("inf"), None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return out, best
+
+
 def same(a: pd.DataFrame, b: pd.DataFrame) -> bool:
     if len(a) != len(b):
         return False
@@ -47,6 +58,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small data (smoke run)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeat", type=int, default=3, help="best of N timings (default 3)")
     args = ap.parse_args()
 
     cfg = preset_config("full")
@@ -55,17 +67,13 @@ def main() -> None:
                             pairs=("BTC/USDT", "ETH/USDT", "NEO/USDT"))
     btc = generate_minutes(preset_config(cfg.name, end=cfg.end, pairs=("BTC/USDT",)),
                            args.seed)["BTC/USDT"]
-    print(f"part 1: BTC/USDT, {len(btc):,} synthetic minutes, 31 shifts -15..+15")
+    print(f"part 1: BTC/USDT, {len(btc):,} synthetic minutes, 31 shifts -15..+15 "
+          f"(best of {args.repeat})")
 
-    t = time.perf_counter()
-    ref = {k: pandas_shift(btc, k) for k in SHIFTS}
-    t_pandas = time.perf_counter() - t
-    t = time.perf_counter()
-    single = {k: resample(btc, "1h", k, "1m") for k in SHIFTS}
-    t_single = time.perf_counter() - t
-    t = time.perf_counter()
-    ours = resample_all_shifts(btc, "1h", SHIFTS, "1m")
-    t_all = time.perf_counter() - t
+    ref, t_pandas = best_of(args.repeat, lambda: {k: pandas_shift(btc, k) for k in SHIFTS})
+    single, t_single = best_of(args.repeat, lambda: {k: resample(btc, "1h", k, "1m")
+                                                     for k in SHIFTS})
+    ours, t_all = best_of(args.repeat, lambda: resample_all_shifts(btc, "1h", SHIFTS, "1m"))
     ok = all(same(ours[k], ref[k]) and same(single[k], ref[k]) for k in SHIFTS)
     print(f"  pandas resample(offset=k) x31 : {t_pandas:8.3f} s")
     print(f"  resample(k) x31 (reduceat)    : {t_single:8.3f} s   {t_pandas / t_single:6.1f}x")
@@ -73,15 +81,14 @@ def main() -> None:
           "faster than pandas")
     print(f"  identical bars: {ok} ({sum(len(b) for b in ours.values()):,} bars)")
     n_btc = len(btc)
-    del ref, single, ours, btc
+    ref = single = ours = btc = None  # free the memory before part 2
 
     print(f"part 2: resample_all_shifts on {len(cfg.pairs)} pairs of the '{cfg.name}' "
-          f"synthetic history ({cfg.start} .. {cfg.end})")
+          f"synthetic history ({cfg.start} .. {cfg.end}), best of {args.repeat} per pair")
     total, minutes, bars = 0.0, 0, 0
     for _pair, df in iter_minutes(cfg, args.seed):  # generation is not timed
-        t = time.perf_counter()
-        out = resample_all_shifts(df, "1h", SHIFTS, "1m")
-        total += time.perf_counter() - t
+        out, dt = best_of(args.repeat, lambda df=df: resample_all_shifts(df, "1h", SHIFTS, "1m"))
+        total += dt
         minutes += len(df)
         bars += sum(len(b) for b in out.values())
     est = t_pandas / n_btc * minutes  # pandas scales linearly in the minutes
