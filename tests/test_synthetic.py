@@ -174,6 +174,16 @@ def test_cli_synth_then_build(cli, tmp_path):
     assert cli("data", "synth", "--preset", "tiny", "--seed", "2", "--store", store).exit_code == 0
     r = cli("data", "synth", "--preset", "tiny", "--seed", "3", "--store", store)
     assert r.exit_code == 2 and "--overwrite" in r.stderr + r.stdout
+    np.testing.assert_array_equal(st.read("ETH/USDT", "1m")["close"],
+                                  minutes["ETH/USDT"]["close"])
+    # --overwrite rewrites each series whole, then back to seed 2 for the build below.
+    r = cli("data", "synth", "--preset", "tiny", "--seed", "3", "--store", store, "--overwrite")
+    assert r.exit_code == 0, r.stdout + r.stderr
+    seed3 = generate_minutes(preset_config("tiny"), seed=3)["ETH/USDT"]
+    pd.testing.assert_series_equal(st.read("ETH/USDT", "1m")["close"], seed3["close"])
+    assert cli("data", "synth", "--preset", "tiny", "--seed", "2", "--store", store,
+               "--overwrite").exit_code == 0
+    assert sorted(p.name for p in store.iterdir()) == ["1m", "SYNTHETIC.json"]
 
     r = cli("data", "build", "--store", store, "--out", out, "--split-date", "2021-02-15",
             "--shift", "5")
@@ -211,3 +221,19 @@ def test_cli_build_refuses_impossible_shift(cli, tmp_path):
     assert r.exit_code == 2 and "no candles for DOGE/USDT" in r.stdout + r.stderr
     r = cli("data", "build", "--store", tmp_path / "empty", "--out", tmp_path / "f")
     assert r.exit_code == 2 and "empty" in r.stdout + r.stderr
+
+
+def test_cli_synth_never_touches_exchange_data(cli, tmp_path):
+    from data_pipeline.store import CandleStore
+
+    store = CandleStore(tmp_path / "store")
+    real = generate_minutes(preset_config("tiny", pairs=("ETH/USDT",)), seed=9)["ETH/USDT"]
+    real = real.iloc[:5000]
+    store.write("ETH/USDT", "1m", real)
+    for extra in ([], ["--overwrite"]):
+        r = cli("data", "synth", "--preset", "tiny", "--store", store.root, *extra)
+        assert r.exit_code == 2 and "not synthetic" in r.stdout + r.stderr
+    assert store.pairs() == ["ETH/USDT"]  # nothing written, not even the other pairs
+    pd.testing.assert_frame_equal(store.read("ETH/USDT", "1m"), real.reset_index(drop=True),
+                                  check_like=True)
+    assert not (store.root / "SYNTHETIC.json").exists()

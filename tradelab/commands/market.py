@@ -44,8 +44,9 @@ def synth_command(
                                         "0.1; tiny 0.15); 0 = pure noise."),
     store: Path | None = typer.Option(None, "--store", help=_STORE_HELP),
     overwrite: bool = typer.Option(False, "--overwrite",
-                                   help="Replace synthetic candles made with another seed or "
-                                   "signal (never touches exchange data)."),
+                                   help="Replace synthetic series made with another preset, "
+                                   "seed or signal: each is rewritten whole (exchange data is "
+                                   "never touched)."),
 ) -> None:
     """Generate the SYNTHETIC market (1-minute candles) and write it to the store."""
     import time
@@ -64,6 +65,7 @@ def synth_command(
     marker = read_marker(candles.root)["series"]
     recipe = {"preset": cfg.name, "seed": int(seed), "signal": float(cfg.signal)}
     # Refuse before writing anything: the store never ends up half old, half new.
+    replace = set()
     for pair in cfg.pairs:
         key = marker_key(pair, "1m")
         if "1m" in candles.timeframes(pair):
@@ -76,6 +78,8 @@ def synth_command(
                 raise DataError(f"the store at {candles.root} holds synthetic {pair} made "
                                 f"with {old}, not {recipe}; pass --overwrite to replace it "
                                 "or use another --store")
+            if old != recipe:
+                replace.add(pair)
     out = _console()
     out.print(f"[bold yellow]SYNTHETIC[/] market '{cfg.name}' (seed {seed}, signal "
               f"{cfg.signal:g}): {len(cfg.pairs)} pairs, {cfg.start} .. {cfg.end} UTC")
@@ -85,7 +89,10 @@ def synth_command(
         task = bar.add_task("synthesising", total=len(cfg.pairs))
         for pair, df in iter_minutes(cfg, seed):
             bar.update(task, description=f"synthesising {pair}")
-            added = candles.write(pair, "1m", df, overwrite=overwrite)
+            if pair in replace:
+                added = _replace_series(candles, pair, "1m", df)
+            else:
+                added = candles.write(pair, "1m", df)
             first, last = df["timestamp"].iloc[0], df["timestamp"].iloc[-1]
             write_marker(candles.root, {marker_key(pair, "1m"): {
                 **recipe, "first": str(first), "last": str(last), "rows": len(df)}})
@@ -103,6 +110,32 @@ def synth_command(
     out.print(f"wrote {sum(r[1] for r in rows.values()):,} new candles in "
               f"{time.perf_counter() - t0:.1f} s (synthetic: labelled in "
               f"{candles.root / 'SYNTHETIC.json'})")
+
+
+def _replace_series(candles, pair: str, timeframe: str, df) -> int:
+    """Swap a synthetic series for ``df`` whole: merging would keep old rows wherever the new
+    data has a hole. The new series is written and validated in a scratch store inside the
+    root first, then moved in with renames; the old one is deleted last."""
+    import shutil
+    import uuid
+
+    from data_pipeline.store import CandleStore
+
+    tag = uuid.uuid4().hex[:8]
+    scratch = CandleStore(candles.root / f".synth-new-{tag}")  # not a timeframe: never listed
+    trash = candles.root / f".synth-old-{tag}"
+    try:
+        added = scratch.write(pair, timeframe, df)
+        dst = candles.series_dir(pair, timeframe)
+        if dst.exists():
+            trash.mkdir(parents=True)
+            dst.rename(trash / dst.name)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        scratch.series_dir(pair, timeframe).rename(dst)
+    finally:
+        shutil.rmtree(scratch.root, ignore_errors=True)
+        shutil.rmtree(trash, ignore_errors=True)
+    return added
 
 
 def _source_timeframe(candles, pair: str, timeframe: str, shifts: list[int]) -> str:
