@@ -297,7 +297,8 @@ def _pair_minutes(cfg: SynthConfig, mk: _Market, pair: str, seed: int) -> pd.Dat
         for s, d in zip(starts, lengths, strict=True):
             keep[s:s + d] = False
     df = pd.DataFrame({
-        "timestamp": pd.to_datetime(minute[keep] * 60_000_000_000, utc=True),
+        "timestamp": pd.DatetimeIndex((minute[keep] * 60_000_000_000).view("datetime64[ns]"))
+        .tz_localize("UTC"),
         "open": open_[keep], "high": high[keep], "low": low[keep], "close": close[keep],
         "volume": volume[keep],
     })
