@@ -42,6 +42,9 @@ class PPOConfig:
             epoch) instead of carrying env and LSTM states across rollouts.
         reward_scale: rewards are multiplied by this for learning (logged PnL is unscaled).
         seed: seeds torch, numpy and the envs.
+        compile_contractive: run the contractive loss's elementwise stages through
+            ``torch.compile`` (needs a C++ compiler; ~10-40 s of compilation at start,
+            then a cheaper penalty; same numbers up to float rounding).
     """
 
     n_envs: int = 128
@@ -62,6 +65,7 @@ class PPOConfig:
     reset_each_epoch: bool = True
     reward_scale: float = 100.0
     seed: int = 0
+    compile_contractive: bool = False
 
     def __post_init__(self) -> None:
         positive = ("n_envs", "rollout_len", "epochs", "ppo_passes", "minibatch_envs")

@@ -7,7 +7,12 @@ import torch
 from torch import nn
 from torch.func import jacfwd, vmap
 
-from strategies.contractive import contractive_loss, contractive_norms, lstm_internals
+from strategies.contractive import (
+    contractive_loss,
+    contractive_norms,
+    contractive_norms_autograd,
+    lstm_internals,
+)
 from strategies.networks import lstm_sequence, segment_plan
 
 
@@ -71,6 +76,8 @@ def test_values_and_parameter_gradients_match_vmap_jacfwd(seed):
     closed = contractive_norms(lstm, x, z, (h0, c0), starts)
     oracle = _oracle_norms(lstm, x, h_prev, c_prev)
     torch.testing.assert_close(closed, oracle, rtol=1e-9, atol=1e-12)
+    reference = contractive_norms_autograd(lstm, x, z, (h0, c0), starts)
+    torch.testing.assert_close(reference, oracle, rtol=1e-9, atol=1e-12)
 
     # Gradients w.r.t. every LSTM parameter (through gates and through h_{t-1}, c_{t-1}).
     params = list(lstm.parameters())
