@@ -5,7 +5,8 @@ For each pair (one after the other, sharing one exchange object and its rate lim
 1. Check the pair is listed (``load_markets``); an unlisted pair is reported and skipped.
 2. Range: ``[since, until)`` by bar open time, starting after the newest stored candle
    (resume / incremental), ending before the still-open candle (exchange server time), so
-   an open candle is never stored.
+   an open candle is never stored. If ``since`` is earlier than the stored history, that
+   part is backfilled first, newest window first (so it also stays gap-free when cut off).
 3. One probe request finds the first candle at or after the start (skips the years before
    a late listing), then a **precomputed grid** of windows of ``limit`` (1000) bars covers
    the rest. ``concurrency`` workers fetch windows in grid order; ccxt's throttler
@@ -185,6 +186,9 @@ def candles_frame(rows: np.ndarray) -> pd.DataFrame:
 class OrderedWriter:
     """Collects chunks that finish out of order and writes only the contiguous prefix.
 
+    With ``reverse=True`` (a backfill) slot 0 is the newest window and "prefix" means the
+    run of windows adjacent to the stored history, growing backwards in time.
+
     Chunk ``i`` covers grid slot ``i``; ``put(i, rows)`` stores it and writes, in slot
     order, every chunk whose predecessors are all done, once ``write_every_rows`` rows have
     accumulated (``flush()`` writes the rest of the prefix). ``put(i, None)`` says the
@@ -196,7 +200,7 @@ class OrderedWriter:
     """
 
     def __init__(self, store: Any, pair: str, timeframe: str, write_every_rows: int,
-                 prev_last_ms: int | None) -> None:
+                 prev_last_ms: int | None, reverse: bool = False) -> None:
         self.store, self.pair, self.timeframe = store, pair, timeframe
         self.bar = timeframe_ms(timeframe)
         self.every = write_every_rows
@@ -205,7 +209,10 @@ class OrderedWriter:
         self.pending: list[np.ndarray] = []
         self.pending_rows = 0
         self.rows_added = 0
+        # forward: the newest candle so far; reverse (backfill, slot 0 = newest window):
+        # the oldest candle so far.
         self.prev_ms = prev_last_ms
+        self.reverse = reverse
         self.first_ms: int | None = None
         self.gaps: list[tuple[pd.Timestamp, pd.Timestamp, int]] = []
         self.closed_at: int | None = None
@@ -215,14 +222,18 @@ class OrderedWriter:
         if not len(rows):
             return
         ts = rows[:, 0].astype(np.int64)
-        if self.first_ms is None:
-            self.first_ms = int(ts[0])
-        joined = ts if self.prev_ms is None else np.concatenate(([self.prev_ms], ts))
+        self.first_ms = int(ts[0]) if self.first_ms is None else min(self.first_ms, int(ts[0]))
+        if self.prev_ms is None:
+            joined = ts
+        elif self.reverse:
+            joined = np.concatenate((ts, [self.prev_ms]))
+        else:
+            joined = np.concatenate(([self.prev_ms], ts))
         d = np.diff(joined)
         for i in np.flatnonzero(d > self.bar):  # holes only: a handful per history
             self.gaps.append((_ts(joined[i] + self.bar), _ts(joined[i + 1]),
                               int(d[i] // self.bar - 1)))
-        self.prev_ms = int(ts[-1])
+        self.prev_ms = int(ts[0] if self.reverse else ts[-1])
 
     async def put(self, slot: int, rows: np.ndarray | None) -> None:
         self.done[slot] = rows
@@ -249,7 +260,8 @@ class OrderedWriter:
                         self.pending_rows += len(rows)
                 if not self.pending or not (final or self.pending_rows >= self.every):
                     return
-                df = candles_frame(np.concatenate(self.pending))
+                chunks = self.pending[::-1] if self.reverse else self.pending
+                df = candles_frame(np.concatenate(chunks))
                 self.pending, self.pending_rows = [], 0
                 self.rows_added += await asyncio.to_thread(
                     self.store.write, self.pair, self.timeframe, df)
@@ -360,26 +372,54 @@ def unlisted_message(pair: str, exchange: Any) -> str:
 async def download_pair_api(exchange: Any, store: Any, pair: str, cfg: DownloadConfig,
                             now_ms: int, report: PairReport,
                             progress: ProgressFactory | None = None) -> PairReport:
-    """Fetch what is missing of ``pair`` through ccxt and store it (see module docstring)."""
+    """Fetch what is missing of ``pair`` through ccxt and store it (see module docstring).
+
+    Two segments at most: a backfill ``[since, first stored)`` when ``since`` is earlier
+    than the stored history (fetched and written newest window first, so an interruption
+    leaves the store contiguous and the next run continues backwards), then the forward
+    part ``[last stored + bar, end)``.
+    """
     bar = timeframe_ms(cfg.timeframe)
     end = min(-(-cfg.until_ms(now_ms) // bar) * bar, (now_ms // bar) * bar)  # closed bars
     start = -(-cfg.since_ms // bar) * bar
-    last = store.last_timestamp(pair, cfg.timeframe)
-    prev_last = None if last is None else int(last.value // 1_000_000)
-    if prev_last is not None:
-        start = max(start, prev_last + bar)
     ctx = _Ctx(exchange, cfg, report)
-    if start >= end:
+    last = store.last_timestamp(pair, cfg.timeframe)
+    if last is None:
+        await _fetch_segment(ctx, store, pair, start, end, None, False, progress)
         return _finish(report, store, pair, cfg)
+    last_ms = int(last.value // 1_000_000)
+    first_ms = int(store.series_info(pair, cfg.timeframe).first.value // 1_000_000)
+    if start < first_ms:
+        await _fetch_segment(ctx, store, pair, start, min(first_ms, end), first_ms, True,
+                             progress)
+    if report.status != "failed":
+        await _fetch_segment(ctx, store, pair, max(start, last_ms + bar), end, last_ms, False,
+                             progress)
+    return _finish(report, store, pair, cfg)
+
+
+async def _fetch_segment(ctx: _Ctx, store: Any, pair: str, start: int, end: int,
+                         boundary_ms: int | None, reverse: bool,
+                         progress: ProgressFactory | None) -> None:
+    """Fetch and store ``[start, end)``; ``boundary_ms`` is the stored candle next to it
+    (the last one before a forward segment, the first one after a backfill)."""
+    cfg, report = ctx.cfg, ctx.report
+    bar = timeframe_ms(cfg.timeframe)
+    if start >= end:
+        return
     # Probe: the first candle at/after start, so a late listing costs one request, not
     # thousands of empty windows.
     probe = await fetch_window(ctx, pair, start, None, 1)
     if not len(probe) or probe[0, 0] >= end:
-        return _finish(report, store, pair, cfg)
+        return
     start = int(probe[0, 0])
     grid = np.arange(start, end, cfg.limit * bar, dtype=np.int64)
-    writer = OrderedWriter(store, pair, cfg.timeframe, cfg.write_every_rows, prev_last)
-    bar_ui = progress(pair, "req", len(grid)) if progress else None
+    if reverse:
+        grid = grid[::-1]  # newest window first: the backfill stays contiguous
+    writer = OrderedWriter(store, pair, cfg.timeframe, cfg.write_every_rows, boundary_ms,
+                           reverse=reverse)
+    label = f"{pair} (backfill)" if reverse else pair
+    bar_ui = progress(label, "req", len(grid)) if progress else None
     slots = iter(range(len(grid)))
     failure: list[BaseException] = []
 
@@ -407,15 +447,16 @@ async def download_pair_api(exchange: Any, store: Any, pair: str, cfg: DownloadC
             bar_ui.close()
     report.rows_added += writer.rows_added
     report.gap_list += writer.gaps
-    if report.first is None and writer.first_ms is not None:
-        report.first = _ts(writer.first_ms)
+    if writer.first_ms is not None:
+        first = _ts(writer.first_ms)
+        report.first = first if report.first is None else min(report.first, first)
     if failure:
         report.status = "failed"
         report.message = str(failure[0])
-    return _finish(report, store, pair, cfg)
 
 
 def _finish(report: PairReport, store: Any, pair: str, cfg: DownloadConfig) -> PairReport:
+    report.gap_list.sort(key=lambda g: g[0])
     report.gaps = len(report.gap_list)
     report.missing_bars = sum(g[2] for g in report.gap_list)
     if report.status == "ok" and report.rows_added == 0:

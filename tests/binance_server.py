@@ -82,6 +82,7 @@ class Fault:
     delay_s: float = 0.0
     match: dict[str, str] = field(default_factory=dict)
     hits: int = 0
+    sent_at: list[float] = field(default_factory=list)  # when each faulty answer went out
 
 
 def _unit(symbol: str, idx: np.ndarray, salt: int) -> np.ndarray:
@@ -112,6 +113,16 @@ def candle_strings(symbol: str, open_ms: np.ndarray, bar_ms: int) -> list[list[s
     return np.stack(cols, axis=1).tolist()
 
 
+class _QuietServer(ThreadingHTTPServer):
+    daemon_threads = True
+
+    def handle_error(self, request, client_address) -> None:
+        import sys
+
+        if not isinstance(sys.exc_info()[1], (ConnectionError, TimeoutError)):
+            super().handle_error(request, client_address)  # real bugs still show
+
+
 class FakeBinance:
     """The server. Use as a context manager or call :meth:`start` / :meth:`stop`.
 
@@ -134,6 +145,8 @@ class FakeBinance:
         self.requests: list[dict] = []
         self.corrupt_checksums: set[str] = set()
         self._zips: dict[str, bytes] = {}
+        self.in_flight = 0  # klines requests being answered right now
+        self.max_in_flight = 0
         self._lock = threading.Lock()
         self._httpd: ThreadingHTTPServer | None = None
         self._thread: threading.Thread | None = None
@@ -141,8 +154,7 @@ class FakeBinance:
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> FakeBinance:
         handler = _make_handler(self)
-        self._httpd = ThreadingHTTPServer(("127.0.0.1", 0), handler)
-        self._httpd.daemon_threads = True
+        self._httpd = _QuietServer(("127.0.0.1", 0), handler)
         self._thread = threading.Thread(target=self._httpd.serve_forever, daemon=True,
                                         kwargs={"poll_interval": 0.05})
         self._thread.start()
@@ -337,10 +349,16 @@ def _make_handler(server: FakeBinance):
             with server._lock:
                 server.requests.append({"path": path, "params": q, "proxied": proxied,
                                         "t": time.time()})
+            with server._lock:
+                server.in_flight += 1
+                server.max_in_flight = max(server.max_in_flight, server.in_flight)
             try:
                 self._answer(path, q)
             except (BrokenPipeError, ConnectionResetError):
                 pass  # the client gave up (timeout test)
+            finally:
+                with server._lock:
+                    server.in_flight -= 1
 
         def _answer(self, path: str, q: dict[str, str]) -> None:
             fault = server._take_fault(path, q)
@@ -350,6 +368,7 @@ def _make_handler(server: FakeBinance):
                 return
             if fault is not None and fault.kind == "status":
                 self._send(fault.status, fault.body.encode(), "application/json", fault.headers)
+                fault.sent_at.append(time.time())
                 return
             if fault is not None and fault.kind == "slow":
                 time.sleep(fault.delay_s)

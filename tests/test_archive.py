@@ -54,7 +54,7 @@ def test_archive_months_then_api_top_up_equals_truth(server, tmp_path):
     # the two hours of February from the API
     assert report.archive_rows == int((truth["timestamp"] < "2025-02-01").sum()) > 44_640
     assert report.rows_added == len(truth)
-    klines = server.kline_requests()
+    klines = [r for r in server.kline_requests() if r["params"]["limit"] != "1"]
     assert klines and all(int(r["params"]["startTime"]) >= ms("2025-02-01") for r in klines)
     paths = archive_requests(server)
     assert any(p.endswith("BTCUSDT-1m-2025-01.zip.CHECKSUM") for p in paths)

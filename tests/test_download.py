@@ -14,7 +14,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 import pytest
 
@@ -95,19 +94,21 @@ def test_stored_data_equals_server_truth_after_faults(server, tmp_path):
     assert all(int(r["params"]["startTime"]) >= ms("2021-01-01 12:00") for r in eth_windows)
 
 
-def test_retry_after_pauses_all_requests(server, tmp_path):
-    server.add_fault(Fault("/api/v3/klines", "status", status=429, times=1,
-                           headers={"Retry-After": "0.5"}, match={"limit": "200"}))
-    store = CandleStore(tmp_path)
-    download(fast_download(pairs=("XRP/USDT",), limit=200, concurrency=6),
-             fast_exchange(server), store)
-    reqs = server.kline_requests()
-    windows = [r for r in reqs if r["params"]["limit"] == "200"]
-    refused_at = windows[0]["t"]
-    later = [r["t"] for r in reqs if r["t"] > refused_at + 0.05]
-    # every request sent after the 429 (bar the ones already in flight) waited Retry-After
-    assert later and min(later) >= refused_at + 0.45
-    assert_store_equals_truth(store, server, "XRP/USDT")
+def test_retry_after_pauses_all_requests(tmp_path):
+    with make_server(latency_s=0.05) as srv:  # answers take 50 ms; the 429 comes at once
+        fault = srv.add_fault(Fault("/api/v3/klines", "status", status=429, times=1,
+                                    headers={"Retry-After": "0.5"}, match={"limit": "200"}))
+        store = CandleStore(tmp_path)
+        download(fast_download(pairs=("XRP/USDT",), limit=200, concurrency=6),
+                 fast_exchange(srv), store)
+        (sent,) = fault.sent_at
+        reqs = srv.kline_requests()
+        # The other workers' requests were already on their way; nothing new is sent until
+        # Retry-After has passed (without the pause, 6 workers send ~50 requests/s).
+        during = [r for r in reqs if sent + 0.02 < r["t"] < sent + 0.45]
+        assert during == []
+        assert len([r for r in reqs if r["t"] >= sent + 0.45]) >= 10
+        assert_store_equals_truth(store, srv, "XRP/USDT")
 
 
 def test_open_candle_never_stored(server, tmp_path):
@@ -132,15 +133,22 @@ def test_incremental_second_call_fetches_only_new_candles(server, tmp_path):
     new_reqs = server.kline_requests()[n_first:]
     assert first["BTC/USDT"].rows_added > 3000
     assert second["BTC/USDT"].rows_added == 90 and second["ETH/USDT"].rows_added == 90
-    # one probe and one window per pair, all starting after what was stored
-    assert len(new_reqs) == 4
+    # per pair: one 1-candle probe at `since` (is there anything older than the stored
+    # history? no: the answer is the first stored candle), one probe and one window after
+    # what was stored
+    backfill_probes = [r for r in new_reqs if r["params"]["startTime"] == str(ms(SINCE))]
+    assert len(backfill_probes) == 2 and all(r["params"]["limit"] == "1"
+                                              for r in backfill_probes)
+    forward = [r for r in new_reqs if r not in backfill_probes]
+    assert len(forward) == 4
     start_after = int(last_before.value // 1_000_000) + MINUTE_MS
-    assert all(int(r["params"]["startTime"]) >= start_after for r in new_reqs)
+    assert all(int(r["params"]["startTime"]) >= start_after for r in forward)
     for pair in ("BTC/USDT", "ETH/USDT"):
         assert_store_equals_truth(store, server, pair)
-    third = download(cfg, ex, store)  # nothing new: no candle requests at all
+    n_second = len(server.kline_requests())
+    third = download(cfg, ex, store)  # nothing new: only the two 1-candle probes
     assert [r.status for r in third] == ["up-to-date", "up-to-date"]
-    assert len(server.kline_requests()) == n_first + 4
+    assert [r["params"]["limit"] for r in server.kline_requests()[n_second:]] == ["1", "1"]
 
 
 def test_a_window_that_keeps_failing_leaves_a_gap_free_prefix(server, tmp_path):
@@ -164,6 +172,34 @@ def test_a_window_that_keeps_failing_leaves_a_gap_free_prefix(server, tmp_path):
     (again,) = download(cfg, fast_exchange(server), store)
     assert again.status == "ok"
     assert_store_equals_truth(store, server, "XRP/USDT")
+
+
+def test_earlier_since_backfills_and_stays_gap_free_when_cut_off(server, tmp_path):
+    store = CandleStore(tmp_path)
+    ex = fast_exchange(server)
+    download(fast_download(pairs=("BTC/USDT",), since="2021-01-02 06:00"), ex, store)
+    n = len(server.kline_requests())
+    # the oldest backfill window keeps failing: the newer ones are stored, adjacent to the
+    # stored history (no hole), and the failure is reported
+    listed = ms("2021-01-01")
+    server.add_fault(Fault("/api/v3/klines", "status", status=503, times=10**6,
+                           match={"startTime": str(listed), "limit": "300"}))
+    cfg = fast_download(pairs=("BTC/USDT",), limit=300, concurrency=3, max_retries=1,
+                        write_every_rows=300)
+    (rep,) = download(cfg, ex, store)
+    assert rep.status == "failed"
+    pd.testing.assert_frame_equal(store.read("BTC/USDT", "1m"),
+                                  server.truth("BTC/USDT", listed + 300 * MINUTE_MS, "2030"))
+    backfill = [r for r in server.kline_requests()[n:] if r["params"]["limit"] == "300"]
+    assert backfill and all(int(r["params"]["endTime"]) < ms("2021-01-02 06:00")
+                            for r in backfill)
+    server.faults.clear()
+    (rep,) = download(cfg, ex, store)
+    assert rep.status == "ok" and rep.rows_added == 300
+    assert_store_equals_truth(store, server, "BTC/USDT")
+    # the 150-minute outage was found by the backfill
+    (rep2,) = download(fast_download(pairs=("BTC/USDT",)), ex, CandleStore(tmp_path / "b"))
+    assert rep2.gaps == 1 and rep2.missing_bars == 150
 
 
 def test_in_process_cancellation_then_resume_equals_uninterrupted(tmp_path):
@@ -337,15 +373,15 @@ def test_requests_go_through_the_proxy(server, tmp_path):
 
 
 def test_concurrent_requests_overlap(tmp_path):
-    """With latency, concurrency > 1 keeps several requests in flight at once."""
-    with make_server(latency_s=0.05) as srv:
-        store = CandleStore(tmp_path)
-        download(fast_download(pairs=("XRP/USDT",), limit=200, concurrency=4),
-                 fast_exchange(srv), store)
-        t = np.array(sorted(r["t"] for r in srv.kline_requests()))
-        # 19 windows of 50 ms each: sequential would need >= 0.95 s of arrivals
-        assert len(t) >= 15 and (t[-1] - t[0]) < 0.6
-        assert_store_equals_truth(store, srv, "XRP/USDT")
+    """With latency, concurrency > 1 keeps several requests in flight at once (and 1 keeps
+    one); the result is the same."""
+    for concurrency, expect_overlap in ((1, False), (4, True)):
+        with make_server(latency_s=0.05) as srv:
+            store = CandleStore(tmp_path / str(concurrency))
+            download(fast_download(pairs=("XRP/USDT",), limit=200, concurrency=concurrency),
+                     fast_exchange(srv), store)
+            assert (srv.max_in_flight > 1) == expect_overlap, srv.max_in_flight
+            assert_store_equals_truth(store, srv, "XRP/USDT")
 
 
 def test_api_keys_only_from_the_environment(monkeypatch, caplog):
