@@ -1,0 +1,85 @@
+"""Training throughput of our recurrent PPO vs sb3-contrib's RecurrentPPO, side by side.
+
+Same trading env and settings for both: 128 envs x 256 steps per rollout, 4 passes,
+minibatches of 32 whole env sequences (sb3: batch_size = 32 * 256 steps), RAdam lr 5e-5,
+gamma 0.99, GAE 0.95, clip 0.2, c1 1, c2 0.02, grad clip 0.5, separate actor/critic LSTMs
+of 32 units, an MLP of 32 SiLU units. sb3 steps 128 single ``TradingEnv`` instances in a
+``DummyVecEnv``; ours steps one batched ``TradingVectorEnv``. sb3 has no contractive loss,
+so the like-for-like ratio uses our lambda = 0; lambda = 0.3 is printed too.
+
+    python benchmarks/ppo_vs_sb3.py              # 1 timed iteration each after a warm-up
+    python benchmarks/ppo_vs_sb3.py --envs 32    # smaller, for a busy machine
+
+Env steps/s = (rollout + update) steps per wall second of whole training iterations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--envs", type=int, default=128)
+    ap.add_argument("--steps", type=int, default=256)
+    ap.add_argument("--iterations", type=int, default=1, help="timed iterations each")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+
+    from data_pipeline.synthetic import synthetic_panel
+    from strategies.ppo_config import EnvSettings, PPOConfig, TrainConfig
+    from strategies.trainer import build_trading_ppo
+
+    n, t_len, mb = args.envs, args.steps, min(32, args.envs)
+    panel = synthetic_panel("small", seed=0)
+    steps = n * t_len
+
+    # --- ours ---------------------------------------------------------------------
+    ours = {}
+    for lam in (0.0, 0.3):
+        cfg = TrainConfig(ppo=PPOConfig(n_envs=n, rollout_len=t_len, minibatch_envs=mb,
+                                        ppo_passes=4, lam=lam, seed=0),
+                          env=EnvSettings(episode_length=t_len))
+        ppo = build_trading_ppo(panel, cfg)
+        ppo.train_epoch()  # warm-up
+        t0 = time.perf_counter()
+        for _ in range(args.iterations):
+            ppo.train_epoch()
+        ours[lam] = steps * args.iterations / (time.perf_counter() - t0)
+
+    # --- sb3-contrib --------------------------------------------------------------
+    from sb3_contrib import RecurrentPPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from tradelab.env import EnvConfig, TradingEnv
+
+    env_cfg = EnvConfig(episode_length=t_len, commission=2e-5, split="train")
+    venv = DummyVecEnv([lambda: TradingEnv(panel, env_cfg) for _ in range(n)])
+    venv.seed(0)
+    model = RecurrentPPO(
+        "MultiInputLstmPolicy", venv, learning_rate=5e-5, n_steps=t_len,
+        batch_size=mb * t_len, n_epochs=4, gamma=0.99, gae_lambda=0.95, clip_range=0.2,
+        ent_coef=0.02, vf_coef=1.0, max_grad_norm=0.5, seed=0, device="cpu", verbose=0,
+        policy_kwargs=dict(lstm_hidden_size=32, n_lstm_layers=1, shared_lstm=False,
+                           enable_critic_lstm=True, net_arch=dict(pi=[32], vf=[32]),
+                           activation_fn=torch.nn.SiLU, optimizer_class=torch.optim.RAdam),
+    )
+    model.learn(total_timesteps=steps)  # warm-up iteration
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=steps * args.iterations, reset_num_timesteps=False)
+    sb3 = steps * args.iterations / (time.perf_counter() - t0)
+
+    print(f"{n} envs x {t_len} steps, 4 passes, minibatches of {mb} sequences, "
+          f"{args.iterations} timed iteration(s) each, torch threads 1")
+    print(f"sb3-contrib RecurrentPPO     : {sb3:9,.0f} env steps/s")
+    print(f"ours, lambda = 0 (baseline)  : {ours[0.0]:9,.0f} env steps/s  "
+          f"ratio {ours[0.0] / sb3:.2f}x (target >= 3x)")
+    print(f"ours, lambda = 0.3           : {ours[0.3]:9,.0f} env steps/s  "
+          f"ratio {ours[0.3] / sb3:.2f}x")
+
+
+if __name__ == "__main__":
+    main()
