@@ -172,7 +172,10 @@ class TrainConfig:
 
 
 def default_config_path() -> Path:
-    return Path(__file__).resolve().parent.parent / "tradelab" / "configs" / "ppo_trading.toml"
+    """The shipped paper config (package data of ``tradelab``)."""
+    from importlib.resources import files
+
+    return Path(str(files("tradelab") / "configs" / "ppo_trading.toml"))
 
 
 def load_train_config(path: str | Path | None = None) -> TrainConfig:
