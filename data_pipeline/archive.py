@@ -195,11 +195,11 @@ async def download_pair_archive(exchange_cfg: ExchangeConfig, store: Any, pair: 
                     return
                 try:
                     rows = await fetch_month(i)
-                except (ArchiveError, ValueError) as exc:
+                    await writer.put(i, rows)
+                except Exception as exc:  # noqa: BLE001 - stop all workers, keep the prefix
                     failure.append((i, exc))
                     state["stop"] = True
                     return
-                await writer.put(i, rows)
                 if bar_ui is not None:
                     bar_ui.update(1)
 

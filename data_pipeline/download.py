@@ -283,6 +283,8 @@ RETRYABLE_NAMES = ("OperationFailed",)
 
 
 def _retryable(ccxt_mod: Any) -> tuple[type[BaseException], ...]:
+    if not hasattr(ccxt_mod, "OperationFailed"):  # older ccxt 4.x
+        return (ccxt_mod.NetworkError, ccxt_mod.BadResponse)
     return tuple(getattr(ccxt_mod, n) for n in RETRYABLE_NAMES)
 
 
@@ -431,11 +433,12 @@ async def _fetch_segment(ctx: _Ctx, store: Any, pair: str, start: int, end: int,
             w_end = min(w_start + cfg.limit * bar, end)
             try:
                 rows = await fetch_window(ctx, pair, w_start, w_end, cfg.limit)
-            except DownloadError as exc:
+                await writer.put(i, rows)
+            except Exception as exc:  # noqa: BLE001 - stop all workers, report, keep prefix
+                # (gather would leave the sibling workers running if this propagated)
                 failure.append(exc)
                 ctx.stop = True
                 return
-            await writer.put(i, rows)
             if bar_ui is not None:
                 bar_ui.update(1)
 
@@ -451,8 +454,10 @@ async def _fetch_segment(ctx: _Ctx, store: Any, pair: str, start: int, end: int,
         first = _ts(writer.first_ms)
         report.first = first if report.first is None else min(report.first, first)
     if failure:
+        exc = failure[0]
         report.status = "failed"
-        report.message = str(failure[0])
+        report.message = str(exc) if isinstance(exc, DownloadError) else \
+            f"{type(exc).__name__}: {str(exc)[:300]}"
 
 
 def _finish(report: PairReport, store: Any, pair: str, cfg: DownloadConfig) -> PairReport:

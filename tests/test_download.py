@@ -174,6 +174,19 @@ def test_a_window_that_keeps_failing_leaves_a_gap_free_prefix(server, tmp_path):
     assert_store_equals_truth(store, server, "XRP/USDT")
 
 
+def test_errors_retrying_cannot_fix_fail_the_pair_at_once(server, tmp_path):
+    server.add_fault(Fault("/api/v3/klines", "status", status=400, times=10**6,
+                           body='{"code":-1121,"msg":"Invalid symbol."}',
+                           match={"symbol": "ETHUSDT", "limit": "1000"}))
+    store = CandleStore(tmp_path)
+    reports = {r.pair: r for r in download(fast_download(), fast_exchange(server), store)}
+    eth = reports["ETH/USDT"]
+    assert eth.status == "failed" and eth.retries == 0 and "Invalid symbol" in eth.message
+    assert reports["BTC/USDT"].status == "ok"
+    assert_store_equals_truth(store, server, "BTC/USDT")
+    assert store.pairs() == ["BTC/USDT"]
+
+
 def test_earlier_since_backfills_and_stays_gap_free_when_cut_off(server, tmp_path):
     store = CandleStore(tmp_path)
     ex = fast_exchange(server)
