@@ -300,15 +300,16 @@ def test_kill9_and_ctrl_c_midway_then_rerun_equals_uninterrupted(tmp_path):
 def test_cli_unknown_pair_is_skipped_and_others_go_on(server, tmp_path, cli):
     cfg = _write_config(tmp_path / "c.toml", server)
     res = cli("data", "download", "--pairs", "BTC/USDT,DOGE/USDT", "--since", SINCE,
-              "--until", "2021-01-02", "--store", tmp_path / "s", "--config", cfg,
+              "--until", "2021-01-03", "--store", tmp_path / "s", "--config", cfg,
               "--no-progress")
     assert res.exit_code == 0, res.stderr
     out = " ".join((res.stdout + res.stderr).split())
     assert "DOGE/USDT is not listed on binance" in out and "skipped" in out
     assert "BTC/USDT" in res.stdout and "ok" in res.stdout
+    assert "largest gap 2021-01-02 03:00 .. 2021-01-02 05:30 (150 bars)" in out
     store = CandleStore(tmp_path / "s")
     assert store.pairs() == ["BTC/USDT"]
-    assert store.last_timestamp("BTC/USDT", "1m") == pd.Timestamp("2021-01-01 23:59", tz="UTC")
+    assert store.last_timestamp("BTC/USDT", "1m") == pd.Timestamp("2021-01-02 23:59", tz="UTC")
 
 
 def test_cli_exit_codes(server, tmp_path, cli):

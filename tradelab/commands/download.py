@@ -127,11 +127,16 @@ def _print_summary(reports, cfg, root: Path) -> None:
             else "left")
     colours = {"ok": "green", "up-to-date": "cyan", "skipped": "yellow", "failed": "red"}
     for r in reports:
+        note = r.message
+        if not note and r.gap_list:
+            a, b, n = max(r.gap_list, key=lambda g: g[2])
+            note = (f"largest gap {a:%Y-%m-%d %H:%M} .. {b:%Y-%m-%d %H:%M} ({n:,} bars); "
+                    "tradelab data info lists all")
         table.add_row(
             r.pair, f"[{colours.get(r.status, 'white')}]{r.status}[/]", f"{r.rows_added:,}",
             f"{r.archive_rows:,}", f"{r.requests:,}", f"{r.retries:,}", f"{r.gaps:,}",
             f"{r.missing_bars:,}", "" if r.last is None else r.last.strftime("%Y-%m-%d %H:%M"),
-            r.message)
+            note)
     out.print(table)
 
 
