@@ -144,6 +144,7 @@ class FakeBinance:
         self.faults: list[Fault] = []
         self.requests: list[dict] = []
         self.corrupt_checksums: set[str] = set()
+        self.missing_archives: set[str] = set()  # zip names answered with 404
         self._zips: dict[str, bytes] = {}
         self.in_flight = 0  # klines requests being answered right now
         self.max_in_flight = 0
@@ -279,7 +280,8 @@ class FakeBinance:
             start = pd.Timestamp(year=int(year), month=int(month), day=1, tz="UTC")
         except ValueError:
             return 404, b"not found", "text/plain"
-        if symbol not in self.pairs or interval != self.interval or not zip_name.endswith(".zip"):
+        if symbol not in self.pairs or interval != self.interval or \
+                not zip_name.endswith(".zip") or zip_name in self.missing_archives:
             return 404, b"not found", "text/plain"
         end = start + pd.offsets.MonthBegin(1)
         start_ms, end_ms = int(start.value // 1_000_000), int(end.value // 1_000_000)

@@ -75,6 +75,20 @@ def test_archive_resume_fetches_only_new_months(server, tmp_path):
                                   server.truth("BTC/USDT", "2024-11-15", "2030-01-01"))
 
 
+def test_a_month_missing_from_the_archive_comes_from_the_api(server, tmp_path):
+    server.missing_archives.add("BTCUSDT-1m-2025-01.zip")
+    server.now_ms = ms("2025-03-01 01:00") + 5_000  # February is published: writing it
+    store = CandleStore(tmp_path)                   # after a missing January = a hole
+    report = run(server, store, archive_concurrency=3)
+    assert report.status == "ok", report.message
+    dec = server.truth("BTC/USDT", "2024-12-01", "2025-01-01")
+    assert report.archive_rows == len(dec)
+    pd.testing.assert_frame_equal(store.read("BTC/USDT", "1m"),
+                                  server.truth("BTC/USDT", "2024-11-15", "2030-01-01"))
+    windows = [r for r in server.kline_requests() if r["params"]["limit"] == "1000"]
+    assert min(int(r["params"]["startTime"]) for r in windows) == ms("2025-01-01")
+
+
 def test_checksum_mismatch_is_rejected_and_nothing_stored(server, tmp_path, cli):
     server.corrupt_checksums.add("BTCUSDT-1m-2024-12.zip")
     store = CandleStore(tmp_path / "s")
