@@ -6,7 +6,7 @@ import sys
 
 import typer
 
-from tradelab.commands import backtest, data, download, market, train
+from tradelab.commands import backtest, cartpole, data, download, market, train
 from tradelab.logs import setup_logging
 
 app = typer.Typer(
@@ -31,6 +31,7 @@ data.register(data_app)
 market.register(data_app)
 backtest.register(app)
 train.register(app)
+cartpole.register(app)
 
 
 def main() -> None:
