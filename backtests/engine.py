@@ -18,13 +18,15 @@ the cash at hand (no leverage, so it is (value - fee) rather than value that end
 invested); a short entry sells delta * value worth of the asset. This is exactly vectorbt's
 ``Portfolio.from_orders(size_type='targetpercent', fees=c)`` with an order only where the
 position changes; ``equity[t]`` is the account value at the close of bar t+1, before any
-trade there (the same point in time as ``cum_pnl[t]``).
+trade there (the same point in time as ``cum_pnl[t]``). An account a short wipes out
+(value <= 0) stays at 0 from then on (vectorbt would instead reject further orders).
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -46,9 +48,8 @@ class BacktestResult:
     Attributes:
         positions: (T, P) int8 delta_t in {-1, 0, 1} actually held (0 where not available).
         returns: the returns earned (0 where not available).
-        gross: positions * returns (additive PnL before costs).
-        costs: |delta_t - delta_{t-1}| * commission (PnL lost to commission).
-        pnl: gross - costs, Eq. 6 per step.
+        pnl: positions * returns - |delta_t - delta_{t-1}| * commission, Eq. 6 per step
+            (``gross`` and ``costs`` give the two parts).
         cum_pnl: cumulative sum of ``pnl`` over bars (additive).
         equity: compounded account value per pair (start 1), see the module docstring.
         available: (T, P) bool, bars that count for per-pair statistics.
@@ -58,8 +59,6 @@ class BacktestResult:
 
     positions: np.ndarray
     returns: np.ndarray
-    gross: np.ndarray
-    costs: np.ndarray
     pnl: np.ndarray
     cum_pnl: np.ndarray
     equity: np.ndarray
@@ -69,6 +68,18 @@ class BacktestResult:
     index: np.ndarray | None = None
     pairs: tuple[str, ...] | None = None
     meta: dict = field(default_factory=dict)
+
+    @cached_property
+    def costs(self) -> np.ndarray:
+        """(T, P) |delta_t - delta_{t-1}| * commission: PnL lost to commission."""
+        prev = np.zeros_like(self.positions)
+        prev[1:] = self.positions[:-1]
+        return np.abs(self.positions - prev) * self.commission
+
+    @cached_property
+    def gross(self) -> np.ndarray:
+        """(T, P) positions * returns: PnL before costs (additive)."""
+        return self.positions * self.returns
 
     @property
     def n_bars(self) -> int:
@@ -144,7 +155,8 @@ def backtest(positions, returns, commission: float = 2e-5,
     ``returns[t]`` is earned by ``positions[t]`` (the engine never shifts); the position
     before bar 0 is flat. ``available`` (T, P) bool: where False the position is forced flat
     (closing a held position pays commission) and the return counts as 0; per-pair
-    statistics use available bars only. ``periods_per_year``: 8760 for hourly 24/7 bars
+    statistics use available bars only. Non-finite returns count as unavailable.
+    ``periods_per_year``: 8760 for hourly 24/7 bars
     (:func:`data_pipeline.timeframes.periods_per_year`). Returns a :class:`BacktestResult`.
     """
     pos = _as_2d("positions", positions)
@@ -155,35 +167,117 @@ def backtest(positions, returns, commission: float = 2e-5,
         raise ValueError(f"commission must be a finite number >= 0, got {commission}")
     if not periods_per_year > 0:
         raise ValueError(f"periods_per_year must be > 0, got {periods_per_year}")
-    if pos.dtype.kind == "f" and not np.isfinite(pos).all():
-        raise ValueError("positions contain NaN/inf: use 0 for flat")
-    if pos.size and not np.isin(pos, (-1, 0, 1)).all():
-        bad = np.unique(pos[~np.isin(pos, (-1, 0, 1))])[:5]
-        raise ValueError(f"positions must be -1 (short), 0 (flat) or 1 (long); found {bad}")
+    pos = _validate_positions(pos)
+    finite = bool(np.isfinite(ret.sum())) or bool(np.isfinite(ret).all())  # sum: fast path
     if available is None:
-        avail = np.isfinite(ret)
+        avail = np.ones(ret.shape, bool) if finite else np.isfinite(ret)
     else:
         avail = _as_2d("available", available, bool)
         if avail.shape != ret.shape:
             raise ValueError(f"available {avail.shape} and returns {ret.shape} differ in shape")
-        avail = avail & np.isfinite(ret)
-    pos = np.where(avail, pos, 0).astype(np.int8)
-    ret = np.where(avail, ret, 0.0)
-
-    prev = np.zeros_like(pos)
-    prev[1:] = pos[:-1]
-    posf = pos.astype(np.float64)
-    gross = posf * ret
-    costs = np.abs(posf - prev) * commission
-    pnl = gross - costs
-    equity = compounded_equity(pos, ret, commission)
+        if not finite:
+            avail = avail & np.isfinite(ret)
+    if not finite:
+        ret = np.where(avail, ret, 0.0)
+    if available is not None or not finite:
+        pos = pos * avail                     # forced flat where not available
+        ret = ret * avail
+    # Pair-major layout (each pair's bars contiguous): runs and scans along time are fast
+    # there; the (T, P) results are transposed views of it. ret_pm is a private copy that
+    # becomes the price index and then the equity buffer.
+    pos_pm = np.ascontiguousarray(pos.T)
+    ret_pm = np.array(ret.T, order="C", copy=True)
+    segs = _Segments(pos_pm)
+    c = float(commission)
+    # Eq. 6: the commission falls only on segment starts, so subtract it sparsely there
+    # (a full-size temporary costs more in page faults than the arithmetic).
+    pnl = np.multiply(pos_pm, ret_pm)
+    pnl.reshape(-1)[segs.first] -= np.abs(segs.d - segs.d_prev) * c   # 0 if no trade
+    cum = pnl.copy()
+    scan_bars(np.add, cum.T)
+    equity = _equity_pm(ret_pm, c, segs)
     return BacktestResult(
-        positions=pos, returns=ret, gross=gross, costs=costs, pnl=pnl,
-        cum_pnl=np.cumsum(pnl, axis=0), equity=equity, available=avail,
-        commission=float(commission), periods_per_year=float(periods_per_year),
+        positions=pos, returns=ret, pnl=pnl.T, cum_pnl=cum.T, equity=equity.T,
+        available=avail, commission=float(commission),
+        periods_per_year=float(periods_per_year),
         index=None if index is None else np.asarray(index),
         pairs=None if pairs is None else tuple(str(p) for p in pairs),
     )
+
+
+def scan_bars(op: np.ufunc, a: np.ndarray, block: int = 16) -> np.ndarray:
+    """In-place inclusive scan of ``a`` (T, ...) along axis 0 with the binary ufunc ``op``
+    (np.add: cumsum, np.multiply: cumprod, np.maximum: running max); returns ``a``.
+
+    numpy's ``accumulate`` runs one dependent chain per column, latency-bound. Here bars are
+    cut into blocks of ``block`` consecutive bars: ``block - 1`` vector ops (each over all
+    blocks and columns at once) scan inside the blocks, one short accumulate carries the
+    block totals, one vector op adds them: a fixed number of numpy calls whatever T is.
+    Fastest when axis 0 has the smallest stride (a transposed pair-major array). Results
+    equal the sequential scan up to rounding (different summation order).
+    """
+    t = a.shape[0]
+    m = t - t % block
+    if m >= 2 * block:
+        w = a[:m].view()
+        w.shape = (m // block, block) + a.shape[1:]   # a view (raises rather than copies)
+        for j in range(1, block):
+            op(w[:, j], w[:, j - 1], out=w[:, j])
+        carry = op.accumulate(w[:, -1], axis=0)
+        op(w[1:], carry[:-1, None], out=w[1:])
+    elif m:
+        op.accumulate(a[:m], axis=0, out=a[:m])
+    if m < t:
+        op.accumulate(a[m:], axis=0, out=a[m:])
+        if m:
+            op(a[m:], a[m - 1], out=a[m:])
+    return a
+
+
+def _validate_positions(pos: np.ndarray) -> np.ndarray:
+    """(T, P) int8 copy-free where possible; clear errors for NaN or values outside -1/0/1."""
+    if pos.dtype.kind == "b":
+        pos = pos.astype(np.int8)
+    elif pos.dtype.kind == "f":
+        if not np.isfinite(pos).all():
+            raise ValueError("positions contain NaN/inf: use 0 for flat")
+        if not (pos == np.trunc(pos)).all():
+            raise ValueError("positions must be -1 (short), 0 (flat) or 1 (long); found "
+                             "fractional values")
+    elif pos.dtype.kind not in "iu":
+        raise ValueError(f"positions must be numbers, got dtype {pos.dtype}")
+    if pos.size and (pos.min() < -1 or pos.max() > 1):
+        bad = np.unique(pos[(pos < -1) | (pos > 1)])[:5]
+        raise ValueError(f"positions must be -1 (short), 0 (flat) or 1 (long); found {bad}")
+    return pos.astype(np.int8, copy=False)
+
+
+class _Segments:
+    """Runs of one position per pair of pair-major positions ``pos_pm`` (P, T) (each pair's
+    bars contiguous; a pair's first bar always starts a run). Per run, in (pair, bar)
+    order: ``first`` flat index of its first bar into the (P*T,) layout, ``length`` in
+    bars, ``d`` its position, ``d_prev`` the position before it (0 for a pair's first run),
+    ``new_pair`` True on a pair's first run."""
+
+    def __init__(self, pos_pm: np.ndarray) -> None:
+        p, t = pos_pm.shape
+        flat = pos_pm.reshape(-1)
+        starts = np.empty(p * t, bool)
+        np.not_equal(flat[1:], flat[:-1], out=starts[1:])
+        starts[::t] = True
+        self.first = np.flatnonzero(starts)
+        self.length = np.diff(self.first, append=p * t)
+        self.new_pair = np.zeros(len(self.first), bool)
+        self.new_pair[np.searchsorted(self.first, np.arange(p) * t)] = True
+        self.d = flat[self.first].astype(np.float64)
+        self.d_prev = self.before(self.d)
+
+    def before(self, a: np.ndarray) -> np.ndarray:
+        """The previous run's value of ``a`` within the pair (0 for a pair's first run)."""
+        out = np.empty_like(a)
+        out[1:] = a[:-1]
+        out[self.new_pair] = 0
+        return out
 
 
 def compounded_equity(positions: np.ndarray, returns: np.ndarray,
@@ -191,49 +285,74 @@ def compounded_equity(positions: np.ndarray, returns: np.ndarray,
     """(T, P) compounded account value (start 1) at the close of bar t+1, before trading
     there; positions int (T, P) in {-1, 0, 1}, already masked. See the module docstring.
 
-    State per bar: x = the asset's share of the account value before the trade. Flat and
-    full-long accounts keep x = 0 / 1 exactly; a short's share drifts with the price, from
-    its entry share y_e: x = y_e * rho / (1 - y_e + y_e * rho), rho = price now / at entry.
-    A short can only be entered from flat (x = 0) or long (x = 1), so y_e = -1 / (1 - c (1 +
-    x)) is known in closed form and the whole curve is one vectorised pass.
+    Between trades an account holds fixed cash a and fixed units b of the asset, so its
+    value is a + b * price: piecewise linear in the price index P_t = prod_{u<t}(1 + r_u).
+    Per segment (a run of one position) only the entry matters: the asset's share of the
+    value x before the trade (0 after flat, 1 after long, a drifted share after short), the
+    fee phi (as a share of the value) and the share y after the trade:
+        long:  y = 1, phi = (1 - x) c / (1 + c)   (all cash goes on notional + fee)
+        flat:  y = 0, phi = c |x|
+        short: y = -1 / (1 - phi), phi = c (1 + x)  (x is 0 or 1: a short follows flat/long)
+    Segment values compound with one cumprod over segments, and each bar is a + b P_{t+1}:
+    one scan over bars (the price index) and a repeat of the per-segment a and b.
     """
-    pos = positions.astype(np.int8)
-    t, p = pos.shape
-    f = float(commission)
-    prev = np.zeros_like(pos)
-    prev[1:] = pos[:-1]
-    trade = pos != prev
-    # Relative price P_t with P_0 = 1: P_{t+1} = P_t * (1 + r_t).
-    price = np.ones((t + 1, p))
-    np.cumprod(1.0 + returns, axis=0, out=price[1:])
-    # Asset share right after an entry at a trade bar.
-    y_entry = np.where(pos == -1, -1.0 / (1.0 - f * (1.0 + (prev == 1))), pos.astype(float))
-    # Entry bar of the segment each bar belongs to (-1: flat since the start).
-    rows = np.arange(t)[:, None]
-    entry = np.maximum.accumulate(np.where(trade, rows, -1), axis=0)
-    cols = np.broadcast_to(np.arange(p), (t, p))
-    safe = np.maximum(entry, 0)
-    y_e = np.where(entry >= 0, y_entry[safe, cols], 0.0)
-    p_e = price[safe, cols]
+    pos = np.asarray(positions, np.int8)
+    if pos.shape[0] == 0:
+        return np.ones(pos.shape)
+    pos_pm = np.ascontiguousarray(pos.T)
+    ret_pm = np.array(np.asarray(returns, np.float64).T, order="C", copy=True)
+    return _equity_pm(ret_pm, float(commission), _Segments(pos_pm)).T
 
-    def drift(rho: np.ndarray) -> np.ndarray:
-        return y_e * rho / (1.0 - y_e + y_e * rho)
 
-    # Post-trade (or drifted) share held through bar t.
-    held = np.where(trade, y_entry, drift(price[:-1] / p_e))
-    # Pre-trade share at bar t: the previous bar's segment drifted to P_t.
-    prev_entry_y = np.zeros((t, p))
-    prev_entry_y[1:] = y_e[:-1]
-    prev_p_e = np.ones((t, p))
-    prev_p_e[1:] = p_e[:-1]
-    rho_prev = price[:-1] / prev_p_e
-    x_pre = prev_entry_y * rho_prev / (1.0 - prev_entry_y + prev_entry_y * rho_prev)
-    # Fee as a share of the pre-trade value: long entries spend all cash (1 - x) on
-    # notional + fee; others trade |target - x| of the value.
-    fee = np.where(pos == 1, (1.0 - x_pre) * f / (1.0 + f), f * np.abs(pos - x_pre))
-    fee = np.where(trade, fee, 0.0)
-    growth = (1.0 - fee) * (1.0 + held * returns)
-    return np.cumprod(growth, axis=0)
+def _equity_pm(ret_pm: np.ndarray, f: float, sg: _Segments) -> np.ndarray:
+    """Pair-major (P, T) core of :func:`compounded_equity`; overwrites ``ret_pm``."""
+    p, t = ret_pm.shape
+    if t == 0:
+        return np.ones((p, 0))
+    price = ret_pm                                    # price[:, t] = P_{t+1}, P_0 = 1
+    price += 1.0
+    scan_bars(np.multiply, price.T)
+    flat = price.reshape(-1)
+    d, d_prev = sg.d, sg.d_prev
+    p_entry = flat.take(sg.first - 1)                 # P at the entry bar
+    p_entry[sg.new_pair] = 1.0
+    rho = flat.take(sg.first + sg.length - 1) / p_entry   # price ratio over the segment
+    short = d < 0
+    phi_short = f * (1.0 + (d_prev > 0))
+    y = np.where(short, -1.0 / (1.0 - phi_short), d)
+    x = sg.before(y * rho / (1.0 - y + y * rho))      # share before entry (0/1 exact)
+    # x = 0 before a pair's first segment, so a flat start pays nothing.
+    phi = np.where(short, phi_short, np.where(d > 0, (1.0 - x) * (f / (1.0 + f)),
+                                              f * np.abs(x)))
+    kept = 1.0 - phi
+    value = _value_before(kept * (1.0 - y + y * rho), sg) * kept
+    equity = price
+    equity *= np.repeat(value * y / p_entry, sg.length).reshape(p, t)
+    equity += np.repeat(value * (1.0 - y), sg.length).reshape(p, t)
+    if equity.min(initial=1.0) <= 0:
+        # Bust (a short wiped the account out): the account stays at 0 from then on.
+        equity[np.logical_or.accumulate(equity <= 0, axis=1)] = 0.0
+    return equity
+
+
+def _value_before(growth: np.ndarray, sg: _Segments) -> np.ndarray:
+    """Exclusive cumulative product of per-segment growth within each pair (1 at a pair's
+    first segment): the account value before each segment's entry."""
+    cp = np.empty(len(growth) + 1)
+    cp[0] = 1.0
+    np.cumprod(growth, out=cp[1:])
+    excl = cp[:-1]
+    base = excl[sg.new_pair]                          # running product at each pair start
+    if growth.min(initial=1.0) > 0 and base.min(initial=1.0) > 1e-250 and np.isfinite(cp[-1]):
+        return excl / np.repeat(base, np.diff(np.flatnonzero(sg.new_pair),
+                                              append=len(growth)))
+    # An account wiped out (or products out of range): compound each pair on its own.
+    starts = np.flatnonzero(sg.new_pair)
+    out = np.empty_like(growth)
+    for a, b in zip(starts, np.append(starts[1:], len(growth)), strict=True):  # P pairs
+        out[a] = 1.0
+        np.cumprod(growth[a:b - 1], out=out[a + 1:b])
+    return out
 
 
 def backtest_frame(positions: pd.DataFrame, returns: pd.DataFrame, commission: float = 2e-5,

@@ -7,7 +7,8 @@ per-bar PnL is the sum over pairs (so its total is the paper's headline figure),
 position statistics pool the bars of all pairs.
 
 Per pair, statistics use the pair's available bars only (a pair not yet listed neither
-dilutes exposure nor adds zero-PnL bars to its Sharpe ratio); overall uses every bar.
+dilutes exposure nor adds zero-PnL bars to its Sharpe ratio), plus a bar where it was
+forced to close; overall uses every bar.
 
 All vectorised over pairs (axis 0 = bars); no loops over bars.
 """
@@ -59,25 +60,40 @@ def _safe_div(a, b):
 
 
 def _max_drawdown_additive(cum: np.ndarray) -> np.ndarray:
-    peak = np.maximum.accumulate(np.maximum(cum, 0.0), axis=0)
-    return (peak - cum).max(axis=0, initial=0.0)
+    """(K,) largest fall of (T, K) additive curves from their running peak (peak >= 0)."""
+    if len(cum) == 0:
+        return np.zeros(cum.shape[1:])
+    peak = np.maximum(cum, 0.0)
+    np.maximum.accumulate(peak, axis=0, out=peak)
+    peak -= cum
+    return peak.max(axis=0)
 
 
 def _max_drawdown_relative(equity: np.ndarray) -> np.ndarray:
-    peak = np.maximum.accumulate(np.maximum(equity, 1.0), axis=0)
-    return (1.0 - equity / peak).max(axis=0, initial=0.0)
+    """(K,) largest fall of (T, K) equity curves (start 1) as a fraction of the peak."""
+    if len(equity) == 0:
+        return np.zeros(equity.shape[1:])
+    peak = np.maximum(equity, 1.0)
+    np.maximum.accumulate(peak, axis=0, out=peak)
+    np.divide(equity, peak, out=peak)
+    return 1.0 - peak.min(axis=0)
 
 
-def _return_stats(pnl: np.ndarray, mask: np.ndarray, ppy: float) -> dict[str, np.ndarray]:
-    """Return statistics of (T, K) per-bar PnL over bars where mask (T, K)."""
-    n = mask.sum(axis=0)
-    x = np.where(mask, pnl, 0.0)
-    total = x.sum(axis=0)
+def _return_stats(pnl: np.ndarray, cum: np.ndarray, mask: np.ndarray | None,
+                  ppy: float) -> dict[str, np.ndarray]:
+    """Return statistics of (T, K) per-bar PnL over the bars where ``mask`` (None: all);
+    ``pnl`` must be 0 outside the mask, ``cum`` its cumulative sum."""
+    n = np.full(pnl.shape[1], pnl.shape[0]) if mask is None else np.count_nonzero(mask, axis=0)
+    total = pnl.sum(axis=0)
     mean = _safe_div(total, n)
-    dev = np.where(mask, x - mean, 0.0)
-    std = np.sqrt(_safe_div((dev ** 2).sum(axis=0), n - 1))
-    downside = np.sqrt(_safe_div((np.minimum(x, 0.0) ** 2).sum(axis=0), n))
-    cum = np.cumsum(x, axis=0)
+    dev = pnl - np.nan_to_num(mean)
+    if mask is not None:
+        dev *= mask
+    np.square(dev, out=dev)
+    std = np.sqrt(_safe_div(dev.sum(axis=0), n - 1))
+    np.minimum(pnl, 0.0, out=dev)
+    np.square(dev, out=dev)
+    downside = np.sqrt(_safe_div(dev.sum(axis=0), n))
     mdd = _max_drawdown_additive(cum)
     annual = mean * ppy
     return {
@@ -91,22 +107,26 @@ def _return_stats(pnl: np.ndarray, mask: np.ndarray, ppy: float) -> dict[str, np
     }
 
 
-def _position_counts(pos: np.ndarray, gross: np.ndarray, mask: np.ndarray) -> dict:
-    """Counts (summable over pairs) from (T, K) positions."""
+def _position_counts(pos: np.ndarray, ret: np.ndarray, mask: np.ndarray) -> dict:
+    """Counts per pair (summable over pairs) from (T, K) int8 positions."""
     prev = np.zeros_like(pos)
     prev[1:] = pos[:-1]
-    change = pos != prev
-    in_mkt = (pos != 0) & mask
+    step = np.abs(pos - prev)                 # 0, 1 or 2 units traded
+    change = step != 0
+    long, short = pos > 0, pos < 0
+    win = (long & (ret > 0)) | (short & (ret < 0))
+    in_mkt = long | short
+    cnt = np.count_nonzero
     return {
-        "n_trades": change.sum(axis=0),
-        "n_reversals": (change & (pos * prev < 0)).sum(axis=0),
-        "turnover": np.abs(pos.astype(np.int16) - prev).sum(axis=0),
-        "in_market": in_mkt.sum(axis=0),
-        "long": ((pos > 0) & mask).sum(axis=0),
-        "short": ((pos < 0) & mask).sum(axis=0),
-        "hits": (in_mkt & (gross > 0)).sum(axis=0),
-        "runs": (change & (pos != 0)).sum(axis=0),
-        "bars": mask.sum(axis=0),
+        "n_trades": cnt(change, axis=0),
+        "n_reversals": cnt(step == 2, axis=0),
+        "turnover": cnt(step == 1, axis=0) + 2 * cnt(step == 2, axis=0),
+        "in_market": cnt(in_mkt, axis=0),
+        "long": cnt(long, axis=0),
+        "short": cnt(short, axis=0),
+        "hits": cnt(win, axis=0),
+        "runs": cnt(change & in_mkt, axis=0),
+        "bars": cnt(mask, axis=0),
     }
 
 
@@ -134,24 +154,30 @@ def _py(v):
 
 def compute_metrics(res: BacktestResult) -> dict:
     """``{"overall": {metric: value}, "per_pair": {pair: {metric: value}}}`` with the
-    metrics of :data:`METRICS` (undefined ratios, e.g. Sharpe of a flat book, are None)."""
+    metrics of :data:`METRICS` (undefined ratios, e.g. Sharpe of a flat book, are None).
+
+    A pair's bars are its available bars plus any bar where it paid commission (a position
+    forced closed when the pair stops trading), so per-pair totals add up to the overall."""
     ppy = res.periods_per_year
-    mask = res.available
+    pos = res.positions
+    prev = np.zeros_like(pos)
+    prev[1:] = pos[:-1]
+    mask = res.available | (pos != prev)
+    counts = _position_counts(pos, res.returns, mask)
     # Per pair.
-    per = _return_stats(res.pnl, mask, ppy)
-    per.update(_position_stats(_position_counts(res.positions, res.gross, mask)))
-    per["gross_pnl"] = np.where(mask, res.gross, 0.0).sum(axis=0)
-    per["cost_drag"] = res.costs.sum(axis=0)
+    per = _return_stats(res.pnl, res.cum_pnl, mask, ppy)
+    per.update(_position_stats(counts))
+    per["cost_drag"] = counts["turnover"] * res.commission
+    per["gross_pnl"] = per["total_pnl"] + per["cost_drag"]
     per["compounded_return"] = res.equity[-1] - 1.0 if res.n_bars else np.zeros(res.n_pairs)
     per["compounded_max_drawdown"] = _max_drawdown_relative(res.equity)
     # Overall: one book, per-bar PnL summed over pairs; counts pooled.
     book = res.portfolio_pnl[:, None]
-    ov = _return_stats(book, np.ones_like(book, bool), ppy)
-    counts = {k: v.sum() for k, v in _position_counts(res.positions, res.gross, mask).items()}
-    ov.update(_position_stats(counts))
+    ov = _return_stats(book, np.cumsum(book, axis=0), None, ppy)
+    ov.update(_position_stats({k: v.sum() for k, v in counts.items()}))
     ov["n_bars"] = np.asarray(res.n_bars)
-    ov["gross_pnl"] = res.gross.sum()
-    ov["cost_drag"] = res.costs.sum()
+    ov["cost_drag"] = per["cost_drag"].sum()
+    ov["gross_pnl"] = ov["total_pnl"] + ov["cost_drag"]
     eq = res.portfolio_equity[:, None]
     ov["compounded_return"] = eq[-1] - 1.0 if res.n_bars else np.zeros(1)
     ov["compounded_max_drawdown"] = _max_drawdown_relative(eq)

@@ -227,3 +227,16 @@ def test_result_folder_roundtrip(tmp_path):
                                                      "portfolio.parquet"]
     with pytest.raises(FileNotFoundError, match="no backtest result"):
         read_result(tmp_path / "missing")
+
+
+def test_wiped_out_short_account_matches_cash_loop():
+    # Short while the price triples: the account goes negative (bust).
+    close = np.array([[10.0, 10.0], [12.0, 10.5], [30.0, 10.2], [31.0, 9.9], [29.0, 10.0]])
+    pos = np.array([[-1, 1], [-1, 1], [0, -1], [1, -1]])
+    res = backtest(pos, close[1:] / close[:-1] - 1, 1e-3)
+    ref = _equity_reference(pos, close, 1e-3)
+    assert ref[1, 0] < 0 < ref[0, 0]
+    # Bust at bar 1 of pair 0: 0 from then on; pair 1 is unaffected.
+    np.testing.assert_array_equal(res.equity[1:, 0], 0.0)
+    np.testing.assert_allclose(res.equity[0, 0], ref[0, 0], rtol=1e-12)
+    np.testing.assert_allclose(res.equity[:, 1], ref[:, 1], rtol=1e-12)

@@ -1,0 +1,97 @@
+"""Our numpy backtester vs vectorbt on the same positions, in the same run.
+
+    python benchmarks/backtest_vs_vectorbt.py [--bars 40000] [--pairs 14] [--repeats 5]
+
+vectorbt: ``Portfolio.from_orders(close, size, size_type='targetpercent', fees=c)`` +
+``.value()`` (the compounded equity), timed warm: one untimed call first compiles its numba
+kernels. Ours: :func:`backtests.engine.backtest` (Eq. 6 PnL and cumulative curves *and* the
+compounded equity), plain numpy, no JIT. Both best of ``--repeats``, run in turn
+(interleaved) so that load from other processes hits both alike; CPU time is printed
+too. The script also checks that the two equity curves agree. Target: ours >= 20x faster.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from backtests.engine import backtest  # noqa: E402
+
+
+def _interleaved(fns: dict, repeats: int) -> tuple[dict, dict, dict]:
+    """Run the functions in turn ``repeats`` times; best wall time, best CPU time (of this
+    process: robust to other load on a shared machine) and the last output of each."""
+    wall = {k: np.inf for k in fns}
+    cpu = dict(wall)
+    out = {}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            w0, c0 = time.perf_counter(), time.process_time()
+            out[name] = fn()
+            wall[name] = min(wall[name], time.perf_counter() - w0)
+            cpu[name] = min(cpu[name], time.process_time() - c0)
+    return wall, cpu, out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--bars", type=int, default=40_000)
+    ap.add_argument("--pairs", type=int, default=14)
+    ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--commission", type=float, default=2e-5)
+    args = ap.parse_args()
+    t, p, c = args.bars, args.pairs, args.commission
+    rng = np.random.default_rng(0)
+    close = 100.0 * np.exp(np.cumsum(rng.normal(0, 0.01, (t + 1, p)), axis=0))
+    returns = close[1:] / close[:-1] - 1.0
+    # Random positions with runs (a trade on ~10 % of bars, like a jumpy agent).
+    change = rng.random((t, p)) < 0.1
+    draws = rng.integers(-1, 2, (t, p))
+    idx = np.maximum.accumulate(np.where(change, np.arange(t)[:, None], 0), axis=0)
+    positions = np.take_along_axis(draws, idx, axis=0).astype(np.int8)
+    prev = np.vstack([np.zeros((1, p), np.int8), positions[:-1]])
+    size = np.full((t + 1, p), np.nan)
+    size[:t][positions != prev] = positions[positions != prev]
+
+    import vectorbt as vbt
+
+    def run_vbt():
+        pf = vbt.Portfolio.from_orders(close, size, size_type="targetpercent", fees=c,
+                                       init_cash=1.0, direction="both", freq="1h")
+        return pf, pf.value().to_numpy()
+
+    t0 = time.perf_counter()
+    run_vbt()
+    compile_s = time.perf_counter() - t0
+    wall, cpu, out = _interleaved({
+        "vbt": run_vbt,
+        "ours": lambda: backtest(positions, returns, c),
+    }, args.repeats)
+    pf, value = out["vbt"]
+    res = out["ours"]
+    mwall, mcpu, _ = _interleaved({"metrics": res.metrics}, args.repeats)
+    rec = pf.orders.records
+    fees = np.zeros((t + 1, p))
+    np.add.at(fees, (rec["idx"], rec["col"]), rec["fees"])
+    err = np.abs(res.equity - (value + fees)[1:]).max()
+    print(f"{p} pairs x {t:,} bars, {int((positions != prev).sum()):,} trades, "
+          f"commission {c}")
+    print(f"best of {args.repeats}, interleaved      wall ms    cpu ms")
+    print(f"vectorbt {vbt.__version__} from_orders + value: {wall['vbt'] * 1e3:9.2f} "
+          f"{cpu['vbt'] * 1e3:9.2f}   (warm; first call incl. JIT {compile_s:.1f} s)")
+    print(f"ours backtest (Eq. 6 + equity):     {wall['ours'] * 1e3:9.2f} "
+          f"{cpu['ours'] * 1e3:9.2f}")
+    print(f"ours metrics (per pair + overall):  {mwall['metrics'] * 1e3:9.2f} "
+          f"{mcpu['metrics'] * 1e3:9.2f}")
+    print(f"speed-up backtest vs vectorbt: {wall['vbt'] / wall['ours']:.1f}x wall, "
+          f"{cpu['vbt'] / cpu['ours']:.1f}x cpu; max |equity - vectorbt| = {err:.2e}")
+
+
+if __name__ == "__main__":
+    main()
