@@ -150,3 +150,33 @@ def test_trading_agent_learns_planted_signal(lam, epochs):
     assert pnl["train_pnl"] >= 0.4 * target, (pnl, target)
     if lam > 0:
         assert m.contractive > 0 and m.z_abs_mean > 0
+
+
+def test_agent_predict_save_load_roundtrip(tmp_path):
+    from data_pipeline.synthetic import synthetic_panel
+    from strategies.agent import RecurrentAgent
+    from strategies.checkpoint import agent_positions
+    from tradelab.env import TradingVectorEnv
+
+    panel = synthetic_panel("tiny", seed=0)
+    torch.manual_seed(3)
+    actor, critic = build_actor_critic(NetConfig.trading(), 3)
+    agent = RecurrentAgent(actor, critic, ObsAdapter.trading())
+    env = TradingVectorEnv.evaluation(panel, split="test")
+    obs, info = env.reset()
+    act, state = agent.predict(obs, None, info["episode_start"], deterministic=True)
+    assert act.shape == (panel.n_pairs,) and state[0].shape == (panel.n_pairs, 32)
+    obs2, *_ = env.step(act)
+    act2, state2 = agent.predict(obs2, state, np.zeros(panel.n_pairs, bool), True)
+    # A single unbatched observation works too and matches its row of the batch.
+    one, _ = agent.predict({k: v[1] for k, v in obs2.items()},
+                           (state[0][1:2], state[1][1:2]), None, True)
+    assert int(one) == int(act2[1])
+
+    loaded = RecurrentAgent.load(agent.save(tmp_path / "agent.pt"))
+    act3, state3 = loaded.predict(obs2, state, None, deterministic=True)
+    assert (act3 == act2).all() and np.array_equal(state3[0], state2[0])
+    part = panel.split("test")
+    pos = agent_positions(loaded, part)
+    assert pos.shape == (part.n_bars, part.n_pairs) and set(np.unique(pos)) <= {-1, 0, 1}
+    assert (pos == agent_positions(agent, part)).all()
