@@ -332,6 +332,20 @@ async def fetch_window(ctx: _Ctx, pair: str, since_ms: int, end_ms: int | None,
     raise AssertionError("unreachable")  # pragma: no cover
 
 
+async def fetch_full_window(ctx: _Ctx, pair: str, w_start: int, w_end: int) -> np.ndarray:
+    """All candles in ``[w_start, w_end)``, even from an exchange that returns fewer per
+    request than asked for (many cap below Binance's 1000): while the answer stops short of
+    the window's end, ask again from after its last candle. An empty follow-up means a real
+    hole (or the end of the history), so a hole costs at most one extra request."""
+    bar = timeframe_ms(ctx.cfg.timeframe)
+    rows = await fetch_window(ctx, pair, w_start, w_end, ctx.cfg.limit)
+    parts = [rows]
+    while len(rows) and rows[-1, 0] + bar < w_end:
+        rows = await fetch_window(ctx, pair, int(rows[-1, 0]) + bar, w_end, ctx.cfg.limit)
+        parts.append(rows)
+    return np.concatenate(parts) if len(parts) > 1 else parts[0]
+
+
 def _check_rows(raw: Any, pair: str, since_ms: int, end_ms: int | None,
                 exchange_id: str) -> np.ndarray:
     if not isinstance(raw, list):
@@ -432,7 +446,7 @@ async def _fetch_segment(ctx: _Ctx, store: Any, pair: str, start: int, end: int,
             w_start = int(grid[i])
             w_end = min(w_start + cfg.limit * bar, end)
             try:
-                rows = await fetch_window(ctx, pair, w_start, w_end, cfg.limit)
+                rows = await fetch_full_window(ctx, pair, w_start, w_end)
                 await writer.put(i, rows)
             except Exception as exc:  # noqa: BLE001 - stop all workers, report, keep prefix
                 # (gather would leave the sibling workers running if this propagated)

@@ -131,16 +131,18 @@ class FakeBinance:
         now_ms: the server's clock (epoch ms); change it between runs to let time pass.
         bar_ms: the one interval served ('1m' by default).
         latency_s: sleep before every API answer (benchmarks).
-        extra_symbols: further listed symbols without data (to look like a real exchange).
+        max_rows: answer at most this many candles whatever the limit (like exchanges that
+            cap below 1000).
     """
 
     def __init__(self, pairs: list[PairSpec], now_ms: int, bar_ms: int = MINUTE_MS,
-                 latency_s: float = 0.0, interval: str = "1m") -> None:
+                 latency_s: float = 0.0, interval: str = "1m", max_rows: int = 1000) -> None:
         self.pairs = {p.symbol: p for p in pairs}
         self.now_ms = now_ms
         self.bar_ms = bar_ms
         self.interval = interval
         self.latency_s = latency_s
+        self.max_rows = max_rows  # an exchange that caps answers below the limit asked
         self.faults: list[Fault] = []
         self.requests: list[dict] = []
         self.corrupt_checksums: set[str] = set()
@@ -251,6 +253,7 @@ class FakeBinance:
         limit = int(q.get("limit", 500))
         if not 1 <= limit <= 1000:
             return 400, {"code": -1130, "msg": "Invalid data sent for a parameter: limit"}
+        limit = min(limit, self.max_rows)
         end = int(q["endTime"]) + 1 if "endTime" in q else self.now_ms + 1
         if "startTime" in q:
             start = int(q["startTime"])

@@ -32,10 +32,18 @@ def server():
         yield srv
 
 
+@pytest.fixture
+def server5m():
+    """5-minute bars: the same archive logic with a fifth of the rows (faster tests)."""
+    with FakeBinance([PairSpec("BTC", "USDT", LISTED)], now_ms=NOW, interval="5m",
+                     bar_ms=5 * MINUTE_MS) as srv:
+        yield srv
+
+
 def run(srv: FakeBinance, store: CandleStore, **kw):
     cfg = DownloadConfig(pairs=("BTC/USDT",), since=kw.pop("since", "2024-11-15"), until="now",
                          source="archive", archive_url=srv.url, backoff_base_s=0.01,
-                         backoff_max_s=0.05, **kw)
+                         backoff_max_s=0.05, timeframe=srv.interval, **kw)
     (report,) = download(cfg, ExchangeConfig(api_url=srv.url, rate_limit_ms=1), store)
     return report
 
@@ -49,7 +57,7 @@ def test_archive_months_then_api_top_up_equals_truth(server, tmp_path):
     report = run(server, store)
     assert report.status == "ok", report.message
     truth = server.truth("BTC/USDT", "2024-11-15", "2030-01-01")
-    pd.testing.assert_frame_equal(store.read("BTC/USDT", "1m"), truth)
+    pd.testing.assert_frame_equal(store.read("BTC/USDT", server.interval), truth)
     # December (ms timestamps) and January (microsecond timestamps) came from the archive,
     # the two hours of February from the API
     assert report.archive_rows == int((truth["timestamp"] < "2025-02-01").sum()) > 44_640
@@ -61,7 +69,8 @@ def test_archive_months_then_api_top_up_equals_truth(server, tmp_path):
     assert any(p.endswith("BTCUSDT-1m-2024-11.zip") for p in paths)  # 404: before listing
 
 
-def test_archive_resume_fetches_only_new_months(server, tmp_path):
+def test_archive_resume_fetches_only_new_months(server5m, tmp_path):
+    server = server5m
     store = CandleStore(tmp_path)
     run(server, store)
     n = len(server.requests)
@@ -71,19 +80,20 @@ def test_archive_resume_fetches_only_new_months(server, tmp_path):
     new = [r["path"] for r in server.requests[n:] if r["path"].startswith("/data/")]
     # February is re-read from the archive (it only had 2 API hours), nothing older
     assert new and all("2025-02" in p or "2025-03" in p for p in new)
-    pd.testing.assert_frame_equal(store.read("BTC/USDT", "1m"),
+    pd.testing.assert_frame_equal(store.read("BTC/USDT", server.interval),
                                   server.truth("BTC/USDT", "2024-11-15", "2030-01-01"))
 
 
-def test_a_month_missing_from_the_archive_comes_from_the_api(server, tmp_path):
-    server.missing_archives.add("BTCUSDT-1m-2025-01.zip")
+def test_a_month_missing_from_the_archive_comes_from_the_api(server5m, tmp_path):
+    server = server5m
+    server.missing_archives.add("BTCUSDT-5m-2025-01.zip")
     server.now_ms = ms("2025-03-01 01:00") + 5_000  # February is published: writing it
     store = CandleStore(tmp_path)                   # after a missing January = a hole
     report = run(server, store, archive_concurrency=3)
     assert report.status == "ok", report.message
     dec = server.truth("BTC/USDT", "2024-12-01", "2025-01-01")
     assert report.archive_rows == len(dec)
-    pd.testing.assert_frame_equal(store.read("BTC/USDT", "1m"),
+    pd.testing.assert_frame_equal(store.read("BTC/USDT", server.interval),
                                   server.truth("BTC/USDT", "2024-11-15", "2030-01-01"))
     windows = [r for r in server.kline_requests() if r["params"]["limit"] == "1000"]
     assert min(int(r["params"]["startTime"]) for r in windows) == ms("2025-01-01")
@@ -106,17 +116,18 @@ def test_checksum_mismatch_is_rejected_and_nothing_stored(server, tmp_path, cli)
     assert CandleStore(tmp_path / "s").pairs() == []
 
 
-def test_mismatch_in_a_later_month_keeps_the_verified_prefix(server, tmp_path):
-    server.corrupt_checksums.add("BTCUSDT-1m-2025-01.zip")
+def test_mismatch_in_a_later_month_keeps_the_verified_prefix(server5m, tmp_path):
+    server = server5m
+    server.corrupt_checksums.add("BTCUSDT-5m-2025-01.zip")
     store = CandleStore(tmp_path)
     report = run(server, store, archive_concurrency=3)
     assert report.status == "failed"
-    pd.testing.assert_frame_equal(store.read("BTC/USDT", "1m"),
+    pd.testing.assert_frame_equal(store.read("BTC/USDT", server.interval),
                                   server.truth("BTC/USDT", "2024-12-01", "2025-01-01"))
     server.corrupt_checksums.clear()
     again = run(server, store)
     assert again.status == "ok"
-    pd.testing.assert_frame_equal(store.read("BTC/USDT", "1m"),
+    pd.testing.assert_frame_equal(store.read("BTC/USDT", server.interval),
                                   server.truth("BTC/USDT", "2024-11-15", "2030-01-01"))
 
 

@@ -94,6 +94,14 @@ def test_stored_data_equals_server_truth_after_faults(server, tmp_path):
     assert all(int(r["params"]["startTime"]) >= ms("2021-01-01 12:00") for r in eth_windows)
 
 
+def test_exchange_that_returns_fewer_candles_than_asked(tmp_path):
+    with make_server(max_rows=350) as srv:
+        store = CandleStore(tmp_path)
+        (rep,) = download(fast_download(pairs=("BTC/USDT",)), fast_exchange(srv), store)
+        assert rep.status == "ok" and rep.gaps == 1 and rep.missing_bars == 150
+        assert_store_equals_truth(store, srv, "BTC/USDT")
+
+
 def test_retry_after_pauses_all_requests(tmp_path):
     with make_server(latency_s=0.05) as srv:  # answers take 50 ms; the 429 comes at once
         fault = srv.add_fault(Fault("/api/v3/klines", "status", status=429, times=1,
@@ -264,7 +272,7 @@ def _start_and_interrupt(cmd, srv: FakeBinance, after_requests: int, sig: int):
     return proc.returncode, err
 
 
-def test_kill9_and_ctrl_c_midway_then_rerun_equals_uninterrupted(tmp_path):
+def test_kill9_and_ctrl_c_midway_then_rerun_equals_uninterrupted(tmp_path, cli):
     with make_server(latency_s=0.02) as srv:
         cfg = _write_config(tmp_path / "tradelab.toml", srv, limit=100, concurrency=2,
                             write_every_rows=100)
@@ -286,9 +294,10 @@ def test_kill9_and_ctrl_c_midway_then_rerun_equals_uninterrupted(tmp_path):
         more = store.read("XRP/USDT", "1m")
         assert len(partial) < len(more) <= len(truth)
         pd.testing.assert_frame_equal(more, truth.iloc[: len(more)])
-        rerun = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60,
-                               env={**os.environ, "PYTHONPATH": str(ROOT)})
-        assert rerun.returncode == 0, rerun.stderr
+        # the same command again (in-process, to save a start-up) finishes the job
+        srv.latency_s = 0.0
+        res = cli(*cmd[3:])
+        assert res.exit_code == 0, res.stderr
         clean = CandleStore(tmp_path / "clean")
         download(DownloadConfig(pairs=("XRP/USDT", "BTC/USDT"), since=SINCE, until="now"),
                  fast_exchange(srv), clean)
