@@ -89,10 +89,10 @@ class RecurrentPPO:
             raise ValueError(f"env has {env.num_envs} envs but ppo.n_envs = {config.n_envs}")
         self.config, self.net_config, self.n_actions = config, net, n_actions
         seed_everything(config.seed)
-        if config.compile_contractive and config.lam > 0:
+        if config.lam > 0:
             from strategies.contractive import use_compiled_kernels
 
-            use_compiled_kernels(True)
+            use_compiled_kernels(config.compile_contractive)  # process-wide switch
         self.actor, self.critic = build_actor_critic(net, n_actions)
         params = list(self.actor.parameters()) + list(self.critic.parameters())
         opt_class = torch.optim.RAdam if config.optimizer == "radam" else torch.optim.Adam
