@@ -147,19 +147,32 @@ def _as_2d(name: str, arr, dtype=None) -> np.ndarray:
     return a
 
 
-def backtest(positions, returns, commission: float = 2e-5,
+def backtest(positions, returns=None, commission: float = 2e-5,
              periods_per_year: float = HOURLY_PERIODS_PER_YEAR, available=None, *,
-             index=None, pairs=None) -> BacktestResult:
+             close=None, index=None, pairs=None) -> BacktestResult:
     """Backtest positions (T, P) in {-1, 0, 1} against returns (T, P) (1-D: one pair).
 
     ``returns[t]`` is earned by ``positions[t]`` (the engine never shifts); the position
     before bar 0 is flat. ``available`` (T, P) bool: where False the position is forced flat
     (closing a held position pays commission) and the return counts as 0; per-pair
     statistics use available bars only. Non-finite returns count as unavailable.
+    ``close`` (T + 1, P), optional: the prices C_0..C_T with ``returns[t] = C_{t+1}/C_t - 1``
+    (what vectorbt takes); given alone, the returns are derived from it, and the compounded
+    equity uses the prices directly instead of compounding the returns.
     ``periods_per_year``: 8760 for hourly 24/7 bars
     (:func:`data_pipeline.timeframes.periods_per_year`). Returns a :class:`BacktestResult`.
     """
     pos = _as_2d("positions", positions)
+    if close is not None:
+        close = _as_2d("close", close, np.float64)
+        if close.shape != (pos.shape[0] + 1, pos.shape[1]):
+            raise ValueError(f"close must have one more bar than positions, i.e. shape "
+                             f"{(pos.shape[0] + 1, pos.shape[1])}, got {close.shape}")
+        if returns is None:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                returns = close[1:] / close[:-1] - 1.0
+    if returns is None:
+        raise ValueError("backtest needs returns (or close prices)")
     ret = _as_2d("returns", returns, np.float64)
     if pos.shape != ret.shape:
         raise ValueError(f"positions {pos.shape} and returns {ret.shape} differ in shape")
@@ -183,19 +196,22 @@ def backtest(positions, returns, commission: float = 2e-5,
         pos = pos * avail                     # forced flat where not available
         ret = ret * avail
     # Pair-major layout (each pair's bars contiguous): runs and scans along time are fast
-    # there; the (T, P) results are transposed views of it. ret_pm is a private copy that
-    # becomes the price index and then the equity buffer.
+    # there; the (T, P) results are transposed views of it.
     pos_pm = np.ascontiguousarray(pos.T)
-    ret_pm = np.array(ret.T, order="C", copy=True)
+    ret_pm = np.ascontiguousarray(ret.T)
     segs = _Segments(pos_pm)
     c = float(commission)
     # Eq. 6: the commission falls only on segment starts, so subtract it sparsely there
     # (a full-size temporary costs more in page faults than the arithmetic).
     pnl = np.multiply(pos_pm, ret_pm)
     pnl.reshape(-1)[segs.first] -= np.abs(segs.d - segs.d_prev) * c   # 0 if no trade
-    cum = pnl.copy()
-    scan_bars(np.add, cum.T)
-    equity = _equity_pm(ret_pm, c, segs)
+    cum = np.empty_like(pnl)
+    scan_bars(np.add, pnl.T, out=cum.T)
+    if close is not None:
+        equity = _equity_from_close(close, c, segs, pos_pm)
+    else:  # ret_pm becomes the price buffer: it must not be the caller's memory
+        equity = _equity_from_returns(
+            ret_pm.copy() if np.shares_memory(ret_pm, ret) else ret_pm, c, segs)
     return BacktestResult(
         positions=pos, returns=ret, pnl=pnl.T, cum_pnl=cum.T, equity=equity.T,
         available=avail, commission=float(commission),
@@ -203,35 +219,6 @@ def backtest(positions, returns, commission: float = 2e-5,
         index=None if index is None else np.asarray(index),
         pairs=None if pairs is None else tuple(str(p) for p in pairs),
     )
-
-
-def scan_bars(op: np.ufunc, a: np.ndarray, block: int = 16) -> np.ndarray:
-    """In-place inclusive scan of ``a`` (T, ...) along axis 0 with the binary ufunc ``op``
-    (np.add: cumsum, np.multiply: cumprod, np.maximum: running max); returns ``a``.
-
-    numpy's ``accumulate`` runs one dependent chain per column, latency-bound. Here bars are
-    cut into blocks of ``block`` consecutive bars: ``block - 1`` vector ops (each over all
-    blocks and columns at once) scan inside the blocks, one short accumulate carries the
-    block totals, one vector op adds them: a fixed number of numpy calls whatever T is.
-    Fastest when axis 0 has the smallest stride (a transposed pair-major array). Results
-    equal the sequential scan up to rounding (different summation order).
-    """
-    t = a.shape[0]
-    m = t - t % block
-    if m >= 2 * block:
-        w = a[:m].view()
-        w.shape = (m // block, block) + a.shape[1:]   # a view (raises rather than copies)
-        for j in range(1, block):
-            op(w[:, j], w[:, j - 1], out=w[:, j])
-        carry = op.accumulate(w[:, -1], axis=0)
-        op(w[1:], carry[:-1, None], out=w[1:])
-    elif m:
-        op.accumulate(a[:m], axis=0, out=a[:m])
-    if m < t:
-        op.accumulate(a[m:], axis=0, out=a[m:])
-        if m:
-            op(a[m:], a[m - 1], out=a[m:])
-    return a
 
 
 def _validate_positions(pos: np.ndarray) -> np.ndarray:
@@ -252,12 +239,47 @@ def _validate_positions(pos: np.ndarray) -> np.ndarray:
     return pos.astype(np.int8, copy=False)
 
 
+def scan_bars(op: np.ufunc, a: np.ndarray, block: int = 16,
+              out: np.ndarray | None = None) -> np.ndarray:
+    """Inclusive scan of ``a`` (T, ...) along axis 0 with the binary ufunc ``op`` (np.add:
+    cumsum, np.multiply: cumprod, np.maximum: running max) into ``out`` (default: in place);
+    returns ``out``.
+
+    numpy's ``accumulate`` runs one dependent chain per column, latency-bound. Here bars are
+    cut into blocks of ``block`` consecutive bars: ``block - 1`` vector ops (each over all
+    blocks and columns at once) scan inside the blocks, one short accumulate carries the
+    block totals, one vector op adds them: a fixed number of numpy calls whatever T is.
+    Fastest when axis 0 has the smallest stride (a transposed pair-major array). Results
+    equal the sequential scan up to rounding (different summation order).
+    """
+    if out is None:
+        out = a
+    t = a.shape[0]
+    m = t - t % block
+    if m >= 2 * block:
+        src, dst = a[:m].view(), out[:m].view()
+        src.shape = dst.shape = (m // block, block) + a.shape[1:]  # views (never copies)
+        if dst is not src:
+            np.copyto(dst[:, 0], src[:, 0])
+        for j in range(1, block):
+            op(dst[:, j - 1], src[:, j], out=dst[:, j])
+        carry = op.accumulate(dst[:, -1], axis=0)
+        op(dst[1:], carry[:-1, None], out=dst[1:])
+    elif m:
+        op.accumulate(a[:m], axis=0, out=out[:m])
+    if m < t:
+        op.accumulate(a[m:], axis=0, out=out[m:])
+        if m:
+            op(out[m:], out[m - 1], out=out[m:])
+    return out
+
+
 class _Segments:
     """Runs of one position per pair of pair-major positions ``pos_pm`` (P, T) (each pair's
     bars contiguous; a pair's first bar always starts a run). Per run, in (pair, bar)
     order: ``first`` flat index of its first bar into the (P*T,) layout, ``length`` in
     bars, ``d`` its position, ``d_prev`` the position before it (0 for a pair's first run),
-    ``new_pair`` True on a pair's first run."""
+    ``new_pair`` True on a pair's first run, ``pair`` its pair index."""
 
     def __init__(self, pos_pm: np.ndarray) -> None:
         p, t = pos_pm.shape
@@ -269,6 +291,7 @@ class _Segments:
         self.length = np.diff(self.first, append=p * t)
         self.new_pair = np.zeros(len(self.first), bool)
         self.new_pair[np.searchsorted(self.first, np.arange(p) * t)] = True
+        self.pair = np.cumsum(self.new_pair) - 1
         self.d = flat[self.first].astype(np.float64)
         self.d_prev = self.before(self.d)
 
@@ -299,24 +322,53 @@ def compounded_equity(positions: np.ndarray, returns: np.ndarray,
     pos = np.asarray(positions, np.int8)
     if pos.shape[0] == 0:
         return np.ones(pos.shape)
-    pos_pm = np.ascontiguousarray(pos.T)
     ret_pm = np.array(np.asarray(returns, np.float64).T, order="C", copy=True)
-    return _equity_pm(ret_pm, float(commission), _Segments(pos_pm)).T
+    return _equity_from_returns(ret_pm, float(commission),
+                                _Segments(np.ascontiguousarray(pos.T))).T
 
 
-def _equity_pm(ret_pm: np.ndarray, f: float, sg: _Segments) -> np.ndarray:
-    """Pair-major (P, T) core of :func:`compounded_equity`; overwrites ``ret_pm``."""
+def _equity_from_returns(ret_pm: np.ndarray, f: float, sg: _Segments) -> np.ndarray:
+    """Pair-major (P, T) equity from pair-major returns (overwritten: it becomes the price
+    index P_{t+1} = prod_{u<=t}(1 + r_u) and then the equity)."""
     p, t = ret_pm.shape
     if t == 0:
         return np.ones((p, 0))
-    price = ret_pm                                    # price[:, t] = P_{t+1}, P_0 = 1
+    price = ret_pm
     price += 1.0
     scan_bars(np.multiply, price.T)
     flat = price.reshape(-1)
-    d, d_prev = sg.d, sg.d_prev
-    p_entry = flat.take(sg.first - 1)                 # P at the entry bar
+    p_entry = flat.take(sg.first - 1)                 # P at the entry bar (P_0 = 1)
     p_entry[sg.new_pair] = 1.0
-    rho = flat.take(sg.first + sg.length - 1) / p_entry   # price ratio over the segment
+    p_end = flat.take(sg.first + sg.length - 1)
+    return _equity_pm(price, p_entry, p_end, f, sg)
+
+
+def _equity_from_close(close: np.ndarray, f: float, sg: _Segments,
+                       pos_pm: np.ndarray) -> np.ndarray:
+    """Pair-major (P, T) equity from close prices (T + 1, P)."""
+    close_pm = np.array(close.T, order="C", copy=True)   # (P, T + 1)
+    if not (np.isfinite(close_pm.sum()) and close_pm.min(initial=1.0) > 0):
+        bad = ~(np.isfinite(close_pm) & (close_pm > 0))
+        held = sg.d != 0
+        if (bad[:, 1:] & (pos_pm != 0)).any() or bad.reshape(-1)[
+                (sg.first + sg.pair)[held]].any():
+            raise ValueError("close prices are missing or not positive at bars where a "
+                             "position is held: pass `available` consistent with `close`")
+        close_pm[bad] = 1.0                           # flat stretches only: never used
+    flat = close_pm.reshape(-1)
+    p_entry = flat.take(sg.first + sg.pair)           # C at the entry bar
+    p_end = flat.take(sg.first + sg.length + sg.pair)  # C after the segment's last bar
+    return _equity_pm(close_pm[:, 1:], p_entry, p_end, f, sg)
+
+
+def _equity_pm(price_next: np.ndarray, p_entry: np.ndarray, p_end: np.ndarray, f: float,
+               sg: _Segments) -> np.ndarray:
+    """Pair-major (P, T) equity, written into ``price_next`` (P, T): the price after each
+    bar (any per-pair scale); ``p_entry``/``p_end``: per segment, the price at its entry
+    bar and after its last bar."""
+    p, t = price_next.shape
+    d, d_prev = sg.d, sg.d_prev
+    rho = p_end / p_entry                             # price ratio over the segment
     short = d < 0
     phi_short = f * (1.0 + (d_prev > 0))
     y = np.where(short, -1.0 / (1.0 - phi_short), d)
@@ -326,7 +378,7 @@ def _equity_pm(ret_pm: np.ndarray, f: float, sg: _Segments) -> np.ndarray:
                                               f * np.abs(x)))
     kept = 1.0 - phi
     value = _value_before(kept * (1.0 - y + y * rho), sg) * kept
-    equity = price
+    equity = price_next
     equity *= np.repeat(value * y / p_entry, sg.length).reshape(p, t)
     equity += np.repeat(value * (1.0 - y), sg.length).reshape(p, t)
     if equity.min(initial=1.0) <= 0:

@@ -5,7 +5,8 @@
 vectorbt: ``Portfolio.from_orders(close, size, size_type='targetpercent', fees=c)`` +
 ``.value()`` (the compounded equity), timed warm: one untimed call first compiles its numba
 kernels. Ours: :func:`backtests.engine.backtest` (Eq. 6 PnL and cumulative curves *and* the
-compounded equity), plain numpy, no JIT. Both best of ``--repeats``, run in turn
+compounded equity), plain numpy, no JIT, given the same close prices as vectorbt (and, for
+reference, given the returns instead). Both best of ``--repeats``, run in turn
 (interleaved) so that load from other processes hits both alike; CPU time is printed
 too. The script also checks that the two equity curves agree. Target: ours >= 20x faster.
 """
@@ -71,7 +72,8 @@ def main() -> None:
     compile_s = time.perf_counter() - t0
     wall, cpu, out = _interleaved({
         "vbt": run_vbt,
-        "ours": lambda: backtest(positions, returns, c),
+        "ours": lambda: backtest(positions, close=close, commission=c),
+        "ours_ret": lambda: backtest(positions, returns, c),
     }, args.repeats)
     pf, value = out["vbt"]
     res = out["ours"]
@@ -80,17 +82,22 @@ def main() -> None:
     fees = np.zeros((t + 1, p))
     np.add.at(fees, (rec["idx"], rec["col"]), rec["fees"])
     err = np.abs(res.equity - (value + fees)[1:]).max()
+    err_ret = np.abs(out["ours_ret"].equity - (value + fees)[1:]).max()
     print(f"{p} pairs x {t:,} bars, {int((positions != prev).sum()):,} trades, "
           f"commission {c}")
     print(f"best of {args.repeats}, interleaved      wall ms    cpu ms")
     print(f"vectorbt {vbt.__version__} from_orders + value: {wall['vbt'] * 1e3:9.2f} "
           f"{cpu['vbt'] * 1e3:9.2f}   (warm; first call incl. JIT {compile_s:.1f} s)")
-    print(f"ours backtest (Eq. 6 + equity):     {wall['ours'] * 1e3:9.2f} "
-          f"{cpu['ours'] * 1e3:9.2f}")
+    print(f"ours backtest(positions, close=):   {wall['ours'] * 1e3:9.2f} "
+          f"{cpu['ours'] * 1e3:9.2f}   (same input as vectorbt)")
+    print(f"ours backtest(positions, returns):  {wall['ours_ret'] * 1e3:9.2f} "
+          f"{cpu['ours_ret'] * 1e3:9.2f}   (price index compounded from returns)")
     print(f"ours metrics (per pair + overall):  {mwall['metrics'] * 1e3:9.2f} "
           f"{mcpu['metrics'] * 1e3:9.2f}")
-    print(f"speed-up backtest vs vectorbt: {wall['vbt'] / wall['ours']:.1f}x wall, "
-          f"{cpu['vbt'] / cpu['ours']:.1f}x cpu; max |equity - vectorbt| = {err:.2e}")
+    print(f"speed-up vs vectorbt, close input: {wall['vbt'] / wall['ours']:.1f}x wall, "
+          f"{cpu['vbt'] / cpu['ours']:.1f}x cpu; returns input: "
+          f"{wall['vbt'] / wall['ours_ret']:.1f}x wall, {cpu['vbt'] / cpu['ours_ret']:.1f}x cpu")
+    print(f"max |equity - vectorbt| = {err:.2e} (close input), {err_ret:.2e} (returns input)")
 
 
 if __name__ == "__main__":

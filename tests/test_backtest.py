@@ -112,6 +112,10 @@ def test_compounded_equity_matches_vectorbt():
         # value before trading, which is what equity[t] is.
         np.testing.assert_allclose(res.equity, (value + fees)[1:], rtol=0, atol=1e-9)
         assert len(rec) == changed.sum()
+        # Same from the close prices vectorbt got (returns derived, prices used directly).
+        res_close = backtest(pos, close=close, commission=fee)
+        np.testing.assert_allclose(res_close.equity, (value + fees)[1:], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(res_close.pnl, res.pnl, rtol=0, atol=1e-15)
 
 
 def test_metrics_on_hand_checkable_series():
@@ -240,3 +244,18 @@ def test_wiped_out_short_account_matches_cash_loop():
     np.testing.assert_array_equal(res.equity[1:, 0], 0.0)
     np.testing.assert_allclose(res.equity[0, 0], ref[0, 0], rtol=1e-12)
     np.testing.assert_allclose(res.equity[:, 1], ref[:, 1], rtol=1e-12)
+
+
+def test_close_prices_with_late_listing_and_gaps():
+    panel = random_panel(300, 3, seed=6, listing=(0, 80, 0), outage=(2, 100, 120))
+    pos = _random_paths(300, 3, 6)
+    close = np.vstack([panel.close, np.full((1, 3), np.nan)])   # C_0..C_T
+    a = backtest(pos, panel.returns, 1e-3, available=panel.available)
+    b = backtest(pos, panel.returns, 1e-3, available=panel.available, close=close)
+    np.testing.assert_allclose(b.equity, a.equity, rtol=1e-11)
+    np.testing.assert_array_equal(b.pnl, a.pnl)
+    # Holding where the close is missing is an error, not a silent NaN.
+    with pytest.raises(ValueError, match="close prices are missing"):
+        backtest(np.ones((300, 3)), panel.returns, close=close)
+    with pytest.raises(ValueError, match="one more bar"):
+        backtest(pos, close=close[:-1])
