@@ -111,10 +111,11 @@ def test_retry_after_pauses_all_requests(tmp_path):
                  fast_exchange(srv), store)
         (sent,) = fault.sent_at
         reqs = srv.kline_requests()
-        # The other workers' requests were already on their way; nothing new is sent until
-        # Retry-After has passed (without the pause, 6 workers send ~50 requests/s).
-        during = [r for r in reqs if sent + 0.02 < r["t"] < sent + 0.45]
-        assert during == []
+        # Each other worker may have one request already on its way (sent before the 429
+        # was read); nothing else is sent until Retry-After has passed. Without the pause,
+        # 6 workers would send about 17 requests in that time.
+        during = [r for r in reqs if sent < r["t"] < sent + 0.45]
+        assert len(during) <= 5
         assert len([r for r in reqs if r["t"] >= sent + 0.45]) >= 10
         assert_store_equals_truth(store, srv, "XRP/USDT")
 
