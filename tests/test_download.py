@@ -70,12 +70,12 @@ def test_stored_data_equals_server_truth_after_faults(server, tmp_path):
         Fault("/api/v3/klines", "status", status=503, times=2, body="<html>busy</html>"),
         Fault("/api/v3/klines", "status", status=500, times=1),
         Fault("/api/v3/klines", "truncate", times=2),
-        Fault("/api/v3/klines", "slow", delay_s=0.6, times=1),
+        Fault("/api/v3/klines", "slow", delay_s=2.0, times=1),
         Fault("/api/v3/klines", "drop", times=1),
     ):
         server.add_fault(fault)
     store = CandleStore(tmp_path)
-    reports = download(fast_download(limit=500), fast_exchange(server, timeout_ms=300), store)
+    reports = download(fast_download(limit=500), fast_exchange(server, timeout_ms=800), store)
     assert all(f.hits == f.times for f in server.faults), "every fault was exercised"
     by_pair = {r.pair: r for r in reports}
     for pair in ("BTC/USDT", "ETH/USDT"):
