@@ -10,6 +10,8 @@ An experiment folder::
         eval/train/, eval/test/    backtest result folders (backtests.results.write_result)
         done.json                  the run's summary; its presence marks the run finished
     OUT/table1.json, OUT/table1.md the table across seeds (:func:`table_one`)
+    OUT/market.parquet             close prices of the panel (timestamp + one column per
+                                   pair), for the dashboard's price chart
 
 Runs go through :func:`tradelab.runner.run_grid` (local process pool or Ray), so an
 interrupted grid resumes: finished runs are skipped and an unfinished run continues from
@@ -39,6 +41,7 @@ JOB_TARGET = "backtests.experiment:train_and_evaluate"
 SPEC_FILE = "experiment.json"
 TABLE_JSON = "table1.json"
 TABLE_MD = "table1.md"
+MARKET_FILE = "market.parquet"
 # Metrics of the backtester carried into the table (mean +- std across seeds per method).
 TABLE_METRICS: tuple[str, ...] = ("total_pnl", "sharpe", "max_drawdown", "n_trades",
                                   "flip_rate")
@@ -190,6 +193,20 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
                     "train": overall.get("train", {}), "test": overall.get("test", {})})
 
 
+def write_market(panel, path: Path) -> Path:
+    """The panel's close prices as Parquet (timestamp + one float64 column per pair, NaN
+    where a pair has no bar), atomically."""
+    import pandas as pd
+
+    df = pd.DataFrame(panel.close, columns=list(panel.pairs))
+    df.insert(0, "timestamp", panel.timestamps)
+    df.attrs["synthetic"] = bool(panel.synthetic)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    df.to_parquet(tmp, index=False)
+    tmp.replace(path)
+    return path
+
+
 # ---------------------------------------------------------------------------------- grid
 @dataclass
 class ExperimentSpec:
@@ -260,7 +277,9 @@ def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local"
                              f"{diff}); resume it with the same options or use another --out")
     root.mkdir(parents=True, exist_ok=True)
     if not spec_path.exists():
-        _atomic_json(spec_path, {"spec": spec.to_dict(), "provenance": provenance()})
+        panel = load_panel(spec.data)
+        write_market(panel, root / MARKET_FILE)
+        _atomic_json(spec_path, {"spec": spec.to_dict(), "provenance": provenance(panel)})
     results = run_grid(spec.jobs(), root / "runs", engine=engine, workers=workers,
                        address=address, on_done=on_done)
     summaries = [r["result"] for r in results.values()]
