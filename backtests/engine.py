@@ -195,6 +195,14 @@ def backtest(positions, returns=None, commission: float = 2e-5,
     if available is not None or not finite:
         pos = pos * avail                     # forced flat where not available
         ret = ret * avail
+    if pos.shape[0] == 0 or pos.shape[1] == 0:
+        empty = np.zeros(pos.shape)
+        return BacktestResult(
+            positions=pos, returns=ret, pnl=empty, cum_pnl=empty, equity=np.ones(pos.shape),
+            available=avail, commission=float(commission),
+            periods_per_year=float(periods_per_year),
+            index=None if index is None else np.asarray(index),
+            pairs=None if pairs is None else tuple(str(p) for p in pairs))
     # Pair-major layout (each pair's bars contiguous): runs and scans along time are fast
     # there; the (T, P) results are transposed views of it.
     pos_pm = np.ascontiguousarray(pos.T)

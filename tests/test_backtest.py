@@ -259,3 +259,30 @@ def test_close_prices_with_late_listing_and_gaps():
         backtest(np.ones((300, 3)), panel.returns, close=close)
     with pytest.raises(ValueError, match="one more bar"):
         backtest(pos, close=close[:-1])
+
+
+def test_blocked_scan_equals_numpy_accumulate():
+    from backtests.engine import scan_bars
+
+    rng = np.random.default_rng(8)
+    for t in (1, 5, 16, 31, 32, 33, 100, 257):
+        x = rng.normal(0, 1, (3, t))  # pair-major memory, scanned through the (T, P) view
+        for op, ref in ((np.add, np.cumsum), (np.maximum, np.maximum.accumulate)):
+            out = np.empty_like(x)
+            scan_bars(op, x.T, out=out.T)
+            np.testing.assert_allclose(out, ref(x, axis=1), rtol=1e-12, atol=1e-12)
+        g = 1 + 0.01 * x
+        np.testing.assert_allclose(scan_bars(np.multiply, g.copy().T).T,
+                                   np.cumprod(g, axis=1), rtol=1e-12)
+        c = np.ascontiguousarray(x.T)  # (T, P) C order: in place
+        np.testing.assert_allclose(scan_bars(np.add, c.copy()), np.cumsum(c, axis=0),
+                                   atol=1e-12)
+
+
+def test_empty_and_tiny_inputs():
+    for t in (0, 1, 2):
+        res = backtest(np.ones((t, 2)), np.full((t, 2), 0.01), 1e-3)
+        assert res.pnl.shape == res.equity.shape == (t, 2)
+        m = res.metrics()
+        assert m["overall"]["n_bars"] == t
+        assert (m["overall"]["sharpe"] is None) == (t < 2)  # std needs two bars
