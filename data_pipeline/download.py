@@ -11,7 +11,9 @@ For each pair (one after the other, sharing one exchange object and its rate lim
    a late listing), then a **precomputed grid** of windows of ``limit`` (1000) bars covers
    the rest. ``concurrency`` workers fetch windows in grid order; ccxt's throttler
    (``enableRateLimit``) spaces the requests, so throughput is bounded by the exchange's
-   rate ceiling, not by round-trip latency.
+   rate ceiling, not by round-trip latency. A window whose answer stops short of its end
+   gets a follow-up request (exchanges that cap below ``limit``; an empty follow-up is a
+   real hole).
 4. Transient errors (ccxt ``OperationFailed``: ``NetworkError`` with ``RequestTimeout``,
    ``RateLimitExceeded``/``DDoSProtection``, ``ExchangeNotAvailable``, and ``BadResponse``
    such as truncated JSON; Binance's code -1000 "unknown error") are retried with bounded
@@ -40,7 +42,7 @@ import numpy as np
 import pandas as pd
 
 from data_pipeline.exchange import ExchangeConfig, make_exchange
-from data_pipeline.pairs import PAPER_PAIRS
+from data_pipeline.pairs import PAPER_PAIRS, pair_to_key
 from data_pipeline.timeframes import timeframe_ms
 from tradelab.errors import ConfigError, DataError
 
@@ -112,8 +114,11 @@ class DownloadConfig:
                 raise ConfigError(f"download {name} must be >= 1, got {getattr(self, name)}")
         if self.max_retries < 0:
             raise ConfigError(f"download max_retries must be >= 0, got {self.max_retries}")
-        self.since_ms  # noqa: B018  (parse now: a bad date fails before any request)
-        self.until_ms(now_ms=0)
+        for pair in self.pairs:
+            pair_to_key(pair)  # 'BTCUSDT' or 'BTC-USDT' -> a clear error naming the form
+        # parse now: a bad date fails before any request
+        if str(self.until).strip().lower() != "now" and self.until_ms(0) <= self.since_ms:
+            raise ConfigError(f"--until {self.until} is not after --since {self.since}")
 
     @property
     def since_ms(self) -> int:
@@ -186,9 +191,6 @@ def candles_frame(rows: np.ndarray) -> pd.DataFrame:
 class OrderedWriter:
     """Collects chunks that finish out of order and writes only the contiguous prefix.
 
-    With ``reverse=True`` (a backfill) slot 0 is the newest window and "prefix" means the
-    run of windows adjacent to the stored history, growing backwards in time.
-
     Chunk ``i`` covers grid slot ``i``; ``put(i, rows)`` stores it and writes, in slot
     order, every chunk whose predecessors are all done, once ``write_every_rows`` rows have
     accumulated (``flush()`` writes the rest of the prefix). ``put(i, None)`` says the
@@ -197,6 +199,9 @@ class OrderedWriter:
     written), so a missing piece never becomes a hole that a resume would skip. Holes
     found between consecutive candles are recorded in ``gaps``. Writes are serialised and
     run in a worker thread so the event loop keeps requests flowing.
+
+    With ``reverse=True`` (a backfill) slot 0 is the newest window and "prefix" means the
+    run of windows adjacent to the stored history, growing backwards in time.
     """
 
     def __init__(self, store: Any, pair: str, timeframe: str, write_every_rows: int,
