@@ -168,9 +168,10 @@ def backtest(positions, returns=None, commission: float = 2e-5,
         if close.shape != (pos.shape[0] + 1, pos.shape[1]):
             raise ValueError(f"close must have one more bar than positions, i.e. shape "
                              f"{(pos.shape[0] + 1, pos.shape[1])}, got {close.shape}")
-        if returns is None:
+        close = np.array(close.T, order="C", copy=True)  # private pair-major (P, T + 1)
+        if returns is None:  # derived in pair-major memory: no transpose needed later
             with np.errstate(divide="ignore", invalid="ignore"):
-                returns = close[1:] / close[:-1] - 1.0
+                returns = (close[:, 1:] / close[:, :-1] - 1.0).T
     if returns is None:
         raise ValueError("backtest needs returns (or close prices)")
     ret = _as_2d("returns", returns, np.float64)
@@ -351,10 +352,9 @@ def _equity_from_returns(ret_pm: np.ndarray, f: float, sg: _Segments) -> np.ndar
     return _equity_pm(price, p_entry, p_end, f, sg)
 
 
-def _equity_from_close(close: np.ndarray, f: float, sg: _Segments,
+def _equity_from_close(close_pm: np.ndarray, f: float, sg: _Segments,
                        pos_pm: np.ndarray) -> np.ndarray:
-    """Pair-major (P, T) equity from close prices (T + 1, P)."""
-    close_pm = np.array(close.T, order="C", copy=True)   # (P, T + 1)
+    """Pair-major (P, T) equity from pair-major close prices (P, T + 1) (overwritten)."""
     if not (np.isfinite(close_pm.sum()) and close_pm.min(initial=1.0) > 0):
         bad = ~(np.isfinite(close_pm) & (close_pm > 0))
         held = sg.d != 0

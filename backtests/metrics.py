@@ -19,6 +19,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from backtests.engine import scan_bars
+
 if TYPE_CHECKING:
     from backtests.engine import BacktestResult
 
@@ -64,7 +66,7 @@ def _max_drawdown_additive(cum: np.ndarray) -> np.ndarray:
     if len(cum) == 0:
         return np.zeros(cum.shape[1:])
     peak = np.maximum(cum, 0.0)
-    np.maximum.accumulate(peak, axis=0, out=peak)
+    scan_bars(np.maximum, peak)
     peak -= cum
     return peak.max(axis=0)
 
@@ -74,7 +76,7 @@ def _max_drawdown_relative(equity: np.ndarray) -> np.ndarray:
     if len(equity) == 0:
         return np.zeros(equity.shape[1:])
     peak = np.maximum(equity, 1.0)
-    np.maximum.accumulate(peak, axis=0, out=peak)
+    scan_bars(np.maximum, peak)
     np.divide(equity, peak, out=peak)
     return 1.0 - peak.min(axis=0)
 
@@ -83,7 +85,8 @@ def _return_stats(pnl: np.ndarray, cum: np.ndarray, mask: np.ndarray | None,
                   ppy: float) -> dict[str, np.ndarray]:
     """Return statistics of (T, K) per-bar PnL over the bars where ``mask`` (None: all);
     ``pnl`` must be 0 outside the mask, ``cum`` its cumulative sum."""
-    n = np.full(pnl.shape[1], pnl.shape[0]) if mask is None else np.count_nonzero(mask, axis=0)
+    n = (np.full(pnl.shape[1], pnl.shape[0]) if mask is None
+         else np.count_nonzero(mask.T, axis=1))
     total = pnl.sum(axis=0)
     mean = _safe_div(total, n)
     dev = pnl - np.nan_to_num(mean)
@@ -108,25 +111,29 @@ def _return_stats(pnl: np.ndarray, cum: np.ndarray, mask: np.ndarray | None,
 
 
 def _position_counts(pos: np.ndarray, ret: np.ndarray, mask: np.ndarray) -> dict:
-    """Counts per pair (summable over pairs) from (T, K) int8 positions."""
+    """Counts per pair (summable over pairs) from pair-major (K, T) int8 positions, returns
+    and mask (rows contiguous: counting along them is fast)."""
     prev = np.zeros_like(pos)
-    prev[1:] = pos[:-1]
+    prev[:, 1:] = pos[:, :-1]
     step = np.abs(pos - prev)                 # 0, 1 or 2 units traded
     change = step != 0
     long, short = pos > 0, pos < 0
     win = (long & (ret > 0)) | (short & (ret < 0))
     in_mkt = long | short
-    cnt = np.count_nonzero
+
+    def cnt(a):
+        return np.count_nonzero(a, axis=1)
+
     return {
-        "n_trades": cnt(change, axis=0),
-        "n_reversals": cnt(step == 2, axis=0),
-        "turnover": cnt(step == 1, axis=0) + 2 * cnt(step == 2, axis=0),
-        "in_market": cnt(in_mkt, axis=0),
-        "long": cnt(long, axis=0),
-        "short": cnt(short, axis=0),
-        "hits": cnt(win, axis=0),
-        "runs": cnt(change & in_mkt, axis=0),
-        "bars": cnt(mask, axis=0),
+        "n_trades": cnt(change),
+        "n_reversals": cnt(step == 2),
+        "turnover": cnt(step == 1) + 2 * cnt(step == 2),
+        "in_market": cnt(in_mkt),
+        "long": cnt(long),
+        "short": cnt(short),
+        "hits": cnt(win),
+        "runs": cnt(change & in_mkt),
+        "bars": cnt(mask),
     }
 
 
@@ -159,11 +166,12 @@ def compute_metrics(res: BacktestResult) -> dict:
     A pair's bars are its available bars plus any bar where it paid commission (a position
     forced closed when the pair stops trading), so per-pair totals add up to the overall."""
     ppy = res.periods_per_year
-    pos = res.positions
+    pos = np.ascontiguousarray(res.positions.T)      # pair-major (P, T)
     prev = np.zeros_like(pos)
-    prev[1:] = pos[:-1]
-    mask = res.available | (pos != prev)
-    counts = _position_counts(pos, res.returns, mask)
+    prev[:, 1:] = pos[:, :-1]
+    mask_pm = np.ascontiguousarray(res.available.T) | (pos != prev)
+    counts = _position_counts(pos, np.ascontiguousarray(res.returns.T), mask_pm)
+    mask = mask_pm.T
     # Per pair.
     per = _return_stats(res.pnl, res.cum_pnl, mask, ppy)
     per.update(_position_stats(counts))
