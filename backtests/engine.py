@@ -1,5 +1,6 @@
 """Vectorised backtester: the paper's Eq. 6 PnL and a compounded equity curve from
-positions and returns shaped (bars, pairs). No Python loop over bars or pairs.
+positions and returns shaped (bars, pairs). No Python loop over bars (nor over pairs, but
+for the rare account a short wipes out).
 
 Timing: ``returns[t]`` is the return earned by holding ``positions[t]`` (p_{t+1} =
 C_{t+1}/C_t - 1 in DESIGN.md's convention; the caller aligns once, the engine never
