@@ -41,8 +41,8 @@ class NonFiniteLossError(FloatingPointError):
 
 
 def seed_everything(seed: int) -> None:
-    """Seed torch's global RNG (weight initialisation, dropout). Sampling, shuffling and the
-    envs have generators of their own, seeded from the same integer."""
+    """Seed torch's global RNG (weight initialisation). Sampling, shuffling, dropout masks
+    and the envs have generators of their own, seeded from the same integer."""
     torch.manual_seed(seed)
 
 
@@ -99,6 +99,9 @@ class RecurrentPPO:
         self.optimizer = opt_class(params, lr=config.lr)
         self.generator = torch.Generator().manual_seed(config.seed)  # action sampling
         self.np_rng = np.random.default_rng([config.seed, 7])  # minibatch shuffling
+        self.dropout_rng = np.random.default_rng([config.seed, 11])  # dropout masks
+        self.actor.set_dropout_rng(self.dropout_rng)
+        self.critic.set_dropout_rng(self.dropout_rng)
         self.worker = RolloutWorker(env, self.actor, self.critic, adapter)
         self.adapter = adapter
         self.epoch = 0  # epochs completed
@@ -234,6 +237,7 @@ class RecurrentPPO:
             "optimizer": self.optimizer.state_dict(),
             "torch_rng": torch.get_rng_state(), "sample_rng": self.generator.get_state(),
             "numpy_rng": json.dumps(self.np_rng.bit_generator.state),
+            "dropout_rng": json.dumps(self.dropout_rng.bit_generator.state),
         }
         if not self.config.reset_each_epoch and self.worker.obs is not None:
             env = self.worker.env
@@ -258,6 +262,8 @@ class RecurrentPPO:
         torch.set_rng_state(state["torch_rng"])
         self.generator.set_state(state["sample_rng"])
         self.np_rng.bit_generator.state = json.loads(state["numpy_rng"])
+        if "dropout_rng" in state:
+            self.dropout_rng.bit_generator.state = json.loads(state["dropout_rng"])
         if "carry" in state:
             carry = state["carry"]
             self.worker.env.set_state(carry["env"])

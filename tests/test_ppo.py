@@ -75,6 +75,13 @@ def test_dropout_on_in_update_off_in_rollout(monkeypatch):
     assert {m for kind, m in seen if kind == "seq"} == {True}
     dropouts = [m for m in ppo.actor.modules() if isinstance(m, torch.nn.Dropout)]
     assert [d.p for d in dropouts] == [0.2, 0.2]
+    # Train mode really drops (seeded masks, keep rate 0.8, rescaled); eval mode does not.
+    x = torch.ones(2000, 32)
+    dropouts[0].train()
+    y = dropouts[0](x)
+    assert abs(float((y > 0).float().mean()) - 0.8) < 0.01 and float(y.max()) == 1.25
+    dropouts[0].eval()
+    assert torch.equal(dropouts[0](x), x)
 
 
 def _cartpole_eval(ppo: RecurrentPPO, n: int = 8, seed: int = 123) -> float:
