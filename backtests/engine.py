@@ -387,9 +387,12 @@ def _equity_pm(price_next: np.ndarray, p_entry: np.ndarray, p_end: np.ndarray, f
                                               f * np.abs(x)))
     kept = 1.0 - phi
     value = _value_before(kept * (1.0 - y + y * rho), sg) * kept
+    # One repeat of (units, cash) pairs: cheaper than two repeats.
+    per_bar = np.repeat(np.stack([value * y / p_entry, value * (1.0 - y)], axis=1),
+                        sg.length, axis=0)
     equity = price_next
-    equity *= np.repeat(value * y / p_entry, sg.length).reshape(p, t)
-    equity += np.repeat(value * (1.0 - y), sg.length).reshape(p, t)
+    equity *= per_bar[:, 0].reshape(p, t)
+    equity += per_bar[:, 1].reshape(p, t)
     if equity.min(initial=1.0) <= 0:
         # Bust (a short wiped the account out): the account stays at 0 from then on.
         equity[np.logical_or.accumulate(equity <= 0, axis=1)] = 0.0
