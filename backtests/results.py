@@ -123,8 +123,10 @@ class ResultFolder:
         return self.metrics["meta"]
 
     def wide(self, column: str = "cum_pnl") -> pd.DataFrame:
-        """One curve column as (timestamp x pair)."""
-        return self.curves.pivot(index="timestamp", columns="pair", values=column)
+        """One curve column as (timestamp x pair), pairs in the backtest's order."""
+        df = self.curves.pivot(index="timestamp", columns="pair", values=column)
+        order = [p for p in self.meta.get("pairs", []) if p in df.columns]
+        return df[order + [p for p in df.columns if p not in order]]
 
 
 def read_result(path: str | Path) -> ResultFolder:

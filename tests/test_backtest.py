@@ -210,7 +210,10 @@ def test_bad_input_is_rejected():
 
 
 def test_result_folder_roundtrip(tmp_path):
-    panel = random_panel(120, 3, seed=2, listing=(0, 30, 0))
+    from dataclasses import replace
+
+    panel = replace(random_panel(120, 3, seed=2, listing=(0, 30, 0)),
+                    pairs=("ZZ/USDT", "AA/USDT", "MM/USDT"))   # not in sorted order
     part = panel.split("test")
     pos = _random_paths(part.n_bars, 3, 2)
     res = backtest_panel(panel, pos, "test")
@@ -221,7 +224,8 @@ def test_result_folder_roundtrip(tmp_path):
     assert doc["meta"]["panel_fingerprint"] == panel.fingerprint()
     assert back.metrics["overall"]["total_pnl"] == pytest.approx(res.total)
     wide = back.wide("cum_pnl")
-    np.testing.assert_allclose(wide[list(panel.pairs)].to_numpy(), res.cum_pnl)
+    assert list(wide.columns) == list(panel.pairs)      # the panel's order, not sorted
+    np.testing.assert_allclose(wide.to_numpy(), res.cum_pnl)
     np.testing.assert_allclose(back.portfolio["cum_pnl"], res.portfolio_cum_pnl)
     assert set(back.curves.columns) >= {"timestamp", "pair", "position", "pnl", "equity"}
     # Rewriting replaces the files and leaves no temp files behind.
