@@ -252,7 +252,7 @@ class TradingVectorEnv(VectorEnv):
         target = target * m.avail_flat[flat]                 # forced flat where unavailable
         reward = target * m.ret_flat[flat] - np.abs(target - self._pos) * self._c
         bar_taken = self._bar + m.offset
-        pair_taken = self._pair
+        pair_taken = self._pair.copy()  # info arrays are the caller's to keep
         self._pos = target
         self._bar = self._bar + 1
         self._t = self._t + 1
