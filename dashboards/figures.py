@@ -1,0 +1,291 @@
+"""Plotly figures of an experiment, built from plain arrays (no file reading here; see
+:mod:`dashboards.run_page` for that).
+
+Long curves are decimated with :func:`dashboards.page.downsample` (min/max per bucket) and
+drawn with WebGL ``scattergl``; float curves are stored as float32, time axes as epoch
+milliseconds (float64: float32 cannot hold milliseconds since 1970). Bands of mean +- std
+use SVG ``scatter`` fills on a few hundred points.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import plotly.graph_objects as go
+from plotly.subplots import make_subplots
+
+from dashboards.page import downsample, epoch_ms
+
+PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b")
+MAX_POINTS = 1500  # per long curve on the page; the result files keep every bar
+
+
+def method_color(i: int) -> str:
+    return PALETTE[i % len(PALETTE)]
+
+
+def _rgba(hex_color: str, alpha: float) -> str:
+    h = hex_color.lstrip("#")
+    r, g, b = (int(h[i:i + 2], 16) for i in (0, 2, 4))
+    return f"rgba({r},{g},{b},{alpha})"
+
+
+def _f32(a) -> np.ndarray:
+    return np.asarray(a, dtype=np.float32)
+
+
+def _layout(fig: go.Figure, height: int, **kw) -> go.Figure:
+    layout = {"template": "plotly_white", "height": height, "hovermode": "x unified",
+              "margin": {"l": 60, "r": 20, "t": 40, "b": 40},
+              "legend": {"orientation": "h", "y": -0.22, "yanchor": "top"}}
+    fig.update_layout(**{**layout, **kw})
+    return fig
+
+
+def band(x, mean, std, color: str, name: str, legendgroup: str, row=None, col=None,
+         fig: go.Figure | None = None, showlegend: bool = True) -> list[go.Scatter]:
+    """Mean line plus a shaded mean +- std band (std None/NaN: line only)."""
+    x = np.asarray(x)
+    mean = np.asarray(mean, np.float64)
+    traces = []
+    std = None if std is None else np.asarray(std, np.float64)
+    if std is not None and np.isfinite(std).any():
+        s = np.nan_to_num(std)
+        traces.append(go.Scatter(x=x, y=_f32(mean + s), mode="lines", line={"width": 0},
+                                 hoverinfo="skip", showlegend=False, legendgroup=legendgroup))
+        traces.append(go.Scatter(x=x, y=_f32(mean - s), mode="lines", line={"width": 0},
+                                 fill="tonexty", fillcolor=_rgba(color, 0.18),
+                                 hoverinfo="skip", showlegend=False, legendgroup=legendgroup))
+    traces.append(go.Scatter(x=x, y=_f32(mean), mode="lines+markers" if len(x) < 60
+                             else "lines", name=name, line={"color": color},
+                             legendgroup=legendgroup, showlegend=showlegend))
+    if fig is not None:
+        for t in traces:
+            fig.add_trace(t, row=row, col=col)
+    return traces
+
+
+def _split_marker(fig: go.Figure, split_ms: float | None, rows: Sequence[int] = (1,)) -> None:
+    if split_ms is None:
+        return
+    for r in rows:
+        fig.add_vline(x=split_ms, line={"dash": "dash", "color": "#555"}, row=r, col=1)
+    fig.add_annotation(x=split_ms, y=1.0, yref="paper", text="train | test", showarrow=False,
+                       xanchor="center", yanchor="bottom", font={"size": 11})
+
+
+def cum_pnl_figure(curves: dict, pairs: Sequence[str], split_ms: float | None,
+                   max_points: int = MAX_POINTS) -> go.Figure:
+    """Cumulative Eq. 6 PnL of every method, train then test (each split starts at 0).
+
+    ``curves[method] = {"color": str, "splits": {split: {"t": (T,) datetime64,
+    "mean": (T, P) seed-mean cumulative PnL per pair, "sum_std": (T,) std across seeds
+    of the pair-summed curve or None}}}``. Summed curves are shown; per-pair curves are in
+    the legend (click to show)."""
+    fig = go.Figure()
+    for method, spec in curves.items():
+        color = spec["color"]
+        for si, c in enumerate(spec["splits"].values()):
+            x = epoch_ms(c["t"])
+            total = c["mean"].sum(axis=1)
+            if c.get("sum_std") is not None and np.isfinite(c["sum_std"]).any():
+                xb, _ = downsample(x, total, 400)
+                idx = np.searchsorted(x, xb)
+                hi = (total + c["sum_std"])[idx]
+                lo = (total - c["sum_std"])[idx]
+                fig.add_trace(go.Scatter(x=xb, y=_f32(hi), mode="lines", line={"width": 0},
+                                         hoverinfo="skip", showlegend=False,
+                                         legendgroup=method))
+                fig.add_trace(go.Scatter(x=xb, y=_f32(lo), mode="lines", line={"width": 0},
+                                         fill="tonexty", fillcolor=_rgba(color, 0.15),
+                                         hoverinfo="skip", showlegend=False,
+                                         legendgroup=method))
+            xs, ys = downsample(x, total, max_points)
+            fig.add_trace(go.Scattergl(x=xs, y=_f32(ys), mode="lines", line={"color": color},
+                                       name=f"{method}: all pairs", legendgroup=method,
+                                       showlegend=si == 0))
+            for pi, pair in enumerate(pairs):
+                xs, ys = downsample(x, c["mean"][:, pi], max_points)
+                fig.add_trace(go.Scattergl(
+                    x=xs, y=_f32(ys), mode="lines", name=f"{method}: {pair}",
+                    line={"color": color, "width": 1, "dash": "dot"}, opacity=0.7,
+                    legendgroup=f"{method}/{pair}", showlegend=si == 0,
+                    visible="legendonly"))
+    _layout(fig, 480, xaxis={"type": "date", "title": "bar open time (UTC)"},
+            yaxis={"title": "cumulative PnL (Eq. 6, sum over pairs)"})
+    _split_marker(fig, split_ms)
+    return fig
+
+
+def _step_points(x: np.ndarray, pos: np.ndarray, max_points: int):
+    """A position series as its change points (exact step curve) when few enough, else
+    min/max decimation (the envelope of the positions)."""
+    if len(pos) == 0:
+        return x, pos
+    change = np.flatnonzero(np.diff(pos) != 0) + 1
+    keep = np.unique(np.concatenate([[0], change - 1, change, [len(pos) - 1]]))
+    if len(keep) <= max_points:
+        return x[keep], pos[keep]
+    return downsample(x, pos.astype(np.float32), max_points)
+
+
+def positions_figure(t, close: np.ndarray, pairs: Sequence[str], positions: dict,
+                     split_ms: float | None, max_points: int = MAX_POINTS) -> go.Figure:
+    """Price (top) and the agents' positions (bottom) of one pair at a time, chosen with a
+    dropdown. ``close`` (T, P); ``positions[method] = {"color", "pos": (T, P) int8, "label"}``
+    on the same bars."""
+    fig = make_subplots(rows=2, cols=1, shared_xaxes=True, row_heights=[0.65, 0.35],
+                        vertical_spacing=0.04)
+    x = epoch_ms(t)
+    owner = []  # pair index of every trace
+    for pi, pair in enumerate(pairs):
+        ok = np.isfinite(close[:, pi])
+        xs, ys = downsample(x[ok], close[ok, pi], max_points)
+        fig.add_trace(go.Scattergl(x=xs, y=_f32(ys), mode="lines", name=f"{pair} close",
+                                   line={"color": "#444", "width": 1}, visible=pi == 0),
+                      row=1, col=1)
+        owner.append(pi)
+        for mi, (method, spec) in enumerate(positions.items()):
+            offset = 0.06 * mi  # keep overlapping step lines apart
+            xs, ps = _step_points(x, spec["pos"][:, pi], max_points)
+            fig.add_trace(go.Scattergl(
+                x=xs, y=_f32(ps * (1 - offset)), mode="lines", line={"shape": "hv",
+                                                                     "color": spec["color"],
+                                                                     "width": 1},
+                name=f"{method} position ({spec.get('label', '')})", visible=pi == 0),
+                row=2, col=1)
+            owner.append(pi)
+    owner = np.asarray(owner)
+    buttons = [{"label": pair, "method": "update",
+                "args": [{"visible": (owner == pi).tolist()},
+                         {"title.text": f"{pair}: price and positions"}]}
+               for pi, pair in enumerate(pairs)]
+    _layout(fig, 560, title={"text": f"{pairs[0]}: price and positions" if pairs else ""},
+            updatemenus=[{"buttons": buttons, "direction": "down", "x": 1.0, "y": 1.12,
+                          "xanchor": "right", "yanchor": "bottom", "showactive": True}])
+    fig.update_xaxes(type="date")
+    fig.update_yaxes(title_text="close", row=1, col=1)
+    fig.update_yaxes(title_text="position", tickvals=[-1, 0, 1],
+                     ticktext=["short", "flat", "long"], range=[-1.25, 1.25], row=2, col=1)
+    _split_marker(fig, split_ms, rows=(1, 2))
+    return fig
+
+
+def shift_figure(summary: dict, colors: dict[str, str]) -> go.Figure:
+    """Fig. 1: mean +- std across seeds of the pair-summed PnL per shift, (a) test and
+    (b) train, per method, with buy-and-hold as a reference."""
+    shifts = np.asarray(summary["shifts"], np.float64)
+    fig = make_subplots(rows=1, cols=2, subplot_titles=(
+        "(a) test period", "(b) train period"), horizontal_spacing=0.08)
+    for col, split in ((1, "test"), (2, "train")):
+        for m in summary["methods"].values():
+            mean = np.array([np.nan if v is None else v for v in m[split]["mean"]])
+            std = np.array([np.nan if v is None else v for v in m[split]["std"]])
+            band(shifts, mean, std, colors[m["method"]], m["method"], m["method"],
+                 row=1, col=col, fig=fig, showlegend=col == 1)
+        for name, ref in summary.get("baselines", {}).items():
+            vals = np.array([np.nan if v is None else v for v in ref[split]])
+            fig.add_trace(go.Scatter(x=shifts, y=_f32(vals), mode="lines",
+                                     name=name.replace("_", "-"), legendgroup=name,
+                                     showlegend=col == 1,
+                                     line={"color": "#888", "dash": "dash"}), row=1, col=col)
+    _layout(fig, 420, hovermode="x")
+    fig.update_xaxes(title_text="shift of the hourly bars (minutes)", dtick=5)
+    fig.update_yaxes(title_text="PnL (sum over pairs)", row=1, col=1)
+    return fig
+
+
+def stability_figure(summary: dict, colors: dict[str, str]) -> go.Figure:
+    """Spread of PnL across shifts per method: per seed, the std and the range (max - min)
+    of its PnL over the shifts; bars = mean over seeds, whiskers = std over seeds, dots =
+    the seeds."""
+    fig = make_subplots(rows=1, cols=2, subplot_titles=(
+        "std of PnL across shifts", "range (max - min) of PnL across shifts"))
+    for col, key in ((1, "per_seed_std"), (2, "per_seed_range")):
+        for m in summary["methods"].values():
+            xs, ys, err = [], [], []
+            for split in ("test", "train"):
+                v = np.array([np.nan if x is None else x for x in m[split]["stability"][key]])
+                xs.append(split)
+                ys.append(float(np.nanmean(v)) if np.isfinite(v).any() else np.nan)
+                err.append(float(np.nanstd(v, ddof=1)) if np.isfinite(v).sum() > 1 else 0.0)
+            c = colors[m["method"]]
+            fig.add_trace(go.Bar(x=xs, y=ys, name=m["method"], marker_color=_rgba(c, 0.7),
+                                 error_y={"type": "data", "array": err}, legendgroup=m["method"],
+                                 showlegend=col == 1), row=1, col=col)
+    _layout(fig, 380, barmode="group", hovermode="closest")
+    fig.update_yaxes(title_text="PnL spread (lower = more robust)", row=1, col=1)
+    return fig
+
+
+TRAINING_PANELS = (("rollout_reward", "rollout reward (PnL per env and rollout)"),
+                   ("policy_loss", "policy loss (clipped surrogate)"),
+                   ("value_loss", "value loss"),
+                   ("contractive", "contractive term L_c (Eq. 4)"),
+                   ("entropy", "policy entropy"),
+                   ("test_pnl", "deterministic test PnL (when evaluated)"))
+
+
+def training_figure(curves: dict, colors: dict[str, str]) -> go.Figure:
+    """Per-epoch training curves, mean +- std across seeds per method.
+    ``curves[method] = {metric: (epochs (E,), values (N_seeds, E))}``."""
+    present = [(k, t) for k, t in TRAINING_PANELS
+               if any(k in c and np.isfinite(c[k][1]).any() for c in curves.values())]
+    n = max(1, len(present))
+    rows = (n + 1) // 2
+    fig = make_subplots(rows=rows, cols=2, subplot_titles=[t for _, t in present],
+                        vertical_spacing=0.12 if rows > 1 else 0.1)
+    for i, (key, _) in enumerate(present):
+        r, c = i // 2 + 1, i % 2 + 1
+        for method, cur in curves.items():
+            if key not in cur:
+                continue
+            epochs, vals = cur[key]
+            ok = np.isfinite(vals).any(axis=0)
+            if not ok.any():
+                continue
+            with np.errstate(invalid="ignore"):
+                import warnings
+
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    mean = np.nanmean(vals[:, ok], axis=0)
+                    std = (np.nanstd(vals[:, ok], axis=0, ddof=1) if len(vals) > 1
+                           else None)
+            band(epochs[ok], mean, std, colors[method], method, method, row=r, col=c,
+                 fig=fig, showlegend=i == 0)
+    _layout(fig, 300 * rows, hovermode="x")
+    fig.update_xaxes(title_text="epoch")
+    return fig
+
+
+def cartpole_figure(rows: list[dict]) -> go.Figure:
+    """Fig. 2: mean +- std across seeds of the evaluation reward over env steps, (a)
+    normal and (b) noisy observations, per method. ``rows``: the CartPole grid's
+    ``evals.csv`` rows (method, noise, seed, env_steps, mean)."""
+    import pandas as pd
+
+    df = pd.DataFrame(rows)
+    df["noise"] = df["noise"].astype(str).str.lower().isin(("true", "1"))
+    noises = sorted(df["noise"].unique())
+    fig = make_subplots(rows=1, cols=len(noises), subplot_titles=[
+        "(b) noisy observations" if n else "(a) normal observations" for n in noises])
+    methods = sorted(df["method"].unique())
+    for col, noise in enumerate(noises, start=1):
+        sub = df[df["noise"] == noise]
+        for mi, method in enumerate(methods):
+            g = sub[sub["method"] == method].pivot_table(index="env_steps", columns="seed",
+                                                         values="mean")
+            if g.empty:
+                continue
+            vals = g.to_numpy().T
+            with np.errstate(invalid="ignore"):
+                mean = np.nanmean(vals, axis=0)
+                std = np.nanstd(vals, axis=0) if len(vals) > 1 else None
+            band(g.index.to_numpy(np.float64), mean, std, method_color(mi), method, method,
+                 row=1, col=col, fig=fig, showlegend=col == 1)
+    _layout(fig, 420, hovermode="x")
+    fig.update_xaxes(title_text="env steps")
+    fig.update_yaxes(title_text="episode reward (eval)", row=1, col=1)
+    return fig

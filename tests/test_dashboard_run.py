@@ -1,0 +1,83 @@
+"""The run dashboard: built from the result files of a real (tiny) experiment and of a real
+(tiny) CartPole grid, opened in headless Chromium (no JavaScript errors, every figure
+rendered), screenshot saved into the run folder."""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import asdict
+
+import pytest
+
+from backtests.experiment import DataSpec, ExperimentSpec, run_experiment
+from backtests.shift import run_shift_sweep
+from dashboards.browser import check_page, find_chromium, screenshot
+from dashboards.run_page import SCREENSHOT_NAME, build_dashboard
+
+needs_chromium = pytest.mark.skipif(find_chromium() is None,
+                                    reason="Chromium not installed (.ci/run installs it)")
+
+
+@pytest.fixture(scope="module")
+def experiment(tmp_path_factory):
+    from tests.test_experiment import tiny_config
+
+    root = tmp_path_factory.mktemp("dash") / "exp"
+    spec = ExperimentSpec(config=tiny_config(), lambdas=[0.0, 0.3], seeds=[0, 1], epochs=2,
+                          data=asdict(DataSpec(kind="synthetic", preset="tiny")))
+    run_experiment(spec, root, workers=1)
+    run_shift_sweep(root, [-10, -5, 0, 5, 10])
+    return root
+
+
+def _figure_json(html: str) -> list[dict]:
+    start = html.index("var figs = ") + len("var figs = ")
+    end = html.index(";\n  var done")
+    return json.loads(html[start:end])
+
+
+@needs_chromium
+def test_experiment_dashboard_renders_in_chromium(experiment):
+    page = build_dashboard(experiment)
+    assert page == experiment / "dashboard.html"
+    html = page.read_text()
+    assert "<script src=" not in html  # self-contained, offline
+    assert "SYNTHETIC data" in html
+    figs = _figure_json(html)
+    titles = re.findall(r"<h2>([^<]+)</h2>", html)
+    assert len(figs) == len(titles) == 7
+    assert "Temporal-shift robustness (Fig. 1)" in titles and "Training curves" in titles
+    # The price/positions dropdown lists every pair; the table shows the result files' values.
+    menu = figs[1]["fig"]["layout"]["updatemenus"][0]["buttons"]
+    assert [b["label"] for b in menu] == ["BTC/USDT", "ETH/USDT", "XRP/USDT", "ADA/USDT"]
+    table = json.loads((experiment / "table1.json").read_text())
+    m = table["methods"][1]["test_pnl"]
+    assert f"{m['mean']:.3f} ± {m['std']:.3f}" in json.dumps(figs[-1], ensure_ascii=False)
+    check = check_page(page)
+    assert check.ok, check
+    assert check.figures == 7
+    png = screenshot(page, experiment / SCREENSHOT_NAME, height=3600)
+    assert png.parent == experiment and png.stat().st_size > 50_000
+
+
+def test_dashboard_refuses_a_folder_that_is_not_a_result(tmp_path):
+    with pytest.raises(FileNotFoundError, match="neither an experiment folder"):
+        build_dashboard(tmp_path)
+    with pytest.raises(FileNotFoundError, match="not found"):
+        build_dashboard(tmp_path / "missing")
+
+
+@needs_chromium
+def test_cartpole_dashboard(tmp_path):
+    from backtests.cartpole import run_cartpole, write_summary
+
+    results = [run_cartpole(tmp_path / f"r{i}", lam=lam, seed=0, noise=noise, timesteps=512,
+                            eval_every=256, eval_episodes=2, ppo_passes=1)
+               for i, (lam, noise) in enumerate([(0.0, False), (0.3, True)])]
+    write_summary(tmp_path, results)
+    page = build_dashboard(tmp_path, tmp_path / "cp.html")
+    html = page.read_text()
+    assert "Fig. 2" in html and "(b) noisy observations" in html
+    check = check_page(page)
+    assert check.ok and check.figures == 2, check

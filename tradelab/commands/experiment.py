@@ -1,0 +1,334 @@
+"""`tradelab experiment` (Table I across seeds), `tradelab shift` (temporal-shift sweep),
+`tradelab dashboard` (self-contained HTML page) and `tradelab demo` (all of it, offline)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import typer
+
+# The demo's training budget (everything else: the shipped paper config). The paper's
+# lr 5e-5 over 2000 epochs is hours of CPU; lr 2e-3 with 16 envs x 128 bars learns the
+# synthetic market's planted momentum in a few dozen epochs (tests/test_ppo.py measures it).
+DEMO_PPO = {"n_envs": 16, "minibatch_envs": 8, "rollout_len": 128, "ppo_passes": 4,
+            "lr": 2e-3}
+DEMO_ENV = {"episode_length": 128}
+DEMO_EPOCHS = 30
+
+
+def _console():
+    from rich.console import Console
+
+    out = Console()
+    return out if out.is_terminal else Console(width=200)
+
+
+def _progress():
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+    )
+
+    from tradelab.logs import console
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console,
+                    transient=False)
+
+
+def _seeds(text: str) -> list[int]:
+    from tradelab.commands.cartpole import parse_seeds
+
+    return parse_seeds(text)
+
+
+def _lambdas(text: str) -> list[float]:
+    from tradelab.commands.cartpole import parse_lambdas
+
+    return parse_lambdas(text)
+
+
+def _data_spec(features: Path | None, synthetic: str | None, synth_seed: int) -> dict:
+    from dataclasses import asdict
+
+    from backtests.experiment import DataSpec
+    from data_pipeline.panel import panel_path
+    from tradelab.errors import ConfigError
+    from tradelab.paths import default_features
+
+    if features is not None and synthetic is not None:
+        raise ConfigError("give either --features DIR or --synthetic PRESET, not both")
+    if synthetic is not None:
+        from data_pipeline.synthetic import PRESETS
+
+        if synthetic not in PRESETS:
+            raise ConfigError(f"--synthetic {synthetic!r}: use one of {', '.join(PRESETS)}")
+        return asdict(DataSpec(kind="synthetic", preset=synthetic, seed=synth_seed))
+    feat = features if features is not None else default_features()
+    if not panel_path(feat).exists():
+        raise FileNotFoundError(
+            f"no market panel at {panel_path(feat)}: build one (`tradelab data synth` then "
+            "`tradelab data build --all-shifts`), point --features at it, or run on the "
+            "synthetic market with --synthetic demo")
+    return asdict(DataSpec(kind="features", features=str(feat.resolve())))
+
+
+def _train_config(config: Path | None, demo: bool = False) -> dict:
+    import dataclasses
+
+    from strategies.ppo_config import load_train_config
+
+    cfg = load_train_config(config)
+    if demo:
+        cfg = dataclasses.replace(
+            cfg, ppo=dataclasses.replace(cfg.ppo, **DEMO_PPO),
+            env=dataclasses.replace(cfg.env, **DEMO_ENV),
+            run=dataclasses.replace(cfg.run, eval_every=0, checkpoint_every=10))
+    return cfg.to_dict()
+
+
+def _run_grid(spec, out: Path, engine: str, workers: int | None, address: str | None):
+    import torch
+
+    from backtests.experiment import run_experiment
+    from tradelab.logs import console
+
+    torch.set_num_threads(1)
+    n = len(spec.lambdas) * len(spec.seeds)
+    epochs = spec.epochs or spec.config["ppo"]["epochs"]
+    console.print(f"experiment: {n} runs (lambdas {spec.lambdas} x seeds {spec.seeds}), "
+                  f"{epochs} epochs each, engine {engine} -> {out}")
+    with _progress() as bar:
+        task = bar.add_task("runs", total=n, info="")
+        finished = {"n": 0}
+
+        def on_done(job, result):
+            r = result["result"]
+            finished["n"] += 1
+            bar.update(task, completed=finished["n"],
+                       info=f"{job.name}: train {r['train_pnl']:+.3f} test "
+                            f"{r['test_pnl']:+.3f}" if r.get("test_pnl") is not None
+                            else job.name)
+
+        from tradelab.runner import is_done
+
+        bar.update(task, completed=sum(is_done(out / "runs", j) for j in spec.jobs()))
+        finished["n"] = int(bar.tasks[0].completed)
+        return run_experiment(spec, out, engine=engine, workers=workers, address=address,
+                              on_done=on_done)
+
+
+def _print_table(table: dict, out: Path, synthetic: bool) -> None:
+    from rich.table import Table
+
+    from dashboards.run_page import _fmt
+
+    t = Table(title=("SYNTHETIC data - " if synthetic else "") + "Table I: PnL across seeds")
+    for col in ("method", "seeds", "train PnL", "test PnL", "test Sharpe", "test max DD",
+                "test trades", "test flip rate"):
+        t.add_column(col, justify="left" if col == "method" else "right")
+    for m in table["methods"]:
+        s = m["test"]
+        t.add_row(m["method"], str(len(m["seeds"])), _fmt(m["train_pnl"]), _fmt(m["test_pnl"]),
+                  _fmt(s["sharpe"], 2), _fmt(s["max_drawdown"]), _fmt(s["n_trades"], 0),
+                  _fmt(s["flip_rate"], 4))
+    con = _console()
+    con.print(t)
+    for c in table["comparisons"]:
+        w, bs = c["welch"], c["bootstrap"]
+        p = "n/a (needs >= 2 seeds)" if w["p_value"] is None else f"{w['p_value']:.3g}"
+        ci = "n/a" if bs["low"] is None else f"[{bs['low']:+.3f}, {bs['high']:+.3f}]"
+        diff = "n/a" if c["diff_of_means"] is None else f"{c['diff_of_means']:+.3f}"
+        con.print(f"test PnL {c['method']} - {c['baseline']}: {diff}; Welch p = {p}; 95% "
+                  f"bootstrap {ci}")
+    con.print(f"table: {out / 'table1.md'} and {out / 'table1.json'}")
+
+
+def experiment_command(
+    config: Path | None = typer.Option(None, "--config", help="TOML training config "
+                                       "(default: the shipped paper config)."),
+    seeds: str = typer.Option("0-4", "--seeds", help="Seeds: a range 0-4 or a list 0,1,2."),
+    lambdas: str = typer.Option("0,0.3", "--lambdas", help="Contractive weights; 0 = "
+                                "baseline PPO."),
+    epochs: int | None = typer.Option(None, "--epochs", min=1, help="Epochs per run "
+                                      "(default: the config's, paper 2000)."),
+    features: Path | None = typer.Option(None, "--features", help="Folder of built panels "
+                                         "(default: $TRADELAB_DATA/features)."),
+    synthetic: str | None = typer.Option(None, "--synthetic", help="Run on the synthetic "
+                                         "market instead: tiny, small, demo or full."),
+    synth_seed: int = typer.Option(0, "--synthetic-seed", help="Seed of the synthetic "
+                                   "market."),
+    engine: str = typer.Option("local", "--engine", help="local (process pool) or ray."),
+    address: str | None = typer.Option(None, "--address", help="Ray cluster address "
+                                       "(default: a local Ray instance)."),
+    workers: int | None = typer.Option(None, "--workers", min=1, help="Local processes "
+                                       "(default: all cores)."),
+    out: Path = typer.Option(Path("runs/experiment"), "--out", help="Experiment folder; "
+                             "rerun with the same options to resume."),
+) -> None:
+    """Train every (lambda, seed), backtest train and test, write Table I (resumable)."""
+    from backtests.experiment import ExperimentSpec
+    from tradelab.errors import ConfigError
+
+    if engine not in ("local", "ray"):
+        raise ConfigError(f"--engine {engine!r}: use local or ray")
+    data = _data_spec(features, synthetic, synth_seed)
+    spec = ExperimentSpec(config=_train_config(config), lambdas=_lambdas(lambdas),
+                          seeds=_seeds(seeds), epochs=epochs, data=data)
+    table = _run_grid(spec, out, engine, workers, address)
+    _print_table(table, out, data["kind"] == "synthetic")
+    _console().print(f"next: tradelab shift --run {out}; tradelab dashboard {out}")
+
+
+def _print_shift(summary: dict, out: Path) -> None:
+    from rich.table import Table
+
+    t = Table(title=("SYNTHETIC data - " if summary.get("synthetic") else "")
+              + f"shift sweep {summary['shifts'][0]:+d}..{summary['shifts'][-1]:+d} min")
+    for col in ("method", "split", "mean PnL over shifts", "std across shifts",
+                "range across shifts"):
+        t.add_column(col, justify="left" if col in ("method", "split") else "right")
+    from dashboards.run_page import _stability_rows
+
+    for row in _stability_rows(summary):
+        t.add_row(*row.values())
+    con = _console()
+    con.print(t)
+    con.print(f"sweep: {out / 'shift.json'}, {out / 'shift_pnl.parquet'}, {out / 'shift.md'}")
+
+
+def _sweep(run: Path, shifts: str, period: str | None) -> dict:
+    from backtests.shift import SHIFT_DIR, parse_range, run_shift_sweep
+    from tradelab.logs import console
+
+    ks = parse_range(shifts)
+    t0 = time.perf_counter()
+    with _progress() as bar:
+        task = bar.add_task(f"shift sweep ({len(ks)} shifts, batched)", total=None, info="")
+
+        def progress(i, n, name):
+            bar.update(task, total=n, completed=i, info=name)
+
+        summary = run_shift_sweep(run, ks, period, progress=progress)
+    console.print(f"shift sweep done in {time.perf_counter() - t0:.1f} s")
+    _print_shift(summary, run / SHIFT_DIR)
+    return summary
+
+
+def shift_command(
+    run: Path = typer.Option(Path("runs/experiment"), "--run", help="Experiment folder."),
+    shifts: str = typer.Option("-15..15", "--shifts", help="Shifts in minutes: LOW..HIGH, "
+                               "LOW..HIGH:STEP or a list."),
+    period: str | None = typer.Option(None, "--period", help="Only bars opening in "
+                                      "START..END (UTC dates), e.g. 2021-03-15..2021-06-01."),
+) -> None:
+    """Evaluate the trained agents on bars shifted by k minutes (no retraining): Fig. 1."""
+    _sweep(run, shifts, period)
+    _console().print(f"next: tradelab dashboard {run}")
+
+
+def _dashboard(run_dir: Path, out: Path | None, check: bool) -> Path:
+    from dashboards.run_page import SCREENSHOT_NAME, build_dashboard
+
+    page = build_dashboard(run_dir, out)
+    con = _console()
+    con.print(f"dashboard: {page.resolve()} ({page.stat().st_size / 1e6:.1f} MB, "
+              "self-contained, works offline)")
+    if check:
+        from dashboards.browser import check_page, screenshot
+
+        result = check_page(page)
+        if not result.ok:
+            con.print(f"[bold red]page check failed:[/] {result.rendered}/{result.figures} "
+                      f"figures rendered, errors: {result.errors or 'none'}")
+            raise typer.Exit(1)
+        png = screenshot(page, Path(run_dir) / SCREENSHOT_NAME)
+        con.print(f"checked in headless Chromium: {result.figures} figures rendered, no "
+                  f"JavaScript errors; screenshot {png}")
+    return page
+
+
+def dashboard_command(
+    run_dir: Path = typer.Argument(..., help="Experiment (or CartPole grid) folder."),
+    out: Path | None = typer.Option(None, "--out", help="HTML file (default: "
+                                    "RUN_DIR/dashboard.html)."),
+    check: bool = typer.Option(False, "--check", help="Open the page in headless Chromium: "
+                               "fail on JavaScript errors, save RUN_DIR/dashboard.png."),
+) -> None:
+    """Write the interactive HTML page of a result folder (from result files only)."""
+    _dashboard(run_dir, out, check)
+
+
+def _demo_features(out: Path, data: dict, shifts: list[int]) -> Path:
+    """All shifted panels of the synthetic market into ``out`` (the `data build` layout)."""
+    from backtests.shift import shifted_panels
+    from data_pipeline.panel import panel_path
+
+    for k, panel in shifted_panels(data, shifts).items():
+        panel.save(panel_path(out, panel.timeframe, k))
+    return out
+
+
+def demo_command(
+    out: Path = typer.Option(Path("runs/demo"), "--out", help="Demo folder."),
+    preset: str = typer.Option("demo", "--preset", help="Synthetic market: demo (6 pairs, "
+                               "9 months) or tiny (4 pairs, 60 days)."),
+    seeds: str = typer.Option("0,1", "--seeds", help="Training seeds per method."),
+    epochs: int = typer.Option(DEMO_EPOCHS, "--epochs", min=1, help="Epochs per run."),
+    shifts: str = typer.Option("-15..15", "--shifts", help="Shifts of the sweep (minutes)."),
+    workers: int | None = typer.Option(None, "--workers", min=1, help="Processes (default: "
+                                       "all cores)."),
+    check: bool = typer.Option(False, "--check", help="Check the page in headless Chromium "
+                               "and save a screenshot."),
+) -> None:
+    """The whole pipeline on the SYNTHETIC market, offline, in a few minutes.
+
+    Features, training of PPO-LSTM (lambda 0) and PPO-LSTM contractive (lambda 0.3),
+    backtests, the shift sweep and the dashboard."""
+    from dataclasses import asdict
+
+    from backtests.experiment import DataSpec, ExperimentSpec
+    from backtests.shift import parse_range
+    from tradelab.errors import ConfigError
+
+    if preset not in ("demo", "tiny", "small"):
+        raise ConfigError(f"--preset {preset!r}: the demo runs on tiny, small or demo")
+    t0 = time.perf_counter()
+    con = _console()
+    ks = parse_range(shifts)
+    con.print(f"[bold yellow]SYNTHETIC[/] demo on preset '{preset}': nothing is downloaded")
+    feat = out / "features"
+    synth = asdict(DataSpec(kind="synthetic", preset=preset))
+    from data_pipeline.panel import panel_path
+
+    if not all(panel_path(feat, "1h", k).exists() for k in sorted({0, *ks})):
+        t1 = time.perf_counter()
+        _demo_features(feat, synth, sorted({0, *ks}))
+        con.print(f"1. features: {len(set(ks) | {0})} shifted hourly panels from 1-minute "
+                  f"candles in {time.perf_counter() - t1:.1f} s -> {feat}")
+    else:
+        con.print(f"1. features: reusing {feat}")
+    data = asdict(DataSpec(kind="features", features=str(feat.resolve())))
+    spec = ExperimentSpec(config=_train_config(None, demo=True), lambdas=[0.0, 0.3],
+                          seeds=_seeds(seeds), epochs=epochs, data=data)
+    con.print("2. training + backtests")
+    table = _run_grid(spec, out, "local", workers, None)
+    _print_table(table, out, True)
+    con.print("3. shift sweep")
+    _sweep(out, shifts, None)
+    con.print("4. dashboard")
+    page = _dashboard(out, None, check)
+    wall = time.perf_counter() - t0
+    con.print(f"[bold green]demo done in {wall:.0f} s.[/] Open {page.resolve()}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add experiment, shift, dashboard and demo to the root app."""
+    app.command("experiment")(experiment_command)
+    app.command("shift")(shift_command)
+    app.command("dashboard")(dashboard_command)
+    app.command("demo")(demo_command)
