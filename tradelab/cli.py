@@ -6,7 +6,7 @@ import sys
 
 import typer
 
-from tradelab.commands import backtest, cartpole, data, download, market, train
+from tradelab.commands import backtest, cartpole, data, download, experiment, market, train
 from tradelab.logs import setup_logging
 
 app = typer.Typer(
@@ -32,6 +32,7 @@ market.register(data_app)
 backtest.register(app)
 train.register(app)
 cartpole.register(app)
+experiment.register(app)
 
 
 def main() -> None:
