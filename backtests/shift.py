@@ -330,13 +330,22 @@ def run_shift_sweep(root: str | Path, shifts: Iterable[int] = range(-15, 16),
     pnl: dict[tuple[float, int], np.ndarray] = {}
     rows = []
     commission = 2e-5
-    for i, job in enumerate(jobs):
-        fn, commission = _agent_fn(runs_dir / job.name)
-        lam, seed = float(job.kwargs["lam"]), int(job.kwargs["seed"])
-        pnl[lam, seed] = batch_pnl(batch, fn(batch.panel), commission)
-        rows.append(_long(pnl[lam, seed], batch, method_name(lam), lam, seed))
-        if progress:
-            progress(i + 1, len(jobs), job.name)
+    import torch
+
+    # One thread: the per-bar LSTM steps are tiny, and several threads on busy cores are
+    # more than 10x slower (measured 126 s vs 7.7 s for 4 agents on 2 shared cores).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for i, job in enumerate(jobs):
+            fn, commission = _agent_fn(runs_dir / job.name)
+            lam, seed = float(job.kwargs["lam"]), int(job.kwargs["seed"])
+            pnl[lam, seed] = batch_pnl(batch, fn(batch.panel), commission)
+            rows.append(_long(pnl[lam, seed], batch, method_name(lam), lam, seed))
+            if progress:
+                progress(i + 1, len(jobs), job.name)
+    finally:
+        torch.set_num_threads(threads)
     summary = summarize(pnl, shifts)
     ref = {}
     for name in baselines:
