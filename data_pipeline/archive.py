@@ -30,10 +30,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from data_pipeline.errors import DataError
 from data_pipeline.exchange import ExchangeConfig
 from data_pipeline.pairs import market_id
 from data_pipeline.timeframes import timeframe_ms
-from tradelab.errors import DataError
 
 log = logging.getLogger(__name__)
 
@@ -116,7 +116,7 @@ async def _get(session: Any, url: str, proxy: str | None, retries: int = 3) -> b
                 if resp.status != 200:
                     raise ArchiveError(f"GET {url} answered HTTP {resp.status}")
                 return await resp.read()
-        except (aiohttp.ClientError, asyncio.TimeoutError) as exc:
+        except (TimeoutError, aiohttp.ClientError) as exc:
             if attempt == retries:
                 raise ArchiveError(f"GET {url} failed {retries + 1} times: "
                                    f"{type(exc).__name__}: {exc}") from exc

@@ -41,10 +41,10 @@ from typing import Any, Protocol
 import numpy as np
 import pandas as pd
 
+from data_pipeline.errors import ConfigError, DataError
 from data_pipeline.exchange import ExchangeConfig, make_exchange
 from data_pipeline.pairs import PAPER_PAIRS, pair_to_key
 from data_pipeline.timeframes import timeframe_ms
-from tradelab.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
@@ -548,15 +548,9 @@ async def download_async(cfg: DownloadConfig, exchange_cfg: ExchangeConfig, stor
     return reports
 
 
-def download(cfg: DownloadConfig, exchange_cfg: ExchangeConfig | None = None,
-             store: Any = None, progress: ProgressFactory | None = None) -> list[PairReport]:
-    """Synchronous wrapper of :func:`download_async` (``store`` defaults to the default
-    store location)."""
-    if store is None:
-        from data_pipeline.store import CandleStore
-        from tradelab.paths import default_store
-
-        store = CandleStore(default_store())
+def download(cfg: DownloadConfig, exchange_cfg: ExchangeConfig | None, store: Any,
+             progress: ProgressFactory | None = None) -> list[PairReport]:
+    """Synchronous wrapper of :func:`download_async`."""
     return asyncio.run(download_async(cfg, exchange_cfg or ExchangeConfig(), store, progress))
 
 

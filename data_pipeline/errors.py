@@ -1,0 +1,16 @@
+"""Exception types for mistakes in the user's input, data or config. They live in the lowest
+layer so every package can raise them; the CLI turns them into one clear line and exit 2."""
+
+from __future__ import annotations
+
+
+class TradelabError(Exception):
+    """Base for errors caused by the user's input, data or config."""
+
+
+class ConfigError(TradelabError, ValueError):
+    """A malformed or inconsistent config file or option."""
+
+
+class DataError(TradelabError, ValueError):
+    """Bad market data: corrupt file, NaNs, unsorted timestamps, unknown pair, ..."""
