@@ -256,6 +256,17 @@ def read_spec(root: str | Path) -> ExperimentSpec:
     return ExperimentSpec(**doc["spec"])
 
 
+def is_synthetic(root: str | Path) -> bool:
+    """Whether an experiment ran on synthetic data (generated, or panels built from the
+    synthetic market's store: the panel's own flag, recorded in experiment.json)."""
+    path = Path(root) / SPEC_FILE
+    if not path.exists():
+        return False
+    doc = json.loads(path.read_text())
+    return (doc["spec"]["data"].get("kind") == "synthetic"
+            or bool(doc.get("provenance", {}).get("data", {}).get("synthetic")))
+
+
 def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local",
                    workers: int | None = None, address: str | None = None,
                    on_done: Callable | None = None) -> dict:
@@ -424,10 +435,7 @@ def write_table(table: dict, root: str | Path, synthetic: bool | None = None) ->
     """Write ``table1.json`` and ``table1.md`` into the experiment folder (atomically)."""
     root = Path(root)
     if synthetic is None:
-        try:
-            synthetic = read_spec(root).data.get("kind") == "synthetic"
-        except FileNotFoundError:
-            synthetic = False
+        synthetic = is_synthetic(root)
     j = _atomic_json(root / TABLE_JSON, _finite(table))
     md = root / TABLE_MD
     tmp = md.with_name(f".{md.name}.{os.getpid()}.tmp")

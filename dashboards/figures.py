@@ -15,7 +15,7 @@ import numpy as np
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
-from dashboards.page import downsample, epoch_ms
+from dashboards.page import epoch_ms, uniform_xy
 
 PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b")
 MAX_POINTS = 1500  # per long curve on the page; the result files keep every bar
@@ -43,23 +43,39 @@ def _layout(fig: go.Figure, height: int, **kw) -> go.Figure:
     return fig
 
 
+def _strided(x: np.ndarray, arrays: list[np.ndarray], max_points: int) -> dict:
+    """Every k-th point (k so that at most ``max_points`` remain) as x0/dx trace arguments
+    when x is evenly spaced, else as x arrays."""
+    n = len(x)
+    k = max(1, int(np.ceil(n / max_points)))
+    idx = np.arange(0, n, k)
+    even = n > 1 and np.allclose(np.diff(x), x[1] - x[0])
+    base = ({"x0": float(x[0]), "dx": float(x[1] - x[0]) * k} if even
+            else {"x": np.asarray(x)[idx]})
+    return base, [np.asarray(a)[idx] for a in arrays]
+
+
 def band(x, mean, std, color: str, name: str, legendgroup: str, row=None, col=None,
-         fig: go.Figure | None = None, showlegend: bool = True) -> list[go.Scatter]:
-    """Mean line plus a shaded mean +- std band (std None/NaN: line only)."""
-    x = np.asarray(x)
+         fig: go.Figure | None = None, showlegend: bool = True,
+         max_points: int = 600) -> list[go.Scatter]:
+    """Mean line plus a shaded mean +- std band (std None/NaN: line only); long curves are
+    decimated (the line with its min/max envelope, the band by striding)."""
+    x = np.asarray(x, np.float64)
     mean = np.asarray(mean, np.float64)
     traces = []
     std = None if std is None else np.asarray(std, np.float64)
     if std is not None and np.isfinite(std).any():
         s = np.nan_to_num(std)
-        traces.append(go.Scatter(x=x, y=_f32(mean + s), mode="lines", line={"width": 0},
+        xb, (hi, lo) = _strided(x, [mean + s, mean - s], max_points // 2)
+        traces.append(go.Scatter(**xb, y=_f32(hi), mode="lines", line={"width": 0},
                                  hoverinfo="skip", showlegend=False, legendgroup=legendgroup))
-        traces.append(go.Scatter(x=x, y=_f32(mean - s), mode="lines", line={"width": 0},
+        traces.append(go.Scatter(**xb, y=_f32(lo), mode="lines", line={"width": 0},
                                  fill="tonexty", fillcolor=_rgba(color, 0.18),
                                  hoverinfo="skip", showlegend=False, legendgroup=legendgroup))
-    traces.append(go.Scatter(x=x, y=_f32(mean), mode="lines+markers" if len(x) < 60
-                             else "lines", name=name, line={"color": color},
-                             legendgroup=legendgroup, showlegend=showlegend))
+    xy = uniform_xy(x, _f32(mean), max_points)
+    traces.append(go.Scatter(**xy, mode="lines+markers" if len(x) < 60 else "lines",
+                             name=name, line={"color": color}, legendgroup=legendgroup,
+                             showlegend=showlegend))
     if fig is not None:
         for t in traces:
             fig.add_trace(t, row=row, col=col)
@@ -82,33 +98,31 @@ def cum_pnl_figure(curves: dict, pairs: Sequence[str], split_ms: float | None,
     ``curves[method] = {"color": str, "splits": {split: {"t": (T,) datetime64,
     "mean": (T, P) seed-mean cumulative PnL per pair, "sum_std": (T,) std across seeds
     of the pair-summed curve or None}}}``. Summed curves are shown; per-pair curves are in
-    the legend (click to show)."""
+    the legend (click to show), at half the resolution of the sums."""
     fig = go.Figure()
+    pair_points = max(2, max_points // 2)
     for method, spec in curves.items():
         color = spec["color"]
         for si, c in enumerate(spec["splits"].values()):
             x = epoch_ms(c["t"])
             total = c["mean"].sum(axis=1)
             if c.get("sum_std") is not None and np.isfinite(c["sum_std"]).any():
-                xb, _ = downsample(x, total, 400)
-                idx = np.searchsorted(x, xb)
-                hi = (total + c["sum_std"])[idx]
-                lo = (total - c["sum_std"])[idx]
-                fig.add_trace(go.Scatter(x=xb, y=_f32(hi), mode="lines", line={"width": 0},
+                xb, (hi, lo) = _strided(x, [total + c["sum_std"], total - c["sum_std"]], 300)
+                fig.add_trace(go.Scatter(**xb, y=_f32(hi), mode="lines", line={"width": 0},
                                          hoverinfo="skip", showlegend=False,
                                          legendgroup=method))
-                fig.add_trace(go.Scatter(x=xb, y=_f32(lo), mode="lines", line={"width": 0},
+                fig.add_trace(go.Scatter(**xb, y=_f32(lo), mode="lines", line={"width": 0},
                                          fill="tonexty", fillcolor=_rgba(color, 0.15),
                                          hoverinfo="skip", showlegend=False,
                                          legendgroup=method))
-            xs, ys = downsample(x, total, max_points)
-            fig.add_trace(go.Scattergl(x=xs, y=_f32(ys), mode="lines", line={"color": color},
+            fig.add_trace(go.Scattergl(**uniform_xy(x, _f32(total), max_points),
+                                       mode="lines", line={"color": color},
                                        name=f"{method}: all pairs", legendgroup=method,
                                        showlegend=si == 0))
             for pi, pair in enumerate(pairs):
-                xs, ys = downsample(x, c["mean"][:, pi], max_points)
                 fig.add_trace(go.Scattergl(
-                    x=xs, y=_f32(ys), mode="lines", name=f"{method}: {pair}",
+                    **uniform_xy(x, _f32(c["mean"][:, pi]), pair_points), mode="lines",
+                    name=f"{method}: {pair}",
                     line={"color": color, "width": 1, "dash": "dot"}, opacity=0.7,
                     legendgroup=f"{method}/{pair}", showlegend=si == 0,
                     visible="legendonly"))
@@ -116,18 +130,6 @@ def cum_pnl_figure(curves: dict, pairs: Sequence[str], split_ms: float | None,
             yaxis={"title": "cumulative PnL (Eq. 6, sum over pairs)"})
     _split_marker(fig, split_ms)
     return fig
-
-
-def _step_points(x: np.ndarray, pos: np.ndarray, max_points: int):
-    """A position series as its change points (exact step curve) when few enough, else
-    min/max decimation (the envelope of the positions)."""
-    if len(pos) == 0:
-        return x, pos
-    change = np.flatnonzero(np.diff(pos) != 0) + 1
-    keep = np.unique(np.concatenate([[0], change - 1, change, [len(pos) - 1]]))
-    if len(keep) <= max_points:
-        return x[keep], pos[keep]
-    return downsample(x, pos.astype(np.float32), max_points)
 
 
 def positions_figure(t, close: np.ndarray, pairs: Sequence[str], positions: dict,
@@ -140,19 +142,18 @@ def positions_figure(t, close: np.ndarray, pairs: Sequence[str], positions: dict
     x = epoch_ms(t)
     owner = []  # pair index of every trace
     for pi, pair in enumerate(pairs):
-        ok = np.isfinite(close[:, pi])
-        xs, ys = downsample(x[ok], close[ok, pi], max_points)
-        fig.add_trace(go.Scattergl(x=xs, y=_f32(ys), mode="lines", name=f"{pair} close",
+        fig.add_trace(go.Scattergl(**uniform_xy(x, _f32(close[:, pi]), max_points),
+                                   mode="lines", name=f"{pair} close",
                                    line={"color": "#444", "width": 1}, visible=pi == 0),
                       row=1, col=1)
         owner.append(pi)
         for mi, (method, spec) in enumerate(positions.items()):
-            offset = 0.06 * mi  # keep overlapping step lines apart
-            xs, ps = _step_points(x, spec["pos"][:, pi], max_points)
+            # int8 typed array; a decimated stretch shows its min/max position (envelope).
+            xy = uniform_xy(x, np.asarray(spec["pos"][:, pi], np.int8), max_points)
             fig.add_trace(go.Scattergl(
-                x=xs, y=_f32(ps * (1 - offset)), mode="lines", line={"shape": "hv",
-                                                                     "color": spec["color"],
-                                                                     "width": 1},
+                **xy, mode="lines", line={"shape": "hv", "color": spec["color"],
+                                          "width": 2.5 if mi == 0 else 1},
+                opacity=0.6 if mi == 0 else 1.0,
                 name=f"{method} position ({spec.get('label', '')})", visible=pi == 0),
                 row=2, col=1)
             owner.append(pi)

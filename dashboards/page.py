@@ -54,6 +54,51 @@ def downsample(x: np.ndarray, y: np.ndarray, max_points: int = 2000) -> tuple[np
     return np.asarray(x)[idx], np.asarray(y)[idx]
 
 
+def envelope(y: np.ndarray, max_points: int = 2000) -> tuple[np.ndarray, int]:
+    """Min/max decimation onto a *uniform* grid: buckets of ``size`` samples each give
+    their min and max in time order, drawn at offsets 0 and size/2 of the bucket.
+
+    Returns ``(values, size)``: sample j of ``values`` sits at input position
+    ``j * size / 2`` (``size == 1``: the input itself). Because the output is evenly spaced,
+    a Plotly trace needs only ``y`` plus ``x0``/``dx`` and no x array, which halves to
+    thirds the bytes of a time series; the envelope (every spike and drawdown) is kept,
+    each point at most half a bucket away from its true time.
+    """
+    y = np.asarray(y)
+    n = len(y)
+    if n <= max_points:
+        return y, 1
+    buckets = max(max_points // 2, 1)
+    size = int(np.ceil(n / buckets))
+    size += size % 2  # even, so that size / 2 is a whole number of samples
+    buckets = int(np.ceil(n / size))
+    pad = buckets * size - n
+    yy = np.concatenate([y.astype(np.float64), np.full(pad, np.nan)]).reshape(buckets, size)
+    lo = np.argmin(np.where(np.isnan(yy), np.inf, yy), axis=1)
+    hi = np.argmax(np.where(np.isnan(yy), -np.inf, yy), axis=1)
+    first, second = np.minimum(lo, hi), np.maximum(lo, hi)
+    rows = np.arange(buckets)
+    out = np.stack([yy[rows, first], yy[rows, second]], axis=1).ravel()
+    return out.astype(y.dtype, copy=False), size
+
+
+def uniform_xy(x: np.ndarray, y: np.ndarray, max_points: int = 2000) -> dict:
+    """Trace arguments for a curve on an evenly spaced x (e.g. hourly bars as epoch ms):
+    ``{"x0", "dx", "y"}`` decimated with :func:`envelope`; falls back to ``{"x", "y"}``
+    via :func:`downsample` when x is not evenly spaced."""
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y)
+    if len(x) < 2:
+        return {"x": x, "y": y}
+    step = np.diff(x)
+    if not np.allclose(step, step[0], rtol=0, atol=1e-9 * max(1.0, abs(step[0]))):
+        xs, ys = downsample(x, y, max_points)
+        return {"x": xs, "y": ys}
+    values, size = envelope(y, max_points)
+    return {"x0": float(x[0]), "dx": float(step[0]) * size / 2 if size > 1 else float(step[0]),
+            "y": values}
+
+
 def epoch_ms(timestamps) -> np.ndarray:
     """Timestamps -> float64 epoch milliseconds (Plotly date axes accept these)."""
     ts = np.asarray(timestamps)

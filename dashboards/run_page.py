@@ -194,10 +194,9 @@ def experiment_sections(root: Path, max_points: int = MAX_POINTS
                         ) -> tuple[list[Section], str, bool]:
     """The sections of an experiment folder's page, its title and whether it is synthetic.
     ``max_points``: points per long curve (decimation)."""
-    doc = json.loads((root / "experiment.json").read_text())
-    spec = doc["spec"]
-    synthetic = spec["data"].get("kind") == "synthetic" or bool(
-        doc.get("provenance", {}).get("data", {}).get("synthetic"))
+    from backtests.experiment import is_synthetic
+
+    synthetic = is_synthetic(root)
     runs = _runs(root)
     if not runs:
         raise FileNotFoundError(f"no finished run in {root / 'runs'}: the experiment has not "

@@ -81,3 +81,26 @@ def test_cartpole_dashboard(tmp_path):
     assert "Fig. 2" in html and "(b) noisy observations" in html
     check = check_page(page)
     assert check.ok and check.figures == 2, check
+
+
+def test_uniform_envelope_keeps_extremes_and_time():
+    import numpy as np
+
+    from dashboards.page import envelope, uniform_xy
+
+    rng = np.random.default_rng(1)
+    y = np.cumsum(rng.normal(size=40_001)).astype(np.float32)
+    y[12_345], y[30_001] = 1e4, -1e4  # spikes survive decimation
+    vals, size = envelope(y, 1000)
+    assert len(vals) <= 1002 and size % 2 == 0
+    assert vals.max() == y.max() and vals.min() == y.min() and vals.dtype == np.float32
+    # Sample j stands at input position j * size / 2 and comes from its own bucket.
+    j = int(np.flatnonzero(vals == 1e4)[0])
+    assert abs(j * size / 2 - 12_345) < size
+    x = np.arange(len(y)) * 3_600_000.0 + 1.6e12  # hourly bars as epoch ms
+    xy = uniform_xy(x, y, 1000)
+    assert xy["x0"] == x[0] and xy["dx"] == 3_600_000.0 * size / 2
+    short = uniform_xy(x[:10], y[:10], 1000)
+    assert short["dx"] == 3_600_000.0 and np.array_equal(short["y"], y[:10])
+    uneven = uniform_xy(np.r_[x[:5], x[6:11]], y[:10], 1000)
+    assert "x" in uneven and "x0" not in uneven  # not evenly spaced: explicit x

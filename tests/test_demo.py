@@ -25,6 +25,7 @@ def test_demo_runs_the_whole_pipeline(cli, tmp_path):
         "1h_shift+0.npz", "1h_shift+5.npz", "1h_shift-5.npz"]
     assert [m["lam"] for m in json.loads((out / "table1.json").read_text())["methods"]] == [
         0.0, 0.3]
+    assert "SYNTHETIC" in (out / "table1.md").read_text()  # labelled via the panels' flag
     sweep = json.loads((out / "shift" / "shift.json").read_text())
     assert sweep["shifts"] == [-5, 0, 5] and set(sweep["methods"]) == {"0.0", "0.3"}
 

@@ -180,7 +180,9 @@ def experiment_command(
     spec = ExperimentSpec(config=_train_config(config), lambdas=_lambdas(lambdas),
                           seeds=_seeds(seeds), epochs=epochs, data=data)
     table = _run_grid(spec, out, engine, workers, address)
-    _print_table(table, out, data["kind"] == "synthetic")
+    from backtests.experiment import is_synthetic
+
+    _print_table(table, out, is_synthetic(out))
     _console().print(f"next: tradelab shift --run {out}; tradelab dashboard {out}")
 
 
