@@ -142,10 +142,16 @@ def _market(root: Path, pairs: tuple, t: np.ndarray, positions: dict) -> np.ndar
     return np.full((len(t), len(pairs)), np.nan)
 
 
+def _missing(v) -> bool:
+    return v is None or (isinstance(v, float) and not np.isfinite(v))
+
+
 def _fmt(ms: dict | None, digits: int = 3) -> str:
-    if not ms or ms.get("mean") is None:
+    """'mean ± std' of a {"mean", "std"} dict; 'n/a' for a missing mean, the mean alone
+    for a missing std (one seed)."""
+    if not ms or _missing(ms.get("mean")):
         return "n/a"
-    if ms.get("std") is None:
+    if _missing(ms.get("std")):
         return f"{ms['mean']:.{digits}f}"
     return f"{ms['mean']:.{digits}f} ± {ms['std']:.{digits}f}"
 

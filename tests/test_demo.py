@@ -37,6 +37,7 @@ def test_demo_runs_the_whole_pipeline(cli, tmp_path):
     # A sub-period sweep through `tradelab shift`.
     s = cli("shift", "--run", out, "--shifts", "0,5", "--period", "2021-01-20..2021-02-10")
     assert s.exit_code == 0, s.stdout + s.stderr
+    assert "nan" not in s.stdout  # one seed: no std is shown, not 'nan'
     sub = json.loads((out / "shift" / "shift.json").read_text())
     assert sub["period"] == "2021-01-20..2021-02-10" and sub["bars"]["train"][0] > 0
     assert sub["bars"]["test"] == [0, 0] and sub["methods"]["0.0"]["test"]["mean"] == [
