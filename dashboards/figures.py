@@ -269,6 +269,8 @@ def cartpole_figure(rows: list[dict]) -> go.Figure:
 
     df = pd.DataFrame(rows)
     df["noise"] = df["noise"].astype(str).str.lower().isin(("true", "1"))
+    if "env" in df and df["env"].nunique() > 1:  # e.g. CartPole-v1 and CartPoleNoVel
+        df["method"] = df["env"].astype(str) + " " + df["method"].astype(str)
     noises = sorted(df["noise"].unique())
     fig = make_subplots(rows=1, cols=len(noises), subplot_titles=[
         "(b) noisy observations" if n else "(a) normal observations" for n in noises])

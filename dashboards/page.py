@@ -187,6 +187,8 @@ def table_figure(rows: list[dict], title: str = "") -> go.Figure:
     keys = list(rows[0])
 
     def fmt(v):
+        if v is None:
+            return "-"
         if isinstance(v, float):
             return f"{v:.4g}"
         return v if isinstance(v, str) else json.dumps(v)

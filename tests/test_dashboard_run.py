@@ -12,11 +12,8 @@ import pytest
 
 from backtests.experiment import DataSpec, ExperimentSpec, run_experiment
 from backtests.shift import run_shift_sweep
-from dashboards.browser import check_page, find_chromium, screenshot
+from dashboards.browser import check_page, screenshot
 from dashboards.run_page import SCREENSHOT_NAME, build_dashboard
-
-needs_chromium = pytest.mark.skipif(find_chromium() is None,
-                                    reason="Chromium not installed (.ci/run installs it)")
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +34,6 @@ def _figure_json(html: str) -> list[dict]:
     return json.loads(html[start:end])
 
 
-@needs_chromium
 def test_experiment_dashboard_renders_in_chromium(experiment):
     page = build_dashboard(experiment)
     assert page == experiment / "dashboard.html"
@@ -68,7 +64,6 @@ def test_dashboard_refuses_a_folder_that_is_not_a_result(tmp_path):
         build_dashboard(tmp_path / "missing")
 
 
-@needs_chromium
 def test_cartpole_dashboard(tmp_path):
     from backtests.cartpole import run_cartpole, write_summary
 
