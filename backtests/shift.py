@@ -132,6 +132,8 @@ class ShiftBatch:
         splits, shifts, pairs: the axes; column ``(s * K + k) * P + p``.
         bars: (S, K) bars of each split and shift inside the period.
         start, end: (S,) first and last nominal hour of each split (None if empty).
+        row_end: (C,) one past the last row of each column's own bars: rows after it
+            belong to longer columns, and a position closed there must not be charged.
     """
 
     panel: object
@@ -141,6 +143,7 @@ class ShiftBatch:
     bars: np.ndarray
     start: tuple
     end: tuple
+    row_end: np.ndarray
 
     def per_column(self, values: np.ndarray) -> np.ndarray:
         """(C,) values -> (S, K, P)."""
@@ -188,11 +191,13 @@ def stack_shifts(panels: dict, splits: Iterable[str] = SPLITS,
     rets = np.zeros((n_rows, c))
     avail = np.zeros((n_rows, c), bool)
     close = np.full((n_rows, c), np.nan)
+    row_end = np.zeros(c, np.int64)
     for (si, ki), (part, nominal) in parts.items():
         if not part.n_bars:
             continue
         rows = np.searchsorted(grids[si], nominal)
         cols = slice((si * n_k + ki) * n_p, (si * n_k + ki + 1) * n_p)
+        row_end[cols] = rows[-1] + 1
         feats[rows, cols] = part.features
         rets[rows, cols] = part.returns
         avail[rows, cols] = part.available
@@ -209,7 +214,7 @@ def stack_shifts(panels: dict, splits: Iterable[str] = SPLITS,
                           meta={"stacked_shifts": list(shifts)})
     start = tuple(str(g[0]) if len(g) else None for g in grids)
     end = tuple(str(g[-1]) if len(g) else None for g in grids)
-    return ShiftBatch(stacked, splits, shifts, pairs, bars, start, end)
+    return ShiftBatch(stacked, splits, shifts, pairs, bars, start, end, row_end)
 
 
 def batch_pnl(batch: ShiftBatch, positions: np.ndarray, commission: float = 2e-5
@@ -220,7 +225,10 @@ def batch_pnl(batch: ShiftBatch, positions: np.ndarray, commission: float = 2e-5
 
     p = batch.panel
     res = backtest(positions, p.returns, commission, available=p.available)
-    out = batch.per_column(res.total_per_pair).astype(np.float64)
+    # Only each column's own rows count: a split ends at its last bar, as in
+    # backtest_panel (no closing commission on the padding rows after it).
+    own = np.arange(p.n_bars)[:, None] < batch.row_end[None, :]
+    out = batch.per_column(np.where(own, res.pnl, 0.0).sum(axis=0))
     out[batch.bars == 0] = np.nan
     return out
 

@@ -129,3 +129,28 @@ def test_sweep_of_a_trained_experiment(tmp_path):
     frame = pd.read_parquet(root / "shift" / "shift_pnl.parquet")
     assert len(frame) == 2 * 2 * 3 * 4  # runs x splits x shifts x pairs
     assert "std across shifts" in (root / "shift" / "shift.md").read_text()
+
+
+def _momentum(panel):
+    """Long after an up bar, short after a down bar: trades often, and depends only on each
+    column's own bars, so it means the same in the stacked batch and in the panel."""
+    return np.sign(panel.features[:, :, 2]).astype(np.int8) * panel.available
+
+
+def test_shift_zero_columns_equal_the_panel_backtest_with_holes_and_listings():
+    """Preset 'small' has late listings, an exchange outage and random holes: the shift-0
+    columns of the batch give exactly the per-split backtest of the panel, commission
+    included (a split ends at its own last bar, not at the longest shift's)."""
+    from backtests.engine import backtest_panel
+
+    panels = shifted_panels(asdict(DataSpec(kind="synthetic", preset="small")), [-15, 0, 15])
+    assert not panels[0].available.all()
+    batch = stack_shifts(panels)
+    pnl = sweep(batch, {"hold": buy_and_hold, "momentum": _momentum})
+    for name, fn in (("hold", buy_and_hold), ("momentum", _momentum)):
+        for si, split in enumerate(("train", "test")):
+            part = panels[0].split(split)
+            res = backtest_panel(panels[0], fn(part), split)
+            assert res.metrics()["overall"]["n_trades"] > 5
+            np.testing.assert_allclose(pnl[name][si, 1], res.total_per_pair, rtol=0,
+                                       atol=1e-12)
