@@ -48,11 +48,16 @@ def _run(args: list[str], timeout: float) -> str:
     return proc.stdout
 
 
+def dump_dom(path: str | Path, timeout: float = 90, budget_ms: int = 20000) -> str:
+    """The page's DOM after its scripts ran for up to ``budget_ms`` of virtual time."""
+    url = Path(path).resolve().as_uri()
+    return _run([f"--virtual-time-budget={budget_ms}", "--dump-dom", url], timeout)
+
+
 def check_page(path: str | Path, timeout: float = 90, budget_ms: int = 20000) -> PageCheck:
     """Load ``path`` headless, let scripts run for up to ``budget_ms`` of virtual time, and
     read the page's status element."""
-    url = Path(path).resolve().as_uri()
-    dom = _run([f"--virtual-time-budget={budget_ms}", "--dump-dom", url], timeout)
+    dom = dump_dom(path, timeout, budget_ms)
     match = re.search(r'<div id="tradelab-status"([^>]*)>', dom)
     if not match:
         return PageCheck(0, 0, "status element missing: the page did not load")

@@ -132,11 +132,14 @@ h1 {{ font-size: 1.5em; }} h2 {{ font-size: 1.15em; margin-top: 2em; }}
 <div id="tradelab-status" data-figures="{n}" data-rendered="0" data-errors=""></div>
 <script>
 (function () {{
+  // Offline page: no "Share chart" (uploads to Plotly Cloud), no server URL, no logo.
+  var PLOT_CONFIG = {{responsive: true, displaylogo: false, showSendToCloud: false,
+                     plotlyServerURL: "", modeBarButtonsToRemove: ["sendChartToCloud"]}};
   var figs = {figures};
   var done = 0, status = document.getElementById('tradelab-status');
   figs.forEach(function (f) {{
     var el = document.getElementById(f.id);
-    Plotly.newPlot(el, f.fig.data, f.fig.layout, {{responsive: true, displaylogo: false}})
+    Plotly.newPlot(el, f.fig.data, f.fig.layout, PLOT_CONFIG)
       .then(function () {{ el.setAttribute('data-rendered', '1'); done += 1;
                            status.setAttribute('data-rendered', String(done)); }})
       .catch(function (e) {{ tradelabError(e); }});

@@ -12,7 +12,7 @@ import pytest
 
 from backtests.experiment import DataSpec, ExperimentSpec, run_experiment
 from backtests.shift import run_shift_sweep
-from dashboards.browser import check_page, screenshot
+from dashboards.browser import check_page, dump_dom, screenshot
 from dashboards.run_page import SCREENSHOT_NAME, build_dashboard
 
 
@@ -53,6 +53,9 @@ def test_experiment_dashboard_renders_in_chromium(experiment):
     check = check_page(page)
     assert check.ok, check
     assert check.figures == 7
+    dom = dump_dom(page)
+    assert dom.count('data-title="Download plot as a PNG"') == 7  # modebars are drawn...
+    assert 'data-title="Share chart' not in dom  # ...without the upload-to-Cloud button
     png = screenshot(page, experiment / SCREENSHOT_NAME, height=3600)
     assert png.parent == experiment and png.stat().st_size > 50_000
 
