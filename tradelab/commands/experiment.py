@@ -176,6 +176,12 @@ def experiment_command(
 
     if engine not in ("local", "ray"):
         raise ConfigError(f"--engine {engine!r}: use local or ray")
+    if engine == "ray":
+        import importlib.util
+
+        if importlib.util.find_spec("ray") is None:
+            raise ConfigError("--engine ray needs Ray: pip install 'tradelab[ray]' (or use "
+                              "--engine local)")
     data = _data_spec(features, synthetic, synth_seed)
     spec = ExperimentSpec(config=_train_config(config), lambdas=_lambdas(lambdas),
                           seeds=_seeds(seeds), epochs=epochs, data=data)
