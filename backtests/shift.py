@@ -305,13 +305,33 @@ def _summarize(pnl, shifts, splits) -> dict:
     return {"shifts": list(shifts), "methods": methods}
 
 
+_WORKER_BATCH: ShiftBatch | None = None
+
+
+def _init_worker(data: dict, shifts: list[int], period: str | None) -> None:
+    """Process-pool initializer: build the stacked batch once per worker process."""
+    global _WORKER_BATCH
+    import torch
+
+    torch.set_num_threads(1)
+    _WORKER_BATCH = stack_shifts(shifted_panels(data, shifts), SPLITS, parse_period(period))
+
+
+def _worker_pnl(run_dir: str) -> tuple[np.ndarray, float]:
+    fn, commission = _agent_fn(Path(run_dir))
+    return batch_pnl(_WORKER_BATCH, fn(_WORKER_BATCH.panel), commission), commission
+
+
 def run_shift_sweep(root: str | Path, shifts: Iterable[int] = range(-15, 16),
                     period: str | None = None, progress: Callable | None = None,
-                    baselines: Iterable[str] = ("buy_and_hold",)) -> dict:
+                    baselines: Iterable[str] = ("buy_and_hold",),
+                    workers: int = 1) -> dict:
     """The shift sweep of every finished run of the experiment at ``root``; writes
     ``root/shift/`` (see the module docstring) and returns the summary dict.
 
-    ``progress(done, total, name)`` is called after each agent."""
+    ``workers`` > 1 evaluates that many agents at once in spawned processes (each builds
+    the stacked batch once); 1 runs in this process. ``progress(done, total, name)`` is
+    called after each agent."""
     import pandas as pd
 
     from strategies.baselines import baseline_positions
@@ -344,14 +364,31 @@ def run_shift_sweep(root: str | Path, shifts: Iterable[int] = range(-15, 16),
     # more than 10x slower (measured 126 s vs 7.7 s for 4 agents on 2 shared cores).
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    def record(job, values: np.ndarray) -> None:
+        lam, seed = float(job.kwargs["lam"]), int(job.kwargs["seed"])
+        pnl[lam, seed] = values
+        rows.append(_long(values, batch, method_name(lam), lam, seed))
+        if progress:
+            progress(len(pnl), len(jobs), job.name)
+
     try:
-        for i, job in enumerate(jobs):
-            fn, commission = _agent_fn(runs_dir / job.name)
-            lam, seed = float(job.kwargs["lam"]), int(job.kwargs["seed"])
-            pnl[lam, seed] = batch_pnl(batch, fn(batch.panel), commission)
-            rows.append(_long(pnl[lam, seed], batch, method_name(lam), lam, seed))
-            if progress:
-                progress(i + 1, len(jobs), job.name)
+        if workers > 1 and len(jobs) > 1:
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+            from multiprocessing import get_context
+
+            with ProcessPoolExecutor(max_workers=min(workers, len(jobs)),
+                                     mp_context=get_context("spawn"),
+                                     initializer=_init_worker,
+                                     initargs=(spec.data, shifts, period)) as pool:
+                futures = {pool.submit(_worker_pnl, str(runs_dir / j.name)): j for j in jobs}
+                for fut in as_completed(futures):
+                    values, commission = fut.result()
+                    record(futures[fut], values)
+            rows.sort(key=lambda f: (f["lam"].iat[0], f["seed"].iat[0]))
+        else:
+            for job in jobs:
+                fn, commission = _agent_fn(runs_dir / job.name)
+                record(job, batch_pnl(batch, fn(batch.panel), commission))
     finally:
         torch.set_num_threads(threads)
     summary = summarize(pnl, shifts)

@@ -124,9 +124,14 @@ def test_sweep_of_a_trained_experiment(tmp_path):
         vals = np.array(m["test"]["per_seed"]["0"])
         assert st["per_seed_range"][0] == pytest.approx(vals.max() - vals.min())
         assert st["per_seed_std"][0] == pytest.approx(vals.std())
+    frame = pd.read_parquet(root / "shift" / "shift_pnl.parquet")
+    # Two worker processes give the same numbers (and the same file) as one.
+    parallel = run_shift_sweep(root, [-5, 0, 5], workers=2)
+    assert json.dumps(parallel["methods"]) == json.dumps(summary["methods"])  # NaN-safe
+    pd.testing.assert_frame_equal(pd.read_parquet(root / "shift" / "shift_pnl.parquet"),
+                                  frame)
     saved = json.loads((root / "shift" / "shift.json").read_text())
     assert saved["shifts"] == [-5, 0, 5] and "buy_and_hold" in saved["baselines"]
-    frame = pd.read_parquet(root / "shift" / "shift_pnl.parquet")
     assert len(frame) == 2 * 2 * 3 * 4  # runs x splits x shifts x pairs
     assert "std across shifts" in (root / "shift" / "shift.md").read_text()
 

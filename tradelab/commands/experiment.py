@@ -209,7 +209,7 @@ def _print_shift(summary: dict, out: Path) -> None:
     con.print(f"sweep: {out / 'shift.json'}, {out / 'shift_pnl.parquet'}, {out / 'shift.md'}")
 
 
-def _sweep(run: Path, shifts: str, period: str | None) -> dict:
+def _sweep(run: Path, shifts: str, period: str | None, workers: int = 1) -> dict:
     from backtests.shift import SHIFT_DIR, parse_range, run_shift_sweep
     from tradelab.logs import console
 
@@ -221,7 +221,7 @@ def _sweep(run: Path, shifts: str, period: str | None) -> dict:
         def progress(i, n, name):
             bar.update(task, total=n, completed=i, info=name)
 
-        summary = run_shift_sweep(run, ks, period, progress=progress)
+        summary = run_shift_sweep(run, ks, period, progress=progress, workers=workers)
     console.print(f"shift sweep done in {time.perf_counter() - t0:.1f} s")
     _print_shift(summary, run / SHIFT_DIR)
     return summary
@@ -233,9 +233,12 @@ def shift_command(
                                "LOW..HIGH:STEP or a list."),
     period: str | None = typer.Option(None, "--period", help="Only bars opening in "
                                       "START..END (UTC dates), e.g. 2021-03-15..2021-06-01."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Agents evaluated at once in "
+                                "separate processes (each loads the shifted data once; "
+                                "pays off for many agents on many cores)."),
 ) -> None:
     """Evaluate the trained agents on bars shifted by k minutes (no retraining): Fig. 1."""
-    _sweep(run, shifts, period)
+    _sweep(run, shifts, period, workers)
     _console().print(f"next: tradelab dashboard {run}")
 
 
