@@ -164,6 +164,7 @@ def backtest(positions, returns=None, commission: float = 2e-5,
     (:func:`data_pipeline.timeframes.periods_per_year`). Returns a :class:`BacktestResult`.
     """
     pos = _as_2d("positions", positions)
+    derived = returns is None and close is not None
     if close is not None:
         close = _as_2d("close", close, np.float64)
         if close.shape != (pos.shape[0] + 1, pos.shape[1]):
@@ -183,6 +184,17 @@ def backtest(positions, returns=None, commission: float = 2e-5,
     if not periods_per_year > 0:
         raise ValueError(f"periods_per_year must be > 0, got {periods_per_year}")
     pos = _validate_positions(pos)
+    c = float(commission)
+    info = dict(commission=c, periods_per_year=float(periods_per_year),
+                index=None if index is None else np.asarray(index),
+                pairs=None if pairs is None else tuple(str(p) for p in pairs))
+    if available is None and pos.size:
+        # Optimistic path: the returns are assumed finite and checked afterwards on the last
+        # cumulative PnL row (a NaN/inf return makes it non-finite), which saves a full
+        # pass over them; otherwise the masked path below starts over.
+        res = _run(pos, ret, c, close, derived, info, check=True)
+        if res is not None:
+            return res
     finite = bool(np.isfinite(ret.sum())) or bool(np.isfinite(ret).all())  # sum: fast path
     if available is None:
         avail = np.ones(ret.shape, bool) if finite else np.isfinite(ret)
@@ -199,36 +211,42 @@ def backtest(positions, returns=None, commission: float = 2e-5,
         ret = ret * avail
     if pos.shape[0] == 0 or pos.shape[1] == 0:
         empty = np.zeros(pos.shape)
-        return BacktestResult(
-            positions=pos, returns=ret, pnl=empty, cum_pnl=empty, equity=np.ones(pos.shape),
-            available=avail, commission=float(commission),
-            periods_per_year=float(periods_per_year),
-            index=None if index is None else np.asarray(index),
-            pairs=None if pairs is None else tuple(str(p) for p in pairs))
+        return BacktestResult(positions=pos, returns=ret, pnl=empty, cum_pnl=empty,
+                              equity=np.ones(pos.shape), available=avail, **info)
+    return _run(pos, ret, c, close, False, info, avail)
+
+
+def _run(pos: np.ndarray, ret: np.ndarray, c: float, close: np.ndarray | None,
+         derived: bool, info: dict, avail: np.ndarray | None = None,
+         check: bool = False) -> BacktestResult | None:
+    """The backtest proper of validated, masked (T, P) ``pos`` (int8) and finite ``ret``;
+    ``close``: private pair-major (P, T + 1) prices or None; ``derived``: ``ret`` was
+    derived from ``close`` (then C_1..C_T are finite where C_0 is and ``ret`` is).
+    ``check``: ``ret`` is not known finite; None (before any equity work, which could
+    reject prices that masking would have made irrelevant) if it is not."""
     # Pair-major layout (each pair's bars contiguous): runs and scans along time are fast
     # there; the (T, P) results are transposed views of it.
     pos_pm = np.ascontiguousarray(pos.T)
     ret_pm = np.ascontiguousarray(ret.T)
     segs = _Segments(pos_pm)
-    c = float(commission)
     # Eq. 6: the commission falls only on segment starts, so subtract it sparsely there
     # (a full-size temporary costs more in page faults than the arithmetic).
-    pnl = np.multiply(pos_pm, ret_pm)
-    pnl.reshape(-1)[segs.first] -= np.abs(segs.d - segs.d_prev) * c   # 0 if no trade
-    cum = np.empty_like(pnl)
-    scan_bars(np.add, pnl.T, out=cum.T)
+    with np.errstate(invalid="ignore" if check else None,  # a NaN/inf return: no warning
+                     over="ignore" if check else None):   # from the pass thrown away
+        pnl = np.multiply(pos_pm, ret_pm)
+        pnl.reshape(-1)[segs.first] -= np.abs(segs.d - segs.d_prev) * c   # 0 if no trade
+        cum = np.empty_like(pnl)
+        scan_bars(np.add, pnl.T, out=cum.T)
+    if check and not np.isfinite(cum[:, -1]).all():
+        return None
     if close is not None:
-        equity = _equity_from_close(close, c, segs, pos_pm)
+        equity = _equity_from_close(close, c, segs, pos_pm, derived)
     else:  # ret_pm becomes the price buffer: it must not be the caller's memory
         equity = _equity_from_returns(
             ret_pm.copy() if np.shares_memory(ret_pm, ret) else ret_pm, c, segs)
     return BacktestResult(
         positions=pos, returns=ret, pnl=pnl.T, cum_pnl=cum.T, equity=equity.T,
-        available=avail, commission=float(commission),
-        periods_per_year=float(periods_per_year),
-        index=None if index is None else np.asarray(index),
-        pairs=None if pairs is None else tuple(str(p) for p in pairs),
-    )
+        available=np.ones(pos.shape, bool) if avail is None else avail, **info)
 
 
 def _validate_positions(pos: np.ndarray) -> np.ndarray:
@@ -354,9 +372,15 @@ def _equity_from_returns(ret_pm: np.ndarray, f: float, sg: _Segments) -> np.ndar
 
 
 def _equity_from_close(close_pm: np.ndarray, f: float, sg: _Segments,
-                       pos_pm: np.ndarray) -> np.ndarray:
-    """Pair-major (P, T) equity from pair-major close prices (P, T + 1) (overwritten)."""
-    if not (np.isfinite(close_pm.sum()) and close_pm.min(initial=1.0) > 0):
+                       pos_pm: np.ndarray, derived: bool = False) -> np.ndarray:
+    """Pair-major (P, T) equity from pair-major close prices (P, T + 1) (overwritten).
+    ``derived``: the returns were derived from these prices and are finite, so a positive
+    minimum and a finite C_0 make all prices valid (one pass less)."""
+    if derived:
+        ok = close_pm.min(initial=1.0) > 0 and bool(np.isfinite(close_pm[:, 0]).all())
+    else:
+        ok = bool(np.isfinite(close_pm.sum())) and close_pm.min(initial=1.0) > 0
+    if not ok:
         bad = ~(np.isfinite(close_pm) & (close_pm > 0))
         held = sg.d != 0
         if (bad[:, 1:] & (pos_pm != 0)).any() or bad.reshape(-1)[
