@@ -1,6 +1,7 @@
 """Our numpy backtester vs vectorbt on the same positions, in the same run.
 
-    python benchmarks/backtest_vs_vectorbt.py [--bars 40000] [--pairs 14] [--repeats 5]
+    python benchmarks/backtest_vs_vectorbt.py [--bars 40000] [--pairs 14] [--repeats 15]
+        [--stages]
 
 vectorbt: ``Portfolio.from_orders(close, size, size_type='targetpercent', fees=c)`` +
 ``.value()`` (the compounded equity), timed warm: one untimed call first compiles its numba
@@ -9,11 +10,14 @@ compounded equity), plain numpy, no JIT, given the same close prices as vectorbt
 reference, given the returns instead). Both best of ``--repeats``, run in turn
 (interleaved) so that load from other processes hits both alike; CPU time is printed
 too. The script also checks that the two equity curves agree. Target: ours >= 20x faster.
+``--stages`` also times each stage of ``backtest(positions, close=)`` on its own (warm,
+interleaved with vectorbt so the allocator is in the same state) and counts page faults.
 """
 
 from __future__ import annotations
 
 import argparse
+import resource
 import sys
 import time
 from pathlib import Path
@@ -22,6 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from backtests import engine  # noqa: E402
 from backtests.engine import backtest  # noqa: E402
 
 
@@ -40,12 +45,68 @@ def _interleaved(fns: dict, repeats: int) -> tuple[dict, dict, dict]:
     return wall, cpu, out
 
 
+def _minflt() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
+def _stages(positions: np.ndarray, close: np.ndarray, c: float, run_vbt, repeats: int) -> None:
+    """Best CPU time of each stage of backtest(positions, close=) run on its own, each stage
+    from the previous stage's outputs, vectorbt run between rounds; plus two reference
+    primitives: one elementwise pass into kept memory, and one into fresh memory."""
+    t, p = positions.shape
+    close_pm = np.array(close.T, order="C", copy=True)
+    ret_pm = close_pm[:, 1:] / close_pm[:, :-1] - 1.0
+    pos_pm = np.ascontiguousarray(positions.T)
+    segs = engine._Segments(pos_pm)
+    pnl = np.multiply(pos_pm, ret_pm)
+    cum = np.empty_like(pnl)
+    a, b = np.ones((p, t)), np.ones((p, t))
+
+    def eq6():
+        x = np.multiply(pos_pm, ret_pm)
+        x.reshape(-1)[segs.first] -= np.abs(segs.d - segs.d_prev) * c
+
+    stages = {
+        "close (T+1, P) -> pair-major copy": lambda: np.array(close.T, order="C", copy=True),
+        "returns C[t+1]/C[t] - 1": lambda: close_pm[:, 1:] / close_pm[:, :-1] - 1.0,
+        "positions check + pair-major copy": lambda: np.ascontiguousarray(
+            engine._validate_positions(positions).T),
+        "runs (segments) of the positions": lambda: engine._Segments(pos_pm),
+        "Eq. 6 per-step PnL": eq6,
+        "cumulative PnL (blocked scan)": lambda: engine.scan_bars(np.add, pnl.T, out=cum.T),
+        "compounded equity (from close)": lambda: engine._equity_from_close(
+            close_pm.copy(), c, segs, pos_pm, True),
+        "  of which: copy of the price buffer": lambda: close_pm.copy(),
+        "whole backtest(positions, close=)": lambda: backtest(positions, close=close,
+                                                              commission=c),
+        "ref: one pass a+b into kept memory": lambda: np.add(a, b, out=a),
+        "ref: one pass a+b into fresh memory": lambda: np.add(a, b),
+    }
+    cpu = {k: np.inf for k in stages}
+    faults = {k: 0 for k in stages}
+    for _ in range(repeats):
+        run_vbt()
+        for name, fn in stages.items():
+            f0, c0 = _minflt(), time.process_time()
+            fn()
+            dt = time.process_time() - c0
+            if dt < cpu[name]:
+                cpu[name], faults[name] = dt, _minflt() - f0
+    print(f"\nstages of backtest(positions, close=), best cpu ms of {repeats} (page faults "
+          f"in that run):")
+    for name in stages:
+        print(f"  {name:38s} {cpu[name] * 1e3:7.3f}   ({faults[name]})")
+    parts = [k for k in stages if not k.startswith(("  ", "whole", "ref"))]
+    print(f"  {'sum of the stages':38s} {sum(cpu[k] for k in parts) * 1e3:7.3f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--bars", type=int, default=40_000)
     ap.add_argument("--pairs", type=int, default=14)
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--commission", type=float, default=2e-5)
+    ap.add_argument("--stages", action="store_true", help="also time each stage")
     args = ap.parse_args()
     t, p, c = args.bars, args.pairs, args.commission
     rng = np.random.default_rng(0)
@@ -98,6 +159,8 @@ def main() -> None:
           f"{cpu['vbt'] / cpu['ours']:.1f}x cpu; returns input: "
           f"{wall['vbt'] / wall['ours_ret']:.1f}x wall, {cpu['vbt'] / cpu['ours_ret']:.1f}x cpu")
     print(f"max |equity - vectorbt| = {err:.2e} (close input), {err_ret:.2e} (returns input)")
+    if args.stages:
+        _stages(positions, close, c, run_vbt, args.repeats)
 
 
 if __name__ == "__main__":
