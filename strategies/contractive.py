@@ -22,8 +22,14 @@ Gradients flow to all LSTM parameters through the gates, including through h_{t-
 
 from __future__ import annotations
 
+import logging
+import os
+from pathlib import Path
+
 import torch
 from torch import nn
+
+log = logging.getLogger(__name__)
 
 
 def _recurrence(a: torch.Tensor, u: torch.Tensor, c0: torch.Tensor) -> torch.Tensor:
@@ -204,7 +210,8 @@ def _bwd_post(gc, a, cp, sig, g, sgm, sg, g_i, g_g, g_f, g_o, g_cp_keep):
 
 _EAGER = {"fwd_pre": _fwd_pre, "fwd_post": _fwd_post, "bwd_pre": _bwd_pre,
           "bwd_post": _bwd_post}
-_stages: dict = dict(_EAGER)
+_EAGER_STAGES: dict = dict(_EAGER)
+_stages: dict = _EAGER_STAGES
 
 
 def use_compiled_kernels(enabled: bool = True) -> None:
@@ -213,7 +220,7 @@ def use_compiled_kernels(enabled: bool = True) -> None:
     or eagerly (default)."""
     global _stages
     if not enabled:
-        _stages = dict(_EAGER)
+        _stages = _EAGER_STAGES
         return
     _stages = {k: torch.compile(fn, dynamic=False, fullgraph=True) for k, fn in _EAGER.items()}
 
@@ -263,6 +270,298 @@ class _FusedContractive(torch.autograd.Function):
         return grad_p, g_z, g_c0, None, grad_w.reshape(4 * hidden, n_in)
 
 
+# ------------------------------------------------------------------ native kernel
+# Eager PyTorch pays one full memory pass (and, for tanh, a slow scalar loop) per
+# elementwise op, ~60 of them per minibatch, plus two Python loops of T small ops for the
+# cell-state recurrences: that made lambda = 0.3 cost 2-4x the baseline update. The whole
+# closed form (gates, cell recurrence, norms) and its whole backward are each ONE pass over
+# (T, B, 4H) in C, vectorised over the hidden units (glibc's libmvec exp/tanh), compiled
+# once per machine with the system C compiler and loaded with ctypes (no torch headers, so
+# ~1 s to build). Without a compiler the eager version below runs instead (same numbers).
+
+_C_TEMPLATE = r"""
+#include <math.h>
+/* P (T,B,4,H) gate pre-activations (i,f,g,o); z (T,B,H) outputs; c0 (B,H); keep (T,B);
+   w (F,4,H) = weight_ih as w[j][k][h] = W_k[h, j]; bias (4H) is added to P here.
+   Outputs c (T,B,H), act (T,B,5,H) = (i, f, g, o, tanh c) for the backward, sq, nrm (T,B).
+   Every loop over h is a plain SIMD loop (the loop over the F inputs sits outside). */
+void fwd_SFX(long T, long B, long H, long F, const real_t* restrict P,
+             const real_t* restrict bias, const real_t* restrict z,
+             const real_t* restrict c0,
+             const real_t* restrict keep, const real_t* restrict w, real_t* restrict c,
+             real_t* restrict act, real_t* restrict sq, real_t* restrict nrm) {
+  real_t be[4 * H], s[H];
+  for (long t = 0; t < T; t++) for (long b = 0; b < B; b++) {
+    long tb = t * B + b;
+    const real_t* p = P + tb * 4 * H;
+    const real_t* zz = z + tb * H;
+    const real_t* cprev = t == 0 ? c0 + b * H : c + (tb - B) * H;
+    real_t* cc = c + tb * H;
+    real_t* ac = act + tb * 5 * H;
+    real_t kp = keep[tb], acc = 0;
+    #pragma omp simd
+    for (long h = 0; h < H; h++) {
+      real_t i = 1 / (1 + EXP(-CLAMP(p[h] + bias[h])));
+      real_t f = 1 / (1 + EXP(-CLAMP(p[H + h] + bias[H + h])));
+      real_t g = TANH(p[2 * H + h] + bias[2 * H + h]);
+      real_t o = 1 / (1 + EXP(-CLAMP(p[3 * H + h] + bias[3 * H + h])));
+      real_t cp = kp * cprev[h];
+      real_t cn = f * cp + i * g;
+      cc[h] = cn;
+      real_t tc = TANH(cn), v = o * (1 - tc * tc);
+      ac[h] = i; ac[H + h] = f; ac[2 * H + h] = g; ac[3 * H + h] = o; ac[4 * H + h] = tc;
+      be[h] = v * g * i * (1 - i); be[H + h] = v * cp * f * (1 - f);
+      be[2 * H + h] = v * i * (1 - g * g); be[3 * H + h] = tc * o * (1 - o);
+      s[h] = 0;
+    }
+    for (long j = 0; j < F; j++) {
+      const real_t* wj = w + j * 4 * H;
+      #pragma omp simd
+      for (long h = 0; h < H; h++) {
+        real_t y = be[h] * wj[h] + be[H + h] * wj[H + h] + be[2 * H + h] * wj[2 * H + h]
+                   + be[3 * H + h] * wj[3 * H + h];
+        s[h] += y * y;
+      }
+    }
+    #pragma omp simd reduction(+:acc)
+    for (long h = 0; h < H; h++) acc += 4 * zz[h] * zz[h] * s[h];
+    sq[tb] = acc;
+    nrm[tb] = SQRT(acc > (real_t)1e-20 ? acc : (real_t)1e-20);
+  }
+}
+
+/* Reverse pass. gn (T,B) = dL/dnorm. Outputs gP (T,B,4,H), gz (T,B,H) (the direct 2z
+   factor only), gc0 (B,H); gw (F,4,H), gb (4H) (the bias gradient) and carry (B,H)
+   must be zero on entry. c (T,B,H) and act (T,B,5,H) = (i, f, g, o, tanh c) come from
+   the forward pass. */
+void bwd_SFX(long T, long B, long H, long F, const real_t* restrict z,
+             const real_t* restrict c0, const real_t* restrict keep,
+             const real_t* restrict w, const real_t* restrict c,
+             const real_t* restrict act, const real_t* restrict sq,
+             const real_t* restrict nrm, const real_t* restrict gn, real_t* restrict gP,
+             real_t* restrict gz, real_t* restrict gc0, real_t* restrict gw,
+             real_t* restrict gb, real_t* restrict carry) {
+  real_t be[4 * H], A[4 * H], y2[H], k4[H];
+  for (long t = T - 1; t >= 0; t--) for (long b = 0; b < B; b++) {
+    long tb = t * B + b;
+    const real_t* zz = z + tb * H;
+    const real_t* ac = act + tb * 5 * H;
+    const real_t* cprev = t == 0 ? c0 + b * H : c + (tb - B) * H;
+    real_t* cr = carry + b * H;
+    real_t* gp = gP + tb * 4 * H;
+    real_t* gzz = gz + tb * H;
+    real_t* out_carry = t == 0 ? gc0 + b * H : cr;
+    real_t kp = keep[tb];
+    real_t s = sq[tb] > (real_t)1e-20 ? gn[tb] / nrm[tb] : 0;
+    #pragma omp simd
+    for (long h = 0; h < H; h++) {
+      real_t i = ac[h], f = ac[H + h], g = ac[2 * H + h], o = ac[3 * H + h];
+      real_t cp = kp * cprev[h];
+      real_t tc = ac[4 * H + h], v = o * (1 - tc * tc);
+      be[h] = v * g * i * (1 - i); be[H + h] = v * cp * f * (1 - f);
+      be[2 * H + h] = v * i * (1 - g * g); be[3 * H + h] = tc * o * (1 - o);
+      k4[h] = 4 * zz[h] * zz[h] * s;  /* dL/dY_j = k4 * Y_j */
+      y2[h] = 0; A[h] = 0; A[H + h] = 0; A[2 * H + h] = 0; A[3 * H + h] = 0;
+    }
+    for (long j = 0; j < F; j++) {
+      const real_t* wj = w + j * 4 * H;
+      real_t* gwj = gw + j * 4 * H;
+      #pragma omp simd
+      for (long h = 0; h < H; h++) {
+        real_t y = be[h] * wj[h] + be[H + h] * wj[H + h] + be[2 * H + h] * wj[2 * H + h]
+                   + be[3 * H + h] * wj[3 * H + h];
+        real_t dy = k4[h] * y;
+        y2[h] += y * y;
+        A[h] += dy * wj[h]; A[H + h] += dy * wj[H + h]; A[2 * H + h] += dy * wj[2 * H + h];
+        A[3 * H + h] += dy * wj[3 * H + h];
+        gwj[h] += dy * be[h]; gwj[H + h] += dy * be[H + h];
+        gwj[2 * H + h] += dy * be[2 * H + h]; gwj[3 * H + h] += dy * be[3 * H + h];
+      }
+    }
+    #pragma omp simd
+    for (long h = 0; h < H; h++) {
+      real_t i = ac[h], f = ac[H + h], g = ac[2 * H + h], o = ac[3 * H + h];
+      real_t cp = kp * cprev[h];
+      real_t tc = ac[4 * H + h], dd = 1 - tc * tc, v = o * dd;
+      real_t di = i * (1 - i), df = f * (1 - f), dg = 1 - g * g, dq = o * (1 - o);
+      real_t ai = A[h], af = A[H + h], ag = A[2 * H + h], ao = A[3 * H + h];
+      gzz[h] = 4 * s * zz[h] * y2[h];
+      real_t r = ai * g * di + af * cp * df + ag * i * dg;  /* dL/dv */
+      real_t go = r * dd + ao * tc * (1 - 2 * o);
+      real_t gc = (ao * dq - 2 * r * o * tc) * dd + cr[h];  /* + path through c_{t+1} */
+      real_t gi = ai * v * g * (1 - 2 * i) + ag * v * dg + gc * g;
+      real_t gg = ai * v * di - 2 * ag * v * i * g + gc * i;
+      real_t gf = af * v * cp * (1 - 2 * f) + gc * cp;
+      gi *= di; gf *= df; gg *= dg; go *= dq;
+      gp[h] = gi; gp[H + h] = gf; gp[2 * H + h] = gg; gp[3 * H + h] = go;
+      gb[h] += gi; gb[H + h] += gf; gb[2 * H + h] += gg; gb[3 * H + h] += go;
+      out_carry[h] = kp * (af * v * df + gc * f);  /* dL/dc_{t-1} */
+    }
+  }
+}
+"""
+
+# Arguments past exp's range only round sigmoid to 0 or 1 anyway; clamping keeps the
+# fast-math build (which assumes finite values) away from inf.
+_C_TYPES = {"f32": ("float", "expf", "tanhf", "sqrtf", "80.0f"),
+            "f64": ("double", "exp", "tanh", "sqrt", "700.0")}
+_CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp-simd", "-fPIC"]
+_lib = None
+_lib_tried = False
+
+
+def _c_source() -> str:
+    parts = []
+    for sfx, (real, exp, tanh, sqrt, lim) in _C_TYPES.items():
+        body = _C_TEMPLATE.split("#include <math.h>", 1)[1]
+        for a, b in (("SFX", sfx), ("real_t", real), ("EXP", exp), ("TANH", tanh),
+                     ("SQRT", sqrt)):
+            body = body.replace(a, b)
+        body = body.replace("CLAMP(", f"CLAMP_{sfx}(")
+        parts.append(f"#define CLAMP_{sfx}(x) ((x) < -{lim} ? -{lim} : ((x) > {lim} ? "
+                     f"{lim} : (x)))\n{body}")
+    return "#include <math.h>\n" + "\n".join(parts)
+
+
+def _cpu_id() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            return next((ln for ln in fh if ln.startswith("flags")), "")
+    except OSError:
+        return ""
+
+
+def _load_kernel():
+    """The compiled kernel (ctypes library), building it on first use; None if
+    unavailable (no C compiler, not Linux/x86 libmvec) or disabled by
+    TRADELAB_CONTRACTIVE_KERNEL=eager."""
+    global _lib, _lib_tried
+    if _lib_tried:
+        return _lib
+    _lib_tried = True
+    if os.environ.get("TRADELAB_CONTRACTIVE_KERNEL", "").lower() == "eager":
+        return None
+    import ctypes
+    import hashlib
+    import platform
+    import shutil
+    import subprocess
+    import tempfile
+
+    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+    src = _c_source()
+    key = hashlib.sha256("\0".join([src, *_CFLAGS, platform.machine(), _cpu_id()])
+                         .encode()).hexdigest()[:16]
+    cache = Path(os.environ.get("TRADELAB_CACHE", Path.home() / ".cache" / "tradelab"))
+    so = cache / "kernels" / f"contractive_{key}.so"
+    try:
+        if not so.exists():
+            if cc is None:
+                raise RuntimeError("no C compiler (gcc/cc) on PATH")
+            so.parent.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=so.parent) as tmp:
+                c_file, o_file = Path(tmp, "k.c"), Path(tmp, "k.o")
+                c_file.write_text(src)
+                subprocess.run([cc, *_CFLAGS, "-c", str(c_file), "-o", str(o_file)],
+                               check=True, capture_output=True, timeout=300)
+                # Linked WITHOUT -ffast-math: gcc would otherwise add crtfastmath.o, whose
+                # constructor turns on flush-to-zero for the whole process.
+                tmp_so = Path(tmp, "k.so")
+                subprocess.run([cc, "-shared", str(o_file), "-o", str(tmp_so), "-lmvec",
+                                "-lm"], check=True, capture_output=True, timeout=300)
+                os.replace(tmp_so, so)  # atomic: concurrent builders race harmlessly
+        lib = ctypes.CDLL(str(so))
+    except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
+        detail = getattr(exc, "stderr", b"") or b""
+        log.warning("contractive loss: native kernel unavailable (%s %s); using the eager "
+                    "PyTorch version (slower, same numbers)", exc,
+                    detail.decode(errors="replace")[-500:])
+        return None
+    for sfx in _C_TYPES:
+        getattr(lib, f"fwd_{sfx}").restype = None
+        getattr(lib, f"bwd_{sfx}").restype = None
+    _lib = lib
+    return lib
+
+
+def _ptr(t: torch.Tensor):
+    import ctypes
+
+    return ctypes.c_void_p(t.data_ptr())
+
+
+class _NativeContractive(torch.autograd.Function):
+    """Per-step norms (T, B) of a single-layer LSTM run, gate matmul included.
+
+    Forward: one (T*B, F+H) @ (F+H, 4H) matmul for all gate pre-activations (bias added in
+    C), then the C pass. Backward: the C pass gives dL/d(pre-activations), the bias and
+    the direct weight_ih gradient; two matmuls give the weight and h_{t-1} gradients."""
+
+    @staticmethod
+    def forward(ctx, x, z, h0, c0, keep, w_ih, w_hh, b_ih, b_hh):
+        import ctypes
+
+        lib = _load_kernel()
+        sfx = "f32" if x.dtype == torch.float32 else "f64"
+        t_len, b, n_in = x.shape
+        hidden = z.shape[-1]
+        z = z.detach().contiguous()
+        # inp = [x_t, h_{t-1}] for all steps, h_{t-1} zeroed at resets.
+        inp = x.new_empty(t_len, b, n_in + hidden)
+        inp[..., :n_in] = x
+        inp[0, :, n_in:] = h0
+        inp[1:, :, n_in:] = z[:-1]
+        if keep is not None:
+            inp[..., n_in:] *= keep
+        inp = inp.view(t_len * b, n_in + hidden)
+        w_cat = torch.cat([w_ih.detach(), w_hh.detach()], 1)  # (4H, F+H)
+        P = inp @ w_cat.T  # (T*B, 4H), bias added in C
+        bias = (b_ih.detach() + b_hh.detach()).contiguous()
+        w = w_ih.detach().view(4, hidden, n_in).permute(2, 0, 1).contiguous()  # (F, 4, H)
+        c0 = c0.detach().contiguous()
+        keep_tb = (keep.reshape(t_len, b).contiguous() if keep is not None
+                   else x.new_ones(t_len, b))
+        c = torch.empty_like(z)
+        act = x.new_empty(t_len, b, 5, hidden)
+        sq = x.new_empty(t_len, b)
+        norms = x.new_empty(t_len, b)
+        dims = [ctypes.c_long(n) for n in (t_len, b, hidden, n_in)]
+        getattr(lib, f"fwd_{sfx}")(*dims, *map(_ptr, (P, bias, z, c0, keep_tb, w, c, act,
+                                                      sq, norms)))
+        ctx.save_for_backward(inp, w_cat, z, c0, keep_tb, w, c, act, sq, norms)
+        ctx.has_keep = keep is not None
+        return norms
+
+    @staticmethod
+    def backward(ctx, grad_n):
+        import ctypes
+
+        inp, w_cat, z, c0, keep_tb, w, c, act, sq, norms = ctx.saved_tensors
+        lib = _load_kernel()
+        sfx = "f32" if z.dtype == torch.float32 else "f64"
+        t_len, b, hidden = z.shape
+        n_in = w.shape[0]
+        grad_n = grad_n.contiguous()
+        gP = z.new_empty(t_len * b, 4 * hidden)
+        gz = torch.empty_like(z)
+        gc0 = torch.empty_like(c0)
+        gw = torch.zeros_like(w)
+        gb = z.new_zeros(4 * hidden)
+        carry = torch.zeros_like(c0)
+        dims = [ctypes.c_long(n) for n in (t_len, b, hidden, n_in)]
+        getattr(lib, f"bwd_{sfx}")(*dims, *map(_ptr, (z, c0, keep_tb, w, c, act, sq, norms,
+                                                      grad_n, gP, gz, gc0, gw, gb, carry)))
+        g_wcat = (inp.T @ gP).T  # (4H, F+H)
+        g_wih = g_wcat[:, :n_in] + gw.permute(1, 2, 0).reshape(4 * hidden, n_in)
+        g_whh = g_wcat[:, n_in:]
+        g_hprev = (gP @ w_cat[:, n_in:]).view(t_len, b, hidden)  # dL/dh_{t-1}
+        if ctx.has_keep:
+            g_hprev *= keep_tb[..., None]
+        gz[:-1] += g_hprev[1:]
+        # x is rollout data (the native path is only taken when it needs no grad).
+        return None, gz, g_hprev[0], gc0, None, g_wih, g_whh, gb, gb
+
+
 def contractive_norms(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor,
                       state: tuple[torch.Tensor, torch.Tensor], starts: torch.Tensor
                       ) -> torch.Tensor:
@@ -278,6 +577,12 @@ def contractive_norms(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor,
                          "unidirectional, time-major nn.LSTM")
     h0, c0 = state
     keep = (~starts).to(x.dtype)[..., None]
+    if (_stages is _EAGER_STAGES and x.dtype in (torch.float32, torch.float64)
+            and x.device.type == "cpu" and not x.requires_grad
+            and _load_kernel() is not None):
+        resets = keep if bool(starts.any()) else None
+        return _NativeContractive.apply(x, z, h0, c0, resets, lstm.weight_ih_l0,
+                                        lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
     P = _gate_preacts(lstm, x, z, h0, keep)
     return _FusedContractive.apply(P, z, c0, keep, lstm.weight_ih_l0)
 
