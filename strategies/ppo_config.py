@@ -7,10 +7,9 @@ plus documented choices for what the paper leaves open.
 from __future__ import annotations
 
 import dataclasses
+import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-
-import tomllib
 
 from strategies.networks import NetConfig
 from tradelab.errors import ConfigError
