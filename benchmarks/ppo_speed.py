@@ -11,6 +11,10 @@ Prints:
     python benchmarks/ppo_speed.py            # paper sizes (128 envs x 256 steps)
     python benchmarks/ppo_speed.py --quick    # smaller, for a busy machine
     python benchmarks/ppo_speed.py --profile  # also print where an update spends its time
+    python benchmarks/ppo_speed.py --eager    # also the eager PyTorch closed form
+
+[2] and [3] take the best of --update-repeat interleaved rounds, wall and CPU time
+(process_time): on a shared machine the CPU time is the steadier number.
 """
 
 from __future__ import annotations
@@ -34,12 +38,34 @@ def _time(fn, repeat: int) -> float:
     return statistics.median(out)
 
 
+def _best_interleaved(fns: dict, repeat: int) -> dict:
+    """Best (minimum) wall and CPU (process_time) seconds of each function, the functions
+    called in turn ``repeat`` times after one warm-up round: on a shared, busy machine
+    the minimum is the least disturbed run and interleaving exposes both to the same
+    load. Returns {name: (wall_s, cpu_s)}."""
+    for fn in fns.values():
+        fn()
+    best = {k: [float("inf"), float("inf")] for k in fns}
+    for _ in range(repeat):
+        for k, fn in fns.items():
+            c0, w0 = time.process_time(), time.perf_counter()
+            fn()
+            w, c = time.perf_counter() - w0, time.process_time() - c0
+            best[k] = [min(best[k][0], w), min(best[k][1], c)]
+    return {k: tuple(v) for k, v in best.items()}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="32 envs x 128 steps")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--update-repeat", type=int, default=5,
+                    help="interleaved rounds of [2] and [3] (best of N)")
     ap.add_argument("--profile", action="store_true")
-    ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile run")
+    ap.add_argument("--eager", action="store_true",
+                    help="also time the eager PyTorch closed form (no C kernel)")
+    ap.add_argument("--compile", action="store_true",
+                    help="also time the torch.compile'd eager stages (compiles for minutes)")
     args = ap.parse_args()
     torch.set_num_threads(1)
 
@@ -82,43 +108,60 @@ def main() -> None:
                             p.gae_lambda)
     snapshot = copy.deepcopy(ppo.state_dict())
 
-    def update_with(lam: float) -> float:
+    def update_fn(lam: float):
         def once():
             ppo.load_state_dict(snapshot)
             ppo.config = type(p)(**{**p.__dict__, "lam": lam})
             ppo.update(ro)
-        return _time(once, args.repeat)
+        return once
 
     from strategies import contractive
 
-    t0 = update_with(0.0)
-    t3 = update_with(0.3)
-    t0b = update_with(0.0)  # again: drift of a busy machine shows up here
-    base = min(t0, t0b)
+    native = contractive.use_native_kernel(True)
+    fns = {"lam0": update_fn(0.0), "lam0.3": update_fn(p.lam or 0.3)}
+    res = _best_interleaved(fns, args.update_repeat)
+    (w0, c0), (w3, c3) = res["lam0"], res["lam0.3"]
     print(f"[2] one PPO update ({p.ppo_passes} passes x {p.n_envs // p.minibatch_envs} "
-          f"minibatches): lambda=0 {base * 1e3:.1f} ms (runs {t0 * 1e3:.1f}, "
-          f"{t0b * 1e3:.1f}), lambda=0.3 {t3 * 1e3:.1f} ms, ratio {t3 / base:.3f} "
-          f"(target <= 1.15)")
-    if not args.no_compile:
+          f"minibatches), best of {args.update_repeat} interleaved: lambda=0 "
+          f"{w0 * 1e3:.1f} ms wall / {c0 * 1e3:.1f} ms CPU, lambda=0.3 {w3 * 1e3:.1f} ms "
+          f"wall / {c3 * 1e3:.1f} ms CPU; ratio {w3 / w0:.3f} wall, {c3 / c0:.3f} CPU "
+          f"(target <= 1.15; {'C kernel' if native else 'eager, no C kernel'})")
+    if args.eager and native:
+        contractive.use_native_kernel(False)
+        res = _best_interleaved(fns, args.update_repeat)
+        contractive.use_native_kernel(True)
+        (w0e, c0e), (w3e, c3e) = res["lam0"], res["lam0.3"]
+        print(f"    eager PyTorch closed form: lambda=0 {c0e * 1e3:.1f} ms CPU, lambda=0.3 "
+              f"{c3e * 1e3:.1f} ms CPU, ratio {c3e / c0e:.3f} CPU, {w3e / w0e:.3f} wall")
+    if args.compile:
         contractive.use_compiled_kernels(True)
         t_c = time.perf_counter()
-        ppo.load_state_dict(snapshot)
-        ppo.config = type(p)(**{**p.__dict__, "lam": 0.3})
-        ppo.update(ro)  # compiles
+        fns["lam0.3"]()  # compiles
         t_c = time.perf_counter() - t_c
-        t3c = update_with(0.3)
-        t0c = update_with(0.0)
+        res = _best_interleaved(fns, args.update_repeat)
         contractive.use_compiled_kernels(False)
-        print(f"    with compile_contractive: lambda=0.3 {t3c * 1e3:.1f} ms, ratio "
-              f"{t3c / min(base, t0c):.3f} (lambda=0 again {t0c * 1e3:.1f} ms; first call "
-              f"incl. compilation {t_c:.1f} s)")
+        (w0c, c0c), (w3c, c3c) = res["lam0"], res["lam0.3"]
+        print(f"    with compile_contractive: lambda=0.3 {c3c * 1e3:.1f} ms CPU, ratio "
+              f"{c3c / c0c:.3f} CPU, {w3c / w0c:.3f} wall (first call incl. compilation "
+              f"{t_c:.1f} s)")
     if args.profile:
         from torch.profiler import profile
 
-        ppo.config = type(p)(**{**p.__dict__, "lam": 0.3})
-        with profile() as prof:
-            ppo.update(ro)
+        def self_cpu(fn) -> tuple[dict, object]:
+            with profile() as prof:
+                fn()
+            return {e.key: e.self_cpu_time_total for e in prof.key_averages()}, prof
+
+        base, _ = self_cpu(fns["lam0"])
+        pen, prof = self_cpu(fns["lam0.3"])
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20))
+        extra = sorted(((pen.get(k, 0) - base.get(k, 0), k) for k in set(pen) | set(base)),
+                       reverse=True)
+        total = sum(pen.values()) - sum(base.values())
+        print(f"    what lambda=0.3 adds (self CPU, one profiled update each; total "
+              f"{total / 1e3:.1f} ms):")
+        for us, k in extra[:10]:
+            print(f"      {k[:60]:60s} {us / 1e3:8.2f} ms")
     ppo.config = p
 
     # 3. closed form vs autograd oracle on one minibatch.
@@ -160,11 +203,13 @@ def main() -> None:
                                c_prev.reshape(-1, hd))
         jac.square().sum((-2, -1)).sqrt().mean().backward()
 
-    tc = _time(closed, args.repeat)
-    to = _time(oracle, args.repeat)
-    print(f"[3] contractive loss fwd+bwd on ({p.rollout_len}, {p.minibatch_envs}) steps: "
-          f"closed form {tc * 1e3:.1f} ms, autograd vmap(jacfwd) {to * 1e3:.1f} ms, "
-          f"speed-up {to / tc:.1f}x")
+    res = _best_interleaved({"closed": closed, "oracle": oracle}, args.update_repeat)
+    (tc_w, tc_c), (to_w, to_c) = res["closed"], res["oracle"]
+    print(f"[3] contractive loss fwd+bwd on ({p.rollout_len}, {p.minibatch_envs}) steps "
+          f"(incl. the LSTM forward both need), best of {args.update_repeat}: closed form "
+          f"{tc_w * 1e3:.1f} ms wall / {tc_c * 1e3:.1f} ms CPU, autograd vmap(jacfwd) "
+          f"{to_w * 1e3:.1f} ms wall / {to_c * 1e3:.1f} ms CPU, speed-up {to_c / tc_c:.1f}x "
+          f"CPU, {to_w / tc_w:.1f}x wall")
 
     # 4. full paper run.
     full = load_train_config()

@@ -401,9 +401,33 @@ void bwd_SFX(long T, long B, long H, long F, const real_t* restrict z,
 }
 """
 
+# float32: an inlined exp (Cody-Waite 2^n split + degree-6 Taylor on |r| <= ln2/2, relative
+# error ~2e-7, i.e. float32 rounding) instead of libmvec calls, which were most of the
+# passes' time; double (the 1e-9 tests) keeps libm/libmvec exp and tanh.
+_C_FAST_EXP = r"""
+static inline float fast_expf(float x) {
+  x = x < -87.0f ? -87.0f : (x > 87.0f ? 87.0f : x);
+  float n = rintf(x * 1.44269504088896341f);
+  float r = x - n * 0.693145751953125f - n * 1.428606765330187e-06f;
+  float p = 1.0f + r * (1.0f + r * (0.5f + r * (1.0f / 6 + r * (1.0f / 24 + r * (
+      1.0f / 120 + r * (1.0f / 720))))));
+  union { int32_t i; float f; } s;
+  s.i = ((int32_t)n + 127) << 23;
+  return p * s.f;
+}
+static inline float fast_tanhf(float x) {
+  x = x < -40.0f ? -40.0f : (x > 40.0f ? 40.0f : x);
+  if (x > -0.0625f && x < 0.0625f) {  /* avoid 1 - 2/(1+e^2x) cancellation near 0 */
+    float x2 = x * x;
+    return x * (1.0f - x2 * (1.0f / 3 - x2 * (2.0f / 15)));
+  }
+  return 1.0f - 2.0f / (1.0f + fast_expf(2.0f * x));
+}
+"""
+
 # Arguments past exp's range only round sigmoid to 0 or 1 anyway; clamping keeps the
 # fast-math build (which assumes finite values) away from inf.
-_C_TYPES = {"f32": ("float", "expf", "tanhf", "sqrtf", "80.0f"),
+_C_TYPES = {"f32": ("float", "fast_expf", "fast_tanhf", "sqrtf", "80.0f"),
             "f64": ("double", "exp", "tanh", "sqrt", "700.0")}
 _CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp-simd", "-fPIC"]
 _lib = None
@@ -420,7 +444,7 @@ def _c_source() -> str:
         body = body.replace("CLAMP(", f"CLAMP_{sfx}(")
         parts.append(f"#define CLAMP_{sfx}(x) ((x) < -{lim} ? -{lim} : ((x) > {lim} ? "
                      f"{lim} : (x)))\n{body}")
-    return "#include <math.h>\n" + "\n".join(parts)
+    return "#include <math.h>\n#include <stdint.h>\n" + _C_FAST_EXP + "\n".join(parts)
 
 
 def _cpu_id() -> str:
@@ -482,6 +506,17 @@ def _load_kernel():
         getattr(lib, f"bwd_{sfx}").restype = None
     _lib = lib
     return lib
+
+
+def use_native_kernel(enabled: bool = True) -> bool:
+    """Switch the C kernel on (default when it builds) or off (the eager PyTorch version);
+    returns whether the kernel is in use. For benchmarks and debugging."""
+    global _lib, _lib_tried
+    if not enabled:
+        _lib, _lib_tried = None, True
+        return False
+    _lib_tried = False
+    return _load_kernel() is not None
 
 
 def _ptr(t: torch.Tensor):
