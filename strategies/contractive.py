@@ -283,13 +283,13 @@ _C_TEMPLATE = r"""
 #include <math.h>
 /* P (T,B,4,H) gate pre-activations (i,f,g,o); z (T,B,H) outputs; c0 (B,H); keep (T,B);
    w (F,4,H) = weight_ih as w[j][k][h] = W_k[h, j]; bias (4H) is added to P here.
-   Outputs c (T,B,H), act (T,B,5,H) = (i, f, g, o, tanh c) for the backward, sq, nrm (T,B).
+   Outputs c (T,B,H), sq, nrm (T,B).
    Every loop over h is a plain SIMD loop (the loop over the F inputs sits outside). */
 void fwd_SFX(long T, long B, long H, long F, const real_t* restrict P,
              const real_t* restrict bias, const real_t* restrict z,
              const real_t* restrict c0,
              const real_t* restrict keep, const real_t* restrict w, real_t* restrict c,
-             real_t* restrict act, real_t* restrict sq, real_t* restrict nrm) {
+             real_t* restrict sq, real_t* restrict nrm) {
   real_t be[4 * H], s[H];
   for (long t = 0; t < T; t++) for (long b = 0; b < B; b++) {
     long tb = t * B + b;
@@ -297,7 +297,6 @@ void fwd_SFX(long T, long B, long H, long F, const real_t* restrict P,
     const real_t* zz = z + tb * H;
     const real_t* cprev = t == 0 ? c0 + b * H : c + (tb - B) * H;
     real_t* cc = c + tb * H;
-    real_t* ac = act + tb * 5 * H;
     real_t kp = keep[tb], acc = 0;
     #pragma omp simd
     for (long h = 0; h < H; h++) {
@@ -309,7 +308,6 @@ void fwd_SFX(long T, long B, long H, long F, const real_t* restrict P,
       real_t cn = f * cp + i * g;
       cc[h] = cn;
       real_t tc = TANH(cn), v = o * (1 - tc * tc);
-      ac[h] = i; ac[H + h] = f; ac[2 * H + h] = g; ac[3 * H + h] = o; ac[4 * H + h] = tc;
       be[h] = v * g * i * (1 - i); be[H + h] = v * cp * f * (1 - f);
       be[2 * H + h] = v * i * (1 - g * g); be[3 * H + h] = tc * o * (1 - o);
       s[h] = 0;
@@ -332,20 +330,22 @@ void fwd_SFX(long T, long B, long H, long F, const real_t* restrict P,
 
 /* Reverse pass. gn (T,B) = dL/dnorm. Outputs gP (T,B,4,H), gz (T,B,H) (the direct 2z
    factor only), gc0 (B,H); gw (F,4,H), gb (4H) (the bias gradient) and carry (B,H)
-   must be zero on entry. c (T,B,H) and act (T,B,5,H) = (i, f, g, o, tanh c) come from
-   the forward pass. */
-void bwd_SFX(long T, long B, long H, long F, const real_t* restrict z,
+   must be zero on entry. c (T,B,H) comes from the forward pass; the gates are recomputed
+   (cheaper than a round trip through memory). */
+void bwd_SFX(long T, long B, long H, long F, const real_t* restrict P,
+             const real_t* restrict bias, const real_t* restrict z,
              const real_t* restrict c0, const real_t* restrict keep,
              const real_t* restrict w, const real_t* restrict c,
-             const real_t* restrict act, const real_t* restrict sq,
+             const real_t* restrict sq,
              const real_t* restrict nrm, const real_t* restrict gn, real_t* restrict gP,
              real_t* restrict gz, real_t* restrict gc0, real_t* restrict gw,
              real_t* restrict gb, real_t* restrict carry) {
-  real_t be[4 * H], A[4 * H], y2[H], k4[H];
+  real_t be[4 * H], A[4 * H], y2[H], k4[H], ac[5 * H];  /* ac: i, f, g, o, tanh c */
   for (long t = T - 1; t >= 0; t--) for (long b = 0; b < B; b++) {
     long tb = t * B + b;
     const real_t* zz = z + tb * H;
-    const real_t* ac = act + tb * 5 * H;
+    const real_t* p = P + tb * 4 * H;
+    const real_t* cc = c + tb * H;
     const real_t* cprev = t == 0 ? c0 + b * H : c + (tb - B) * H;
     real_t* cr = carry + b * H;
     real_t* gp = gP + tb * 4 * H;
@@ -355,9 +355,13 @@ void bwd_SFX(long T, long B, long H, long F, const real_t* restrict z,
     real_t s = sq[tb] > (real_t)1e-20 ? gn[tb] / nrm[tb] : 0;
     #pragma omp simd
     for (long h = 0; h < H; h++) {
-      real_t i = ac[h], f = ac[H + h], g = ac[2 * H + h], o = ac[3 * H + h];
+      real_t i = 1 / (1 + EXP(-CLAMP(p[h] + bias[h])));
+      real_t f = 1 / (1 + EXP(-CLAMP(p[H + h] + bias[H + h])));
+      real_t g = TANH(p[2 * H + h] + bias[2 * H + h]);
+      real_t o = 1 / (1 + EXP(-CLAMP(p[3 * H + h] + bias[3 * H + h])));
       real_t cp = kp * cprev[h];
-      real_t tc = ac[4 * H + h], v = o * (1 - tc * tc);
+      real_t tc = TANH(cc[h]), v = o * (1 - tc * tc);
+      ac[h] = i; ac[H + h] = f; ac[2 * H + h] = g; ac[3 * H + h] = o; ac[4 * H + h] = tc;
       be[h] = v * g * i * (1 - i); be[H + h] = v * cp * f * (1 - f);
       be[2 * H + h] = v * i * (1 - g * g); be[3 * H + h] = tc * o * (1 - o);
       k4[h] = 4 * zz[h] * zz[h] * s;  /* dL/dY_j = k4 * Y_j */
@@ -557,13 +561,12 @@ class _NativeContractive(torch.autograd.Function):
         keep_tb = (keep.reshape(t_len, b).contiguous() if keep is not None
                    else x.new_ones(t_len, b))
         c = torch.empty_like(z)
-        act = x.new_empty(t_len, b, 5, hidden)
         sq = x.new_empty(t_len, b)
         norms = x.new_empty(t_len, b)
         dims = [ctypes.c_long(n) for n in (t_len, b, hidden, n_in)]
-        getattr(lib, f"fwd_{sfx}")(*dims, *map(_ptr, (P, bias, z, c0, keep_tb, w, c, act,
-                                                      sq, norms)))
-        ctx.save_for_backward(inp, w_cat, z, c0, keep_tb, w, c, act, sq, norms)
+        getattr(lib, f"fwd_{sfx}")(*dims, *map(_ptr, (P, bias, z, c0, keep_tb, w, c, sq,
+                                                      norms)))
+        ctx.save_for_backward(inp, w_cat, P, bias, z, c0, keep_tb, w, c, sq, norms)
         ctx.has_keep = keep is not None
         return norms
 
@@ -571,7 +574,7 @@ class _NativeContractive(torch.autograd.Function):
     def backward(ctx, grad_n):
         import ctypes
 
-        inp, w_cat, z, c0, keep_tb, w, c, act, sq, norms = ctx.saved_tensors
+        inp, w_cat, P, bias, z, c0, keep_tb, w, c, sq, norms = ctx.saved_tensors
         lib = _load_kernel()
         sfx = "f32" if z.dtype == torch.float32 else "f64"
         t_len, b, hidden = z.shape
@@ -584,8 +587,9 @@ class _NativeContractive(torch.autograd.Function):
         gb = z.new_zeros(4 * hidden)
         carry = torch.zeros_like(c0)
         dims = [ctypes.c_long(n) for n in (t_len, b, hidden, n_in)]
-        getattr(lib, f"bwd_{sfx}")(*dims, *map(_ptr, (z, c0, keep_tb, w, c, act, sq, norms,
-                                                      grad_n, gP, gz, gc0, gw, gb, carry)))
+        getattr(lib, f"bwd_{sfx}")(*dims, *map(_ptr, (P, bias, z, c0, keep_tb, w, c, sq,
+                                                      norms, grad_n, gP, gz, gc0, gw, gb,
+                                                      carry)))
         g_wcat = (inp.T @ gP).T  # (4H, F+H)
         g_wih = g_wcat[:, :n_in] + gw.permute(1, 2, 0).reshape(4 * hidden, n_in)
         g_whh = g_wcat[:, n_in:]
