@@ -152,13 +152,16 @@ def main() -> None:
                 fn()
             return {e.key: e.self_cpu_time_total for e in prof.key_averages()}, prof
 
-        base, _ = self_cpu(fns["lam0"])
-        pen, prof = self_cpu(fns["lam0.3"])
+        # Two profiled updates each, interleaved; per op the smaller time (less noise).
+        (b1, _), (p1, prof), (b2, _), (p2, _) = (self_cpu(fns[k]) for k in
+                                                 ("lam0", "lam0.3", "lam0", "lam0.3"))
+        base = {k: min(b1.get(k, 0), b2.get(k, 0)) for k in set(b1) | set(b2)}
+        pen = {k: min(p1.get(k, 0), p2.get(k, 0)) for k in set(p1) | set(p2)}
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20))
         extra = sorted(((pen.get(k, 0) - base.get(k, 0), k) for k in set(pen) | set(base)),
                        reverse=True)
         total = sum(pen.values()) - sum(base.values())
-        print(f"    what lambda=0.3 adds (self CPU, one profiled update each; total "
+        print(f"    what lambda=0.3 adds (self CPU, min of two profiled updates; total "
               f"{total / 1e3:.1f} ms):")
         for us, k in extra[:10]:
             print(f"      {k[:60]:60s} {us / 1e3:8.2f} ms")
