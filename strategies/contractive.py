@@ -550,8 +550,13 @@ class _NativeContractive(torch.autograd.Function):
         inp[..., :n_in] = x
         inp[0, :, n_in:] = h0
         inp[1:, :, n_in:] = z[:-1]
-        if keep is not None:
+        # Resets only at t = 0 (the trading default: a rollout is one episode) need only the
+        # first step's h_{t-1} masked, not a pass over all of them.
+        later = keep is not None and bool((keep[1:] == 0).any())
+        if later:
             inp[..., n_in:] *= keep
+        elif keep is not None:
+            inp[0, :, n_in:] *= keep[0]
         inp = inp.view(t_len * b, n_in + hidden)
         w_cat = torch.cat([w_ih.detach(), w_hh.detach()], 1)  # (4H, F+H)
         P = inp @ w_cat.T  # (T*B, 4H), bias added in C
@@ -567,7 +572,7 @@ class _NativeContractive(torch.autograd.Function):
         getattr(lib, f"fwd_{sfx}")(*dims, *map(_ptr, (P, bias, z, c0, keep_tb, w, c, sq,
                                                       norms)))
         ctx.save_for_backward(inp, w_cat, P, bias, z, c0, keep_tb, w, c, sq, norms)
-        ctx.has_keep = keep is not None
+        ctx.mask = "all" if later else ("first" if keep is not None else None)
         return norms
 
     @staticmethod
@@ -594,8 +599,10 @@ class _NativeContractive(torch.autograd.Function):
         g_wih = g_wcat[:, :n_in] + gw.permute(1, 2, 0).reshape(4 * hidden, n_in)
         g_whh = g_wcat[:, n_in:]
         g_hprev = (gP @ w_cat[:, n_in:]).view(t_len, b, hidden)  # dL/dh_{t-1}
-        if ctx.has_keep:
+        if ctx.mask == "all":
             g_hprev *= keep_tb[..., None]
+        elif ctx.mask == "first":
+            g_hprev[0] *= keep_tb[0, :, None]
         gz[:-1] += g_hprev[1:]
         # x is rollout data (the native path is only taken when it needs no grad).
         return None, gz, g_hprev[0], gc0, None, g_wih, g_whh, gb, gb
