@@ -9,15 +9,19 @@ the loss is its mean over batch and time. PyTorch's gate order is (i, f, g, o):
     d(z*z)/dx = diag(2 z_t) dz/dx
 
 so row h of the (H, F) Jacobian is sum_k alpha_k[h] W_k[h, :] over the four gate blocks W_k
-of ``weight_ih`` with per-unit coefficients alpha (T, B, H, 4): one small einsum, no
-autograd Jacobian.
+of ``weight_ih`` with per-unit coefficients alpha (T, B, H, 4): no autograd Jacobian, and
+the (T, B, H, F) Jacobian is never stored.
 
 ``nn.LSTM`` returns only the hidden outputs, so the gates are recomputed in one batched
 matmul from the inputs and the previous outputs (h_{t-1} = z_{t-1}, or the stored state /
-zero at a reset) and the cell states follow from the linear recurrence
-c_t = f_t c_{t-1} + i_t g_t, evaluated by :class:`_LinearRecurrence` (one fused
-``addcmul`` per step forward and one backward, measured cheap: see benchmarks/ppo_speed.py).
-Gradients flow to all LSTM parameters through the gates, including through h_{t-1}.
+zero at a reset) and the cell states follow from the recurrence c_t = f_t c_{t-1} + i_t g_t.
+Gradients flow to all LSTM parameters through the gates, including through h_{t-1}, c_0.
+
+Three implementations of the same formulas: the C kernel (:class:`_NativeContractive`,
+default: one pass forward, one backward, built once per machine), the eager PyTorch
+version with a hand-written backward (:class:`_FusedContractive`, fallback without a C
+compiler, optionally ``torch.compile``'d) and plain ops with autograd
+(:func:`contractive_norms_autograd`, the readable reference).
 """
 
 from __future__ import annotations
