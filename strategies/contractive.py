@@ -506,7 +506,7 @@ def _load_kernel():
     except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
         detail = getattr(exc, "stderr", b"") or b""
         log.warning("contractive loss: native kernel unavailable (%s %s); using the eager "
-                    "PyTorch version (slower, same numbers)", exc,
+                    "PyTorch version (slower; equal up to float rounding)", exc,
                     detail.decode(errors="replace")[-500:])
         return None
     for sfx in _C_TYPES:
