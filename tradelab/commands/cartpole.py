@@ -153,7 +153,8 @@ def cartpole_command(
     rows = write_summary(root, [results[j.name]["result"] for j in jobs])
 
     table = Table(title=f"{env_id}: final deterministic evaluation, mean ± std over seeds")
-    for col in ("Method", "λ", "Noise", "Episode reward", "Paper", "≥475", "Time to 475 s",
+    table.add_column("Method", no_wrap=True, min_width=11)
+    for col in ("λ", "Noise", "Episode reward", "Paper", "≥475", "Time to 475 s",
                 "Train s/run"):
         table.add_column(col)
     for r in rows:
