@@ -86,7 +86,7 @@ class DataSpec:
 
 def load_panel(data: DataSpec | dict, shift_minutes: int = 0):
     """The experiment's :class:`~data_pipeline.panel.MarketPanel` (unshifted by default)."""
-    from data_pipeline.panel import MarketPanel, panel_path
+    from data_pipeline.panel import load_built_panel
 
     spec = data if isinstance(data, DataSpec) else DataSpec.from_dict(data)
     if spec.kind == "synthetic":
@@ -94,13 +94,7 @@ def load_panel(data: DataSpec | dict, shift_minutes: int = 0):
 
         return synthetic_panel(spec.preset, spec.seed, spec.signal, timeframe=spec.timeframe,
                                shift_minutes=shift_minutes)
-    path = panel_path(spec.features, spec.timeframe, shift_minutes)
-    if not path.exists():
-        raise FileNotFoundError(
-            f"no {spec.timeframe} panel with shift {shift_minutes:+d} at {path}: build it with "
-            f"`tradelab data build --out {spec.features}`"
-            + (" --all-shifts" if shift_minutes else ""))
-    return MarketPanel.load(path)
+    return load_built_panel(spec.features, spec.timeframe, shift_minutes)
 
 
 # ---------------------------------------------------------------------------------- jobs

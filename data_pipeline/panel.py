@@ -153,3 +153,19 @@ def panel_path(features_dir: str | Path, timeframe: str = "1h", shift_minutes: i
     """Where `tradelab data build` puts the panel of one timeframe and shift,
     e.g. ``features/1h_shift+0.npz``."""
     return Path(features_dir) / f"{timeframe}_shift{shift_minutes:+d}.npz"
+
+
+def load_built_panel(features_dir: str | Path, timeframe: str = "1h",
+                     shift_minutes: int = 0) -> MarketPanel:
+    """The panel `tradelab data build` wrote for ``timeframe`` and ``shift_minutes``, with an
+    error that says how to make it when it is missing."""
+    path = panel_path(features_dir, timeframe, shift_minutes)
+    if not path.exists():
+        shifts = " --all-shifts" if shift_minutes else ""
+        raise FileNotFoundError(
+            f"no {timeframe} market panel with shift {shift_minutes:+d} at {path}: run "
+            f"`tradelab data synth` (or download/import real candles) and then "
+            f"`tradelab data build --out {features_dir}{shifts}`, or point --features at the "
+            "folder that holds it")
+    return MarketPanel.load(path)
+

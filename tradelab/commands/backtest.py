@@ -29,21 +29,15 @@ def _fmt(value, spec: str) -> str:
 
 def load_panel(features: Path, shift: int, timeframe: str = "1h"):
     """The MarketPanel `tradelab data build` wrote for ``shift`` (clear error if missing)."""
-    from data_pipeline.panel import MarketPanel, panel_path
+    from data_pipeline.panel import load_built_panel
 
-    path = panel_path(features, timeframe, shift)
-    if not path.exists():
-        raise FileNotFoundError(
-            f"no {timeframe} market panel for shift {shift:+d} at {path}: run `tradelab data "
-            "synth` (or download/import real candles) and then `tradelab data build`, or "
-            "point --features at the folder that holds it")
-    panel = MarketPanel.load(path)
+    panel = load_built_panel(features, timeframe, shift)
     if panel.shift_minutes != shift or panel.timeframe != timeframe:
         import logging
 
         logging.getLogger(__name__).warning(
-            "%s holds %s bars with shift %+d, not %s with shift %+d as its name says",
-            path, panel.timeframe, panel.shift_minutes, timeframe, shift)
+            "the panel for %s shift %+d holds %s bars with shift %+d", timeframe, shift,
+            panel.timeframe, panel.shift_minutes)
     return panel
 
 

@@ -34,7 +34,7 @@ def train_command(
         TimeRemainingColumn,
     )
 
-    from data_pipeline.panel import MarketPanel, panel_path
+    from data_pipeline.panel import load_built_panel, panel_path
     from strategies.ppo_config import TrainConfig, load_train_config
     from strategies.trainer import TrainingRun
     from tradelab.errors import ConfigError
@@ -69,12 +69,7 @@ def train_command(
 
     feat_dir = features if features is not None else default_features()
     ppath = panel_path(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
-    if not ppath.exists():
-        raise FileNotFoundError(
-            f"no {cfg.run.timeframe} market panel at {ppath}: run `tradelab data synth` (or "
-            "download/import candles) and `tradelab data build` first, or point --features "
-            "at the folder that holds it")
-    panel = MarketPanel.load(ppath)
+    panel = load_built_panel(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
     info: dict = {"path": str(ppath)}
     try:
         from data_pipeline.features import stats_path
