@@ -39,13 +39,14 @@ import io
 import json
 import logging
 import math
-import os
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+
+from data_pipeline.atomic import write_text_atomic
 
 log = logging.getLogger(__name__)
 
@@ -146,12 +147,6 @@ class EvalRow:
     max: float
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _csv_text(rows: list[dict]) -> str:
     buf = io.StringIO()
     if rows:
@@ -229,8 +224,8 @@ def run_cartpole(out_dir: str | Path | None, lam: float, seed: int, noise: bool 
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        _write_atomic(out / "evals.csv", _csv_text([asdict(e) for e in evals]))
-        _write_atomic(out / "metrics.csv", _csv_text(metrics))
+        write_text_atomic(out / "evals.csv", _csv_text([asdict(e) for e in evals]))
+        write_text_atomic(out / "metrics.csv", _csv_text(metrics))
     return result
 
 
@@ -325,8 +320,8 @@ def write_summary(root: Path, results: list[dict]) -> list[SummaryRow]:
     """Write evals.csv/json and summary.md/json for ``results`` into ``root`` (atomic)."""
     rows = summarize(results)
     flat = eval_rows(results)
-    _write_atomic(root / "evals.csv", _csv_text(flat))
-    _write_atomic(root / "evals.json", json.dumps(flat, indent=2))
-    _write_atomic(root / "summary.md", table_markdown(rows))
-    _write_atomic(root / "summary.json", table_json(rows))
+    write_text_atomic(root / "evals.csv", _csv_text(flat))
+    write_text_atomic(root / "evals.json", json.dumps(flat, indent=2))
+    write_text_atomic(root / "summary.md", table_markdown(rows))
+    write_text_atomic(root / "summary.json", table_json(rows))
     return rows

@@ -28,12 +28,13 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from data_pipeline.atomic import atomic_path, write_text_atomic
 
 log = logging.getLogger(__name__)
 
@@ -103,9 +104,7 @@ def run_name(lam: float, seed: int) -> str:
 
 
 def _atomic_json(path: Path, doc) -> Path:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(doc, indent=2, default=str, allow_nan=False))
-    tmp.replace(path)
+    write_text_atomic(path, json.dumps(doc, indent=2, default=str, allow_nan=False))
     return path
 
 
@@ -195,9 +194,8 @@ def write_market(panel, path: Path) -> Path:
     df = pd.DataFrame(panel.close, columns=list(panel.pairs))
     df.insert(0, "timestamp", panel.timestamps)
     df.attrs["synthetic"] = bool(panel.synthetic)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    df.to_parquet(tmp, index=False)
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        df.to_parquet(tmp, index=False)
     return path
 
 
@@ -432,7 +430,5 @@ def write_table(table: dict, root: str | Path, synthetic: bool | None = None) ->
         synthetic = is_synthetic(root)
     j = _atomic_json(root / TABLE_JSON, _finite(table))
     md = root / TABLE_MD
-    tmp = md.with_name(f".{md.name}.{os.getpid()}.tmp")
-    tmp.write_text(table_markdown(table, synthetic))
-    tmp.replace(md)
+    write_text_atomic(md, table_markdown(table, synthetic))
     return j, md

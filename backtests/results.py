@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from data_pipeline.atomic import atomic_path, write_bytes_atomic
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -46,16 +47,9 @@ def _clean(obj):
     return obj
 
 
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
-
-
 def _atomic_parquet(df: pd.DataFrame, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    df.to_parquet(tmp, index=False)
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        df.to_parquet(tmp, index=False)
 
 
 def curves_frame(res: BacktestResult) -> pd.DataFrame:
@@ -105,7 +99,7 @@ def write_result(res: BacktestResult, out_dir: str | Path, meta: dict | None = N
     _atomic_parquet(portfolio_frame(res), out / "portfolio.parquet")
     # metrics.json last: its presence marks a complete folder.
     doc = _clean({"meta": full_meta, **metrics})
-    _atomic_bytes(out / "metrics.json", json.dumps(doc, indent=2).encode())
+    write_bytes_atomic(out / "metrics.json", json.dumps(doc, indent=2).encode())
     return out
 
 

@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from backtests.experiment import DataSpec, _finite, load_panel, method_name, read_spec
+from data_pipeline.atomic import atomic_path, write_text_atomic
 
 log = logging.getLogger(__name__)
 
@@ -405,11 +405,10 @@ def run_shift_sweep(root: str | Path, shifts: Iterable[int] = range(-15, 16),
     out = root / SHIFT_DIR
     out.mkdir(parents=True, exist_ok=True)
     frame = pd.concat(rows, ignore_index=True)
-    tmp = out / f".shift_pnl.parquet.{os.getpid()}.tmp"
-    frame.to_parquet(tmp, index=False)
-    tmp.replace(out / "shift_pnl.parquet")
-    _atomic_text(out / "shift.md", stability_markdown(summary))
-    _atomic_text(out / SHIFT_JSON, json.dumps(_finite(summary), indent=2))
+    with atomic_path(out / "shift_pnl.parquet") as tmp:
+        frame.to_parquet(tmp, index=False)
+    write_text_atomic(out / "shift.md", stability_markdown(summary))
+    write_text_atomic(out / SHIFT_JSON, json.dumps(_finite(summary), indent=2))
     return summary
 
 
@@ -423,12 +422,6 @@ def _long(pnl: np.ndarray, batch: ShiftBatch, method: str, lam: float, seed: int
         "split": np.asarray(batch.splits, object)[s.ravel()],
         "shift": np.asarray(batch.shifts)[k.ravel()],
         "pair": np.asarray(batch.pairs, object)[p.ravel()], "pnl": pnl.ravel()})
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
 
 
 def _fmt(x) -> str:

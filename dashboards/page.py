@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import html
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import plotly.graph_objects as go
+
+from data_pipeline.atomic import write_text_atomic
 
 
 @dataclass(frozen=True)
@@ -175,12 +176,7 @@ def render_page(sections: list[Section], title: str, banner: str = "") -> str:
 
 def write_page(sections: list[Section], path: str | Path, title: str, banner: str = "") -> Path:
     """Write the page atomically (temp file + rename); returns its path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(render_page(sections, title, banner), encoding="utf-8")
-    os.replace(tmp, path)
-    return path
+    return write_text_atomic(path, render_page(sections, title, banner))
 
 
 def table_figure(rows: list[dict], title: str = "") -> go.Figure:

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from data_pipeline.atomic import write_text_atomic
 from data_pipeline.panel import FEATURE_NAMES, MarketPanel
 from data_pipeline.timeframes import timeframe_minutes
 
@@ -103,12 +104,7 @@ class FeatureStats:
 
     def save(self, path: str | Path) -> Path:
         """Write JSON atomically (temp file + rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=2))
-        tmp.replace(path)
-        return path
+        return write_text_atomic(path, json.dumps(self.to_dict(), indent=2))
 
     @classmethod
     def load(cls, path: str | Path) -> FeatureStats:

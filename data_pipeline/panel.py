@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from data_pipeline.atomic import atomic_path
+
 FEATURE_NAMES: tuple[str, ...] = ("high_pct", "low_pct", "close_pct")
 
 
@@ -114,21 +116,17 @@ class MarketPanel:
 
     def save(self, path: str | Path) -> Path:
         """Write the panel to one ``.npz`` file atomically (temp file + rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
         header = {"pairs": list(self.pairs), "train_end": str(self.train_end),
                   "timeframe": self.timeframe, "shift_minutes": self.shift_minutes,
                   "synthetic": self.synthetic, "meta": self.meta}
-        with open(tmp, "wb") as fh:
+        with atomic_path(path) as tmp, open(tmp, "wb") as fh:
             np.savez_compressed(
                 fh, timestamps=self.timestamps.astype("datetime64[ns]").astype("int64"),
                 close=self.close, features=self.features, returns=self.returns,
                 available=self.available, header=np.frombuffer(
                     json.dumps(header).encode(), dtype=np.uint8),
             )
-        tmp.replace(path)
-        return path
+        return Path(path)
 
     @classmethod
     def load(cls, path: str | Path) -> MarketPanel:

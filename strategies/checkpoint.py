@@ -16,12 +16,12 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from data_pipeline.atomic import atomic_path
 from strategies.networks import NetConfig
 from strategies.rollout import ObsAdapter
 
@@ -33,16 +33,9 @@ FINAL = "final.pt"
 
 def save_checkpoint(path: str | Path, payload: dict) -> Path:
     """``torch.save`` to ``path`` via a temp file and an atomic rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
+    with atomic_path(path) as tmp:
         torch.save(payload, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    return Path(path)
 
 
 def resolve_checkpoint(path: str | Path) -> Path:

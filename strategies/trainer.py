@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from data_pipeline.atomic import atomic_path, write_text_atomic
 from strategies.checkpoint import FINAL, LAST, load_checkpoint, save_checkpoint
 from strategies.ppo import EpochMetrics, NonFiniteLossError, RecurrentPPO
 from strategies.ppo_config import TrainConfig
@@ -107,7 +108,7 @@ class TrainingRun:
                 raise ConfigError(f"{self.out} already holds a run: pass --resume {self.out} "
                                   "to continue it or choose another --out")
             self.out.mkdir(parents=True, exist_ok=True)
-            _atomic_text(self.out / "config.json", json.dumps(cfg.to_dict(), indent=2))
+            write_text_atomic(self.out / "config.json", json.dumps(cfg.to_dict(), indent=2))
             if (self.out / "metrics.csv").exists():
                 (self.out / "metrics.csv").unlink()
 
@@ -196,12 +197,6 @@ def _saved_epoch(path: Path) -> str:
         return "unreadable"
 
 
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
 def _append_csv(path: Path, row: dict) -> None:
     new = not path.exists()
     with open(path, "a", newline="") as fh:
@@ -221,12 +216,10 @@ def _truncate_csv(path: Path, epoch: int) -> None:
     if not rows:
         return
     keep = [r for r in rows if int(r["epoch"]) <= epoch]
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as fh:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(keep)
-    tmp.replace(path)
 
 
 def weights_digest(ppo: RecurrentPPO) -> str:

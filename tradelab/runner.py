@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
+from data_pipeline.atomic import write_text_atomic
+
 log = logging.getLogger(__name__)
 
 DONE = "done.json"
@@ -63,9 +65,7 @@ def execute(job: Job, root: str) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     result = _resolve(job.target)(out_dir=out, **job.kwargs)
     result = {"job": job.name, "result": result}
-    tmp = out / (DONE + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2, default=str))
-    os.replace(tmp, out / DONE)
+    write_text_atomic(out / DONE, json.dumps(result, indent=2, default=str))
     return result
 
 

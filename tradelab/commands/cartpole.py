@@ -123,14 +123,15 @@ def cartpole_command(
                 {"lam": lm, "seed": s, "noise": nz, "no_velocity": no_velocity, **run_cfg})
             for nz in noises for lm in lams for s in seed_list]
     root.mkdir(parents=True, exist_ok=True)
-    from backtests.cartpole import _write_atomic, paper_ppo_config
+    from backtests.cartpole import paper_ppo_config
+    from data_pipeline.atomic import write_text_atomic
 
     config = {**run_cfg, "env": env_id, "noises": noises, "lambdas": lams,
               "seeds": seed_list,
               "ppo": {k: v for k, v in paper_ppo_config(0.3, 0, timesteps).__dict__.items()
                       if k not in ("lam", "seed")}}
-    _write_atomic(cfg_path, json.dumps(config, indent=2))
-    _write_atomic(root / "provenance.json", json.dumps(provenance(), indent=2))
+    write_text_atomic(cfg_path, json.dumps(config, indent=2))
+    write_text_atomic(root / "provenance.json", json.dumps(provenance(), indent=2))
 
     n_workers = workers or os.cpu_count() or 1
     done_before = sum(is_done(root / "jobs", j) for j in jobs)
