@@ -35,13 +35,13 @@ import logging
 import random
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 import pandas as pd
 
-from data_pipeline.errors import ConfigError, DataError
+from data_pipeline.errors import ConfigError, DataError, reject_unknown_keys
 from data_pipeline.exchange import ExchangeConfig, make_exchange
 from data_pipeline.pairs import PAPER_PAIRS, pair_to_key
 from data_pipeline.timeframes import timeframe_ms
@@ -131,10 +131,7 @@ class DownloadConfig:
 
     @classmethod
     def from_mapping(cls, table: dict[str, Any], where: str = "[download]") -> DownloadConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(table) - known)
-        if unknown:
-            raise ConfigError(f"{where}: unknown key(s) {unknown}; known keys: {sorted(known)}")
+        reject_unknown_keys(cls, table, where)
         return cls(**table)
 
 

@@ -14,3 +14,14 @@ class ConfigError(TradelabError, ValueError):
 
 class DataError(TradelabError, ValueError):
     """Bad market data: corrupt file, NaNs, unsorted timestamps, unknown pair, ..."""
+
+
+def reject_unknown_keys(cls: type, table: dict, where: str) -> None:
+    """Raise :class:`ConfigError` naming any key of ``table`` that is not a field of the
+    dataclass ``cls`` (a typo in a config file must not be silently ignored)."""
+    from dataclasses import fields
+
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; known keys: {sorted(known)}")

@@ -14,12 +14,12 @@ import logging
 import os
 import time
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
-from data_pipeline.errors import ConfigError
+from data_pipeline.errors import ConfigError, reject_unknown_keys
 
 log = logging.getLogger(__name__)
 
@@ -83,10 +83,7 @@ class ExchangeConfig:
     @classmethod
     def from_mapping(cls, table: dict[str, Any], where: str = "[exchange]") -> ExchangeConfig:
         """Build from a TOML table; unknown keys are an error naming the key."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(table) - known)
-        if unknown:
-            raise ConfigError(f"{where}: unknown key(s) {unknown}; known keys: {sorted(known)}")
+        reject_unknown_keys(cls, table, where)
         try:
             return cls(**table)
         except TypeError as exc:  # pragma: no cover - dataclass signature mismatch

@@ -11,6 +11,7 @@ import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from data_pipeline.errors import reject_unknown_keys
 from strategies.networks import NetConfig
 from tradelab.errors import ConfigError
 
@@ -154,11 +155,7 @@ class TrainConfig:
             table = data.get(name, {})
             if not isinstance(table, dict):
                 raise ConfigError(f"{source}: [{name}] must be a table")
-            names = {f.name for f in dataclasses.fields(klass)}
-            bad = set(table) - names
-            if bad:
-                raise ConfigError(f"{source}: unknown key(s) {sorted(bad)} in [{name}]; "
-                                  f"known: {sorted(names)}")
+            reject_unknown_keys(klass, table, f"{source} [{name}]")
             try:
                 parts[name] = klass(**table)
             except (TypeError, ValueError) as exc:
