@@ -27,11 +27,12 @@ compiler, optionally ``torch.compile``'d) and plain ops with autograd
 from __future__ import annotations
 
 import logging
-import os
-from pathlib import Path
 
 import torch
 from torch import nn
+
+from strategies import native
+from strategies.lstm_kernel import RUN_ATTR
 
 log = logging.getLogger(__name__)
 
@@ -284,7 +285,6 @@ class _FusedContractive(torch.autograd.Function):
 # ~1 s to build). Without a compiler the eager version below runs instead (same numbers).
 
 _C_TEMPLATE = r"""
-#include <math.h>
 /* P (T,B,4,H) gate pre-activations (i,f,g,o); z (T,B,H) outputs; c0 (B,H); keep (T,B);
    w (F,4,H) = weight_ih as w[j][k][h] = W_k[h, j]; bias (4H) is added to P here.
    Outputs c (T,B,H), sq, nrm (T,B).
@@ -407,130 +407,140 @@ void bwd_SFX(long T, long B, long H, long F, const real_t* restrict P,
     }
   }
 }
-"""
 
-# float32: an inlined exp (Cody-Waite 2^n split + degree-6 Taylor on |r| <= ln2/2, relative
-# error ~2e-7, i.e. float32 rounding) instead of libmvec calls, which were most of the
-# passes' time; double (the 1e-9 tests) keeps libm/libmvec exp and tanh.
-_C_FAST_EXP = r"""
-static inline float fast_expf(float x) {
-  x = x < -87.0f ? -87.0f : (x > 87.0f ? 87.0f : x);
-  float n = rintf(x * 1.44269504088896341f);
-  float r = x - n * 0.693145751953125f - n * 1.428606765330187e-06f;
-  float p = 1.0f + r * (1.0f + r * (0.5f + r * (1.0f / 6 + r * (1.0f / 24 + r * (
-      1.0f / 120 + r * (1.0f / 720))))));
-  union { int32_t i; float f; } s;
-  s.i = ((int32_t)n + 127) << 23;
-  return p * s.f;
-}
-static inline float fast_tanhf(float x) {
-  x = x < -40.0f ? -40.0f : (x > 40.0f ? 40.0f : x);
-  if (x > -0.0625f && x < 0.0625f) {  /* avoid 1 - 2/(1+e^2x) cancellation near 0 */
-    float x2 = x * x;
-    return x * (1.0f - x2 * (1.0f / 3 - x2 * (2.0f / 15)));
+/* From a fused LSTM run (strategies.lstm_kernel): act (T,B,4H) the gate activations
+   (i,f,g,o), c (T,B,H) the cell states, c0 (B,H), keep (T,B), z (T,B,H), w (F,4,H) as
+   above. Outputs sq, nrm (T,B). No gate recomputation, no cell recurrence. */
+void run_fwd_SFX(long T, long B, long H, long F, const real_t* restrict act,
+                 const real_t* restrict c, const real_t* restrict c0,
+                 const real_t* restrict keep, const real_t* restrict z,
+                 const real_t* restrict w, real_t* restrict sq, real_t* restrict nrm) {
+  real_t be[4 * H], s[H];
+  for (long t = 0; t < T; t++) for (long b = 0; b < B; b++) {
+    long tb = t * B + b;
+    const real_t* a = act + tb * 4 * H;
+    const real_t* zz = z + tb * H;
+    const real_t* cc = c + tb * H;
+    const real_t* cprev = t == 0 ? c0 + b * H : c + (tb - B) * H;
+    real_t kp = keep[tb], acc = 0;
+    #pragma omp simd
+    for (long h = 0; h < H; h++) {
+      real_t i = a[h], f = a[H + h], g = a[2 * H + h], o = a[3 * H + h];
+      real_t cp = kp * cprev[h];
+      real_t tc = TANH(cc[h]), v = o * (1 - tc * tc);
+      be[h] = v * g * i * (1 - i); be[H + h] = v * cp * f * (1 - f);
+      be[2 * H + h] = v * i * (1 - g * g); be[3 * H + h] = tc * o * (1 - o);
+      s[h] = 0;
+    }
+    for (long j = 0; j < F; j++) {
+      const real_t* wj = w + j * 4 * H;
+      #pragma omp simd
+      for (long h = 0; h < H; h++) {
+        real_t y = be[h] * wj[h] + be[H + h] * wj[H + h] + be[2 * H + h] * wj[2 * H + h]
+                   + be[3 * H + h] * wj[3 * H + h];
+        s[h] += y * y;
+      }
+    }
+    #pragma omp simd reduction(+:acc)
+    for (long h = 0; h < H; h++) acc += 4 * zz[h] * zz[h] * s[h];
+    sq[tb] = acc;
+    nrm[tb] = SQRT(acc > (real_t)1e-20 ? acc : (real_t)1e-20);
   }
-  return 1.0f - 2.0f / (1.0f + fast_expf(2.0f * x));
+}
+
+/* Its reverse pass: the penalty's DIRECT gradients, which the LSTM's own backward then
+   chains through the recurrence. gn (T,B) = dL/dnorm. Outputs gact (T,B,4H) on the
+   activations, gc (T,B,H) on c (including the path through c_{t-1} of step t+1),
+   gz (T,B,H) on z, gc0 (B,H); gw (F,4,H) and pend (B,H) must be zero on entry. */
+void run_bwd_SFX(long T, long B, long H, long F, const real_t* restrict act,
+                 const real_t* restrict c, const real_t* restrict c0,
+                 const real_t* restrict keep, const real_t* restrict z,
+                 const real_t* restrict w, const real_t* restrict sq,
+                 const real_t* restrict nrm, const real_t* restrict gn,
+                 real_t* restrict gact, real_t* restrict gc, real_t* restrict gz,
+                 real_t* restrict gc0, real_t* restrict gw, real_t* restrict pend) {
+  real_t be[4 * H], A[4 * H], y2[H], k4[H], tcs[H];
+  for (long t = T - 1; t >= 0; t--) for (long b = 0; b < B; b++) {
+    long tb = t * B + b;
+    const real_t* a = act + tb * 4 * H;
+    const real_t* zz = z + tb * H;
+    const real_t* cc = c + tb * H;
+    const real_t* cprev = t == 0 ? c0 + b * H : c + (tb - B) * H;
+    real_t* pe = pend + b * H;
+    real_t* out_prev = t == 0 ? gc0 + b * H : pe;
+    real_t* ga = gact + tb * 4 * H;
+    real_t* gcc = gc + tb * H;
+    real_t* gzz = gz + tb * H;
+    real_t kp = keep[tb];
+    real_t s = sq[tb] > (real_t)1e-20 ? gn[tb] / nrm[tb] : 0;
+    #pragma omp simd
+    for (long h = 0; h < H; h++) {
+      real_t i = a[h], f = a[H + h], g = a[2 * H + h], o = a[3 * H + h];
+      real_t cp = kp * cprev[h];
+      real_t tc = TANH(cc[h]), v = o * (1 - tc * tc);
+      tcs[h] = tc;
+      be[h] = v * g * i * (1 - i); be[H + h] = v * cp * f * (1 - f);
+      be[2 * H + h] = v * i * (1 - g * g); be[3 * H + h] = tc * o * (1 - o);
+      k4[h] = 4 * zz[h] * zz[h] * s;  /* dL/dY_j = k4 * Y_j */
+      y2[h] = 0; A[h] = 0; A[H + h] = 0; A[2 * H + h] = 0; A[3 * H + h] = 0;
+    }
+    for (long j = 0; j < F; j++) {
+      const real_t* wj = w + j * 4 * H;
+      real_t* gwj = gw + j * 4 * H;
+      #pragma omp simd
+      for (long h = 0; h < H; h++) {
+        real_t y = be[h] * wj[h] + be[H + h] * wj[H + h] + be[2 * H + h] * wj[2 * H + h]
+                   + be[3 * H + h] * wj[3 * H + h];
+        real_t dy = k4[h] * y;
+        y2[h] += y * y;
+        A[h] += dy * wj[h]; A[H + h] += dy * wj[H + h]; A[2 * H + h] += dy * wj[2 * H + h];
+        A[3 * H + h] += dy * wj[3 * H + h];
+        gwj[h] += dy * be[h]; gwj[H + h] += dy * be[H + h];
+        gwj[2 * H + h] += dy * be[2 * H + h]; gwj[3 * H + h] += dy * be[3 * H + h];
+      }
+    }
+    #pragma omp simd
+    for (long h = 0; h < H; h++) {
+      real_t i = a[h], f = a[H + h], g = a[2 * H + h], o = a[3 * H + h];
+      real_t cp = kp * cprev[h];
+      real_t tc = tcs[h], dd = 1 - tc * tc, v = o * dd;
+      real_t di = i * (1 - i), df = f * (1 - f), dg = 1 - g * g, dq = o * (1 - o);
+      real_t ai = A[h], af = A[H + h], ag = A[2 * H + h], ao = A[3 * H + h];
+      gzz[h] = 4 * s * zz[h] * y2[h];
+      real_t r = ai * g * di + af * cp * df + ag * i * dg;  /* dL/dv */
+      ga[h] = ai * v * g * (1 - 2 * i) + ag * v * dg;
+      ga[H + h] = af * v * cp * (1 - 2 * f);
+      ga[2 * H + h] = ai * v * di - 2 * ag * v * i * g;
+      ga[3 * H + h] = r * dd + ao * tc * (1 - 2 * o);
+      gcc[h] = (ao * dq - 2 * r * o * tc) * dd + pe[h];
+      out_prev[h] = kp * af * v * df;  /* via c_{t-1} (zero at a reset) */
+    }
+  }
 }
 """
 
-# Arguments past exp's range only round sigmoid to 0 or 1 anyway; clamping keeps the
-# fast-math build (which assumes finite values) away from inf.
-_C_TYPES = {"f32": ("float", "fast_expf", "fast_tanhf", "sqrtf", "80.0f"),
-            "f64": ("double", "exp", "tanh", "sqrt", "700.0")}
-_CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp-simd", "-fPIC"]
-_lib = None
-_lib_tried = False
-
-
-def _c_source() -> str:
-    parts = []
-    for sfx, (real, exp, tanh, sqrt, lim) in _C_TYPES.items():
-        body = _C_TEMPLATE.split("#include <math.h>", 1)[1]
-        for a, b in (("SFX", sfx), ("real_t", real), ("EXP", exp), ("TANH", tanh),
-                     ("SQRT", sqrt)):
-            body = body.replace(a, b)
-        body = body.replace("CLAMP(", f"CLAMP_{sfx}(")
-        parts.append(f"#define CLAMP_{sfx}(x) ((x) < -{lim} ? -{lim} : ((x) > {lim} ? "
-                     f"{lim} : (x)))\n{body}")
-    return "#include <math.h>\n#include <stdint.h>\n" + _C_FAST_EXP + "\n".join(parts)
-
-
-def _cpu_id() -> str:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            return next((ln for ln in fh if ln.startswith("flags")), "")
-    except OSError:
-        return ""
+_FUNCTIONS = [f"{k}_{s}" for k in ("fwd", "bwd", "run_fwd", "run_bwd") for s in ("f32", "f64")]
+_NAME = "contractive"
+_SOURCE = native.instantiate(_C_TEMPLATE)  # once: the string work costs ~0.1 ms
 
 
 def _load_kernel():
-    """The compiled kernel (ctypes library), building it on first use; None if
-    unavailable (no C compiler, not Linux/x86 libmvec) or disabled by
-    TRADELAB_CONTRACTIVE_KERNEL=eager."""
-    global _lib, _lib_tried
-    if _lib_tried:
-        return _lib
-    _lib_tried = True
-    if os.environ.get("TRADELAB_CONTRACTIVE_KERNEL", "").lower() == "eager":
-        return None
-    import ctypes
-    import hashlib
-    import platform
-    import shutil
-    import subprocess
-    import tempfile
-
-    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
-    src = _c_source()
-    key = hashlib.sha256("\0".join([src, *_CFLAGS, platform.machine(), _cpu_id()])
-                         .encode()).hexdigest()[:16]
-    cache = Path(os.environ.get("TRADELAB_CACHE", Path.home() / ".cache" / "tradelab"))
-    so = cache / "kernels" / f"contractive_{key}.so"
-    try:
-        if not so.exists():
-            if cc is None:
-                raise RuntimeError("no C compiler (gcc/cc) on PATH")
-            so.parent.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=so.parent) as tmp:
-                c_file, o_file = Path(tmp, "k.c"), Path(tmp, "k.o")
-                c_file.write_text(src)
-                subprocess.run([cc, *_CFLAGS, "-c", str(c_file), "-o", str(o_file)],
-                               check=True, capture_output=True, timeout=300)
-                # Linked WITHOUT -ffast-math: gcc would otherwise add crtfastmath.o, whose
-                # constructor turns on flush-to-zero for the whole process.
-                tmp_so = Path(tmp, "k.so")
-                subprocess.run([cc, "-shared", str(o_file), "-o", str(tmp_so), "-lmvec",
-                                "-lm"], check=True, capture_output=True, timeout=300)
-                os.replace(tmp_so, so)  # atomic: concurrent builders race harmlessly
-        lib = ctypes.CDLL(str(so))
-    except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
-        detail = getattr(exc, "stderr", b"") or b""
-        log.warning("contractive loss: native kernel unavailable (%s %s); using the eager "
-                    "PyTorch version (slower; equal up to float rounding)", exc,
-                    detail.decode(errors="replace")[-500:])
-        return None
-    for sfx in _C_TYPES:
-        getattr(lib, f"fwd_{sfx}").restype = None
-        getattr(lib, f"bwd_{sfx}").restype = None
-    _lib = lib
-    return lib
+    """The compiled kernel (ctypes library), built on first use (:mod:`strategies.native`);
+    None if unavailable (no C compiler) or disabled by TRADELAB_CONTRACTIVE_KERNEL=eager."""
+    return native.load_kernel(_NAME, _SOURCE, _FUNCTIONS)
 
 
 def use_native_kernel(enabled: bool = True) -> bool:
     """Switch the C kernel on (default when it builds) or off (the eager PyTorch version);
     returns whether the kernel is in use. For benchmarks and debugging."""
-    global _lib, _lib_tried
+    native.forget(_NAME)
     if not enabled:
-        _lib, _lib_tried = None, True
+        native._libs[_NAME] = None
         return False
-    _lib_tried = False
     return _load_kernel() is not None
 
 
-def _ptr(t: torch.Tensor):
-    import ctypes
-
-    return ctypes.c_void_p(t.data_ptr())
+_ptr = native.ptr
 
 
 class _NativeContractive(torch.autograd.Function):
@@ -612,6 +622,52 @@ class _NativeContractive(torch.autograd.Function):
         return None, gz, g_hprev[0], gc0, None, g_wih, g_whh, gb, gb
 
 
+class _RunContractive(torch.autograd.Function):
+    """Per-step norms (T, B) from what the fused LSTM (:mod:`strategies.lstm_kernel`) kept:
+    gate activations ``act`` (T, B, 4H), cell states ``c`` (T, B, H), outputs ``z``, ``c0``
+    (B, H), ``keep`` (T, B) and ``weight_ih`` (4H, F). No matmul: the backward returns the
+    penalty's direct gradients on act, c, z, c0 and weight_ih, and the LSTM Function's own
+    backward (which also produced them) chains them through the recurrence together with
+    the PPO loss's gradient, in its single reverse pass and weight-gradient matmul."""
+
+    @staticmethod
+    def forward(ctx, act, c, z, c0, keep, w_ih):
+        lib = _load_kernel()
+        sfx = native.suffix(z.dtype)
+        t_len, b, hidden = z.shape
+        n_in = w_ih.shape[1]
+        act, c, z = act.detach().contiguous(), c.detach().contiguous(), z.detach().contiguous()
+        c0 = c0.detach().contiguous()
+        w = w_ih.detach().view(4, hidden, n_in).permute(2, 0, 1).contiguous()  # (F, 4, H)
+        sq = z.new_empty(t_len, b)
+        norms = z.new_empty(t_len, b)
+        getattr(lib, f"run_fwd_{sfx}")(*native.dims(t_len, b, hidden, n_in),
+                                       *map(native.ptr, (act, c, c0, keep, z, w, sq, norms)))
+        ctx.save_for_backward(act, c, z, c0, keep, w, sq, norms)
+        return norms
+
+    @staticmethod
+    def backward(ctx, grad_n):
+        act, c, z, c0, keep, w, sq, norms = ctx.saved_tensors
+        lib = _load_kernel()
+        sfx = native.suffix(z.dtype)
+        t_len, b, hidden = z.shape
+        n_in = w.shape[0]
+        grad_n = grad_n.contiguous()
+        g_act = torch.empty_like(act)
+        g_c = torch.empty_like(c)
+        g_z = torch.empty_like(z)
+        g_c0 = torch.empty_like(c0)
+        g_w = torch.zeros_like(w)
+        pend = torch.zeros_like(c0)
+        getattr(lib, f"run_bwd_{sfx}")(
+            *native.dims(t_len, b, hidden, n_in),
+            *map(native.ptr, (act, c, c0, keep, z, w, sq, norms, grad_n, g_act, g_c, g_z,
+                              g_c0, g_w, pend)))
+        return (g_act, g_c, g_z, g_c0, None,
+                g_w.permute(1, 2, 0).reshape(4 * hidden, n_in))
+
+
 def contractive_norms(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor,
                       state: tuple[torch.Tensor, torch.Tensor], starts: torch.Tensor
                       ) -> torch.Tensor:
@@ -626,6 +682,11 @@ def contractive_norms(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor,
         raise ValueError("the closed-form contractive loss supports a single-layer, "
                          "unidirectional, time-major nn.LSTM")
     h0, c0 = state
+    run = getattr(z, RUN_ATTR, None)
+    if (run is not None and run.matches(lstm, x, state, starts) and _stages is _EAGER_STAGES
+            and _load_kernel() is not None):
+        # z came from the fused LSTM on these inputs: reuse its gates and cell states.
+        return _RunContractive.apply(run.act, run.c, z, c0, run.keep, lstm.weight_ih_l0)
     keep = (~starts).to(x.dtype)[..., None]
     if (_stages is _EAGER_STAGES and x.dtype in (torch.float32, torch.float64)
             and x.device.type == "cpu" and not x.requires_grad

@@ -26,6 +26,8 @@ import torch
 from torch import nn
 from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
 
+from strategies import lstm_kernel
+
 
 @dataclass(frozen=True)
 class NetConfig:
@@ -106,8 +108,9 @@ LSTMState = tuple[torch.Tensor, torch.Tensor]
 class RecurrentNet(nn.Module):
     """LSTM over the features (+ optional linear position encoder) -> MLP -> linear head.
 
-    ``forward_step`` is the rollout path (one step, all envs); ``forward_sequence`` replays
-    whole sequences with episode-start resets in one LSTM call (the update path).
+    ``forward_step`` is the rollout path (one step, all envs; the C step of
+    :mod:`strategies.lstm_kernel` without autograd, else ``nn.LSTM``); ``forward_sequence``
+    replays whole sequences with episode-start resets in one LSTM call (the update path).
     """
 
     def __init__(self, config: NetConfig, out_dim: int):
@@ -164,6 +167,11 @@ class RecurrentNet(nn.Module):
         Returns: head output (B, out), LSTM output z (B, H), new state.
         """
         h, c = state
+        if not torch.is_grad_enabled() and lstm_kernel.available(x):
+            # The rollout path: the C step costs about half of nn.LSTM's for one step.
+            keep = (~start).to(x.dtype) if start is not None else x.new_ones(x.shape[0])
+            z, c = lstm_kernel.lstm_step(self.lstm, x, (h, c), keep)
+            return self._head(z, pos), z, (z, c)
         if start is not None:
             keep = (~start).to(h.dtype)[:, None]
             h, c = h * keep, c * keep
@@ -176,13 +184,22 @@ class RecurrentNet(nn.Module):
                          ) -> tuple[torch.Tensor, torch.Tensor]:
         """Replay sequences through the LSTM from their stored starting states.
 
+        Runs the fused fixed-shape C LSTM (:func:`strategies.lstm_kernel.lstm_run`: one
+        pass over time each way, resets as a mask, its gates kept for the contractive loss)
+        when it is available, else ``nn.LSTM`` over packed segments (:func:`lstm_sequence`);
+        the same numbers up to float rounding.
+
         Args:
             x: (T, B, F); pos: (T, B, P) or None; state: (h0, c0) each (B, H), the state
                 before step 0; starts: (T, B) bool, state reset to zero before step t.
-            segments: precomputed :func:`segment_plan` of ``starts`` (saves the index work).
+            segments: precomputed :func:`segment_plan` of ``starts`` for the ``nn.LSTM``
+                path (saves the index work); the fused path needs none.
         Returns: head output (T, B, out) and LSTM outputs z (T, B, H).
         """
-        z = lstm_sequence(self.lstm, x, state, starts, segments)
+        if lstm_kernel.available(x):
+            z = lstm_kernel.lstm_run(self.lstm, x, state, starts)
+        else:
+            z = lstm_sequence(self.lstm, x, state, starts, segments)
         return self._head(z, pos), z
 
 
