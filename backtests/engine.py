@@ -170,19 +170,18 @@ def backtest(positions, returns=None, commission: float = 2e-5,
         if close.shape != (pos.shape[0] + 1, pos.shape[1]):
             raise ValueError(f"close must have one more bar than positions, i.e. shape "
                              f"{(pos.shape[0] + 1, pos.shape[1])}, got {close.shape}")
-        close = np.array(close.T, order="C", copy=True)  # private pair-major (P, T + 1)
-        if returns is None:  # derived in pair-major memory: no transpose needed later
-            with np.errstate(divide="ignore", invalid="ignore"):
-                returns = (close[:, 1:] / close[:, :-1] - 1.0).T
-    if returns is None:
+    elif returns is None:
         raise ValueError("backtest needs returns (or close prices)")
-    ret = _as_2d("returns", returns, np.float64)
-    if pos.shape != ret.shape:
-        raise ValueError(f"positions {pos.shape} and returns {ret.shape} differ in shape")
     if not np.isfinite(commission) or commission < 0:
         raise ValueError(f"commission must be a finite number >= 0, got {commission}")
     if not periods_per_year > 0:
         raise ValueError(f"periods_per_year must be > 0, got {periods_per_year}")
+    close_pm = None if close is None else _pair_major(close)
+    if derived:
+        returns = _returns_pm(close_pm).T
+    ret = _as_2d("returns", returns, np.float64)
+    if pos.shape != ret.shape:
+        raise ValueError(f"positions {pos.shape} and returns {ret.shape} differ in shape")
     pos = _validate_positions(pos)
     c = float(commission)
     info = dict(commission=c, periods_per_year=float(periods_per_year),
@@ -192,7 +191,7 @@ def backtest(positions, returns=None, commission: float = 2e-5,
         # Optimistic path: the returns are assumed finite and checked afterwards on the last
         # cumulative PnL row (a NaN/inf return makes it non-finite), which saves a full
         # pass over them; otherwise the masked path below starts over.
-        res = _run(pos, ret, c, close, derived, info, check=True)
+        res = _run(pos, ret, c, close_pm, derived, info, check=True)
         if res is not None:
             return res
     finite = bool(np.isfinite(ret.sum())) or bool(np.isfinite(ret).all())  # sum: fast path
@@ -213,7 +212,35 @@ def backtest(positions, returns=None, commission: float = 2e-5,
         empty = np.zeros(pos.shape)
         return BacktestResult(positions=pos, returns=ret, pnl=empty, cum_pnl=empty,
                               equity=np.ones(pos.shape), available=avail, **info)
-    return _run(pos, ret, c, close, False, info, avail)
+    return _run(pos, ret, c, close_pm, False, info, avail)
+
+
+# Bars per block of the transposing copy: a block of (T, P) input (384 x 14 x 8 B = 43 KB)
+# stays in L1/L2 while its P output rows are written; one strided copy of the whole array
+# reads every input cache line once per pair instead (2x slower for 14 pairs).
+_COPY_BLOCK_BYTES = 43_000
+
+
+def _pair_major(a: np.ndarray) -> np.ndarray:
+    """Private (P, N) C-contiguous copy of (N, P) ``a``."""
+    n, p = a.shape
+    out = np.empty((p, n), a.dtype)
+    if p < 8:                         # several rows per cache line: one copy is as fast
+        np.copyto(out, a.T)
+        return out
+    step = max(64, _COPY_BLOCK_BYTES // (p * a.itemsize))
+    for s in range(0, n, step):
+        np.copyto(out[:, s:s + step], a[s:s + step].T)
+    return out
+
+
+def _returns_pm(close_pm: np.ndarray) -> np.ndarray:
+    """(P, T) returns C_{t+1}/C_t - 1 of pair-major (P, T + 1) prices."""
+    ret = np.empty((close_pm.shape[0], close_pm.shape[1] - 1))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        np.divide(close_pm[:, 1:], close_pm[:, :-1], out=ret)
+    ret -= 1.0
+    return ret
 
 
 def _run(pos: np.ndarray, ret: np.ndarray, c: float, close: np.ndarray | None,
@@ -227,16 +254,16 @@ def _run(pos: np.ndarray, ret: np.ndarray, c: float, close: np.ndarray | None,
     # Pair-major layout (each pair's bars contiguous): runs and scans along time are fast
     # there; the (T, P) results are transposed views of it.
     pos_pm = np.ascontiguousarray(pos.T)
-    ret_pm = np.ascontiguousarray(ret.T)
+    ret_pm = ret.T if ret.T.flags.c_contiguous else _pair_major(ret)
     segs = _Segments(pos_pm)
     # Eq. 6: the commission falls only on segment starts, so subtract it sparsely there
     # (a full-size temporary costs more in page faults than the arithmetic).
     with np.errstate(invalid="ignore" if check else None,  # a NaN/inf return: no warning
                      over="ignore" if check else None):   # from the pass thrown away
         pnl = np.multiply(pos_pm, ret_pm)
-        pnl.reshape(-1)[segs.first] -= np.abs(segs.d - segs.d_prev) * c   # 0 if no trade
+        np.subtract.at(pnl.reshape(-1), segs.first, _TRADED.take(segs.code) * c)
         cum = np.empty_like(pnl)
-        scan_bars(np.add, pnl.T, out=cum.T)
+        cumsum_pm(pnl, cum)
     if check and not np.isfinite(cum[:, -1]).all():
         return None
     if close is not None:
@@ -267,6 +294,49 @@ def _validate_positions(pos: np.ndarray) -> np.ndarray:
     return pos.astype(np.int8, copy=False)
 
 
+# The cumulative sum is a matrix product per block of _SCAN_BLOCK bars (an upper
+# triangular matrix of ones); each product call covers at most _GEMM_ROWS blocks, which
+# keeps OpenBLAS on one thread (it threads only above 2**18 multiply-adds a call) and the
+# operands in cache.
+_SCAN_BLOCK = 16
+_GEMM_ROWS = 1024
+_TRIU = np.triu(np.ones((_SCAN_BLOCK, _SCAN_BLOCK)))
+_TRIU.flags.writeable = False
+
+
+def cumsum_pm(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Inclusive cumulative sum of pair-major (P, T) ``x`` along its rows (axis 1, which
+    must have unit stride) into ``out`` (same shape, unit stride along axis 1, not ``x``);
+    returns ``out``. Equals ``np.cumsum(x, axis=1)`` up to rounding (another summation
+    order: within blocks of 16 bars, then the block totals).
+
+    ``np.cumsum`` is one dependent chain per row (about 3.5 ns a bar here). Here the bars
+    are cut into blocks of 16: each block's sums are one product with a 16 x 16 triangular
+    matrix of ones (BLAS, a few calls for all rows), and the total of the blocks before is
+    added to the first bar of each block first (so the product carries it to every bar of
+    the block); the totals come from a product with a vector of ones and a recursive call
+    on them (T/16 bars). ``x`` serves as scratch for the carried first bars and is
+    restored exactly (its old values are put back, not recomputed).
+    """
+    p, t = x.shape
+    nb = t // _SCAN_BLOCK
+    if nb < 4 * _SCAN_BLOCK:
+        return np.cumsum(x, axis=1, out=out)
+    m = nb * _SCAN_BLOCK
+    xb, ob = x[:, :m].view(), out[:, :m].view()
+    xb.shape = ob.shape = (p, nb, _SCAN_BLOCK)     # views (never copies)
+    totals = cumsum_pm(xb @ _TRIU[0], np.empty((p, nb)))  # sums up to each block's end
+    first = xb[:, 1:, 0].copy()
+    xb[:, 1:, 0] += totals[:, :-1]
+    for a in range(0, nb, _GEMM_ROWS):
+        np.matmul(xb[:, a:a + _GEMM_ROWS], _TRIU, out=ob[:, a:a + _GEMM_ROWS])
+    xb[:, 1:, 0] = first
+    if m < t:
+        np.cumsum(x[:, m:], axis=1, out=out[:, m:])
+        out[:, m:] += out[:, m - 1:m]
+    return out
+
+
 def scan_bars(op: np.ufunc, a: np.ndarray, block: int = 16,
               out: np.ndarray | None = None) -> np.ndarray:
     """Inclusive scan of ``a`` (T, ...) along axis 0 with the binary ufunc ``op`` (np.add:
@@ -278,7 +348,8 @@ def scan_bars(op: np.ufunc, a: np.ndarray, block: int = 16,
     blocks and columns at once) scan inside the blocks, one short accumulate carries the
     block totals, one vector op adds them: a fixed number of numpy calls whatever T is.
     Fastest when axis 0 has the smallest stride (a transposed pair-major array). Results
-    equal the sequential scan up to rounding (different summation order).
+    equal the sequential scan up to rounding (different summation order). For sums of
+    pair-major data :func:`cumsum_pm` is about 3x faster.
     """
     if out is None:
         out = a
@@ -306,29 +377,63 @@ class _Segments:
     """Runs of one position per pair of pair-major positions ``pos_pm`` (P, T) (each pair's
     bars contiguous; a pair's first bar always starts a run). Per run, in (pair, bar)
     order: ``first`` flat index of its first bar into the (P*T,) layout, ``length`` in
-    bars, ``d`` its position, ``d_prev`` the position before it (0 for a pair's first run),
-    ``new_pair`` True on a pair's first run, ``pair`` its pair index."""
+    bars, ``d`` its position (float), ``code`` 3 d + d_prev + 4 in 0..8 with d_prev the
+    position before it (0 for a pair's first run), ``pair`` its pair index. Per pair:
+    ``head`` and ``last``, the index of its first and last run, ``count`` its runs."""
 
     def __init__(self, pos_pm: np.ndarray) -> None:
         p, t = pos_pm.shape
+        n = p * t
         flat = pos_pm.reshape(-1)
-        starts = np.empty(p * t, bool)
-        np.not_equal(flat[1:], flat[:-1], out=starts[1:])
-        starts[::t] = True
-        self.first = np.flatnonzero(starts)
-        self.length = np.diff(self.first, append=p * t)
-        self.new_pair = np.zeros(len(self.first), bool)
-        self.new_pair[np.searchsorted(self.first, np.arange(p) * t)] = True
-        self.pair = np.cumsum(self.new_pair) - 1
-        self.d = flat[self.first].astype(np.float64)
-        self.d_prev = self.before(self.d)
+        starts = np.empty(-(-n // 8) * 8, bool)       # whole 8-byte words
+        starts[n:] = False
+        np.not_equal(flat[1:], flat[:-1], out=starts[1:n])
+        starts[:n:t] = True
+        # flatnonzero over 8-byte words first, then over the bytes of the nonzero words:
+        # ~2x faster than over all bytes at a few % density (fewer mispredicted branches).
+        words = starts.view(np.uint64)
+        hit = np.flatnonzero(words != 0)
+        j = np.flatnonzero(words.take(hit).view(bool))
+        self.first = (hit.take(j >> 3) << 3) | (j & 7)
+        self.length = np.diff(self.first, append=n)
+        self.head = np.searchsorted(self.first, np.arange(p) * t)
+        self.last = np.append(self.head[1:], len(self.first)) - 1
+        self.count = self.last - self.head + 1
+        self.pair = self.first // t
+        d = flat.take(self.first)                     # int8
+        self.code = self.before(d)
+        self.code += 3 * d + 4
+        self.d = d.astype(np.float64)
 
     def before(self, a: np.ndarray) -> np.ndarray:
         """The previous run's value of ``a`` within the pair (0 for a pair's first run)."""
         out = np.empty_like(a)
         out[1:] = a[:-1]
-        out[self.new_pair] = 0
+        out[self.head] = 0
         return out
+
+    def after(self, a: np.ndarray, last: np.ndarray) -> np.ndarray:
+        """The next run's value of ``a`` within the pair; ``last`` (P,) for a pair's last."""
+        out = np.empty_like(a)
+        out[:-1] = a[1:]
+        out[self.last] = last
+        return out
+
+
+# Per run code 3 d + d_prev + 4 (d, d_prev in -1, 0, 1): units traded at the entry.
+_D, _D_PREV = np.repeat([-1.0, 0.0, 1.0], 3), np.tile([-1.0, 0.0, 1.0], 3)
+_TRADED = np.abs(_D - _D_PREV)
+
+
+def _entry_tables(f: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per run code: the asset's share y of the value after the entry, and the fee weight
+    w < 0 (the fee share of the value is -w |d - x| for a share x before the entry).
+    y: 1 long, 0 flat; a short pays its fee f (1 + x) (x = 1 after a long, else 0) from
+    the proceeds of the sale, so it sells 1 / (1 - fee) of the value. A long entry is
+    cash-limited (notional + fee = cash): its fee is f / (1 + f) of the cash spent."""
+    y = np.where(_D < 0, -1.0 / (1.0 - f * (1.0 + (_D_PREV > 0))), _D)
+    w = np.where(_D > 0, -f / (1.0 + f), -f)
+    return y, w
 
 
 def compounded_equity(positions: np.ndarray, returns: np.ndarray,
@@ -366,8 +471,8 @@ def _equity_from_returns(ret_pm: np.ndarray, f: float, sg: _Segments) -> np.ndar
     scan_bars(np.multiply, price.T)
     flat = price.reshape(-1)
     p_entry = flat.take(sg.first - 1)                 # P at the entry bar (P_0 = 1)
-    p_entry[sg.new_pair] = 1.0
-    p_end = flat.take(sg.first + sg.length - 1)
+    p_entry[sg.head] = 1.0
+    p_end = sg.after(p_entry, price[:, -1])           # P after the segment's last bar
     return _equity_pm(price, p_entry, p_end, f, sg)
 
 
@@ -388,9 +493,8 @@ def _equity_from_close(close_pm: np.ndarray, f: float, sg: _Segments,
             raise ValueError("close prices are missing or not positive at bars where a "
                              "position is held: pass `available` consistent with `close`")
         close_pm[bad] = 1.0                           # flat stretches only: never used
-    flat = close_pm.reshape(-1)
-    p_entry = flat.take(sg.first + sg.pair)           # C at the entry bar
-    p_end = flat.take(sg.first + sg.length + sg.pair)  # C after the segment's last bar
+    p_entry = close_pm.reshape(-1).take(sg.first + sg.pair)   # C at the entry bar
+    p_end = sg.after(p_entry, close_pm[:, -1])        # C after the segment's last bar
     return _equity_pm(close_pm[:, 1:], p_entry, p_end, f, sg)
 
 
@@ -398,22 +502,26 @@ def _equity_pm(price_next: np.ndarray, p_entry: np.ndarray, p_end: np.ndarray, f
                sg: _Segments) -> np.ndarray:
     """Pair-major (P, T) equity, written into ``price_next`` (P, T): the price after each
     bar (any per-pair scale); ``p_entry``/``p_end``: per segment, the price at its entry
-    bar and after its last bar."""
+    bar and after its last bar. Per segment (see :func:`compounded_equity`): the asset's
+    share y of the value after the entry trade, the share x before it, the fee as a share
+    of the value f |d - x| (a long entry, cash-limited: f / (1 + f) |1 - x|)."""
     p, t = price_next.shape
-    d, d_prev = sg.d, sg.d_prev
-    rho = p_end / p_entry                             # price ratio over the segment
-    short = d < 0
-    phi_short = f * (1.0 + (d_prev > 0))
-    y = np.where(short, -1.0 / (1.0 - phi_short), d)
-    x = sg.before(y * rho / (1.0 - y + y * rho))      # share before entry (0/1 exact)
-    # x = 0 before a pair's first segment, so a flat start pays nothing.
-    phi = np.where(short, phi_short, np.where(d > 0, (1.0 - x) * (f / (1.0 + f)),
-                                              f * np.abs(x)))
-    kept = 1.0 - phi
-    value = _value_before(kept * (1.0 - y + y * rho), sg) * kept
-    # One repeat of (units, cash) pairs: cheaper than two repeats.
-    per_bar = np.repeat(np.stack([value * y / p_entry, value * (1.0 - y)], axis=1),
-                        sg.length, axis=0)
+    y_of, w_of = _entry_tables(f)
+    y = y_of.take(sg.code)
+    held = y * (p_end / p_entry)                      # asset share x value growth
+    growth = 1.0 - y
+    growth += held                                    # value growth over the segment
+    x = sg.before(held / growth)                      # share before entry (0/1 exact)
+    kept = np.abs(sg.d - x)                           # x = 0 before a pair's first segment
+    kept *= w_of.take(sg.code)
+    kept += 1.0                                       # 1 - fee share
+    value = _value_before(kept * growth, sg)
+    value *= kept                                     # value after the entry trade
+    # (units, cash) per segment, repeated to every bar: one repeat of pairs of values.
+    coef = np.empty((len(y), 2))
+    np.multiply(value, y / p_entry, out=coef[:, 0])
+    np.multiply(value, 1.0 - y, out=coef[:, 1])
+    per_bar = np.repeat(coef, sg.length, axis=0)
     equity = price_next
     equity *= per_bar[:, 0].reshape(p, t)
     equity += per_bar[:, 1].reshape(p, t)
@@ -430,14 +538,13 @@ def _value_before(growth: np.ndarray, sg: _Segments) -> np.ndarray:
     cp[0] = 1.0
     np.cumprod(growth, out=cp[1:])
     excl = cp[:-1]
-    base = excl[sg.new_pair]                          # running product at each pair start
+    base = excl.take(sg.head)                         # running product at each pair start
     if growth.min(initial=1.0) > 0 and base.min(initial=1.0) > 1e-250 and np.isfinite(cp[-1]):
-        return excl / np.repeat(base, np.diff(np.flatnonzero(sg.new_pair),
-                                              append=len(growth)))
+        excl /= np.repeat(base, sg.count)
+        return excl
     # An account wiped out (or products out of range): compound each pair on its own.
-    starts = np.flatnonzero(sg.new_pair)
     out = np.empty_like(growth)
-    for a, b in zip(starts, np.append(starts[1:], len(growth)), strict=True):  # P pairs
+    for a, b in zip(sg.head, sg.last + 1, strict=True):  # P pairs
         out[a] = 1.0
         np.cumprod(growth[a:b - 1], out=out[a + 1:b])
     return out
