@@ -6,14 +6,19 @@ Prints:
      same rollout and the same starting weights, and their ratio (target <= 1.15);
   3. the closed-form contractive loss (forward + backward) against the autograd oracle
      (vmap(jacfwd) of the single LSTM step) on the same inputs, and their ratio;
-  4. the estimated wall time of the full paper run (2000 epochs) on this machine.
+  4. the estimated wall time of the full paper run (2000 epochs) on this machine;
+  5. the two LSTMs (actor and critic) forward + backward on one minibatch, lambda 0 and
+     0.3 (the penalty on the actor): the fused C LSTM (strategies/lstm_kernel.py) against
+     nn.LSTM over packed segments (the previous path), and one rollout step of each.
 
     python benchmarks/ppo_speed.py            # paper sizes (128 envs x 256 steps)
+    python benchmarks/ppo_speed.py --cartpole # [5] and one PPO update on the CartPole run's
+                                              # shapes (8 envs x 32 steps, 20 passes)
     python benchmarks/ppo_speed.py --quick    # smaller, for a busy machine
     python benchmarks/ppo_speed.py --profile  # also print where an update spends its time
     python benchmarks/ppo_speed.py --eager    # also the eager PyTorch closed form
 
-[2] and [3] take the best of --update-repeat interleaved rounds, wall and CPU time
+[2], [3] and [5] take the best of --update-repeat interleaved rounds, wall and CPU time
 (process_time): on a shared machine the CPU time is the steadier number.
 """
 
@@ -55,6 +60,116 @@ def _best_interleaved(fns: dict, repeat: int) -> dict:
     return {k: tuple(v) for k, v in best.items()}
 
 
+def _lstm_micro(actor, critic, ro, mb: int, repeat: int, label: str) -> None:
+    """[5]: forward + backward of both LSTMs on the first ``mb`` env sequences of ``ro``,
+    fused C LSTM vs nn.LSTM over packed segments, lambda 0 and 0.3, interleaved; and one
+    no-grad rollout step of one network (C step vs nn.LSTM)."""
+    from strategies import lstm_kernel
+    from strategies.contractive import contractive_loss
+    from strategies.networks import lstm_sequence, segment_plan
+
+    idx = torch.arange(mb)
+    x, starts = ro.x[:, idx], ro.starts[:, idx]
+    a_state = (ro.actor_state[0][idx], ro.actor_state[1][idx])
+    c_state = (ro.critic_state[0][idx], ro.critic_state[1][idx])
+    gen = torch.Generator().manual_seed(0)
+    w = torch.randn(x.shape[0], mb, actor.hidden_size, generator=gen)
+
+    def fwd_bwd(fused: bool, lam: float):
+        def once():
+            if fused:
+                za = lstm_kernel.lstm_run(actor.lstm, x, a_state, starts)
+                zc = lstm_kernel.lstm_run(critic.lstm, x, c_state, starts)
+            else:
+                seg = segment_plan(starts)
+                za = lstm_sequence(actor.lstm, x, a_state, starts, seg)
+                zc = lstm_sequence(critic.lstm, x, c_state, starts, seg)
+            loss = (za * w).sum() + (zc * w).sum()
+            if lam > 0:
+                loss = loss + lam * contractive_loss(actor.lstm, x, za, a_state, starts)
+            loss.backward()
+        return once
+
+    fns = {(f, lam): fwd_bwd(f, lam) for f in (False, True) for lam in (0.0, 0.3)}
+    res = _best_interleaved(fns, repeat)
+    cpu = {k: v[1] * 1e3 for k, v in res.items()}
+    n_seg = int(starts[1:].sum()) + mb
+    print(f"[5] {label}: actor + critic LSTM forward + backward on one minibatch "
+          f"({x.shape[0]} steps x {mb} envs, {n_seg} episode segments), best of {repeat}, "
+          f"CPU ms: nn.LSTM packed {cpu[(False, 0.0)]:.3f} (lambda 0) / "
+          f"{cpu[(False, 0.3)]:.3f} (0.3), fused C {cpu[(True, 0.0)]:.3f} / "
+          f"{cpu[(True, 0.3)]:.3f}; speed-up {cpu[(False, 0.0)] / cpu[(True, 0.0)]:.1f}x / "
+          f"{cpu[(False, 0.3)] / cpu[(True, 0.3)]:.1f}x; penalty adds "
+          f"{cpu[(True, 0.3)] / cpu[(True, 0.0)] - 1:.0%} (fused), "
+          f"{cpu[(False, 0.3)] / cpu[(False, 0.0)] - 1:.0%} (packed)")
+    xt, start = x[0], starts[0]
+    h, c = a_state
+
+    def step(fused: bool):
+        def once():
+            with torch.no_grad():
+                for _ in range(100):
+                    if fused:
+                        lstm_kernel.lstm_step(actor.lstm, xt, (h, c), start)
+                    else:
+                        keep = (~start).to(h.dtype)[:, None]
+                        actor.lstm(xt[None], ((h * keep)[None], (c * keep)[None]))
+        return once
+
+    res = _best_interleaved({"old": step(False), "new": step(True)}, repeat)
+    print(f"    one rollout step of one LSTM ({mb} envs, no grad): nn.LSTM "
+          f"{res['old'][1] * 1e4:.1f} us, C step {res['new'][1] * 1e4:.1f} us CPU")
+
+
+def _cartpole(repeat: int) -> None:
+    """[5] and one PPO update (20 passes of one 8 x 32 minibatch) on the CartPole shapes,
+    fused C LSTM vs nn.LSTM, lambda 0 and 0.3."""
+    from backtests.cartpole import paper_ppo_config
+    from strategies import lstm_kernel
+    from strategies.networks import NetConfig
+    from strategies.ppo import RecurrentPPO
+    from strategies.rollout import ObsAdapter
+    from tradelab.cartpole import BatchedCartPole
+
+    cfg = paper_ppo_config(0.3, seed=0)
+    ppo = RecurrentPPO(BatchedCartPole(cfg.n_envs, seed=0), cfg, NetConfig.cartpole(), 2,
+                       ObsAdapter.box())
+    ppo.worker.reset(ppo.env_seed(0))
+    ro = ppo.worker.collect(cfg.rollout_len, ppo.generator, cfg.reward_scale, cfg.gamma,
+                            cfg.gae_lambda)  # untrained policy: short episodes, many resets
+    _lstm_micro(ppo.actor, ppo.critic, ro, cfg.minibatch_envs, repeat, "CartPole")
+    # Weights, optimizer and shuffling RNG only (the env state is not needed for update()).
+    snapshot = copy.deepcopy((ppo.actor.state_dict(), ppo.critic.state_dict(),
+                              ppo.optimizer.state_dict(), ppo.np_rng.bit_generator.state,
+                              ppo.dropout_rng.bit_generator.state))
+
+    def restore() -> None:
+        a, c, o, rng, drop = copy.deepcopy(snapshot)
+        ppo.actor.load_state_dict(a)
+        ppo.critic.load_state_dict(c)
+        ppo.optimizer.load_state_dict(o)
+        ppo.np_rng.bit_generator.state = rng
+        ppo.dropout_rng.bit_generator.state = drop
+
+    def update_fn(fused: bool, lam: float):
+        def once():
+            lstm_kernel.use_native_kernel(fused)
+            restore()
+            ppo.config = type(cfg)(**{**cfg.__dict__, "lam": lam})
+            ppo.update(ro)
+        return once
+
+    fns = {(f, lam): update_fn(f, lam) for f in (False, True) for lam in (0.0, 0.3)}
+    res = _best_interleaved(fns, repeat)
+    lstm_kernel.use_native_kernel(True)
+    ms = {k: v[1] * 1e3 / (cfg.ppo_passes * cfg.n_envs // cfg.minibatch_envs)
+          for k, v in res.items()}
+    print(f"[6] CartPole PPO update, CPU ms per gradient step (best of {repeat}): "
+          f"nn.LSTM {ms[(False, 0.0)]:.2f} (lambda 0) / {ms[(False, 0.3)]:.2f} (0.3), "
+          f"fused C LSTM {ms[(True, 0.0)]:.2f} / {ms[(True, 0.3)]:.2f}; speed-up "
+          f"{ms[(False, 0.0)] / ms[(True, 0.0)]:.2f}x / {ms[(False, 0.3)] / ms[(True, 0.3)]:.2f}x")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="32 envs x 128 steps")
@@ -66,8 +181,13 @@ def main() -> None:
                     help="also time the eager PyTorch closed form (no C kernel)")
     ap.add_argument("--compile", action="store_true",
                     help="also time the torch.compile'd eager stages (compiles for minutes)")
+    ap.add_argument("--cartpole", action="store_true",
+                    help="only [5] and one PPO update on the CartPole run's shapes")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.cartpole:
+        _cartpole(args.update_repeat)
+        return
 
     from data_pipeline.synthetic import synthetic_panel
     from strategies.contractive import contractive_loss
@@ -213,6 +333,8 @@ def main() -> None:
           f"{tc_w * 1e3:.1f} ms wall / {tc_c * 1e3:.1f} ms CPU, autograd vmap(jacfwd) "
           f"{to_w * 1e3:.1f} ms wall / {to_c * 1e3:.1f} ms CPU, speed-up {to_c / tc_c:.1f}x "
           f"CPU, {to_w / tc_w:.1f}x wall")
+
+    _lstm_micro(ppo.actor, ppo.critic, ro, p.minibatch_envs, args.update_repeat, "trading")
 
     # 4. full paper run.
     full = load_train_config()

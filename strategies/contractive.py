@@ -409,11 +409,12 @@ void bwd_SFX(long T, long B, long H, long F, const real_t* restrict P,
 }
 
 /* From a fused LSTM run (strategies.lstm_kernel): act (T,B,4H) the gate activations
-   (i,f,g,o), c (T,B,H) the cell states, c0 (B,H), keep (T,B), z (T,B,H), w (F,4,H) as
-   above. Outputs sq, nrm (T,B). No gate recomputation, no cell recurrence. */
+   (i,f,g,o), c (T,B,H) the cell states, c0 (B,H), starts (T,B) bool (state zeroed before
+   step t), z (T,B,H), w (F,4,H) as above. Outputs sq, nrm (T,B). No gate recomputation,
+   no cell recurrence. */
 void run_fwd_SFX(long T, long B, long H, long F, const real_t* restrict act,
                  const real_t* restrict c, const real_t* restrict c0,
-                 const real_t* restrict keep, const real_t* restrict z,
+                 const unsigned char* restrict starts, const real_t* restrict z,
                  const real_t* restrict w, real_t* restrict sq, real_t* restrict nrm) {
   real_t be[4 * H], s[H];
   for (long t = 0; t < T; t++) for (long b = 0; b < B; b++) {
@@ -422,7 +423,7 @@ void run_fwd_SFX(long T, long B, long H, long F, const real_t* restrict act,
     const real_t* zz = z + tb * H;
     const real_t* cc = c + tb * H;
     const real_t* cprev = t == 0 ? c0 + b * H : c + (tb - B) * H;
-    real_t kp = keep[tb], acc = 0;
+    real_t kp = starts[tb] ? 0 : 1, acc = 0;
     #pragma omp simd
     for (long h = 0; h < H; h++) {
       real_t i = a[h], f = a[H + h], g = a[2 * H + h], o = a[3 * H + h];
@@ -454,7 +455,7 @@ void run_fwd_SFX(long T, long B, long H, long F, const real_t* restrict act,
    gz (T,B,H) on z, gc0 (B,H); gw (F,4,H) and pend (B,H) must be zero on entry. */
 void run_bwd_SFX(long T, long B, long H, long F, const real_t* restrict act,
                  const real_t* restrict c, const real_t* restrict c0,
-                 const real_t* restrict keep, const real_t* restrict z,
+                 const unsigned char* restrict starts, const real_t* restrict z,
                  const real_t* restrict w, const real_t* restrict sq,
                  const real_t* restrict nrm, const real_t* restrict gn,
                  real_t* restrict gact, real_t* restrict gc, real_t* restrict gz,
@@ -471,7 +472,7 @@ void run_bwd_SFX(long T, long B, long H, long F, const real_t* restrict act,
     real_t* ga = gact + tb * 4 * H;
     real_t* gcc = gc + tb * H;
     real_t* gzz = gz + tb * H;
-    real_t kp = keep[tb];
+    real_t kp = starts[tb] ? 0 : 1;
     real_t s = sq[tb] > (real_t)1e-20 ? gn[tb] / nrm[tb] : 0;
     #pragma omp simd
     for (long h = 0; h < H; h++) {
@@ -625,13 +626,13 @@ class _NativeContractive(torch.autograd.Function):
 class _RunContractive(torch.autograd.Function):
     """Per-step norms (T, B) from what the fused LSTM (:mod:`strategies.lstm_kernel`) kept:
     gate activations ``act`` (T, B, 4H), cell states ``c`` (T, B, H), outputs ``z``, ``c0``
-    (B, H), ``keep`` (T, B) and ``weight_ih`` (4H, F). No matmul: the backward returns the
+    (B, H), ``starts`` (T, B) bool and ``weight_ih`` (4H, F). No matmul: the backward returns the
     penalty's direct gradients on act, c, z, c0 and weight_ih, and the LSTM Function's own
     backward (which also produced them) chains them through the recurrence together with
     the PPO loss's gradient, in its single reverse pass and weight-gradient matmul."""
 
     @staticmethod
-    def forward(ctx, act, c, z, c0, keep, w_ih):
+    def forward(ctx, act, c, z, c0, starts, w_ih):
         lib = _load_kernel()
         sfx = native.suffix(z.dtype)
         t_len, b, hidden = z.shape
@@ -642,13 +643,13 @@ class _RunContractive(torch.autograd.Function):
         sq = z.new_empty(t_len, b)
         norms = z.new_empty(t_len, b)
         getattr(lib, f"run_fwd_{sfx}")(*native.dims(t_len, b, hidden, n_in),
-                                       *map(native.ptr, (act, c, c0, keep, z, w, sq, norms)))
-        ctx.save_for_backward(act, c, z, c0, keep, w, sq, norms)
+                                       *map(native.ptr, (act, c, c0, starts, z, w, sq, norms)))
+        ctx.save_for_backward(act, c, z, c0, starts, w, sq, norms)
         return norms
 
     @staticmethod
     def backward(ctx, grad_n):
-        act, c, z, c0, keep, w, sq, norms = ctx.saved_tensors
+        act, c, z, c0, starts, w, sq, norms = ctx.saved_tensors
         lib = _load_kernel()
         sfx = native.suffix(z.dtype)
         t_len, b, hidden = z.shape
@@ -662,7 +663,7 @@ class _RunContractive(torch.autograd.Function):
         pend = torch.zeros_like(c0)
         getattr(lib, f"run_bwd_{sfx}")(
             *native.dims(t_len, b, hidden, n_in),
-            *map(native.ptr, (act, c, c0, keep, z, w, sq, norms, grad_n, g_act, g_c, g_z,
+            *map(native.ptr, (act, c, c0, starts, z, w, sq, norms, grad_n, g_act, g_c, g_z,
                               g_c0, g_w, pend)))
         return (g_act, g_c, g_z, g_c0, None,
                 g_w.permute(1, 2, 0).reshape(4 * hidden, n_in))
@@ -686,7 +687,7 @@ def contractive_norms(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor,
     if (run is not None and run.matches(lstm, x, state, starts) and _stages is _EAGER_STAGES
             and _load_kernel() is not None):
         # z came from the fused LSTM on these inputs: reuse its gates and cell states.
-        return _RunContractive.apply(run.act, run.c, z, c0, run.keep, lstm.weight_ih_l0)
+        return _RunContractive.apply(run.act, run.c, z, c0, run.starts, lstm.weight_ih_l0)
     keep = (~starts).to(x.dtype)[..., None]
     if (_stages is _EAGER_STAGES and x.dtype in (torch.float32, torch.float64)
             and x.device.type == "cpu" and not x.requires_grad

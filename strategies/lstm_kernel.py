@@ -39,63 +39,98 @@ typedef real_t vec_SFX __attribute__((vector_size(64)));
 #define LD_SFX(v, p) __builtin_memcpy(&(v), (p), 64)  /* unaligned vector load / store */
 #define ST_SFX(p, v) __builtin_memcpy((p), &(v), 64)
 
-/* out (M,N) += a (M,K, row stride lda) @ w (K,N), rows m with rowkeep[m] == 0 skipped.
-   Accumulators stay in registers: blocks of 4 vectors along N (4 independent FMA chains),
-   then 2 vectors x 2 k-chains, 1 vector x 4 k-chains (one chain alone would be bound by
-   the FMA latency), then scalars. */
+/* One row pair (x, y) of out (o, q) += [x; y] @ w over columns [n, n + 4V): 8 register
+   accumulators, each loaded w vector used twice. */
+static inline void pair4_SFX(long K, long N, long n, const real_t* restrict x,
+                             const real_t* restrict y, const real_t* restrict w,
+                             real_t* restrict o, real_t* restrict q) {
+  const long V = 64 / sizeof(real_t);
+  vec_SFX s0, s1, s2, s3, t0, t1, t2, t3, w0, w1, w2, w3;
+  LD_SFX(s0, o + n); LD_SFX(s1, o + n + V); LD_SFX(s2, o + n + 2 * V);
+  LD_SFX(s3, o + n + 3 * V);
+  LD_SFX(t0, q + n); LD_SFX(t1, q + n + V); LD_SFX(t2, q + n + 2 * V);
+  LD_SFX(t3, q + n + 3 * V);
+  const real_t* wk = w + n;
+  for (long k = 0; k < K; k++, wk += N) {
+    LD_SFX(w0, wk); LD_SFX(w1, wk + V); LD_SFX(w2, wk + 2 * V); LD_SFX(w3, wk + 3 * V);
+    real_t u = x[k], v = y[k];
+    s0 += u * w0; s1 += u * w1; s2 += u * w2; s3 += u * w3;
+    t0 += v * w0; t1 += v * w1; t2 += v * w2; t3 += v * w3;
+  }
+  ST_SFX(o + n, s0); ST_SFX(o + n + V, s1); ST_SFX(o + n + 2 * V, s2);
+  ST_SFX(o + n + 3 * V, s3);
+  ST_SFX(q + n, t0); ST_SFX(q + n + V, t1); ST_SFX(q + n + 2 * V, t2);
+  ST_SFX(q + n + 3 * V, t3);
+}
+
+/* One row pair over columns [n, n + 2V): 8 accumulators (2 k-chains). */
+static inline void pair2_SFX(long K, long N, long n, const real_t* restrict x,
+                             const real_t* restrict y, const real_t* restrict w,
+                             real_t* restrict o, real_t* restrict q) {
+  const long V = 64 / sizeof(real_t);
+  vec_SFX s0, s1, s2, s3, t0, t1, t2, t3, w0, w1, w2, w3;
+  LD_SFX(s0, o + n); LD_SFX(s1, o + n + V); LD_SFX(t0, q + n); LD_SFX(t1, q + n + V);
+  s2 = s0 - s0; s3 = s2; t2 = s2; t3 = s2;
+  long k = 0;
+  for (; k + 2 <= K; k += 2) {
+    const real_t* wk = w + k * N + n;
+    LD_SFX(w0, wk); LD_SFX(w1, wk + V); LD_SFX(w2, wk + N); LD_SFX(w3, wk + N + V);
+    s0 += x[k] * w0; s1 += x[k] * w1; s2 += x[k + 1] * w2; s3 += x[k + 1] * w3;
+    t0 += y[k] * w0; t1 += y[k] * w1; t2 += y[k + 1] * w2; t3 += y[k + 1] * w3;
+  }
+  for (; k < K; k++) {
+    LD_SFX(w0, w + k * N + n); LD_SFX(w1, w + k * N + n + V);
+    s0 += x[k] * w0; s1 += x[k] * w1; t0 += y[k] * w0; t1 += y[k] * w1;
+  }
+  s0 += s2; s1 += s3; t0 += t2; t1 += t3;
+  ST_SFX(o + n, s0); ST_SFX(o + n + V, s1); ST_SFX(q + n, t0); ST_SFX(q + n + V, t1);
+}
+
+/* One row over columns [n, n + V), 4 k-chains; then the scalar tail from n_end on. */
+static inline void row1_SFX(long K, long N, long n, const real_t* restrict x,
+                            const real_t* restrict w, real_t* restrict o) {
+  vec_SFX s0, s1, s2, s3, w0, w1, w2, w3;
+  LD_SFX(s0, o + n);
+  s1 = s0 - s0; s2 = s1; s3 = s1;
+  long k = 0;
+  for (; k + 4 <= K; k += 4) {
+    const real_t* wk = w + k * N + n;
+    LD_SFX(w0, wk); LD_SFX(w1, wk + N); LD_SFX(w2, wk + 2 * N); LD_SFX(w3, wk + 3 * N);
+    s0 += x[k] * w0; s1 += x[k + 1] * w1; s2 += x[k + 2] * w2; s3 += x[k + 3] * w3;
+  }
+  for (; k < K; k++) { LD_SFX(w0, w + k * N + n); s0 += x[k] * w0; }
+  s0 = (s0 + s1) + (s2 + s3);
+  ST_SFX(o + n, s0);
+}
+
+/* out (M,N) += a (M,K, row stride lda) @ w (K,N) for the rows m with skip[m] == 0 (the
+   others are left alone; skip NULL: all rows). Register-blocked for gcc's vector
+   extensions: rows in pairs (each w vector loaded once for both), 4 or 2 vectors along N,
+   then one vector, then scalars. */
 static void gemm_SFX(long M, long K, long N, const real_t* restrict a, long lda,
                      const real_t* restrict w, real_t* restrict out,
-                     const real_t* restrict rowkeep) {
+                     const unsigned char* restrict skip) {
   const long V = 64 / sizeof(real_t);
-  for (long m = 0; m < M; m++) {
-    if (rowkeep[m] == 0) continue;
+  long rows[M], nr = 0;
+  for (long m = 0; m < M; m++) if (!skip || !skip[m]) rows[nr++] = m;
+  for (long r = 0; r < nr; r += 2) {
+    long m = rows[r], m2 = r + 1 < nr ? rows[r + 1] : -1;
     const real_t* x = a + m * lda;
     real_t* o = out + m * N;
     long n = 0;
-    for (; n + 4 * V <= N; n += 4 * V) {
-      vec_SFX s0, s1, s2, s3, w0, w1, w2, w3;
-      LD_SFX(s0, o + n); LD_SFX(s1, o + n + V); LD_SFX(s2, o + n + 2 * V);
-      LD_SFX(s3, o + n + 3 * V);
-      const real_t* wk = w + n;
-      for (long k = 0; k < K; k++, wk += N) {
-        LD_SFX(w0, wk); LD_SFX(w1, wk + V); LD_SFX(w2, wk + 2 * V); LD_SFX(w3, wk + 3 * V);
-        real_t v = x[k];
-        s0 += v * w0; s1 += v * w1; s2 += v * w2; s3 += v * w3;
+    if (m2 >= 0) {
+      const real_t* y = a + m2 * lda;
+      real_t* q = out + m2 * N;
+      for (; n + 4 * V <= N; n += 4 * V) pair4_SFX(K, N, n, x, y, w, o, q);
+      for (; n + 2 * V <= N; n += 2 * V) pair2_SFX(K, N, n, x, y, w, o, q);
+      for (long n1 = n; n1 + V <= N; n1 += V) row1_SFX(K, N, n1, y, w, q);
+      for (long n1 = n + (N - n) / V * V; n1 < N; n1++) {
+        real_t s = q[n1];
+        for (long k = 0; k < K; k++) s += y[k] * w[k * N + n1];
+        q[n1] = s;
       }
-      ST_SFX(o + n, s0); ST_SFX(o + n + V, s1); ST_SFX(o + n + 2 * V, s2);
-      ST_SFX(o + n + 3 * V, s3);
     }
-    for (; n + 2 * V <= N; n += 2 * V) {
-      vec_SFX s0, s1, s2, s3, w0, w1, w2, w3;
-      LD_SFX(s0, o + n); LD_SFX(s1, o + n + V);
-      s2 = s0 - s0; s3 = s2;
-      long k = 0;
-      for (; k + 2 <= K; k += 2) {
-        const real_t* wk = w + k * N + n;
-        LD_SFX(w0, wk); LD_SFX(w1, wk + V); LD_SFX(w2, wk + N); LD_SFX(w3, wk + N + V);
-        s0 += x[k] * w0; s1 += x[k] * w1; s2 += x[k + 1] * w2; s3 += x[k + 1] * w3;
-      }
-      for (; k < K; k++) {
-        LD_SFX(w0, w + k * N + n); LD_SFX(w1, w + k * N + n + V);
-        s0 += x[k] * w0; s1 += x[k] * w1;
-      }
-      s0 += s2; s1 += s3;
-      ST_SFX(o + n, s0); ST_SFX(o + n + V, s1);
-    }
-    for (; n + V <= N; n += V) {
-      vec_SFX s0, s1, s2, s3, w0, w1, w2, w3;
-      LD_SFX(s0, o + n);
-      s1 = s0 - s0; s2 = s1; s3 = s1;
-      long k = 0;
-      for (; k + 4 <= K; k += 4) {
-        const real_t* wk = w + k * N + n;
-        LD_SFX(w0, wk); LD_SFX(w1, wk + N); LD_SFX(w2, wk + 2 * N); LD_SFX(w3, wk + 3 * N);
-        s0 += x[k] * w0; s1 += x[k + 1] * w1; s2 += x[k + 2] * w2; s3 += x[k + 3] * w3;
-      }
-      for (; k < K; k++) { LD_SFX(w0, w + k * N + n); s0 += x[k] * w0; }
-      s0 = (s0 + s1) + (s2 + s3);
-      ST_SFX(o + n, s0);
-    }
+    for (; n + V <= N; n += V) row1_SFX(K, N, n, x, w, o);
     for (; n < N; n++) {
       real_t s = o[n];
       for (long k = 0; k < K; k++) s += x[k] * w[k * N + n];
@@ -104,29 +139,42 @@ static void gemm_SFX(long M, long K, long N, const real_t* restrict a, long lda,
   }
 }
 
-/* Forward. act (T,B,4H): in x W_ih^T + b_ih + b_hh, out the gate activations (i,f,g,o);
-   whhT (H,4H) = W_hh^T; h0, c0 (B,H); keep (T,B) in {0,1}; inp (T,B,F+H+1): writes
-   inp[..., F:F+H] = keep * h_{t-1}; c, z (T,B,H) cell states and outputs. */
-void lstm_fwd_SFX(long T, long B, long H, long F, real_t* restrict act,
-                  const real_t* restrict whhT, const real_t* restrict h0,
-                  const real_t* restrict c0, const real_t* restrict keep,
-                  real_t* restrict inp, real_t* restrict c, real_t* restrict z) {
+/* Forward. x (T,B,F); starts (T,B) bool: h, c zeroed before step t; w_ih (4H,F), w_hh
+   (4H,H), b1, b2 (4H) as in nn.LSTM; h0, c0 (B,H); wT (F+H,4H) scratch for [W_ih, W_hh]^T
+   (transposed here: no per-call torch ops, nothing cached across weight updates). Writes
+   inp (T,B,F+H+1) = [x_t, h_{t-1} after the reset, 1] (the backward's matmul operand),
+   act (T,B,4H) the gate activations (i,f,g,o), c, z (T,B,H) cell states and outputs. */
+void lstm_fwd_SFX(long T, long B, long H, long F, const real_t* restrict x,
+                  const unsigned char* restrict starts, const real_t* restrict w_ih,
+                  const real_t* restrict w_hh, const real_t* restrict b1,
+                  const real_t* restrict b2, const real_t* restrict h0,
+                  const real_t* restrict c0, real_t* restrict wT, real_t* restrict inp,
+                  real_t* restrict act, real_t* restrict c, real_t* restrict z) {
   const long G = 4 * H, L = F + H + 1;
+  /* j outer: contiguous writes, and the strided reads reuse the same 4H cache lines */
+  for (long j = 0; j < F; j++) for (long k = 0; k < G; k++) wT[j * G + k] = w_ih[k * F + j];
+  for (long j = 0; j < H; j++)
+    for (long k = 0; k < G; k++) wT[(F + j) * G + k] = w_hh[k * H + j];
   for (long t = 0; t < T; t++) {
-    const real_t* kt = keep + t * B;
     for (long b = 0; b < B; b++) {
-      const real_t* hs = t ? z + ((t - 1) * B + b) * H : h0 + b * H;
-      real_t* hp = inp + (t * B + b) * L + F;
-      real_t kp = kt[b];
+      long tb = t * B + b;
+      const real_t* hs = t ? z + (tb - B) * H : h0 + b * H;
+      real_t* row = inp + tb * L;
+      real_t kp = starts[tb] ? 0 : 1;
+      for (long j = 0; j < F; j++) row[j] = x[tb * F + j];
       #pragma omp simd
-      for (long h = 0; h < H; h++) hp[h] = kp * hs[h];
+      for (long h = 0; h < H; h++) row[F + h] = kp * hs[h];
+      row[F + H] = 1;
+      real_t* a = act + tb * G;
+      #pragma omp simd
+      for (long k = 0; k < G; k++) a[k] = b1[k] + b2[k];
     }
-    gemm_SFX(B, H, G, inp + t * B * L + F, L, whhT, act + t * B * G, kt);
+    gemm_SFX(B, F + H, G, inp + t * B * L, L, wT, act + t * B * G, 0);
     for (long b = 0; b < B; b++) {
       long tb = t * B + b;
       real_t* a = act + tb * G;
       const real_t* cs = t ? c + (tb - B) * H : c0 + b * H;
-      real_t kp = kt[b];
+      real_t kp = starts[tb] ? 0 : 1;
       real_t* cc = c + tb * H;
       real_t* zz = z + tb * H;
       #pragma omp simd
@@ -174,30 +222,32 @@ static inline __attribute__((always_inline)) void cell_bwd_SFX(
   }
 }
 
-/* Backward. whh (4H,H) = W_hh; act, c, c0, keep as saved by the forward; dz (T,B,H) the
+/* Backward. whh (4H,H) = W_hh; act, c, c0, starts as in the forward; dz (T,B,H) the
    gradient on z; gact (T,B,4H) on the activations and gcd (T,B,H) on c: both or neither
-   (NULL). Writes gP (T,B,4H) = dL/d(pre-activations). dh, dc (B,H) must be zero on
-   entry; on exit they hold dL/dh0, dL/dc0 (through the step-0 reset mask). */
+   (NULL). Writes gP (T,B,4H) = dL/d(pre-activations) and dh, dc (B,H) = dL/dh0, dL/dc0
+   (through the step-0 reset). */
 void lstm_bwd_SFX(long T, long B, long H, const real_t* restrict whh,
                   const real_t* restrict act, const real_t* restrict c,
-                  const real_t* restrict c0, const real_t* restrict keep,
+                  const real_t* restrict c0, const unsigned char* restrict starts,
                   const real_t* restrict dz, const real_t* restrict gact,
                   const real_t* restrict gcd, real_t* restrict gP, real_t* restrict dh,
                   real_t* restrict dc) {
   const long G = 4 * H;
+  for (long k = 0; k < B * H; k++) { dh[k] = 0; dc[k] = 0; }
   for (long t = T - 1; t >= 0; t--) {
-    const real_t* kt = keep + t * B;
     for (long b = 0; b < B; b++) {
       long tb = t * B + b;
       const real_t* cs = t ? c + (tb - B) * H : c0 + b * H;
+      real_t kp = starts[tb] ? 0 : 1;
       if (gact)
         cell_bwd_SFX(H, act + tb * G, cs, c + tb * H, dz + tb * H, gact + tb * G,
-                     gcd + tb * H, gP + tb * G, dh + b * H, dc + b * H, kt[b], 1);
+                     gcd + tb * H, gP + tb * G, dh + b * H, dc + b * H, kp, 1);
       else
         cell_bwd_SFX(H, act + tb * G, cs, c + tb * H, dz + tb * H, 0, 0, gP + tb * G,
-                     dh + b * H, dc + b * H, kt[b], 0);
+                     dh + b * H, dc + b * H, kp, 0);
     }
-    gemm_SFX(B, G, H, gP + t * B * G, G, whh, dh, kt);  /* dL/dh_{t-1}, zero at resets */
+    /* dL/dh_{t-1} = gP_t W_hh, zero where step t reset the state */
+    gemm_SFX(B, G, H, gP + t * B * G, G, whh, dh, starts + t * B);
   }
 }
 """
@@ -229,58 +279,74 @@ def use_native_kernel(enabled: bool = True) -> bool:
     return _lib() is not None
 
 
+def _forward(lstm: nn.LSTM, x: torch.Tensor, starts: torch.Tensor, h0: torch.Tensor,
+             c0: torch.Tensor):
+    """The C forward pass; returns inp (T*B, F+H+1), act (T, B, 4H), c, z (T, B, H)."""
+    t_len, b, n_in = x.shape
+    hidden = lstm.hidden_size
+    w_ih, w_hh = lstm.weight_ih_l0.detach(), lstm.weight_hh_l0.detach()
+    if lstm.bias:
+        b1, b2 = lstm.bias_ih_l0.detach(), lstm.bias_hh_l0.detach()
+    else:
+        b1 = b2 = x.new_zeros(4 * hidden)
+    if w_ih.dtype != x.dtype or h0.dtype != x.dtype or c0.dtype != x.dtype:
+        raise TypeError(f"fused LSTM: input {x.dtype}, state {h0.dtype}/{c0.dtype} and "
+                        f"weights {w_ih.dtype} must have one dtype")
+    # One allocation for the four outputs and the transposed-weight scratch.
+    g4, width = 4 * hidden, n_in + hidden + 1
+    n_tb = t_len * b
+    buf = x.new_empty(n_tb * (width + g4 + 2 * hidden) + (n_in + hidden) * g4)
+    inp, act, c, z, w_t = buf.split([n_tb * width, n_tb * g4, n_tb * hidden, n_tb * hidden,
+                                     (n_in + hidden) * g4])
+    # Every tensor handed to C is held by a name: a temporary could be freed (and its
+    # memory reused) before the call runs.
+    x, starts, h0, c0 = x.contiguous(), starts.contiguous(), h0.contiguous(), c0.contiguous()
+    w_ih, w_hh, b1, b2 = w_ih.contiguous(), w_hh.contiguous(), b1.contiguous(), b2.contiguous()
+    getattr(_lib(), f"lstm_fwd_{native.suffix(x.dtype)}")(
+        *native.dims(t_len, b, hidden, n_in),
+        *map(native.ptr, (x, starts, w_ih, w_hh, b1, b2, h0, c0, w_t, inp, act, c, z)))
+    return (inp.view(n_tb, width), act.view(t_len, b, g4), c.view(t_len, b, hidden),
+            z.view(t_len, b, hidden))
+
+
 class _FusedLSTM(torch.autograd.Function):
-    """(x, h0, c0, keep, weights) -> (z, act, c); see the module docstring."""
+    """(x, h0, c0, starts, weights) -> (z, act, c); see the module docstring. ``lstm`` rides
+    along (not differentiated): the C pass reads its parameters."""
 
     @staticmethod
-    def forward(ctx, x, h0, c0, keep, w_ih, w_hh, b_ih, b_hh):
-        lib = _lib()
-        sfx = native.suffix(x.dtype)
-        t_len, b, n_in = x.shape
-        hidden = w_hh.shape[1]
-        # Rows [x_t, keep * h_{t-1}, 1] (the C pass fills the middle): the backward's one
-        # matmul with it gives the W_ih, W_hh and bias gradients together.
-        inp = x.new_empty(t_len * b, n_in + hidden + 1)
-        x2 = x.detach().reshape(t_len * b, n_in)
-        inp[:, :n_in] = x2
-        inp[:, -1] = 1.0
-        act = torch.addmm(b_ih.detach() + b_hh.detach(), x2, w_ih.detach().T)
-        c = x.new_empty(t_len, b, hidden)
-        z = x.new_empty(t_len, b, hidden)
-        # Every tensor handed to C is held by a local name: a temporary could be freed
-        # (and its memory reused) before the call runs.
-        h0c, c0c = h0.detach().contiguous(), c0.detach().contiguous()
-        whh_t = w_hh.detach().T.contiguous()
-        getattr(lib, f"lstm_fwd_{sfx}")(
-            *native.dims(t_len, b, hidden, n_in),
-            *map(native.ptr, (act, whh_t, h0c, c0c, keep, inp, c, z)))
-        act = act.view(t_len, b, 4 * hidden)
-        ctx.save_for_backward(inp, act, c, c0c, keep, w_ih, w_hh)
+    def forward(ctx, x, h0, c0, starts, lstm, w_ih, w_hh, b_ih, b_hh):
+        inp, act, c, z = _forward(lstm, x.detach(), starts, h0.detach(), c0.detach())
+        ctx.save_for_backward(inp, act, c, c0, w_ih, w_hh)
+        ctx.starts = starts
         ctx.set_materialize_grads(False)
         return z, act, c
 
     @staticmethod
     def backward(ctx, g_z, g_act, g_c):
-        inp, act, c, c0, keep, w_ih, w_hh = ctx.saved_tensors
-        lib = _lib()
-        sfx = native.suffix(act.dtype)
+        inp, act, c, c0, w_ih, w_hh = ctx.saved_tensors
+        starts = ctx.starts
         t_len, b, g4 = act.shape
         hidden, n_in = g4 // 4, w_ih.shape[1]
         gP = act.new_empty(t_len * b, g4)
-        dh = act.new_zeros(b, hidden)
-        dc = act.new_zeros(b, hidden)
+        dh = act.new_empty(b, hidden)
+        dc = act.new_empty(b, hidden)
         whh = w_hh.detach().contiguous()
+        c0 = c0.detach().contiguous()
         g_z = torch.zeros_like(c) if g_z is None else g_z.contiguous()
         if g_act is not None or g_c is not None:  # the C pass takes both or neither
             g_act = torch.zeros_like(act) if g_act is None else g_act.contiguous()
             g_c = torch.zeros_like(c) if g_c is None else g_c.contiguous()
-        getattr(lib, f"lstm_bwd_{sfx}")(
+        getattr(_lib(), f"lstm_bwd_{native.suffix(act.dtype)}")(
             *native.dims(t_len, b, hidden),
-            *map(native.ptr, (whh, act, c, c0, keep, g_z, g_act, g_c, gP, dh, dc)))
-        g_w = gP.T @ inp  # (4H, F+H+1): [dL/dW_ih, dL/dW_hh, dL/db]
-        g_b = g_w[:, -1]
+            *map(native.ptr, (whh, act, c, c0, starts, g_z, g_act, g_c, gP, dh, dc)))
+        # (F+H+1, 4H): [dL/dW_ih, dL/dW_hh, dL/db]^T; this orientation of the product runs
+        # ~30% faster in MKL than gP^T @ inp.
+        g_wt = inp.T @ gP
+        g_b = g_wt[-1]
         g_x = (gP @ w_ih.detach()).view(t_len, b, n_in) if ctx.needs_input_grad[0] else None
-        return g_x, dh, dc, None, g_w[:, :n_in], g_w[:, n_in:-1], g_b, g_b
+        return (g_x, dh, dc, None, None, g_wt[:n_in].T, g_wt[n_in:-1].T,
+                g_b if ctx.needs_input_grad[7] else None,
+                g_b if ctx.needs_input_grad[8] else None)
 
 
 @dataclass
@@ -289,16 +355,15 @@ class LSTMRun:
 
     ``act`` (T, B, 4H) gate activations (i, f, g, o), ``c`` (T, B, H) cell states (both
     autograd outputs of the LSTM Function: gradients on them flow into its backward),
-    ``keep`` (T, B) the reset mask; ``lstm``, ``x``, ``state``, ``starts`` identify the
-    run (:meth:`matches`)."""
+    ``starts`` (T, B) bool the resets; ``lstm``, ``x``, ``state`` identify the run
+    (:meth:`matches`)."""
 
     act: torch.Tensor
     c: torch.Tensor
-    keep: torch.Tensor
+    starts: torch.Tensor
     lstm: nn.LSTM
     x: torch.Tensor
     state: tuple[torch.Tensor, torch.Tensor]
-    starts: torch.Tensor
 
     def matches(self, lstm: nn.LSTM, x: torch.Tensor,
                 state: tuple[torch.Tensor, torch.Tensor], starts: torch.Tensor) -> bool:
@@ -310,51 +375,39 @@ class LSTMRun:
 RUN_ATTR = "_tradelab_lstm_run"
 
 
-def lstm_run(lstm: nn.LSTM, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor],
-             starts: torch.Tensor) -> torch.Tensor:
-    """Outputs z (T, B, H) of single-layer ``lstm`` over ``x`` (T, B, F) from ``state``
-    (h0, c0) each (B, H), the state zeroed before every step where ``starts`` (T, B) is
-    True. Needs :func:`available`. The returned tensor carries an :class:`LSTMRun` (as
-    attribute ``RUN_ATTR``) that :func:`strategies.contractive.contractive_norms` picks
-    up."""
+def _check(lstm: nn.LSTM) -> None:
     if lstm.num_layers != 1 or lstm.bidirectional or lstm.batch_first or lstm.proj_size:
         raise ValueError("the fused LSTM supports a single-layer, unidirectional, "
                          "time-major nn.LSTM without projections")
+
+
+def lstm_run(lstm: nn.LSTM, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor],
+             starts: torch.Tensor) -> torch.Tensor:
+    """Outputs z (T, B, H) of single-layer ``lstm`` over ``x`` (T, B, F) from ``state``
+    (h0, c0) each (B, H), the state zeroed before every step where ``starts`` (T, B, bool)
+    is True. Needs :func:`available`. The returned tensor carries an :class:`LSTMRun` (as
+    attribute ``RUN_ATTR``) that :func:`strategies.contractive.contractive_norms` picks
+    up."""
+    _check(lstm)
     h0, c0 = state
-    keep = (~starts).to(x.dtype).contiguous()
-    bias_ih = lstm.bias_ih_l0 if lstm.bias else torch.zeros(4 * lstm.hidden_size,
-                                                             dtype=x.dtype)
-    bias_hh = lstm.bias_hh_l0 if lstm.bias else bias_ih
-    z, act, c = _FusedLSTM.apply(x, h0, c0, keep, lstm.weight_ih_l0, lstm.weight_hh_l0,
-                                 bias_ih, bias_hh)
-    setattr(z, RUN_ATTR, LSTMRun(act, c, keep, lstm, x, state, starts))
+    starts = starts.contiguous()
+    if lstm.bias:
+        b_ih, b_hh = lstm.bias_ih_l0, lstm.bias_hh_l0
+    else:
+        b_ih = b_hh = torch.zeros(4 * lstm.hidden_size, dtype=x.dtype)
+    z, act, c = _FusedLSTM.apply(x, h0, c0, starts, lstm, lstm.weight_ih_l0,
+                                 lstm.weight_hh_l0, b_ih, b_hh)
+    setattr(z, RUN_ATTR, LSTMRun(act, c, starts, lstm, x, state))
     return z
 
 
 def lstm_step(lstm: nn.LSTM, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor],
-              keep: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+              start: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
     """One step without autograd (the rollout path): x (B, F), state (h, c) each (B, H),
-    keep (B,) float 0/1. Returns the new (h, c); h is the output z."""
-    lib = _lib()
-    b, n_in = x.shape
-    hidden = lstm.hidden_size
-    w_ih, w_hh = lstm.weight_ih_l0, lstm.weight_hh_l0
-    # W_hh^T and the summed bias, re-made only when the weights change (version counter):
-    # a rollout runs thousands of steps between two updates.
-    key = (w_hh.data_ptr(), w_hh._version, lstm.bias_hh_l0._version, lstm.bias_ih_l0._version,
-           x.dtype)
-    cached = getattr(lstm, "_tradelab_step_cache", None)
-    if cached is None or cached[0] != key:
-        cached = (key, w_hh.detach().T.contiguous(),
-                  (lstm.bias_ih_l0 + lstm.bias_hh_l0).detach())
-        lstm._tradelab_step_cache = cached
-    _, whh_t, bias = cached
-    inp = x.new_empty(b, n_in + hidden + 1)
-    act = torch.addmm(bias, x, w_ih.detach().T)
-    c = x.new_empty(b, hidden)
-    z = x.new_empty(b, hidden)
-    h, c_prev, keep = state[0].contiguous(), state[1].contiguous(), keep.contiguous()
-    getattr(lib, f"lstm_fwd_{native.suffix(x.dtype)}")(
-        *native.dims(1, b, hidden, n_in),
-        *map(native.ptr, (act, whh_t, h, c_prev, keep, inp, c, z)))
-    return z, c
+    start (B,) bool (state zeroed first) or None. Returns the new (h, c); h is the
+    output z."""
+    _check(lstm)
+    if start is None:
+        start = torch.zeros(x.shape[0], dtype=torch.bool)
+    _, _, c, z = _forward(lstm, x[None], start[None], state[0], state[1])
+    return z[0], c[0]

@@ -169,8 +169,7 @@ class RecurrentNet(nn.Module):
         h, c = state
         if not torch.is_grad_enabled() and lstm_kernel.available(x):
             # The rollout path: the C step costs about half of nn.LSTM's for one step.
-            keep = (~start).to(x.dtype) if start is not None else x.new_ones(x.shape[0])
-            z, c = lstm_kernel.lstm_step(self.lstm, x, (h, c), keep)
+            z, c = lstm_kernel.lstm_step(self.lstm, x, (h, c), start)
             return self._head(z, pos), z, (z, c)
         if start is not None:
             keep = (~start).to(h.dtype)[:, None]
