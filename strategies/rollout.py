@@ -116,56 +116,67 @@ class RolloutWorker:
         self.critic_state = self.critic.initial_state(self.n)
         self.episode_acc = np.zeros(self.n)
 
-    @torch.inference_mode()
+    @torch.no_grad()
     def collect(self, t_len: int, generator: torch.Generator, reward_scale: float,
                 gamma: float, gae_lambda: float) -> Rollout:
-        """Run ``t_len`` steps of all envs in eval mode (dropout off) and compute GAE."""
+        """Run ``t_len`` steps of all envs in eval mode (dropout off) and compute GAE.
+
+        Per step only the two LSTM steps, one add + argmax for the action and the env
+        step run; the sampling noise is drawn for the whole rollout up front, the per-step
+        outputs go into preallocated buffers (numpy views for what the env returns) and
+        log-probabilities, entropy and |z| are computed once over the whole rollout.
+        ``no_grad`` rather than ``inference_mode`` so that the update may feed the
+        buffers to autograd without copying them.
+        """
         if self.obs is None:
             raise RuntimeError("call reset() before collect()")
         self.actor.eval()
         self.critic.eval()
-        n = self.n
+        n, n_act = self.n, self.actor.out_dim
         x0, pos0 = self.adapter(self.obs)
         x = torch.empty(t_len, n, x0.shape[-1])
         pos = torch.empty(t_len, n, pos0.shape[-1]) if pos0 is not None else None
         starts = torch.empty(t_len, n, dtype=torch.bool)
         actions = torch.empty(t_len, n, dtype=torch.long)
-        logp = torch.empty(t_len, n)
+        logits = torch.empty(t_len, n, n_act)
+        z_all = torch.empty(t_len, n, self.actor.hidden_size)
         values = torch.empty(t_len, n)
-        rewards = torch.empty(t_len, n)
-        next_values = torch.zeros(t_len, n)  # V(s_{t+1}) for bootstrapping, 0 if terminal
-        cont = torch.empty(t_len, n)  # 1 where the episode continues after step t
+        starts_np, actions_np = starts.numpy(), actions.numpy()
+        rewards_np = np.empty((t_len, n), dtype=np.float32)
+        cont_np = np.empty((t_len, n), dtype=np.float32)  # 1 where the episode continues
+        next_values = torch.zeros(t_len, n)  # V(final obs) at truncations, else 0 here
+        # Gumbel-max sampling: argmax(logits + g) with g = -log(-log(u)) draws from
+        # softmax(logits); the noise of all steps from our generator in one call.
+        u = torch.rand(t_len, n, n_act, generator=generator).clamp_(1e-12, 1.0)
+        gumbel = u.log_().neg_().log_().neg_()
         a_state0, c_state0 = self.actor_state, self.critic_state
-        a_state, c_state, start = a_state0, c_state0, self.start
+        a_state, c_state = a_state0, c_state0
+        start = self.start.numpy()
         raw_sum = np.zeros(n)
         episode_returns: list[float] = []
-        z_abs, entropy = 0.0, 0.0
         for t in range(t_len):
             xt, pt = self.adapter(self.obs)
             x[t] = xt
             if pos is not None:
                 pos[t] = pt
-            starts[t] = start
-            logits, z, a_state = self.actor.forward_step(xt, pt, a_state, start)
-            v, _, c_state = self.critic.forward_step(xt, pt, c_state, start)
-            log_probs = torch.log_softmax(logits, dim=-1)
-            # Gumbel-max sampling from our own generator (reproducible, one op chain).
-            u = torch.rand(log_probs.shape, generator=generator).clamp_(1e-12, 1.0)
-            act = torch.argmax(log_probs - torch.log(-torch.log(u)), dim=-1)
-            actions[t] = act
-            logp[t] = log_probs.gather(1, act[:, None])[:, 0]
+            starts_np[t] = start
+            start_t = torch.from_numpy(start)
+            lg, z, a_state = self.actor.forward_step(xt, pt, a_state, start_t)
+            v, _, c_state = self.critic.forward_step(xt, pt, c_state, start_t)
+            act = torch.argmax(lg + gumbel[t], dim=-1).numpy()
+            logits[t] = lg
+            z_all[t] = z
             values[t] = v[:, 0]
-            z_abs += float(z.abs().mean())
-            entropy += float(-(log_probs.exp() * log_probs).sum(-1).mean())
-            self.obs, reward, term, trunc, info = self.env.step(act.numpy())
+            actions_np[t] = act
+            self.obs, reward, term, trunc, info = self.env.step(act)
             reward = np.asarray(reward, dtype=np.float64)
             term = np.asarray(term, dtype=bool)
             trunc = np.asarray(trunc, dtype=bool) & ~term
             done = term | trunc
-            rewards[t] = torch.from_numpy(reward * reward_scale)
+            rewards_np[t] = reward * reward_scale
             raw_sum += reward
             self.episode_acc += reward
-            cont[t] = torch.from_numpy((~done).astype(np.float32))
+            np.logical_not(done, out=cont_np[t], casting="unsafe")
             if trunc.any():
                 # Time-limit end: bootstrap from the final observation's value, computed
                 # with the critic state before the reset.
@@ -178,12 +189,16 @@ class RolloutWorker:
             # The env may mark more starts than resets (the trading env's fresh stretch of
             # available bars); an LSTM state is reset at either.
             env_start = info.get("episode_start")
-            start = torch.from_numpy(done | np.asarray(env_start, dtype=bool)
-                                     if env_start is not None else done)
+            start = done | np.asarray(env_start, dtype=bool) if env_start is not None else done
         # Bootstrap value of the observation after the last step.
         xt, pt = self.adapter(self.obs)
-        last_v, _, _ = self.critic.forward_step(xt, pt, c_state, start)
-        self.actor_state, self.critic_state, self.start = a_state, c_state, start
+        start_t = torch.from_numpy(start)
+        last_v, _, _ = self.critic.forward_step(xt, pt, c_state, start_t)
+        self.actor_state, self.critic_state, self.start = a_state, c_state, start_t
+        log_probs = torch.log_softmax(logits, dim=-1)
+        logp = log_probs.gather(-1, actions[..., None])[..., 0]
+        entropy = float(-(log_probs.exp() * log_probs).sum(-1).mean())
+        rewards, cont = torch.from_numpy(rewards_np), torch.from_numpy(cont_np)
         # next_values: V(s_{t+1}) where the episode continues, set above for truncations.
         following = torch.cat([values[1:], last_v[:, 0][None]], 0)
         next_values = next_values + following * cont
@@ -192,8 +207,8 @@ class RolloutWorker:
             x=x, pos=pos, starts=starts, actions=actions, logp=logp, values=values,
             rewards=rewards, advantages=advantages, returns=advantages + values,
             actor_state=a_state0, critic_state=c_state0, raw_reward_sum=raw_sum,
-            episode_returns=episode_returns, z_abs_mean=z_abs / t_len,
-            entropy=entropy / t_len,
+            episode_returns=episode_returns, z_abs_mean=float(z_all.abs().mean()),
+            entropy=entropy,
         )
 
 
@@ -205,10 +220,11 @@ def compute_gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.
     and V(final obs) at a truncation); ``cont[t]`` is 0 where an episode ended at step t, so
     advantages never flow across episodes.
     """
-    deltas = rewards + gamma * next_values - values
-    adv = torch.zeros_like(rewards)
-    acc = torch.zeros(rewards.shape[1])
-    for t in range(rewards.shape[0] - 1, -1, -1):
-        acc = deltas[t] + gamma * gae_lambda * cont[t] * acc
+    deltas = (rewards + gamma * next_values - values).numpy()
+    decay = (gamma * gae_lambda * cont).numpy()
+    adv = np.empty_like(deltas)
+    acc = np.zeros_like(deltas[0])
+    for t in range(deltas.shape[0] - 1, -1, -1):  # numpy: ~1 us per row op, torch ~5
+        acc = deltas[t] + decay[t] * acc
         adv[t] = acc
-    return adv
+    return torch.from_numpy(adv)

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from strategies.networks import NetConfig, build_actor_critic, lstm_sequence
-from strategies.ppo import RecurrentPPO
+from strategies.ppo import FlatGradients, RecurrentPPO, _clip_grad_norm, ppo_loss_terms
 from strategies.ppo_config import EnvSettings, PPOConfig, TrainConfig
 from strategies.rollout import ObsAdapter, compute_gae
 
@@ -52,6 +52,90 @@ def test_gae_matches_naive_sums():
                     break
                 w *= gamma * lam
             assert abs(acc - float(adv[t, j])) < 1e-5
+
+
+def _ppo_loss_autograd(logits, values, actions, logp_old, adv, returns, clip_eps, c1, c2):
+    """The PPO loss in plain ops, differentiated by autograd (the reference)."""
+    log_probs = torch.log_softmax(logits, dim=-1)
+    logp = log_probs.gather(-1, actions[..., None])[..., 0]
+    entropy = -(log_probs.exp() * log_probs).sum(-1).mean()
+    ratio = (logp - logp_old).exp()
+    surrogate = torch.minimum(ratio * adv, ratio.clamp(1 - clip_eps, 1 + clip_eps) * adv)
+    value_loss = (values - returns).square().mean()
+    return -surrogate.mean() + c1 * value_loss - c2 * entropy, ratio
+
+
+@pytest.mark.parametrize("n_act,c2,dtype", [(2, 0.0, torch.float32), (3, 0.02, torch.float32),
+                                            (3, 0.5, torch.float64)])
+def test_ppo_loss_value_and_gradient_equal_autograd(n_act, c2, dtype):
+    g = torch.Generator().manual_seed(n_act)
+    t_len, b = 16, 6
+    logits = torch.randn(t_len, b, n_act, generator=g, dtype=dtype)
+    values = torch.randn(t_len, b, generator=g, dtype=dtype)
+    actions = torch.randint(0, n_act, (t_len, b), generator=g)
+    logp_now = torch.log_softmax(logits, -1).gather(-1, actions[..., None])[..., 0]
+    # Ratios spread around the clip range, some exactly 1 (the first pass of an update:
+    # ties between the clipped and unclipped branches).
+    shift = 0.4 * torch.randn(t_len, b, generator=g, dtype=dtype)
+    shift[:4] = 0.0
+    logp_old = logp_now + shift
+    adv = torch.randn(t_len, b, generator=g, dtype=dtype)
+    ret = torch.randn(t_len, b, generator=g, dtype=dtype)
+    args = (actions, logp_old, adv, ret, 0.2, 0.5, c2)
+    la, va = logits.clone().requires_grad_(), values.clone().requires_grad_()
+    ref, ratio = _ppo_loss_autograd(la, va, *args)
+    ref.backward()
+    lb, vb = logits.clone().requires_grad_(), values[:, :, None].clone().requires_grad_()
+    loss, stats = ppo_loss_terms(lb, vb[..., 0], *args)
+    (2.0 * loss).backward()  # the backward scales by the incoming gradient
+    tol = {"rtol": 1e-5, "atol": 1e-6} if dtype == torch.float32 else {"rtol": 1e-12,
+                                                                       "atol": 1e-12}
+    torch.testing.assert_close(loss, ref.detach(), **tol)
+    torch.testing.assert_close(lb.grad, 2.0 * la.grad, **tol)
+    torch.testing.assert_close(vb.grad[..., 0], 2.0 * va.grad, **tol)
+    assert lb.grad.abs().sum() > 0 and 0 < float(stats[4]) < 1  # some steps clipped
+    log_ratio = torch.log(ratio.detach())
+    torch.testing.assert_close(stats[3], ((ratio.detach() - 1) - log_ratio).mean(), **tol)
+    torch.testing.assert_close(stats[4], ((ratio.detach() - 1).abs() > 0.2).to(dtype).mean())
+
+
+def test_flat_gradients_collect_autograd_and_clip_like_torch():
+    torch.manual_seed(0)
+    actor, critic = build_actor_critic(NetConfig.cartpole(), 2)
+    params = list(actor.parameters()) + list(critic.parameters())
+    flat = FlatGradients(params)
+    x = torch.randn(5, 3, 4)
+    starts = torch.zeros(5, 3, dtype=torch.bool)
+
+    def backward(scale: float) -> None:
+        out = actor.forward_sequence(x, None, actor.initial_state(3), starts)[0].sum() \
+            + critic.forward_sequence(x, None, critic.initial_state(3), starts)[0].sum()
+        (scale * out).backward()
+
+    backward(1.0)
+    ref = [p.grad.clone() for p in params]
+    flat.zero()
+    backward(3.0)  # zeroed first: not accumulated onto the first gradient
+    for p, r in zip(params, ref, strict=True):
+        assert p.grad.data_ptr() >= flat.grad.data_ptr()  # still a view of the buffer
+        torch.testing.assert_close(p.grad, 3.0 * r)
+    torch.testing.assert_close(flat.grad, torch.cat([3.0 * r.reshape(-1) for r in ref]))
+    # The clip: the same norm and the same scaled gradients as torch's.
+    gn = _clip_grad_norm(flat.grad, 0.5)
+    ref_params = [torch.nn.Parameter(p.detach().clone()) for p in params]
+    for rp, r in zip(ref_params, ref, strict=True):
+        rp.grad = 3.0 * r
+    ref_gn = torch.nn.utils.clip_grad_norm_(ref_params, 0.5)
+    torch.testing.assert_close(gn, ref_gn, rtol=1e-5, atol=0)  # summation order
+    for p, rp in zip(params, ref_params, strict=True):
+        torch.testing.assert_close(p.grad, rp.grad)
+    # Detached by zero_grad(): attach() restores the views.
+    torch.optim.SGD(params, lr=0.1).zero_grad()
+    assert params[0].grad is None
+    flat.attach()
+    flat.zero()
+    backward(1.0)
+    torch.testing.assert_close(flat.grad, torch.cat([r.reshape(-1) for r in ref]))
 
 
 def test_dropout_on_in_update_off_in_rollout(monkeypatch):
