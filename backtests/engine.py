@@ -176,6 +176,17 @@ def backtest(positions, returns=None, commission: float = 2e-5,
         raise ValueError(f"commission must be a finite number >= 0, got {commission}")
     if not periods_per_year > 0:
         raise ValueError(f"periods_per_year must be > 0, got {periods_per_year}")
+    c = float(commission)
+    info = dict(commission=c, periods_per_year=float(periods_per_year),
+                index=None if index is None else np.asarray(index),
+                pairs=None if pairs is None else tuple(str(p) for p in pairs))
+    if derived and available is None and pos.size:
+        # Close prices alone: the common case (vectorbt's input), one optimistic run that
+        # gives up (None) on any non-finite or non-positive price; the general path below
+        # then sorts out which bars are unusable.
+        res = _run_close(_validate_positions(pos), close, c, info)
+        if res is not None:
+            return res
     close_pm = None if close is None else _pair_major(close)
     if derived:
         returns = _returns_pm(close_pm).T
@@ -183,11 +194,7 @@ def backtest(positions, returns=None, commission: float = 2e-5,
     if pos.shape != ret.shape:
         raise ValueError(f"positions {pos.shape} and returns {ret.shape} differ in shape")
     pos = _validate_positions(pos)
-    c = float(commission)
-    info = dict(commission=c, periods_per_year=float(periods_per_year),
-                index=None if index is None else np.asarray(index),
-                pairs=None if pairs is None else tuple(str(p) for p in pairs))
-    if available is None and pos.size:
+    if available is None and pos.size and not derived:
         # Optimistic path: the returns are assumed finite and checked afterwards on the last
         # cumulative PnL row (a NaN/inf return makes it non-finite), which saves a full
         # pass over them; otherwise the masked path below starts over.
@@ -243,6 +250,61 @@ def _returns_pm(close_pm: np.ndarray) -> np.ndarray:
     return ret
 
 
+def _run_close(pos: np.ndarray, close: np.ndarray, c: float,
+               info: dict) -> BacktestResult | None:
+    """:func:`backtest` of validated (T, P) int8 ``pos`` on (T + 1, P) ``close`` alone, or
+    None if a price is not finite and positive (nothing raised: the general path decides).
+
+    After the runs and their (units, cash) coefficients, a few pairs at a time, so that
+    each step reads what the step before wrote while it is still in cache: returns from
+    the prices, PnL from the returns, its cumulative sum, then the equity written over
+    the prices."""
+    t, p = pos.shape
+    pos_pm = np.ascontiguousarray(pos.T)
+    segs = _Segments(pos_pm)
+    close_pm = _pair_major(close)
+    with np.errstate(all="ignore"):                   # a result thrown away: no warnings
+        c0 = close_pm[:, 0]
+        if not (np.isfinite(c0).all() and c0.min() > 0):
+            return None
+        p_entry = close_pm.reshape(-1).take(segs.first + segs.pair)
+        coef = _run_coefficients(p_entry, segs.after(p_entry, close_pm[:, -1]), c, segs)
+        cost = _TRADED.take(segs.code) * c
+        ret, pnl, cum = np.empty((p, t)), np.empty((p, t)), np.empty((p, t))
+        step = max(1, _GROUP_BYTES // (8 * t))
+        lowest = 1.0
+        for a in range(0, p, step):
+            b = min(p, a + step)
+            cg, rg, pg = close_pm[a:b], ret[a:b], pnl[a:b]
+            np.divide(cg[:, 1:], cg[:, :-1], out=rg)
+            if not rg.min() > 0:                      # with C_0 > 0: all prices > 0
+                return None                           # (NaN fails too; +inf: below)
+            rg -= 1.0
+            np.multiply(pos_pm[a:b], rg, out=pg)
+            runs = slice(segs.head[a], segs.last[b - 1] + 1)
+            np.subtract.at(pg.reshape(-1), segs.first[runs] - a * t, cost[runs])
+            cumsum_pm(pg, cum[a:b])
+            lowest = min(lowest, _affine_rows(close_pm[:, 1:], coef, segs, a, b))
+        if not np.isfinite(cum[:, -1]).all():         # an infinite price
+            return None
+    equity = close_pm[:, 1:]
+    if lowest <= 0:
+        _bust(equity)
+    return BacktestResult(positions=pos, returns=ret.T, pnl=pnl.T, cum_pnl=cum.T,
+                          equity=equity.T, available=np.ones(pos.shape, bool), **info)
+
+
+_GROUP_BYTES = 1 << 20      # pairs per step of the close-price path: ~1 MB per array
+
+
+def _eq6(pos_pm: np.ndarray, ret_pm: np.ndarray, c: float, segs: _Segments) -> np.ndarray:
+    """Pair-major (P, T) Eq. 6 PnL. The commission falls only on segment starts, so it is
+    subtracted sparsely there (a full-size temporary costs more than the arithmetic)."""
+    pnl = np.multiply(pos_pm, ret_pm)
+    np.subtract.at(pnl.reshape(-1), segs.first, _TRADED.take(segs.code) * c)
+    return pnl
+
+
 def _run(pos: np.ndarray, ret: np.ndarray, c: float, close: np.ndarray | None,
          derived: bool, info: dict, avail: np.ndarray | None = None,
          check: bool = False) -> BacktestResult | None:
@@ -256,14 +318,10 @@ def _run(pos: np.ndarray, ret: np.ndarray, c: float, close: np.ndarray | None,
     pos_pm = np.ascontiguousarray(pos.T)
     ret_pm = ret.T if ret.T.flags.c_contiguous else _pair_major(ret)
     segs = _Segments(pos_pm)
-    # Eq. 6: the commission falls only on segment starts, so subtract it sparsely there
-    # (a full-size temporary costs more in page faults than the arithmetic).
     with np.errstate(invalid="ignore" if check else None,  # a NaN/inf return: no warning
                      over="ignore" if check else None):   # from the pass thrown away
-        pnl = np.multiply(pos_pm, ret_pm)
-        np.subtract.at(pnl.reshape(-1), segs.first, _TRADED.take(segs.code) * c)
-        cum = np.empty_like(pnl)
-        cumsum_pm(pnl, cum)
+        pnl = _eq6(pos_pm, ret_pm, c, segs)
+        cum = cumsum_pm(pnl, np.empty_like(pnl))
     if check and not np.isfinite(cum[:, -1]).all():
         return None
     if close is not None:
@@ -394,15 +452,21 @@ class _Segments:
         words = starts.view(np.uint64)
         hit = np.flatnonzero(words != 0)
         j = np.flatnonzero(words.take(hit).view(bool))
-        self.first = (hit.take(j >> 3) << 3) | (j & 7)
-        self.length = np.diff(self.first, append=n)
-        self.head = np.searchsorted(self.first, np.arange(p) * t)
-        self.last = np.append(self.head[1:], len(self.first)) - 1
+        first = hit.take(j >> 3)
+        first <<= 3
+        first |= j & 7
+        self.first = first
+        self.length = np.empty_like(first)
+        np.subtract(first[1:], first[:-1], out=self.length[:-1])
+        self.length[-1] = n - first[-1]
+        self.head = np.searchsorted(first, np.arange(p) * t)
+        self.last = np.append(self.head[1:], len(first)) - 1
         self.count = self.last - self.head + 1
-        self.pair = self.first // t
-        d = flat.take(self.first)                     # int8
-        self.code = self.before(d)
-        self.code += 3 * d + 4
+        self.pair = np.repeat(np.arange(p), self.count)
+        d = flat.take(first)                          # int8
+        code = self.before(d)
+        code += 3 * d + 4
+        self.code = code.astype(np.intp)              # table index: converted once
         self.d = d.astype(np.float64)
 
     def before(self, a: np.ndarray) -> np.ndarray:
@@ -498,37 +562,68 @@ def _equity_from_close(close_pm: np.ndarray, f: float, sg: _Segments,
     return _equity_pm(close_pm[:, 1:], p_entry, p_end, f, sg)
 
 
+_REPEAT_BYTES = 1 << 20     # per-bar (units, cash) repeated per call of the equity loop
+
+
 def _equity_pm(price_next: np.ndarray, p_entry: np.ndarray, p_end: np.ndarray, f: float,
                sg: _Segments) -> np.ndarray:
     """Pair-major (P, T) equity, written into ``price_next`` (P, T): the price after each
     bar (any per-pair scale); ``p_entry``/``p_end``: per segment, the price at its entry
-    bar and after its last bar. Per segment (see :func:`compounded_equity`): the asset's
-    share y of the value after the entry trade, the share x before it, the fee as a share
-    of the value f |d - x| (a long entry, cash-limited: f / (1 + f) |1 - x|)."""
-    p, t = price_next.shape
+    bar and after its last bar."""
+    coef = _run_coefficients(p_entry, p_end, f, sg)
+    p = price_next.shape[0]
+    step = max(1, _REPEAT_BYTES // (16 * price_next.shape[1]))
+    lowest = min(_affine_rows(price_next, coef, sg, a, min(p, a + step))
+                 for a in range(0, p, step))
+    if lowest <= 0:
+        _bust(price_next)
+    return price_next
+
+
+def _bust(equity: np.ndarray) -> None:
+    """A short wiped the account out (value <= 0): it stays at 0 from then on."""
+    equity[np.logical_or.accumulate(equity <= 0, axis=1)] = 0.0
+
+
+def _run_coefficients(p_entry: np.ndarray, p_end: np.ndarray, f: float,
+                      sg: _Segments) -> np.ndarray:
+    """(runs, 2) units of the asset (per unit of price) and cash held during each run,
+    from the price at its entry bar and after its last bar (any per-pair scale). Per run
+    (see :func:`compounded_equity`): the asset's share y of the value after the entry
+    trade, the share x before it, the fee as a share of the value f |d - x| (a long entry,
+    cash-limited: f / (1 + f) |1 - x|); values compound over the runs of a pair."""
     y_of, w_of = _entry_tables(f)
     y = y_of.take(sg.code)
-    held = y * (p_end / p_entry)                      # asset share x value growth
+    held = np.divide(p_end, p_entry)
+    held *= y                                         # asset share x value growth
     growth = 1.0 - y
     growth += held                                    # value growth over the segment
-    x = sg.before(held / growth)                      # share before entry (0/1 exact)
-    kept = np.abs(sg.d - x)                           # x = 0 before a pair's first segment
+    held /= growth
+    kept = sg.before(held)                            # share x before entry (0/1 exact;
+    np.subtract(sg.d, kept, out=kept)                 # 0 before a pair's first segment)
+    np.abs(kept, out=kept)
     kept *= w_of.take(sg.code)
-    kept += 1.0                                       # 1 - fee share
-    value = _value_before(kept * growth, sg)
+    kept += 1.0                                       # 1 - fee share f |d - x|
+    growth *= kept
+    value = _value_before(growth, sg)
     value *= kept                                     # value after the entry trade
-    # (units, cash) per segment, repeated to every bar: one repeat of pairs of values.
     coef = np.empty((len(y), 2))
     np.multiply(value, y / p_entry, out=coef[:, 0])
     np.multiply(value, 1.0 - y, out=coef[:, 1])
-    per_bar = np.repeat(coef, sg.length, axis=0)
-    equity = price_next
-    equity *= per_bar[:, 0].reshape(p, t)
-    equity += per_bar[:, 1].reshape(p, t)
-    if equity.min(initial=1.0) <= 0:
-        # Bust (a short wiped the account out): the account stays at 0 from then on.
-        equity[np.logical_or.accumulate(equity <= 0, axis=1)] = 0.0
-    return equity
+    return coef
+
+
+def _affine_rows(price_next: np.ndarray, coef: np.ndarray, sg: _Segments, a: int,
+                 b: int) -> float:
+    """Equity units * price + cash of pairs a..b-1, written over their rows of
+    ``price_next``; returns its minimum. The (units, cash) of each run are repeated to
+    its bars (one repeat of pairs of values), a few pairs at a time: they stay in cache."""
+    runs = slice(sg.head[a], sg.last[b - 1] + 1)
+    per_bar = np.repeat(coef[runs], sg.length[runs], axis=0)
+    eq = price_next[a:b]
+    eq *= per_bar[:, 0].reshape(eq.shape)
+    eq += per_bar[:, 1].reshape(eq.shape)
+    return eq.min()
 
 
 def _value_before(growth: np.ndarray, sg: _Segments) -> np.ndarray:
