@@ -290,3 +290,86 @@ def test_empty_and_tiny_inputs():
         m = res.metrics()
         assert m["overall"]["n_bars"] == t
         assert (m["overall"]["sharpe"] is None) == (t < 2)  # std needs two bars
+
+
+def test_cumsum_pm_equals_numpy_and_restores_input():
+    from backtests.engine import cumsum_pm
+
+    rng = np.random.default_rng(9)
+    for t in (1, 15, 16, 1023, 1024, 1025, 4099, 70_001):
+        x = rng.normal(0, 1e-2, (3, t))
+        keep = x.copy()
+        out = cumsum_pm(x, np.empty_like(x))
+        np.testing.assert_array_equal(x, keep)            # scratch restored exactly
+        np.testing.assert_allclose(out, np.cumsum(keep, axis=1), rtol=0, atol=1e-12)
+    # Rows of a wider buffer (row stride > T), as the engine's views of padded memory.
+    wide = rng.normal(0, 1, (4, 5000))
+    out = np.empty((4, 5000))
+    cumsum_pm(wide[:, :4321], out[:, :4321])
+    np.testing.assert_allclose(out[:, :4321], np.cumsum(wide[:, :4321], axis=1), atol=1e-10)
+
+
+def test_runs_match_a_loop_over_bars():
+    from backtests.engine import _Segments
+
+    rng = np.random.default_rng(10)
+    for p, t, stay in ((1, 1, 0.5), (3, 7, 0.0), (5, 333, 0.9), (2, 1001, 0.99), (4, 64, 1.0)):
+        pos_pm = np.ascontiguousarray(_random_paths(t, p, int(rng.integers(1e6)), stay).T)
+        sg = _Segments(pos_pm)
+        first, d, prev_d = [], [], []
+        for j in range(p):                                # test-only reference loop
+            for i in range(t):
+                if i == 0 or pos_pm[j, i] != pos_pm[j, i - 1]:
+                    first.append(j * t + i)
+                    d.append(pos_pm[j, i])
+                    prev_d.append(0 if i == 0 else pos_pm[j, i - 1])
+        np.testing.assert_array_equal(sg.first, first)
+        np.testing.assert_array_equal(sg.d, d)
+        np.testing.assert_array_equal(sg.code, 3 * np.array(d) + np.array(prev_d) + 4)
+        np.testing.assert_array_equal(sg.length, np.diff(first, append=p * t))
+        np.testing.assert_array_equal(sg.pair, np.array(first) // t)
+
+
+def test_pair_major_copy_is_exact():
+    from backtests.engine import _pair_major
+
+    rng = np.random.default_rng(11)
+    for n, p in ((5, 3), (1000, 8), (4097, 14), (300, 40)):
+        a = rng.normal(size=(n, p))
+        np.testing.assert_array_equal(_pair_major(a), a.T)
+    a = rng.integers(-1, 2, (999, 9)).astype(np.int8)
+    np.testing.assert_array_equal(_pair_major(a), a.T)
+
+
+def test_close_path_pair_groups_and_fallbacks(monkeypatch):
+    from backtests import engine
+
+    t, p, c = 3000, 5, 1e-3
+    pos = _random_paths(t, p, 12, stay=0.9)
+    close = _prices(t, p, 12)
+    ref = backtest(pos, close[1:] / close[:-1] - 1, c)
+    res = backtest(pos, close=close, commission=c)
+    monkeypatch.setattr(engine, "_GROUP_BYTES", 1)        # one pair per step
+    monkeypatch.setattr(engine, "_REPEAT_BYTES", 1)
+    one = backtest(pos, close=close, commission=c)
+    for r in (res, one):
+        np.testing.assert_allclose(r.equity, ref.equity, rtol=1e-11)
+        np.testing.assert_array_equal(r.pnl, ref.pnl)
+        np.testing.assert_allclose(r.cum_pnl, ref.cum_pnl, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(r.returns, ref.returns)
+    np.testing.assert_allclose(res.cum_pnl[-1], ref.pnl.sum(axis=0), atol=1e-12)
+    # A missing price while flat: the optimistic run gives up, the general path masks it.
+    pos2, close2 = pos.copy(), close.copy()
+    pos2[100:110, 1] = 0
+    close2[105, 1] = np.nan
+    got = backtest(pos2, close=close2, commission=c)
+    assert not got.available[104:106, 1].any() and got.available.sum() == t * p - 2
+    assert np.isfinite(got.equity).all() and np.isfinite(got.cum_pnl).all()
+    # A bad price while holding is an error, not a silent NaN (inf and <= 0 alike).
+    for bad in (np.inf, 0.0, -3.0):
+        close3 = close.copy()
+        close3[200, 2] = bad
+        pos3 = pos.copy()
+        pos3[190:210, 2] = 1
+        with pytest.raises(ValueError, match="close prices are missing"):
+            backtest(pos3, close=close3, commission=c)
