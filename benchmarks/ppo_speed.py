@@ -17,6 +17,7 @@ Prints:
     python benchmarks/ppo_speed.py --quick    # smaller, for a busy machine
     python benchmarks/ppo_speed.py --profile  # also print where an update spends its time
     python benchmarks/ppo_speed.py --eager    # also the eager PyTorch closed form
+    python benchmarks/ppo_speed.py --packed   # also [2] with nn.LSTM (the previous path)
 
 [2], [3] and [5] take the best of --update-repeat interleaved rounds, wall and CPU time
 (process_time): on a shared machine the CPU time is the steadier number.
@@ -181,6 +182,8 @@ def main() -> None:
                     help="also time the eager PyTorch closed form (no C kernel)")
     ap.add_argument("--compile", action="store_true",
                     help="also time the torch.compile'd eager stages (compiles for minutes)")
+    ap.add_argument("--packed", action="store_true",
+                    help="also time [2] with nn.LSTM over packed segments (no fused LSTM)")
     ap.add_argument("--cartpole", action="store_true",
                     help="only [5] and one PPO update on the CartPole run's shapes")
     args = ap.parse_args()
@@ -246,6 +249,17 @@ def main() -> None:
           f"{w0 * 1e3:.1f} ms wall / {c0 * 1e3:.1f} ms CPU, lambda=0.3 {w3 * 1e3:.1f} ms "
           f"wall / {c3 * 1e3:.1f} ms CPU; ratio {w3 / w0:.3f} wall, {c3 / c0:.3f} CPU "
           f"(target <= 1.15; {'C kernel' if native else 'eager, no C kernel'})")
+    if args.packed:
+        from strategies import lstm_kernel
+
+        lstm_kernel.use_native_kernel(False)
+        res = _best_interleaved(fns, args.update_repeat)
+        lstm_kernel.use_native_kernel(True)
+        (w0p, c0p), (w3p, c3p) = res["lam0"], res["lam0.3"]
+        print(f"    nn.LSTM over packed segments (the previous path): lambda=0 "
+              f"{c0p * 1e3:.1f} ms CPU, lambda=0.3 {c3p * 1e3:.1f} ms CPU, ratio "
+              f"{c3p / c0p:.3f} CPU, {w3p / w0p:.3f} wall; fused C LSTM speed-up "
+              f"{c0p / c0:.2f}x (lambda 0), {c3p / c3:.2f}x (lambda 0.3)")
     if args.eager and native:
         contractive.use_native_kernel(False)
         res = _best_interleaved(fns, args.update_repeat)

@@ -522,7 +522,9 @@ void run_bwd_SFX(long T, long B, long H, long F, const real_t* restrict act,
 
 _FUNCTIONS = [f"{k}_{s}" for k in ("fwd", "bwd", "run_fwd", "run_bwd") for s in ("f32", "f64")]
 _NAME = "contractive"
-_SOURCE = native.instantiate(_C_TEMPLATE)  # once: the string work costs ~0.1 ms
+_CASES = [{"H": 32, "F": 3}, {"H": 64, "F": 4}, {"H": 32}, {"H": 64}]  # trading, CartPole
+_SOURCE = native.instantiate(  # once: the string work costs ~0.1 ms
+    native.specialize(native.specialize(_C_TEMPLATE, "run_fwd", _CASES), "run_bwd", _CASES))
 
 
 def _load_kernel():

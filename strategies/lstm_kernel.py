@@ -254,7 +254,11 @@ void lstm_bwd_SFX(long T, long B, long H, const real_t* restrict whh,
 
 _FUNCTIONS = [f"lstm_{d}_{s}" for d in ("fwd", "bwd") for s in ("f32", "f64")]
 _NAME = "lstm"
-_SOURCE = native.instantiate(_C_TEMPLATE)  # once: the string work costs ~0.1 ms
+# The trading (H 32, F 3) and CartPole (H 64, F 4) sizes get compile-time copies.
+_CASES = [{"H": 32, "F": 3}, {"H": 64, "F": 4}, {"H": 32}, {"H": 64}]
+_SOURCE = native.instantiate(  # once: the string work costs ~0.1 ms
+    native.specialize(native.specialize(_C_TEMPLATE, "lstm_fwd", _CASES), "lstm_bwd",
+                      [{"H": 32}, {"H": 64}]))
 
 
 def _lib():

@@ -84,6 +84,33 @@ def instantiate(template: str) -> str:
     return "\n".join(parts)
 
 
+def specialize(template: str, fn: str, cases: list[dict[str, int]]) -> str:
+    """Compile-time copies of ``fn`` for common sizes.
+
+    Renames ``void fn_SFX(...)`` of ``template`` to an always-inlined ``fn_impl_SFX`` and
+    adds an exported ``fn_SFX`` with the same signature that calls it with the integer
+    parameters of each case (e.g. ``{"H": 32, "F": 3}``) as literals when they match, else
+    with the run-time values. Why: with the hidden size a constant, gcc unrolls the short
+    per-env loops (H = 32 is two AVX-512 vectors) and keeps the per-unit scratch in
+    registers; the run-time loop overhead was ~40% of the contractive backward.
+    """
+    head = f"void {fn}_SFX("
+    start = template.index(head)
+    end = template.index(") {", start)
+    params = [p.strip() for p in template[start + len(head):end].split(",")]
+    names = [p.replace("*", " ").split()[-1] for p in params]
+    impl = template.replace(head, f"static inline __attribute__((always_inline)) void "
+                                  f"{fn}_impl_SFX(", 1)
+    lines = [f"{head}{', '.join(params)}) {{"]
+    for k, case in enumerate(cases):
+        cond = " && ".join(f"{n} == {v}" for n, v in case.items())
+        args = ", ".join(str(case.get(n, n)) for n in names)
+        lines.append(f"  {'if' if k == 0 else 'else if'} ({cond}) {fn}_impl_SFX({args});")
+    lines.append(f"  else {fn}_impl_SFX({', '.join(names)});")
+    lines.append("}")
+    return impl + "\n" + "\n".join(lines) + "\n"
+
+
 def suffix(dtype: torch.dtype) -> str:
     """The C function suffix for a float32 / float64 tensor."""
     return "f32" if dtype == torch.float32 else "f64"
