@@ -26,6 +26,7 @@ trade there (the same point in time as ``cum_pnl[t]``). An account a short wipes
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import TYPE_CHECKING
@@ -150,7 +151,7 @@ def _as_2d(name: str, arr, dtype=None) -> np.ndarray:
 
 def backtest(positions, returns=None, commission: float = 2e-5,
              periods_per_year: float = HOURLY_PERIODS_PER_YEAR, available=None, *,
-             close=None, index=None, pairs=None) -> BacktestResult:
+             close=None, index=None, pairs=None, threads: int = 1) -> BacktestResult:
     """Backtest positions (T, P) in {-1, 0, 1} against returns (T, P) (1-D: one pair).
 
     ``returns[t]`` is earned by ``positions[t]`` (the engine never shifts); the position
@@ -161,7 +162,9 @@ def backtest(positions, returns=None, commission: float = 2e-5,
     (what vectorbt takes); given alone, the returns are derived from it, and the compounded
     equity uses the prices directly instead of compounding the returns.
     ``periods_per_year``: 8760 for hourly 24/7 bars
-    (:func:`data_pipeline.timeframes.periods_per_year`). Returns a :class:`BacktestResult`.
+    (:func:`data_pipeline.timeframes.periods_per_year`). ``threads`` > 1: with ``close``
+    alone, groups of pairs run on that many threads (same results; an option, the default
+    is one thread). Returns a :class:`BacktestResult`.
     """
     pos = _as_2d("positions", positions)
     derived = returns is None and close is not None
@@ -184,7 +187,7 @@ def backtest(positions, returns=None, commission: float = 2e-5,
         # Close prices alone: the common case (vectorbt's input), one optimistic run that
         # gives up (None) on any non-finite or non-positive price; the general path below
         # then sorts out which bars are unusable.
-        res = _run_close(_validate_positions(pos), close, c, info)
+        res = _run_close(_validate_positions(pos), close, c, info, int(threads))
         if res is not None:
             return res
     close_pm = None if close is None else _pair_major(close)
@@ -228,16 +231,21 @@ def backtest(positions, returns=None, commission: float = 2e-5,
 _COPY_BLOCK_BYTES = 43_000
 
 
-def _pair_major(a: np.ndarray) -> np.ndarray:
-    """Private (P, N) C-contiguous copy of (N, P) ``a``."""
+def _pair_major(a: np.ndarray, threads: int = 1) -> np.ndarray:
+    """Private (P, N) C-contiguous copy of (N, P) ``a`` (``threads``: split over bars)."""
     n, p = a.shape
     out = np.empty((p, n), a.dtype)
     if p < 8:                         # several rows per cache line: one copy is as fast
         np.copyto(out, a.T)
         return out
     step = max(64, _COPY_BLOCK_BYTES // (p * a.itemsize))
-    for s in range(0, n, step):
-        np.copyto(out[:, s:s + step], a[s:s + step].T)
+
+    def part(lo: int, hi: int) -> None:
+        for s in range(lo, hi, step):
+            np.copyto(out[:, s:min(s + step, hi)], a[s:min(s + step, hi)].T)
+
+    cut = -(-n // max(1, threads) // step) * step
+    _map(part, [(lo, min(n, lo + cut)) for lo in range(0, n, cut)], threads)
     return out
 
 
@@ -250,48 +258,68 @@ def _returns_pm(close_pm: np.ndarray) -> np.ndarray:
     return ret
 
 
-def _run_close(pos: np.ndarray, close: np.ndarray, c: float,
-               info: dict) -> BacktestResult | None:
+def _run_close(pos: np.ndarray, close: np.ndarray, c: float, info: dict,
+               threads: int = 1) -> BacktestResult | None:
     """:func:`backtest` of validated (T, P) int8 ``pos`` on (T + 1, P) ``close`` alone, or
     None if a price is not finite and positive (nothing raised: the general path decides).
 
     After the runs and their (units, cash) coefficients, a few pairs at a time, so that
     each step reads what the step before wrote while it is still in cache: returns from
     the prices, PnL from the returns, its cumulative sum, then the equity written over
-    the prices."""
+    the prices. ``threads`` > 1: the pair groups (and the transposing copy) run on that
+    many threads (numpy and BLAS release the GIL); the results are the same."""
     t, p = pos.shape
     pos_pm = np.ascontiguousarray(pos.T)
     segs = _Segments(pos_pm)
-    close_pm = _pair_major(close)
+    close_pm = _pair_major(close, threads)
+    c0 = close_pm[:, 0]
+    if not (np.isfinite(c0).all() and c0.min() > 0):
+        return None
     with np.errstate(all="ignore"):                   # a result thrown away: no warnings
-        c0 = close_pm[:, 0]
-        if not (np.isfinite(c0).all() and c0.min() > 0):
-            return None
         p_entry = close_pm.reshape(-1).take(segs.first + segs.pair)
         coef = _run_coefficients(p_entry, segs.after(p_entry, close_pm[:, -1]), c, segs)
-        cost = _TRADED.take(segs.code) * c
-        ret, pnl, cum = np.empty((p, t)), np.empty((p, t)), np.empty((p, t))
-        step = max(1, _GROUP_BYTES // (8 * t))
-        lowest = 1.0
-        for a in range(0, p, step):
-            b = min(p, a + step)
+    cost = _TRADED.take(segs.code) * c
+    ret, pnl, cum = np.empty((p, t)), np.empty((p, t)), np.empty((p, t))
+
+    def group(a: int, b: int) -> float:
+        """Pairs a..b-1; the equity's minimum, NaN if a price is not positive."""
+        with np.errstate(all="ignore"):
             cg, rg, pg = close_pm[a:b], ret[a:b], pnl[a:b]
             np.divide(cg[:, 1:], cg[:, :-1], out=rg)
             if not rg.min() > 0:                      # with C_0 > 0: all prices > 0
-                return None                           # (NaN fails too; +inf: below)
+                return np.nan                         # (NaN fails too; +inf: below)
             rg -= 1.0
             np.multiply(pos_pm[a:b], rg, out=pg)
             runs = slice(segs.head[a], segs.last[b - 1] + 1)
             np.subtract.at(pg.reshape(-1), segs.first[runs] - a * t, cost[runs])
             cumsum_pm(pg, cum[a:b])
-            lowest = min(lowest, _affine_rows(close_pm[:, 1:], coef, segs, a, b))
-        if not np.isfinite(cum[:, -1]).all():         # an infinite price
-            return None
+            return _affine_rows(close_pm[:, 1:], coef, segs, a, b)
+
+    step = max(1, _GROUP_BYTES // (8 * t))
+    if threads > 1:                                   # whole rounds of groups per thread
+        step = -(-p // (threads * -(-p // (threads * step))))
+    lowest = np.array(_map(group, [(a, min(p, a + step)) for a in range(0, p, step)],
+                           threads))
+    if np.isnan(lowest).any() or not np.isfinite(cum[:, -1]).all():
+        return None                                   # a price <= 0, NaN or infinite
     equity = close_pm[:, 1:]
-    if lowest <= 0:
+    if lowest.min() <= 0:
         _bust(equity)
     return BacktestResult(positions=pos, returns=ret.T, pnl=pnl.T, cum_pnl=cum.T,
                           equity=equity.T, available=np.ones(pos.shape, bool), **info)
+
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _map(fn, args: list[tuple], threads: int) -> list:
+    """``[fn(*a) for a in args]``, on a kept pool of ``threads`` threads if > 1."""
+    if threads <= 1 or len(args) < 2:
+        return [fn(*a) for a in args]
+    pool = _POOLS.get(threads)
+    if pool is None:
+        pool = _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="backtest")
+    return list(pool.map(lambda a: fn(*a), args))
 
 
 _GROUP_BYTES = 1 << 20      # pairs per step of the close-price path: ~1 MB per array

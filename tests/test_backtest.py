@@ -351,12 +351,16 @@ def test_close_path_pair_groups_and_fallbacks(monkeypatch):
     res = backtest(pos, close=close, commission=c)
     monkeypatch.setattr(engine, "_GROUP_BYTES", 1)        # one pair per step
     monkeypatch.setattr(engine, "_REPEAT_BYTES", 1)
+    monkeypatch.setattr(engine, "_COPY_BLOCK_BYTES", 1)   # 64 bars per copied block
     one = backtest(pos, close=close, commission=c)
-    for r in (res, one):
+    two = backtest(pos, close=close, commission=c, threads=2)   # same numbers, 2 threads
+    for r in (res, one, two):
         np.testing.assert_allclose(r.equity, ref.equity, rtol=1e-11)
         np.testing.assert_array_equal(r.pnl, ref.pnl)
         np.testing.assert_allclose(r.cum_pnl, ref.cum_pnl, rtol=0, atol=1e-12)
         np.testing.assert_array_equal(r.returns, ref.returns)
+    for name in ("pnl", "cum_pnl", "equity"):
+        np.testing.assert_array_equal(getattr(two, name), getattr(one, name))
     np.testing.assert_allclose(res.cum_pnl[-1], ref.pnl.sum(axis=0), atol=1e-12)
     # A missing price while flat: the optimistic run gives up, the general path masks it.
     pos2, close2 = pos.copy(), close.copy()
