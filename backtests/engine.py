@@ -1,6 +1,19 @@
 """Vectorised backtester: the paper's Eq. 6 PnL and a compounded equity curve from
-positions and returns shaped (bars, pairs). No Python loop over bars (nor over pairs, but
-for the rare account a short wipes out).
+positions and returns shaped (bars, pairs). Plain numpy (and BLAS through ``np.matmul``):
+no JIT, nothing compiled at first use. The Python loops are over a few groups of pairs
+and over blocks of bars (a fixed count of numpy calls per block of hundreds or thousands
+of bars, to stay in cache and to keep BLAS calls small), never over single bars; and over
+pairs for the rare account a short wipes out.
+
+Layout: pair-major (P, T) memory (each pair's bars contiguous), the (T, P) results are
+transposed views of it. With ``close`` alone (:func:`_run_close`): a blocked transposing
+copy of the prices; the runs of one position per pair (one word-level flatnonzero); per
+run the (units, cash) held, from the prices at its entry and exit (the only sequential
+part is a cumulative product over runs, not bars); then per group of pairs: returns,
+Eq. 6 PnL (commission subtracted at run starts only), its cumulative sum
+(:func:`cumsum_pm`: BLAS products with a triangular matrix per block of 16 bars instead
+of numpy's latency-bound ``cumsum`` chain) and the equity ``cash + units * C`` written
+over the prices (one repeat of the per-run pairs).
 
 Timing: ``returns[t]`` is the return earned by holding ``positions[t]`` (p_{t+1} =
 C_{t+1}/C_t - 1 in DESIGN.md's convention; the caller aligns once, the engine never
