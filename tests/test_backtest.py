@@ -248,6 +248,8 @@ def test_wiped_out_short_account_matches_cash_loop():
     np.testing.assert_array_equal(res.equity[1:, 0], 0.0)
     np.testing.assert_allclose(res.equity[0, 0], ref[0, 0], rtol=1e-12)
     np.testing.assert_allclose(res.equity[:, 1], ref[:, 1], rtol=1e-12)
+    got = backtest(pos, close=close, commission=1e-3)       # the close-price path alike
+    np.testing.assert_allclose(got.equity, res.equity, rtol=1e-12, atol=0)
 
 
 def test_close_prices_with_late_listing_and_gaps():
