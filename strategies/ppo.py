@@ -20,6 +20,8 @@ Dropout: the networks are in ``train()`` mode (dropout on) during the update and
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import json
 import logging
 import math
@@ -28,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from strategies import lstm_kernel, native
 from strategies.contractive import contractive_loss
 from strategies.networks import (
     LSTMState,
@@ -92,7 +95,7 @@ class _Minibatch:
     x: torch.Tensor  # (T, B, F)
     pos: torch.Tensor | None  # (T, B, P)
     starts: torch.Tensor  # (T, B) bool
-    segments: Segments
+    segments: Segments | None  # None: forward_sequence plans them if it needs them
     actor_state: LSTMState  # (B, H) each, before step 0
     critic_state: LSTMState
     actions: torch.Tensor  # (T, B) long
@@ -111,42 +114,248 @@ def _clip_grad_norm(grad: torch.Tensor, max_norm: float) -> torch.Tensor:
     return norm
 
 
-class FlatGradients:
-    """The gradients of ``params`` as views of one flat buffer ``grad``.
+class FlatParameters:
+    """Parameters that live in one flat buffer, and their gradients in another.
 
-    Autograd accumulates into an existing ``.grad`` in place, so after ``zero()`` and
-    ``backward()`` the flat buffer holds the whole gradient: zeroing, the norm and the
-    clip are one op each instead of one per parameter (16 here). The parameters
-    themselves stay ordinary, so the optimizer (which updates them in place, bumping
-    their version counters, which cached weight layouts check) and checkpoints see
-    nothing new.
+    Each parameter's ``data`` becomes a view of ``param`` (1-D, all parameters in order)
+    and its ``grad`` a view of ``grad``: autograd accumulates into an existing ``.grad``
+    in place, so after ``zero()`` and ``backward()`` the flat gradient is complete and the
+    optimizer, the clip and the zeroing are one op each instead of one per parameter (16
+    for the CartPole networks; fused Adam 0.05 instead of 0.1 ms). The optimizer updates
+    ``param`` in place, which does not bump the parameters' own version counters (code
+    that caches a weight layout keyed on them would go stale): call :meth:`stepped` after
+    each step. Module ``state_dict`` tensors are views of the shared buffer too:
+    ``torch.save`` of one network alone would store the whole buffer.
+
+    The optimizer state of the flat parameter is converted to and from the per-parameter
+    layout of ``torch.optim`` (:meth:`per_parameter_state`, :meth:`flat_state`), so
+    checkpoints keep the format of an optimizer over the parameter list.
     """
 
     def __init__(self, params: list[torch.nn.Parameter]):
+        self.shapes = [p.shape for p in params]
+        self.sizes = [p.numel() for p in params]
+        total = sum(self.sizes)
+        data = torch.empty(total, dtype=params[0].dtype)
+        self.grad = torch.zeros(total, dtype=params[0].dtype)
+        for p, d, g in zip(params, data.split(self.sizes), self.grad.split(self.sizes),
+                           strict=True):
+            d.copy_(p.detach().reshape(-1))
+            p.data = d.view(p.shape)
+            p.grad = g.view(p.shape)
+        self.param = torch.nn.Parameter(data)  # shares the storage
+        self.param.grad = self.grad
         self.params = params
-        self.grad = torch.zeros(sum(p.numel() for p in params), dtype=params[0].dtype)
-        self._views = [g.view(p.shape) for p, g in
-                       zip(params, self.grad.split([p.numel() for p in params]),
-                           strict=True)]
-        self.attach()
+        self._grad_views = [p.grad for p in params]
 
     def attach(self) -> None:
         """(Re)make every ``.grad`` a view of the buffer, e.g. after something set them to
-        None (``zero_grad()``) or replaced them; cheap enough to call once per update."""
-        for p, v in zip(self.params, self._views, strict=True):
+        None (``zero_grad()``); cheap enough to call once per update."""
+        for p, v in zip(self.params, self._grad_views, strict=True):
             if p.grad is None or p.grad.data_ptr() != v.data_ptr():
                 p.grad = v
 
     def zero(self) -> None:
         self.grad.zero_()
 
+    def stepped(self) -> None:
+        """Bump the parameters' version counters after ``param`` changed in place."""
+        torch.autograd.graph.increment_version(self.params)
+
+    def per_parameter_state(self, flat: dict) -> dict:
+        """``optimizer.state_dict()`` of the flat parameter -> that of the list."""
+        group = {**flat["param_groups"][0], "params": list(range(len(self.sizes)))}
+        state = {}
+        for key, val in flat["state"].get(0, {}).items():
+            split = torch.is_tensor(val) and val.dim() == 1  # else a scalar such as step
+            parts = val.split(self.sizes) if split else [val] * len(self.sizes)
+            for i, (part, shape) in enumerate(zip(parts, self.shapes, strict=True)):
+                state.setdefault(i, {})[key] = (
+                    part.reshape(shape).clone() if split
+                    else part.clone() if torch.is_tensor(part) else part)
+        return {"state": state, "param_groups": [group]}
+
+    def flat_state(self, per_param: dict) -> dict:
+        """Inverse of :meth:`per_parameter_state`."""
+        groups = per_param["param_groups"]
+        if len(groups) != 1 or len(groups[0]["params"]) != len(self.sizes):
+            raise ValueError(f"optimizer state for {len(groups[0]['params'])} parameters "
+                             f"in {len(groups)} groups; expected {len(self.sizes)} in 1")
+        state = per_param["state"]
+        flat = {}
+        if state:
+            ids = groups[0]["params"]
+            for key, first in state[ids[0]].items():
+                if torch.is_tensor(first) and first.shape == self.shapes[0]:
+                    flat[key] = torch.cat([state[i][key].reshape(-1) for i in ids])
+                else:
+                    flat[key] = first.clone() if torch.is_tensor(first) else first
+        return {"state": {0: flat} if flat else {},
+                "param_groups": [{**groups[0], "params": [0]}]}
+
+
+# One pass over the n steps: softmax, ratio, clipped surrogate, entropy, value error, their
+# sums (in double) and the gradient of the loss with respect to the logits and values.
+# Rows of logits (n, A); actions int64. out (7): loss, policy_loss, value_loss, entropy,
+# approx_kl, clip_fraction, and 1 if any input was NaN/inf (tested on the bits: the
+# -ffast-math build may not propagate NaNs through comparisons).
+_LOSS_C = r"""
+static inline int nonfinite_SFX(real_t x) {
+  if (sizeof(real_t) == 4) { uint32_t u; memcpy(&u, &x, 4);
+                             return (u & 0x7f800000u) == 0x7f800000u; }
+  uint64_t u; memcpy(&u, &x, 8);
+  return (u & 0x7ff0000000000000ull) == 0x7ff0000000000000ull;
+}
+static inline real_t log_SFX(real_t x) { return sizeof(real_t) == 4 ? logf(x) : log(x); }
+
+void ppo_loss_SFX(long n, long A, const real_t* restrict logits,
+                  const real_t* restrict values, const int64_t* restrict actions,
+                  const real_t* restrict logp_old, const real_t* restrict adv,
+                  const real_t* restrict ret, double clip_eps, double c1, double c2,
+                  real_t* restrict g_logits, real_t* restrict g_values, double* out) {
+  double s_pol = 0, s_val = 0, s_ent = 0, s_kl = 0, s_clip = 0;
+  int bad = 0;
+  const real_t inv_n = (real_t)(1.0 / n), lo = (real_t)(1 - clip_eps);
+  const real_t hi = (real_t)(1 + clip_eps), eps = (real_t)clip_eps;
+  for (long i = 0; i < n; i++) {
+    const real_t* l = logits + i * A;
+    real_t* g = g_logits + i * A;
+    real_t m = l[0];
+    for (long k = 0; k < A; k++) { bad |= nonfinite_SFX(l[k]); m = l[k] > m ? l[k] : m; }
+    real_t tot = 0;
+    for (long k = 0; k < A; k++) { g[k] = EXP(l[k] - m); tot += g[k]; }
+    const real_t log_tot = log_SFX(tot), inv_tot = 1 / tot;
+    real_t ent = 0;
+    for (long k = 0; k < A; k++) { g[k] *= inv_tot; ent -= g[k] * (l[k] - m - log_tot); }
+    const long a = (long)actions[i];
+    const real_t log_ratio = l[a] - m - log_tot - logp_old[i];
+    const real_t r = EXP(log_ratio), av = adv[i];
+    const real_t rc = r < lo ? lo : (r > hi ? hi : r);
+    const real_t s1 = r * av, s2 = rc * av;
+    const int unclipped = s1 <= s2;
+    s_pol += unclipped ? s1 : s2;
+    const real_t g_logp = unclipped ? -s1 * inv_n : 0;
+    const real_t ce = (real_t)c2 * inv_n;
+    for (long k = 0; k < A; k++) {
+      const real_t pk = g[k];
+      g[k] = -g_logp * pk + ce * pk * (l[k] - m - log_tot + ent);
+    }
+    g[a] += g_logp;
+    const real_t diff = values[i] - ret[i];
+    bad |= nonfinite_SFX(values[i]) | nonfinite_SFX(av) | nonfinite_SFX(ret[i])
+        | nonfinite_SFX(logp_old[i]);
+    s_val += (double)diff * diff;
+    g_values[i] = (real_t)(2 * c1) * inv_n * diff;
+    s_ent += ent;
+    s_kl += (r - 1) - log_ratio;
+    s_clip += (r - 1 > eps) || (1 - r > eps);
+  }
+  const double pol = -s_pol / n, val = s_val / n, ent_m = s_ent / n;
+  out[0] = pol + c1 * val - c2 * ent_m;
+  out[1] = pol; out[2] = val; out[3] = ent_m; out[4] = s_kl / n; out[5] = s_clip / n;
+  out[6] = bad;
+}
+"""
+_LOSS_NAME = "ppo_loss"
+_NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
+
+
+@functools.cache
+def _loss_source() -> str:
+    return native.instantiate(_LOSS_C)
+
+
+def _loss_kernel():
+    """The compiled loss kernel (built once per machine), or None (numpy fallback)."""
+    return native.load_kernel(_LOSS_NAME, _loss_source(), ["ppo_loss_f32", "ppo_loss_f64"])
+
+
+def _loss_and_grad_native(lib, logits, values, actions, logp_old, adv, returns,
+                          clip_eps: float, c1: float, c2: float):
+    n_act = logits.shape[-1]
+    lg, val = logits.detach().contiguous(), values.detach().contiguous()
+    ins = [t.contiguous() for t in (actions, logp_old, adv, returns)]
+    g_logits, g_values = torch.empty_like(lg), torch.empty_like(val)
+    out = torch.empty(7, dtype=torch.float64)
+    getattr(lib, f"ppo_loss_{native.suffix(lg.dtype)}")(
+        *native.dims(val.numel(), n_act), native.ptr(lg), native.ptr(val),
+        *(native.ptr(t) for t in ins), ctypes.c_double(clip_eps), ctypes.c_double(c1),
+        ctypes.c_double(c2), native.ptr(g_logits), native.ptr(g_values), native.ptr(out))
+    res = out.numpy()
+    if res[6] != 0:  # NaN/inf in: the result is NaN, as the reference would give
+        res[0] = math.nan
+    res = torch.from_numpy(res[:6].astype(_NP_DTYPES[lg.dtype]))
+    return res[0], res[1:], g_logits, g_values
+
+
+def _loss_and_grad_numpy(logits, values, actions, logp_old, adv, returns, clip_eps: float,
+                         c1: float, c2: float):
+    n_act = logits.shape[-1]
+    # (A, n) views: reductions over the few actions run along the outer axis, which numpy
+    # does as elementwise passes (an inner-axis reduction of length 2 is ~10x slower).
+    # ufunc.reduce instead of .sum()/.mean(): no Python wrapper.
+    lg = logits.detach().numpy().reshape(-1, n_act).T
+    adv_ = adv.numpy().reshape(-1)
+    ret_, lp_old = returns.numpy().reshape(-1), logp_old.numpy().reshape(-1)
+    n = adv_.size
+    onehot = actions.numpy().reshape(-1) == np.arange(n_act)[:, None]  # (A, n)
+    shifted = lg - np.maximum.reduce(lg, 0)
+    e = np.exp(shifted)
+    total = np.add.reduce(e, 0)
+    log_probs = shifted - np.log(total)
+    probs = e / total
+    log_ratio = np.add.reduce(log_probs * onehot, 0) - lp_old
+    ratio = np.exp(log_ratio)
+    surr = ratio * adv_
+    surr_clip = np.minimum(np.maximum(ratio, 1 - clip_eps), 1 + clip_eps) * adv_
+    unclipped = surr <= surr_clip
+    ent_rows = -np.add.reduce(probs * log_probs, 0)
+    diff = values.detach().numpy().reshape(-1) - ret_
+    rm1 = ratio - 1
+    add = np.add.reduce
+    stats = np.array([-add(np.minimum(surr, surr_clip)), add(diff * diff), add(ent_rows),
+                      add(rm1 - log_ratio), np.count_nonzero(np.abs(rm1) > clip_eps)],
+                     dtype=lg.dtype) / n
+    loss = stats[0] + c1 * stats[1] - c2 * stats[2]
+    g_logp = surr * unclipped * (-1 / n)
+    g_logits = (onehot - probs) * g_logp
+    if c2 != 0:
+        g_logits += (log_probs + ent_rows) * probs * (c2 / n)
+    return (torch.from_numpy(np.asarray(loss)), torch.from_numpy(stats),
+            torch.from_numpy(np.ascontiguousarray(g_logits.T).reshape(logits.shape)),
+            torch.from_numpy((diff * (2 * c1 / n)).reshape(values.shape)))
+
+
+def fused_adam_step(optimizer: torch.optim.Optimizer, param: torch.nn.Parameter) -> None:
+    """``optimizer.step()`` of a fused Adam over the single tensor ``param``, run as the two
+    kernels that step runs (the step counter, the fused update) without its Python
+    machinery, which costs ~0.1-0.2 ms per call once the LSTM work has cooled the caches,
+    more than the update itself. The same numbers bit for bit (tests). Falls back to
+    ``step()`` for the first step (which creates the state), for options the direct call
+    does not cover, and where torch has no ``_fused_adam_``."""
+    group = optimizer.param_groups[0]
+    state = optimizer.state.get(param)
+    if (not state or not group.get("fused") or group["amsgrad"] or group["maximize"]
+            or group.get("decoupled_weight_decay") or torch.is_tensor(group["lr"])
+            or not hasattr(torch, "_fused_adam_") or len(optimizer.param_groups) != 1):
+        optimizer.step()
+        return
+    beta1, beta2 = group["betas"]
+    steps = [state["step"]]
+    torch._foreach_add_(steps, 1)
+    torch._fused_adam_([param], [param.grad], [state["exp_avg"]], [state["exp_avg_sq"]],
+                       [], steps, amsgrad=False, lr=group["lr"], beta1=beta1, beta2=beta2,
+                       weight_decay=group["weight_decay"], eps=group["eps"], maximize=False,
+                       grad_scale=None, found_inf=None)
+
 
 class _PPOLoss(torch.autograd.Function):
     """PPO loss L_clip + c1 L_vf - c2 H from logits and values, computed together with its
-    gradient in one numpy pass over the (T, B) steps; the backward only scales the stored
-    gradient. Why numpy: a minibatch is a few hundred steps, where each torch op costs a
-    few microseconds of dispatch and each autograd node more; ~25 ops forward and ~25
-    nodes backward took ~0.3 ms per gradient step, the numpy pass ~0.05 ms.
+    gradient in one pass over the (T, B) steps (a C kernel, :data:`_LOSS_C`; numpy without
+    a compiler or with ``TRADELAB_PPO_LOSS_KERNEL=eager``); the backward only scales the
+    stored gradient. Why: a minibatch is a few hundred steps, where each torch op costs
+    microseconds of dispatch and each autograd node more: ~25 ops forward and ~25 nodes
+    backward took ~0.3 ms per gradient step, the numpy pass ~0.08 ms, the C pass ~0.01.
 
     Forward: logits (T, B, A), values (T, B) -> loss (0-d) and the diagnostics
     (policy_loss, value_loss, entropy, approx_kl, clip_fraction) as a (5,) tensor
@@ -162,42 +371,17 @@ class _PPOLoss(torch.autograd.Function):
     @staticmethod
     def forward(ctx, logits, values, actions, logp_old, adv, returns, clip_eps: float,
                 c1: float, c2: float):
-        n_act = logits.shape[-1]
-        # (A, n) views: reductions over the few actions run along the outer axis, which
-        # numpy does as elementwise passes (an inner-axis reduction of length 2 is ~10x
-        # slower). ufunc.reduce instead of .sum()/.mean(): no Python wrapper.
-        lg = logits.detach().numpy().reshape(-1, n_act).T
-        adv_ = adv.numpy().reshape(-1)
-        ret_, lp_old = returns.numpy().reshape(-1), logp_old.numpy().reshape(-1)
-        n = adv_.size
-        onehot = actions.numpy().reshape(-1) == np.arange(n_act)[:, None]  # (A, n)
-        shifted = lg - np.maximum.reduce(lg, 0)
-        e = np.exp(shifted)
-        total = np.add.reduce(e, 0)
-        log_probs = shifted - np.log(total)
-        probs = e / total
-        log_ratio = np.add.reduce(log_probs * onehot, 0) - lp_old
-        ratio = np.exp(log_ratio)
-        surr = ratio * adv_
-        surr_clip = np.minimum(np.maximum(ratio, 1 - clip_eps), 1 + clip_eps) * adv_
-        unclipped = surr <= surr_clip
-        ent_rows = -np.add.reduce(probs * log_probs, 0)
-        diff = values.detach().numpy().reshape(-1) - ret_
-        rm1 = ratio - 1
-        add = np.add.reduce
-        stats = np.array([-add(np.minimum(surr, surr_clip)), add(diff * diff), add(ent_rows),
-                          add(rm1 - log_ratio), np.count_nonzero(np.abs(rm1) > clip_eps)],
-                         dtype=lg.dtype) / n
-        loss = stats[0] + c1 * stats[1] - c2 * stats[2]
-        g_logp = surr * unclipped * (-1 / n)
-        g_logits = (onehot - probs) * g_logp
-        if c2 != 0:
-            g_logits += (log_probs + ent_rows) * probs * (c2 / n)
-        ctx.grads = (torch.from_numpy(np.ascontiguousarray(g_logits.T).reshape(logits.shape)),
-                     torch.from_numpy((diff * (2 * c1 / n)).reshape(values.shape)))
-        stats_t = torch.from_numpy(stats)
-        ctx.mark_non_differentiable(stats_t)
-        return torch.from_numpy(np.asarray(loss)), stats_t
+        args = (logits, values, actions, logp_old, adv, returns, clip_eps, c1, c2)
+        lib = _loss_kernel()
+        native_ok = (lib is not None and actions.dtype == torch.int64
+                     and all(t.dtype == logits.dtype and t.device.type == "cpu"
+                             for t in (values, logp_old, adv, returns))
+                     and logits.dtype in (torch.float32, torch.float64))
+        loss, stats, g_logits, g_values = (_loss_and_grad_native(lib, *args) if native_ok
+                                           else _loss_and_grad_numpy(*args))
+        ctx.grads = (g_logits, g_values)
+        ctx.mark_non_differentiable(stats)
+        return loss, stats
 
     @staticmethod
     def backward(ctx, grad_loss, _grad_stats):
@@ -236,14 +420,15 @@ class RecurrentPPO:
 
             use_compiled_kernels(config.compile_contractive)  # process-wide switch
         self.actor, self.critic = build_actor_critic(net, n_actions)
-        params = list(self.actor.parameters()) + list(self.critic.parameters())
-        self.flat = FlatGradients(params)
-        # Multi-tensor optimizer steps: torch's CPU default is a Python loop over the 16+
-        # parameters (~0.5 ms per step for these small networks); fused Adam is one kernel
-        # over all of them (~0.1 ms), RAdam (no fused kernel) runs foreach.
-        self._opt_kw = {"foreach": True} if config.optimizer == "radam" else {"fused": True}
+        self.flat = FlatParameters(list(self.actor.parameters())
+                                   + list(self.critic.parameters()))
+        # One tensor for the optimizer: torch's CPU default is a Python loop over the 16+
+        # parameters (~0.5 ms per step for these small networks); fused Adam on the flat
+        # buffer is one kernel (~0.05 ms). RAdam has no fused kernel: its single-tensor
+        # loop on one tensor is as cheap as foreach.
+        self._opt_kw = {"foreach": False} if config.optimizer == "radam" else {"fused": True}
         opt_class = torch.optim.RAdam if config.optimizer == "radam" else torch.optim.Adam
-        self.optimizer = opt_class(params, lr=config.lr, **self._opt_kw)
+        self.optimizer = opt_class([self.flat.param], lr=config.lr, **self._opt_kw)
         self.generator = torch.Generator().manual_seed(config.seed)  # action sampling
         self.np_rng = np.random.default_rng([config.seed, 7])  # minibatch shuffling
         self.dropout_rng = np.random.default_rng([config.seed, 11])  # dropout masks
@@ -317,13 +502,18 @@ class RecurrentPPO:
                     finite = bool(torch.isfinite(loss + gn))
                 if not finite:
                     self._raise_non_finite(terms, gn)
-                self.optimizer.step()
+                if self.config.optimizer == "adam":
+                    fused_adam_step(self.optimizer, self.flat.param)
+                else:
+                    self.optimizer.step()
+                self.flat.stepped()
                 rows.append((loss.detach(), terms["stats"], terms["contractive"],
                              terms["contractive_ratio"], gn))
         self._whole = None
-        loss_m, stats_m, contr_m, ratio_m, gn_m = (
-            torch.stack(col).mean(0).tolist() for col in zip(*rows, strict=True))
-        policy_m, value_m, entropy_m, kl_m, clip_m = stats_m
+        loss_m, contr_m, ratio_m, gn_m = torch.stack(
+            [t for r in rows for t in (r[0], r[2], r[3], r[4])]).view(-1, 4).mean(0).tolist()
+        policy_m, value_m, entropy_m, kl_m, clip_m = torch.stack(
+            [r[1] for r in rows]).mean(0).tolist()
         var = float(ro.returns.var())
         explained = float(1 - (ro.returns - ro.values).var() / var) if var > 0 else math.nan
         return {
@@ -358,10 +548,12 @@ class RecurrentPPO:
         adv = take(ro.advantages)
         if self.config.normalize_advantages:
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-        starts = take(ro.starts)
+        starts, x = take(ro.starts), take(ro.x)
+        # The packed-segment plan only serves the nn.LSTM path; the C LSTM masks resets.
+        segments = None if lstm_kernel.available(x) else segment_plan(starts)
         return _Minibatch(
-            x=take(ro.x), pos=take(ro.pos) if ro.pos is not None else None, starts=starts,
-            segments=segment_plan(starts), actor_state=take_state(ro.actor_state),
+            x=x, pos=take(ro.pos) if ro.pos is not None else None, starts=starts,
+            segments=segments, actor_state=take_state(ro.actor_state),
             critic_state=take_state(ro.critic_state), actions=take(ro.actions),
             logp=take(ro.logp), advantages=adv, returns=take(ro.returns))
 
@@ -403,7 +595,7 @@ class RecurrentPPO:
         state = {
             "epoch": self.epoch, "env_steps": self.env_steps,
             "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
+            "optimizer": self.flat.per_parameter_state(self.optimizer.state_dict()),
             "torch_rng": torch.get_rng_state(), "sample_rng": self.generator.get_state(),
             "numpy_rng": json.dumps(self.np_rng.bit_generator.state),
             "dropout_rng": json.dumps(self.dropout_rng.bit_generator.state),
@@ -427,7 +619,7 @@ class RecurrentPPO:
         self.env_steps = int(state["env_steps"])
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        self.optimizer.load_state_dict(self.flat.flat_state(state["optimizer"]))
         for group in self.optimizer.param_groups:  # this kernel, whichever build saved it
             group.update(self._opt_kw)
         torch.set_rng_state(state["torch_rng"])

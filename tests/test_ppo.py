@@ -8,7 +8,13 @@ import pytest
 import torch
 
 from strategies.networks import NetConfig, build_actor_critic, lstm_sequence
-from strategies.ppo import FlatGradients, RecurrentPPO, _clip_grad_norm, ppo_loss_terms
+from strategies.ppo import (
+    FlatParameters,
+    RecurrentPPO,
+    _clip_grad_norm,
+    fused_adam_step,
+    ppo_loss_terms,
+)
 from strategies.ppo_config import EnvSettings, PPOConfig, TrainConfig
 from strategies.rollout import ObsAdapter, compute_gae
 
@@ -65,9 +71,16 @@ def _ppo_loss_autograd(logits, values, actions, logp_old, adv, returns, clip_eps
     return -surrogate.mean() + c1 * value_loss - c2 * entropy, ratio
 
 
+@pytest.mark.parametrize("kernel", ["native", "numpy"])
 @pytest.mark.parametrize("n_act,c2,dtype", [(2, 0.0, torch.float32), (3, 0.02, torch.float32),
                                             (3, 0.5, torch.float64)])
-def test_ppo_loss_value_and_gradient_equal_autograd(n_act, c2, dtype):
+def test_ppo_loss_value_and_gradient_equal_autograd(n_act, c2, dtype, kernel, monkeypatch):
+    import strategies.ppo as ppo_mod
+
+    if kernel == "numpy":
+        monkeypatch.setattr(ppo_mod, "_loss_kernel", lambda: None)
+    elif ppo_mod._loss_kernel() is None:
+        pytest.skip("no C compiler: the numpy path is the one in use")
     g = torch.Generator().manual_seed(n_act)
     t_len, b = 16, 6
     logits = torch.randn(t_len, b, n_act, generator=g, dtype=dtype)
@@ -97,27 +110,37 @@ def test_ppo_loss_value_and_gradient_equal_autograd(n_act, c2, dtype):
     log_ratio = torch.log(ratio.detach())
     torch.testing.assert_close(stats[3], ((ratio.detach() - 1) - log_ratio).mean(), **tol)
     torch.testing.assert_close(stats[4], ((ratio.detach() - 1).abs() > 0.2).to(dtype).mean())
+    # A NaN anywhere in the inputs makes the loss NaN (the update's finiteness check).
+    for bad in (logits.clone(), values.clone()):
+        bad.view(-1)[5] = float("nan")
+        out, _ = ppo_loss_terms(bad if bad.dim() == 3 else logits,
+                                bad if bad.dim() == 2 else values, *args)
+        assert torch.isnan(out)
 
 
-def test_flat_gradients_collect_autograd_and_clip_like_torch():
+def _two_nets_backward(actor, critic, scale: float = 1.0) -> None:
+    x = torch.randn(5, 3, 4, generator=torch.Generator().manual_seed(1))
+    starts = torch.zeros(5, 3, dtype=torch.bool)
+    out = actor.forward_sequence(x, None, actor.initial_state(3), starts)[0].sum() \
+        + critic.forward_sequence(x, None, critic.initial_state(3), starts)[0].sum()
+    (scale * out).backward()
+
+
+def test_flat_parameters_collect_gradients_and_clip_like_torch():
     torch.manual_seed(0)
     actor, critic = build_actor_critic(NetConfig.cartpole(), 2)
     params = list(actor.parameters()) + list(critic.parameters())
-    flat = FlatGradients(params)
-    x = torch.randn(5, 3, 4)
-    starts = torch.zeros(5, 3, dtype=torch.bool)
-
-    def backward(scale: float) -> None:
-        out = actor.forward_sequence(x, None, actor.initial_state(3), starts)[0].sum() \
-            + critic.forward_sequence(x, None, critic.initial_state(3), starts)[0].sum()
-        (scale * out).backward()
-
-    backward(1.0)
+    before = [p.detach().clone() for p in params]
+    flat = FlatParameters(params)
+    for p, b in zip(params, before, strict=True):  # same values, now views of the buffer
+        assert torch.equal(p, b)
+        assert p.untyped_storage().data_ptr() == flat.param.untyped_storage().data_ptr()
+    _two_nets_backward(actor, critic)
     ref = [p.grad.clone() for p in params]
     flat.zero()
-    backward(3.0)  # zeroed first: not accumulated onto the first gradient
+    _two_nets_backward(actor, critic, 3.0)  # zeroed first: not accumulated onto the first
     for p, r in zip(params, ref, strict=True):
-        assert p.grad.data_ptr() >= flat.grad.data_ptr()  # still a view of the buffer
+        assert p.grad.untyped_storage().data_ptr() == flat.grad.untyped_storage().data_ptr()
         torch.testing.assert_close(p.grad, 3.0 * r)
     torch.testing.assert_close(flat.grad, torch.cat([3.0 * r.reshape(-1) for r in ref]))
     # The clip: the same norm and the same scaled gradients as torch's.
@@ -134,8 +157,62 @@ def test_flat_gradients_collect_autograd_and_clip_like_torch():
     assert params[0].grad is None
     flat.attach()
     flat.zero()
-    backward(1.0)
+    _two_nets_backward(actor, critic)
     torch.testing.assert_close(flat.grad, torch.cat([r.reshape(-1) for r in ref]))
+
+
+def test_flat_adam_equals_per_parameter_adam_and_keeps_the_checkpoint_format():
+    torch.manual_seed(0)
+    actor, critic = build_actor_critic(NetConfig.cartpole(), 2)
+    params = list(actor.parameters()) + list(critic.parameters())
+    ref_params = [torch.nn.Parameter(p.detach().clone()) for p in params]
+    flat = FlatParameters(params)
+    opt = torch.optim.Adam([flat.param], lr=1e-2, fused=True)
+    ref_opt = torch.optim.Adam(ref_params, lr=1e-2)  # per parameter, torch's default
+    versions = [p._version for p in params]
+    for _ in range(3):
+        flat.zero()
+        _two_nets_backward(actor, critic)
+        for rp, p in zip(ref_params, params, strict=True):
+            rp.grad = p.grad.clone()
+        opt.step()
+        flat.stepped()
+        ref_opt.step()
+    for rp, p, v in zip(ref_params, params, versions, strict=True):
+        torch.testing.assert_close(p.detach(), rp.detach(), rtol=1e-5, atol=1e-7)
+        assert p._version > v  # cached weight layouts see the change
+    # Saved in the per-parameter layout of an optimizer over the list; converts back
+    # exactly, and a per-parameter optimizer's state loads.
+    per_param = flat.per_parameter_state(opt.state_dict())
+    ref_sd = ref_opt.state_dict()
+    assert per_param["param_groups"][0]["params"] == ref_sd["param_groups"][0]["params"]
+    for i, st in ref_sd["state"].items():
+        assert set(per_param["state"][i]) == set(st)
+        for k in ("exp_avg", "exp_avg_sq"):
+            torch.testing.assert_close(per_param["state"][i][k], st[k], rtol=1e-5, atol=1e-8)
+        assert float(per_param["state"][i]["step"]) == float(st["step"]) == 3
+    back = flat.flat_state(per_param)
+    for k, v in opt.state_dict()["state"][0].items():
+        assert torch.equal(back["state"][0][k], v)
+    opt.load_state_dict(flat.flat_state(ref_sd))
+    with pytest.raises(ValueError, match="parameters"):
+        flat.flat_state({"state": {}, "param_groups": [{"params": [0, 1]}]})
+
+
+def test_direct_fused_adam_step_is_bitwise_optimizer_step():
+    g = torch.Generator().manual_seed(0)
+    a = torch.nn.Parameter(torch.randn(1000, generator=g))
+    b = torch.nn.Parameter(a.detach().clone())
+    opt_a = torch.optim.Adam([a], lr=3e-3, fused=True, weight_decay=0.01)
+    opt_b = torch.optim.Adam([b], lr=3e-3, fused=True, weight_decay=0.01)
+    for _ in range(5):
+        grad = torch.randn(1000, generator=g)
+        a.grad, b.grad = grad.clone(), grad.clone()
+        opt_a.step()
+        fused_adam_step(opt_b, b)
+    assert torch.equal(a, b) and not torch.equal(a, torch.zeros(1000))
+    for k, v in opt_a.state[a].items():
+        assert torch.equal(v, opt_b.state[b][k]), k
 
 
 def test_dropout_on_in_update_off_in_rollout(monkeypatch):
