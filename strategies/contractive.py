@@ -30,6 +30,7 @@ import logging
 
 import torch
 from torch import nn
+from torch.autograd.function import once_differentiable
 
 from strategies import native
 from strategies.lstm_kernel import RUN_ATTR
@@ -409,11 +410,13 @@ void bwd_SFX(long T, long B, long H, long F, const real_t* restrict P,
 }
 
 /* From a fused LSTM run (strategies.lstm_kernel): act (T,B,4H) the gate activations
-   (i,f,g,o), c (T,B,H) the cell states, c0 (B,H), starts (T,B) bool (state zeroed before
+   (i,f,g,o), c, tcs (T,B,H) the cell states and their tanh, c0 (B,H), starts (T,B) bool
+   (state zeroed before
    step t), z (T,B,H), w (F,4,H) as above. Outputs sq, nrm (T,B). No gate recomputation,
    no cell recurrence. */
 void run_fwd_SFX(long T, long B, long H, long F, const real_t* restrict act,
-                 const real_t* restrict c, const real_t* restrict c0,
+                 const real_t* restrict c, const real_t* restrict tcs,
+                 const real_t* restrict c0,
                  const unsigned char* restrict starts, const real_t* restrict z,
                  const real_t* restrict w, real_t* restrict sq, real_t* restrict nrm) {
   real_t be[4 * H], s[H];
@@ -421,14 +424,14 @@ void run_fwd_SFX(long T, long B, long H, long F, const real_t* restrict act,
     long tb = t * B + b;
     const real_t* a = act + tb * 4 * H;
     const real_t* zz = z + tb * H;
-    const real_t* cc = c + tb * H;
+    const real_t* tt = tcs + tb * H;
     const real_t* cprev = t == 0 ? c0 + b * H : c + (tb - B) * H;
     real_t kp = starts[tb] ? 0 : 1, acc = 0;
     #pragma omp simd
     for (long h = 0; h < H; h++) {
       real_t i = a[h], f = a[H + h], g = a[2 * H + h], o = a[3 * H + h];
       real_t cp = kp * cprev[h];
-      real_t tc = TANH(cc[h]), v = o * (1 - tc * tc);
+      real_t tc = tt[h], v = o * (1 - tc * tc);
       be[h] = v * g * i * (1 - i); be[H + h] = v * cp * f * (1 - f);
       be[2 * H + h] = v * i * (1 - g * g); be[3 * H + h] = tc * o * (1 - o);
       s[h] = 0;
@@ -454,18 +457,19 @@ void run_fwd_SFX(long T, long B, long H, long F, const real_t* restrict act,
    activations, gc (T,B,H) on c (including the path through c_{t-1} of step t+1),
    gz (T,B,H) on z, gc0 (B,H); gw (F,4,H) and pend (B,H) must be zero on entry. */
 void run_bwd_SFX(long T, long B, long H, long F, const real_t* restrict act,
-                 const real_t* restrict c, const real_t* restrict c0,
+                 const real_t* restrict c, const real_t* restrict tcs,
+                 const real_t* restrict c0,
                  const unsigned char* restrict starts, const real_t* restrict z,
                  const real_t* restrict w, const real_t* restrict sq,
                  const real_t* restrict nrm, const real_t* restrict gn,
                  real_t* restrict gact, real_t* restrict gc, real_t* restrict gz,
                  real_t* restrict gc0, real_t* restrict gw, real_t* restrict pend) {
-  real_t be[4 * H], A[4 * H], y2[H], k4[H], tcs[H];
+  real_t be[4 * H], A[4 * H], y2[H], k4[H];
   for (long t = T - 1; t >= 0; t--) for (long b = 0; b < B; b++) {
     long tb = t * B + b;
     const real_t* a = act + tb * 4 * H;
     const real_t* zz = z + tb * H;
-    const real_t* cc = c + tb * H;
+    const real_t* tt = tcs + tb * H;
     const real_t* cprev = t == 0 ? c0 + b * H : c + (tb - B) * H;
     real_t* pe = pend + b * H;
     real_t* out_prev = t == 0 ? gc0 + b * H : pe;
@@ -478,8 +482,7 @@ void run_bwd_SFX(long T, long B, long H, long F, const real_t* restrict act,
     for (long h = 0; h < H; h++) {
       real_t i = a[h], f = a[H + h], g = a[2 * H + h], o = a[3 * H + h];
       real_t cp = kp * cprev[h];
-      real_t tc = TANH(cc[h]), v = o * (1 - tc * tc);
-      tcs[h] = tc;
+      real_t tc = tt[h], v = o * (1 - tc * tc);
       be[h] = v * g * i * (1 - i); be[H + h] = v * cp * f * (1 - f);
       be[2 * H + h] = v * i * (1 - g * g); be[3 * H + h] = tc * o * (1 - o);
       k4[h] = 4 * zz[h] * zz[h] * s;  /* dL/dY_j = k4 * Y_j */
@@ -504,7 +507,7 @@ void run_bwd_SFX(long T, long B, long H, long F, const real_t* restrict act,
     for (long h = 0; h < H; h++) {
       real_t i = a[h], f = a[H + h], g = a[2 * H + h], o = a[3 * H + h];
       real_t cp = kp * cprev[h];
-      real_t tc = tcs[h], dd = 1 - tc * tc, v = o * dd;
+      real_t tc = tt[h], dd = 1 - tc * tc, v = o * dd;
       real_t di = i * (1 - i), df = f * (1 - f), dg = 1 - g * g, dq = o * (1 - o);
       real_t ai = A[h], af = A[H + h], ag = A[2 * H + h], ao = A[3 * H + h];
       gzz[h] = 4 * s * zz[h] * y2[h];
@@ -627,31 +630,35 @@ class _NativeContractive(torch.autograd.Function):
 
 class _RunContractive(torch.autograd.Function):
     """Per-step norms (T, B) from what the fused LSTM (:mod:`strategies.lstm_kernel`) kept:
-    gate activations ``act`` (T, B, 4H), cell states ``c`` (T, B, H), outputs ``z``, ``c0``
-    (B, H), ``starts`` (T, B) bool and ``weight_ih`` (4H, F). No matmul: the backward returns the
-    penalty's direct gradients on act, c, z, c0 and weight_ih, and the LSTM Function's own
+    gate activations ``act`` (T, B, 4H), cell states ``c`` (T, B, H) and ``tc`` = tanh(c)
+    (no gradient of its own), outputs ``z``, ``c0`` (B, H), ``starts`` (T, B) bool and
+    ``weight_ih`` (4H, F). No matmul: the backward returns the penalty's direct gradients on
+    act, c, z, c0 and weight_ih, and the LSTM Function's own
     backward (which also produced them) chains them through the recurrence together with
     the PPO loss's gradient, in its single reverse pass and weight-gradient matmul."""
 
     @staticmethod
-    def forward(ctx, act, c, z, c0, starts, w_ih):
+    def forward(ctx, act, c, tc, z, c0, starts, w_ih):
         lib = _load_kernel()
         sfx = native.suffix(z.dtype)
         t_len, b, hidden = z.shape
         n_in = w_ih.shape[1]
         act, c, z = act.detach().contiguous(), c.detach().contiguous(), z.detach().contiguous()
+        tc = tc.contiguous()
         c0 = c0.detach().contiguous()
         w = w_ih.detach().view(4, hidden, n_in).permute(2, 0, 1).contiguous()  # (F, 4, H)
         sq = z.new_empty(t_len, b)
         norms = z.new_empty(t_len, b)
         getattr(lib, f"run_fwd_{sfx}")(*native.dims(t_len, b, hidden, n_in),
-                                       *map(native.ptr, (act, c, c0, starts, z, w, sq, norms)))
-        ctx.save_for_backward(act, c, z, c0, starts, w, sq, norms)
+                                       *map(native.ptr, (act, c, tc, c0, starts, z, w, sq,
+                                                         norms)))
+        ctx.save_for_backward(act, c, tc, z, c0, starts, w, sq, norms)
         return norms
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, grad_n):
-        act, c, z, c0, starts, w, sq, norms = ctx.saved_tensors
+        act, c, tc, z, c0, starts, w, sq, norms = ctx.saved_tensors
         lib = _load_kernel()
         sfx = native.suffix(z.dtype)
         t_len, b, hidden = z.shape
@@ -665,9 +672,9 @@ class _RunContractive(torch.autograd.Function):
         pend = torch.zeros_like(c0)
         getattr(lib, f"run_bwd_{sfx}")(
             *native.dims(t_len, b, hidden, n_in),
-            *map(native.ptr, (act, c, c0, starts, z, w, sq, norms, grad_n, g_act, g_c, g_z,
-                              g_c0, g_w, pend)))
-        return (g_act, g_c, g_z, g_c0, None,
+            *map(native.ptr, (act, c, tc, c0, starts, z, w, sq, norms, grad_n, g_act, g_c,
+                              g_z, g_c0, g_w, pend)))
+        return (g_act, g_c, None, g_z, g_c0, None,
                 g_w.permute(1, 2, 0).reshape(4 * hidden, n_in))
 
 
@@ -689,7 +696,8 @@ def contractive_norms(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor,
     if (run is not None and run.matches(lstm, x, state, starts) and _stages is _EAGER_STAGES
             and _load_kernel() is not None):
         # z came from the fused LSTM on these inputs: reuse its gates and cell states.
-        return _RunContractive.apply(run.act, run.c, z, c0, run.starts, lstm.weight_ih_l0)
+        return _RunContractive.apply(run.act, run.c, run.tc, z, c0, run.starts,
+                                     lstm.weight_ih_l0)
     keep = (~starts).to(x.dtype)[..., None]
     if (_stages is _EAGER_STAGES and x.dtype in (torch.float32, torch.float64)
             and x.device.type == "cpu" and not x.requires_grad

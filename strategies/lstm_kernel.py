@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+from torch.autograd.function import once_differentiable
 
 from strategies import native
 
@@ -143,18 +144,24 @@ static void gemm_SFX(long M, long K, long N, const real_t* restrict a, long lda,
    (4H,H), b1, b2 (4H) as in nn.LSTM; h0, c0 (B,H); wT (F+H,4H) scratch for [W_ih, W_hh]^T
    (transposed here: no per-call torch ops, nothing cached across weight updates). Writes
    inp (T,B,F+H+1) = [x_t, h_{t-1} after the reset, 1] (the backward's matmul operand),
-   act (T,B,4H) the gate activations (i,f,g,o), c, z (T,B,H) cell states and outputs. */
+   act (T,B,4H) the gate activations (i,f,g,o), c, tc, z (T,B,H) cell states, tanh(c)
+   (kept: the backward passes would otherwise recompute it) and outputs. */
 void lstm_fwd_SFX(long T, long B, long H, long F, const real_t* restrict x,
                   const unsigned char* restrict starts, const real_t* restrict w_ih,
                   const real_t* restrict w_hh, const real_t* restrict b1,
                   const real_t* restrict b2, const real_t* restrict h0,
                   const real_t* restrict c0, real_t* restrict wT, real_t* restrict inp,
-                  real_t* restrict act, real_t* restrict c, real_t* restrict z) {
+                  real_t* restrict act, real_t* restrict c, real_t* restrict tc,
+                  real_t* restrict z) {
   const long G = 4 * H, L = F + H + 1;
-  /* j outer: contiguous writes, and the strided reads reuse the same 4H cache lines */
+  /* Transposed in column blocks of 16: each read is one cache line of w_hh, and the 16
+     rows of wT being written stay in L1 (a plain loop went to L2 on every element). */
   for (long j = 0; j < F; j++) for (long k = 0; k < G; k++) wT[j * G + k] = w_ih[k * F + j];
-  for (long j = 0; j < H; j++)
-    for (long k = 0; k < G; k++) wT[(F + j) * G + k] = w_hh[k * H + j];
+  for (long j0 = 0; j0 < H; j0 += 16) {
+    long j1 = j0 + 16 < H ? j0 + 16 : H;
+    for (long k = 0; k < G; k++)
+      for (long j = j0; j < j1; j++) wT[(F + j) * G + k] = w_hh[k * H + j];
+  }
   for (long t = 0; t < T; t++) {
     for (long b = 0; b < B; b++) {
       long tb = t * B + b;
@@ -176,6 +183,7 @@ void lstm_fwd_SFX(long T, long B, long H, long F, const real_t* restrict x,
       const real_t* cs = t ? c + (tb - B) * H : c0 + b * H;
       real_t kp = starts[tb] ? 0 : 1;
       real_t* cc = c + tb * H;
+      real_t* tt = tc + tb * H;
       real_t* zz = z + tb * H;
       #pragma omp simd
       for (long h = 0; h < H; h++) {
@@ -184,8 +192,10 @@ void lstm_fwd_SFX(long T, long B, long H, long F, const real_t* restrict x,
         real_t g = TANH(a[2 * H + h]);
         real_t o = 1 / (1 + EXP(-CLAMP(a[3 * H + h])));
         real_t cn = f * (kp * cs[h]) + i * g;
+        real_t th = TANH(cn);
         cc[h] = cn;
-        zz[h] = o * TANH(cn);
+        tt[h] = th;
+        zz[h] = o * th;
         a[h] = i; a[H + h] = f; a[2 * H + h] = g; a[3 * H + h] = o;
       }
     }
@@ -197,14 +207,14 @@ void lstm_fwd_SFX(long T, long B, long H, long F, const real_t* restrict x,
    dL/dc_{t-1}, dhb is cleared for the W_hh product. `extra` is a compile-time constant
    (a run-time test inside the SIMD loop made it ~10x slower). */
 static inline __attribute__((always_inline)) void cell_bwd_SFX(
-    long H, const real_t* restrict a, const real_t* restrict cs, const real_t* restrict cc,
+    long H, const real_t* restrict a, const real_t* restrict cs, const real_t* restrict tcs,
     const real_t* restrict dzz, const real_t* restrict ga, const real_t* restrict gcc,
     real_t* restrict p, real_t* restrict dhb, real_t* restrict dcb, real_t kp,
     const int extra) {
   #pragma omp simd
   for (long h = 0; h < H; h++) {
     real_t i = a[h], f = a[H + h], g = a[2 * H + h], o = a[3 * H + h];
-    real_t tc = TANH(cc[h]);
+    real_t tc = tcs[h];
     real_t dhv = dhb[h] + dzz[h];
     real_t dcv = dcb[h] + dhv * o * (1 - tc * tc);
     real_t go = dhv * tc, gi, gg, gf;
@@ -222,16 +232,16 @@ static inline __attribute__((always_inline)) void cell_bwd_SFX(
   }
 }
 
-/* Backward. whh (4H,H) = W_hh; act, c, c0, starts as in the forward; dz (T,B,H) the
+/* Backward. whh (4H,H) = W_hh; act, c, tc, c0, starts as in the forward; dz (T,B,H) the
    gradient on z; gact (T,B,4H) on the activations and gcd (T,B,H) on c: both or neither
    (NULL). Writes gP (T,B,4H) = dL/d(pre-activations) and dh, dc (B,H) = dL/dh0, dL/dc0
    (through the step-0 reset). */
 void lstm_bwd_SFX(long T, long B, long H, const real_t* restrict whh,
                   const real_t* restrict act, const real_t* restrict c,
-                  const real_t* restrict c0, const unsigned char* restrict starts,
-                  const real_t* restrict dz, const real_t* restrict gact,
-                  const real_t* restrict gcd, real_t* restrict gP, real_t* restrict dh,
-                  real_t* restrict dc) {
+                  const real_t* restrict tc, const real_t* restrict c0,
+                  const unsigned char* restrict starts, const real_t* restrict dz,
+                  const real_t* restrict gact, const real_t* restrict gcd,
+                  real_t* restrict gP, real_t* restrict dh, real_t* restrict dc) {
   const long G = 4 * H;
   for (long k = 0; k < B * H; k++) { dh[k] = 0; dc[k] = 0; }
   for (long t = T - 1; t >= 0; t--) {
@@ -240,10 +250,10 @@ void lstm_bwd_SFX(long T, long B, long H, const real_t* restrict whh,
       const real_t* cs = t ? c + (tb - B) * H : c0 + b * H;
       real_t kp = starts[tb] ? 0 : 1;
       if (gact)
-        cell_bwd_SFX(H, act + tb * G, cs, c + tb * H, dz + tb * H, gact + tb * G,
+        cell_bwd_SFX(H, act + tb * G, cs, tc + tb * H, dz + tb * H, gact + tb * G,
                      gcd + tb * H, gP + tb * G, dh + b * H, dc + b * H, kp, 1);
       else
-        cell_bwd_SFX(H, act + tb * G, cs, c + tb * H, dz + tb * H, 0, 0, gP + tb * G,
+        cell_bwd_SFX(H, act + tb * G, cs, tc + tb * H, dz + tb * H, 0, 0, gP + tb * G,
                      dh + b * H, dc + b * H, kp, 0);
     }
     /* dL/dh_{t-1} = gP_t W_hh, zero where step t reset the state */
@@ -285,7 +295,8 @@ def use_native_kernel(enabled: bool = True) -> bool:
 
 def _forward(lstm: nn.LSTM, x: torch.Tensor, starts: torch.Tensor, h0: torch.Tensor,
              c0: torch.Tensor):
-    """The C forward pass; returns inp (T*B, F+H+1), act (T, B, 4H), c, z (T, B, H)."""
+    """The C forward pass; returns inp (T*B, F+H+1), act (T, B, 4H), c, tanh(c), z
+    (T, B, H)."""
     t_len, b, n_in = x.shape
     hidden = lstm.hidden_size
     w_ih, w_hh = lstm.weight_ih_l0.detach(), lstm.weight_hh_l0.detach()
@@ -299,36 +310,39 @@ def _forward(lstm: nn.LSTM, x: torch.Tensor, starts: torch.Tensor, h0: torch.Ten
     # One allocation for the four outputs and the transposed-weight scratch.
     g4, width = 4 * hidden, n_in + hidden + 1
     n_tb = t_len * b
-    buf = x.new_empty(n_tb * (width + g4 + 2 * hidden) + (n_in + hidden) * g4)
-    inp, act, c, z, w_t = buf.split([n_tb * width, n_tb * g4, n_tb * hidden, n_tb * hidden,
-                                     (n_in + hidden) * g4])
+    buf = x.new_empty(n_tb * (width + g4 + 3 * hidden) + (n_in + hidden) * g4)
+    inp, act, c, tc, z, w_t = buf.split([n_tb * width, n_tb * g4, n_tb * hidden,
+                                         n_tb * hidden, n_tb * hidden, (n_in + hidden) * g4])
     # Every tensor handed to C is held by a name: a temporary could be freed (and its
     # memory reused) before the call runs.
     x, starts, h0, c0 = x.contiguous(), starts.contiguous(), h0.contiguous(), c0.contiguous()
     w_ih, w_hh, b1, b2 = w_ih.contiguous(), w_hh.contiguous(), b1.contiguous(), b2.contiguous()
     getattr(_lib(), f"lstm_fwd_{native.suffix(x.dtype)}")(
         *native.dims(t_len, b, hidden, n_in),
-        *map(native.ptr, (x, starts, w_ih, w_hh, b1, b2, h0, c0, w_t, inp, act, c, z)))
-    return (inp.view(n_tb, width), act.view(t_len, b, g4), c.view(t_len, b, hidden),
-            z.view(t_len, b, hidden))
+        *map(native.ptr, (x, starts, w_ih, w_hh, b1, b2, h0, c0, w_t, inp, act, c, tc, z)))
+    shape = (t_len, b, hidden)
+    return (inp.view(n_tb, width), act.view(t_len, b, g4), c.view(shape), tc.view(shape),
+            z.view(shape))
 
 
 class _FusedLSTM(torch.autograd.Function):
-    """(x, h0, c0, starts, weights) -> (z, act, c); see the module docstring. ``lstm`` rides
-    along (not differentiated): the C pass reads its parameters."""
+    """(x, h0, c0, starts, weights) -> (z, act, c, tanh(c)); see the module docstring.
+    ``lstm`` rides along (not differentiated): the C pass reads its parameters."""
 
     @staticmethod
     def forward(ctx, x, h0, c0, starts, lstm, w_ih, w_hh, b_ih, b_hh):
-        inp, act, c, z = _forward(lstm, x.detach(), starts, h0.detach(), c0.detach())
+        inp, act, c, tc, z = _forward(lstm, x.detach(), starts, h0.detach(), c0.detach())
         ctx.save_for_backward(inp, act, c, c0, w_ih, w_hh)
-        ctx.starts = starts
+        ctx.starts, ctx.tc = starts, tc
+        ctx.mark_non_differentiable(tc)  # tanh(c): read by the penalty, its c carries the grad
         ctx.set_materialize_grads(False)
-        return z, act, c
+        return z, act, c, tc
 
     @staticmethod
-    def backward(ctx, g_z, g_act, g_c):
+    @once_differentiable
+    def backward(ctx, g_z, g_act, g_c, _g_tc):
         inp, act, c, c0, w_ih, w_hh = ctx.saved_tensors
-        starts = ctx.starts
+        starts, tc = ctx.starts, ctx.tc
         t_len, b, g4 = act.shape
         hidden, n_in = g4 // 4, w_ih.shape[1]
         gP = act.new_empty(t_len * b, g4)
@@ -342,7 +356,7 @@ class _FusedLSTM(torch.autograd.Function):
             g_c = torch.zeros_like(c) if g_c is None else g_c.contiguous()
         getattr(_lib(), f"lstm_bwd_{native.suffix(act.dtype)}")(
             *native.dims(t_len, b, hidden),
-            *map(native.ptr, (whh, act, c, c0, starts, g_z, g_act, g_c, gP, dh, dc)))
+            *map(native.ptr, (whh, act, c, tc, c0, starts, g_z, g_act, g_c, gP, dh, dc)))
         # (F+H+1, 4H): [dL/dW_ih, dL/dW_hh, dL/db]^T; this orientation of the product runs
         # ~30% faster in MKL than gP^T @ inp.
         g_wt = inp.T @ gP
@@ -359,11 +373,13 @@ class LSTMRun:
 
     ``act`` (T, B, 4H) gate activations (i, f, g, o), ``c`` (T, B, H) cell states (both
     autograd outputs of the LSTM Function: gradients on them flow into its backward),
+    ``tc`` = tanh(c) (no gradient of its own: the penalty's backward returns dL/dc),
     ``starts`` (T, B) bool the resets; ``lstm``, ``x``, ``state`` identify the run
     (:meth:`matches`)."""
 
     act: torch.Tensor
     c: torch.Tensor
+    tc: torch.Tensor
     starts: torch.Tensor
     lstm: nn.LSTM
     x: torch.Tensor
@@ -399,9 +415,9 @@ def lstm_run(lstm: nn.LSTM, x: torch.Tensor, state: tuple[torch.Tensor, torch.Te
         b_ih, b_hh = lstm.bias_ih_l0, lstm.bias_hh_l0
     else:
         b_ih = b_hh = torch.zeros(4 * lstm.hidden_size, dtype=x.dtype)
-    z, act, c = _FusedLSTM.apply(x, h0, c0, starts, lstm, lstm.weight_ih_l0,
+    z, act, c, tc = _FusedLSTM.apply(x, h0, c0, starts, lstm, lstm.weight_ih_l0,
                                  lstm.weight_hh_l0, b_ih, b_hh)
-    setattr(z, RUN_ATTR, LSTMRun(act, c, starts, lstm, x, state))
+    setattr(z, RUN_ATTR, LSTMRun(act, c, tc, starts, lstm, x, state))
     return z
 
 
@@ -413,5 +429,5 @@ def lstm_step(lstm: nn.LSTM, x: torch.Tensor, state: tuple[torch.Tensor, torch.T
     _check(lstm)
     if start is None:
         start = torch.zeros(x.shape[0], dtype=torch.bool)
-    _, _, c, z = _forward(lstm, x[None], start[None], state[0], state[1])
+    _, _, c, _, z = _forward(lstm, x[None], start[None], state[0], state[1])
     return z[0], c[0]
