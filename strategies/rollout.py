@@ -154,19 +154,24 @@ class RolloutWorker:
         start = self.start.numpy()
         raw_sum = np.zeros(n)
         episode_returns: list[float] = []
+        # numpy views of the buffers: a numpy row store is ~1 us, a torch one ~3.
+        x_np, logits_np, z_np = x.numpy(), logits.numpy(), z_all.numpy()
+        values_np, gumbel_np = values.numpy(), gumbel.numpy()
+        pos_np = pos.numpy() if pos is not None else None
         for t in range(t_len):
             xt, pt = self.adapter(self.obs)
-            x[t] = xt
-            if pos is not None:
-                pos[t] = pt
+            x_np[t] = xt.numpy()
+            if pos_np is not None:
+                pos_np[t] = pt.numpy()
             starts_np[t] = start
             start_t = torch.from_numpy(start)
             lg, z, a_state = self.actor.forward_step(xt, pt, a_state, start_t)
             v, _, c_state = self.critic.forward_step(xt, pt, c_state, start_t)
-            act = torch.argmax(lg + gumbel[t], dim=-1).numpy()
-            logits[t] = lg
-            z_all[t] = z
-            values[t] = v[:, 0]
+            lg_np = lg.numpy()
+            logits_np[t] = lg_np
+            act = (lg_np + gumbel_np[t]).argmax(1)
+            z_np[t] = z.numpy()
+            values_np[t] = v.numpy()[:, 0]
             actions_np[t] = act
             self.obs, reward, term, trunc, info = self.env.step(act)
             reward = np.asarray(reward, dtype=np.float64)
