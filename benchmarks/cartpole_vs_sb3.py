@@ -6,11 +6,13 @@ Each trainer runs in a process of its own with one torch thread. By default they
 by side on a 2-process pool (sb3 on one core; ours with lambda 0, then ours with lambda 0.3,
 on the other), so background load hits both alike; ``--sequential`` runs them one after
 the other. Prints both wall times, both final scores (10 deterministic episodes), the
-ratios, our rollout/update split and, with ``--profile``, the top cProfile entries of a
-short run of ours (lambda 0.3).
+ratios, our rollout/update split, with ``--profile`` the top cProfile entries of a short
+run of ours (lambda 0.3) and with ``--breakdown`` where one gradient step and one env step
+of ours spend their time (best of interleaved repeats, CPU time, one process).
 
-    python benchmarks/cartpole_vs_sb3.py                      # 100,000 steps (~6 min)
+    python benchmarks/cartpole_vs_sb3.py                      # 100,000 steps (~4 min)
     python benchmarks/cartpole_vs_sb3.py --timesteps 20000 --profile
+    python benchmarks/cartpole_vs_sb3.py --breakdown --skip-sb3 --timesteps 2560
 """
 
 from __future__ import annotations
@@ -77,6 +79,84 @@ def profile_ours(timesteps: int, seed: int, lam: float, top: int) -> str:
     return buf.getvalue()
 
 
+def breakdown_ours(lam: float, seed: int = 0, warmup_epochs: int = 8,
+                   repeat: int = 7) -> dict:
+    """Per-step costs of ours after ``warmup_epochs`` rollouts of training, in microseconds
+    of CPU time (the best of ``repeat`` rounds, the parts interleaved):
+
+    * ``update``: one gradient step of the PPO update (all passes over one rollout / passes);
+    * ``networks``: forward + backward of both networks over the rollout (of the sums of
+      their outputs); ``heads``: the MLP heads' part of it alone, so ``lstms`` = networks -
+      heads and ``rest`` = update - networks (loss, clip, optimizer, bookkeeping);
+    * ``rollout``: one env step of the rollout (all envs); ``forward_step``: the actor's
+      and the critic's one-step calls; ``env``: ``BatchedCartPole.step``.
+    """
+    _path()
+    import time
+
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(1)
+    from backtests.cartpole import paper_ppo_config
+    from strategies.networks import NetConfig
+    from strategies.ppo import RecurrentPPO
+    from strategies.rollout import ObsAdapter
+    from tradelab.cartpole import BatchedCartPole, CartPoleConfig
+
+    cfg = paper_ppo_config(lam, seed, warmup_epochs * 256)
+    env = BatchedCartPole(cfg.n_envs, CartPoleConfig(), seed=seed)
+    ppo = RecurrentPPO(env, cfg, NetConfig.cartpole(4), 2, ObsAdapter.box())
+    for _ in range(warmup_epochs):
+        ppo.train_epoch()
+    ro = ppo.worker.collect(cfg.rollout_len, ppo.generator, 1.0, cfg.gamma, cfg.gae_lambda)
+    x = ro.x.clone()
+    states = {"actor": tuple(s.clone() for s in ro.actor_state),
+              "critic": tuple(s.clone() for s in ro.critic_state)}
+    nets = {"actor": ppo.actor, "critic": ppo.critic}
+
+    def networks():
+        out = [net.forward_sequence(x, None, states[k], ro.starts)[0].sum()
+               for k, net in nets.items()]
+        (out[0] + out[1]).backward()
+
+    z = torch.randn(cfg.rollout_len, cfg.n_envs, ppo.actor.hidden_size, requires_grad=True)
+
+    def heads():
+        (ppo.actor.head(ppo.actor.mlp(z)).sum()
+         + ppo.critic.head(ppo.critic.mlp(z)).sum()).backward()
+
+    obs = torch.as_tensor(ro.x[0])
+    start = torch.zeros(cfg.n_envs, dtype=torch.bool)
+    acts = np.zeros(cfg.n_envs, dtype=np.int64)
+
+    @torch.no_grad()
+    def forward_step():
+        for net in nets.values():
+            net.forward_step(obs, None, states["actor" if net is ppo.actor else "critic"],
+                             start)
+
+    parts = {  # (function, steps it covers)
+        "update": (lambda: ppo.update(ro), cfg.ppo_passes),
+        "networks": (networks, 1), "heads": (heads, 1),
+        "rollout": (lambda: ppo.worker.collect(cfg.rollout_len, ppo.generator, 1.0,
+                                               cfg.gamma, cfg.gae_lambda), cfg.rollout_len),
+        "forward_step": (lambda: [forward_step() for _ in range(50)], 50),
+        "env": (lambda: [env.step(acts) for _ in range(50)], 50),
+    }
+    ppo.actor.train()
+    ppo.critic.train()
+    best = {k: float("inf") for k in parts}
+    for _ in range(repeat):
+        for k, (fn, steps) in parts.items():
+            t0 = time.process_time()
+            fn()
+            best[k] = min(best[k], (time.process_time() - t0) / steps * 1e6)
+    best["lstms"] = best["networks"] - best["heads"]
+    best["rest"] = best["update"] - best["networks"]
+    return best
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--timesteps", type=int, default=100_000)
@@ -88,6 +168,8 @@ def main() -> None:
     ap.add_argument("--profile", action="store_true", help="also profile a short run of ours")
     ap.add_argument("--profile-steps", type=int, default=10_240)
     ap.add_argument("--top", type=int, default=25)
+    ap.add_argument("--breakdown", action="store_true",
+                    help="also time the parts of one gradient step and one env step of ours")
     args = ap.parse_args()
     common = (args.timesteps, args.seed, args.noise, args.no_velocity)
     print(f"CartPole{' NoVel' if args.no_velocity else ''}{' noisy' if args.noise else ''}"
@@ -101,9 +183,12 @@ def main() -> None:
         ours3 = pool.submit(run_ours, *common, 0.3)
         prof = (pool.submit(profile_ours, args.profile_steps, args.seed, 0.3, args.top)
                 if args.profile else None)
+        parts = ([pool.submit(breakdown_ours, lam, args.seed) for lam in (0.0, 0.3)]
+                 if args.breakdown else [])
         r0, r3 = ours0.result(), ours3.result()
         rs = sb3.result() if sb3 is not None else None
         prof_text = prof.result() if prof is not None else None
+        parts = [f.result() for f in parts]
 
     print(f"\n{'trainer':<28}{'wall s':>9}{'steps/s':>10}{'score':>8}{'rollout s':>11}"
           f"{'update s':>10}")
@@ -127,6 +212,13 @@ def main() -> None:
     if rs is not None:
         print(f"sb3-contrib: {1000 * rs['wall_s'] / (r0['epochs'] * 20):.2f} ms per gradient "
               "step, rollout included")
+    for lam, b in zip((0.0, 0.3), parts, strict=False):
+        print(f"\nours lambda {lam:g}, per gradient step (us CPU, best of 7): "
+              f"{b['update']:.0f} = LSTMs fwd+bwd {b['lstms']:.0f} + MLP heads fwd+bwd "
+              f"{b['heads']:.0f} + rest {b['rest']:.0f} (loss, clip, Adam, bookkeeping"
+              f"{', contractive loss' if lam > 0 else ''}); per env step: "
+              f"{b['rollout']:.0f} = actor + critic forward_step {b['forward_step']:.0f} + "
+              f"env {b['env']:.0f} + rest {b['rollout'] - b['forward_step'] - b['env']:.0f}")
     if prof_text is not None:
         print(f"\ncProfile of ours (lambda 0.3, {args.profile_steps:,} steps):\n{prof_text}")
 

@@ -428,7 +428,11 @@ class RecurrentPPO:
         # loop on one tensor is as cheap as foreach.
         self._opt_kw = {"foreach": False} if config.optimizer == "radam" else {"fused": True}
         opt_class = torch.optim.RAdam if config.optimizer == "radam" else torch.optim.Adam
-        self.optimizer = opt_class([self.flat.param], lr=config.lr, **self._opt_kw)
+        try:
+            self.optimizer = opt_class([self.flat.param], lr=config.lr, **self._opt_kw)
+        except RuntimeError:  # torch < 2.4: no fused Adam on the CPU
+            self._opt_kw = {"foreach": False}
+            self.optimizer = opt_class([self.flat.param], lr=config.lr, **self._opt_kw)
         self.generator = torch.Generator().manual_seed(config.seed)  # action sampling
         self.np_rng = np.random.default_rng([config.seed, 7])  # minibatch shuffling
         self.dropout_rng = np.random.default_rng([config.seed, 11])  # dropout masks
