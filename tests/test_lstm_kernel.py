@@ -138,3 +138,24 @@ def test_forward_step_without_grad_matches_nn_lstm_and_follows_weight_updates():
         with torch.no_grad():  # an optimizer-like in-place update: the cache must follow
             for p in net.lstm.parameters():
                 p.add_(0.1)
+
+
+def test_without_a_compiler_it_warns_and_falls_back(monkeypatch, tmp_path, caplog):
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    monkeypatch.setenv("PATH", str(tmp_path))  # no gcc, no cc
+    monkeypatch.setenv("TRADELAB_CACHE", str(tmp_path / "cache"))  # nothing built yet
+    native.forget("lstm")
+    try:
+        with caplog.at_level("WARNING"):
+            assert not lstm_kernel.available()
+        assert "native kernel unavailable" in caplog.text
+        torch.manual_seed(6)
+        net = RecurrentNet(NetConfig.cartpole(), 2)
+        x, starts = torch.randn(6, 3, 4), torch.rand(6, 3) < 0.3
+        state = (torch.zeros(3, 64), torch.zeros(3, 64))
+        _, z = net.forward_sequence(x, None, state, starts)  # nn.LSTM
+        torch.testing.assert_close(z, _stepwise(net.lstm, x, *state, starts))
+    finally:
+        monkeypatch.undo()
+        native.forget("lstm")
+    assert lstm_kernel.available()
