@@ -46,6 +46,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from backtests import fused
+
 if TYPE_CHECKING:
     import pandas as pd
 
@@ -200,7 +202,10 @@ def backtest(positions, returns=None, commission: float = 2e-5,
         # Close prices alone: the common case (vectorbt's input), one optimistic run that
         # gives up (None) on any non-finite or non-positive price; the general path below
         # then sorts out which bars are unusable.
-        res = _run_close(_validate_positions(pos), close, c, info, int(threads))
+        if fused.enabled():
+            res = _run_fused(pos, close, True, c, info, int(threads))
+        else:
+            res = _run_close(_validate_positions(pos), close, c, info, int(threads))
         if res is not None:
             return res
     close_pm = None if close is None else _pair_major(close)
@@ -214,7 +219,10 @@ def backtest(positions, returns=None, commission: float = 2e-5,
         # Optimistic path: the returns are assumed finite and checked afterwards on the last
         # cumulative PnL row (a NaN/inf return makes it non-finite), which saves a full
         # pass over them; otherwise the masked path below starts over.
-        res = _run(pos, ret, c, close_pm, derived, info, check=True)
+        if close_pm is None and fused.enabled():
+            res = _run_fused(pos, ret, False, c, info, int(threads))
+        else:
+            res = _run(pos, ret, c, close_pm, derived, info, check=True)
         if res is not None:
             return res
     finite = bool(np.isfinite(ret.sum())) or bool(np.isfinite(ret).all())  # sum: fast path
@@ -320,6 +328,27 @@ def _run_close(pos: np.ndarray, close: np.ndarray, c: float, info: dict,
         _bust(equity)
     return BacktestResult(positions=pos, returns=ret.T, pnl=pnl.T, cum_pnl=cum.T,
                           equity=equity.T, available=np.ones(pos.shape, bool), **info)
+
+
+def _run_fused(pos: np.ndarray, x: np.ndarray, close: bool, c: float, info: dict,
+               threads: int = 1) -> BacktestResult | None:
+    """:func:`backtest` of (T, P) positions on (T + 1, P) ``close`` prices (``close``) or
+    (T, P) returns, without ``available``, in one pass of the compiled kernel
+    (:mod:`backtests.fused`); the results are pair-major like the numpy path's. None if a
+    price is not finite and positive or a return not finite (the general path decides);
+    positions outside -1, 0, 1 raise :func:`_validate_positions`'s errors.
+    ``threads`` > 1: the pairs are split over that many threads (same results)."""
+    pos = pos if pos.dtype == np.int8 else _validate_positions(pos)
+    status, (ret, pnl, cum, eq) = fused.run(
+        pos, x, close, c, lambda fn, args: _map(fn, args, threads), threads)
+    if status == fused.BAD_POSITION:
+        pos = _validate_positions(pos)                # raises (the kernel found one)
+        raise ValueError("positions must be -1 (short), 0 (flat) or 1 (long)")
+    if status != fused.OK:
+        return None
+    return BacktestResult(positions=pos, returns=x if ret is None else ret.T, pnl=pnl.T,
+                          cum_pnl=cum.T, equity=eq.T, available=np.ones(pos.shape, bool),
+                          **info)
 
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}

@@ -9,10 +9,35 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from backtests import fused
 from backtests.engine import backtest, backtest_frame, backtest_panel
 from backtests.metrics import METRICS, metrics_table
 from backtests.results import read_result, write_result
 from tests._panels import random_panel
+
+_NO_KERNEL = f"backtester C kernel not available: {fused.where()}"
+needs_kernel = pytest.mark.skipif(not fused.available(), reason=_NO_KERNEL)
+
+
+@pytest.fixture(params=["numpy", "c"])
+def kernel(request, monkeypatch):
+    """Runs a test on the numpy path and on the compiled kernel (skipped if not built)."""
+    if request.param == "c" and not fused.available():
+        pytest.skip(_NO_KERNEL)
+    monkeypatch.setenv(fused.ENV, request.param)
+    return request.param
+
+
+def _spy(monkeypatch) -> list:
+    """Records each call of the compiled kernel (its `close` flag)."""
+    calls, real = [], fused.run
+
+    def run(pos, x, close, *args, **kwargs):
+        calls.append(close)
+        return real(pos, x, close, *args, **kwargs)
+
+    monkeypatch.setattr(fused, "run", run)
+    return calls
 
 
 def _random_paths(t, p, seed, stay=0.8):
@@ -31,6 +56,7 @@ def _prices(t, p, seed, vol=0.02):
     return 50.0 * np.exp(np.cumsum(rng.normal(0, vol, (t + 1, p)), axis=0))
 
 
+@pytest.mark.usefixtures("kernel")
 def test_eq6_matches_reference_loop():
     t, p, c = 500, 4, 3e-4
     pos = _random_paths(t, p, 0, stay=0.5)
@@ -82,6 +108,7 @@ def _equity_reference(pos, close, f):
 
 
 @pytest.mark.parametrize("fee", [0.0, 2e-5, 1e-3])
+@pytest.mark.usefixtures("kernel")
 def test_compounded_equity_matches_cash_loop(fee):
     t, p = 800, 3
     pos = _random_paths(t, p, 1)
@@ -91,6 +118,7 @@ def test_compounded_equity_matches_cash_loop(fee):
                                rtol=1e-10, atol=0)
 
 
+@pytest.mark.usefixtures("kernel")
 def test_compounded_equity_matches_vectorbt():
     vbt = pytest.importorskip("vectorbt")
     t, p = 1500, 5
@@ -118,6 +146,7 @@ def test_compounded_equity_matches_vectorbt():
         np.testing.assert_allclose(res_close.pnl, res.pnl, rtol=0, atol=1e-15)
 
 
+@pytest.mark.usefixtures("kernel")
 def test_metrics_on_hand_checkable_series():
     # One pair, 8 bars.
     pos = np.array([0, 1, 1, 1, 0, -1, -1, 1])
@@ -172,6 +201,7 @@ def test_overall_metrics_pool_pairs_and_flat_is_undefined():
     assert list(table.index) == ["pair0", "pair1", "pair2", "ALL"]
 
 
+@pytest.mark.usefixtures("kernel")
 def test_compounded_max_drawdown():
     # Long through +10 %, -50 %, +20 %: peak 1.1, trough 0.55 -> 50 % drawdown.
     res = backtest(np.ones(3), np.array([0.1, -0.5, 0.2]), 0.0)
@@ -195,6 +225,7 @@ def test_pandas_front_end():
     assert backtest_frame(pos * 0, hourly).periods_per_year == pytest.approx(8760)
 
 
+@pytest.mark.usefixtures("kernel")
 def test_bad_input_is_rejected():
     with pytest.raises(ValueError, match="differ in shape"):
         backtest(np.zeros((5, 2)), np.zeros((5, 3)))
@@ -237,6 +268,7 @@ def test_result_folder_roundtrip(tmp_path):
         read_result(tmp_path / "missing")
 
 
+@pytest.mark.usefixtures("kernel")
 def test_wiped_out_short_account_matches_cash_loop():
     # Short while the price triples: the account goes negative (bust).
     close = np.array([[10.0, 10.0], [12.0, 10.5], [30.0, 10.2], [31.0, 9.9], [29.0, 10.0]])
@@ -252,6 +284,7 @@ def test_wiped_out_short_account_matches_cash_loop():
     np.testing.assert_allclose(got.equity, res.equity, rtol=1e-12, atol=0)
 
 
+@pytest.mark.usefixtures("kernel")
 def test_close_prices_with_late_listing_and_gaps():
     panel = random_panel(300, 3, seed=6, listing=(0, 80, 0), outage=(2, 100, 120))
     pos = _random_paths(300, 3, 6)
@@ -285,6 +318,7 @@ def test_blocked_scan_equals_numpy_accumulate():
                                    atol=1e-12)
 
 
+@pytest.mark.usefixtures("kernel")
 def test_empty_and_tiny_inputs():
     for t in (0, 1, 2):
         res = backtest(np.ones((t, 2)), np.full((t, 2), 0.01), 1e-3)
@@ -343,7 +377,7 @@ def test_pair_major_copy_is_exact():
     np.testing.assert_array_equal(_pair_major(a), a.T)
 
 
-def test_close_path_pair_groups_and_fallbacks(monkeypatch):
+def test_close_path_pair_groups_and_fallbacks(monkeypatch, kernel):
     from backtests import engine
 
     t, p, c = 3000, 5, 1e-3
@@ -354,6 +388,7 @@ def test_close_path_pair_groups_and_fallbacks(monkeypatch):
     monkeypatch.setattr(engine, "_GROUP_BYTES", 1)        # one pair per step
     monkeypatch.setattr(engine, "_REPEAT_BYTES", 1)
     monkeypatch.setattr(engine, "_COPY_BLOCK_BYTES", 1)   # 64 bars per copied block
+    monkeypatch.setattr(fused, "BLOCK_BYTES", 1)          # kernel: blocks of 16 bars
     one = backtest(pos, close=close, commission=c)
     two = backtest(pos, close=close, commission=c, threads=2)   # same numbers, 2 threads
     for r in (res, one, two):
@@ -379,3 +414,131 @@ def test_close_path_pair_groups_and_fallbacks(monkeypatch):
         pos3[190:210, 2] = 1
         with pytest.raises(ValueError, match="close prices are missing"):
             backtest(pos3, close=close3, commission=c)
+
+
+def _numpy_result(monkeypatch, *args, **kwargs):
+    with monkeypatch.context() as m:
+        m.setenv(fused.ENV, "numpy")
+        return backtest(*args, **kwargs)
+
+
+def _assert_same(got, ref, exact_returns=True):
+    """The kernel against the numpy path: Eq. 6 PnL and returns bitwise, the sums and the
+    equity up to rounding (the kernel sums bar after bar, numpy in blocks)."""
+    np.testing.assert_array_equal(got.pnl, ref.pnl)
+    if exact_returns:
+        np.testing.assert_array_equal(got.returns, ref.returns)
+    np.testing.assert_allclose(got.cum_pnl, ref.cum_pnl, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got.equity, ref.equity, rtol=1e-12, atol=1e-14)
+    np.testing.assert_array_equal(got.positions, ref.positions)
+    np.testing.assert_array_equal(got.available, ref.available)
+
+
+@needs_kernel
+@pytest.mark.parametrize("t, p, fee, stay", [(1, 1, 1e-3, 0.5), (17, 3, 0.0, 0.0),
+                                              (3001, 5, 2e-5, 0.9), (40, 600, 1e-3, 0.7)])
+def test_kernel_equals_numpy_and_reference_loops(monkeypatch, t, p, fee, stay):
+    calls = _spy(monkeypatch)
+    monkeypatch.setenv(fused.ENV, "c")
+    monkeypatch.setattr(fused, "BLOCK_BYTES", 1)          # blocks of 16 bars: state carried
+    pos = _random_paths(t, p, t + p, stay)
+    close = _prices(t, p, t + p, vol=0.05)
+    ret = close[1:] / close[:-1] - 1
+    for got, ref in ((backtest(pos, close=close, commission=fee),
+                      _numpy_result(monkeypatch, pos, close=close, commission=fee)),
+                     (backtest(pos, ret, fee), _numpy_result(monkeypatch, pos, ret, fee))):
+        _assert_same(got, ref)
+        want = _equity_reference(pos, close, fee)
+        want[np.logical_or.accumulate(want <= 0, axis=0)] = 0.0   # wiped out: stays at 0
+        np.testing.assert_allclose(got.equity, want, rtol=1e-10, atol=1e-13)
+        prev = np.vstack([np.zeros((1, p)), pos[:-1]])
+        np.testing.assert_array_equal(got.pnl, pos * ret - np.abs(pos - prev) * fee)
+    assert calls == [True, False]
+
+
+@needs_kernel
+def test_kernel_input_layouts_and_dtypes(monkeypatch):
+    calls = _spy(monkeypatch)
+    monkeypatch.setenv(fused.ENV, "c")
+    t, p, fee = 700, 4, 1e-3
+    pos = _random_paths(t, p, 21)
+    close = _prices(t, p, 21)
+    ref = _numpy_result(monkeypatch, pos, close=close, commission=fee)
+    wide = np.zeros((t + 1, 2 * p))
+    wide[:, ::2] = close
+    variants = [(pos, np.asfortranarray(close)), (np.asfortranarray(pos), close[:]),
+                (pos, wide[:, ::2]), (pos.astype(np.int64), close), (pos.astype(float), close)]
+    for pv, cv in variants:
+        _assert_same(backtest(pv, close=cv, commission=fee), ref)
+    one = backtest(pos[:, 1], close=close[:, 1], commission=fee)   # 1-D: one pair
+    np.testing.assert_allclose(one.equity[:, 0], ref.equity[:, 1], rtol=1e-12)
+    flips = backtest(pos[:, :2] > 0, close=close[:, :2], commission=fee)   # bool: long/flat
+    _assert_same(flips, _numpy_result(monkeypatch, pos[:, :2] > 0, close=close[:, :2],
+                                      commission=fee))
+    assert len(calls) == len(variants) + 2
+
+
+@needs_kernel
+def test_kernel_threads_wipe_out_and_fallbacks(monkeypatch):
+    calls = _spy(monkeypatch)
+    monkeypatch.setenv(fused.ENV, "c")
+    t, p, c = 2000, 6, 1e-3
+    pos = _random_paths(t, p, 31, stay=0.95)
+    close = _prices(t, p, 31)
+    close[300:, 2] *= np.linspace(1, 40, t + 1 - 300)     # a short on pair 2 gets wiped out
+    pos[250:400, 2] = -1
+    ref = _numpy_result(monkeypatch, pos, close=close, commission=c)
+    assert (ref.equity[:, 2] == 0).any()
+    for threads in (1, 2, 4):
+        got = backtest(pos, close=close, commission=c, threads=threads)
+        _assert_same(got, ref)
+        np.testing.assert_array_equal(got.equity[:, 2] == 0, ref.equity[:, 2] == 0)
+    assert len(calls) == 3
+    # A bad price: the kernel gives up, the general path masks it (flat) or raises (held).
+    pos2, close2 = pos.copy(), close.copy()
+    pos2[100:110, 1] = 0
+    close2[105, 1] = np.nan
+    got = backtest(pos2, close=close2, commission=c)
+    assert len(calls) == 4 and got.available.sum() == t * p - 2
+    want = _numpy_result(monkeypatch, pos2, close=close2, commission=c)
+    np.testing.assert_allclose(got.equity, want.equity, rtol=1e-12)
+    pos3 = pos.copy()
+    pos3[:210, 3] = 1
+    for bad in (np.inf, 0.0, -3.0):                       # (NaN: unavailable, flat)
+        close3 = close.copy()
+        close3[200, 3] = bad
+        with pytest.raises(ValueError, match="close prices are missing"):
+            backtest(pos3, close=close3, commission=c)
+    close3 = close.copy()
+    close3[0, 3] = np.nan                                 # C_0 (checked on its own): bar 0
+    got = backtest(pos3, close=close3, commission=c)      # is unavailable, so flat
+    assert not got.available[0, 3] and got.positions[0, 3] == 0 and len(calls) == 8
+    _assert_same(got, _numpy_result(monkeypatch, pos3, close=close3, commission=c))
+    ret = close[1:] / close[:-1] - 1
+    ret[50, 0] = np.inf                                   # returns: not finite -> masked
+    got = backtest(pos, ret, c)
+    assert not got.available[50, 0] and np.isfinite(got.equity).all()
+    bad_pos = pos.copy()
+    bad_pos[-1, -1] = 3                                   # the numpy path's error message
+    with pytest.raises(ValueError, match=r"-1 \(short\), 0 \(flat\) or 1 \(long\); found \[3\]"):
+        backtest(bad_pos, close=close, commission=c)
+
+
+def test_kernel_switch(monkeypatch):
+    calls = _spy(monkeypatch)
+    pos, close = _random_paths(50, 2, 41), _prices(50, 2, 41)
+    monkeypatch.setenv(fused.ENV, "numpy")
+    backtest(pos, close=close)
+    assert calls == []
+    monkeypatch.setenv(fused.ENV, "bogus")
+    with pytest.raises(ValueError, match="auto, numpy or c"):
+        backtest(pos, close=close)
+    monkeypatch.setenv(fused.ENV, "c")
+    if not fused.available():
+        with pytest.raises(RuntimeError, match="not"):
+            backtest(pos, close=close)
+        return
+    backtest(pos, close=close)
+    monkeypatch.delenv(fused.ENV)
+    backtest(pos, close=close)
+    assert calls == [True, True]

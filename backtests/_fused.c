@@ -1,0 +1,156 @@
+/* Fused backtest kernel of backtests.engine: one pass over the bars of each pair.
+ *
+ * Plain C (no Python.h): built ahead of time by `pip install` as the optional setuptools
+ * extension backtests._fused and loaded with ctypes; the numpy code in engine.py is the
+ * reference and the fallback. Compiled without -ffast-math and with -ffp-contract=off so
+ * that every operation rounds as numpy's does (Eq. 6 PnL and the returns come out bitwise
+ * equal; the cumulative sums and the equity differ from numpy's blocked versions only in
+ * summation order).
+ *
+ * Inputs are (bars, pairs) arrays given by a pointer and two strides in elements, any
+ * layout; outputs are pair-major: row j (pair j, `out_row` apart) holds its T bars. The
+ * bars are visited in blocks of `block` bars, pair after pair inside a block, so that a
+ * block of a (bars, pairs) input read a column at a time stays in cache; each pair's state
+ * (position, units, cash, cumulative PnL, price index, wiped out) is carried between blocks.
+ *
+ * Per bar t of pair j, with d = positions[t], d_prev the position before (0 at bar 0):
+ *   r        = C[t+1]/C[t] - 1            (close mode)  or  returns[t]  (returns mode)
+ *   pnl[t]   = d r - |d - d_prev| c       (Eq. 6)
+ *   cum[t]   = cum[t-1] + pnl[t]
+ *   equity[t]= cash + units * S[t+1]       S = C (close mode) or the price index
+ *                                          prod_{u<=t}(1 + r_u) (returns mode), S_0 = 1
+ * and where d != d_prev the account trades at S[t] first (value v = cash + units S[t],
+ * asset share x = units S[t] / v): it keeps 1 + w |d - x| of its value, w = -c/(1+c) for a
+ * long entry (cash-limited: notional + fee = cash) and -c otherwise, and then holds a
+ * share y of it in the asset: y = 1 long, 0 flat, -1/(1 - c(1 + [d_prev = 1])) short (the
+ * fee is paid from the proceeds of the sale). An account whose equity reaches <= 0 stays
+ * at 0 (engine.py's module docstring has the derivation; vectorbt's from_orders with
+ * size_type='targetpercent' gives the same values).
+ */
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+
+#define TL_FUSED_VERSION 1
+
+enum { TL_OK = 0, TL_BAD_VALUES = 1, TL_BAD_POSITION = 2, TL_NO_MEMORY = 3 };
+
+typedef struct {
+    double units, cash, cum, index;
+    int prev, wiped;
+} account;
+
+int tl_fused_version(void) { return TL_FUSED_VERSION; }
+
+/* Pairs lo..hi-1 of T bars. pos: int8 positions, (bars, pairs) strides pos_bar, pos_pair;
+ * x: close (T + 1 bars, close_mode = 1) or returns (T bars, close_mode = 0), strides
+ * x_bar, x_pair. ret (close mode only, else NULL), pnl, cum, eq: pair-major outputs, row j
+ * at j * out_row. Returns TL_OK; TL_BAD_VALUES if a price is not finite and positive (close
+ * mode: C[0] <= 0 or not finite, a ratio C[t+1]/C[t] not > 0, or a non-finite cumulative
+ * PnL) or a return is not finite (returns mode: a non-finite cumulative PnL); TL_BAD_POSITION
+ * if a position is not -1, 0 or 1. Outputs are then incomplete. */
+int tl_backtest(int64_t t, int64_t lo, int64_t hi, const int8_t *pos, int64_t pos_bar,
+                int64_t pos_pair, const double *x, int64_t x_bar, int64_t x_pair,
+                int close_mode, double c, int64_t block, double *ret, double *pnl,
+                double *cum, double *eq, int64_t out_row)
+{
+    if (hi <= lo || t <= 0)
+        return TL_OK;
+    if (block < 1)
+        block = t;
+    account *acc = malloc((size_t)(hi - lo) * sizeof(account));
+    if (!acc)
+        return TL_NO_MEMORY;
+    int status = TL_OK;
+    for (int64_t j = lo; j < hi; j++) {
+        account *a = &acc[j - lo];
+        a->units = 0.0;
+        a->cash = 1.0;
+        a->cum = 0.0;
+        a->index = 1.0;
+        a->prev = 0;
+        a->wiped = 0;
+        if (close_mode) {
+            double c0 = x[j * x_pair];
+            if (!(c0 > 0.0 && isfinite(c0)))
+                status = TL_BAD_VALUES;
+        }
+    }
+    /* The same expressions as engine._entry_tables, so that the roundings agree. */
+    const double w_long = -c / (1.0 + c), w_other = -c;
+    const double y_short = -1.0 / (1.0 - c * 1.0), y_short_after_long = -1.0 / (1.0 - c * 2.0);
+
+    for (int64_t t0 = 0; t0 < t && status == TL_OK; t0 += block) {
+        const int64_t t1 = t - t0 > block ? t0 + block : t;
+        for (int64_t j = lo; j < hi; j++) {
+            account *a = &acc[j - lo];
+            const int8_t *pj = pos + j * pos_pair;
+            const double *xj = x + j * x_pair;
+            double *pnl_j = pnl + j * out_row, *cum_j = cum + j * out_row;
+            double *eq_j = eq + j * out_row, *ret_j = ret ? ret + j * out_row : NULL;
+            double units = a->units, cash = a->cash, run = a->cum, index = a->index;
+            int prev = a->prev, wiped = a->wiped, bad = 0;
+            for (int64_t i = t0; i < t1; i++) {
+                const int d = pj[i * pos_bar];
+                if ((unsigned)(d + 1) > 2u) {
+                    status = TL_BAD_POSITION;
+                    goto done;
+                }
+                double s_now, s_next, r;
+                if (close_mode) {
+                    s_now = xj[i * x_bar];
+                    s_next = xj[(i + 1) * x_bar];
+                    const double q = s_next / s_now;
+                    bad |= !(q > 0.0);                /* NaN fails too */
+                    r = q - 1.0;
+                    if (ret_j)
+                        if (ret_j)
+                        ret_j[i] = r;
+                } else {
+                    r = xj[i * x_bar];
+                    s_now = index;
+                    index *= r + 1.0;
+                    s_next = index;
+                }
+                double p = (double)d * r;
+                if (d != prev) {
+                    p -= (double)abs(d - prev) * c;
+                    if (!wiped) {
+                        double v = cash + units * s_now;
+                        const double share = units * s_now / v;
+                        const double y = d > 0 ? 1.0
+                                       : d == 0 ? 0.0
+                                       : prev > 0 ? y_short_after_long : y_short;
+                        v *= 1.0 + (d > 0 ? w_long : w_other) * fabs((double)d - share);
+                        units = v * (y / s_now);
+                        cash = v * (1.0 - y);
+                    }
+                    prev = d;
+                }
+                run += p;
+                pnl_j[i] = p;
+                cum_j[i] = run;
+                double e = s_next * units + cash;
+                if (e <= 0.0)
+                    wiped = 1;
+                eq_j[i] = wiped ? 0.0 : e;
+            }
+            if (bad) {
+                status = TL_BAD_VALUES;
+                goto done;
+            }
+            a->units = units;
+            a->cash = cash;
+            a->cum = run;
+            a->index = index;
+            a->prev = prev;
+            a->wiped = wiped;
+        }
+    }
+    for (int64_t j = lo; j < hi && status == TL_OK; j++)
+        if (!isfinite(acc[j - lo].cum))
+            status = TL_BAD_VALUES;
+done:
+    free(acc);
+    return status;
+}

@@ -1,0 +1,138 @@
+"""The backtester's fused C kernel (``backtests/_fused.c``): load it and call it.
+
+The kernel is compiled AHEAD OF TIME, by ``pip install`` (editable or wheel), as the
+optional setuptools extension ``backtests._fused`` (setup.py): a plain C shared library,
+loaded here with ctypes from wherever the import system finds that module. Nothing is
+compiled at first use, so there is no warm-up: a fresh process's first call is as fast as
+later ones. If the build failed (pip only warns) or the file is stale, :func:`enabled` is
+False, one info line is logged, and :mod:`backtests.engine` runs its numpy path, which is
+also the reference the tests hold the kernel to.
+
+``TRADELAB_BACKTEST_KERNEL`` (read at each call): unset or ``auto`` uses the kernel when it
+is built, ``numpy`` forces the numpy path, ``c`` requires the kernel (an error if missing).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.util
+import logging
+import os
+from collections.abc import Callable
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+ENV = "TRADELAB_BACKTEST_KERNEL"
+_VERSION = 1                     # must equal TL_FUSED_VERSION in _fused.c
+
+OK, BAD_VALUES, BAD_POSITION, NO_MEMORY = 0, 1, 2, 3
+
+# Bars per block of the kernel: a block of a (bars, pairs) input (1 MB: 9,362 bars of 14
+# float64 pairs) stays in L2 while the kernel reads it one pair (a column) at a time; with
+# few pairs the hardware prefetcher follows the column stride anyway (blocks of 32 KB were
+# ~15 % slower at 14 pairs), the blocks matter for many pairs (a page per bar).
+BLOCK_BYTES = 1 << 20
+
+
+def _load() -> tuple[Callable | None, str]:
+    """The kernel function and its file, or None and why not."""
+    try:
+        spec = importlib.util.find_spec("backtests._fused")
+    except (ImportError, ValueError):
+        spec = None
+    path = spec.origin if spec is not None else None
+    if not path or not os.path.isfile(path):
+        return None, ("backtests._fused is not built (pip install -e . builds it; it needs "
+                      "a C compiler)")
+    try:
+        lib = ctypes.CDLL(path)
+        lib.tl_fused_version.restype = ctypes.c_int
+        version = lib.tl_fused_version()
+        if version != _VERSION:
+            return None, (f"{path} is version {version}, this engine needs {_VERSION}: "
+                          f"reinstall (pip install -e .) to rebuild it")
+        fn = lib.tl_backtest
+    except (OSError, AttributeError) as e:
+        return None, f"{path} could not be loaded: {e}"
+    i64, ptr = ctypes.c_int64, ctypes.c_void_p
+    fn.argtypes = [i64, i64, i64, ptr, i64, i64, ptr, i64, i64, ctypes.c_int, ctypes.c_double,
+                   i64, ptr, ptr, ptr, ptr, i64]
+    fn.restype = ctypes.c_int
+    return fn, path
+
+
+_KERNEL, _WHERE = _load()
+if _KERNEL is None:
+    log.info("backtester C kernel unavailable, using the numpy path: %s", _WHERE)
+else:
+    log.debug("backtester C kernel loaded from %s", _WHERE)
+
+
+def available() -> bool:
+    """Whether the compiled kernel is loaded (whatever the environment switch says)."""
+    return _KERNEL is not None
+
+
+def where() -> str:
+    """The kernel's file, or why it is not available."""
+    return _WHERE
+
+
+def enabled() -> bool:
+    """Whether :mod:`backtests.engine` should use the kernel now (``$TRADELAB_BACKTEST_KERNEL``:
+    ``auto``/unset, ``numpy`` or ``c``)."""
+    mode = os.environ.get(ENV, "auto").strip().lower() or "auto"
+    if mode == "numpy":
+        return False
+    if mode == "c":
+        if _KERNEL is None:
+            raise RuntimeError(f"{ENV}=c but {_WHERE}")
+        return True
+    if mode != "auto":
+        raise ValueError(f"{ENV} must be auto, numpy or c, got {mode!r}")
+    return _KERNEL is not None
+
+
+def _strides(a: np.ndarray) -> tuple[np.ndarray, int, int]:
+    """``a`` (2-D) and its (bar, pair) strides in elements (a copy if they are not whole)."""
+    if any(s % a.itemsize for s in a.strides):
+        a = np.ascontiguousarray(a)
+    return a, a.strides[0] // a.itemsize, a.strides[1] // a.itemsize
+
+
+def run(pos: np.ndarray, x: np.ndarray, close: bool, commission: float,
+        mapper: Callable[[Callable, list[tuple]], list] | None = None,
+        parts: int = 1) -> tuple[int, tuple[np.ndarray | None, ...]]:
+    """Run the kernel on int8 positions ``pos`` (T, P) and float64 ``x``: close prices
+    (T + 1, P) if ``close``, else returns (T, P); any strides. Returns (status, (ret, pnl,
+    cum_pnl, equity)), each pair-major (P, T) float64 (``ret`` None with returns); status
+    :data:`OK`, :data:`BAD_VALUES` (a price not finite and positive, a return not finite,
+    or a non-finite cumulative PnL: the outputs are then incomplete) or
+    :data:`BAD_POSITION` (a value outside -1, 0, 1). ``parts`` > 1: the pairs are split
+    into that many ranges, run through ``mapper(fn, args)`` (e.g. on threads: the call
+    releases the GIL)."""
+    if _KERNEL is None:
+        raise RuntimeError(_WHERE)
+    t, p = pos.shape
+    pos, pb, pp = _strides(pos)
+    x, xb, xp = _strides(x)
+    ret = np.empty((p, t)) if close else None
+    pnl, cum, eq = np.empty((p, t)), np.empty((p, t)), np.empty((p, t))
+    block = max(16, BLOCK_BYTES // (8 * p))
+    args = (pos.ctypes.data, pb, pp, x.ctypes.data, xb, xp, int(close), float(commission),
+            block, None if ret is None else ret.ctypes.data, pnl.ctypes.data,
+            cum.ctypes.data, eq.ctypes.data, t)
+
+    def part(lo: int, hi: int) -> int:
+        return _KERNEL(t, lo, hi, *args)
+
+    if parts <= 1 or p < 2 or mapper is None:
+        status = part(0, p)
+    else:
+        step = -(-p // min(parts, p))
+        status = max(mapper(part, [(a, min(p, a + step)) for a in range(0, p, step)]))
+    if status == NO_MEMORY:
+        raise MemoryError("backtester C kernel: out of memory")
+    return status, (ret, pnl, cum, eq)
