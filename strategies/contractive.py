@@ -696,7 +696,7 @@ def contractive_norms(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor,
     if (run is not None and run.matches(lstm, x, state, starts) and _stages is _EAGER_STAGES
             and _load_kernel() is not None):
         # z came from the fused LSTM on these inputs: reuse its gates and cell states.
-        return _RunContractive.apply(run.act, run.c, run.tc, z, c0, run.starts,
+        return _RunContractive.apply(run.act, run.c, run.tc, z, c0, run.resets,
                                      lstm.weight_ih_l0)
     keep = (~starts).to(x.dtype)[..., None]
     if (_stages is _EAGER_STAGES and x.dtype in (torch.float32, torch.float64)

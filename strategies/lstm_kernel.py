@@ -374,16 +374,17 @@ class LSTMRun:
     ``act`` (T, B, 4H) gate activations (i, f, g, o), ``c`` (T, B, H) cell states (both
     autograd outputs of the LSTM Function: gradients on them flow into its backward),
     ``tc`` = tanh(c) (no gradient of its own: the penalty's backward returns dL/dc),
-    ``starts`` (T, B) bool the resets; ``lstm``, ``x``, ``state`` identify the run
-    (:meth:`matches`)."""
+    ``resets`` (T, B) the resets as a contiguous bool tensor; ``lstm``, ``x``, ``state``,
+    ``starts`` (the caller's objects) identify the run (:meth:`matches`)."""
 
     act: torch.Tensor
     c: torch.Tensor
     tc: torch.Tensor
-    starts: torch.Tensor
+    resets: torch.Tensor
     lstm: nn.LSTM
     x: torch.Tensor
     state: tuple[torch.Tensor, torch.Tensor]
+    starts: torch.Tensor
 
     def matches(self, lstm: nn.LSTM, x: torch.Tensor,
                 state: tuple[torch.Tensor, torch.Tensor], starts: torch.Tensor) -> bool:
@@ -410,14 +411,14 @@ def lstm_run(lstm: nn.LSTM, x: torch.Tensor, state: tuple[torch.Tensor, torch.Te
     up."""
     _check(lstm)
     h0, c0 = state
-    starts = starts.contiguous()
+    resets = starts.to(torch.bool).contiguous()  # C reads one byte per step and env
     if lstm.bias:
         b_ih, b_hh = lstm.bias_ih_l0, lstm.bias_hh_l0
     else:
         b_ih = b_hh = torch.zeros(4 * lstm.hidden_size, dtype=x.dtype)
-    z, act, c, tc = _FusedLSTM.apply(x, h0, c0, starts, lstm, lstm.weight_ih_l0,
+    z, act, c, tc = _FusedLSTM.apply(x, h0, c0, resets, lstm, lstm.weight_ih_l0,
                                  lstm.weight_hh_l0, b_ih, b_hh)
-    setattr(z, RUN_ATTR, LSTMRun(act, c, tc, starts, lstm, x, state))
+    setattr(z, RUN_ATTR, LSTMRun(act, c, tc, resets, lstm, x, state, starts))
     return z
 
 
@@ -427,7 +428,7 @@ def lstm_step(lstm: nn.LSTM, x: torch.Tensor, state: tuple[torch.Tensor, torch.T
     start (B,) bool (state zeroed first) or None. Returns the new (h, c); h is the
     output z."""
     _check(lstm)
-    if start is None:
-        start = torch.zeros(x.shape[0], dtype=torch.bool)
+    start = (torch.zeros(x.shape[0], dtype=torch.bool) if start is None
+             else start.to(torch.bool))
     _, _, c, _, z = _forward(lstm, x[None], start[None], state[0], state[1])
     return z[0], c[0]
