@@ -12,6 +12,10 @@
  * bars are visited in blocks of `block` bars, pair after pair inside a block, so that a
  * block of a (bars, pairs) input read a column at a time stays in cache; each pair's state
  * (position, units, cash, cumulative PnL, price index, wiped out) is carried between blocks.
+ * Measured at 14 pairs x 40,000 bars: all pairs bar by bar (strided stores) was 2x slower,
+ * two pairs interleaved (to overlap their dependency chains) and the divisions split off
+ * into a vectorised loop were no faster; the time goes to the instructions per bar and to
+ * mispredicted branches at trades.
  *
  * Per bar t of pair j, with d = positions[t], d_prev the position before (0 at bar 0):
  *   r        = C[t+1]/C[t] - 1            (close mode)  or  returns[t]  (returns mode)
@@ -35,6 +39,7 @@
 
 enum { TL_OK = 0, TL_BAD_VALUES = 1, TL_BAD_POSITION = 2, TL_NO_MEMORY = 3 };
 
+/* A pair's state between blocks of bars. */
 typedef struct {
     double units, cash, cum, index;
     int prev, wiped;
@@ -44,11 +49,12 @@ int tl_fused_version(void) { return TL_FUSED_VERSION; }
 
 /* Pairs lo..hi-1 of T bars. pos: int8 positions, (bars, pairs) strides pos_bar, pos_pair;
  * x: close (T + 1 bars, close_mode = 1) or returns (T bars, close_mode = 0), strides
- * x_bar, x_pair. ret (close mode only, else NULL), pnl, cum, eq: pair-major outputs, row j
- * at j * out_row. Returns TL_OK; TL_BAD_VALUES if a price is not finite and positive (close
- * mode: C[0] <= 0 or not finite, a ratio C[t+1]/C[t] not > 0, or a non-finite cumulative
- * PnL) or a return is not finite (returns mode: a non-finite cumulative PnL); TL_BAD_POSITION
- * if a position is not -1, 0 or 1. Outputs are then incomplete. */
+ * x_bar, x_pair. ret (close mode, required there; else NULL), pnl, cum, eq: pair-major
+ * outputs, row j at j * out_row. Returns TL_OK; TL_BAD_VALUES if a price is not finite and
+ * positive (close mode: C[0] <= 0 or not finite, a ratio C[t+1]/C[t] not > 0, or a
+ * non-finite cumulative PnL) or a return is not finite (returns mode: a non-finite
+ * cumulative PnL); TL_BAD_POSITION if a position is not -1, 0 or 1. Outputs are then
+ * incomplete. */
 int tl_backtest(int64_t t, int64_t lo, int64_t hi, const int8_t *pos, int64_t pos_bar,
                 int64_t pos_pair, const double *x, int64_t x_bar, int64_t x_pair,
                 int close_mode, double c, int64_t block, double *ret, double *pnl,
@@ -56,6 +62,8 @@ int tl_backtest(int64_t t, int64_t lo, int64_t hi, const int8_t *pos, int64_t po
 {
     if (hi <= lo || t <= 0)
         return TL_OK;
+    if (close_mode && !ret)
+        return TL_BAD_VALUES;
     if (block < 1)
         block = t;
     account *acc = malloc((size_t)(hi - lo) * sizeof(account));
@@ -70,11 +78,9 @@ int tl_backtest(int64_t t, int64_t lo, int64_t hi, const int8_t *pos, int64_t po
         a->index = 1.0;
         a->prev = 0;
         a->wiped = 0;
-        if (close_mode) {
-            double c0 = x[j * x_pair];
-            if (!(c0 > 0.0 && isfinite(c0)))
-                status = TL_BAD_VALUES;
-        }
+        const double c0 = x[j * x_pair];
+        if (close_mode && !(c0 > 0.0 && isfinite(c0)))
+            status = TL_BAD_VALUES;
     }
     /* The same expressions as engine._entry_tables, so that the roundings agree. */
     const double w_long = -c / (1.0 + c), w_other = -c;
@@ -82,30 +88,27 @@ int tl_backtest(int64_t t, int64_t lo, int64_t hi, const int8_t *pos, int64_t po
 
     for (int64_t t0 = 0; t0 < t && status == TL_OK; t0 += block) {
         const int64_t t1 = t - t0 > block ? t0 + block : t;
-        for (int64_t j = lo; j < hi; j++) {
+        for (int64_t j = lo; j < hi && status == TL_OK; j++) {
             account *a = &acc[j - lo];
             const int8_t *pj = pos + j * pos_pair;
             const double *xj = x + j * x_pair;
-            double *pnl_j = pnl + j * out_row, *cum_j = cum + j * out_row;
-            double *eq_j = eq + j * out_row, *ret_j = ret ? ret + j * out_row : NULL;
+            double *restrict pnl_j = pnl + j * out_row, *restrict cum_j = cum + j * out_row;
+            double *restrict eq_j = eq + j * out_row;
+            double *restrict ret_j = close_mode ? ret + j * out_row : NULL;
             double units = a->units, cash = a->cash, run = a->cum, index = a->index;
+            double s_last = close_mode ? xj[t0 * x_bar] : 0.0;   /* C[i], carried */
             int prev = a->prev, wiped = a->wiped, bad = 0;
             for (int64_t i = t0; i < t1; i++) {
                 const int d = pj[i * pos_bar];
-                if ((unsigned)(d + 1) > 2u) {
-                    status = TL_BAD_POSITION;
-                    goto done;
-                }
+                bad |= (unsigned)(d + 1) > 2u;
                 double s_now, s_next, r;
                 if (close_mode) {
-                    s_now = xj[i * x_bar];
-                    s_next = xj[(i + 1) * x_bar];
+                    s_now = s_last;
+                    s_next = s_last = xj[(i + 1) * x_bar];
                     const double q = s_next / s_now;
-                    bad |= !(q > 0.0);                /* NaN fails too */
+                    bad |= (!(q > 0.0)) << 1;           /* NaN fails too */
                     r = q - 1.0;
-                    if (ret_j)
-                        if (ret_j)
-                        ret_j[i] = r;
+                    ret_j[i] = r;
                 } else {
                     r = xj[i * x_bar];
                     s_now = index;
@@ -130,15 +133,12 @@ int tl_backtest(int64_t t, int64_t lo, int64_t hi, const int8_t *pos, int64_t po
                 run += p;
                 pnl_j[i] = p;
                 cum_j[i] = run;
-                double e = s_next * units + cash;
-                if (e <= 0.0)
-                    wiped = 1;
+                const double e = s_next * units + cash;
+                wiped |= e <= 0.0;
                 eq_j[i] = wiped ? 0.0 : e;
             }
-            if (bad) {
-                status = TL_BAD_VALUES;
-                goto done;
-            }
+            if (bad)
+                status = bad & 1 ? TL_BAD_POSITION : TL_BAD_VALUES;
             a->units = units;
             a->cash = cash;
             a->cum = run;
@@ -150,7 +150,6 @@ int tl_backtest(int64_t t, int64_t lo, int64_t hi, const int8_t *pos, int64_t po
     for (int64_t j = lo; j < hi && status == TL_OK; j++)
         if (!isfinite(acc[j - lo].cum))
             status = TL_BAD_VALUES;
-done:
     free(acc);
     return status;
 }

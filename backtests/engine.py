@@ -1,9 +1,18 @@
 """Vectorised backtester: the paper's Eq. 6 PnL and a compounded equity curve from
-positions and returns shaped (bars, pairs). Plain numpy (and BLAS through ``np.matmul``):
-no JIT, nothing compiled at first use. The Python loops are over a few groups of pairs
-and over blocks of bars (a fixed count of numpy calls per block of hundreds or thousands
-of bars, to stay in cache and to keep BLAS calls small), never over single bars; and over
-pairs for the rare account a short wipes out.
+positions and returns shaped (bars, pairs).
+
+Two implementations of the common case (``close`` alone or ``returns`` alone, no
+``available``, finite positive prices / finite returns): the fused C kernel
+(:mod:`backtests.fused`, ``backtests/_fused.c``: one pass over each pair's bars, compiled
+ahead of time by ``pip install``, no JIT and nothing compiled at first use), used when it
+is built, and the numpy code below, which is the reference the tests hold the kernel to,
+the fallback when the kernel is not built (``TRADELAB_BACKTEST_KERNEL=numpy`` forces it),
+and the only path for everything else (masking, bad prices, errors).
+
+The numpy code: plain numpy (and BLAS through ``np.matmul``). The Python loops are over a
+few groups of pairs and over blocks of bars (a fixed count of numpy calls per block of
+hundreds or thousands of bars, to stay in cache and to keep BLAS calls small), never over
+single bars; and over pairs for the rare account a short wipes out.
 
 Layout: pair-major (P, T) memory (each pair's bars contiguous), the (T, P) results are
 transposed views of it. With ``close`` alone (:func:`_run_close`): a blocked transposing
@@ -178,8 +187,9 @@ def backtest(positions, returns=None, commission: float = 2e-5,
     equity uses the prices directly instead of compounding the returns.
     ``periods_per_year``: 8760 for hourly 24/7 bars
     (:func:`data_pipeline.timeframes.periods_per_year`). ``threads`` > 1: with ``close``
-    alone, groups of pairs run on that many threads (same results; an option, the default
-    is one thread). Returns a :class:`BacktestResult`.
+    alone (or, with the C kernel, ``returns`` alone), groups of pairs run on that many
+    threads (same results; an option, the default is one thread). Returns a
+    :class:`BacktestResult`; its (T, P) arrays are transposed views of pair-major memory.
     """
     pos = _as_2d("positions", positions)
     derived = returns is None and close is not None
