@@ -107,7 +107,8 @@ def run(pos: np.ndarray, x: np.ndarray, close: bool, commission: float,
         parts: int = 1) -> tuple[int, tuple[np.ndarray | None, ...]]:
     """Run the kernel on int8 positions ``pos`` (T, P) and float64 ``x``: close prices
     (T + 1, P) if ``close``, else returns (T, P); any strides. Returns (status, (ret, pnl,
-    cum_pnl, equity)), each pair-major (P, T) float64 (``ret`` None with returns); status
+    cum_pnl, equity)), each pair-major (P, T) float64, views of one buffer (``ret`` None
+    with returns); status
     :data:`OK`, :data:`BAD_VALUES` (a price not finite and positive, a return not finite,
     or a non-finite cumulative PnL: the outputs are then incomplete) or
     :data:`BAD_POSITION` (a value outside -1, 0, 1). ``parts`` > 1: the pairs are split
@@ -118,8 +119,14 @@ def run(pos: np.ndarray, x: np.ndarray, close: bool, commission: float,
     t, p = pos.shape
     pos, pb, pp = _strides(pos)
     x, xb, xp = _strides(x)
-    ret = np.empty((p, t)) if close else None
-    pnl, cum, eq = np.empty((p, t)), np.empty((p, t)), np.empty((p, t))
+    # One buffer for the outputs: numpy asks Linux for transparent huge pages on large
+    # allocations, and one 18 MB block is mostly huge pages where four 4.5 MB ones are
+    # mostly 4 KB pages; and glibc keeps reusing it. Measured in fresh processes (14 x
+    # 40,000): ~430-940 page faults on the first call, none from the third, where four
+    # arrays took ~1,900-2,500 faults on every call (7-9 ms a call instead of 2-2.5 ms).
+    out = np.empty((3 + close, p, t))
+    pnl, cum, eq = out[0], out[1], out[2]
+    ret = out[3] if close else None
     block = max(16, BLOCK_BYTES // (8 * p))
     args = (pos.ctypes.data, pb, pp, x.ctypes.data, xb, xp, int(close), float(commission),
             block, None if ret is None else ret.ctypes.data, pnl.ctypes.data,

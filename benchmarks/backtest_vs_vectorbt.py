@@ -1,31 +1,40 @@
-"""Our numpy backtester vs vectorbt on the same positions, in the same run.
+"""Our backtester (compiled C kernel and numpy path) vs vectorbt on the same positions, in
+the same run.
 
     python benchmarks/backtest_vs_vectorbt.py [--bars 40000] [--pairs 14] [--repeats 15]
         [--stages] [--threads 2]
 
 vectorbt: ``Portfolio.from_orders(close, size, size_type='targetpercent', fees=c)`` +
 ``.value()`` (the compounded equity), timed warm: one untimed call first compiles its numba
-kernels. Ours: :func:`backtests.engine.backtest`, plain numpy (and BLAS through
-``np.matmul``), no JIT and nothing compiled at first use: each timed call materialises the
-per-step Eq. 6 PnL, the cumulative PnL per pair (its last row: the totals), the compounded
-equity and the returns, all (T, P) float64, from the same close prices as vectorbt (and,
-for reference, from the returns instead). Both best of ``--repeats``, run in turn
-(interleaved) so that load from other processes hits both alike; CPU time (of the whole
-process: all threads) is printed too. The headline ratio is single-threaded: OpenBLAS is
-held to one thread here (``OPENBLAS_NUM_THREADS=1`` unless set; the engine's products are
-also small enough to stay on one). ``--threads N`` also times the engine's N-thread option
-(pair groups on N threads), reported on its own line, not in the headline. The script
-checks that the equity curves agree. Target: ours >= 20x faster.
-``--stages`` also times each stage of ``backtest(positions, close=)`` on its own (warm,
-interleaved with vectorbt so the allocator is in the same state) and counts page faults.
+kernels. Ours: :func:`backtests.engine.backtest`, twice: with its fused C kernel
+(``backtests/_fused.c``, compiled ahead of time by ``pip install``, so nothing is compiled
+at first use) and with ``TRADELAB_BACKTEST_KERNEL=numpy`` (plain numpy and BLAS through
+``np.matmul``). Each timed call materialises the per-step Eq. 6 PnL, the cumulative PnL per
+pair (its last row: the totals), the compounded equity and the returns, all (T, P) float64,
+from the same close prices as vectorbt (and, for reference, from the returns instead). All
+best of ``--repeats``, run in turn (interleaved) so that load from other processes hits
+them alike; CPU time (of the whole process: all threads) is printed too. The headline ratio
+is single-threaded: OpenBLAS is held to one thread here (``OPENBLAS_NUM_THREADS=1`` unless
+set; the engine's products are also small enough to stay on one). ``--threads N`` also
+times the engine's N-thread option (pairs on N threads), reported on its own line, not in
+the headline. The script checks that the equity curves agree. Target: ours >= 20x faster.
+It also times the first call in a fresh process (a subprocess per path, same data) against
+the next calls there: no warm-up of our own means they are alike, up to the page faults of
+memory the process touches for the first time.
+``--stages`` also times each stage of the numpy path of ``backtest(positions, close=)`` on
+its own (warm, interleaved with vectorbt so the allocator is in the same state) and counts
+page faults.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import resource
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -35,8 +44,51 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from backtests import engine  # noqa: E402
+from backtests import engine, fused  # noqa: E402
 from backtests.engine import backtest  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _with(kernel: str, fn):
+    """``fn`` run with ``$TRADELAB_BACKTEST_KERNEL`` = ``kernel`` (read at each call)."""
+    def run():
+        os.environ[fused.ENV] = kernel
+        return fn()
+    return run
+
+
+# The child of :func:`_fresh_process`: the first calls of backtest(positions, close=) in a
+# process that has only imported the engine.
+_CHILD = """
+import json, os, resource, sys, time
+import numpy as np
+sys.path.insert(0, sys.argv[2])
+from backtests.engine import backtest
+d = np.load(sys.argv[1])
+pos, close, c = d["positions"], d["close"], float(d["commission"])
+out = []
+for _ in range(4):
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    w0, c0 = time.perf_counter(), time.process_time()
+    res = backtest(pos, close=close, commission=c)
+    out.append((time.perf_counter() - w0, time.process_time() - c0,
+                resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0))
+    del res
+print(json.dumps(out))
+"""
+
+
+def _fresh_process(positions: np.ndarray, close: np.ndarray, c: float, kernel: str) -> list:
+    """(wall s, cpu s, page faults) of the first 4 calls in a fresh Python process."""
+    with tempfile.TemporaryDirectory() as tmp:
+        data = Path(tmp) / "data.npz"
+        np.savez(data, positions=positions, close=close, commission=c)
+        env = dict(os.environ, **{fused.ENV: kernel, "OPENBLAS_NUM_THREADS":
+                                  os.environ.get("OPENBLAS_NUM_THREADS", "1")})
+        out = subprocess.run([sys.executable, "-c", _CHILD, str(data), str(ROOT)], env=env,
+                             check=True, capture_output=True, text=True).stdout
+    return json.loads(out.splitlines()[-1])
 
 
 def _interleaved(fns: dict, repeats: int) -> tuple[dict, dict, dict]:
@@ -97,8 +149,10 @@ def _stages(positions: np.ndarray, close: np.ndarray, c: float, run_vbt, repeats
         "Eq. 6 per-step PnL (sparse commission)": lambda: engine._eq6(pos_pm, ret, c, segs),
         "cumulative PnL (cumsum_pm: BLAS blocks)": lambda: engine.cumsum_pm(pnl, cum),
         "equity: repeat (units, cash), a + b C": equity,
-        "whole backtest(positions, close=)": lambda: backtest(positions, close=close,
-                                                              commission=c),
+        "whole backtest(positions, close=)": _with("numpy", lambda: backtest(
+            positions, close=close, commission=c)),
+        "whole, C kernel (not a stage above)": _with("auto", lambda: backtest(
+            positions, close=close, commission=c)),
         "ref: one pass a+b into kept memory": lambda: np.add(a, b, out=a),
         "ref: one pass a+b into fresh memory": lambda: np.add(a, b),
     }
@@ -114,8 +168,8 @@ def _stages(positions: np.ndarray, close: np.ndarray, c: float, run_vbt, repeats
             dt = time.process_time() - c0
             if dt < cpu[name]:
                 cpu[name], faults[name] = dt, _minflt() - f0
-    print(f"\nstages of backtest(positions, close=), best cpu ms of {repeats} (page faults "
-          f"in that run):")
+    print(f"\nstages of backtest(positions, close=), numpy path, best cpu ms of {repeats} "
+          f"(page faults in that run):")
     for name in stages:
         print(f"  {name:40s} {cpu[name] * 1e3:7.3f}   ({faults[name]})")
     parts = [k for k in stages if not k.startswith(("whole", "ref"))]
@@ -155,44 +209,58 @@ def main() -> None:
     t0 = time.perf_counter()
     run_vbt()
     compile_s = time.perf_counter() - t0
-    fns = {
-        "vbt": run_vbt,
-        "ours": lambda: backtest(positions, close=close, commission=c),
-        "ours_ret": lambda: backtest(positions, returns, c),
-    }
+    kernels = ["c", "numpy"] if fused.available() else ["numpy"]
+    fns = {"vbt": run_vbt}
+    for k in kernels:
+        fns[f"{k}_close"] = _with(k, lambda: backtest(positions, close=close, commission=c))
+        fns[f"{k}_ret"] = _with(k, lambda: backtest(positions, returns, c))
     if args.threads > 1:
-        fns["ours_thr"] = lambda: backtest(positions, close=close, commission=c,
-                                           threads=args.threads)
+        fns["thr"] = _with(kernels[0], lambda: backtest(positions, close=close, commission=c,
+                                                        threads=args.threads))
     wall, cpu, out = _interleaved(fns, args.repeats)
+    os.environ.pop(fused.ENV, None)
     pf, value = out["vbt"]
-    res = out["ours"]
+    res = out[f"{kernels[0]}_close"]
     mwall, mcpu, _ = _interleaved({"metrics": res.metrics}, args.repeats)
     rec = pf.orders.records
     fees = np.zeros((t + 1, p))
     np.add.at(fees, (rec["idx"], rec["col"]), rec["fees"])
-    err = np.abs(res.equity - (value + fees)[1:]).max()
-    err_ret = np.abs(out["ours_ret"].equity - (value + fees)[1:]).max()
+    want = (value + fees)[1:]
     print(f"{p} pairs x {t:,} bars, {int((positions != prev).sum()):,} trades, "
           f"commission {c}")
-    print(f"best of {args.repeats}, interleaved      wall ms    cpu ms")
-    print(f"vectorbt {vbt.__version__} from_orders + value: {wall['vbt'] * 1e3:9.2f} "
+    if not fused.available():
+        print(f"C kernel NOT available ({fused.where()}): numpy path only")
+    print(f"best of {args.repeats}, interleaved                   wall ms    cpu ms   vs vectorbt "
+          f"(cpu)")
+    print(f"vectorbt {vbt.__version__} from_orders + value:          {wall['vbt'] * 1e3:9.2f} "
           f"{cpu['vbt'] * 1e3:9.2f}   (warm; first call incl. JIT {compile_s:.1f} s)")
-    print(f"ours backtest(positions, close=):   {wall['ours'] * 1e3:9.2f} "
-          f"{cpu['ours'] * 1e3:9.2f}   (same input as vectorbt)")
-    print(f"ours backtest(positions, returns):  {wall['ours_ret'] * 1e3:9.2f} "
-          f"{cpu['ours_ret'] * 1e3:9.2f}   (price index compounded from returns)")
+    names = {"c": "C kernel", "numpy": "numpy   "}
+    for k in kernels:
+        for inp, what in (("close", "close=)  "), ("ret", "returns) ")):
+            key = f"{k}_{inp}"
+            print(f"ours {names[k]} backtest(positions, {what}: {wall[key] * 1e3:9.2f} "
+                  f"{cpu[key] * 1e3:9.2f}   {cpu['vbt'] / cpu[key]:5.1f}x "
+                  f"({wall['vbt'] / wall[key]:.1f}x wall)")
     if args.threads > 1:
-        print(f"option: threads={args.threads} (close=):     {wall['ours_thr'] * 1e3:9.2f} "
-              f"{cpu['ours_thr'] * 1e3:9.2f}   (not the headline: "
-              f"{wall['vbt'] / wall['ours_thr']:.1f}x wall, "
-              f"{cpu['vbt'] / cpu['ours_thr']:.1f}x cpu)")
-        assert np.array_equal(out["ours_thr"].equity, res.equity)
-    print(f"ours metrics (per pair + overall):  {mwall['metrics'] * 1e3:9.2f} "
+        print(f"option: threads={args.threads}, {names[kernels[0]].strip()} (close=):    "
+              f"{wall['thr'] * 1e3:9.2f} {cpu['thr'] * 1e3:9.2f}   (not the headline: "
+              f"{wall['vbt'] / wall['thr']:.1f}x wall, {cpu['vbt'] / cpu['thr']:.1f}x cpu)")
+        assert np.array_equal(out["thr"].equity, res.equity)
+    print(f"ours metrics (per pair + overall):               {mwall['metrics'] * 1e3:9.2f} "
           f"{mcpu['metrics'] * 1e3:9.2f}")
-    print(f"speed-up vs vectorbt, close input: {wall['vbt'] / wall['ours']:.1f}x wall, "
-          f"{cpu['vbt'] / cpu['ours']:.1f}x cpu; returns input: "
-          f"{wall['vbt'] / wall['ours_ret']:.1f}x wall, {cpu['vbt'] / cpu['ours_ret']:.1f}x cpu")
-    print(f"max |equity - vectorbt| = {err:.2e} (close input), {err_ret:.2e} (returns input)")
+    errs = ", ".join(f"{names[k].strip()} {np.abs(out[f'{k}_{i}'].equity - want).max():.1e} "
+                     f"({i})" for k in kernels for i in ("close", "ret"))
+    print(f"max |equity - vectorbt|: {errs}")
+    if len(kernels) == 2:
+        a, b = out["c_close"], out["numpy_close"]
+        print(f"C vs numpy: pnl and returns identical: "
+              f"{np.array_equal(a.pnl, b.pnl) and np.array_equal(a.returns, b.returns)}; max "
+              f"|diff| cum_pnl {np.abs(a.cum_pnl - b.cum_pnl).max():.1e}, equity "
+              f"{np.abs(a.equity - b.equity).max():.1e}")
+    print("fresh process, backtest(positions, close=) calls 1-4, wall ms (page faults):")
+    for k in kernels:
+        calls = _fresh_process(positions, close, c, k)
+        print(f"  {names[k]}  " + "  ".join(f"{w * 1e3:6.2f} ({f})" for w, _, f in calls))
     if args.stages:
         _stages(positions, close, c, run_vbt, args.repeats)
 
