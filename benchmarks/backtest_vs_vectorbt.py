@@ -59,7 +59,8 @@ def _with(kernel: str, fn):
 
 
 # The child of :func:`_fresh_process`: the first calls of backtest(positions, close=) in a
-# process that has only imported the engine.
+# process that has only imported the engine; or ("touch") the first writes to as much fresh
+# memory as the kernel's outputs (4 (P, T) float64 arrays), the operating system's share.
 _CHILD = """
 import json, os, resource, sys, time
 import numpy as np
@@ -68,10 +69,13 @@ from backtests.engine import backtest
 d = np.load(sys.argv[1])
 pos, close, c = d["positions"], d["close"], float(d["commission"])
 out = []
-for _ in range(4):
+for _ in range(1 if sys.argv[3] == "touch" else 4):
     f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     w0, c0 = time.perf_counter(), time.process_time()
-    res = backtest(pos, close=close, commission=c)
+    if sys.argv[3] == "touch":
+        res = np.ones((4,) + pos.T.shape)
+    else:
+        res = backtest(pos, close=close, commission=c)
     out.append((time.perf_counter() - w0, time.process_time() - c0,
                 resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0))
     del res
@@ -80,14 +84,16 @@ print(json.dumps(out))
 
 
 def _fresh_process(positions: np.ndarray, close: np.ndarray, c: float, kernel: str) -> list:
-    """(wall s, cpu s, page faults) of the first 4 calls in a fresh Python process."""
+    """(wall s, cpu s, page faults) of the first 4 calls in a fresh Python process
+    (``kernel`` "touch": of one fill of fresh memory the size of the outputs instead)."""
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "data.npz"
         np.savez(data, positions=positions, close=close, commission=c)
-        env = dict(os.environ, **{fused.ENV: kernel, "OPENBLAS_NUM_THREADS":
+        env = dict(os.environ, **{fused.ENV: "auto" if kernel == "touch" else kernel,
+                                  "OPENBLAS_NUM_THREADS":
                                   os.environ.get("OPENBLAS_NUM_THREADS", "1")})
-        out = subprocess.run([sys.executable, "-c", _CHILD, str(data), str(ROOT)], env=env,
-                             check=True, capture_output=True, text=True).stdout
+        out = subprocess.run([sys.executable, "-c", _CHILD, str(data), str(ROOT), kernel],
+                             env=env, check=True, capture_output=True, text=True).stdout
     return json.loads(out.splitlines()[-1])
 
 
@@ -199,6 +205,20 @@ def main() -> None:
     size = np.full((t + 1, p), np.nan)
     size[:t][positions != prev] = positions[positions != prev]
 
+    # First, while this process is small (vectorbt not loaded): the first calls in fresh
+    # processes. Started right after this process has freed hundreds of MB (vectorbt's
+    # runs), a child's first call was sometimes 30-50 ms (numpy path alike, no extra page
+    # faults): memory the virtual machine hands out for the first time, not our code.
+    names = {"c": "C kernel", "numpy": "numpy   ", "touch": "fill    "}
+    kernels = ["c", "numpy"] if fused.available() else ["numpy"]
+    fresh = (f"fresh processes, in turn: first fill of {4 * t * p * 8 / 2**20:.0f} MB of fresh "
+             f"memory (the outputs' size: the operating system's share), and "
+             f"backtest(positions, close=) calls 1-4; wall ms (page faults):")
+    for _ in range(3):
+        for k in ["touch", *kernels]:
+            calls = _fresh_process(positions, close, c, k)
+            fresh += f"\n  {names[k]}  " + "  ".join(f"{w * 1e3:6.2f} ({f})" for w, _, f in calls)
+
     import vectorbt as vbt
 
     def run_vbt():
@@ -209,7 +229,6 @@ def main() -> None:
     t0 = time.perf_counter()
     run_vbt()
     compile_s = time.perf_counter() - t0
-    kernels = ["c", "numpy"] if fused.available() else ["numpy"]
     fns = {"vbt": run_vbt}
     for k in kernels:
         fns[f"{k}_close"] = _with(k, lambda: backtest(positions, close=close, commission=c))
@@ -234,7 +253,6 @@ def main() -> None:
           f"(cpu)")
     print(f"vectorbt {vbt.__version__} from_orders + value:          {wall['vbt'] * 1e3:9.2f} "
           f"{cpu['vbt'] * 1e3:9.2f}   (warm; first call incl. JIT {compile_s:.1f} s)")
-    names = {"c": "C kernel", "numpy": "numpy   "}
     for k in kernels:
         for inp, what in (("close", "close=)  "), ("ret", "returns) ")):
             key = f"{k}_{inp}"
@@ -257,10 +275,7 @@ def main() -> None:
               f"{np.array_equal(a.pnl, b.pnl) and np.array_equal(a.returns, b.returns)}; max "
               f"|diff| cum_pnl {np.abs(a.cum_pnl - b.cum_pnl).max():.1e}, equity "
               f"{np.abs(a.equity - b.equity).max():.1e}")
-    print("fresh process, backtest(positions, close=) calls 1-4, wall ms (page faults):")
-    for k in kernels:
-        calls = _fresh_process(positions, close, c, k)
-        print(f"  {names[k]}  " + "  ".join(f"{w * 1e3:6.2f} ({f})" for w, _, f in calls))
+    print(fresh)
     if args.stages:
         _stages(positions, close, c, run_vbt, args.repeats)
 
