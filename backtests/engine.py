@@ -352,7 +352,7 @@ def _run_fused(pos: np.ndarray, x: np.ndarray, close: bool, c: float, info: dict
     status, (ret, pnl, cum, eq) = fused.run(
         pos, x, close, c, lambda fn, args: _map(fn, args, threads), threads)
     if status == fused.BAD_POSITION:
-        pos = _validate_positions(pos)                # raises (the kernel found one)
+        _validate_positions(pos)                      # raises (the kernel found one)
         raise ValueError("positions must be -1 (short), 0 (flat) or 1 (long)")
     if status != fused.OK:
         return None
