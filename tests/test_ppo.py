@@ -215,6 +215,56 @@ def test_direct_fused_adam_step_is_bitwise_optimizer_step():
         assert torch.equal(v, opt_b.state[b][k]), k
 
 
+def test_update_equals_the_written_out_algorithm():
+    """One whole update (5 passes of one minibatch of all envs, lambda 0.3) against PPO
+    written out with autograd, torch's clip_grad_norm_ and a per-parameter Adam from the
+    same state: the same weights up to float rounding."""
+    import copy
+
+    from strategies.contractive import contractive_loss
+    from tradelab.cartpole import BatchedCartPole
+
+    cfg = PPOConfig(n_envs=4, rollout_len=16, epochs=3, ppo_passes=5, minibatch_envs=4,
+                    lr=1e-3, optimizer="adam", gamma=0.98, gae_lambda=0.8, c1=0.5, c2=0.01,
+                    lam=0.3, max_grad_norm=0.5, reset_each_epoch=False, reward_scale=1.0,
+                    seed=0)
+    ppo = RecurrentPPO(BatchedCartPole(4, seed=0), cfg, NetConfig.cartpole(), 2,
+                       ObsAdapter.box())
+    for _ in range(2):
+        ppo.train_epoch()
+    ro = ppo.worker.collect(16, ppo.generator, 1.0, cfg.gamma, cfg.gae_lambda)
+    params = ppo.flat.params
+    start = [p.detach().clone() for p in params]
+    opt_state = copy.deepcopy(ppo.flat.per_parameter_state(ppo.optimizer.state_dict()))
+    ppo.update(ro)
+    got = [p.detach().clone() for p in params]
+
+    with torch.no_grad():
+        for p, s in zip(params, start, strict=True):
+            p.copy_(s)
+    ref_opt = torch.optim.Adam(params, lr=cfg.lr)
+    ref_opt.load_state_dict(opt_state)
+    x, starts = ro.x.clone(), ro.starts.clone()
+    a_state = tuple(t.clone() for t in ro.actor_state)
+    c_state = tuple(t.clone() for t in ro.critic_state)
+    adv = (ro.advantages - ro.advantages.mean()) / (ro.advantages.std() + 1e-8)
+    for _ in range(cfg.ppo_passes):
+        logits, z = ppo.actor.forward_sequence(x, None, a_state, starts)
+        values = ppo.critic.forward_sequence(x, None, c_state, starts)[0][..., 0]
+        loss, _ = _ppo_loss_autograd(logits, values, ro.actions, ro.logp, adv, ro.returns,
+                                     cfg.clip_eps, cfg.c1, cfg.c2)
+        loss = loss + cfg.lam * contractive_loss(ppo.actor.lstm, x, z, a_state, starts)
+        for p in params:
+            p.grad = None
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+        ref_opt.step()
+    diff = sum(float((g - p.detach()).square().sum()) for g, p in zip(got, params,
+                                                                       strict=True)) ** 0.5
+    moved = sum(float((g - s).square().sum()) for g, s in zip(got, start, strict=True)) ** 0.5
+    assert moved > 1e-3 and diff < 1e-5 * moved, (diff, moved)
+
+
 def test_dropout_on_in_update_off_in_rollout(monkeypatch):
     from data_pipeline.synthetic import synthetic_panel
     from strategies.trainer import build_trading_ppo
