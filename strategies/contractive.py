@@ -286,6 +286,59 @@ class _FusedContractive(torch.autograd.Function):
 # ~1 s to build). Without a compiler the eager version below runs instead (same numbers).
 
 _C_TEMPLATE = r"""
+/* Shared by the four passes below. Row h of d(z_t^2)/dx_t is 2 z_h Y_h with
+   Y_h[j] = sum_k be_k[h] W_k[h, j]: be (4,H) holds the per-unit coefficients of the gate
+   blocks W_k of weight_ih, w (F,4,H) = weight_ih as w[j][k][h] = W_k[h, j]. */
+static inline __attribute__((always_inline)) void jac_coef_SFX(
+    long H, long h, real_t i, real_t f, real_t g, real_t o, real_t cp, real_t tc,
+    real_t* restrict be) {
+  real_t v = o * (1 - tc * tc);
+  be[h] = v * g * i * (1 - i); be[H + h] = v * cp * f * (1 - f);
+  be[2 * H + h] = v * i * (1 - g * g); be[3 * H + h] = tc * o * (1 - o);
+}
+
+/* The squared norm sum_h 4 z_h^2 |Y_h|^2 of one step; s (H) scratch, zero on entry. */
+static inline __attribute__((always_inline)) real_t jac_sq_SFX(
+    long H, long F, const real_t* restrict be, const real_t* restrict w,
+    const real_t* restrict zz, real_t* restrict s) {
+  real_t acc = 0;
+  for (long j = 0; j < F; j++) {
+    const real_t* wj = w + j * 4 * H;
+    #pragma omp simd
+    for (long h = 0; h < H; h++) {
+      real_t y = be[h] * wj[h] + be[H + h] * wj[H + h] + be[2 * H + h] * wj[2 * H + h]
+                 + be[3 * H + h] * wj[3 * H + h];
+      s[h] += y * y;
+    }
+  }
+  #pragma omp simd reduction(+:acc)
+  for (long h = 0; h < H; h++) acc += 4 * zz[h] * zz[h] * s[h];
+  return acc;
+}
+
+/* Its reverse for dL/dY_h[j] = k4[h] Y_h[j]: adds dL/d(be) to A (4,H), the direct
+   weight_ih gradient to gw (F,4,H) and sum_j Y_h[j]^2 to y2 (H); A and y2 zero on entry. */
+static inline __attribute__((always_inline)) void jac_back_SFX(
+    long H, long F, const real_t* restrict be, const real_t* restrict w,
+    const real_t* restrict k4, real_t* restrict y2, real_t* restrict A,
+    real_t* restrict gw) {
+  for (long j = 0; j < F; j++) {
+    const real_t* wj = w + j * 4 * H;
+    real_t* gwj = gw + j * 4 * H;
+    #pragma omp simd
+    for (long h = 0; h < H; h++) {
+      real_t y = be[h] * wj[h] + be[H + h] * wj[H + h] + be[2 * H + h] * wj[2 * H + h]
+                 + be[3 * H + h] * wj[3 * H + h];
+      real_t dy = k4[h] * y;
+      y2[h] += y * y;
+      A[h] += dy * wj[h]; A[H + h] += dy * wj[H + h]; A[2 * H + h] += dy * wj[2 * H + h];
+      A[3 * H + h] += dy * wj[3 * H + h];
+      gwj[h] += dy * be[h]; gwj[H + h] += dy * be[H + h];
+      gwj[2 * H + h] += dy * be[2 * H + h]; gwj[3 * H + h] += dy * be[3 * H + h];
+    }
+  }
+}
+
 /* P (T,B,4,H) gate pre-activations (i,f,g,o); z (T,B,H) outputs; c0 (B,H); keep (T,B);
    w (F,4,H) = weight_ih as w[j][k][h] = W_k[h, j]; bias (4H) is added to P here.
    Outputs c (T,B,H), sq, nrm (T,B).
@@ -302,7 +355,7 @@ void fwd_SFX(long T, long B, long H, long F, const real_t* restrict P,
     const real_t* zz = z + tb * H;
     const real_t* cprev = t == 0 ? c0 + b * H : c + (tb - B) * H;
     real_t* cc = c + tb * H;
-    real_t kp = keep[tb], acc = 0;
+    real_t kp = keep[tb];
     #pragma omp simd
     for (long h = 0; h < H; h++) {
       real_t i = 1 / (1 + EXP(-CLAMP(p[h] + bias[h])));
@@ -312,22 +365,11 @@ void fwd_SFX(long T, long B, long H, long F, const real_t* restrict P,
       real_t cp = kp * cprev[h];
       real_t cn = f * cp + i * g;
       cc[h] = cn;
-      real_t tc = TANH(cn), v = o * (1 - tc * tc);
-      be[h] = v * g * i * (1 - i); be[H + h] = v * cp * f * (1 - f);
-      be[2 * H + h] = v * i * (1 - g * g); be[3 * H + h] = tc * o * (1 - o);
+      real_t tc = TANH(cn);
+      jac_coef_SFX(H, h, i, f, g, o, cp, tc, be);
       s[h] = 0;
     }
-    for (long j = 0; j < F; j++) {
-      const real_t* wj = w + j * 4 * H;
-      #pragma omp simd
-      for (long h = 0; h < H; h++) {
-        real_t y = be[h] * wj[h] + be[H + h] * wj[H + h] + be[2 * H + h] * wj[2 * H + h]
-                   + be[3 * H + h] * wj[3 * H + h];
-        s[h] += y * y;
-      }
-    }
-    #pragma omp simd reduction(+:acc)
-    for (long h = 0; h < H; h++) acc += 4 * zz[h] * zz[h] * s[h];
+    real_t acc = jac_sq_SFX(H, F, be, w, zz, s);
     sq[tb] = acc;
     nrm[tb] = SQRT(acc > (real_t)1e-20 ? acc : (real_t)1e-20);
   }
@@ -365,28 +407,13 @@ void bwd_SFX(long T, long B, long H, long F, const real_t* restrict P,
       real_t g = TANH(p[2 * H + h] + bias[2 * H + h]);
       real_t o = 1 / (1 + EXP(-CLAMP(p[3 * H + h] + bias[3 * H + h])));
       real_t cp = kp * cprev[h];
-      real_t tc = TANH(cc[h]), v = o * (1 - tc * tc);
+      real_t tc = TANH(cc[h]);
       ac[h] = i; ac[H + h] = f; ac[2 * H + h] = g; ac[3 * H + h] = o; ac[4 * H + h] = tc;
-      be[h] = v * g * i * (1 - i); be[H + h] = v * cp * f * (1 - f);
-      be[2 * H + h] = v * i * (1 - g * g); be[3 * H + h] = tc * o * (1 - o);
+      jac_coef_SFX(H, h, i, f, g, o, cp, tc, be);
       k4[h] = 4 * zz[h] * zz[h] * s;  /* dL/dY_j = k4 * Y_j */
       y2[h] = 0; A[h] = 0; A[H + h] = 0; A[2 * H + h] = 0; A[3 * H + h] = 0;
     }
-    for (long j = 0; j < F; j++) {
-      const real_t* wj = w + j * 4 * H;
-      real_t* gwj = gw + j * 4 * H;
-      #pragma omp simd
-      for (long h = 0; h < H; h++) {
-        real_t y = be[h] * wj[h] + be[H + h] * wj[H + h] + be[2 * H + h] * wj[2 * H + h]
-                   + be[3 * H + h] * wj[3 * H + h];
-        real_t dy = k4[h] * y;
-        y2[h] += y * y;
-        A[h] += dy * wj[h]; A[H + h] += dy * wj[H + h]; A[2 * H + h] += dy * wj[2 * H + h];
-        A[3 * H + h] += dy * wj[3 * H + h];
-        gwj[h] += dy * be[h]; gwj[H + h] += dy * be[H + h];
-        gwj[2 * H + h] += dy * be[2 * H + h]; gwj[3 * H + h] += dy * be[3 * H + h];
-      }
-    }
+    jac_back_SFX(H, F, be, w, k4, y2, A, gw);
     #pragma omp simd
     for (long h = 0; h < H; h++) {
       real_t i = ac[h], f = ac[H + h], g = ac[2 * H + h], o = ac[3 * H + h];
@@ -426,27 +453,16 @@ void run_fwd_SFX(long T, long B, long H, long F, const real_t* restrict act,
     const real_t* zz = z + tb * H;
     const real_t* tt = tcs + tb * H;
     const real_t* cprev = t == 0 ? c0 + b * H : c + (tb - B) * H;
-    real_t kp = starts[tb] ? 0 : 1, acc = 0;
+    real_t kp = starts[tb] ? 0 : 1;
     #pragma omp simd
     for (long h = 0; h < H; h++) {
       real_t i = a[h], f = a[H + h], g = a[2 * H + h], o = a[3 * H + h];
       real_t cp = kp * cprev[h];
-      real_t tc = tt[h], v = o * (1 - tc * tc);
-      be[h] = v * g * i * (1 - i); be[H + h] = v * cp * f * (1 - f);
-      be[2 * H + h] = v * i * (1 - g * g); be[3 * H + h] = tc * o * (1 - o);
+      real_t tc = tt[h];
+      jac_coef_SFX(H, h, i, f, g, o, cp, tc, be);
       s[h] = 0;
     }
-    for (long j = 0; j < F; j++) {
-      const real_t* wj = w + j * 4 * H;
-      #pragma omp simd
-      for (long h = 0; h < H; h++) {
-        real_t y = be[h] * wj[h] + be[H + h] * wj[H + h] + be[2 * H + h] * wj[2 * H + h]
-                   + be[3 * H + h] * wj[3 * H + h];
-        s[h] += y * y;
-      }
-    }
-    #pragma omp simd reduction(+:acc)
-    for (long h = 0; h < H; h++) acc += 4 * zz[h] * zz[h] * s[h];
+    real_t acc = jac_sq_SFX(H, F, be, w, zz, s);
     sq[tb] = acc;
     nrm[tb] = SQRT(acc > (real_t)1e-20 ? acc : (real_t)1e-20);
   }
@@ -482,27 +498,12 @@ void run_bwd_SFX(long T, long B, long H, long F, const real_t* restrict act,
     for (long h = 0; h < H; h++) {
       real_t i = a[h], f = a[H + h], g = a[2 * H + h], o = a[3 * H + h];
       real_t cp = kp * cprev[h];
-      real_t tc = tt[h], v = o * (1 - tc * tc);
-      be[h] = v * g * i * (1 - i); be[H + h] = v * cp * f * (1 - f);
-      be[2 * H + h] = v * i * (1 - g * g); be[3 * H + h] = tc * o * (1 - o);
+      real_t tc = tt[h];
+      jac_coef_SFX(H, h, i, f, g, o, cp, tc, be);
       k4[h] = 4 * zz[h] * zz[h] * s;  /* dL/dY_j = k4 * Y_j */
       y2[h] = 0; A[h] = 0; A[H + h] = 0; A[2 * H + h] = 0; A[3 * H + h] = 0;
     }
-    for (long j = 0; j < F; j++) {
-      const real_t* wj = w + j * 4 * H;
-      real_t* gwj = gw + j * 4 * H;
-      #pragma omp simd
-      for (long h = 0; h < H; h++) {
-        real_t y = be[h] * wj[h] + be[H + h] * wj[H + h] + be[2 * H + h] * wj[2 * H + h]
-                   + be[3 * H + h] * wj[3 * H + h];
-        real_t dy = k4[h] * y;
-        y2[h] += y * y;
-        A[h] += dy * wj[h]; A[H + h] += dy * wj[H + h]; A[2 * H + h] += dy * wj[2 * H + h];
-        A[3 * H + h] += dy * wj[3 * H + h];
-        gwj[h] += dy * be[h]; gwj[H + h] += dy * be[H + h];
-        gwj[2 * H + h] += dy * be[2 * H + h]; gwj[3 * H + h] += dy * be[3 * H + h];
-      }
-    }
+    jac_back_SFX(H, F, be, w, k4, y2, A, gw);
     #pragma omp simd
     for (long h = 0; h < H; h++) {
       real_t i = a[h], f = a[H + h], g = a[2 * H + h], o = a[3 * H + h];
