@@ -100,7 +100,7 @@ def download_command(
                     dynamic_ncols=True, disable=not progress)
 
     try:
-        reports = asyncio.run(download_async(dl_cfg, ex_cfg, candles, bar))
+        reports = asyncio.run(_interruptible(download_async(dl_cfg, ex_cfg, candles, bar)))
     except KeyboardInterrupt:
         from tradelab.logs import console
 
@@ -138,6 +138,42 @@ def _print_summary(reports, cfg, root: Path) -> None:
             f"{r.missing_bars:,}", "" if r.last is None else r.last.strftime("%Y-%m-%d %H:%M"),
             note)
     out.print(table)
+
+
+async def _interruptible(coro):
+    """Await ``coro``; Ctrl-C cancels it and always ends in KeyboardInterrupt.
+
+    asyncio.run raises KeyboardInterrupt only if the cancelled task lets its CancelledError
+    out; a cancellation that lands inside an HTTP request can come back from the library as
+    a retryable network error, and the download would then run on and exit 0.
+    """
+    import asyncio
+    import signal
+
+    loop = asyncio.get_running_loop()
+    task = asyncio.ensure_future(coro)
+    hit = False
+
+    def on_sigint() -> None:
+        nonlocal hit
+        hit = True
+        task.cancel()
+
+    try:
+        loop.add_signal_handler(signal.SIGINT, on_sigint)
+    except (NotImplementedError, RuntimeError, ValueError):  # no signal support here
+        return await task
+    try:
+        result = await task
+    except asyncio.CancelledError:
+        if hit:
+            raise KeyboardInterrupt from None
+        raise
+    finally:
+        loop.remove_signal_handler(signal.SIGINT)
+    if hit:
+        raise KeyboardInterrupt
+    return result
 
 
 def register(app: typer.Typer) -> None:
