@@ -144,8 +144,9 @@ async def _interruptible(coro):
     """Await ``coro``; Ctrl-C cancels it and always ends in KeyboardInterrupt.
 
     asyncio.run raises KeyboardInterrupt only if the cancelled task lets its CancelledError
-    out; a cancellation that lands inside an HTTP request can come back from the library as
-    a retryable network error, and the download would then run on and exit 0.
+    out. Once in CI a cancelled download ran on and exited 0: somewhere below (most likely
+    an HTTP request whose cancellation came back as a retryable network error; not pinned
+    down) the cancellation was absorbed. With this handler Ctrl-C is never lost.
     """
     import asyncio
     import signal
