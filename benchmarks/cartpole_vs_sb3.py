@@ -89,7 +89,8 @@ def breakdown_ours(lam: float, seed: int = 0, warmup_epochs: int = 8,
       their outputs); ``heads``: the MLP heads' part of it alone, so ``lstms`` = networks -
       heads and ``rest`` = update - networks (loss, clip, optimizer, bookkeeping);
     * ``rollout``: one env step of the rollout (all envs); ``forward_step``: the actor's
-      and the critic's one-step calls; ``env``: ``BatchedCartPole.step``.
+      one-step call; ``critic_pass``: the critic's values over the rollout (one sequence
+      pass over T + 1 observations) per step; ``env``: ``BatchedCartPole.step``.
     """
     _path()
     import time
@@ -99,6 +100,7 @@ def breakdown_ours(lam: float, seed: int = 0, warmup_epochs: int = 8,
 
     torch.set_num_threads(1)
     from backtests.cartpole import paper_ppo_config
+    from strategies import rollout
     from strategies.networks import NetConfig
     from strategies.ppo import RecurrentPPO
     from strategies.rollout import ObsAdapter
@@ -132,9 +134,14 @@ def breakdown_ours(lam: float, seed: int = 0, warmup_epochs: int = 8,
 
     @torch.no_grad()
     def forward_step():
-        for net in nets.values():
-            net.forward_step(obs, None, states["actor" if net is ppo.actor else "critic"],
-                             start)
+        ppo.actor.forward_step(obs, None, states["actor"], start)
+
+    xs = torch.cat([ro.x, ro.x[-1:]])  # the rollout's critic pass covers T + 1 obs
+    starts_all = torch.cat([ro.starts, ro.starts[-1:]])
+
+    @torch.no_grad()
+    def critic_pass():
+        rollout.critic_pass(ppo.critic, xs, None, starts_all, states["critic"])
 
     parts = {  # (function, steps it covers)
         "update": (lambda: ppo.update(ro), cfg.ppo_passes),
@@ -142,6 +149,7 @@ def breakdown_ours(lam: float, seed: int = 0, warmup_epochs: int = 8,
         "rollout": (lambda: ppo.worker.collect(cfg.rollout_len, ppo.generator, 1.0,
                                                cfg.gamma, cfg.gae_lambda), cfg.rollout_len),
         "forward_step": (lambda: [forward_step() for _ in range(50)], 50),
+        "critic_pass": (critic_pass, cfg.rollout_len),
         "env": (lambda: [env.step(acts) for _ in range(50)], 50),
     }
     ppo.actor.train()
@@ -217,8 +225,9 @@ def main() -> None:
               f"{b['update']:.0f} = LSTMs fwd+bwd {b['lstms']:.0f} + MLP heads fwd+bwd "
               f"{b['heads']:.0f} + rest {b['rest']:.0f} (loss, clip, Adam, bookkeeping"
               f"{', contractive loss' if lam > 0 else ''}); per env step: "
-              f"{b['rollout']:.0f} = actor + critic forward_step {b['forward_step']:.0f} + "
-              f"env {b['env']:.0f} + rest {b['rollout'] - b['forward_step'] - b['env']:.0f}")
+              f"{b['rollout']:.0f} = actor forward_step {b['forward_step']:.0f} + critic "
+              f"pass {b['critic_pass']:.0f} + env {b['env']:.0f} + rest "
+              f"{b['rollout'] - b['forward_step'] - b['critic_pass'] - b['env']:.0f}")
     if prof_text is not None:
         print(f"\ncProfile of ours (lambda 0.3, {args.profile_steps:,} steps):\n{prof_text}")
 

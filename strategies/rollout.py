@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from strategies.lstm_kernel import RUN_ATTR
 from strategies.networks import LSTMState, RecurrentNet
 
 
@@ -121,10 +122,13 @@ class RolloutWorker:
                 gamma: float, gae_lambda: float) -> Rollout:
         """Run ``t_len`` steps of all envs in eval mode (dropout off) and compute GAE.
 
-        Per step only the two LSTM steps, one add + argmax for the action and the env
+        Per step only the actor's LSTM step, one add + argmax for the action and the env
         step run; the sampling noise is drawn for the whole rollout up front, the per-step
         outputs go into preallocated buffers (numpy views for what the env returns) and
-        log-probabilities, entropy and |z| are computed once over the whole rollout.
+        log-probabilities, entropy and |z| are computed once over the whole rollout. The
+        critic does not act, so its values are computed after the loop, in one sequence
+        pass over all T + 1 observations (:func:`critic_pass`; the same numbers as
+        stepping it, up to float rounding of the head's matmul).
         ``no_grad`` rather than ``inference_mode`` so that the update may feed the
         buffers to autograd without copying them.
         """
@@ -140,7 +144,6 @@ class RolloutWorker:
         actions = torch.empty(t_len, n, dtype=torch.long)
         logits = torch.empty(t_len, n, n_act)
         z_all = torch.empty(t_len, n, self.actor.hidden_size)
-        values = torch.empty(t_len, n)
         starts_np, actions_np = starts.numpy(), actions.numpy()
         rewards_np = np.empty((t_len, n), dtype=np.float32)
         cont_np = np.empty((t_len, n), dtype=np.float32)  # 1 where the episode continues
@@ -150,13 +153,14 @@ class RolloutWorker:
         u = torch.rand(t_len, n, n_act, generator=generator).clamp_(1e-12, 1.0)
         gumbel = u.log_().neg_().log_().neg_()
         a_state0, c_state0 = self.actor_state, self.critic_state
-        a_state, c_state = a_state0, c_state0
+        a_state = a_state0
+        truncations: list[tuple[int, np.ndarray, torch.Tensor, torch.Tensor | None]] = []
         start = self.start.numpy()
         raw_sum = np.zeros(n)
         episode_returns: list[float] = []
         # numpy views of the buffers: a numpy row store is ~1 us, a torch one ~3.
         x_np, logits_np, z_np = x.numpy(), logits.numpy(), z_all.numpy()
-        values_np, gumbel_np = values.numpy(), gumbel.numpy()
+        gumbel_np = gumbel.numpy()
         pos_np = pos.numpy() if pos is not None else None
         for t in range(t_len):
             xt, pt = self.adapter(self.obs)
@@ -166,12 +170,10 @@ class RolloutWorker:
             starts_np[t] = start
             start_t = torch.from_numpy(start)
             lg, z, a_state = self.actor.forward_step(xt, pt, a_state, start_t)
-            v, _, c_state = self.critic.forward_step(xt, pt, c_state, start_t)
             lg_np = lg.numpy()
             logits_np[t] = lg_np
             act = (lg_np + gumbel_np[t]).argmax(1)
             z_np[t] = z.numpy()
-            values_np[t] = v.numpy()[:, 0]
             actions_np[t] = act
             self.obs, reward, term, trunc, info = self.env.step(act)
             reward = np.asarray(reward, dtype=np.float64)
@@ -182,12 +184,9 @@ class RolloutWorker:
             raw_sum += reward
             self.episode_acc += reward
             np.logical_not(done, out=cont_np[t], casting="unsafe")
-            if trunc.any():
-                # Time-limit end: bootstrap from the final observation's value, computed
-                # with the critic state before the reset.
+            if trunc.any():  # time-limit end: bootstrapped from the final obs (below)
                 fx, fp = self.adapter(self.adapter.final_obs(info, done))
-                fv, _, _ = self.critic.forward_step(fx, fp, c_state)
-                next_values[t] = torch.where(torch.from_numpy(trunc), fv[:, 0], 0.0)
+                truncations.append((t, trunc, fx, fp))
             if done.any():
                 episode_returns.extend(self.episode_acc[done].tolist())
                 self.episode_acc[done] = 0.0
@@ -195,17 +194,27 @@ class RolloutWorker:
             # available bars); an LSTM state is reset at either.
             env_start = info.get("episode_start")
             start = done | np.asarray(env_start, dtype=bool) if env_start is not None else done
-        # Bootstrap value of the observation after the last step.
+        # The critic over the T observations and the one after the last step (its value
+        # bootstraps the rollout); its carried state is the one after step T - 1.
         xt, pt = self.adapter(self.obs)
         start_t = torch.from_numpy(start)
-        last_v, _, _ = self.critic.forward_step(xt, pt, c_state, start_t)
+        all_values, hs, cs = critic_pass(
+            self.critic, torch.cat([x, xt[None]]),
+            torch.cat([pos, pt[None]]) if pos is not None else None,
+            torch.cat([starts, start_t[None]]), c_state0)
+        values = all_values[:t_len]
+        for t, trunc, fx, fp in truncations:
+            # The final observation's value, with the critic state before the reset.
+            fv, _, _ = self.critic.forward_step(fx, fp, (hs[t], cs[t]))
+            next_values[t] = torch.where(torch.from_numpy(trunc), fv[:, 0], 0.0)
+        c_state = (hs[t_len - 1].clone(), cs[t_len - 1].clone())
         self.actor_state, self.critic_state, self.start = a_state, c_state, start_t
         log_probs = torch.log_softmax(logits, dim=-1)
         logp = log_probs.gather(-1, actions[..., None])[..., 0]
         entropy = float(-(log_probs.exp() * log_probs).sum(-1).mean())
         rewards, cont = torch.from_numpy(rewards_np), torch.from_numpy(cont_np)
         # next_values: V(s_{t+1}) where the episode continues, set above for truncations.
-        following = torch.cat([values[1:], last_v[:, 0][None]], 0)
+        following = all_values[1:]
         next_values = next_values + following * cont
         advantages = compute_gae(rewards, values, next_values, cont, gamma, gae_lambda)
         return Rollout(
@@ -215,6 +224,33 @@ class RolloutWorker:
             episode_returns=episode_returns, z_abs_mean=float(z_all.abs().mean()),
             entropy=entropy,
         )
+
+
+def critic_pass(critic: RecurrentNet, x: torch.Tensor, pos: torch.Tensor | None,
+                starts: torch.Tensor, state: LSTMState
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The critic (no grad, its current mode) over whole sequences from ``state``.
+
+    Args: x (T, N, F), pos (T, N, P) or None, starts (T, N) bool (state zeroed before step
+    t), state (h, c) each (N, H) before step 0.
+    Returns: values (T, N) and the LSTM states after each step, h and c (T, N, H).
+
+    One fused sequence pass (:func:`strategies.lstm_kernel.lstm_run` keeps the cell
+    states) when the C LSTM is available: ~10x cheaper than T one-step calls; else the
+    one-step loop.
+    """
+    out, z = critic.forward_sequence(x, pos, state, starts)
+    run = getattr(z, RUN_ATTR, None)
+    if run is not None:
+        return out[..., 0], z, run.c
+    values, hs, cs = [], [], []
+    for t in range(x.shape[0]):
+        v, _, state = critic.forward_step(x[t], pos[t] if pos is not None else None, state,
+                                          starts[t])
+        values.append(v[:, 0])
+        hs.append(state[0])
+        cs.append(state[1])
+    return torch.stack(values), torch.stack(hs), torch.stack(cs)
 
 
 def compute_gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor,

@@ -41,6 +41,51 @@ def test_sequence_replay_equals_stepwise_rollout_with_resets():
     torch.testing.assert_close(z_plain, z_ref)
 
 
+def test_rollout_critic_pass_equals_stepping_the_critic_with_truncations():
+    """The rollout computes the critic's values after the env loop in one sequence pass;
+    they, the truncation bootstraps (critic on the final observation from the state before
+    the reset), the advantages and the carried critic state equal stepping the critic."""
+    from tradelab.cartpole import BatchedCartPole, CartPoleConfig
+
+    cfg = PPOConfig(n_envs=4, rollout_len=16, epochs=1, ppo_passes=1, minibatch_envs=4,
+                    gamma=0.98, gae_lambda=0.8, reset_each_epoch=False, seed=0)
+    env = BatchedCartPole(4, CartPoleConfig(max_episode_steps=5), seed=0)
+    ppo = RecurrentPPO(env, cfg, NetConfig.cartpole(), 2, ObsAdapter.box())
+    ppo.train_epoch()  # a carried, non-zero critic state
+    steps, env_step = [], env.step
+
+    def recording_step(actions):
+        out = env_step(actions)
+        steps.append((out[2].copy(), out[3].copy(), out[4].get("final_obs")))
+        return out
+
+    env.step = recording_step
+    ro = ppo.worker.collect(16, ppo.generator, 1.0, cfg.gamma, cfg.gae_lambda)
+    critic, state = ppo.critic, ro.critic_state
+    values, next_v = [], torch.zeros(16, 4)
+    with torch.no_grad():
+        for t in range(16):
+            v, _, state = critic.forward_step(ro.x[t], None, state, ro.starts[t])
+            values.append(v[:, 0])
+            term, trunc, final = steps[t]
+            trunc = trunc & ~term
+            if trunc.any():
+                fv = critic.forward_step(torch.from_numpy(final), None, state)[0][:, 0]
+                next_v[t] = torch.where(torch.from_numpy(trunc), fv, 0.0)
+        last = critic.forward_step(torch.from_numpy(ppo.worker.obs), None, state,
+                                   ppo.worker.start)[0][:, 0]
+    values = torch.stack(values)
+    assert sum(bool((tr & ~te).any()) for te, tr, _ in steps) >= 2  # truncations happened
+    torch.testing.assert_close(ro.values, values, rtol=1e-5, atol=1e-6)
+    for got, want in zip(ppo.worker.critic_state, state, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    cont = torch.from_numpy(np.stack([~(te | tr) for te, tr, _ in steps]).astype(np.float32))
+    following = torch.cat([values[1:], last[None]])
+    adv = compute_gae(ro.rewards, values, next_v + following * cont, cont, cfg.gamma,
+                      cfg.gae_lambda)
+    torch.testing.assert_close(ro.advantages, adv, rtol=1e-5, atol=1e-5)
+
+
 def test_gae_matches_naive_sums():
     rng = np.random.default_rng(0)
     t_len, n, gamma, lam = 9, 3, 0.9, 0.8
@@ -272,18 +317,24 @@ def test_dropout_on_in_update_off_in_rollout(monkeypatch):
     cfg = TrainConfig(ppo=PPOConfig(n_envs=4, minibatch_envs=2, rollout_len=16, ppo_passes=1,
                                     epochs=1), env=EnvSettings(episode_length=16))
     ppo = build_trading_ppo(synthetic_panel("tiny", seed=0), cfg)
-    seen = []
+    seen, phase = [], ["rollout"]  # (phase, network, training) of every forward call
     step = type(ppo.actor).forward_step
     seq = type(ppo.actor).forward_sequence
+    update = ppo.update
     monkeypatch.setattr(type(ppo.actor), "forward_step",
-                        lambda self, *a, **k: seen.append(("step", self.training))
+                        lambda self, *a, **k: seen.append((phase[0], self, self.training))
                         or step(self, *a, **k))
     monkeypatch.setattr(type(ppo.actor), "forward_sequence",
-                        lambda self, *a, **k: seen.append(("seq", self.training))
+                        lambda self, *a, **k: seen.append((phase[0], self, self.training))
                         or seq(self, *a, **k))
+    monkeypatch.setattr(ppo, "update", lambda ro: phase.__setitem__(0, "update")
+                        or update(ro))
     ppo.train_epoch()
-    assert {m for kind, m in seen if kind == "step"} == {False}
-    assert {m for kind, m in seen if kind == "seq"} == {True}
+    modes = {(ph, net is ppo.actor, m) for ph, net, m in seen}
+    # Rollout: both networks in eval mode (the critic's values in one sequence pass);
+    # update: both in train mode.
+    assert modes == {("rollout", True, False), ("rollout", False, False),
+                     ("update", True, True), ("update", False, True)}, modes
     dropouts = [m for m in ppo.actor.modules() if isinstance(m, torch.nn.Dropout)]
     assert [d.p for d in dropouts] == [0.2, 0.2]
     # Train mode really drops (seeded masks, keep rate 0.8, rescaled); eval mode does not.
