@@ -11,6 +11,7 @@ run of ours (lambda 0.3) and with ``--breakdown`` where one gradient step and on
 of ours spend their time (best of interleaved repeats, CPU time, one process).
 
     python benchmarks/cartpole_vs_sb3.py                      # 100,000 steps (~4 min)
+    python benchmarks/cartpole_vs_sb3.py --seeds 0-3          # 4 seeds (~8 min)
     python benchmarks/cartpole_vs_sb3.py --timesteps 20000 --profile
     python benchmarks/cartpole_vs_sb3.py --breakdown --skip-sb3 --timesteps 2560
 """
@@ -165,10 +166,31 @@ def breakdown_ours(lam: float, seed: int = 0, warmup_epochs: int = 8,
     return best
 
 
+def parse_seeds(text: str) -> list[int]:
+    """'0-3' -> [0, 1, 2, 3]; '0,2' -> [0, 2]."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        seeds.extend(range(int(lo), int(hi or lo) + 1))
+    if not seeds:
+        raise SystemExit(f"--seeds {text!r}: no seeds (use e.g. 0-3 or 0,2)")
+    return seeds
+
+
+def _mean_std(values: list[float]) -> str:
+    import statistics
+
+    sd = statistics.pstdev(values) if len(values) > 1 else 0.0
+    return f"{statistics.fmean(values):.1f} +- {sd:.1f}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--timesteps", type=int, default=100_000)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="one seed (see --seeds)")
+    ap.add_argument("--seeds", default=None,
+                    help="several seeds, e.g. 0-3: per-seed rows, then the means (the final "
+                         "scores swing from seed to seed; one seed decides little)")
     ap.add_argument("--noise", action="store_true", help="noisy observations (paper sigmas)")
     ap.add_argument("--no-velocity", action="store_true", help="CartPoleNoVel")
     ap.add_argument("--sequential", action="store_true", help="one process at a time")
@@ -179,47 +201,76 @@ def main() -> None:
     ap.add_argument("--breakdown", action="store_true",
                     help="also time the parts of one gradient step and one env step of ours")
     args = ap.parse_args()
-    common = (args.timesteps, args.seed, args.noise, args.no_velocity)
+    seeds = parse_seeds(args.seeds) if args.seeds else [args.seed]
+    env_args = (args.noise, args.no_velocity)
     print(f"CartPole{' NoVel' if args.no_velocity else ''}{' noisy' if args.noise else ''}"
-          f": {args.timesteps:,} timesteps, seed {args.seed}, one torch thread per process, "
+          f": {args.timesteps:,} timesteps, seed{'s' if len(seeds) > 1 else ''} "
+          f"{', '.join(map(str, seeds))}, one torch thread per process, "
           f"{'sequential' if args.sequential else 'side by side'} on {os.cpu_count()} CPUs",
           flush=True)
     with ProcessPoolExecutor(max_workers=1 if args.sequential else 2,
                              mp_context=get_context("spawn")) as pool:
-        sb3 = None if args.skip_sb3 else pool.submit(run_sb3, *common)
-        ours0 = pool.submit(run_ours, *common, 0.0)
-        ours3 = pool.submit(run_ours, *common, 0.3)
-        prof = (pool.submit(profile_ours, args.profile_steps, args.seed, 0.3, args.top)
+        # Per seed sb3 first, then ours: with 2 workers one runs sb3 while the other runs
+        # ours and then the next seed's sb3, so both cores stay loaded alike.
+        futures = {}
+        for seed in seeds:
+            common = (args.timesteps, seed, *env_args)
+            if not args.skip_sb3:
+                futures[seed, "sb3"] = pool.submit(run_sb3, *common)
+            for lam in (0.0, 0.3):
+                futures[seed, lam] = pool.submit(run_ours, *common, lam)
+        prof = (pool.submit(profile_ours, args.profile_steps, seeds[0], 0.3, args.top)
                 if args.profile else None)
-        parts = ([pool.submit(breakdown_ours, lam, args.seed) for lam in (0.0, 0.3)]
+        parts = ([pool.submit(breakdown_ours, lam, seeds[0]) for lam in (0.0, 0.3)]
                  if args.breakdown else [])
-        r0, r3 = ours0.result(), ours3.result()
-        rs = sb3.result() if sb3 is not None else None
+        res = {k: f.result() for k, f in futures.items()}
         prof_text = prof.result() if prof is not None else None
         parts = [f.result() for f in parts]
 
-    print(f"\n{'trainer':<28}{'wall s':>9}{'steps/s':>10}{'score':>8}{'rollout s':>11}"
-          f"{'update s':>10}")
-    if rs is not None:
-        print(f"{'sb3-contrib RecurrentPPO':<28}{rs['wall_s']:>9.1f}{rs['steps_per_s']:>10.0f}"
-              f"{rs['score']:>8.1f}{'':>11}{'':>10}")
-    for name, r in (("ours lambda 0 (same PPO)", r0), ("ours lambda 0.3 (contractive)", r3)):
-        print(f"{name:<28}{r['train_seconds']:>9.1f}{r['steps_per_s']:>10.0f}"
-              f"{r['final_score']:>8.1f}{r['rollout_seconds']:>11.1f}"
-              f"{r['update_seconds']:>10.1f}")
-    if rs is not None:
-        print(f"\nspeed-up vs sb3-contrib (wall time ratio, target >= 8x): lambda 0 "
-              f"{rs['wall_s'] / r0['train_seconds']:.2f}x, lambda 0.3 "
-              f"{rs['wall_s'] / r3['train_seconds']:.2f}x")
-    for name, r in (("lambda 0", r0), ("lambda 0.3", r3)):
+    names = {"sb3": "sb3-contrib RecurrentPPO", 0.0: "ours lambda 0 (same PPO)",
+             0.3: "ours lambda 0.3 (contractive)"}
+    kinds = [k for k in ("sb3", 0.0, 0.3) if (seeds[0], k) in res]
+
+    def wall(r: dict) -> float:
+        return r["wall_s"] if "wall_s" in r else r["train_seconds"]
+
+    def score(r: dict) -> float:
+        return r["score"] if "score" in r else r["final_score"]
+
+    print(f"\n{'seed':<6}{'trainer':<31}{'wall s':>9}{'steps/s':>10}{'score':>8}"
+          f"{'rollout s':>11}{'update s':>10}{'speed-up':>10}")
+    for seed in seeds:
+        for k in kinds:
+            r = res[seed, k]
+            split = ("" if k == "sb3" else
+                     f"{r['rollout_seconds']:>11.1f}{r['update_seconds']:>10.1f}")
+            ratio = ("" if k == "sb3" or "sb3" not in kinds
+                     else f"{wall(res[seed, 'sb3']) / wall(r):>9.2f}x")
+            print(f"{seed:<6}{names[k]:<31}{wall(r):>9.1f}{r['steps_per_s']:>10.0f}"
+                  f"{score(r):>8.1f}{split or '':>21}{ratio:>10}")
+    if len(seeds) > 1:
+        print(f"\nover seeds {', '.join(map(str, seeds))} (mean +- std):")
+        for k in kinds:
+            walls = [wall(res[s, k]) for s in seeds]
+            print(f"  {names[k]:<31} wall {_mean_std(walls)} s, final score "
+                  f"{_mean_std([score(res[s, k]) for s in seeds])}")
+    if "sb3" in kinds:
+        sb3_total = sum(wall(res[s, "sb3"]) for s in seeds)
+        ratios = {lam: sb3_total / sum(wall(res[s, lam]) for s in seeds) for lam in (0.0, 0.3)}
+        print(f"\nspeed-up vs sb3-contrib (total wall time ratio, target >= 8x): lambda 0 "
+              f"{ratios[0.0]:.2f}x, lambda 0.3 {ratios[0.3]:.2f}x")
+    for lam in (0.0, 0.3):
+        r = res[seeds[0], lam]
         tot = r["train_seconds"]
-        print(f"ours {name}: rollout {100 * r['rollout_seconds'] / tot:.0f}%, update "
+        print(f"ours lambda {lam:g} (seed {seeds[0]}): rollout "
+              f"{100 * r['rollout_seconds'] / tot:.0f}%, update "
               f"{100 * r['update_seconds'] / tot:.0f}% of {tot:.1f} s; "
               f"{1000 * r['update_seconds'] / (r['epochs'] * 20):.2f} ms per gradient step "
               f"({r['epochs']} rollouts x 20 passes)")
-    if rs is not None:
-        print(f"sb3-contrib: {1000 * rs['wall_s'] / (r0['epochs'] * 20):.2f} ms per gradient "
-              "step, rollout included")
+    if "sb3" in kinds:
+        print(f"sb3-contrib (seed {seeds[0]}): "
+              f"{1000 * wall(res[seeds[0], 'sb3']) / (res[seeds[0], 0.0]['epochs'] * 20):.2f}"
+              " ms per gradient step, rollout included")
     for lam, b in zip((0.0, 0.3), parts, strict=False):
         print(f"\nours lambda {lam:g}, per gradient step (us CPU, best of 7): "
               f"{b['update']:.0f} = LSTMs fwd+bwd {b['lstms']:.0f} + MLP heads fwd+bwd "
