@@ -27,6 +27,8 @@ from torch import nn
 from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
 
 from strategies import lstm_kernel
+from strategies.mlp_head import ACTIVATIONS as _FUSED_ACTIVATIONS
+from strategies.mlp_head import fused_head
 
 
 @dataclass(frozen=True)
@@ -130,6 +132,11 @@ class RecurrentNet(nn.Module):
         )
         self.head = nn.Sequential(SeededDropout(config.head_dropout),
                                   nn.Linear(config.mlp_hidden, out_dim))
+        # The fused head's parts (a tuple: not registered again as submodules), or None
+        # where the head has more in it than Linear -> activation -> Linear.
+        act = _FUSED_ACTIVATIONS.get(type(self.mlp[1]))
+        self._fused = (None if self.pos_encoder is not None or act is None else
+                       (self.mlp[0], act, self.mlp[2], self.head[0], self.head[1]))
 
     def set_dropout_rng(self, rng) -> None:
         """Draw this network's dropout masks from ``rng`` (a numpy Generator; None:
@@ -148,6 +155,16 @@ class RecurrentNet(nn.Module):
         return z, z.clone()
 
     def _head(self, z: torch.Tensor, pos: torch.Tensor | None) -> torch.Tensor:
+        """Head output (..., out) for LSTM outputs ``z`` (..., H) and ``pos`` (..., P).
+
+        One fused autograd node (:mod:`strategies.mlp_head`) when the head is just
+        Linear -> activation -> Linear (no position encoder, both dropouts inactive), else
+        the modules."""
+        fused = self._fused
+        if fused is not None:
+            lin1, act, drop1, drop2, lin2 = fused
+            if not ((drop1.training and drop1.p > 0) or (drop2.training and drop2.p > 0)):
+                return fused_head(z, lin1.weight, lin1.bias, lin2.weight, lin2.bias, act)
         if self.pos_encoder is not None:
             if pos is None:
                 raise ValueError("this network needs the position one-hot input")
