@@ -41,6 +41,9 @@ _PRELUDE = r"""
 #define IELEM_f64 int64_t
 #define IS32_f32 1
 #define IS32_f64 0
+/* fast_expf clamps its argument itself; libm's exp needs the clamp (fast-math: no inf) */
+#define SIGM_f32(x) (1.0f / (1.0f + fast_expf(-(x))))
+#define SIGM_f64(x) (1 / (1 + exp(-CLAMP_f64(x))))
 typedef float v16f_t __attribute__((vector_size(64)));
 typedef int v16i_t __attribute__((vector_size(64)));
 #define SW16(a, b, lo, hi) do { v16f_t p_ = a, q_ = b; a = __builtin_shuffle(p_, q_, lo); \
@@ -328,10 +331,10 @@ void lstm_fwd_SFX(long T, long B, long H, long F, const real_t* restrict x,
       real_t* zz = z + tb * H;
       #pragma omp simd
       for (long h = 0; h < H; h++) {
-        real_t i = 1 / (1 + EXP(-CLAMP(a[h])));
-        real_t f = 1 / (1 + EXP(-CLAMP(a[H + h])));
+        real_t i = SIGM_SFX(a[h]);
+        real_t f = SIGM_SFX(a[H + h]);
         real_t g = TANH(a[2 * H + h]);
-        real_t o = 1 / (1 + EXP(-CLAMP(a[3 * H + h])));
+        real_t o = SIGM_SFX(a[3 * H + h]);
         real_t cn = f * (kp * cs[h]) + i * g;
         real_t th = TANH(cn);
         cc[h] = cn;
@@ -462,9 +465,10 @@ PREP_ATTR = "_tradelab_lstm_prepared"
 
 def _params(lstm: nn.LSTM) -> tuple[torch.Tensor, ...]:
     """(w_ih, w_hh, b_ih, b_hh) of ``lstm``; the biases None without bias."""
+    d = lstm._parameters  # nn.Module.__getattr__ costs ~0.4 us per name
     if lstm.bias:
-        return lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0
-    return lstm.weight_ih_l0, lstm.weight_hh_l0, None, None
+        return d["weight_ih_l0"], d["weight_hh_l0"], d["bias_ih_l0"], d["bias_hh_l0"]
+    return d["weight_ih_l0"], d["weight_hh_l0"], None, None
 
 
 def _prepared(lstm: nn.LSTM, params: tuple, dtype: torch.dtype, force: bool
@@ -640,12 +644,10 @@ def lstm_run(lstm: nn.LSTM, x: torch.Tensor, state: tuple[torch.Tensor, torch.Te
     h0, c0 = state
     resets = (starts if starts.dtype == torch.bool and starts.is_contiguous()
               else starts.to(torch.bool).contiguous())  # C reads one byte per step and env
-    if lstm.bias:
-        b_ih, b_hh = lstm.bias_ih_l0, lstm.bias_hh_l0
-    else:
+    w_ih, w_hh, b_ih, b_hh = _params(lstm)
+    if b_ih is None:
         b_ih = b_hh = torch.zeros(4 * lstm.hidden_size, dtype=x.dtype)
-    z, act, c, tc = _FusedLSTM.apply(x, h0, c0, resets, lstm, lstm.weight_ih_l0,
-                                     lstm.weight_hh_l0, b_ih, b_hh)
+    z, act, c, tc = _FusedLSTM.apply(x, h0, c0, resets, lstm, w_ih, w_hh, b_ih, b_hh)
     setattr(z, RUN_ATTR, LSTMRun(act, c, tc, resets, lstm, x, state, starts))
     return z
 

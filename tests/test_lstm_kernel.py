@@ -140,6 +140,92 @@ def test_forward_step_without_grad_matches_nn_lstm_and_follows_weight_updates():
                 p.add_(0.1)
 
 
+def _step_ref(lstm: nn.LSTM, x, state, start):
+    """nn.LSTM one step from (h, c) zeroed where ``start``."""
+    keep = (~start).to(x.dtype)[:, None]
+    with torch.no_grad():
+        _, (h, c) = lstm(x[None], ((state[0] * keep)[None], (state[1] * keep)[None]))
+    return h[0], c[0]
+
+
+def _assert_step_matches(lstm, x, state, start):
+    with torch.no_grad():
+        h, c = lstm_kernel.lstm_step(lstm, x, state, start)
+    h_r, c_r = _step_ref(lstm, x, state, start)
+    torch.testing.assert_close(h, h_r, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(c, c_r, rtol=1e-5, atol=1e-6)
+    return h, c
+
+
+@pytest.mark.parametrize("f,hidden", [(4, 64), (3, 32), (5, 17)])
+def test_step_cache_follows_every_kind_of_weight_change(f, hidden):
+    """The rollout step keeps the transposed weights between calls: each way the trainer
+    (or a user) changes them must show in the next step; unchanged weights reuse them."""
+    from strategies.ppo import FlatParameters
+
+    torch.manual_seed(hidden)
+    lstm = nn.LSTM(f, hidden)
+    x, start = torch.randn(6, f), torch.tensor([True, False, False, True, False, False])
+    state = (torch.randn(6, hidden), torch.randn(6, hidden))
+    h0, _ = _assert_step_matches(lstm, x, state, start)
+    held = lstm.__dict__[lstm_kernel.PREP_ATTR][1]
+    h1, _ = _assert_step_matches(lstm, x, state, start)  # cached: same buffer, same bits
+    assert lstm.__dict__[lstm_kernel.PREP_ATTR][1] is held and torch.equal(h0, h1)
+    opt = torch.optim.SGD(lstm.parameters(), lr=0.5)  # an optimizer step (in place)
+    lstm(x[None])[0].square().sum().backward()
+    opt.step()
+    h2, _ = _assert_step_matches(lstm, x, state, start)
+    assert not torch.equal(h1, h2)
+    other = nn.LSTM(f, hidden)
+    lstm.load_state_dict(other.state_dict())  # copy_ under no_grad
+    _assert_step_matches(lstm, x, state, start)
+    with torch.no_grad():  # one weight replaced by another tensor (new storage)
+        lstm.weight_hh_l0.data = torch.randn(4 * hidden, hidden) * 0.3
+    _assert_step_matches(lstm, x, state, start)
+    flat = FlatParameters(list(lstm.parameters()))  # the trainer's layout: new storage
+    _assert_step_matches(lstm, x, state, start)
+    with torch.no_grad():  # the fused optimizer updates the flat buffer in place ...
+        flat.param.mul_(0.9)
+    flat.stepped()  # ... and the trainer bumps the parameters' versions after each step
+    _assert_step_matches(lstm, x, state, start)
+    lstm_kernel.lstm_run(lstm, x[None], state, start[None])  # the update path prepares too
+    with torch.no_grad():
+        for p in lstm.parameters():
+            p.add_(0.05)
+    _assert_step_matches(lstm, x, state, start)
+
+
+def test_step_without_start_and_float64():
+    torch.manual_seed(8)
+    lstm = nn.LSTM(3, 12).double()
+    x = torch.randn(4, 3, dtype=torch.float64)
+    state = (torch.randn(4, 12, dtype=torch.float64), torch.randn(4, 12, dtype=torch.float64))
+    with torch.no_grad():
+        h, c = lstm_kernel.lstm_step(lstm, x, state, None)
+    h_r, c_r = _step_ref(lstm, x, state, torch.zeros(4, dtype=torch.bool))
+    torch.testing.assert_close(h, h_r, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(c, c_r, rtol=1e-10, atol=1e-12)
+
+
+def test_weight_gradients_accumulate_into_existing_grads():
+    """Backward adds into the .grad views of one flat buffer (the trainer's layout) the
+    same numbers nn.LSTM gives, and leaves the state gradients alone when not needed."""
+    from strategies.ppo import FlatParameters
+
+    lstm, x, h0, c0, starts = _case(9, torch.float32, 32, 8, 4, 64, p_reset=0.1)
+    x, h0, c0 = x.detach(), h0.detach(), c0.detach()
+    flat = FlatParameters(list(lstm.parameters()))
+    w = torch.randn(32, 8, 64)
+    flat.grad.fill_(0.25)
+    (lstm_kernel.lstm_run(lstm, x, (h0, c0), starts) * w).sum().backward()
+    got = flat.grad.clone()
+    flat.grad.fill_(0.25)
+    (_stepwise(lstm, x, h0, c0, starts) * w).sum().backward()
+    torch.testing.assert_close(got, flat.grad, rtol=2e-5, atol=2e-5)
+    assert all(p.grad.data_ptr() == v.data_ptr()
+               for p, v in zip(flat.params, flat._grad_views, strict=True))
+
+
 def test_without_a_compiler_it_warns_and_falls_back(monkeypatch, tmp_path, caplog):
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
     monkeypatch.setenv("PATH", str(tmp_path))  # no gcc, no cc
