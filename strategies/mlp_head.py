@@ -272,55 +272,57 @@ def _ptr(t: torch.Tensor | None) -> int | None:
     return None if t is None else t.data_ptr()
 
 
-def _c_forward(z2: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor,
-               b2: torch.Tensor, act: str, keep: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """(y (N, A), keep (N, M) or None) for contiguous rows ``z2`` (N, H) and contiguous
-    weights; ``keep``: also return what the backward needs."""
-    n, hid = z2.shape
-    m, a = w1.shape[0], w2.shape[0]
-    kept = z2.new_empty(n, m) if keep else None
-    y = z2.new_empty(n, a)
-    if _fns()[("head_fwd", z2.dtype)](n, hid, m, a, _ACT_CODE[act], z2.data_ptr(),
-                                      w1.data_ptr(), b1.data_ptr(), w2.data_ptr(),
-                                      b2.data_ptr(), _ptr(kept), y.data_ptr()):
+def _c_forward(fn, z: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor,
+               b2: torch.Tensor, code: int, keep: bool
+               ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(y (..., A), keep (N, M) or None) for contiguous ``z`` (..., H), N = its rows, and
+    contiguous weights; ``keep``: also return what the backward needs. Outputs are
+    allocated in their final shapes (no view ops: they cost as much as the small call)."""
+    shape = z.shape
+    hid, m, a = shape[-1], w1.shape[0], w2.shape[0]
+    n = z.numel() // hid if hid else 0
+    kept = z.new_empty(n, m) if keep else None
+    y = z.new_empty(*shape[:-1], a)
+    if fn(n, hid, m, a, code, z.data_ptr(), w1.data_ptr(), b1.data_ptr(), w2.data_ptr(),
+          b2.data_ptr(), _ptr(kept), y.data_ptr()):
         raise MemoryError("mlp_head: C forward could not allocate its scratch")
     return y, kept
 
 
 class FusedHead(torch.autograd.Function):
     """``act(z @ w1.T + b1) @ w2.T + b2`` over rows of ``z`` (..., H), C forward and
-    backward (see the module docstring). Inputs must be contiguous (parameters are)."""
+    backward (see the module docstring). Inputs must be contiguous CPU float32/float64
+    tensors of one dtype (what :func:`fused_head` checks)."""
 
     @staticmethod
     def forward(ctx, z: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor,
                 b2: torch.Tensor, act: str) -> torch.Tensor:
-        z2 = z.reshape(-1, z.shape[-1])
-        y, keep = _c_forward(z2, w1, b1, w2, b2, act, True)
-        ctx.act, ctx.z_shape = act, z.shape
-        ctx.save_for_backward(z2, w1, w2, keep)
-        return y.view(*z.shape[:-1], w2.shape[0])
+        fns = _fns()
+        y, keep = _c_forward(fns[("head_fwd", z.dtype)], z, w1, b1, w2, b2, _ACT_CODE[act],
+                             True)
+        ctx.code, ctx.bwd = _ACT_CODE[act], fns[("head_bwd", z.dtype)]
+        ctx.save_for_backward(z, w1, w2, keep)
+        return y
 
     @staticmethod
     @once_differentiable
     def backward(ctx, gy: torch.Tensor):
-        z2, w1, w2, keep = ctx.saved_tensors
+        z, w1, w2, keep = ctx.saved_tensors
         need_z, need_w1, need_b1, need_w2, need_b2, _ = ctx.needs_input_grad
-        n, hid = z2.shape
-        m, a = w1.shape[0], w2.shape[0]
-        gy = gy.reshape(n, a).contiguous()
-        new = z2.new_empty
-        gz = new(n, hid) if need_z else None
+        (n, m), hid, a = keep.shape, z.shape[-1], w2.shape[0]
+        gy = gy.contiguous()
+        new = z.new_empty
+        gz = new(z.shape) if need_z else None
         gw1 = new(m, hid) if need_w1 else None
         gb1 = new(m) if need_b1 else None
         ga = new(n, m) if need_z or need_w1 or need_b1 else None
         gw2 = new(a, m) if need_w2 else None
         gb2 = new(a) if need_b2 else None
-        if _fns()[("head_bwd", z2.dtype)](
-                n, hid, m, a, _ACT_CODE[ctx.act], z2.data_ptr(), w1.data_ptr(),
-                w2.data_ptr(), keep.data_ptr(), gy.data_ptr(), _ptr(ga), _ptr(gw2),
-                _ptr(gb2), _ptr(gw1), _ptr(gb1), _ptr(gz)):
+        if ctx.bwd(n, hid, m, a, ctx.code, z.data_ptr(), w1.data_ptr(), w2.data_ptr(),
+                   keep.data_ptr(), gy.data_ptr(), _ptr(ga), _ptr(gw2), _ptr(gb2), _ptr(gw1),
+                   _ptr(gb1), _ptr(gz)):
             raise MemoryError("mlp_head: C backward could not allocate its scratch")
-        return (None if gz is None else gz.view(ctx.z_shape)), gw1, gb1, gw2, gb2, None
+        return gz, gw1, gb1, gw2, gb2, None
 
 
 _TORCH_ACT = {"relu": torch.relu_, "tanh": torch.tanh_, "silu": torch.nn.functional.silu}
@@ -337,12 +339,18 @@ def eager_head(z: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Te
 def fused_head(z: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor,
                b2: torch.Tensor, act: str) -> torch.Tensor:
     """The head's output (..., A): the C node (:class:`FusedHead`) when a gradient is
-    recorded, the C forward alone when not, :func:`eager_head` where C is unavailable."""
-    if not available(z):
+    recorded, the C forward alone when not, :func:`eager_head` where C is unavailable
+    (no compiler, not a CPU float32/float64 tensor, mixed dtypes)."""
+    fns = _fns()
+    fwd = fns.get(("head_fwd", z.dtype)) if fns is not None and z.is_cpu else None
+    if fwd is None or not (w1.dtype == b1.dtype == w2.dtype == b2.dtype == z.dtype):
         return eager_head(z, w1, b1, w2, b2, act)
-    z, w1, b1, w2, b2 = (t.contiguous() for t in (z, w1, b1, w2, b2))
+    if not z.is_contiguous():
+        z = z.contiguous()
+    if not (w1.is_contiguous() and b1.is_contiguous() and w2.is_contiguous()
+            and b2.is_contiguous()):
+        w1, b1, w2, b2 = w1.contiguous(), b1.contiguous(), w2.contiguous(), b2.contiguous()
     if torch.is_grad_enabled() and (z.requires_grad or w1.requires_grad or b1.requires_grad
                                     or w2.requires_grad or b2.requires_grad):
         return FusedHead.apply(z, w1, b1, w2, b2, act)
-    y, _ = _c_forward(z.view(-1, z.shape[-1]), w1, b1, w2, b2, act, False)
-    return y.view(*z.shape[:-1], w2.shape[0])
+    return _c_forward(fwd, z, w1, b1, w2, b2, _ACT_CODE[act], False)[0]
