@@ -493,19 +493,24 @@ def _prepared(lstm: nn.LSTM, params: tuple, dtype: torch.dtype, force: bool
     return buf, True
 
 
-def _forward(lstm: nn.LSTM, x: torch.Tensor, starts: torch.Tensor, h0: torch.Tensor,
-             c0: torch.Tensor, force: bool) -> tuple[torch.Tensor, int]:
-    """The C forward pass into one new buffer: inp (T*B, F+H+1), act (T, B, 4H), c,
-    tanh(c), z (T, B, H) one after the other; returns it and the offset (elements) of c
-    (see :func:`_views`). ``x``, ``starts`` (bool), ``h0``, ``c0`` contiguous; ``force``:
-    prepare the weights even when the cached layout looks current."""
-    t_len, b, n_in = x.shape
-    hidden = lstm.hidden_size
+def _forward(lstm: nn.LSTM, t_len: int, b: int, x: torch.Tensor, starts: torch.Tensor,
+             h0: torch.Tensor, c0: torch.Tensor, force: bool) -> tuple[torch.Tensor, int]:
+    """The C forward pass over ``t_len`` steps of ``b`` envs into one new buffer: inp
+    (T*B, F+H+1), act (T, B, 4H), c, tanh(c), z (T, B, H) one after the other; returns it
+    and the offset (elements) of c. ``x`` (T*B*F elements), ``starts`` (bool, T*B), ``h0``,
+    ``c0`` (B*H) contiguous; ``force``: prepare the weights even when the cached layout
+    looks current."""
+    hidden, n_in = lstm.hidden_size, lstm.input_size
     params = _params(lstm)
     w_ih = params[0]
     if w_ih.dtype != x.dtype or h0.dtype != x.dtype or c0.dtype != x.dtype:
         raise TypeError(f"fused LSTM: input {x.dtype}, state {h0.dtype}/{c0.dtype} and "
                         f"weights {w_ih.dtype} must have one dtype")
+    if (x.numel() != t_len * b * n_in or starts.numel() != t_len * b
+            or h0.numel() != b * hidden or c0.numel() != b * hidden):  # C trusts the sizes
+        raise ValueError(f"fused LSTM: x {tuple(x.shape)}, starts {tuple(starts.shape)}, "
+                         f"state {tuple(h0.shape)}/{tuple(c0.shape)} for T {t_len}, B {b}, "
+                         f"F {n_in}, H {hidden}")
     if not all(p is None or p.is_contiguous() for p in params):
         raise ValueError("fused LSTM: the parameters must be contiguous")
     prep, prepare = _prepared(lstm, params, x.dtype, force)
@@ -543,11 +548,12 @@ class _FusedLSTM(torch.autograd.Function):
     def forward(ctx, x, h0, c0, starts, lstm, w_ih, w_hh, b_ih, b_hh):
         t_len, b, _ = x.shape
         hidden = lstm.hidden_size
-        buf, o_c = _forward(lstm, x.contiguous(), starts, h0.contiguous(), c0.contiguous(),
-                            force=True)
-        n = t_len * b * hidden
-        act = _view(buf, o_c - 4 * n, t_len, b, 4 * hidden)
-        c, tc, z = (_view(buf, o_c + k * n, t_len, b, hidden) for k in range(3))
+        buf, o_c = _forward(lstm, t_len, b, x.contiguous(), starts, h0.contiguous(),
+                            c0.contiguous(), force=True)
+        n, shape, stride = t_len * b * hidden, (t_len, b, hidden), (b * hidden, hidden, 1)
+        act = buf.as_strided((t_len, b, 4 * hidden), (4 * b * hidden, 4 * hidden, 1),
+                             o_c - 4 * n)
+        c, tc, z = (buf.as_strided(shape, stride, o_c + k * n) for k in range(3))
         ctx.save_for_backward(act, c, c0, w_hh)
         # Not autograd outputs (no reference cycle): the buffer (inp is read from it in the
         # backward), tanh(c) (non-differentiable), the resets.
@@ -664,6 +670,7 @@ def lstm_step(lstm: nn.LSTM, x: torch.Tensor, state: tuple[torch.Tensor, torch.T
     elif start.dtype != torch.bool:
         start = start.to(torch.bool)
     b, hidden = x.shape[0], lstm.hidden_size
-    buf, o_c = _forward(lstm, x.contiguous()[None], start.contiguous()[None],
+    buf, o_c = _forward(lstm, 1, b, x.contiguous(), start.contiguous(),
                         state[0].contiguous(), state[1].contiguous(), force=False)
-    return _view(buf, o_c + 2 * b * hidden, b, hidden), _view(buf, o_c, b, hidden)
+    return (buf.as_strided((b, hidden), (hidden, 1), o_c + 2 * b * hidden),
+            buf.as_strided((b, hidden), (hidden, 1), o_c))
