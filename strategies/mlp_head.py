@@ -47,9 +47,10 @@ typedef real_t vec_SFX __attribute__((vector_size(64)));
 /* out[r, 0:N] = bias[0:N] (0 if NULL) + sum_k A[r*sai + k*sak] B[k*ldb + 0:N], r < R.
    Blocks of 4 rows x 4 vectors: 16 register accumulators, each B vector loaded once per k
    and used 4 times. */
-static inline void gemm_SFX(long R, long N, long K, const real_t* restrict A, long sai,
-                            long sak, const real_t* restrict B, long ldb,
-                            const real_t* restrict bias, real_t* restrict out, long ldo) {
+static inline __attribute__((always_inline)) void gemm_SFX(
+    long R, long N, long K, const real_t* restrict A, long sai, long sak,
+    const real_t* restrict B, long ldb, const real_t* restrict bias, real_t* restrict out,
+    long ldo) {
   const long V = 64 / sizeof(real_t);
   long r = 0;
   for (; r + 4 <= R; r += 4) {
@@ -121,10 +122,10 @@ static inline void act_row_SFX(long M, long act, real_t* restrict p) {
 /* Forward of rows z (N,H): y (N,A) = act(z @ w1^T + b1) @ w2^T + b2. keep (N,M), unless
    NULL (no backward to come), gets act(.) (relu, tanh) or the pre-activation (silu, whose
    derivative needs it). Returns nonzero when out of memory (nothing written). */
-int head_fwd_SFX(long N, long H, long M, long A, long act, const real_t* restrict z,
-                 const real_t* restrict w1, const real_t* restrict b1,
-                 const real_t* restrict w2, const real_t* restrict b2,
-                 real_t* restrict keep, real_t* restrict y) {
+static inline __attribute__((always_inline)) int head_fwd_impl_SFX(
+    long N, long H, long M, long A, long act, const real_t* restrict z,
+    const real_t* restrict w1, const real_t* restrict b1, const real_t* restrict w2,
+    const real_t* restrict b2, real_t* restrict keep, real_t* restrict y) {
   /* w1 transposed (the product's B operand) and room for a block of rows + one row. */
   real_t* w1t = malloc(sizeof(real_t) * (H * M + 5 * M));
   if (!w1t) return 1;
@@ -159,11 +160,11 @@ int head_fwd_SFX(long N, long H, long M, long A, long act, const real_t* restric
    when NULL) gw2 (A,M), gb2 (A), gw1 (M,H), gb1 (M), gz (N,H); ga (N,M) scratch =
    dL/d(pre-activation), needed (and written) when any of gw1, gb1, gz is. Returns nonzero
    when out of memory (nothing written). */
-int head_bwd_SFX(long N, long H, long M, long A, long act, const real_t* restrict z,
-                  const real_t* restrict w1, const real_t* restrict w2,
-                  const real_t* restrict keep, const real_t* restrict gy,
-                  real_t* restrict ga, real_t* restrict gw2, real_t* restrict gb2,
-                  real_t* restrict gw1, real_t* restrict gb1, real_t* restrict gz) {
+static inline __attribute__((always_inline)) int head_bwd_impl_SFX(
+    long N, long H, long M, long A, long act, const real_t* restrict z,
+    const real_t* restrict w1, const real_t* restrict w2, const real_t* restrict keep,
+    const real_t* restrict gy, real_t* restrict ga, real_t* restrict gw2,
+    real_t* restrict gb2, real_t* restrict gw1, real_t* restrict gb1, real_t* restrict gz) {
   int inner = gw1 || gb1 || gz;
   real_t* sg = 0;  /* silu: per row the sigmoid and the output of the pre-activation */
   real_t* hs = 0;
@@ -220,6 +221,34 @@ int head_bwd_SFX(long N, long H, long M, long A, long act, const real_t* restric
   if (gz) gemm_SFX(N, H, M, ga, M, 1, w1, H, 0, gz, H);
   free(sg);
   return 0;
+}
+
+/* The exported entry points: compile-time copies for the CartPole head (64 -> 64 -> 2 or
+   1), where gcc unrolls the per-row loops, else the run-time sizes. */
+int head_fwd_SFX(long N, long H, long M, long A, long act, const real_t* restrict z,
+                 const real_t* restrict w1, const real_t* restrict b1,
+                 const real_t* restrict w2, const real_t* restrict b2,
+                 real_t* restrict keep, real_t* restrict y) {
+  if (H == 64 && M == 64 && A == 2)
+    return head_fwd_impl_SFX(N, 64, 64, 2, act, z, w1, b1, w2, b2, keep, y);
+  if (H == 64 && M == 64 && A == 1)
+    return head_fwd_impl_SFX(N, 64, 64, 1, act, z, w1, b1, w2, b2, keep, y);
+  return head_fwd_impl_SFX(N, H, M, A, act, z, w1, b1, w2, b2, keep, y);
+}
+
+int head_bwd_SFX(long N, long H, long M, long A, long act, const real_t* restrict z,
+                 const real_t* restrict w1, const real_t* restrict w2,
+                 const real_t* restrict keep, const real_t* restrict gy,
+                 real_t* restrict ga, real_t* restrict gw2, real_t* restrict gb2,
+                 real_t* restrict gw1, real_t* restrict gb1, real_t* restrict gz) {
+  if (H == 64 && M == 64 && A == 2)
+    return head_bwd_impl_SFX(N, 64, 64, 2, act, z, w1, w2, keep, gy, ga, gw2, gb2, gw1,
+                             gb1, gz);
+  if (H == 64 && M == 64 && A == 1)
+    return head_bwd_impl_SFX(N, 64, 64, 1, act, z, w1, w2, keep, gy, ga, gw2, gb2, gw1,
+                             gb1, gz);
+  return head_bwd_impl_SFX(N, H, M, A, act, z, w1, w2, keep, gy, ga, gw2, gb2, gw1, gb1,
+                           gz);
 }
 """
 
