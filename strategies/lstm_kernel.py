@@ -6,14 +6,18 @@ Same parameters and numbers as ``nn.LSTM`` (``weight_ih_l0`` (4H, F), ``weight_h
 ``keep[t, b] = 0`` zeroes h and c before step t (an episode start). No packing, no segment
 bookkeeping: every minibatch has the same (T, B) shape whatever its resets.
 
-Forward: the input part of all gate pre-activations is one matmul ``x @ W_ih^T + b`` for
-all steps; the C pass then runs the recurrence (per step a (B, H) @ (H, 4H) product with
-W_hh^T, register-blocked so gcc vectorises it, then the gate nonlinearities), keeping the
-gate activations (T, B, 4H), the cell states c (T, B, H) and the masked previous outputs
-h_{t-1} (T, B, H). Backward: the C pass runs the reverse recurrence (dL/dh_{t-1} =
-W_hh^T dL/dP_t, dL/dc_{t-1} = f_t dL/dc_t, both zeroed at resets) and writes dL/dP
-(T, B, 4H); the weight gradients are then ONE matmul dL/dP^T @ [x, h_{t-1}] and a column
-sum (the bias).
+Forward: the C pass first lays the weights out as wT = [W_ih, W_hh]^T (F+H, 4H) and
+b_ih + b_hh (16 x 16 register-block transposes, ~2 us), then per step one (B, F+H) @
+(F+H, 4H) product of [x_t, h_{t-1}] with wT (rows in fours, 16 vector accumulators, so
+each wT vector read from L2 serves four envs; ~45 GMAC/s, about the FMA peak here) and
+the gate nonlinearities, keeping the gate activations (T, B, 4H), the cell states c and
+tanh(c) (T, B, H) and inp = [x_t, h_{t-1} after the reset, 1] (T*B, F+H+1). Backward: the
+C pass runs the reverse recurrence (dL/dh_{t-1} = W_hh^T dL/dP_t, dL/dc_{t-1} = f_t
+dL/dc_t, both zeroed at resets) and writes dL/dP (T, B, 4H); the weight and bias
+gradients are then ONE matmul inp^T @ dL/dP, which a second C call transposes into the
+parameters' own layout (autograd's accumulation into their ``.grad`` is then a plain
+add). The rollout step (:func:`lstm_step`) keeps wT on the module between calls, keyed
+on the parameters' storage and version counters.
 
 The Function also returns the gate activations and the cell states and accepts gradients
 on them: that is how the contractive loss (:mod:`strategies.contractive`) reuses them
@@ -530,16 +534,6 @@ def _forward(lstm: nn.LSTM, t_len: int, b: int, x: torch.Tensor, starts: torch.T
     return buf, o_c
 
 
-def _view(buf: torch.Tensor, offset: int, *shape: int) -> torch.Tensor:
-    """The contiguous ``shape`` tensor at element ``offset`` of ``buf``: one op (slicing
-    and viewing cost one each, ~2 us apiece on a small tensor)."""
-    stride, s = [], 1
-    for n in reversed(shape):
-        stride.append(s)
-        s *= n
-    return buf.as_strided(shape, stride[::-1], offset)
-
-
 class _FusedLSTM(torch.autograd.Function):
     """(x, h0, c0, starts, weights) -> (z, act, c, tanh(c)); see the module docstring.
     ``lstm`` rides along (not differentiated): the C pass reads its parameters."""
@@ -577,7 +571,7 @@ class _FusedLSTM(torch.autograd.Function):
         p, item = buf.data_ptr(), buf.element_size()
         o_dh = n_tb * g4
         o_g = o_dh + 2 * b * hidden
-        gP = _view(buf, 0, n_tb, g4)
+        gP = buf.as_strided((n_tb, g4), (g4, 1))
         w_hh, c0 = w_hh.contiguous(), c0.contiguous()
         g_z = torch.zeros_like(c) if g_z is None else g_z.contiguous()
         if g_act is not None or g_c is not None:  # the C pass takes both or neither
@@ -596,11 +590,14 @@ class _FusedLSTM(torch.autograd.Function):
         # their .grad with plain adds (into a transposed view: ~15 us more per network).
         gw = torch.mm(ctx.buf.as_strided((width, n_tb), (1, width)), gP)
         getattr(lib, f"lstm_wgrad_{sfx}")(hidden, n_in, gw.data_ptr(), p + o_g * item)
-        g_b = _view(buf, o_g + g4 * (n_in + hidden), g4) if needs[7] or needs[8] else None
+        g_b = (buf.as_strided((g4,), (1,), o_g + g4 * (n_in + hidden)) if needs[7] or needs[8]
+               else None)
         return ((gP @ ctx.w_ih.detach()).view(t_len, b, n_in) if needs[0] else None,
-                _view(buf, o_dh, b, hidden) if needs[1] else None,
-                _view(buf, o_dh + b * hidden, b, hidden) if needs[2] else None, None, None,
-                _view(buf, o_g, g4, n_in), _view(buf, o_g + g4 * n_in, g4, hidden),
+                buf.as_strided((b, hidden), (hidden, 1), o_dh) if needs[1] else None,
+                (buf.as_strided((b, hidden), (hidden, 1), o_dh + b * hidden) if needs[2]
+                 else None), None, None,
+                buf.as_strided((g4, n_in), (n_in, 1), o_g),
+                buf.as_strided((g4, hidden), (hidden, 1), o_g + g4 * n_in),
                 g_b if needs[7] else None, g_b if needs[8] else None)
 
 
