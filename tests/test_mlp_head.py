@@ -209,3 +209,39 @@ def test_same_inputs_same_bits(act):
         runs.append([y.detach(), *torch.autograd.grad((y * w).sum(), [z, *_params(net)])])
     for a, b in zip(*runs, strict=True):
         assert torch.equal(a, b)
+
+
+@needs_c
+def test_non_contiguous_input_and_empty_batch():
+    net = _net("silu", 12, 20, 3, torch.float64, seed=4)
+    base = torch.randn(12, 7, 5, dtype=torch.float64, requires_grad=True)
+    z = base.permute(2, 1, 0)  # (5, 7, 12), not contiguous
+    y = net._head(z, None)
+    w = torch.randn_like(y)
+    inputs = [base, *_params(net)]
+    for a, b in zip(torch.autograd.grad((y * w).sum(), inputs),
+                    torch.autograd.grad((_plain(net, z) * w).sum(), inputs), strict=True):
+        torch.testing.assert_close(a, b, **TOL[torch.float64])
+    empty = torch.zeros(0, 4, 12, dtype=torch.float64, requires_grad=True)
+    y0 = net._head(empty, None)
+    assert y0.shape == (0, 4, 3)
+    grads = torch.autograd.grad(y0.sum(), [empty, *_params(net)], allow_unused=True)
+    assert grads[0].shape == empty.shape
+    assert all(torch.count_nonzero(g) == 0 for g in grads)
+
+
+def test_state_dict_and_copies_unchanged_by_the_fused_parts():
+    import copy
+
+    net = RecurrentNet(NetConfig.cartpole(4), 2)
+    assert sorted(net.state_dict()) == sorted(
+        ["lstm.weight_ih_l0", "lstm.weight_hh_l0", "lstm.bias_ih_l0", "lstm.bias_hh_l0",
+         "mlp.0.weight", "mlp.0.bias", "head.1.weight", "head.1.bias"])
+    twin = copy.deepcopy(net)
+    assert twin._fused[0] is twin.mlp[0] and twin._fused[4] is twin.head[1]
+    z = torch.randn(3, 64)
+    before = net._head(z, None).detach()
+    with torch.no_grad():
+        twin.head[1].bias.add_(1.0)
+    torch.testing.assert_close(twin._head(z, None).detach(), before + 1.0)
+    assert torch.equal(net._head(z, None).detach(), before)
