@@ -48,6 +48,8 @@ _PRELUDE = r"""
 /* fast_expf clamps its argument itself; libm's exp needs the clamp (fast-math: no inf) */
 #define SIGM_f32(x) (1.0f / (1.0f + fast_expf(-(x))))
 #define SIGM_f64(x) (1 / (1 + exp(-CLAMP_f64(x))))
+#define FMA_f32 __builtin_fmaf
+#define FMA_f64 __builtin_fma
 typedef float v16f_t __attribute__((vector_size(64)));
 typedef int v16i_t __attribute__((vector_size(64)));
 #define SW16(a, b, lo, hi) do { v16f_t p_ = a, q_ = b; a = __builtin_shuffle(p_, q_, lo); \
@@ -325,9 +327,21 @@ void lstm_fwd_SFX(long T, long B, long H, long F, const real_t* restrict x,
       for (long k = 0; k < G; k++) a[k] = bs[k];
     }
     gemm_SFX(B, F + H, G, inp + t * B * L, L, wT, act + t * B * G, 0);
+    /* The nonlinearities in two passes: first each gate alone over all envs (short,
+       independent chains), then the cell; one pass per element kept too few elements in
+       flight for the out-of-order window (its chain: exp, sigmoid, c, exp, tanh). */
+    for (long b = 0; b < B; b++) {
+      real_t* a = act + (t * B + b) * G;
+      #pragma omp simd
+      for (long k = 0; k < 2 * H; k++) a[k] = SIGM_SFX(a[k]);
+      #pragma omp simd
+      for (long k = 2 * H; k < 3 * H; k++) a[k] = TANH(a[k]);
+      #pragma omp simd
+      for (long k = 3 * H; k < G; k++) a[k] = SIGM_SFX(a[k]);
+    }
     for (long b = 0; b < B; b++) {
       long tb = t * B + b;
-      real_t* a = act + tb * G;
+      const real_t* a = act + tb * G;
       const real_t* cs = t ? c + (tb - B) * H : c0 + b * H;
       real_t kp = starts[tb] ? 0 : 1;
       real_t* cc = c + tb * H;
@@ -335,16 +349,12 @@ void lstm_fwd_SFX(long T, long B, long H, long F, const real_t* restrict x,
       real_t* zz = z + tb * H;
       #pragma omp simd
       for (long h = 0; h < H; h++) {
-        real_t i = SIGM_SFX(a[h]);
-        real_t f = SIGM_SFX(a[H + h]);
-        real_t g = TANH(a[2 * H + h]);
-        real_t o = SIGM_SFX(a[3 * H + h]);
-        real_t cn = f * (kp * cs[h]) + i * g;
+        real_t i = a[h], f = a[H + h], g = a[2 * H + h], o = a[3 * H + h];
+        real_t cn = FMA_SFX(f, kp * cs[h], i * g);  /* as gcc contracted it before */
         real_t th = TANH(cn);
         cc[h] = cn;
         tt[h] = th;
         zz[h] = o * th;
-        a[h] = i; a[H + h] = f; a[2 * H + h] = g; a[3 * H + h] = o;
       }
     }
   }
