@@ -13,6 +13,10 @@ allocation that puts glibc's allocator in a trainer's steady state (no page faul
     python benchmarks/lstm_kernel_speed.py
     python benchmarks/lstm_kernel_speed.py --against /tmp/old/strategies/lstm_kernel.py
         # also an older copy of the module, measured in the same process, and new/old ratios
+    python benchmarks/lstm_kernel_speed.py --against OLD --trainer
+        # also the CartPole trainer (paper config, lambda 0 and 0.3): RecurrentPPO.update
+        # per gradient step and worker.collect per env step with either module swapped
+        # into strategies.networks, interleaved, best CPU time
 """
 
 from __future__ import annotations
@@ -103,9 +107,53 @@ def _best(fns: dict, repeat: int, inner: int) -> dict:
     return best
 
 
+def _trainer(old: ModuleType, lam: float, rounds: int = 7) -> None:
+    """Print the CartPole trainer's update (per gradient step) and rollout (per env step)
+    CPU times with the current and the ``old`` module, same process, same weights."""
+    from backtests.cartpole import paper_ppo_config
+    from strategies import lstm_kernel, networks
+    from strategies.networks import NetConfig
+    from strategies.ppo import RecurrentPPO
+    from strategies.rollout import ObsAdapter
+    from tradelab.cartpole import BatchedCartPole, CartPoleConfig
+
+    cfg = paper_ppo_config(lam, 0, 8 * 256)
+    env = BatchedCartPole(cfg.n_envs, CartPoleConfig(), seed=0)
+    ppo = RecurrentPPO(env, cfg, NetConfig.cartpole(4), 2, ObsAdapter.box())
+    for _ in range(8):
+        ppo.train_epoch()
+    ro = ppo.worker.collect(cfg.rollout_len, ppo.generator, 1.0, cfg.gamma, cfg.gae_lambda)
+    p0 = ppo.flat.param.detach().clone()
+    best: dict = {}
+    try:
+        for _ in range(rounds):
+            for tag, mod in (("old", old), ("new", lstm_kernel)):
+                networks.lstm_kernel = mod
+                with torch.no_grad():
+                    ppo.flat.param.copy_(p0)
+                ppo.flat.stepped()
+                for what, fn, steps in (
+                        ("update per gradient step", lambda: ppo.update(ro), cfg.ppo_passes),
+                        ("rollout per env step", lambda: ppo.worker.collect(
+                            cfg.rollout_len, ppo.generator, 1.0, cfg.gamma,
+                            cfg.gae_lambda), cfg.rollout_len)):
+                    c0 = time.process_time()
+                    fn()
+                    us = (time.process_time() - c0) / steps * 1e6
+                    best[(what, tag)] = min(best.get((what, tag), float("inf")), us)
+    finally:
+        networks.lstm_kernel = lstm_kernel
+    for what in ("update per gradient step", "rollout per env step"):
+        o, n = best[(what, "old")], best[(what, "new")]
+        print(f"  CartPole trainer, lambda {lam}, {what}: new {n:.0f} us, old {o:.0f} us "
+              f"CPU, new/old {n / o:.3f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--against", help="path of another lstm_kernel.py to compare with")
+    ap.add_argument("--trainer", action="store_true",
+                    help="with --against: also the CartPole trainer's update and rollout")
     ap.add_argument("--repeat", type=int, default=30)
     ap.add_argument("--inner", type=int, default=20)
     args = ap.parse_args()
@@ -135,6 +183,9 @@ def main() -> None:
             if "old" in mods:
                 line += f"  new/old {best[(k, 'new')][0] / best[(k, 'old')][0]:.2f}"
             print(f"  {k:9s} {line}")
+    if args.trainer and "old" in mods:
+        for lam in (0.0, 0.3):
+            _trainer(mods["old"], lam)
 
 
 if __name__ == "__main__":
