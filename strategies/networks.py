@@ -164,7 +164,13 @@ class RecurrentNet(nn.Module):
         if fused is not None:
             lin1, act, drop1, drop2, lin2 = fused
             if not ((drop1.training and drop1.p > 0) or (drop2.training and drop2.p > 0)):
-                return fused_head(z, lin1.weight, lin1.bias, lin2.weight, lin2.bias, act)
+                # Straight from _parameters: Module.__getattr__ costs ~0.5 us a lookup,
+                # a fifth of the rollout step's C head call (parametrized weights, which
+                # live elsewhere, take the module path).
+                p1, p2 = lin1._parameters, lin2._parameters
+                w1, b1, w2, b2 = p1.get("weight"), p1.get("bias"), p2.get("weight"), p2.get("bias")
+                if w1 is not None and b1 is not None and w2 is not None and b2 is not None:
+                    return fused_head(z, w1, b1, w2, b2, act)
         if self.pos_encoder is not None:
             if pos is None:
                 raise ValueError("this network needs the position one-hot input")

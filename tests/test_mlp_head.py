@@ -245,3 +245,21 @@ def test_state_dict_and_copies_unchanged_by_the_fused_parts():
         twin.head[1].bias.add_(1.0)
     torch.testing.assert_close(twin._head(z, None).detach(), before + 1.0)
     assert torch.equal(net._head(z, None).detach(), before)
+
+
+def test_parametrized_weight_takes_the_module_path(monkeypatch):
+    from torch.nn.utils import parametrize
+
+    class Double(torch.nn.Module):
+        def forward(self, w):
+            return 2 * w
+
+    calls = _count_fused(monkeypatch)
+    net = RecurrentNet(NetConfig.cartpole(4), 2)
+    z = torch.randn(3, 64)
+    plain = net._head(z, None).detach()
+    assert calls[0] == 1
+    parametrize.register_parametrization(net.head[1], "weight", Double())
+    y = net._head(z, None)
+    assert calls[0] == 1  # the module path: the weight is no longer a plain parameter
+    torch.testing.assert_close(y - net.head[1].bias, 2 * (plain - net.head[1].bias))
