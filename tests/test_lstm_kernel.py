@@ -226,6 +226,25 @@ def test_weight_gradients_accumulate_into_existing_grads():
                for p, v in zip(flat.params, flat._grad_views, strict=True))
 
 
+def test_without_bias_and_wrong_sizes():
+    torch.manual_seed(10)
+    lstm = nn.LSTM(3, 16, bias=False).double()
+    x = torch.randn(5, 4, 3, dtype=torch.float64, requires_grad=True)
+    h0, c0 = torch.randn(4, 16, dtype=torch.float64), torch.randn(4, 16, dtype=torch.float64)
+    starts = torch.rand(5, 4) < 0.3
+    z = lstm_kernel.lstm_run(lstm, x, (h0, c0), starts)
+    ref = _stepwise(lstm, x, h0, c0, starts)
+    torch.testing.assert_close(z, ref, rtol=1e-10, atol=1e-12)
+    inputs = [x, *lstm.parameters()]
+    for a, b in zip(torch.autograd.grad(z.sum(), inputs), torch.autograd.grad(ref.sum(), inputs),
+                    strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="fused LSTM"):  # the C pass trusts the sizes
+        lstm_kernel.lstm_run(lstm, x[..., :2], (h0, c0), starts)
+    with pytest.raises(ValueError, match="fused LSTM"):
+        lstm_kernel.lstm_step(lstm, x[0].detach(), (h0[:3], c0[:3]), None)
+
+
 def test_without_a_compiler_it_warns_and_falls_back(monkeypatch, tmp_path, caplog):
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
     monkeypatch.setenv("PATH", str(tmp_path))  # no gcc, no cc
