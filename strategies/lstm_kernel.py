@@ -492,8 +492,10 @@ def _prepared(lstm: nn.LSTM, params: tuple, dtype: torch.dtype, force: bool
 
     The buffer lives on the module; it is current while every parameter has the same
     storage and version counter as when it was written (an optimizer step, ``copy_``,
-    ``load_state_dict``, ``FlatParameters.stepped`` all bump the version). ``force``: the
-    caller rewrites it anyway (the update path, where the weights change every step)."""
+    ``load_state_dict``, ``FlatParameters.stepped`` all bump the version; an in-place
+    change through ``p.data``, which has a version counter of its own, is not seen: make
+    such changes under ``torch.no_grad()`` on ``p`` itself). ``force``: the caller
+    rewrites it anyway (the update path, where the weights change every step)."""
     key = (dtype, *((p.data_ptr(), p._version) for p in params if p is not None))
     held = lstm.__dict__.get(PREP_ATTR)
     if held is not None and held[0] == key and not force:
