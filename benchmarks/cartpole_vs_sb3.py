@@ -126,8 +126,7 @@ def breakdown_ours(lam: float, seed: int = 0, warmup_epochs: int = 8,
     z = torch.randn(cfg.rollout_len, cfg.n_envs, ppo.actor.hidden_size, requires_grad=True)
 
     def heads():
-        (ppo.actor.head(ppo.actor.mlp(z)).sum()
-         + ppo.critic.head(ppo.critic.mlp(z)).sum()).backward()
+        (ppo.actor._head(z, None).sum() + ppo.critic._head(z, None).sum()).backward()
 
     obs = torch.as_tensor(ro.x[0])
     start = torch.zeros(cfg.n_envs, dtype=torch.bool)
