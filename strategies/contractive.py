@@ -640,43 +640,65 @@ class _RunContractive(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, act, c, tc, z, c0, starts, w_ih):
-        lib = _load_kernel()
-        sfx = native.suffix(z.dtype)
-        t_len, b, hidden = z.shape
-        n_in = w_ih.shape[1]
-        act, c, z = act.detach().contiguous(), c.detach().contiguous(), z.detach().contiguous()
-        tc = tc.contiguous()
-        c0 = c0.detach().contiguous()
-        w = w_ih.detach().view(4, hidden, n_in).permute(2, 0, 1).contiguous()  # (F, 4, H)
-        sq = z.new_empty(t_len, b)
-        norms = z.new_empty(t_len, b)
-        getattr(lib, f"run_fwd_{sfx}")(*native.dims(t_len, b, hidden, n_in),
-                                       *map(native.ptr, (act, c, tc, c0, starts, z, w, sq,
-                                                         norms)))
-        ctx.save_for_backward(act, c, tc, z, c0, starts, w, sq, norms)
+        norms, saved = run_norms(act, c, tc, z, c0, starts, w_ih)
+        ctx.save_for_backward(*saved)
         return norms
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_n):
-        act, c, tc, z, c0, starts, w, sq, norms = ctx.saved_tensors
-        lib = _load_kernel()
-        sfx = native.suffix(z.dtype)
-        t_len, b, hidden = z.shape
-        n_in = w.shape[0]
-        grad_n = grad_n.contiguous()
-        g_act = torch.empty_like(act)
-        g_c = torch.empty_like(c)
-        g_z = torch.empty_like(z)
-        g_c0 = torch.empty_like(c0)
-        g_w = torch.zeros_like(w)
-        pend = torch.zeros_like(c0)
-        getattr(lib, f"run_bwd_{sfx}")(
-            *native.dims(t_len, b, hidden, n_in),
-            *map(native.ptr, (act, c, tc, c0, starts, z, w, sq, norms, grad_n, g_act, g_c,
-                              g_z, g_c0, g_w, pend)))
-        return (g_act, g_c, None, g_z, g_c0, None,
-                g_w.permute(1, 2, 0).reshape(4 * hidden, n_in))
+        g_act, g_c, g_z, g_c0, g_w = run_norms_backward(ctx.saved_tensors, grad_n)
+        return g_act, g_c, None, g_z, g_c0, None, g_w
+
+
+def run_kernel_available() -> bool:
+    """Whether :func:`run_norms` can run (the C kernel is built and in use)."""
+    return _stages is _EAGER_STAGES and _load_kernel() is not None
+
+
+def run_norms(act: torch.Tensor, c: torch.Tensor, tc: torch.Tensor, z: torch.Tensor,
+              c0: torch.Tensor, starts: torch.Tensor, w_ih: torch.Tensor
+              ) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+    """The per-step norms (T, B) from a fused-LSTM run's kept tensors (see
+    :class:`_RunContractive`), without autograd; returns them and what
+    :func:`run_norms_backward` needs. Needs :func:`run_kernel_available`."""
+    lib = _load_kernel()
+    sfx = native.suffix(z.dtype)
+    t_len, b, hidden = z.shape
+    n_in = w_ih.shape[1]
+    act, c, z = act.detach().contiguous(), c.detach().contiguous(), z.detach().contiguous()
+    tc = tc.contiguous()
+    c0 = c0.detach().contiguous()
+    w = w_ih.detach().view(4, hidden, n_in).permute(2, 0, 1).contiguous()  # (F, 4, H)
+    sq = z.new_empty(t_len, b)
+    norms = z.new_empty(t_len, b)
+    getattr(lib, f"run_fwd_{sfx}")(*native.dims(t_len, b, hidden, n_in),
+                                   *map(native.ptr, (act, c, tc, c0, starts, z, w, sq,
+                                                     norms)))
+    return norms, (act, c, tc, z, c0, starts, w, sq, norms)
+
+
+def run_norms_backward(saved: tuple[torch.Tensor, ...], grad_n: torch.Tensor
+                       ) -> tuple[torch.Tensor, ...]:
+    """Gradients of :func:`run_norms` for ``grad_n`` (T, B) on the norms: on act
+    (T, B, 4H), c (T, B, H), z (T, B, H), c0 (B, H) and weight_ih (4H, F)."""
+    act, c, tc, z, c0, starts, w, sq, norms = saved
+    lib = _load_kernel()
+    sfx = native.suffix(z.dtype)
+    t_len, b, hidden = z.shape
+    n_in = w.shape[0]
+    grad_n = grad_n.contiguous()
+    g_act = torch.empty_like(act)
+    g_c = torch.empty_like(c)
+    g_z = torch.empty_like(z)
+    g_c0 = torch.empty_like(c0)
+    g_w = torch.zeros_like(w)
+    pend = torch.zeros_like(c0)
+    getattr(lib, f"run_bwd_{sfx}")(
+        *native.dims(t_len, b, hidden, n_in),
+        *map(native.ptr, (act, c, tc, c0, starts, z, w, sq, norms, grad_n, g_act, g_c,
+                          g_z, g_c0, g_w, pend)))
+    return g_act, g_c, g_z, g_c0, g_w.permute(1, 2, 0).reshape(4 * hidden, n_in)
 
 
 def contractive_norms(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor,
@@ -694,8 +716,7 @@ def contractive_norms(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor,
                          "unidirectional, time-major nn.LSTM")
     h0, c0 = state
     run = getattr(z, RUN_ATTR, None)
-    if (run is not None and run.matches(lstm, x, state, starts) and _stages is _EAGER_STAGES
-            and _load_kernel() is not None):
+    if run is not None and run.matches(lstm, x, state, starts) and run_kernel_available():
         # z came from the fused LSTM on these inputs: reuse its gates and cell states.
         return _RunContractive.apply(run.act, run.c, run.tc, z, c0, run.resets,
                                      lstm.weight_ih_l0)

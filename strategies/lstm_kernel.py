@@ -573,35 +573,16 @@ class _FusedLSTM(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, g_z, g_act, g_c, _g_tc):
         act, c, c0, w_hh = ctx.saved_tensors
-        starts, tc, n_in, needs = ctx.starts, ctx.tc, ctx.n_in, ctx.needs_input_grad
+        needs = ctx.needs_input_grad
         t_len, b, g4 = act.shape
         hidden = g4 // 4
-        n_tb, width = t_len * b, n_in + hidden + 1
-        # One allocation: gP (T*B, 4H), dh, dc (B, H), then the weight gradients in the
-        # parameters' layout (4H*F + 4H*H + 4H).
-        buf = act.new_empty(n_tb * g4 + 2 * b * hidden + width * g4)
-        p, item = buf.data_ptr(), buf.element_size()
-        o_dh = n_tb * g4
-        o_g = o_dh + 2 * b * hidden
-        gP = buf.as_strided((n_tb, g4), (g4, 1))
-        w_hh, c0 = w_hh.contiguous(), c0.contiguous()
-        g_z = torch.zeros_like(c) if g_z is None else g_z.contiguous()
+        g_z = torch.zeros_like(c) if g_z is None else g_z
         if g_act is not None or g_c is not None:  # the C pass takes both or neither
-            g_act = torch.zeros_like(act) if g_act is None else g_act.contiguous()
-            g_c = torch.zeros_like(c) if g_c is None else g_c.contiguous()
-        lib, sfx = _lib(), native.suffix(act.dtype)
-        getattr(lib, f"lstm_bwd_{sfx}")(
-            t_len, b, hidden, w_hh.data_ptr(), act.data_ptr(), c.data_ptr(), tc.data_ptr(),
-            c0.data_ptr(), starts.data_ptr(), g_z.data_ptr(),
-            g_act.data_ptr() if g_act is not None else None,
-            g_c.data_ptr() if g_c is not None else None, p, p + o_dh * item,
-            p + (o_dh + b * hidden) * item)
-        # [dL/dW_ih, dL/dW_hh, dL/db]^T (F+H+1, 4H) in one matmul with inp^T (a view of the
-        # forward's buffer); this orientation runs ~30% faster in MKL than gP^T @ inp. The
-        # C pass transposes it into the parameters' layout: autograd then accumulates into
-        # their .grad with plain adds (into a transposed view: ~15 us more per network).
-        gw = torch.mm(ctx.buf.as_strided((width, n_tb), (1, width)), gP)
-        getattr(lib, f"lstm_wgrad_{sfx}")(hidden, n_in, gw.data_ptr(), p + o_g * item)
+            g_act = torch.zeros_like(act) if g_act is None else g_act
+            g_c = torch.zeros_like(c) if g_c is None else g_c
+        buf, gP, o_dh, o_g = _backward(act, c, ctx.tc, c0, w_hh, ctx.starts, ctx.buf,
+                                       ctx.n_in, g_z, g_act, g_c, None)
+        n_in = ctx.n_in
         g_b = (buf.as_strided((g4,), (1,), o_g + g4 * (n_in + hidden)) if needs[7] or needs[8]
                else None)
         return ((gP @ ctx.w_ih.detach()).view(t_len, b, n_in) if needs[0] else None,
@@ -611,6 +592,98 @@ class _FusedLSTM(torch.autograd.Function):
                 buf.as_strided((g4, n_in), (n_in, 1), o_g),
                 buf.as_strided((g4, hidden), (hidden, 1), o_g + g4 * n_in),
                 g_b if needs[7] else None, g_b if needs[8] else None)
+
+
+def _backward(act: torch.Tensor, c: torch.Tensor, tc: torch.Tensor, c0: torch.Tensor,
+              w_hh: torch.Tensor, starts: torch.Tensor, fwd_buf: torch.Tensor, n_in: int,
+              g_z: torch.Tensor, g_act: torch.Tensor | None, g_c: torch.Tensor | None,
+              grad_out: torch.Tensor | None
+              ) -> tuple[torch.Tensor, torch.Tensor, int, int]:
+    """The C reverse pass and the weight gradients of one forward (``fwd_buf`` from
+    :func:`_forward`, ``act``/``c``/``tc`` its views); ``g_z`` (T, B, H) and, both or
+    neither, ``g_act`` (T, B, 4H) and ``g_c`` (T, B, H): the gradients on the outputs.
+
+    Returns (buf, gP, o_dh, o_g): one new buffer holding gP (T*B, 4H) = dL/d(gate
+    pre-activations), dL/dh0 and dL/dc0 (B, H) each from element ``o_dh`` on, and, when
+    ``grad_out`` is None, the weight gradients in the parameters' layout [dL/dW_ih (4H, F),
+    dL/dW_hh (4H, H), dL/db (4H)] from element ``o_g`` on; else they are written into
+    ``grad_out`` (contiguous, those 4H (F + H + 1) elements)."""
+    t_len, b, g4 = act.shape
+    hidden = g4 // 4
+    n_tb, width = t_len * b, n_in + hidden + 1
+    # One allocation: gP (T*B, 4H), dh, dc (B, H), then the weight gradients in the
+    # parameters' layout (4H*F + 4H*H + 4H).
+    buf = act.new_empty(n_tb * g4 + 2 * b * hidden + (width * g4 if grad_out is None else 0))
+    p, item = buf.data_ptr(), buf.element_size()
+    o_dh = n_tb * g4
+    o_g = o_dh + 2 * b * hidden
+    gP = buf.as_strided((n_tb, g4), (g4, 1))
+    w_hh, c0 = w_hh.contiguous(), c0.contiguous()
+    g_z = g_z.contiguous()
+    if g_act is not None:
+        g_act, g_c = g_act.contiguous(), g_c.contiguous()
+    lib, sfx = _lib(), native.suffix(act.dtype)
+    getattr(lib, f"lstm_bwd_{sfx}")(
+        t_len, b, hidden, w_hh.data_ptr(), act.data_ptr(), c.data_ptr(), tc.data_ptr(),
+        c0.data_ptr(), starts.data_ptr(), g_z.data_ptr(),
+        g_act.data_ptr() if g_act is not None else None,
+        g_c.data_ptr() if g_c is not None else None, p, p + o_dh * item,
+        p + (o_dh + b * hidden) * item)
+    # [dL/dW_ih, dL/dW_hh, dL/db]^T (F+H+1, 4H) in one matmul with inp^T (a view of the
+    # forward's buffer); this orientation runs ~30% faster in MKL than gP^T @ inp. The
+    # C pass transposes it into the parameters' layout: autograd then accumulates into
+    # their .grad with plain adds (into a transposed view: ~15 us more per network).
+    gw = torch.mm(fwd_buf.as_strided((width, n_tb), (1, width)), gP)
+    if grad_out is not None:
+        if not grad_out.is_contiguous() or grad_out.numel() != width * g4:
+            raise ValueError(f"fused LSTM: grad_out needs {width * g4} contiguous elements")
+        getattr(lib, f"lstm_wgrad_{sfx}")(hidden, n_in, gw.data_ptr(), grad_out.data_ptr())
+    else:
+        getattr(lib, f"lstm_wgrad_{sfx}")(hidden, n_in, gw.data_ptr(), p + o_g * item)
+    return buf, gP, o_dh, o_g
+
+
+@dataclass
+class Kept:
+    """One forward of :func:`forward_kept`: its buffer and the views the backward and the
+    contractive loss read (``z``, ``c``, ``tc`` (T, B, H), ``act`` (T, B, 4H))."""
+
+    buf: torch.Tensor
+    act: torch.Tensor
+    c: torch.Tensor
+    tc: torch.Tensor
+    z: torch.Tensor
+    c0: torch.Tensor
+    starts: torch.Tensor
+    n_in: int
+
+
+def forward_kept(lstm: nn.LSTM, x: torch.Tensor, starts: torch.Tensor, h0: torch.Tensor,
+                 c0: torch.Tensor) -> Kept:
+    """The update path's forward without autograd (for a caller that runs the backward
+    itself, :func:`backward_into`): x (T, B, F), starts (T, B) bool contiguous, h0/c0
+    (B, H). The same C pass (and numbers) as :func:`lstm_run`."""
+    _check(lstm)
+    t_len, b, n_in = x.shape
+    hidden = lstm.hidden_size
+    c0 = c0.contiguous()
+    buf, o_c = _forward(lstm, t_len, b, x.contiguous(), starts, h0.contiguous(), c0,
+                        force=True)
+    n, shape, stride = t_len * b * hidden, (t_len, b, hidden), (b * hidden, hidden, 1)
+    act = buf.as_strided((t_len, b, 4 * hidden), (4 * b * hidden, 4 * hidden, 1),
+                         o_c - 4 * n)
+    c, tc, z = (buf.as_strided(shape, stride, o_c + k * n) for k in range(3))
+    return Kept(buf, act, c, tc, z, c0, starts, n_in)
+
+
+def backward_into(lstm: nn.LSTM, kept: Kept, g_z: torch.Tensor, g_act: torch.Tensor | None,
+                  g_c: torch.Tensor | None, grad_out: torch.Tensor) -> None:
+    """Gradients of the weights of ``lstm`` from the gradients on one :func:`forward_kept`
+    run's outputs (``g_z`` (T, B, H); ``g_act``, ``g_c`` both or neither), WRITTEN (not
+    added) into ``grad_out``: 4H (F + H + 1) contiguous elements laid out as [dL/dW_ih,
+    dL/dW_hh, dL/db] (db: the gradient of each of the two biases)."""
+    _backward(kept.act, kept.c, kept.tc, kept.c0, _params(lstm)[1], kept.starts, kept.buf,
+              kept.n_in, g_z, g_act, g_c, grad_out)
 
 
 @dataclass

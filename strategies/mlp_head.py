@@ -354,6 +354,32 @@ class FusedHead(torch.autograd.Function):
         return gz, gw1, gb1, gw2, gb2, None
 
 
+def forward_kept(z: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor,
+                 b2: torch.Tensor, act: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """The C forward without autograd, keeping what :func:`backward_into` needs: returns
+    (y (..., A), kept (N, M)). For a caller that runs the backward itself; needs
+    :func:`available` and contiguous tensors of one dtype."""
+    return _c_forward(_fns()[("head_fwd", z.dtype)], z, w1, b1, w2, b2, _ACT_CODE[act],
+                      True)
+
+
+def backward_into(z: torch.Tensor, w1: torch.Tensor, w2: torch.Tensor, kept: torch.Tensor,
+                  gy: torch.Tensor, act: str, gz: torch.Tensor, gw1: torch.Tensor,
+                  gb1: torch.Tensor, gw2: torch.Tensor, gb2: torch.Tensor) -> None:
+    """The C backward of one :func:`forward_kept` call for the output gradient ``gy``
+    (..., A): WRITES dL/dz into ``gz`` (z's shape) and the weight and bias gradients into
+    ``gw1`` (M, H), ``gb1`` (M,), ``gw2`` (A, M), ``gb2`` (A,) (contiguous, e.g. views of
+    a flat gradient buffer)."""
+    (n, m), hid, a = kept.shape, z.shape[-1], w2.shape[0]
+    gy = gy.contiguous()
+    ga = z.new_empty(n, m)
+    if _fns()[("head_bwd", z.dtype)](
+            n, hid, m, a, _ACT_CODE[act], z.data_ptr(), w1.data_ptr(), w2.data_ptr(),
+            kept.data_ptr(), gy.data_ptr(), ga.data_ptr(), gw2.data_ptr(), gb2.data_ptr(),
+            gw1.data_ptr(), gb1.data_ptr(), gz.data_ptr()):
+        raise MemoryError("mlp_head: C backward could not allocate its scratch")
+
+
 _TORCH_ACT = {"relu": torch.relu_, "tanh": torch.tanh_, "silu": torch.nn.functional.silu}
 
 

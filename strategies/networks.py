@@ -154,23 +154,35 @@ class RecurrentNet(nn.Module):
         z = torch.zeros(batch, self.config.lstm_hidden)
         return z, z.clone()
 
+    def fused_head_params(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
+                                         torch.Tensor, str] | None:
+        """(w1, b1, w2, b2, activation name) when the head is, in the current mode, just
+        Linear -> activation -> Linear (no position encoder, both dropouts inactive, plain
+        parameters): what :mod:`strategies.mlp_head` computes; else None."""
+        fused = self._fused
+        if fused is None:
+            return None
+        lin1, act, drop1, drop2, lin2 = fused
+        if (drop1.training and drop1.p > 0) or (drop2.training and drop2.p > 0):
+            return None
+        # Straight from _parameters: Module.__getattr__ costs ~0.5 us a lookup, a fifth of
+        # the rollout step's C head call (parametrized weights, which live elsewhere, take
+        # the module path).
+        p1, p2 = lin1._parameters, lin2._parameters
+        w1, b1, w2, b2 = p1.get("weight"), p1.get("bias"), p2.get("weight"), p2.get("bias")
+        if w1 is None or b1 is None or w2 is None or b2 is None:
+            return None
+        return w1, b1, w2, b2, act
+
     def _head(self, z: torch.Tensor, pos: torch.Tensor | None) -> torch.Tensor:
         """Head output (..., out) for LSTM outputs ``z`` (..., H) and ``pos`` (..., P).
 
         One fused autograd node (:mod:`strategies.mlp_head`) when the head is just
         Linear -> activation -> Linear (no position encoder, both dropouts inactive), else
         the modules."""
-        fused = self._fused
+        fused = self.fused_head_params()
         if fused is not None:
-            lin1, act, drop1, drop2, lin2 = fused
-            if not ((drop1.training and drop1.p > 0) or (drop2.training and drop2.p > 0)):
-                # Straight from _parameters: Module.__getattr__ costs ~0.5 us a lookup,
-                # a fifth of the rollout step's C head call (parametrized weights, which
-                # live elsewhere, take the module path).
-                p1, p2 = lin1._parameters, lin2._parameters
-                w1, b1, w2, b2 = p1.get("weight"), p1.get("bias"), p2.get("weight"), p2.get("bias")
-                if w1 is not None and b1 is not None and w2 is not None and b2 is not None:
-                    return fused_head(z, w1, b1, w2, b2, act)
+            return fused_head(z, *fused)
         if self.pos_encoder is not None:
             if pos is None:
                 raise ValueError("this network needs the position one-hot input")

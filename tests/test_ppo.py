@@ -13,9 +13,9 @@ from strategies.ppo import (
     RecurrentPPO,
     _clip_grad_norm,
     fused_adam_step,
-    ppo_loss_terms,
 )
 from strategies.ppo_config import EnvSettings, PPOConfig, TrainConfig
+from strategies.ppo_loss import ppo_loss_terms
 from strategies.rollout import ObsAdapter, compute_gae
 
 
@@ -120,7 +120,7 @@ def _ppo_loss_autograd(logits, values, actions, logp_old, adv, returns, clip_eps
 @pytest.mark.parametrize("n_act,c2,dtype", [(2, 0.0, torch.float32), (3, 0.02, torch.float32),
                                             (3, 0.5, torch.float64)])
 def test_ppo_loss_value_and_gradient_equal_autograd(n_act, c2, dtype, kernel, monkeypatch):
-    import strategies.ppo as ppo_mod
+    import strategies.ppo_loss as ppo_mod
 
     if kernel == "numpy":
         monkeypatch.setattr(ppo_mod, "_loss_kernel", lambda: None)
