@@ -35,8 +35,9 @@ from strategies.ppo_loss import loss_and_grad
 @dataclass
 class _NetPlan:
     """Where one network's gradients go: ``lstm_grad`` (4H (F + H + 1)) covers the flat
-    gradient of weight_ih, weight_hh and bias_ih in that order, ``b_hh_grad`` the second
-    bias; ``head`` (w1, b1, w2, b2, activation) the head's parameters, ``head_grads`` their
+    gradient of weight_ih, weight_hh and bias_ih in that order (``w_ih_grad``,
+    ``b_ih_grad`` are views of the first and last part), ``b_hh_grad`` the second bias;
+    ``head`` (w1, b1, w2, b2, activation) the head's parameters, ``head_grads`` their
     gradient views."""
 
     net: RecurrentNet
@@ -86,9 +87,10 @@ class DirectGradient:
                  actions: torch.Tensor, logp: torch.Tensor, advantages: torch.Tensor,
                  returns: torch.Tensor, clip_eps: float, c1: float, c2: float
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """Loss (0-d), diagnostics (5,) and the contractive term (0-d; None when lambda
-        is 0) of one minibatch: x (T, B, F), starts (T, B) bool, states (h0, c0) each
-        (B, H), the rest (T, B). The gradient is written into the flat buffer."""
+        """The PPO loss (0-d, without the penalty), diagnostics (5,) and the contractive
+        term (0-d; None when lambda is 0) of one minibatch: x (T, B, F), starts (T, B)
+        bool, states (h0, c0) each (B, H), the rest (T, B). The gradient of
+        ``loss + lam * contractive`` is written into the flat buffer."""
         starts = (starts if starts.dtype == torch.bool and starts.is_contiguous()
                   else starts.to(torch.bool).contiguous())
         a, c = self.actor, self.critic
@@ -103,7 +105,6 @@ class DirectGradient:
             norms, saved = contractive.run_norms(ka.act, ka.c, ka.tc, ka.z, ka.c0, starts,
                                                  a.net.lstm.weight_ih_l0)
             contr = norms.mean()
-            loss = loss + self.lam * contr
             g_act, g_c, g_z_contr, _, g_w = contractive.run_norms_backward(
                 saved, torch.full_like(norms, self.lam / norms.numel()))
         for plan, kept, keep, grad_out, g_act_, g_c_ in (

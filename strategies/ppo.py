@@ -399,15 +399,10 @@ class RecurrentPPO:
         gradient into ``flat.grad``."""
         cfg = self.config
         mb = self._minibatch(ro, idx)
-        loss, stats, contractive = direct(mb.x, mb.starts, mb.actor_state, mb.critic_state,
-                                          mb.actions, mb.logp, mb.advantages, mb.returns,
-                                          cfg.clip_eps, cfg.c1, cfg.c2)
-        if contractive is None:
-            return {"loss": loss, "stats": stats, "contractive": _NAN,
-                    "contractive_ratio": _ZERO}
-        ppo_loss = loss - cfg.lam * contractive
-        return {"loss": loss, "stats": stats, "contractive": contractive,
-                "contractive_ratio": cfg.lam * contractive / ppo_loss.abs().clamp_min(1e-12)}
+        ppo_loss, stats, contractive = direct(
+            mb.x, mb.starts, mb.actor_state, mb.critic_state, mb.actions, mb.logp,
+            mb.advantages, mb.returns, cfg.clip_eps, cfg.c1, cfg.c2)
+        return self._terms(ppo_loss, stats, contractive)
 
     def _minibatch_loss(self, ro: Rollout, idx: torch.Tensor | None
                         ) -> dict[str, torch.Tensor]:
@@ -423,16 +418,21 @@ class RecurrentPPO:
         ppo_loss, stats = ppo_loss_terms(logits, values[..., 0], mb.actions, mb.logp,
                                          mb.advantages, mb.returns, cfg.clip_eps, cfg.c1,
                                          cfg.c2)
-        if cfg.lam > 0:
-            contractive = contractive_loss(self.actor.lstm, mb.x, z, mb.actor_state,
-                                           mb.starts)
-            loss = ppo_loss + cfg.lam * contractive
-            with torch.no_grad():
-                ratio_c = cfg.lam * contractive / ppo_loss.abs().clamp_min(1e-12)
-            contractive = contractive.detach()
-        else:  # baseline PPO: the penalty is not computed (no cost)
-            contractive, ratio_c, loss = _NAN, _ZERO, ppo_loss
-        return {"loss": loss, "stats": stats, "contractive": contractive,
+        contractive = (contractive_loss(self.actor.lstm, mb.x, z, mb.actor_state, mb.starts)
+                       if cfg.lam > 0 else None)  # baseline PPO: not computed (no cost)
+        return self._terms(ppo_loss, stats, contractive)
+
+    def _terms(self, ppo_loss: torch.Tensor, stats: torch.Tensor,
+               contractive: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """The minibatch's loss ``ppo_loss + lam * contractive`` and its diagnostics."""
+        if contractive is None:
+            return {"loss": ppo_loss, "stats": stats, "contractive": _NAN,
+                    "contractive_ratio": _ZERO}
+        lam = self.config.lam
+        loss = ppo_loss + lam * contractive
+        with torch.no_grad():
+            ratio_c = lam * contractive / ppo_loss.abs().clamp_min(1e-12)
+        return {"loss": loss, "stats": stats, "contractive": contractive.detach(),
                 "contractive_ratio": ratio_c}
 
     # ----------------------------------------------------------------- state

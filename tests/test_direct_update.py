@@ -74,6 +74,8 @@ def test_direct_gradient_equals_autograd(dtype, lam, tol):
     ref_loss, ref_stats, ref_contr, want = _autograd(actor, critic, flat, mb, lam, 0.2, 0.5,
                                                      0.01)
     assert bool(torch.isfinite(got).all())
+    if lam > 0:
+        loss = loss + lam * contr
     torch.testing.assert_close(loss, ref_loss, rtol=tol, atol=tol)
     torch.testing.assert_close(stats, ref_stats, rtol=tol, atol=tol)
     if lam > 0:
