@@ -86,9 +86,14 @@ def breakdown_ours(lam: float, seed: int = 0, warmup_epochs: int = 8,
     of CPU time (the best of ``repeat`` rounds, the parts interleaved):
 
     * ``update``: one gradient step of the PPO update (all passes over one rollout / passes);
-    * ``networks``: forward + backward of both networks over the rollout (of the sums of
-      their outputs); ``heads``: the MLP heads' part of it alone, so ``lstms`` = networks -
-      heads and ``rest`` = update - networks (loss, clip, optimizer, bookkeeping);
+    * with the hand-written gradient (``strategies.direct_update``, when the C kernels are
+      built): ``gradient`` the whole minibatch gradient, ``lstms`` the two LSTMs' C
+      forward + backward alone, ``heads`` the two MLP heads' alone, so ``loss`` = gradient
+      - lstms - heads (the loss pass, the penalty, the glue) and ``rest`` = update -
+      gradient (clip, optimizer, bookkeeping);
+    * else (autograd): ``networks`` forward + backward of both networks over the rollout
+      (of the sums of their outputs), ``heads`` the MLP heads' part alone, ``lstms`` =
+      networks - heads, ``loss`` = 0 and ``rest`` = update - networks;
     * ``rollout``: one env step of the rollout (all envs); ``forward_step``: the actor's
       one-step call; ``critic_pass``: the critic's values over the rollout (one sequence
       pass over T + 1 observations) per step; ``env``: ``BatchedCartPole.step``.
@@ -101,7 +106,7 @@ def breakdown_ours(lam: float, seed: int = 0, warmup_epochs: int = 8,
 
     torch.set_num_threads(1)
     from backtests.cartpole import paper_ppo_config
-    from strategies import rollout
+    from strategies import direct_update, lstm_kernel, mlp_head, rollout
     from strategies.networks import NetConfig
     from strategies.ppo import RecurrentPPO
     from strategies.rollout import ObsAdapter
@@ -128,6 +133,35 @@ def breakdown_ours(lam: float, seed: int = 0, warmup_epochs: int = 8,
     def heads():
         (ppo.actor._head(z, None).sum() + ppo.critic._head(z, None).sum()).backward()
 
+    ppo.actor.train()
+    ppo.critic.train()
+    ppo.flat.attach()
+    direct = direct_update.plan(ppo.actor, ppo.critic, x, lam, ppo.flat.grad.numel())
+    mb = ppo._gather(ro, None)
+    if direct is not None:
+        plans = (direct.actor, direct.critic)
+        kept_z = [lstm_kernel.forward_kept(p.net.lstm, x, mb.starts, *states[k]).z
+                  for p, k in zip(plans, nets, strict=True)]
+        scratch = [[torch.empty_like(g) for g in (p.lstm_grad, *p.head_grads)]
+                   for p in plans]
+        g_z = torch.randn_like(kept_z[0])
+
+        def gradient():
+            direct(mb.x, mb.starts, mb.actor_state, mb.critic_state, mb.actions, mb.logp,
+                   mb.advantages, mb.returns, cfg.clip_eps, cfg.c1, cfg.c2)
+
+        def networks():  # the LSTMs' forward and backward
+            for p, k, out in zip(plans, nets, scratch, strict=True):
+                kept = lstm_kernel.forward_kept(p.net.lstm, x, mb.starts, *states[k])
+                lstm_kernel.backward_into(p.net.lstm, kept, g_z, None, None, out[0])
+
+        def heads():
+            for p, zk, out in zip(plans, kept_z, scratch, strict=True):
+                w1, _, w2, _, act = p.head
+                y, keep = mlp_head.forward_kept(zk, *p.head)
+                mlp_head.backward_into(zk, w1, w2, keep, torch.ones_like(y), act,
+                                       torch.empty_like(zk), *out[1:])
+
     obs = torch.as_tensor(ro.x[0])
     start = torch.zeros(cfg.n_envs, dtype=torch.bool)
     acts = np.zeros(cfg.n_envs, dtype=np.int64)
@@ -146,6 +180,7 @@ def breakdown_ours(lam: float, seed: int = 0, warmup_epochs: int = 8,
     parts = {  # (function, steps it covers)
         "update": (lambda: ppo.update(ro), cfg.ppo_passes),
         "networks": (networks, 1), "heads": (heads, 1),
+        **({"gradient": (gradient, 1)} if direct is not None else {}),
         "rollout": (lambda: ppo.worker.collect(cfg.rollout_len, ppo.generator, 1.0,
                                                cfg.gamma, cfg.gae_lambda), cfg.rollout_len),
         "forward_step": (lambda: [forward_step() for _ in range(50)], 50),
@@ -160,8 +195,15 @@ def breakdown_ours(lam: float, seed: int = 0, warmup_epochs: int = 8,
             t0 = time.process_time()
             fn()
             best[k] = min(best[k], (time.process_time() - t0) / steps * 1e6)
-    best["lstms"] = best["networks"] - best["heads"]
-    best["rest"] = best["update"] - best["networks"]
+    if direct is not None:
+        best["lstms"] = best["networks"]
+        best["loss"] = best["gradient"] - best["networks"] - best["heads"]
+        best["rest"] = best["update"] - best["gradient"]
+    else:
+        best["lstms"] = best["networks"] - best["heads"]
+        best["loss"] = 0.0
+        best["rest"] = best["update"] - best["networks"]
+    best["direct"] = direct is not None
     return best
 
 
@@ -271,10 +313,13 @@ def main() -> None:
               f"{1000 * wall(res[seeds[0], 'sb3']) / (res[seeds[0], 0.0]['epochs'] * 20):.2f}"
               " ms per gradient step, rollout included")
     for lam, b in zip((0.0, 0.3), parts, strict=False):
+        loss = (f" + loss pass{' and penalty' if lam > 0 else ''} {b['loss']:.0f}"
+                if b["direct"] else "")
+        rest = ("clip, Adam, bookkeeping" if b["direct"] else
+                f"autograd path: loss, clip, Adam{', penalty' if lam > 0 else ''}")
         print(f"\nours lambda {lam:g}, per gradient step (us CPU, best of 7): "
               f"{b['update']:.0f} = LSTMs fwd+bwd {b['lstms']:.0f} + MLP heads fwd+bwd "
-              f"{b['heads']:.0f} + rest {b['rest']:.0f} (loss, clip, Adam, bookkeeping"
-              f"{', contractive loss' if lam > 0 else ''}); per env step: "
+              f"{b['heads']:.0f}{loss} + rest {b['rest']:.0f} ({rest}); per env step: "
               f"{b['rollout']:.0f} = actor forward_step {b['forward_step']:.0f} + critic "
               f"pass {b['critic_pass']:.0f} + env {b['env']:.0f} + rest "
               f"{b['rollout'] - b['forward_step'] - b['critic_pass'] - b['env']:.0f}")
