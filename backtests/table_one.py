@@ -17,10 +17,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from backtests.json_safe import write_json
-from backtests.stats import bootstrap_diff, mean_std, welch_t
+from backtests.stats import compare, mean_std
 from data_pipeline.atomic import write_text_atomic
 
 TABLE_JSON = "table1.json"
@@ -90,9 +88,7 @@ def table_one(summaries: list[dict], references: dict | None = None,
             b = test_pnls(lam)
             comparisons.append({
                 "baseline": method_name(base), "method": method_name(lam),
-                "metric": "test_pnl",
-                "diff_of_means": (float(np.mean(b) - np.mean(a)) if a and b else None),
-                "welch": welch_t(a, b), "bootstrap": bootstrap_diff(a, b)})
+                "metric": "test_pnl", **compare(a, b)})
     refs = []
     for name, label in REFERENCE_NAMES.items():
         if references and name in references:
@@ -172,8 +168,16 @@ def table_markdown(table: dict, synthetic: bool = False) -> str:
               else f"[{bs['low']:+.3f}, {bs['high']:+.3f}]")
         lines += ["", f"Test PnL, {c['method']} minus {c['baseline']}: {diff}; Welch {welch}; "
                       f"{int(bs['level'] * 100)} % bootstrap interval {ci} "
-                      f"({bs['n_boot']} resamples of the seeds)."]
+                      f"({bs['n_boot']} resamples of the seeds){_p_better(c)}."]
     return "\n".join(lines) + "\n"
+
+
+def _p_better(c: dict) -> str:
+    """'; P(better) 0.20 [0.00, 0.60]' from a comparison, '' where it has none."""
+    p, ci = c.get("prob_improvement"), c.get("prob_improvement_ci") or {}
+    if p is None:
+        return ""
+    return f"; P(better) {p:.2f} [{ci['low']:.2f}, {ci['high']:.2f}]"
 
 
 def write_table(table: dict, root: str | Path, synthetic: bool = False) -> tuple[Path, Path]:

@@ -165,8 +165,10 @@ def _comparison_note(table: dict) -> str:
         diff = "n/a" if c["diff_of_means"] is None else f"{c['diff_of_means']:+.3f}"
         p = "n/a" if w.get("p_value") is None else f"{w['p_value']:.3g}"
         ci = "n/a" if bs.get("low") is None else f"[{bs['low']:+.3f}, {bs['high']:+.3f}]"
+        pb = c.get("prob_improvement")
+        better = "" if pb is None else f"; P(better) {pb:.2f}"
         notes.append(f"Test PnL {c['method']} minus {c['baseline']}: {diff} (Welch p = {p}; "
-                     f"95% bootstrap interval {ci}).")
+                     f"95% bootstrap interval {ci}{better}).")
     return " ".join(notes)
 
 

@@ -36,6 +36,15 @@ def cli(capsys, monkeypatch):
 
 
 @pytest.fixture(autouse=True, scope="session")
+def _sb3_logs_in_a_temp_dir(tmp_path_factory):
+    """sb3's default logger makes an empty SB3-<time> folder per learn(); keep them out
+    of the system temp dir."""
+    import os
+
+    os.environ["SB3_LOGDIR"] = str(tmp_path_factory.mktemp("sb3_logs"))
+
+
+@pytest.fixture(autouse=True, scope="session")
 def _one_torch_thread():
     try:
         import torch

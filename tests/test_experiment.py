@@ -64,6 +64,9 @@ def test_table_maths_on_known_numbers():
     assert "SYNTHETIC" in md
     assert "| PPO-LSTM | 3 | 12.000 ± 2.000 | 2.000 ± 1.000 |" in md
     assert "+4.000" in md and "bootstrap" in md
+    # P(better): every one of the 3 x 3 (contractive, baseline) pairs is better.
+    assert cmp["prob_improvement"] == 1.0 and cmp["n_a"] == cmp["n_b"] == 3
+    assert "P(better) 1.00 [1.00, 1.00]" in md
 
 
 def test_welch_needs_two_values_per_group():

@@ -187,8 +187,10 @@ def _print_table(table: dict, out: Path, synthetic: bool, name: str = "table1") 
         p = "n/a (needs >= 2 seeds)" if w["p_value"] is None else f"{w['p_value']:.3g}"
         ci = "n/a" if bs["low"] is None else f"[{bs['low']:+.3f}, {bs['high']:+.3f}]"
         diff = "n/a" if c["diff_of_means"] is None else f"{c['diff_of_means']:+.3f}"
+        pb = c.get("prob_improvement")
+        better = "" if pb is None else f"; P(better) {pb:.2f}"
         con.print(f"test PnL {c['method']} - {c['baseline']}: {diff}; Welch p = {p}; 95% "
-                  f"bootstrap {ci}")
+                  f"bootstrap {ci}{better}")
     con.print(f"table: {out / (name + '.md')} and {out / (name + '.json')}")
 
 

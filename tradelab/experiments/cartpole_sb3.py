@@ -119,6 +119,7 @@ def run_sb3_cartpole(out_dir: str | Path | None, seed: int, noise: bool = False,
     import torch
     from sb3_contrib import RecurrentPPO
     from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     from tradelab.cartpole import CartPoleConfig, make_cartpole
@@ -142,6 +143,8 @@ def run_sb3_cartpole(out_dir: str | Path | None, seed: int, noise: bool = False,
     vec = VecNormalize(venv, **vec_kwargs) if vec_kwargs is not None else None
     model = RecurrentPPO("MlpLstmPolicy", vec or venv, seed=seed, device="cpu", verbose=0,
                          **kwargs)
+    # sb3's default logger makes an empty SB3-<time> folder in the temp dir per learn().
+    model.set_logger(Logger(folder=None, output_formats=[]))
     targets = eval_configs(env_cfg)
     evals: list[EvalRow] = []
     clock = {"eval": 0.0, "next": run.eval_every, "start": 0.0, "rollouts": 0}
