@@ -242,9 +242,10 @@ def robustness_markdown(summary: dict) -> str:
         c0 = summary["comparisons"][0]
         lines += ["", f"Test split, {c0['method']} minus {c0['baseline']}: difference of "
                   "means [95 % bootstrap interval], P(better) [interval] (rliable's "
-                  "probability of improvement), Welch p. For the change vs none and the "
-                  "position changed, higher P means the contractive agent loses MORE / "
-                  "changes more.", "",
+                  "probability of improvement), Welch p. P is always P(contractive > "
+                  "baseline): for the change vs none (perturbed minus unperturbed PnL) a "
+                  "high P means the contractive agent loses less; for the position "
+                  "changed a high P means its decisions change more.", "",
                   "| perturbation | test PnL | change vs none | position changed |",
                   "|---|---|---|---|"]
         for c in summary["comparisons"]:
