@@ -201,7 +201,8 @@ def experiment_command(
     lambdas: str = typer.Option("0,0.3", "--lambdas", help="Contractive weights; 0 = "
                                 "baseline PPO."),
     epochs: int | None = typer.Option(None, "--epochs", min=1, help="Epochs per run "
-                                      "(default: the config's, paper 2000)."),
+                                      "(default: the config's: 150, chosen on validation; "
+                                      "the paper's 2000)."),
     features: Path | None = typer.Option(None, "--features", help="Folder of built panels "
                                          "(default: $TRADELAB_DATA/features)."),
     synthetic: Preset | None = typer.Option(None, "--synthetic", help="Run on the synthetic "

@@ -25,8 +25,9 @@ def train_command(
     clip_schedule: str | None = typer.Option(None, "--clip-schedule", callback=schedule,
                                              help="constant or linear clip epsilon. Overrides "
                                              "the config's ppo.clip_schedule."),
-    epochs: int | None = typer.Option(None, "--epochs", help="Total epochs (paper: 2000). "
-                                      "With --resume: the run's new total, to extend it."),
+    epochs: int | None = typer.Option(None, "--epochs", help="Total epochs (default: the "
+                                      "config's, 150; the paper: 2000). With --resume: the "
+                                      "run's new total, to extend it."),
     out: Path | None = typer.Option(None, "--out", help="Run folder (default: "
                                     "runs/train/lambda<L>_seed<S>)."),
     resume: Path | None = typer.Option(None, "--resume", help="Continue the run in this "
