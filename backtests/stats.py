@@ -22,6 +22,16 @@ def mean_std(values: Iterable) -> dict:
             "n": int(len(v))}
 
 
+def format_mean_std(ms: dict, digits: int = 3, scale: float = 1.0) -> str:
+    """``"m ± s"`` of a :func:`mean_std` dict (times ``scale``): ``"m"`` without a std,
+    ``"n/a"`` without a mean."""
+    if ms.get("mean") is None:
+        return "n/a"
+    if ms.get("std") is None:
+        return f"{scale * ms['mean']:.{digits}f}"
+    return f"{scale * ms['mean']:.{digits}f} ± {scale * ms['std']:.{digits}f}"
+
+
 def welch_t(a, b) -> dict:
     """Welch's unequal-variance t-test of mean(b) - mean(a); NaN-free dict (None where a
     group has fewer than 2 values or both have zero variance)."""

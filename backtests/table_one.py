@@ -19,6 +19,7 @@ from pathlib import Path
 
 from backtests.json_safe import write_json
 from backtests.stats import compare, mean_std
+from backtests.stats import format_mean_std as _pm
 from data_pipeline.atomic import write_text_atomic
 
 TABLE_JSON = "table1.json"
@@ -101,14 +102,6 @@ def table_one(summaries: list[dict], references: dict | None = None,
             "returns": returns,
             "units": f"Eq. 6 PnL{on} summed over pairs (additive, one unit of notional per "
                      "pair)"}
-
-
-def _pm(ms: dict, digits: int = 3) -> str:
-    if ms["mean"] is None:
-        return "n/a"
-    if ms["std"] is None:
-        return f"{ms['mean']:.{digits}f}"
-    return f"{ms['mean']:.{digits}f} ± {ms['std']:.{digits}f}"
 
 
 def _one(x, digits: int = 3) -> str:

@@ -29,6 +29,7 @@ import numpy as np
 import pandas as pd
 
 from backtests.stats import compare, mean_std
+from backtests.stats import format_mean_std as _pm
 from backtests.table_one import method_name
 
 _LENGTH = re.compile(r"^\s*(\d+)\s*([MDWh])\s*$")
@@ -206,14 +207,6 @@ def summarize(runs: pd.DataFrame, oos: pd.DataFrame, folds: list[Fold],
                           "stitched": float(sum(v for v in by_fold.values()))}
     return {"folds": [f.to_dict() for f in folds], "methods": methods,
             "comparisons": comparisons, "references": refs}
-
-
-def _pm(ms: dict, digits: int = 3) -> str:
-    if ms["mean"] is None:
-        return "n/a"
-    if ms["std"] is None:
-        return f"{ms['mean']:.{digits}f}"
-    return f"{ms['mean']:.{digits}f} ± {ms['std']:.{digits}f}"
 
 
 def walkforward_markdown(summary: dict) -> str:

@@ -42,6 +42,7 @@ from backtests.perturb import (
     suite_metrics,
 )
 from backtests.stats import compare, comparison_text, mean_std
+from backtests.stats import format_mean_std as _pm
 from backtests.table_one import method_name
 from data_pipeline.atomic import atomic_path, write_text_atomic
 from tradelab.experiments.multi_seed import RUNS_DIR, SPEC_FILE, read_spec
@@ -207,14 +208,6 @@ def summarize(frame, spec: SuiteSpec) -> dict:
                        for m in ("pnl", "degradation", "position_change")}})
     return {"spec": spec.to_dict(), "perturbations": [p.label for p in perts],
             "methods": methods, "comparisons": comparisons}
-
-
-def _pm(ms: dict, digits: int = 3, scale: float = 1.0) -> str:
-    if ms["mean"] is None:
-        return "n/a"
-    if ms["std"] is None:
-        return f"{scale * ms['mean']:.{digits}f}"
-    return f"{scale * ms['mean']:.{digits}f} ± {scale * ms['std']:.{digits}f}"
 
 
 def robustness_markdown(summary: dict) -> str:
