@@ -12,6 +12,10 @@ passes, LSTM 64) and ``trading`` (the paper's trading config: 128 envs x 256 ste
 minibatches of 32 sequences, 4 passes, LSTM 32 with the position encoder and dropout, on
 the synthetic 'small' market).
 
+On the reference path it also prints where the extra time goes, on one minibatch of the
+task's shape: the 15% budget per gradient step, what recomputing the gate pre-activations
+alone costs (one matmul, forward and backward), and the whole closed form.
+
     python benchmarks/contractive_ratio.py
     python benchmarks/contractive_ratio.py --tasks cartpole --paths native,reference
 """
@@ -76,7 +80,48 @@ def measure(path: str, task: str, repeat: int) -> dict:
             model.update(ro)
             best[lam] = min(best[lam], time.process_time() - t0)
     steps = cfg.ppo_passes * (cfg.n_envs // cfg.minibatch_envs)
-    return {"label": label, "lam0": best[0.0], "lam3": best[0.3], "steps": steps}
+    out = {"label": label, "lam0": best[0.0], "lam3": best[0.3], "steps": steps}
+    if path == "reference":
+        out.update(closed_form_costs(contr.actor.lstm, cfg.rollout_len, cfg.minibatch_envs,
+                                     repeat))
+    return out
+
+
+def _best_cpu(fn, repeat: int) -> float:
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.process_time()
+        fn()
+        best = min(best, time.process_time() - t0)
+    return best
+
+
+def closed_form_costs(lstm, t_len: int, batch: int, repeat: int) -> dict:
+    """CPU seconds, forward and backward, of the gate pre-activations alone and of the whole
+    closed form (strategies.contractive) on random (t_len, batch) sequences for ``lstm``."""
+    import torch
+
+    from strategies.contractive import contractive_norms
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(t_len, batch, lstm.input_size, generator=g)
+    h0 = torch.zeros(batch, lstm.hidden_size)
+    starts = torch.zeros(t_len, batch, dtype=torch.bool)
+    starts[0] = True
+    with torch.no_grad():
+        z = lstm(x)[0]
+    z.requires_grad_()
+    weight = lambda: torch.cat([lstm.weight_ih_l0, lstm.weight_hh_l0], 1)  # noqa: E731
+
+    def gates():
+        pre = torch.nn.functional.linear(torch.cat([x, z], -1), weight(),
+                                         lstm.bias_ih_l0 + lstm.bias_hh_l0)
+        pre.sum().backward()
+
+    def closed_form():
+        contractive_norms(lstm, x, z, (h0, h0), starts).mean().backward()
+
+    return {"gates": _best_cpu(gates, repeat * 3), "closed": _best_cpu(closed_form, repeat * 3)}
 
 
 def main() -> None:
@@ -102,6 +147,12 @@ def main() -> None:
                   f"{r['lam3'] * 1e3:>10.1f}ms{r['lam0'] / r['steps'] * 1e3:>8.2f}ms"
                   f"{ratio:>7.3f}{'' if ratio <= TARGET else '  (over the target)'}",
                   flush=True)
+            if "closed" in r:
+                per_step = r["lam0"] / r["steps"]
+                print(f"{'':<21}where it goes, per gradient step: budget {TARGET - 1:.0%} of "
+                      f"lambda 0 = {(TARGET - 1) * per_step * 1e3:.2f} ms; the closed form "
+                      f"{r['closed'] * 1e3:.2f} ms, of which recomputing the gate "
+                      f"pre-activations alone {r['gates'] * 1e3:.2f} ms", flush=True)
 
 
 if __name__ == "__main__":

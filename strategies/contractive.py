@@ -15,10 +15,11 @@ Jacobian is needed.
 
 ``nn.LSTM`` returns only the hidden outputs, so the gates are recomputed in one batched
 matmul from the inputs and the previous outputs (h_{t-1} = z_{t-1}, or the stored state /
-zero at a reset), and the cell states follow from c_t = f_t c_{t-1} + i_t g_t. Everything is
-plain tensor algebra: autograd derives the backward, so gradients reach every LSTM
-parameter through the gates, through h_{t-1} (into the LSTM call that produced z) and
-through c_0. ``tests/test_contractive.py`` checks the closed form against
+zero at a reset), and the cell states follow from the linear recurrence
+c_t = f_t c_{t-1} + i_t g_t (:func:`cell_states`). Everything is plain tensor algebra:
+autograd derives the backward, so gradients reach every LSTM parameter through the gates,
+through h_{t-1} (into the LSTM call that produced z) and through c_0.
+``tests/test_contractive.py`` checks the closed form against
 ``torch.autograd.functional.jacobian`` of an LSTM cell.
 """
 
@@ -33,17 +34,30 @@ LSTMState = tuple[torch.Tensor, torch.Tensor]
 def cell_states(a: torch.Tensor, u: torch.Tensor, c0: torch.Tensor) -> torch.Tensor:
     """c_t = a_t * c_{t-1} + u_t for t = 0..T-1 from c_{-1} = c0; a, u (T, B, H), c0 (B, H).
 
-    The linear recurrence as a scan in log2(T) rounds of whole-tensor ops (Hillis-Steele):
-    after the round with stride s, (a_t, u_t) maps c_{t-2s} to c_t. No Python loop over
-    time steps, so autograd records ~5 ops per round instead of a few per step."""
+    The linear recurrence solved by odd-even reduction, with no Python loop over time
+    steps: composing each odd step with the even step before it gives the same recurrence
+    over the odd steps at half the length; solve that, and each even step follows from the
+    odd step before it. log2(T) levels of whole-tensor ops on halving tensors: O(T) work.
+    """
+    return _linear_scan(a, torch.cat([(a[0] * c0 + u[0])[None], u[1:]]))  # fold c_{-1}
+
+
+def _linear_scan(a: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """c_t = a_t * c_{t-1} + u_t along dim 0 from c_{-1} = 0."""
     t_len = u.shape[0]
-    u = torch.cat([(a[0] * c0 + u[0])[None], u[1:]])  # fold c_{-1} into step 0
-    stride = 1
-    while stride < t_len:
-        u = torch.cat([u[:stride], torch.addcmul(u[stride:], a[stride:], u[:-stride])])
-        a = torch.cat([a[:stride], a[stride:] * a[:-stride]])
-        stride *= 2
-    return u
+    if t_len == 1:
+        return u
+    if t_len % 2:  # solve the even-length head, then one more step
+        head = _linear_scan(a[:-1], u[:-1])
+        return torch.cat([head, torch.addcmul(u[-1:], a[-1:], head[-1:])])
+    pairs = (t_len // 2, 2, *u.shape[1:])
+    a_even, a_odd = a.reshape(pairs).unbind(1)  # steps 0, 2, 4, ... and 1, 3, 5, ...
+    u_even, u_odd = u.reshape(pairs).unbind(1)
+    # c_{2k+1} = a_{2k+1} a_{2k} c_{2k-1} + (a_{2k+1} u_{2k} + u_{2k+1})
+    c_odd = _linear_scan(a_odd * a_even, torch.addcmul(u_odd, a_odd, u_even))
+    # c_{2k} = a_{2k} c_{2k-1} + u_{2k}, with c_{-1} = 0
+    c_even = torch.cat([u_even[:1], torch.addcmul(u_even[1:], a_even[1:], c_odd[:-1])])
+    return torch.stack([c_even, c_odd], 1).reshape(u.shape)
 
 
 def lstm_gates(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor, state: LSTMState,
@@ -63,9 +77,9 @@ def lstm_gates(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor, state: LSTMState
     h0, c0 = state
     keep = (~starts).to(x.dtype)[..., None]              # (T, B, 1): 0 where reset
     h_prev = torch.cat([h0[None], z[:-1]]) * keep
-    pre = x @ lstm.weight_ih_l0.T + h_prev @ lstm.weight_hh_l0.T
-    if lstm.bias:
-        pre = pre + (lstm.bias_ih_l0 + lstm.bias_hh_l0)
+    weight = torch.cat([lstm.weight_ih_l0, lstm.weight_hh_l0], 1)  # one matmul, not two
+    bias = lstm.bias_ih_l0 + lstm.bias_hh_l0 if lstm.bias else None
+    pre = nn.functional.linear(torch.cat([x, h_prev], -1), weight, bias)
     i, f, g, o = pre.chunk(4, dim=-1)
     i, f, g, o = torch.sigmoid(i), torch.sigmoid(f), torch.tanh(g), torch.sigmoid(o)
     c = cell_states(f * keep, i * g, c0)                 # a reset zeroes c_{t-1}

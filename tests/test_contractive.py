@@ -121,7 +121,7 @@ def test_cell_states_match_nn_lstm_and_float32_is_close():
     torch.testing.assert_close(p["o"] * torch.tanh(p["c"]), z, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("t_len", [1, 2, 5, 8, 33])
+@pytest.mark.parametrize("t_len", [1, 2, 3, 5, 6, 8, 33, 256])
 def test_cell_state_scan_equals_the_recurrence_and_its_gradient(t_len):
     g = torch.Generator().manual_seed(t_len)
     a = torch.rand(t_len, 3, 4, generator=g, dtype=torch.float64).requires_grad_()
