@@ -46,13 +46,13 @@ import numpy as np
 
 from backtests.costs import PRESETS, CostModel
 from backtests.engine import backtest
+from backtests.stacking import stack_splits
 
 SPLITS = ("train", "test")
 KINDS: tuple[str, ...] = ("none", "noise", "dropout", "delay", "commission", "preset",
                           "shift")
 # Kinds whose positions come from their own evaluation pass (observation variants).
 OBSERVED: tuple[str, ...] = ("none", "noise", "dropout", "shift")
-_MIN = np.timedelta64(60_000_000_000, "ns")
 
 
 @dataclass(frozen=True)
@@ -242,76 +242,17 @@ def stack_variants(variants: dict[str, object], shift_minutes: dict[str, int] | 
                    period: tuple[np.datetime64, np.datetime64] | None = None
                    ) -> VariantBatch:
     """Stack the ``splits`` of every variant panel (same pairs) into one
-    :class:`VariantBatch`. ``shift_minutes``: per variant, the minutes its bars are shifted
-    by (0 if not given): rows align on the nominal bar (open time minus the shift), as in
-    :func:`backtests.shift.stack_shifts`. ``period``: keep the bars opening in [start, end).
-    """
-    from data_pipeline.panel import MarketPanel
-
-    names = tuple(variants)
-    if not names:
-        raise ValueError("no variant panels to stack")
-    shift_minutes = shift_minutes or {}
-    splits = tuple(splits)
-    first = variants[names[0]]
-    pairs = first.pairs
-    for n in names:
-        if variants[n].pairs != pairs:
-            raise ValueError(f"variant {n!r} has pairs {variants[n].pairs}, {names[0]!r} "
-                             f"{pairs}")
-    with_range = all(variants[n].bar_range is not None for n in names)
-    n_s, n_v, n_p = len(splits), len(names), len(pairs)
-    parts, grids = {}, []
-    bars = np.zeros((n_s, n_v), np.int64)
-    for si, split in enumerate(splits):
-        noms = []
-        for vi, n in enumerate(names):
-            part = variants[n].split(split)
-            if period is not None and part.n_bars:
-                ts = part.timestamps
-                idx = np.flatnonzero((ts >= period[0]) & (ts < period[1]))
-                part = part.slice_bars(slice(idx[0], idx[-1] + 1) if len(idx)
-                                       else slice(0, 0))
-            nominal = part.timestamps - int(shift_minutes.get(n, 0)) * _MIN
-            parts[si, vi] = (part, nominal)
-            bars[si, vi] = part.n_bars
-            noms.append(nominal)
-        grids.append(np.unique(np.concatenate(noms)) if noms else np.array([], "M8[ns]"))
-    n_rows = max(1, max(len(g) for g in grids))
-    c = n_s * n_v * n_p
-    feats = np.zeros((n_rows, c, first.features.shape[2]), np.float32)
-    rets = np.zeros((n_rows, c))
-    avail = np.zeros((n_rows, c), bool)
-    close = np.full((n_rows, c), np.nan)
-    brange = np.zeros((n_rows, c)) if with_range else None
-    row_end = np.zeros(c, np.int64)
-    for (si, vi), (part, nominal) in parts.items():
-        if not part.n_bars:
-            continue
-        rows = np.searchsorted(grids[si], nominal)
-        cols = slice((si * n_v + vi) * n_p, (si * n_v + vi + 1) * n_p)
-        row_end[cols] = rows[-1] + 1
-        feats[rows, cols] = part.features
-        rets[rows, cols] = part.returns
-        avail[rows, cols] = part.available
-        close[rows, cols] = part.close
-        if brange is not None:
-            brange[rows, cols] = part.bar_range
-    longest = max(grids, key=len)
-    t0 = longest[0] if len(longest) else np.datetime64("1970-01-01", "ns")
-    step = _MIN * 60
-    if len(longest) > 1:
-        step = np.diff(longest).min()
-    timestamps = t0 + np.arange(n_rows) * step
-    cols = tuple(f"{s}/{n}/{p}" for s in splits for n in names for p in pairs)
-    stacked = MarketPanel(timestamps=timestamps, pairs=cols, close=close, features=feats,
-                          returns=rets, available=avail, train_end=timestamps[-1] + step,
-                          timeframe=first.timeframe, synthetic=first.synthetic,
-                          meta={"stacked_variants": list(names)}, bar_range=brange)
-    start = tuple(str(g[0]) if len(g) else None for g in grids)
-    end = tuple(str(g[-1]) if len(g) else None for g in grids)
-    return VariantBatch(stacked, names, splits, pairs, bars, row_end,
-                        np.array([len(g) for g in grids]), start, end)
+    :class:`VariantBatch` (:func:`backtests.stacking.stack_splits`). ``shift_minutes``: per
+    variant, the minutes its bars are shifted by (0 if not given): rows align on the
+    nominal bar (open time minus the shift). ``period``: keep the bars opening in
+    [start, end)."""
+    names, splits = tuple(variants), tuple(splits)
+    st = stack_splits(variants, splits, lambda split, name, pair: f"{split}/{name}/{pair}",
+                      {"stacked_variants": list(names)}, shift_minutes, period,
+                      what="variant")
+    pairs = variants[names[0]].pairs
+    return VariantBatch(st.panel, names, splits, pairs, st.bars, st.row_end, st.n_rows,
+                        st.start, st.end)
 
 
 def variant_name(p: Perturbation) -> str:

@@ -26,10 +26,10 @@ import numpy as np
 
 from backtests.costs import CostModel
 from backtests.engine import backtest
+from backtests.stacking import stack_splits
 from backtests.table_one import method_name
 
 SPLITS = ("train", "test")
-_MIN = np.timedelta64(60_000_000_000, "ns")
 
 
 @dataclass(frozen=True)
@@ -65,66 +65,13 @@ def stack_shifts(panels: dict, splits: Iterable[str] = SPLITS,
     """Stack the ``splits`` of every shifted panel (same pairs) into one :class:`ShiftBatch`.
     ``period`` keeps only bars opening in [start, end); a split without bars there has
     ``bars == 0`` (its PnL is then reported as missing)."""
-    from data_pipeline.panel import MarketPanel
-
-    shifts = tuple(sorted(panels))
-    if not shifts:
-        raise ValueError("no shifted panels to stack")
-    splits = tuple(splits)
-    first = panels[shifts[0]]
-    pairs = first.pairs
-    for k in shifts:
-        if panels[k].pairs != pairs:
-            raise ValueError(f"the shift {k:+d} panel has pairs {panels[k].pairs}, the shift "
-                             f"{shifts[0]:+d} panel {pairs}: build all shifts from one store")
-    n_s, n_k, n_p = len(splits), len(shifts), len(pairs)
-    parts, grids = {}, []
-    bars = np.zeros((n_s, n_k), np.int64)
-    for si, split in enumerate(splits):
-        noms = []
-        for ki, k in enumerate(shifts):
-            part = panels[k].split(split)
-            if period is not None and part.n_bars:
-                ts = part.timestamps
-                idx = np.flatnonzero((ts >= period[0]) & (ts < period[1]))
-                part = part.slice_bars(slice(idx[0], idx[-1] + 1) if len(idx)
-                                       else slice(0, 0))
-            nominal = part.timestamps - k * _MIN  # the unshifted hour each bar stands for
-            parts[si, ki] = (part, nominal)
-            bars[si, ki] = part.n_bars
-            noms.append(nominal)
-        grids.append(np.unique(np.concatenate(noms)) if noms else np.array([], "M8[ns]"))
-    n_rows = max(1, max(len(g) for g in grids))
-    n_f = first.features.shape[2]
-    c = n_s * n_k * n_p
-    feats = np.zeros((n_rows, c, n_f), np.float32)
-    rets = np.zeros((n_rows, c))
-    avail = np.zeros((n_rows, c), bool)
-    close = np.full((n_rows, c), np.nan)
-    row_end = np.zeros(c, np.int64)
-    for (si, ki), (part, nominal) in parts.items():
-        if not part.n_bars:
-            continue
-        rows = np.searchsorted(grids[si], nominal)
-        cols = slice((si * n_k + ki) * n_p, (si * n_k + ki + 1) * n_p)
-        row_end[cols] = rows[-1] + 1
-        feats[rows, cols] = part.features
-        rets[rows, cols] = part.returns
-        avail[rows, cols] = part.available
-        close[rows, cols] = part.close
-    # Row timestamps: the longest split's nominal hours, extended hourly (only labels: each
-    # split's own hours are in ``start``/``end``).
-    longest = max(grids, key=len)
-    t0 = longest[0] if len(longest) else np.datetime64("1970-01-01", "ns")
-    timestamps = t0 + np.arange(n_rows) * 60 * _MIN
-    names = tuple(f"{s}/{p}@{k:+d}" for s in splits for k in shifts for p in pairs)
-    stacked = MarketPanel(timestamps=timestamps, pairs=names, close=close, features=feats,
-                          returns=rets, available=avail, train_end=timestamps[-1] + _MIN,
-                          timeframe=first.timeframe, synthetic=first.synthetic,
-                          meta={"stacked_shifts": list(shifts)})
-    start = tuple(str(g[0]) if len(g) else None for g in grids)
-    end = tuple(str(g[-1]) if len(g) else None for g in grids)
-    return ShiftBatch(stacked, splits, shifts, pairs, bars, start, end, row_end)
+    shifts, splits = tuple(sorted(panels)), tuple(splits)
+    st = stack_splits({k: panels[k] for k in shifts}, splits,
+                      lambda split, k, pair: f"{split}/{pair}@{k:+d}",
+                      {"stacked_shifts": list(shifts)}, {k: k for k in shifts}, period,
+                      what="the shift")
+    pairs = panels[shifts[0]].pairs
+    return ShiftBatch(st.panel, splits, shifts, pairs, st.bars, st.start, st.end, st.row_end)
 
 
 def batch_pnl(batch: ShiftBatch, positions: np.ndarray,

@@ -1,0 +1,121 @@
+"""Many panels of the same pairs as the columns of one stacked panel, so that one pass of a
+policy evaluates all of them (the shift sweep's shifts, the robustness suite's variants).
+
+Every (split, member, pair) becomes one column, ``(s * M + m) * P + p``. Inside a split,
+rows are aligned on the *nominal* bar: a member's open times minus its shift, so row r of
+every member is "the same bar", shifted or not. A split's rows past a member's own last bar
+are unavailable. A bar belongs to a split by its own open time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Hashable, Iterable
+from dataclasses import dataclass
+
+import numpy as np
+
+_MIN = np.timedelta64(60_000_000_000, "ns")
+
+
+@dataclass(frozen=True)
+class Stacked:
+    """The stacked panel and its axes.
+
+    Attributes:
+        panel: the stacked MarketPanel (row timestamps: the longest split's nominal bars,
+            extended at its bar step; only labels, each split's own bars are in
+            ``start``/``end``).
+        bars: (S, M) bars of each split and member inside the period.
+        row_end: (C,) one past the last row of each column's own bars: rows after it
+            belong to longer columns, and a position closed there must not be charged.
+        n_rows: (S,) rows of each split (its nominal bars).
+        start, end: (S,) first and last nominal bar of each split (None if empty).
+    """
+
+    panel: object
+    bars: np.ndarray
+    row_end: np.ndarray
+    n_rows: np.ndarray
+    start: tuple
+    end: tuple
+
+
+def stack_splits(members: dict[Hashable, object], splits: Iterable[str],
+                 column_name: Callable[[str, Hashable, str], str], meta: dict,
+                 shift_minutes: dict[Hashable, int] | None = None,
+                 period: tuple[np.datetime64, np.datetime64] | None = None,
+                 what: str = "panel") -> Stacked:
+    """Stack the ``splits`` of every member panel (same pairs, in ``members``' order).
+
+    Args:
+        members: name -> MarketPanel.
+        column_name: ``(split, name, pair) -> column label``.
+        meta: the stacked panel's ``meta``.
+        shift_minutes: per member, the minutes its bars are shifted by (0 if not given).
+        period: keep only the bars opening in [start, end); a split without bars there
+            has ``bars == 0``.
+        what: how an error names a member ("the shift", "variant").
+    """
+    from data_pipeline.panel import MarketPanel
+
+    names = tuple(members)
+    if not names:
+        raise ValueError(f"no {what} panels to stack")
+    shift_minutes = shift_minutes or {}
+    splits = tuple(splits)
+    first = members[names[0]]
+    pairs = first.pairs
+    for n in names:
+        if members[n].pairs != pairs:
+            raise ValueError(f"{what} {n!r} has pairs {members[n].pairs}, {what} "
+                             f"{names[0]!r} {pairs}: build them all from one store")
+    with_range = all(members[n].bar_range is not None for n in names)
+    n_s, n_m, n_p = len(splits), len(names), len(pairs)
+    parts, grids = {}, []
+    bars = np.zeros((n_s, n_m), np.int64)
+    for si, split in enumerate(splits):
+        noms = []
+        for mi, n in enumerate(names):
+            part = members[n].split(split)
+            if period is not None and part.n_bars:
+                ts = part.timestamps
+                idx = np.flatnonzero((ts >= period[0]) & (ts < period[1]))
+                part = part.slice_bars(slice(idx[0], idx[-1] + 1) if len(idx)
+                                       else slice(0, 0))
+            nominal = part.timestamps - int(shift_minutes.get(n, 0)) * _MIN
+            parts[si, mi] = (part, nominal)
+            bars[si, mi] = part.n_bars
+            noms.append(nominal)
+        grids.append(np.unique(np.concatenate(noms)) if noms else np.array([], "M8[ns]"))
+    n_rows = max(1, max(len(g) for g in grids))
+    c = n_s * n_m * n_p
+    feats = np.zeros((n_rows, c, first.features.shape[2]), np.float32)
+    rets = np.zeros((n_rows, c))
+    avail = np.zeros((n_rows, c), bool)
+    close = np.full((n_rows, c), np.nan)
+    brange = np.zeros((n_rows, c)) if with_range else None
+    row_end = np.zeros(c, np.int64)
+    for (si, mi), (part, nominal) in parts.items():
+        if not part.n_bars:
+            continue
+        rows = np.searchsorted(grids[si], nominal)
+        cols = slice((si * n_m + mi) * n_p, (si * n_m + mi + 1) * n_p)
+        row_end[cols] = rows[-1] + 1
+        feats[rows, cols] = part.features
+        rets[rows, cols] = part.returns
+        avail[rows, cols] = part.available
+        close[rows, cols] = part.close
+        if brange is not None:
+            brange[rows, cols] = part.bar_range
+    longest = max(grids, key=len)
+    t0 = longest[0] if len(longest) else np.datetime64("1970-01-01", "ns")
+    step = np.diff(longest).min() if len(longest) > 1 else 60 * _MIN
+    timestamps = t0 + np.arange(n_rows) * step
+    labels = tuple(column_name(s, n, p) for s in splits for n in names for p in pairs)
+    stacked = MarketPanel(timestamps=timestamps, pairs=labels, close=close, features=feats,
+                          returns=rets, available=avail, train_end=timestamps[-1] + step,
+                          timeframe=first.timeframe, synthetic=first.synthetic, meta=meta,
+                          bar_range=brange)
+    start = tuple(str(g[0]) if len(g) else None for g in grids)
+    end = tuple(str(g[-1]) if len(g) else None for g in grids)
+    return Stacked(stacked, bars, row_end, np.array([len(g) for g in grids]), start, end)
