@@ -105,6 +105,17 @@ def _strides(a: np.ndarray) -> tuple[np.ndarray, int, int]:
     return a, a.strides[0] // a.itemsize, a.strides[1] // a.itemsize
 
 
+def _optional_per_bar(name: str, a: np.ndarray | None, shape: tuple[int, int]
+                      ) -> tuple[np.ndarray | None, int, int]:
+    """An optional (T, P) float64 input and its strides; (None, 0, 0) when absent."""
+    if a is None:
+        return None, 0, 0
+    a = np.asarray(a, np.float64)
+    if a.shape != shape:
+        raise ValueError(f"{name} must be (T, P) = {shape}, got {a.shape}")
+    return _strides(a)
+
+
 def run(pos: np.ndarray, x: np.ndarray, close: bool, cost_model: CostModel,
         mapper: Callable[[Callable, list[tuple]], list] | None = None,
         parts: int = 1, gain: np.ndarray | None = None, rates: np.ndarray | None = None
@@ -130,20 +141,8 @@ def run(pos: np.ndarray, x: np.ndarray, close: bool, cost_model: CostModel,
     t, p = pos.shape
     pos, pb, pp = _strides(pos)
     x, xb, xp = _strides(x)
-    if gain is not None:
-        gain = np.asarray(gain, np.float64)
-        if gain.shape != (t, p):
-            raise ValueError(f"gain must be (T, P) = {(t, p)}, got {gain.shape}")
-        gain, gb, gp = _strides(gain)
-    else:
-        gb = gp = 0
-    if rates is not None:
-        rates = np.asarray(rates, np.float64)
-        if rates.shape != (t, p):
-            raise ValueError(f"rates must be (T, P) = {(t, p)}, got {rates.shape}")
-        rates, rb, rp = _strides(rates)
-    else:
-        rb = rp = 0
+    gain, gb, gp = _optional_per_bar("gain", gain, (t, p))
+    rates, rb, rp = _optional_per_bar("rates", rates, (t, p))
     # One buffer for the outputs: numpy asks Linux for transparent huge pages on large
     # allocations, and one 18 MB block is mostly huge pages where four 4.5 MB ones are
     # mostly 4 KB pages; and glibc keeps reusing it, so page faults stop after the first
