@@ -63,6 +63,8 @@ def test_suite_of_a_trained_experiment(experiment):
     assert 0.0 <= c["pnl"]["prob_improvement"] <= 1.0
     md = (experiment / "robustness" / "robustness.md").read_text()
     assert "P(better)" in md and "noise 1" in md and "shift +5" in md
+    test_span = summary["nominal_range"]["test"]  # readable UTC, not numpy's repr
+    assert f"test bars {test_span[0][:10]} {test_span[0][11:16]} .. " in md and "T00:" not in md
     saved = json.loads((experiment / "robustness" / "robustness.json").read_text())
     assert saved["spec"]["shifts"] == [5] and saved["synthetic"] is True
 

@@ -210,6 +210,14 @@ def summarize(frame, spec: SuiteSpec) -> dict:
             "methods": methods, "comparisons": comparisons}
 
 
+def _span(first_last) -> str:
+    """'YYYY-MM-DD HH:MM .. YYYY-MM-DD HH:MM UTC' of a [first, last] pair of ISO strings."""
+    if not first_last or first_last[0] is None:
+        return "none"
+    first, last = (str(v)[:16].replace("T", " ") for v in first_last)
+    return f"{first} .. {last} UTC"
+
+
 def robustness_markdown(summary: dict) -> str:
     """The suite's tables: per perturbation and method, test PnL, its change from the
     unperturbed run, Sharpe, the share of bars whose position changes, the flip rate and
@@ -219,7 +227,7 @@ def robustness_markdown(summary: dict) -> str:
         lines += ["**SYNTHETIC data**.", ""]
     rng = summary.get("nominal_range", {})
     lines += [f"{summary.get('units', 'Eq. 6 PnL')}; mean ± sample std across seeds; test "
-              f"bars {rng.get('test')}, train bars {rng.get('train')}"
+              f"bars {_span(rng.get('test'))}, train bars {_span(rng.get('train'))}"
               + (f", period {summary['period']}" if summary.get("period") else ""), "",
               "| perturbation | method | test PnL | change vs none | test Sharpe | "
               "position changed | flip rate | train PnL |", "|---|---|---|---|---|---|---|---|"]
