@@ -337,7 +337,7 @@ def suite_metrics(batch: VariantBatch, positions: np.ndarray, spec: SuiteSpec,
             both = va & ref_avail
             changes = np.zeros_like(vp)
             changes[1:] = vp[1:] != vp[:-1]
-            changes[0] = vp[0] != 0
+            changes[:1] = vp[:1] != 0  # (a split with no bars in the period has no rows)
             n_av = int(va.sum())
             bars = int(batch.bars[batch.splits.index(split),
                                   batch.variants.index(variant_name(pert))])

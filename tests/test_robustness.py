@@ -89,3 +89,66 @@ def test_robustness_cli_and_dashboard(experiment, cli, tmp_path):
     html = page.read_text()
     assert "Perturbation suite: PnL and decision stability over strength" in html
     assert "Cost presets on the same positions" in html
+
+
+def test_every_variant_from_a_candle_store_equals_the_same_from_the_data(experiment,
+                                                                        tmp_path, cli):
+    """--candles builds every observation variant (the unshifted bars too) from a store's
+    1-minute candles with the runs' feature statistics: on the synthetic market's own
+    minutes those are the bars the experiment's data gives, so every row agrees. A pair the
+    store cannot build at every shift is left out of all rows, and reported."""
+    from data_pipeline.resample import resample
+    from data_pipeline.store import CandleStore
+    from data_pipeline.synthetic import iter_minutes, preset_config
+
+    minutes = dict(iter_minutes(preset_config("tiny"), 0))
+    store = CandleStore(tmp_path / "store")
+    for pair, frame in minutes.items():
+        store.write(pair, "1m", frame, synthetic=True)
+    spec = SuiteSpec(noise=(0.5,), dropout=(0.05,), delay=(), commission=(), presets=(),
+                     shifts=(-7, 5))
+    want = run_robustness(experiment, spec, out=tmp_path / "from_data")
+    assert want["source"] == {"data": TINY}
+    got = run_robustness(experiment, spec, out=tmp_path / "from_candles",
+                         candles=tmp_path / "store")
+    assert got["source"]["candles"] == str(tmp_path / "store")
+    assert set(got["source"]["source_timeframes"].values()) == {"1m"}
+    assert got["source"]["skipped_pairs"] == {}
+    a = pd.read_parquet(tmp_path / "from_data" / "robustness.parquet")
+    b = pd.read_parquet(tmp_path / "from_candles" / "robustness.parquet")
+    assert set(b["label"]) == {"none", "noise 0.5", "dropout 0.05", "shift -7", "shift +5"}
+    key = ["lam", "seed", "label", "split"]
+    for column in ("pnl", "position_change"):
+        pd.testing.assert_series_equal(b.set_index(key)[column].sort_index(),
+                                       a.set_index(key)[column].sort_index(), rtol=1e-9)
+    # a period after the split (as a window of 1m candles in the validation year): the
+    # train rows are empty, not an error
+    late = run_robustness(experiment, spec, period="2021-02-18..2021-02-26",
+                          out=tmp_path / "late", candles=store.root)
+    assert late["bars"]["train"] == 0 and late["bars"]["test"] > 100
+    rows = pd.read_parquet(tmp_path / "late" / "robustness.parquet")
+    assert rows[rows["split"] == "train"]["pnl"].isna().all()
+    assert rows[rows["split"] == "test"]["pnl"].notna().all()
+    # hourly candles cannot make bars shifted by 7 minutes: that pair is left out of every
+    # row (the unperturbed one too), the others are built from their 1m candles
+    coarse = CandleStore(tmp_path / "coarse")
+    first = next(iter(minutes))
+    for pair, frame in minutes.items():
+        if pair == first:
+            coarse.write(pair, "1h", resample(frame, "1h", 0), synthetic=True)
+        else:
+            coarse.write(pair, "1m", frame, synthetic=True)
+    part = run_robustness(experiment, spec, out=tmp_path / "part", candles=coarse.root)
+    assert first not in part["pairs"] and len(part["pairs"]) == len(minutes) - 1
+    assert "no stored candles" in part["source"]["skipped_pairs"][first]
+    pairs = pd.read_parquet(tmp_path / "part" / "robustness_pnl.parquet")
+    assert first not in set(pairs["pair"])
+    # bad input: no store there; candles and features together
+    res = cli("robustness", experiment, "--noise", "none", "--dropout", "none", "--delay",
+              "none", "--commission", "none", "--presets", "none", "--shifts", "-7",
+              "--candles", tmp_path / "nowhere", "--out", tmp_path / "bad")
+    assert res.exit_code == 2 and "no candle store" in res.stderr
+    with pytest.raises(ValueError, match="not both"):
+        run_robustness(experiment, spec, out=tmp_path / "bad", candles=store.root,
+                       features=tmp_path)
+    assert not (tmp_path / "bad").exists()  # nothing half-written

@@ -19,14 +19,14 @@ def _console():
 
 
 def _suite_spec(noise: str, dropout: str, delay: str, commission: str, presets: str,
-                shifts: str, seed: int, data: dict):
+                shifts: str, seed: int, data: dict, from_candles: bool = False):
     from backtests.perturb import SuiteSpec
     from tradelab.errors import ConfigError
     from tradelab.experiments.robustness import default_shifts, parse_floats
     from tradelab.experiments.shift_sweep import parse_range
 
     try:
-        ks = (default_shifts(data) if shifts.strip() == "auto"
+        ks = (default_shifts(data, from_candles) if shifts.strip() == "auto"
               else () if shifts.strip().lower() in ("", "none")
               else tuple(k for k in parse_range(shifts) if k != 0))
         return SuiteSpec(
@@ -89,6 +89,9 @@ def robustness_command(
     features: Path | None = typer.Option(None, "--features", help="Take the unshifted panel "
                                          "from this folder instead (the same data rebuilt, "
                                          "e.g. with bar ranges; checked to be the runs')."),
+    candles: Path | None = typer.Option(None, "--candles", help="Build the shifted bars from "
+                                        "this candle store's 1m or 5m candles, normalised "
+                                        "with the runs' feature statistics."),
     seed: int = typer.Option(0, "--seed", help="Seed of the noise and dropout draws (the "
                              "same for every agent)."),
     out: Path | None = typer.Option(None, "--out", help="Folder of the suite's files "
@@ -100,8 +103,11 @@ def robustness_command(
     from tradelab.experiments.robustness import ROBUST_DIR, run_robustness
     from tradelab.logs import console
 
+    if candles is not None and not Path(candles).is_dir():
+        raise FileNotFoundError(f"no candle store at {candles}: import candles (tradelab data "
+                                "import / download) or leave out --candles")
     spec = _suite_spec(noise, dropout, delay, commission, presets, shifts, seed,
-                       read_spec(run).data)
+                       read_spec(run).data, from_candles=candles is not None)
     t0 = time.perf_counter()
     from tradelab.commands.experiment import _progress
 
@@ -109,7 +115,8 @@ def robustness_command(
         task = bar.add_task(f"robustness ({len(spec.perturbations())} perturbations, "
                             "batched)", total=None, info="")
         summary = run_robustness(run, spec, period, features, out, progress=lambda i, n, name:
-                                 bar.update(task, total=n, completed=i, info=name))
+                                 bar.update(task, total=n, completed=i, info=name),
+                                 candles=candles)
     console.print(f"robustness suite done in {time.perf_counter() - t0:.1f} s")
     print_suite(summary, out if out is not None else run / ROBUST_DIR)
     print_next(_console(), next_command("dashboard", str(run)))

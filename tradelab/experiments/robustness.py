@@ -89,16 +89,41 @@ def suite_panel(root: Path, features: str | Path | None = None):
     return panel
 
 
+def candle_panels(root: Path, jobs, data: dict, candles: str | Path, shifts
+                  ) -> tuple[dict, dict]:
+    """``{k: panel}`` at shift 0 and every shift of ``shifts``, built from the candles of the
+    store ``candles`` (1m, or 5m for shifts in steps of 5) and normalised with the runs' own
+    feature statistics (as ``tradelab shift --candles``), and where they came from. Pairs
+    the store cannot build at every shift are left out (and reported) in all of them."""
+    from tradelab.experiments.data import candle_shifted_panels, data_stats
+    from tradelab.experiments.shift_sweep import run_stats
+
+    stats = run_stats(root / RUNS_DIR, jobs) or data_stats(data)
+    if stats is None:
+        raise ValueError("panels from candles need the runs' feature statistics, and neither "
+                         "their checkpoints nor the experiment's data hold them")
+    panels, where = candle_shifted_panels(candles, stats, {0, *shifts},
+                                          data.get("timeframe", "1h"))
+    for pair, why in where.skipped.items():
+        log.warning("robustness suite: %s left out: %s", pair, why)
+    return panels, {"candles": str(candles), "source_timeframes": where.pairs,
+                    "skipped_pairs": where.skipped}
+
+
 def run_robustness(root: str | Path, spec: SuiteSpec = SuiteSpec(), period: str | None = None,
                    features: str | Path | None = None, out: str | Path | None = None,
-                   progress: Callable | None = None) -> dict:
+                   progress: Callable | None = None, candles: str | Path | None = None
+                   ) -> dict:
     """The perturbation suite of every finished run of the experiment at ``root``; writes
     ``out`` (default ``root/robustness/``, module docstring) and returns the summary.
 
-    ``spec.shifts`` needs shifted panels from the experiment's data (synthetic, or a
-    features folder holding them); ``period``: START..END keeps the bars opening inside it
-    (both splits); ``features``: the unshifted panel from another folder (checked to be the
-    runs' panel); ``progress(done, total, name)`` after each agent."""
+    ``candles``: build every observation variant, the unshifted bars included, from this
+    candle store (:func:`candle_panels`), so that all rows cover the same bars (e.g. a
+    window of 1-minute candles); else the variants come from the experiment's data, and
+    ``spec.shifts`` needs shifted panels there (synthetic, or a features folder holding
+    them). ``period``: START..END keeps the bars opening inside it (both splits);
+    ``features``: the unshifted panel from another folder (checked to be the runs' panel);
+    ``progress(done, total, name)`` after each agent."""
     import pandas as pd
     import torch
 
@@ -114,13 +139,21 @@ def run_robustness(root: str | Path, spec: SuiteSpec = SuiteSpec(), period: str 
         raise FileNotFoundError(f"no finished run in {root / RUNS_DIR}: run `tradelab "
                                 f"experiment --out {root}` first")
     rng = parse_period(period)
-    panel = suite_panel(root, features)
+    if candles is not None and features is not None:
+        raise ValueError("give either candles (every variant built from a candle store) or "
+                         "features (the unshifted panel from a folder), not both")
     shifted = None
-    if spec.shifts:
+    if candles is not None:
+        shifted, source = candle_panels(root, jobs, exp.data, candles, spec.shifts)
+        panel = shifted.pop(0)
+    else:
+        panel = suite_panel(root, features)
         data = dict(exp.data)
         if features is not None:
             data.update(kind="features", features=str(features))
-        shifted = shifted_panels(data, spec.shifts)
+        if spec.shifts:
+            shifted = shifted_panels(data, spec.shifts)
+        source = {"data": data}
     variants, shift_of = observation_variants(panel, spec, shifted)
     batch = stack_variants(variants, shift_of, SPLITS, rng)
     if int(batch.bars.sum()) == 0:
@@ -151,7 +184,7 @@ def run_robustness(root: str | Path, spec: SuiteSpec = SuiteSpec(), period: str 
     frame["degradation"] = frame["pnl"].to_numpy() - base.reindex(
         pd.MultiIndex.from_frame(frame[["lam", "seed", "split"]])).to_numpy()
     summary = summarize(frame, spec)
-    summary.update(period=period, pairs=list(batch.pairs),
+    summary.update(period=period, pairs=list(batch.pairs), source=source,
                    bars={s: int(batch.bars[i, 0]) for i, s in enumerate(SPLITS)},
                    nominal_range={s: [batch.start[i], batch.end[i]]
                                   for i, s in enumerate(SPLITS)},
@@ -271,14 +304,14 @@ def parse_floats(text: str, what: str) -> tuple[float, ...]:
     return vals
 
 
-def default_shifts(data: dict) -> tuple[int, ...]:
-    """The shifts a suite includes by default: -15..15 in steps of 5 where the experiment's
-    data can build them (synthetic data, or a features folder holding every such panel),
-    else none."""
+def default_shifts(data: dict, from_candles: bool = False) -> tuple[int, ...]:
+    """The shifts a suite includes by default: -15..15 in steps of 5 where they can be built
+    (from a candle store, ``from_candles``; synthetic data; or a features folder holding
+    every such panel), else none."""
     from data_pipeline.panel import panel_path
 
     shifts = (-15, -10, -5, 5, 10, 15)
-    if data.get("kind") == "synthetic":
+    if from_candles or data.get("kind") == "synthetic":
         return shifts
     folder = data.get("features")
     if folder and all(panel_path(folder, data.get("timeframe", "1h"), k).exists()
