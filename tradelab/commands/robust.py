@@ -89,9 +89,10 @@ def robustness_command(
     features: Path | None = typer.Option(None, "--features", help="Take the unshifted panel "
                                          "from this folder instead (the same data rebuilt, "
                                          "e.g. with bar ranges; checked to be the runs')."),
-    candles: Path | None = typer.Option(None, "--candles", help="Build the shifted bars from "
-                                        "this candle store's 1m or 5m candles, normalised "
-                                        "with the runs' feature statistics."),
+    candles: Path | None = typer.Option(None, "--candles", help="Build every variant, the "
+                                        "unshifted bars too, from this candle store's 1m or "
+                                        "5m candles, normalised with the runs' feature "
+                                        "statistics (shifts on real data)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the noise and dropout draws (the "
                              "same for every agent)."),
     out: Path | None = typer.Option(None, "--out", help="Folder of the suite's files "
