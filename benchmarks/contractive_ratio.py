@@ -4,8 +4,10 @@ with lambda 0, on every implementation path (benchmarks/_paths.py), target <= 1.
 For each path and task, two models are built from one seed, trained a few epochs with
 lambda 0 (so that episodes end inside the rollouts, as in real training), given the same
 weights and optimizer state, and timed on the SAME rollout: one whole update each (all
-passes over all minibatches), interleaved, the best of ``--repeat`` rounds in CPU time
-(process_time: the steadier number on a shared machine), each round from the same state.
+passes over all minibatches), in ``--repeat`` interleaved rounds (the order alternating),
+in CPU time (process_time: the steadier number on a shared machine), each round from the
+same state. Two ratios: of the best times, and the median of the rounds' own ratios (its
+two updates run back to back, so a slow spell on shared cores slows both).
 
 Tasks: ``cartpole`` (the paper's CartPole config: 8 envs x 32 steps, one minibatch, 20
 passes, LSTM 64) and ``trading`` (the paper's trading config: 128 envs x 256 steps,
@@ -72,15 +74,18 @@ def measure(path: str, task: str, repeat: int) -> dict:
                              cfg.gae_lambda)
     state = base.state_dict()
     contr.load_state_dict(state)
-    best = {0.0: float("inf"), 0.3: float("inf")}
-    for _ in range(repeat):
-        for lam, model in ((0.0, base), (0.3, contr)):
+    times = {0.0: [], 0.3: []}
+    for i in range(repeat):
+        order = ((0.0, base), (0.3, contr)) if i % 2 == 0 else ((0.3, contr), (0.0, base))
+        for lam, model in order:
             model.load_state_dict(state)
             t0 = time.process_time()
             model.update(ro)
-            best[lam] = min(best[lam], time.process_time() - t0)
+            times[lam].append(time.process_time() - t0)
     steps = cfg.ppo_passes * (cfg.n_envs // cfg.minibatch_envs)
-    out = {"label": label, "lam0": best[0.0], "lam3": best[0.3], "steps": steps}
+    paired = sorted(b / a for a, b in zip(times[0.0], times[0.3], strict=True))
+    out = {"label": label, "lam0": min(times[0.0]), "lam3": min(times[0.3]), "steps": steps,
+           "paired": paired}
     if path == "reference":
         out.update(closed_form_costs(contr.actor.lstm, cfg.rollout_len, cfg.minibatch_envs,
                                      repeat))
@@ -135,18 +140,23 @@ def main() -> None:
     unknown = [t for t in tasks if t not in TASKS]
     if unknown:
         raise SystemExit(f"unknown task(s) {unknown}: use {', '.join(TASKS)}")
-    print(f"one update, lambda 0.3 vs lambda 0 on the same rollout, best of {args.repeat} "
-          f"interleaved rounds, CPU time, one torch thread (target <= {TARGET}x)\n")
+    print(f"one update, lambda 0.3 vs lambda 0 on the same rollout, {args.repeat} interleaved "
+          f"rounds, CPU time, one torch thread (target <= {TARGET}x)\n"
+          "best: ratio of the best times; paired: the median of the rounds' own ratios "
+          "[lowest, highest] (steadier when other work shares the cores: judged on it)\n")
     print(f"{'task':<10}{'path':<11}{'backend':<19}{'lambda 0':>11}{'lambda 0.3':>12}"
-          f"{'per step':>10}{'ratio':>8}")
+          f"{'per step':>10}{'best':>8}   paired")
     for task in tasks:
         for path in paths:
             r = measure(path, task, args.repeat)
             ratio = r["lam3"] / r["lam0"]
+            paired = r["paired"]
+            median = paired[len(paired) // 2] if len(paired) % 2 else (
+                (paired[len(paired) // 2 - 1] + paired[len(paired) // 2]) / 2)
             print(f"{task:<10}{path:<11}{r['label']:<19}{r['lam0'] * 1e3:>9.1f}ms"
                   f"{r['lam3'] * 1e3:>10.1f}ms{r['lam0'] / r['steps'] * 1e3:>8.2f}ms"
-                  f"{ratio:>7.3f}{'' if ratio <= TARGET else '  (over the target)'}",
-                  flush=True)
+                  f"{ratio:>8.3f}   {median:.3f} [{paired[0]:.3f}, {paired[-1]:.3f}]"
+                  f"{'' if median <= TARGET else '  (over the target)'}", flush=True)
             if "closed" in r:
                 per_step = r["lam0"] / r["steps"]
                 print(f"{'':<21}where it goes, per gradient step: budget {TARGET - 1:.0%} of "
