@@ -6,8 +6,9 @@ lambda 0 (so that episodes end inside the rollouts, as in real training), given 
 weights and optimizer state, and timed on the SAME rollout: one whole update each (all
 passes over all minibatches), in ``--repeat`` interleaved rounds (the order alternating),
 in CPU time (process_time: the steadier number on a shared machine), each round from the
-same state. Two ratios: of the best times, and the median of the rounds' own ratios (its
-two updates run back to back, so a slow spell on shared cores slows both).
+same state. The ratio is that of the best times (each the update with the least
+interference); the spread of the rounds' own ratios is printed too, as a measure of how
+noisy the machine was.
 
 Tasks: ``cartpole`` (the paper's CartPole config: 8 envs x 32 steps, one minibatch, 20
 passes, LSTM 64) and ``trading`` (the paper's trading config: 128 envs x 256 steps,
@@ -142,10 +143,10 @@ def main() -> None:
         raise SystemExit(f"unknown task(s) {unknown}: use {', '.join(TASKS)}")
     print(f"one update, lambda 0.3 vs lambda 0 on the same rollout, {args.repeat} interleaved "
           f"rounds, CPU time, one torch thread (target <= {TARGET}x)\n"
-          "best: ratio of the best times; paired: the median of the rounds' own ratios "
-          "[lowest, highest] (steadier when other work shares the cores: judged on it)\n")
+          "ratio: of the best times; rounds: the median of the rounds' own ratios [lowest, "
+          "highest], how noisy the machine was\n")
     print(f"{'task':<10}{'path':<11}{'backend':<19}{'lambda 0':>11}{'lambda 0.3':>12}"
-          f"{'per step':>10}{'best':>8}   paired")
+          f"{'per step':>10}{'ratio':>8}   rounds")
     for task in tasks:
         for path in paths:
             r = measure(path, task, args.repeat)
@@ -156,7 +157,7 @@ def main() -> None:
             print(f"{task:<10}{path:<11}{r['label']:<19}{r['lam0'] * 1e3:>9.1f}ms"
                   f"{r['lam3'] * 1e3:>10.1f}ms{r['lam0'] / r['steps'] * 1e3:>8.2f}ms"
                   f"{ratio:>8.3f}   {median:.3f} [{paired[0]:.3f}, {paired[-1]:.3f}]"
-                  f"{'' if median <= TARGET else '  (over the target)'}", flush=True)
+                  f"{'' if ratio <= TARGET else '  (over the target)'}", flush=True)
             if "closed" in r:
                 per_step = r["lam0"] / r["steps"]
                 print(f"{'':<21}where it goes, per gradient step: budget {TARGET - 1:.0%} of "
