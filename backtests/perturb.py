@@ -250,8 +250,7 @@ def stack_variants(variants: dict[str, object], shift_minutes: dict[str, int] | 
     st = stack_splits(variants, splits, lambda split, name, pair: f"{split}/{name}/{pair}",
                       {"stacked_variants": list(names)}, shift_minutes, period,
                       what="variant")
-    pairs = variants[names[0]].pairs
-    return VariantBatch(st.panel, names, splits, pairs, st.bars, st.row_end, st.n_rows,
+    return VariantBatch(st.panel, names, splits, st.pairs, st.bars, st.row_end, st.n_rows,
                         st.start, st.end)
 
 

@@ -70,8 +70,8 @@ def stack_shifts(panels: dict, splits: Iterable[str] = SPLITS,
                       lambda split, k, pair: f"{split}/{pair}@{k:+d}",
                       {"stacked_shifts": list(shifts)}, {k: k for k in shifts}, period,
                       what="the shift")
-    pairs = panels[shifts[0]].pairs
-    return ShiftBatch(st.panel, splits, shifts, pairs, st.bars, st.start, st.end, st.row_end)
+    return ShiftBatch(st.panel, splits, shifts, st.pairs, st.bars, st.start, st.end,
+                      st.row_end)
 
 
 def batch_pnl(batch: ShiftBatch, positions: np.ndarray,

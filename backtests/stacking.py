@@ -25,6 +25,7 @@ class Stacked:
         panel: the stacked MarketPanel (row timestamps: the longest split's nominal bars,
             extended at its bar step; only labels, each split's own bars are in
             ``start``/``end``).
+        pairs: the members' P pairs.
         bars: (S, M) bars of each split and member inside the period.
         row_end: (C,) one past the last row of each column's own bars: rows after it
             belong to longer columns, and a position closed there must not be charged.
@@ -33,6 +34,7 @@ class Stacked:
     """
 
     panel: object
+    pairs: tuple[str, ...]
     bars: np.ndarray
     row_end: np.ndarray
     n_rows: np.ndarray
@@ -118,4 +120,4 @@ def stack_splits(members: dict[Hashable, object], splits: Iterable[str],
                           bar_range=brange)
     start = tuple(str(g[0]) if len(g) else None for g in grids)
     end = tuple(str(g[-1]) if len(g) else None for g in grids)
-    return Stacked(stacked, bars, row_end, np.array([len(g) for g in grids]), start, end)
+    return Stacked(stacked, pairs, bars, row_end, np.array([len(g) for g in grids]), start, end)

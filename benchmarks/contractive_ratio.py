@@ -26,6 +26,7 @@ alone costs (one matmul, forward and backward), and the whole closed form.
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 
 import _paths
@@ -107,7 +108,7 @@ def closed_form_costs(lstm, t_len: int, batch: int, repeat: int) -> dict:
     closed form (strategies.contractive) on random (t_len, batch) sequences for ``lstm``."""
     import torch
 
-    from strategies.contractive import contractive_norms
+    from strategies.contractive import contractive_norms, gate_preactivations
 
     g = torch.Generator().manual_seed(0)
     x = torch.randn(t_len, batch, lstm.input_size, generator=g)
@@ -117,12 +118,9 @@ def closed_form_costs(lstm, t_len: int, batch: int, repeat: int) -> dict:
     with torch.no_grad():
         z = lstm(x)[0]
     z.requires_grad_()
-    weight = lambda: torch.cat([lstm.weight_ih_l0, lstm.weight_hh_l0], 1)  # noqa: E731
 
     def gates():
-        pre = torch.nn.functional.linear(torch.cat([x, z], -1), weight(),
-                                         lstm.bias_ih_l0 + lstm.bias_hh_l0)
-        pre.sum().backward()
+        gate_preactivations(lstm, x, z).sum().backward()
 
     def closed_form():
         contractive_norms(lstm, x, z, (h0, h0), starts).mean().backward()
@@ -152,8 +150,7 @@ def main() -> None:
             r = measure(path, task, args.repeat)
             ratio = r["lam3"] / r["lam0"]
             paired = r["paired"]
-            median = paired[len(paired) // 2] if len(paired) % 2 else (
-                (paired[len(paired) // 2 - 1] + paired[len(paired) // 2]) / 2)
+            median = statistics.median(paired)
             print(f"{task:<10}{path:<11}{r['label']:<19}{r['lam0'] * 1e3:>9.1f}ms"
                   f"{r['lam3'] * 1e3:>10.1f}ms{r['lam0'] / r['steps'] * 1e3:>8.2f}ms"
                   f"{ratio:>8.3f}   {median:.3f} [{paired[0]:.3f}, {paired[-1]:.3f}]"

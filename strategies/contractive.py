@@ -60,6 +60,15 @@ def _linear_scan(a: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     return torch.stack([c_even, c_odd], 1).reshape(u.shape)
 
 
+def gate_preactivations(lstm: nn.LSTM, x: torch.Tensor, h_prev: torch.Tensor
+                        ) -> torch.Tensor:
+    """W_ih x_t + W_hh h_{t-1} + b, (T, B, 4H) in PyTorch's gate order (i, f, g, o), for
+    inputs ``x`` (T, B, F) and previous outputs ``h_prev`` (T, B, H): one matmul."""
+    weight = torch.cat([lstm.weight_ih_l0, lstm.weight_hh_l0], 1)
+    bias = lstm.bias_ih_l0 + lstm.bias_hh_l0 if lstm.bias else None
+    return nn.functional.linear(torch.cat([x, h_prev], -1), weight, bias)
+
+
 def lstm_gates(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor, state: LSTMState,
                starts: torch.Tensor) -> dict[str, torch.Tensor]:
     """Recompute the gates and cell states of a single-layer, time-major ``lstm`` run.
@@ -77,10 +86,7 @@ def lstm_gates(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor, state: LSTMState
     h0, c0 = state
     keep = (~starts).to(x.dtype)[..., None]              # (T, B, 1): 0 where reset
     h_prev = torch.cat([h0[None], z[:-1]]) * keep
-    weight = torch.cat([lstm.weight_ih_l0, lstm.weight_hh_l0], 1)  # one matmul, not two
-    bias = lstm.bias_ih_l0 + lstm.bias_hh_l0 if lstm.bias else None
-    pre = nn.functional.linear(torch.cat([x, h_prev], -1), weight, bias)
-    i, f, g, o = pre.chunk(4, dim=-1)
+    i, f, g, o = gate_preactivations(lstm, x, h_prev).chunk(4, dim=-1)
     i, f, g, o = torch.sigmoid(i), torch.sigmoid(f), torch.tanh(g), torch.sigmoid(o)
     c = cell_states(f * keep, i * g, c0)                 # a reset zeroes c_{t-1}
     c_prev = torch.cat([c0[None], c[:-1]]) * keep
