@@ -51,3 +51,47 @@ def _one_torch_thread():
     except ImportError:  # data-only installs
         return
     torch.set_num_threads(1)
+
+
+# --- Tests that need a program the Python install does not bring -------------------------
+# ``@pytest.mark.tool("chromium")`` skips the test, with the reason, where the program is
+# missing (a fresh machine runs the README's test command green). ``.ci/run`` installs the
+# programs and sets TRADELAB_REQUIRE_TOOLS=1, which turns such a skip into a failure, so that
+# CI can never pass by skipping them.
+_TOOLS: dict[str, tuple[tuple[str, ...], str]] = {
+    "chromium": (("chromium", "chromium-browser", "google-chrome"),
+                 "headless Chromium: apt-get install chromium"),
+    "aarch64-cross": (("aarch64-linux-gnu-gcc", "qemu-aarch64"),
+                      "the aarch64 cross-compiler and qemu-user: "
+                      "apt-get install gcc-aarch64-linux-gnu qemu-user"),
+    "gcc": (("gcc",), "a C compiler: apt-get install gcc"),
+}
+
+
+def missing_tool(name: str) -> str | None:
+    """Why the tool ``name`` is unusable here, or None when it is installed."""
+    import shutil
+
+    programs, how = _TOOLS[name]
+    if name == "chromium":
+        found = any(shutil.which(p) for p in programs)
+    else:
+        found = all(shutil.which(p) for p in programs)
+    return None if found else f"needs {how} (not installed here)"
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "tool(name): needs an external program (see conftest)")
+
+
+def pytest_runtest_setup(item):
+    import os
+
+    for mark in item.iter_markers(name="tool"):
+        why = missing_tool(mark.args[0])
+        if why is None:
+            continue
+        if os.environ.get("TRADELAB_REQUIRE_TOOLS") == "1":
+            pytest.fail(f"{why}; TRADELAB_REQUIRE_TOOLS=1 (set by .ci/run) forbids skipping it",
+                        pytrace=False)
+        pytest.skip(why)

@@ -27,17 +27,15 @@ def _build_and_run(cc: str, tmp_path: Path, runner: list[str]) -> str:
     return out.stdout
 
 
+@pytest.mark.tool("gcc")
 def test_baseline_lstm_matches_a_double_precision_lstm_here(tmp_path):
-    if shutil.which("gcc") is None:
-        pytest.skip("no gcc")
     out = _build_and_run("gcc", tmp_path, [])
     assert out.strip().endswith("ok") and out.count("float32") == 3
 
 
+@pytest.mark.tool("aarch64-cross")
 def test_baseline_lstm_on_aarch64_neon_under_qemu(tmp_path):
     cc, qemu = shutil.which("aarch64-linux-gnu-gcc"), shutil.which("qemu-aarch64")
-    if cc is None or qemu is None:
-        pytest.skip("needs Debian's gcc-aarch64-linux-gnu and qemu-user")
     out = _build_and_run(cc, tmp_path, [qemu])
     assert out.strip().endswith("ok") and out.count("float64") == 3
     # The build really is vector code: NEON fused multiply-adds on four float32 lanes.

@@ -1,5 +1,6 @@
 import numpy as np
 import plotly.graph_objects as go
+import pytest
 
 from dashboards.browser import check_page, screenshot
 from dashboards.page import Section, downsample, epoch_ms, table_figure, write_page
@@ -36,6 +37,7 @@ def _page(tmp_path, broken=False):
     return path
 
 
+@pytest.mark.tool("chromium")
 def test_page_renders_in_headless_chromium(tmp_path):
     path = _page(tmp_path)
     html = path.read_text()
@@ -47,6 +49,7 @@ def test_page_renders_in_headless_chromium(tmp_path):
     assert png.stat().st_size > 10_000
 
 
+@pytest.mark.tool("chromium")
 def test_browser_check_catches_javascript_errors(tmp_path):
     check = check_page(_page(tmp_path, broken=True))
     assert not check.ok

@@ -73,6 +73,7 @@ def _trace(fig: dict, name: str, n: int = 0) -> dict:
     return [t for t in fig["data"] if t.get("name") == name][n]
 
 
+@pytest.mark.tool("chromium")
 def test_backtest_folder_page_draws_the_result_files(cli, backtest_folder):
     out = backtest_folder
     r = cli("dashboard", out, "--check", "--window", "2021-02-20..2021-02-24")
@@ -131,6 +132,7 @@ def test_backtest_folder_page_draws_the_result_files(cli, backtest_folder):
                                             rel=1e-6)
 
 
+@pytest.mark.tool("chromium")
 def test_the_per_pair_table_sorts_in_chromium(backtest_folder, tmp_path):
     html = (backtest_folder / "dashboard.html").read_text()
     click = ("<script>var th = document.querySelectorAll('#pair-metrics th')[4];"
@@ -149,6 +151,7 @@ def test_the_per_pair_table_sorts_in_chromium(backtest_folder, tmp_path):
     assert 'class="num desc"' in table
 
 
+@pytest.mark.tool("chromium")
 def test_train_run_page_backtests_its_checkpoint(cli, features, tmp_path):
     cfg = tmp_path / "small.toml"
     cfg.write_text(SMALL)

@@ -35,6 +35,7 @@ def _figure_json(html: str) -> list[dict]:
     return json.loads(html[start:end])
 
 
+@pytest.mark.tool("chromium")
 def test_experiment_dashboard_renders_in_chromium(experiment):
     page = build_dashboard(experiment)
     assert page == experiment / "dashboard.html"
@@ -105,6 +106,7 @@ def test_dashboard_refuses_a_folder_that_is_not_a_result(tmp_path):
         build_dashboard(tmp_path / "missing")
 
 
+@pytest.mark.tool("chromium")
 def test_cartpole_dashboard(tmp_path):
     from backtests.table_two import write_summary
     from tradelab.experiments.cartpole_grid import run_cartpole
