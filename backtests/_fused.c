@@ -17,6 +17,11 @@
  * into a vectorised loop were no faster; the time goes to the instructions per bar and to
  * mispredicted branches at trades.
  *
+ * Availability (returns mode only): with an `avail` mask, at a bar where avail[t] is 0 the
+ * pair cannot be traded: under `carry` the position held before is kept (d = d_prev: no
+ * trade, no commission) and r, g are the given ones (the caller's return across the gap,
+ * backtests/gaps.py); otherwise (the "flat" rule) d = 0 and r = g = 0.
+ *
  * Per bar t of pair j, with d = positions[t], d_prev the position before (0 at bar 0):
  *   r        = C[t+1]/C[t] - 1            (close mode)  or  returns[t]  (returns mode)
  *   g        = gain[t] if a gain array is given (the caller's log1p(r): Eq. 6 on log
@@ -43,7 +48,7 @@
 #include <stdint.h>
 #include <stdlib.h>
 
-#define TL_FUSED_VERSION 3
+#define TL_FUSED_VERSION 4
 
 enum { TL_OK = 0, TL_BAD_VALUES = 1, TL_BAD_POSITION = 2, TL_NO_MEMORY = 3 };
 
@@ -61,7 +66,10 @@ int tl_fused_version(void) { return TL_FUSED_VERSION; }
  * g_bar, g_pair; the equity still compounds r). rate: NULL (u = c) or the (T bars)
  * per-unit trading costs (strides r_bar, r_pair); hold_short, hold_long: the holding cost
  * per bar of a short / long position (0 and 0 with rate NULL: Eq. 6's own form, whose
- * roundings match engine.py's tables). ret (close mode, required there; else
+ * roundings match engine.py's tables). avail: NULL (every bar tradable) or the (T bars)
+ * uint8 mask of tradable bars (strides a_bar, a_pair; returns mode only), carry: 1 holds
+ * the position through bars with avail 0, 0 forces it flat there (see above).
+ * ret (close mode, required there; else
  * NULL), pnl, cum, eq: pair-major
  * outputs, row j at j * out_row. Returns TL_OK; TL_BAD_VALUES if a price is not finite and
  * positive (close mode: C[0] <= 0 or not finite, a ratio C[t+1]/C[t] not > 0, or a
@@ -73,12 +81,13 @@ int tl_backtest(int64_t t, int64_t lo, int64_t hi, const int8_t *pos, int64_t po
                 const double *gain, int64_t g_bar, int64_t g_pair,
                 const double *rate, int64_t r_bar, int64_t r_pair,
                 double hold_short, double hold_long,
+                const uint8_t *avail, int64_t a_bar, int64_t a_pair, int carry,
                 int close_mode, double c, int64_t block, double *ret, double *pnl,
                 double *cum, double *eq, int64_t out_row)
 {
     if (hi <= lo || t <= 0)
         return TL_OK;
-    if (close_mode && !ret)
+    if (close_mode && (!ret || avail))
         return TL_BAD_VALUES;
     if (block < 1)
         block = t;
@@ -113,6 +122,7 @@ int tl_backtest(int64_t t, int64_t lo, int64_t hi, const int8_t *pos, int64_t po
             const double *xj = x + j * x_pair;
             const double *gj = gain ? gain + j * g_pair : NULL;
             const double *rj = rate ? rate + j * r_pair : NULL;
+            const uint8_t *aj = avail ? avail + j * a_pair : NULL;
             double *restrict pnl_j = pnl + j * out_row, *restrict cum_j = cum + j * out_row;
             double *restrict eq_j = eq + j * out_row;
             double *restrict ret_j = close_mode ? ret + j * out_row : NULL;
@@ -120,8 +130,11 @@ int tl_backtest(int64_t t, int64_t lo, int64_t hi, const int8_t *pos, int64_t po
             double s_last = close_mode ? xj[t0 * x_bar] : 0.0;   /* C[i], carried */
             int prev = a->prev, wiped = a->wiped, bad = 0;
             for (int64_t i = t0; i < t1; i++) {
-                const int d = pj[i * pos_bar];
+                int d = pj[i * pos_bar];
                 bad |= (unsigned)(d + 1) > 2u;
+                const int open = !aj || aj[i * a_bar];
+                if (!open)
+                    d = carry ? prev : 0;
                 double s_now, s_next, r;
                 if (close_mode) {
                     s_now = s_last;
@@ -131,12 +144,12 @@ int tl_backtest(int64_t t, int64_t lo, int64_t hi, const int8_t *pos, int64_t po
                     r = q - 1.0;
                     ret_j[i] = r;
                 } else {
-                    r = xj[i * x_bar];
+                    r = open || carry ? xj[i * x_bar] : 0.0;
                     s_now = index;
                     index *= r + 1.0;
                     s_next = index;
                 }
-                double p = (double)d * (gj ? gj[i * g_bar] : r);
+                double p = (double)d * (gj ? (open || carry ? gj[i * g_bar] : 0.0) : r);
                 if (d != prev) {
                     const double u = rj ? rj[i * r_bar] : c;
                     p -= (double)abs(d - prev) * u;

@@ -22,6 +22,15 @@ compounded equity always compounds the simple returns: that is what an account e
 It lives here, beside the costs, because the two together are Eq. 6's free parameters
 and travel together to every place that evaluates it.
 
+``CostModel.gaps`` says what a position does at a bar where the pair cannot be traded
+(``available`` False: before its listing, around an exchange outage; :mod:`backtests.gaps`):
+``"carry"`` (the default) holds the position taken before the gap through it, with no
+trade and no commission, and pays the return across the gap (from the last known close
+before it to the first close after it) when the prices come back; ``"flat"`` forces the
+position flat there (closing a held position pays the commission) and counts the return
+as 0, the rule before ``gaps`` existed. An outage stops trading; it does not close a
+holder's position, so ``carry`` is what a holder earns.
+
 The costs have four parts (all per unit of notional; Eq. 6 generalised):
 
     pnl_t = delta_t * p_{t+1} - |delta_t - delta_{t-1}| * u_t - h(delta_t)
@@ -55,6 +64,9 @@ import numpy as np
 PAPER_COMMISSION = 2e-5
 # The readings of Eq. 6's return p_{t+1}: C_{t+1}/C_t - 1 ("simple") or log(C_{t+1}/C_t).
 RETURN_KINDS: tuple[str, ...] = ("log", "simple")
+# What a position does at a bar where the pair cannot be traded (module docstring).
+GAP_RULES: tuple[str, ...] = ("carry", "flat")
+CARRY, FLAT = GAP_RULES
 # What CostModel() uses: the arithmetic of Eq. 6 on the returns it is given. The run config
 # ([env] returns, tradelab.config) and every command default to the reading chosen on the
 # evidence (docs/results-real-data.md): tradelab.config.DEFAULT_RETURNS.
@@ -87,7 +99,12 @@ class CostModel:
         short_rate: borrow cost per bar held short, a fraction of the notional per bar
             (e.g. 0.01 %/day on hourly bars: 1e-4 / 24).
         long_rate: funding cost per bar held long (perpetuals), likewise.
-    All finite and >= 0; with the last four at 0 the model is Eq. 6 exactly.
+        gaps: at bars where the pair is not available, ``"carry"`` (default) holds the
+            position taken before through them (no trade, no commission; the return across
+            the gap is paid when the prices come back) or ``"flat"`` forces it flat
+            (closing pays the commission, the return counts 0); see the module docstring.
+    All numbers finite and >= 0; with the four cost parts after ``returns`` at 0 the model
+    is Eq. 6 exactly.
     """
 
     commission: float = PAPER_COMMISSION
@@ -96,6 +113,7 @@ class CostModel:
     range_spread: float = 0.0
     short_rate: float = 0.0
     long_rate: float = 0.0
+    gaps: str = CARRY
 
     def __post_init__(self) -> None:
         for name in _NUMBERS:
@@ -108,6 +126,10 @@ class CostModel:
         if self.returns not in RETURN_KINDS:
             raise ValueError(f"returns must be one of {', '.join(RETURN_KINDS)} (the reading "
                              f"of Eq. 6's p_t+1), got {self.returns!r}")
+        if self.gaps not in GAP_RULES:
+            raise ValueError(f"gaps must be one of {', '.join(GAP_RULES)} (what a position "
+                             f"does at a bar where the pair cannot be traded), got "
+                             f"{self.gaps!r}")
 
     @classmethod
     def preset(cls, name: str, returns: str = SIMPLE) -> CostModel:
@@ -162,6 +184,11 @@ class CostModel:
         return replace(self, commission=self.commission * float(factor))
 
     @property
+    def carries(self) -> bool:
+        """Whether positions are held through bars where the pair cannot be traded."""
+        return self.gaps == CARRY
+
+    @property
     def log_returns(self) -> bool:
         """Whether Eq. 6 pays log returns."""
         return self.returns == "log"
@@ -181,22 +208,23 @@ class CostModel:
         return units_traded * (self.unit_cost if rates is None else rates)
 
     def to_dict(self) -> dict:
-        """JSON-able fields (what result files record): commission and returns, and the
-        spread and holding parts where they are not 0 (so Eq. 6's own model records as
-        it did before they existed)."""
+        """JSON-able fields (what result files record): commission, returns and gaps, and
+        the spread and holding parts where they are not 0 (so Eq. 6's own model records
+        as it did before they existed)."""
         return {k: v for k, v in asdict(self).items()
-                if k in ("commission", "returns") or v != 0}
+                if k in ("commission", "returns", "gaps") or v != 0}
 
     @classmethod
     def from_dict(cls, d: dict) -> CostModel:
         """Inverse of :meth:`to_dict` (a dict from before the spread and holding parts
-        existed means none); unknown keys are an error (a typo must not silently leave a
-        cost out)."""
+        existed means none; one from before ``gaps`` existed was computed with positions
+        forced flat at gaps, ``"flat"``); unknown keys are an error (a typo must not
+        silently leave a cost out)."""
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"unknown cost model field(s) {unknown}; known: {sorted(known)}")
-        return cls(**d)
+        return cls(**{"gaps": FLAT, **d})
 
 
 _NUMBERS: tuple[str, ...] = ("commission", "half_spread_bp", "range_spread", "short_rate",

@@ -1,13 +1,17 @@
 """Vectorised backtester: the paper's Eq. 6 PnL and a compounded equity curve from
 positions and returns shaped (bars, pairs).
 
-Two implementations of the common case (``close`` alone or ``returns`` alone, no
-``available``, finite positive prices / finite returns): the fused C kernel
+Two implementations of the common case (``close`` alone or ``returns`` alone, finite
+positive prices / finite returns, or returns with ``available``): the fused C kernel
 (:mod:`backtests.fused`, ``backtests/_fused.c``: one pass over each pair's bars, compiled
 ahead of time by ``pip install``, no JIT and nothing compiled at first use), used when it
 is built, and the numpy code below, which is the reference the tests hold the kernel to,
 the fallback when the kernel is not built (``TRADELAB_BACKTEST_KERNEL=numpy`` forces it),
-and the only path for everything else (masking, bad prices, errors).
+and the only path for everything else (masked close prices, bad prices, errors).
+
+Bars where a pair cannot be traded (``available`` False) follow the cost model's ``gaps``
+rule (:mod:`backtests.gaps`): ``"carry"`` (default) holds the position through them and
+pays the return across the gap, ``"flat"`` forces it flat (the rule before the option).
 
 The numpy code: plain numpy (and BLAS through ``np.matmul``). The Python loops are over a
 few groups of pairs and over blocks of bars (a fixed count of numpy calls per block of
@@ -66,7 +70,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from backtests import costed, fused
+from backtests import costed, fused, gaps
 from backtests.costs import CostModel, step_cost
 from backtests.scan import cumsum_pm, scan_bars
 
@@ -85,14 +89,18 @@ class BacktestResult:
     """Per-bar arrays of a backtest, all (T, P) float64 unless stated.
 
     Attributes:
-        positions: (T, P) int8 delta_t in {-1, 0, 1} actually held (0 where not available).
-        returns: the simple returns C_{t+1}/C_t - 1 of the bars held (0 where not
-            available); :attr:`pnl_returns` are the ones Eq. 6 pays.
+        positions: (T, P) int8 delta_t in {-1, 0, 1} actually held (where not available:
+            the position carried through the gap, or 0 under ``gaps="flat"``).
+        returns: the simple returns the positions earn: C_{t+1}/C_t - 1 on available bars;
+            where not available the return across the gap (``gaps="carry"``: 0 inside it,
+            the whole move at the bar before prices come back) or 0 (``"flat"``);
+            :attr:`pnl_returns` are the ones Eq. 6 pays.
         pnl: positions * pnl_returns - |delta_t - delta_{t-1}| * c, Eq. 6 per step
             (``gross`` and ``costs`` give the two parts).
         cum_pnl: cumulative sum of ``pnl`` over bars (additive).
         equity: compounded account value per pair (start 1), see the module docstring.
-        available: (T, P) bool, bars that count for per-pair statistics.
+        available: (T, P) bool, the bars where the pair could be traded (with the bars a
+            position is held or closed on: the bars of per-pair statistics).
         cost_model: the :class:`~backtests.costs.CostModel` charged (c = its commission;
             its ``returns``, the reading of Eq. 6's return).
         bar_range: optional (T, P) relative ranges (H - L) / C of the bars, what a
@@ -255,9 +263,16 @@ def backtest(positions, returns=None, cost_model: CostModel = CostModel(),
     pair).
 
     ``returns[t]`` is earned by ``positions[t]`` (the engine never shifts); the position
-    before bar 0 is flat. ``available`` (T, P) bool: where False the position is forced flat
-    (closing a held position pays commission) and the return counts as 0; per-pair
-    statistics use available bars only. Non-finite returns count as unavailable.
+    before bar 0 is flat. ``available`` (T, P) bool: where False the pair cannot be traded
+    and ``cost_model.gaps`` decides (:mod:`backtests.gaps`): ``"carry"`` (default) holds
+    the position of the last available bar through it (the positions given there are
+    ignored; no trade, no commission) and pays the return across the gap: from ``close``
+    when given (the forward-filled closes, F_{t+1}/F_t - 1), else the ``returns`` given at
+    those bars (non-finite ones as 0: pass ``close`` or use :func:`backtest_panel`, since a
+    panel's returns are 0 there); ``"flat"`` forces the position flat (closing a held
+    position pays commission) and counts the return as 0. Per-pair statistics use the
+    available bars and the bars a position is held or closed on. Non-finite returns count
+    as unavailable.
     ``cost_model``: the :class:`~backtests.costs.CostModel` charged (default: the paper's
     commission, 2e-5 per unit of position change) and the reading of Eq. 6's return
     (``cost_model.returns``: ``"simple"`` pays ``returns``, ``"log"`` pays
@@ -339,16 +354,46 @@ def backtest(positions, returns=None, cost_model: CostModel = CostModel(),
             raise ValueError(f"available {avail.shape} and returns {ret.shape} differ in shape")
         if not finite:
             avail = avail & np.isfinite(ret)
-    if not finite:
-        ret = np.where(avail, ret, 0.0)
-    if available is not None or not finite:
-        pos = pos * avail                     # forced flat where not available
-        ret = ret * avail
+    masked = available is not None or not finite
+    raw_pos = pos
+    if not c.carries:
+        if not finite:
+            ret = np.where(avail, ret, 0.0)
+        if masked:
+            pos = pos * avail                 # forced flat where not available
+            ret = ret * avail
+    elif masked:                              # held through the gaps (backtests.gaps)
+        pos = gaps.held_positions(pos, avail, c)
+        ret = gaps.gap_returns(ret, avail, close, c)
+        if close_pm is not None:              # the equity marks at the last known close
+            _no_bad_held_price(close, pos)
+            close_pm = _pair_major(gaps.filled_closes(close))
     if pos.shape[0] == 0 or pos.shape[1] == 0:
         empty = np.zeros(pos.shape)
         return BacktestResult(positions=pos, returns=ret, pnl=empty, cum_pnl=empty,
                               equity=np.ones(pos.shape), available=avail, **info)
+    if masked and close_pm is None and fused.enabled():
+        # The kernel applies the gap rule itself, to the positions as given.
+        res = _run_fused(raw_pos, ret, False, c, info, int(threads), rates, avail)
+        if res is not None:
+            return replace(res, positions=pos, available=avail)
     return _run(pos, ret, c, close_pm, False, info, avail, rates=rates)
+
+
+def _no_bad_held_price(close: np.ndarray, held: np.ndarray) -> None:
+    """ValueError where a position is held over a close (T + 1, P) that is there but not a
+    positive number (inf, 0, negative): bad data, not a gap to carry a position through
+    (a missing close, NaN, is one)."""
+    with np.errstate(invalid="ignore"):
+        bad = ~np.isnan(close) & ~(np.isfinite(close) & (close > 0))
+    if not bad.any():
+        return
+    near = np.zeros(close.shape, bool)                # rows a held position marks at
+    near[:-1] |= held != 0
+    near[1:] |= held != 0
+    if (bad & near).any():
+        raise ValueError("close prices are missing or not positive at bars where a "
+                         "position is held: pass `available` consistent with `close`")
 
 
 # Bars per block of the transposing copy: a block of (T, P) input (384 x 14 x 8 B = 43 KB)
@@ -437,14 +482,17 @@ def _run_close(pos: np.ndarray, close: np.ndarray, c: CostModel, info: dict,
 
 
 def _run_fused(pos: np.ndarray, x: np.ndarray, close: bool, c: CostModel, info: dict,
-               threads: int = 1, rates=None) -> BacktestResult | None:
+               threads: int = 1, rates=None, avail: np.ndarray | None = None
+               ) -> BacktestResult | None:
     """:func:`backtest` of (T, P) positions on (T + 1, P) ``close`` prices (``close``) or
     (T, P) returns, without ``available``, in one pass of the compiled kernel
     (:mod:`backtests.fused`); the results are pair-major like the numpy path's. None if a
     price is not finite and positive or a return not finite (the general path decides);
     positions outside -1, 0, 1 raise :func:`_validate_positions`'s errors.
     ``threads`` > 1: the pairs are split over that many threads (same results).
-    ``rates``: (T, P) per-unit trading costs (a range-scaled spread), else None."""
+    ``rates``: (T, P) per-unit trading costs (a range-scaled spread), else None.
+    ``avail``: (T, P) bool tradable bars (returns only); the kernel applies the cost
+    model's gap rule to ``pos`` there (``x`` holds the returns across the gaps)."""
     pos = pos if pos.dtype == np.int8 else _validate_positions(pos)
     gain = None
     if c.log_returns:  # the kernel pays these in Eq. 6 and compounds the simple returns
@@ -453,7 +501,7 @@ def _run_fused(pos: np.ndarray, x: np.ndarray, close: bool, c: CostModel, info: 
             gain = np.log1p(simple)
     status, (ret, pnl, cum, eq) = fused.run(
         pos, x, close, c, lambda fn, args: _map(fn, args, threads), threads, gain=gain,
-        rates=rates if np.ndim(rates) else None)
+        rates=rates if np.ndim(rates) else None, available=avail)
     if status == fused.BAD_POSITION:
         _validate_positions(pos)                      # raises (the kernel found one)
         raise ValueError("positions must be -1 (short), 0 (flat) or 1 (long)")
@@ -808,7 +856,10 @@ def backtest_frame(positions: pd.DataFrame, returns: pd.DataFrame,
 def backtest_panel(panel: MarketPanel, positions, split: str = "all",
                    cost_model: CostModel = CostModel()) -> BacktestResult:
     """Backtest (T_split, P) positions on ``panel.split(split)`` with its returns,
-    availability, timestamps, pair names and bar size."""
+    availability, timestamps, pair names and bar size. Under ``cost_model.gaps="carry"``
+    a position is held through the split's unavailable bars and earns the return across
+    them from the split's own closes (:func:`backtests.gaps.gap_returns`; never the close
+    after the split's last bar, which for a 'train' split is the test period's)."""
     from data_pipeline.timeframes import periods_per_year
 
     part = panel.split(split)
@@ -816,7 +867,11 @@ def backtest_panel(panel: MarketPanel, positions, split: str = "all",
     if pos.shape != part.returns.shape:
         raise ValueError(f"positions have shape {pos.shape}; the {split!r} split of the "
                          f"panel has (bars, pairs) = {part.returns.shape}")
-    res = backtest(pos, part.returns, cost_model, periods_per_year(panel.timeframe),
+    ret = part.returns
+    if cost_model.carries:
+        ret = gaps.gap_returns(ret, part.available, gaps.split_close_path(part.close),
+                               cost_model)
+    res = backtest(pos, ret, cost_model, periods_per_year(panel.timeframe),
                    part.available, index=part.timestamps, pairs=part.pairs,
                    bar_range=part.bar_range)
     res = replace(res, close=_close_path(panel, part))
@@ -826,15 +881,12 @@ def backtest_panel(panel: MarketPanel, positions, split: str = "all",
 
 
 def _close_path(panel: MarketPanel, part: MarketPanel) -> np.ndarray:
-    """(T + 1, P) closes C_0..C_T of a split: its bars' closes and the close of the bar
-    after its last (the panel's next bar, or the last close moved by the last return)."""
+    """(T + 1, P) closes C_0..C_T of a split: its bars' closes and, after its last bar,
+    that bar's close moved by its return (the last bar of a split is unavailable, its
+    return 0: a 'train' split's result never holds the test period's first close)."""
     t = part.n_bars
     out = np.empty((t + 1, part.n_pairs))
     out[:t] = part.close
-    end = int(np.searchsorted(panel.timestamps, part.timestamps[-1], side="right")) if t \
-        else 0
-    if t and end < panel.n_bars:
-        out[t] = panel.close[end]
-    elif t:
+    if t:
         out[t] = part.close[-1] * (1.0 + part.returns[-1])
     return out

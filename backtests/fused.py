@@ -27,7 +27,7 @@ from backtests.costs import CostModel
 log = logging.getLogger(__name__)
 
 ENV = "TRADELAB_BACKTEST_KERNEL"
-_VERSION = 3                     # must equal TL_FUSED_VERSION in _fused.c
+_VERSION = 4                     # must equal TL_FUSED_VERSION in _fused.c
 
 OK, BAD_VALUES, BAD_POSITION, NO_MEMORY = 0, 1, 2, 3
 
@@ -61,7 +61,8 @@ def _load() -> tuple[Callable | None, str]:
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
     dbl = ctypes.c_double
     fn.argtypes = [i64, i64, i64, ptr, i64, i64, ptr, i64, i64, ptr, i64, i64, ptr, i64, i64,
-                   dbl, dbl, ctypes.c_int, dbl, i64, ptr, ptr, ptr, ptr, i64]
+                   dbl, dbl, ptr, i64, i64, ctypes.c_int, ctypes.c_int, dbl, i64, ptr, ptr,
+                   ptr, ptr, i64]
     fn.restype = ctypes.c_int
     return fn, path
 
@@ -118,8 +119,8 @@ def _optional_per_bar(name: str, a: np.ndarray | None, shape: tuple[int, int]
 
 def run(pos: np.ndarray, x: np.ndarray, close: bool, cost_model: CostModel,
         mapper: Callable[[Callable, list[tuple]], list] | None = None,
-        parts: int = 1, gain: np.ndarray | None = None, rates: np.ndarray | None = None
-        ) -> tuple[int, tuple[np.ndarray | None, ...]]:
+        parts: int = 1, gain: np.ndarray | None = None, rates: np.ndarray | None = None,
+        available: np.ndarray | None = None) -> tuple[int, tuple[np.ndarray | None, ...]]:
     """Run the kernel on int8 positions ``pos`` (T, P) and float64 ``x``: close prices
     (T + 1, P) if ``close``, else returns (T, P); any strides. Returns (status, (ret, pnl,
     cum_pnl, equity)), each pair-major (P, T) float64, views of one buffer (``ret`` None
@@ -134,7 +135,11 @@ def run(pos: np.ndarray, x: np.ndarray, close: bool, cost_model: CostModel,
     ``short_rate`` / ``long_rate``; :mod:`backtests.costed` is the numpy form).
     ``gain`` (T, P) float64, optional: the returns Eq. 6 pays
     instead of the simple ones (log returns, ``CostModel.returns == "log"``; the equity
-    still compounds the simple returns). ``parts`` > 1: the pairs are split into that many
+    still compounds the simple returns). ``available`` (T, P) bool, optional (returns
+    only): the bars where the pair can be traded; elsewhere the kernel applies
+    ``cost_model.gaps`` (:mod:`backtests.gaps`): ``"carry"`` keeps the position held
+    before and pays ``x`` (and ``gain``) as given there (the caller's returns across the
+    gap), ``"flat"`` forces the position flat and counts the return as 0. ``parts`` > 1: the pairs are split into that many
     ranges, run through ``mapper(fn, args)`` (e.g. on threads: the call releases the GIL)."""
     if _KERNEL is None:
         raise RuntimeError(_WHERE)
@@ -143,6 +148,14 @@ def run(pos: np.ndarray, x: np.ndarray, close: bool, cost_model: CostModel,
     x, xb, xp = _strides(x)
     gain, gb, gp = _optional_per_bar("gain", gain, (t, p))
     rates, rb, rp = _optional_per_bar("rates", rates, (t, p))
+    ab = ap = 0
+    if available is not None:
+        if close:
+            raise ValueError("the kernel takes `available` with returns, not close prices")
+        available = np.asarray(available, bool)
+        if available.shape != (t, p):
+            raise ValueError(f"available must be (T, P) = {(t, p)}, got {available.shape}")
+        available, ab, ap = _strides(available.view(np.uint8))
     # One buffer for the outputs: numpy asks Linux for transparent huge pages on large
     # allocations, and one 18 MB block is mostly huge pages where four 4.5 MB ones are
     # mostly 4 KB pages; and glibc keeps reusing it, so page faults stop after the first
@@ -154,7 +167,9 @@ def run(pos: np.ndarray, x: np.ndarray, close: bool, cost_model: CostModel,
     args = (pos.ctypes.data, pb, pp, x.ctypes.data, xb, xp,
             None if gain is None else gain.ctypes.data, gb, gp,
             None if rates is None else rates.ctypes.data, rb, rp,
-            cost_model.short_rate, cost_model.long_rate, int(close), cost_model.unit_cost,
+            cost_model.short_rate, cost_model.long_rate,
+            None if available is None else available.ctypes.data, ab, ap,
+            int(cost_model.carries), int(close), cost_model.unit_cost,
             block, None if ret is None else ret.ctypes.data, pnl.ctypes.data,
             cum.ctypes.data, eq.ctypes.data, t)
 

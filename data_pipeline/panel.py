@@ -16,7 +16,7 @@ import hashlib
 import json
 import zipfile
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -125,7 +125,12 @@ class MarketPanel:
         return self.timestamps < self.train_end
 
     def split(self, name: str) -> MarketPanel:
-        """The 'train' or 'test' part of the panel (a time slice; 'all' returns self)."""
+        """The 'train' or 'test' part of the panel (a time slice; 'all' returns self).
+
+        The last bar of a 'train' part followed by test bars is unavailable (features and
+        return 0), as in each fold of the walk-forward: its return C_{t+1}/C_t - 1 would
+        need the close of the first test bar, so no training reward, value bootstrap or
+        train-period figure reads a bar of the test period."""
         if name == "all":
             return self
         if name not in ("train", "test"):
@@ -133,7 +138,14 @@ class MarketPanel:
         mask = self.train_mask if name == "train" else ~self.train_mask
         idx = np.flatnonzero(mask)
         sl = slice(idx[0], idx[-1] + 1) if len(idx) else slice(0, 0)
-        return self.slice_bars(sl)
+        part = self.slice_bars(sl)
+        if name == "train" and len(idx) and idx[-1] + 1 < self.n_bars \
+                and part.available[-1].any():
+            avail, feats, rets = (part.available.copy(), part.features.copy(),
+                                  part.returns.copy())
+            avail[-1], feats[-1], rets[-1] = False, 0.0, 0.0
+            part = replace(part, available=avail, features=feats, returns=rets)
+        return part
 
     def slice_bars(self, sl: slice) -> MarketPanel:
         """Bars ``sl`` of the panel (availability of the last kept bar is unchanged: its

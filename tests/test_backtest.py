@@ -294,10 +294,21 @@ def test_close_prices_with_late_listing_and_gaps():
     panel = random_panel(300, 3, seed=6, listing=(0, 80, 0), outage=(2, 100, 120))
     pos = _random_paths(300, 3, 6)
     close = np.vstack([panel.close, np.full((1, 3), np.nan)])   # C_0..C_T
-    a = backtest(pos, panel.returns, CostModel(1e-3), available=panel.available)
-    b = backtest(pos, panel.returns, CostModel(1e-3), available=panel.available, close=close)
+    flat = CostModel(1e-3, gaps="flat")
+    a = backtest(pos, panel.returns, flat, available=panel.available)
+    b = backtest(pos, panel.returns, flat, available=panel.available, close=close)
     np.testing.assert_allclose(b.equity, a.equity, rtol=1e-11)
     np.testing.assert_array_equal(b.pnl, a.pnl)
+    # Carried through the gaps: the return across them from the closes given, or the same
+    # returns handed in at the unavailable bars.
+    from backtests.gaps import carry_returns
+    carry = CostModel(1e-3)
+    across = np.where(panel.available, panel.returns, carry_returns(close))
+    a = backtest(pos, across, carry, available=panel.available)
+    b = backtest(pos, panel.returns, carry, available=panel.available, close=close)
+    np.testing.assert_allclose(b.equity, a.equity, rtol=1e-11)
+    np.testing.assert_array_equal(b.pnl, a.pnl)
+    assert (b.positions[100:121, 2] == pos[99, 2]).all()          # held through the outage
     # Holding where the close is missing is an error, not a silent NaN.
     with pytest.raises(ValueError, match="close prices are missing"):
         backtest(np.ones((300, 3)), panel.returns, close=close)
@@ -567,5 +578,11 @@ def test_cost_model_is_validated_typed_and_recorded(tmp_path):
     res = backtest(np.array([1, -1, 0]), np.zeros(3), CostModel(1e-3))
     np.testing.assert_allclose(res.costs[:, 0], [1e-3, 2e-3, 1e-3])   # |change| * c
     doc = json.loads((write_result(res, tmp_path / "r") / "metrics.json").read_text())
-    assert doc["meta"]["cost_model"] == {"commission": 1e-3, "returns": "simple"}
+    assert doc["meta"]["cost_model"] == {"commission": 1e-3, "returns": CostModel().returns,
+                                         "gaps": "carry"}
+    # gaps: carry (default) or flat; a record from before the option was computed flat.
+    with pytest.raises(ValueError, match="gaps must be one of carry, flat"):
+        CostModel(gaps="hold")
+    assert CostModel.from_dict({"commission": 1e-3}).gaps == "flat"
+    assert CostModel.from_dict(CostModel(gaps="flat").to_dict()) == CostModel(gaps="flat")
     assert doc["meta"]["commission"] == 1e-3

@@ -28,10 +28,14 @@ Actions ``Discrete(3)``: 0 sell, 1 hold, 2 buy.
     buy -> long (+1).
     ``hold_keeps_position=True``: sell -> short, buy -> long, hold keeps delta_{t-1}.
 
-Unavailable bars (``panel.available[t, p]`` False: before a pair is listed, or around an
-exchange outage): the position is forced flat whatever the action (closing a held position
-pays the commission as usual), the return is 0, so the reward is 0 apart from that closing
-cost. ``info["episode_start"]`` is True where the returned observation starts a fresh
+Unavailable bars (``panel.available[t, p]`` False: before a pair is listed, around an
+exchange outage, the last bar of a 'train' split): nobody can trade, whatever the action.
+Under the cost model's ``gaps="carry"`` (default) the position held before is kept (no
+trade, no commission) and the reward pays its return across the gap (0 inside it, the
+whole move from the last close before it to the first after it at the bar before prices
+come back: :mod:`backtests.gaps`); under ``gaps="flat"`` the position is forced flat
+(closing a held position pays the commission as usual) and the return is 0. Either way
+the rewards are the backtester's Eq. 6 PnL of the positions held. ``info["episode_start"]`` is True where the returned observation starts a fresh
 stretch of available bars (after a reset, or at a pair's listing bar / after an outage), so
 a recurrent policy can reset its state there.
 
@@ -75,6 +79,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from backtests.costs import CostModel, position_change_cost
+from backtests.gaps import gap_returns, split_close_path
 from data_pipeline.panel import MarketPanel
 
 log = logging.getLogger(__name__)
@@ -164,45 +169,57 @@ def _resolve_panel(panel: MarketPanel | str | Path | None,
 
 
 class _Market:
-    """The split's arrays, flattened to (bar * P + pair) for one-gather lookups."""
+    """The split's arrays, flattened to (bar * P + pair) for one-gather lookups.
+
+    The split is ``panel.split(split)``: a 'train' split's last bar is unavailable (its
+    return would read the first test close), and the observation after the split's last
+    bar (the value bootstrap of an episode that ends there) is all zeros, never the next
+    panel bar's features. Returns are the ones the held positions earn under the cost
+    model's ``gaps`` rule (:func:`backtests.gaps.gap_returns`, the backtester's own)."""
 
     def __init__(self, panel: MarketPanel, split: str, costs: CostModel | None = None
                  ) -> None:
-        full_t = panel.n_bars
-        mask = (np.ones(full_t, bool) if split == "all"
+        mask = (np.ones(panel.n_bars, bool) if split == "all"
                 else panel.train_mask if split == "train" else ~panel.train_mask)
         idx = np.flatnonzero(mask)
         if len(idx) == 0:
             raise ValueError(f"the panel has no bars in the {split!r} split "
                              f"(train_end={panel.train_end})")
+        part = panel.split(split)
         self.offset = int(idx[0])  # panel bar of local bar 0
-        self.n_bars = int(idx[-1] - idx[0] + 1)
-        self.n_pairs = panel.n_pairs
-        sl = slice(self.offset, self.offset + self.n_bars)
-        p = self.n_pairs
-        avail = np.ascontiguousarray(panel.available[sl])
+        self.n_bars = part.n_bars
+        self.n_pairs = p = part.n_pairs
+        avail = np.ascontiguousarray(part.available)
         self.available = avail                                   # (T, P) bool
         self.avail_flat = avail.reshape(-1)
-        ret = np.where(avail, panel.returns[sl], 0.0).astype(np.float64)
-        # The return Eq. 6 pays (simple, or its log1p): the backtester's own computation.
         costs = costs or CostModel()
+        self.carries = costs.carries
+        ret = gap_returns(part.returns, avail, split_close_path(part.close), costs)
+        # The return Eq. 6 pays (simple, or its log1p): the backtester's own computation.
         self.ret_flat = costs.eq6_returns(ret).reshape(-1)
         # Per-bar trading costs u_t of a range-scaled spread (None: one constant).
         self.rate_flat = None
         if costs.uses_range:
-            rng = panel.bar_range[sl] if panel.bar_range is not None else None
+            rng = part.bar_range
             self.rate_flat = np.ascontiguousarray(costs.trade_rates(rng)).reshape(-1)
-        # One extra row: the observation after the split's last bar (next panel bar if any).
-        nxt = self.offset + self.n_bars
-        pad = (panel.features[nxt] if nxt < full_t
-               else np.zeros((p, panel.features.shape[2]), np.float32))
-        feats = np.concatenate([panel.features[sl], pad[None]], axis=0).astype(np.float32)
-        avail_pad = np.concatenate([avail, (panel.available[nxt] if nxt < full_t
-                                            else np.zeros(p, bool))[None]], axis=0)
+        # One extra row: the observation after the split's last bar, all zeros (after a
+        # 'train' split it would be the first test bar's).
+        pad = np.zeros((1, p, part.features.shape[2]), np.float32)
+        feats = np.concatenate([part.features, pad], axis=0).astype(np.float32)
+        avail_pad = np.concatenate([avail, np.zeros((1, p), bool)], axis=0)
         feats[~avail_pad] = 0.0
         self.feat_flat = np.ascontiguousarray(feats.reshape(-1, feats.shape[2]))
         prev = np.concatenate([np.zeros((1, p), bool), avail_pad[:-1]], axis=0)
         self.seg_start_flat = (avail_pad & ~prev).reshape(-1)    # first bar of an available run
+
+    def held(self, target: np.ndarray, flat: np.ndarray, pos: np.ndarray) -> np.ndarray:
+        """The positions held after the actions' ``target`` at flat bars ``flat``: the
+        target where the pair can be traded, else the position held before (``carry``)
+        or flat."""
+        ok = self.avail_flat[flat]
+        if self.carries:
+            return np.where(ok, target, pos).astype(np.int8)
+        return target * ok
 
 
 class TradingVectorEnv(VectorEnv):
@@ -330,7 +347,7 @@ class TradingVectorEnv(VectorEnv):
         target = a.astype(np.int8) - np.int8(1)
         if self.config.hold_keeps_position:
             target = np.where(a == HOLD, self._pos, target)
-        target = target * m.avail_flat[flat]                 # forced flat where unavailable
+        target = m.held(target, flat, self._pos)           # no trade where unavailable
         reward = self._reward(target, flat)
         bar_taken = self._bar + m.offset
         pair_taken = self._pair.copy()  # info arrays are the caller's to keep
@@ -363,7 +380,7 @@ class TradingVectorEnv(VectorEnv):
         target = a.astype(np.int8) - np.int8(1)
         if self.config.hold_keeps_position:
             target = np.where(a == HOLD, self._pos, target)
-        target = (target * m.avail_flat[flat] * active).astype(np.int8)
+        target = (m.held(target, flat, self._pos) * active).astype(np.int8)
         reward = np.where(active, self._reward(target, flat), 0.0)
         bar_taken = np.where(active, self._bar + m.offset, -1)
         pair_taken = self._pair.copy()
