@@ -8,7 +8,7 @@ position statistics pool the bars of all pairs.
 
 Per pair, statistics use the pair's available bars only (a pair not yet listed neither
 dilutes exposure nor adds zero-PnL bars to its Sharpe ratio), plus a bar where it was
-forced to close; overall uses every bar.
+forced to close or holds a position through an outage; overall uses every bar.
 
 All vectorised over pairs (axis 0 = bars); no loops over bars.
 """
@@ -165,12 +165,14 @@ def compute_metrics(res: BacktestResult) -> dict:
     metrics of :data:`METRICS` (undefined ratios, e.g. Sharpe of a flat book, are None).
 
     A pair's bars are its available bars plus any bar where it paid commission (a position
-    forced closed when the pair stops trading), so per-pair totals add up to the overall."""
+    forced closed when the pair stops trading, ``gaps="flat"``) or holds a position (one
+    carried through an outage, ``gaps="carry"``), so per-pair totals add up to the
+    overall."""
     ppy = res.periods_per_year
     pos = np.ascontiguousarray(res.positions.T)      # pair-major (P, T)
     prev = np.zeros_like(pos)
     prev[:, 1:] = pos[:, :-1]
-    mask_pm = np.ascontiguousarray(res.available.T) | (pos != prev)
+    mask_pm = np.ascontiguousarray(res.available.T) | (pos != prev) | (pos != 0)
     counts = _position_counts(pos, np.ascontiguousarray(res.returns.T), mask_pm)
     mask = mask_pm.T
     # Per pair.

@@ -26,16 +26,46 @@ def panel():
 @pytest.mark.parametrize("name", list(BASELINES))
 def test_shapes_values_and_masking(panel, name):
     for part in (panel, panel.split("train"), panel.split("test")):
-        pos = baseline_positions(name, part, seed=1)
+        pos = baseline_positions(name, part, seed=1, gaps="flat")
         assert pos.shape == part.returns.shape and pos.dtype == np.int8
         assert np.isin(pos, (-1, 0, 1)).all()
         assert np.all(pos[~part.available] == 0)
+        # carry (the default): the same positions where available, and where not the
+        # position of the last available bar (flat before the first one).
+        held = baseline_positions(name, part, seed=1)
+        np.testing.assert_array_equal(held[part.available], pos[part.available])
+        for t in np.flatnonzero(~part.available.all(axis=1)):  # test-only loop
+            gap = ~part.available[t]
+            before = held[t - 1, gap] if t else 0
+            assert np.all(held[t, gap] == before)
+
+
+def test_buy_and_hold_carried_through_outages_enters_once(panel):
+    # Log returns: a position held from the first available bar to the end earns exactly
+    # log(last close / first close) per pair, outages included; one entry, no exit.
+    c = 2e-5
+    bh = backtest_panel(panel, buy_and_hold(panel), cost_model=CostModel(c, returns="log"))
+    first = panel.available.argmax(axis=0)
+    last_close = np.array([panel.close[np.flatnonzero(np.isfinite(panel.close[:, p]))[-1], p]
+                           for p in range(3)])
+    want = np.log(last_close / panel.close[first, range(3)]) - c
+    np.testing.assert_allclose(bh.total_per_pair, want, rtol=0, atol=1e-12)
+    changes = np.diff(np.vstack([np.zeros((1, 3)), bh.positions]), axis=0) != 0
+    assert (changes.sum(axis=0) == 1).all()
+    assert (bh.positions[first[2]:, 2] == 1).all()         # through the outage of pair 2
+    # Under "flat" the outage closes and reopens it: two entries and two exits.
+    flat_bh = backtest_panel(panel, buy_and_hold(panel, gaps="flat"),
+                             cost_model=CostModel(c, returns="log", gaps="flat"))
+    changes = np.diff(np.vstack([np.zeros((1, 3)), flat_bh.positions]), axis=0) != 0
+    assert changes.sum(axis=0)[2] == 4
 
 
 def test_known_pnl(panel):
     c = 2e-5
     assert backtest_panel(panel, flat(panel), cost_model=CostModel(commission=c)).total == 0
-    bh = backtest_panel(panel, buy_and_hold(panel), cost_model=CostModel(commission=c))
+    # The flat rule: closed at every outage.
+    bh = backtest_panel(panel, buy_and_hold(panel),
+                        cost_model=CostModel(commission=c, gaps="flat"))
     # Long on every available bar: sum of returns minus one entry + one exit per stretch.
     av = panel.available
     prev = np.vstack([np.zeros((1, 3), bool), av[:-1]])
@@ -45,9 +75,11 @@ def test_known_pnl(panel):
     exits = (av & ~nxt).sum(axis=0)
     want = panel.returns.sum(axis=0) - (stretches + exits) * c
     np.testing.assert_allclose(bh.total_per_pair, want, atol=1e-12)
-    pf = backtest_panel(panel, perfect_foresight(panel), cost_model=CostModel(commission=0.0))
+    pf = backtest_panel(panel, perfect_foresight(panel),
+                        cost_model=CostModel(commission=0.0, gaps="flat"))
     np.testing.assert_allclose(pf.total_per_pair, np.abs(panel.returns).sum(axis=0))
-    rnd = backtest_panel(panel, random(panel, 0), cost_model=CostModel(commission=c))
+    rnd = backtest_panel(panel, random(panel, 0), cost_model=CostModel(commission=c,
+                                                                        gaps="flat"))
     for res in (bh, rnd):
         assert np.all(pf.total_per_pair > res.total_per_pair)
 
@@ -64,12 +96,14 @@ def test_names(panel):
                                   buy_and_hold(panel))
     with pytest.raises(ValueError, match="unknown strategy 'macd'"):
         baseline_positions("macd", panel)
+    with pytest.raises(ValueError, match="gaps must be one of carry, flat"):
+        baseline_positions("buy_and_hold", panel, gaps="hold")
 
 
 def test_momentum_is_the_sign_of_the_last_close_change(panel):
     from strategies.baselines import momentum
 
-    pos = momentum(panel)
+    pos = momentum(panel, gaps="flat")
     c = panel.close
     for t, p in [(10, 0), (120, 1), (200, 2), (61, 2)]:
         want = np.sign(c[t, p] - c[t - 1, p]) if np.isfinite(c[t - 1, p]) else 0
@@ -80,5 +114,5 @@ def test_momentum_is_the_sign_of_the_last_close_change(panel):
     later[151:] *= 1.5
     from dataclasses import replace
 
-    moved = momentum(replace(panel, close=later))
+    moved = momentum(replace(panel, close=later), gaps="flat")
     np.testing.assert_array_equal(moved[:151], pos[:151])

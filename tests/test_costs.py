@@ -5,6 +5,8 @@ trips, and the panel's bar ranges."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -144,18 +146,31 @@ def test_kernel_equals_numpy_and_the_account_loop(cm, monkeypatch):
     assert (trips["cost"] > 0).all()
 
 
-def test_paper_preset_is_eq6_exactly():
+def _held_by_loop(pos, avail):
+    """Positions held under gaps="carry", bar by bar: the last available bar's position."""
+    held = np.zeros_like(pos)
+    for t in range(len(pos)):  # test-only reference loop
+        prev = held[t - 1] if t else np.zeros_like(pos[0])
+        held[t] = np.where(avail[t], pos[t], prev)
+    return held
+
+
+@pytest.mark.parametrize("gaps", ["flat", "carry"])
+def test_paper_preset_is_eq6_exactly(gaps):
     panel = random_panel(600, 4, seed=1, listing=(0, 50, 0, 0), outage=(2, 200, 230))
     rng = np.random.default_rng(0)
     pos = rng.integers(-1, 2, panel.returns.shape).astype(np.int8)
-    paper = CostModel.preset("paper")
-    assert paper == CostModel() and paper.unit_cost == 2e-5 and paper.is_flat
+    paper = replace(CostModel.preset("paper"), gaps=gaps)
+    assert paper == replace(CostModel(), gaps=gaps) and paper.unit_cost == 2e-5
+    assert paper.is_flat
     res = backtest(pos, panel.returns, paper, available=panel.available)
-    held = pos * panel.available
+    held = pos * panel.available if gaps == "flat" else _held_by_loop(pos, panel.available)
+    np.testing.assert_array_equal(res.positions, held)
     prev = np.vstack([np.zeros((1, 4), np.int8), held[:-1]])
     eq6 = held * panel.returns - np.abs(held - prev) * 2e-5
     np.testing.assert_array_equal(res.pnl, eq6)
-    base = backtest(pos, panel.returns, CostModel(), available=panel.available)
+    base = backtest(pos, panel.returns, replace(CostModel(), gaps=gaps),
+                    available=panel.available)
     np.testing.assert_array_equal(res.equity, base.equity)
     assert CostModel.preset("paper", "log").returns == "log"
 
@@ -173,7 +188,8 @@ def test_presets_and_validation():
         with pytest.raises(ValueError, match=f"{name} must be"):
             CostModel(**{name: -1.0})
     # Recorded: the extra parts only where they are not 0; read back either way.
-    assert CostModel().to_dict() == {"commission": 2e-5, "returns": "simple"}
+    assert CostModel().to_dict() == {"commission": 2e-5, "returns": CostModel().returns,
+                                     "gaps": "carry"}
     full = FULL[2]
     assert CostModel.from_dict(full.to_dict()) == full
     assert spot.scaled(5).commission == pytest.approx(5e-3)

@@ -10,7 +10,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from backtests.costs import CostModel
-from backtests.engine import backtest
+from backtests.engine import backtest, backtest_panel
 from tests._panels import random_panel
 from tradelab.env import EnvConfig, TradingEnv, TradingVectorEnv, rollout_positions
 
@@ -84,6 +84,7 @@ def test_training_episodes_stay_available_and_truncate(panel):
     env = TradingVectorEnv(panel, 64, cfg, seed=0)
     obs, info = env.reset()
     train_bars = int(panel.train_mask.sum())
+    train = panel.split("train")
     steps = np.zeros(64, int)
     for _ in range(160):
         obs, reward, term, trunc, info = env.step(np.full(64, 2))
@@ -99,8 +100,9 @@ def test_training_episodes_stay_available_and_truncate(panel):
             np.testing.assert_array_equal(info["final_obs"]["position"][trunc],
                                           [[0, 1, 0]] * trunc.sum())  # was long
             last = info["bar"][trunc]
+            # (the train split's: its last bar is unavailable, its features 0)
             np.testing.assert_array_equal(info["final_obs"]["features"][trunc],
-                                          panel.features[last + 1, info["pair"][trunc]])
+                                          train.features[last + 1, info["pair"][trunc]])
             assert info["episode_start"][trunc].all()
             steps[trunc] = 0
         else:
@@ -150,9 +152,11 @@ def test_hold_keeps_position_option(panel):
     assert tuple(info["position"]) == (0, 0)  # default: hold = flat
 
 
-def test_evaluation_matches_backtester(panel):
-    """Cumulative env reward per pair == backtester PnL for the same positions."""
-    costs = CostModel(commission=3e-4)
+@pytest.mark.parametrize("gaps", ["carry", "flat"])
+def test_evaluation_matches_backtester(panel, gaps):
+    """Cumulative env reward per pair == backtester PnL for the same positions, bar by bar
+    under either gap rule."""
+    costs = CostModel(commission=3e-4, gaps=gaps)
     for split in ("train", "test"):
         env = TradingVectorEnv.evaluation(panel, split, EnvConfig(cost_model=costs))
         part = panel.split(split)
@@ -162,17 +166,31 @@ def test_evaluation_matches_backtester(panel):
         starts = []
         obs, info = env.reset()
         positions = np.zeros((part.n_bars, panel.n_pairs), np.int8)
+        rewards = np.zeros((part.n_bars, panel.n_pairs))
         for step in range(part.n_bars):
             starts.append(info["episode_start"].copy())
             obs, reward, term, trunc, info = env.step(rng.integers(0, 3, panel.n_pairs))
             assert np.all(info["pair"] == np.arange(panel.n_pairs))
             positions[info["bar"] - env.market.offset, info["pair"]] = info["position"]
+            rewards[info["bar"] - env.market.offset] = reward
             total += reward
             assert trunc.all() == (step == part.n_bars - 1)
-        res = backtest(positions, part.returns, costs, available=part.available)
+        res = backtest_panel(panel, positions, split, costs)
         np.testing.assert_allclose(total, res.total_per_pair, rtol=0, atol=1e-12)
-        # Forced flat where not available.
-        assert np.all(positions[~part.available] == 0)
+        np.testing.assert_array_equal(rewards, res.pnl)
+        np.testing.assert_array_equal(positions, res.positions)
+        gap = ~part.available
+        if gaps == "flat":                     # forced flat where not available
+            assert np.all(positions[gap] == 0)
+        else:                                  # held: the position of the bar before
+            prev = np.vstack([np.zeros((1, panel.n_pairs), np.int8), positions[:-1]])
+            np.testing.assert_array_equal(positions[gap], prev[gap])
+            if split == "train":               # pair 2 holds through its outage
+                assert not part.available[59:70, 2].any() and part.available[[58, 70], 2].all()
+                assert positions[58, 2] != 0 and (positions[59:70, 2] == positions[58, 2]).all()
+        if split == "train":                   # no gap rule for backtest(): panel returns
+            bare = backtest(positions, part.returns, costs, available=part.available)
+            np.testing.assert_array_equal(bare.positions, res.positions)
         starts = np.array(starts)
         if split == "train":
             # Pair 1 lists at bar 150: a fresh start flag there; pair 2 after its outage.
@@ -181,10 +199,16 @@ def test_evaluation_matches_backtester(panel):
 
 
 def test_rollout_positions_helper(panel):
-    env = TradingVectorEnv.evaluation(panel, "test")
+    flat = EnvConfig(cost_model=CostModel(gaps="flat"))
+    env = TradingVectorEnv.evaluation(panel, "test", flat)
     pos = rollout_positions(env, lambda obs, info: np.full(panel.n_pairs, 2))
     part = panel.split("test")
     np.testing.assert_array_equal(pos, np.where(part.available, 1, 0))
+    # Carried (the default): long from the first available bar to the end, gaps included.
+    env = TradingVectorEnv.evaluation(panel, "test")
+    pos = rollout_positions(env, lambda obs, info: np.full(panel.n_pairs, 2))
+    first = part.available.argmax(axis=0)
+    np.testing.assert_array_equal(pos, np.arange(part.n_bars)[:, None] >= first[None, :])
 
 
 def test_bad_input_is_rejected(panel):
