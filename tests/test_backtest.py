@@ -586,3 +586,64 @@ def test_cost_model_is_validated_typed_and_recorded(tmp_path):
     assert CostModel.from_dict({"commission": 1e-3}).gaps == "flat"
     assert CostModel.from_dict(CostModel(gaps="flat").to_dict()) == CostModel(gaps="flat")
     assert doc["meta"]["commission"] == 1e-3
+
+
+def _carry_reference(pos, close, avail, cm):
+    """Eq. 6 PnL under gaps="carry" bar by bar, from the closes: at an unavailable bar the
+    position of the bar before is kept, and it earns the move of the last known closes."""
+    t, p = pos.shape
+    held = np.zeros((t, p), np.int8)
+    pnl = np.zeros((t, p))
+    known = np.full(p, np.nan)
+    for i in range(t):  # test-only reference loop
+        known = np.where(np.isfinite(close[i]), close[i], known)
+        nxt = np.where(np.isfinite(close[i + 1]), close[i + 1], known)
+        prev = held[i - 1] if i else np.zeros(p, np.int8)
+        held[i] = np.where(avail[i], pos[i], prev)
+        with np.errstate(invalid="ignore"):
+            r = np.nan_to_num(nxt / known - 1.0)
+        g = np.log1p(r) if cm.log_returns else r
+        pnl[i] = held[i] * g - np.abs(held[i] - prev) * cm.unit_cost
+    return held, pnl
+
+
+@pytest.mark.parametrize("gaps", ["carry", "flat"])
+@pytest.mark.parametrize("cm", [CostModel(1e-3), CostModel(2e-5, returns="log"),
+                                CostModel(1e-3, range_spread=0.05, short_rate=1e-4,
+                                          long_rate=2e-5)], ids=["paper", "log", "full"])
+def test_gap_rules_kernel_equals_numpy_and_a_loop(monkeypatch, gaps, cm):
+    """Outages and late listings, under both gap rules: the kernel (which applies the rule
+    itself, from the positions as given) equals the numpy path, bar by bar; both equal a
+    loop over bars under carry and the old forced-flat arithmetic under flat."""
+    from dataclasses import replace
+
+    from backtests.gaps import carry_returns
+
+    cm = replace(cm, gaps=gaps)
+    panel = random_panel(700, 4, seed=9, listing=(0, 90, 0, 0), outage=(2, 300, 340))
+    avail = panel.available.copy()
+    avail[500:520, 0] = False                  # a second, shorter gap (closes present)
+    pos = _random_paths(700, 4, 9, stay=0.7)
+    close = np.vstack([panel.close, np.full((1, 4), np.nan)])
+    ret = np.where(avail, panel.returns, carry_returns(close))
+    rng = np.random.default_rng(9).uniform(0, 0.02, (700, 4))
+    runs = {}
+    for kernel in ("numpy", "c") if fused.available() else ("numpy",):
+        monkeypatch.setenv(fused.ENV, kernel)
+        monkeypatch.setattr(fused, "BLOCK_BYTES", 1)      # blocks of 16 bars
+        calls = _spy(monkeypatch)
+        runs[kernel] = backtest(pos, ret, cm, available=avail, bar_range=rng)
+        assert calls == ([False] if kernel == "c" else [])
+        monkeypatch.undo()
+    ref = runs["numpy"]
+    for got in runs.values():
+        _assert_same(got, ref)
+        np.testing.assert_array_equal(got.positions, ref.positions)
+    if gaps == "flat":
+        np.testing.assert_array_equal(ref.positions, pos * avail)
+    elif not cm.holds and not cm.uses_range:
+        held, want = _carry_reference(pos, close, avail, cm)
+        np.testing.assert_array_equal(ref.positions, held)
+        np.testing.assert_allclose(ref.pnl, want, rtol=0, atol=1e-15)
+        # Held through the outage: no position change inside it.
+        assert (np.diff(ref.positions[299:341, 2].astype(int)) == 0).all()

@@ -116,3 +116,47 @@ def test_momentum_is_the_sign_of_the_last_close_change(panel):
 
     moved = momentum(replace(panel, close=later), gaps="flat")
     np.testing.assert_array_equal(moved[:151], pos[:151])
+
+
+def test_buy_and_hold_matches_vectorbts_benchmark_through_outages():
+    """Carried through its outages, buy-and-hold is one order per pair in vectorbt and its
+    total return is vectorbt's own benchmark (the close's buy and hold) less the one
+    entry fee; the flat rule closes and reopens at every outage."""
+    pytest.importorskip("vectorbt")
+    from backtests.vectorbt_export import equity_from_portfolio
+
+    c = 1e-3
+    panel = random_panel(n_bars=600, n_pairs=3, seed=11, outage=(1, 200, 260), vol=0.02)
+    holes = panel.close.copy()
+    holes[400:405, 2] = np.nan                         # a second pair with an outage
+    panel = _with_closes(panel, holes)
+    res = backtest_panel(panel, buy_and_hold(panel), cost_model=CostModel(c))
+    pf = res.to_vectorbt()
+    assert (pf.orders.count().to_numpy() == 1).all()          # one entry per pair
+    np.testing.assert_allclose(equity_from_portfolio(pf), res.equity, rtol=1e-9)
+    bench = pf.total_benchmark_return().to_numpy()
+    np.testing.assert_allclose(1 + pf.total_return().to_numpy(), (1 + bench) / (1 + c),
+                               rtol=1e-9)
+    np.testing.assert_allclose(res.equity[-1], (1 + bench) / (1 + c), rtol=1e-9)
+    # The old rule: every outage closes the position and pays a fee to reopen it.
+    old = backtest_panel(panel, buy_and_hold(panel, gaps="flat"),
+                         cost_model=CostModel(c, gaps="flat"))
+    opf = old.to_vectorbt()
+    assert (opf.orders.count().to_numpy() > 1)[1:].all()
+    assert (opf.total_return().to_numpy()[1:] != pytest.approx(pf.total_return().to_numpy()[1:]))
+
+
+def _with_closes(panel, close):
+    """``panel`` rebuilt on other closes (NaN: no bar), availability and returns as
+    tests._panels builds them."""
+    from dataclasses import replace
+
+    exists = np.isfinite(close)
+    available = np.zeros_like(exists)
+    available[:-1] = exists[:-1] & exists[1:]
+    with np.errstate(invalid="ignore"):
+        ret = np.zeros_like(close)
+        ret[:-1] = close[1:] / close[:-1] - 1.0
+    features = np.where(available[..., None], panel.features, 0.0).astype(np.float32)
+    return replace(panel, close=close, available=available,
+                   returns=np.where(available, ret, 0.0), features=features)
