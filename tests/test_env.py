@@ -258,3 +258,20 @@ def test_observation_space_follows_the_panels_feature_count(panel):
     ev = TradingVectorEnv.evaluation(five, "test")
     obs, _ = ev.reset()
     assert obs["features"].shape == (five.n_pairs, 5) and obs in ev.observation_space
+
+
+def test_gaps_option_in_the_run_config(tmp_path):
+    """[env] gaps: carry by default (the shipped config too), flat on request, anything
+    else one error naming the key; it reaches the env's and the backtests' cost model."""
+    from data_pipeline.errors import ConfigError
+    from tradelab.config import TrainConfig, env_cost_model, load_train_config
+
+    assert load_train_config().env.cost_model().gaps == "carry"
+    assert TrainConfig().env.cost_model().gaps == "carry"
+    cfg = TrainConfig.from_dict({"env": {"gaps": "flat"}})
+    assert cfg.env.cost_model() == CostModel(cfg.env.commission, cfg.env.returns, gaps="flat")
+    with pytest.raises(ConfigError, match="env.gaps must be one of carry, flat"):
+        TrainConfig.from_dict({"env": {"gaps": "hold"}})
+    # A saved [env] table from before the option is evaluated carried.
+    assert env_cost_model({"commission": 1e-3}).gaps == "carry"
+    assert env_cost_model({"gaps": "flat"}).gaps == "flat"

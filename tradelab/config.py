@@ -11,7 +11,7 @@ import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from backtests.costs import PAPER_COMMISSION, RETURN_KINDS, CostModel
+from backtests.costs import CARRY, GAP_RULES, PAPER_COMMISSION, RETURN_KINDS, CostModel
 from data_pipeline.errors import ConfigError, check_field_types, reject_unknown_keys
 from strategies.config import PPOConfig
 from strategies.networks import NetConfig
@@ -39,11 +39,15 @@ class EnvSettings:
         returns: the return Eq. 6 pays in the env's reward, the backtests and every
             report: "log" (log(C_{t+1}/C_t), :data:`DEFAULT_RETURNS`) or "simple"
             (C_{t+1}/C_t - 1). The compounded equity is on simple returns either way.
+        gaps: what a position does where a pair cannot be traded (an outage, before its
+            listing): "carry" (default) holds it through the gap and earns the return
+            across it, "flat" forces it flat (:mod:`backtests.gaps`).
     """
 
     episode_length: int = 256
     commission: float = PAPER_COMMISSION
     returns: str = DEFAULT_RETURNS
+    gaps: str = CARRY
 
     def __post_init__(self) -> None:
         check_field_types(self, "env")  # wrong types and NaN/inf name the key
@@ -54,10 +58,14 @@ class EnvSettings:
         if self.returns not in RETURN_KINDS:
             raise ConfigError(f"env.returns must be one of {', '.join(RETURN_KINDS)}, got "
                               f"{self.returns!r}")
+        if self.gaps not in GAP_RULES:
+            raise ConfigError(f"env.gaps must be one of {', '.join(GAP_RULES)}, got "
+                              f"{self.gaps!r}")
 
     def cost_model(self) -> CostModel:
-        """The :class:`~backtests.costs.CostModel` of these settings (commission, returns)."""
-        return CostModel(commission=self.commission, returns=self.returns)
+        """The :class:`~backtests.costs.CostModel` of these settings (commission, returns,
+        gaps)."""
+        return CostModel(commission=self.commission, returns=self.returns, gaps=self.gaps)
 
 
 def with_legacy_returns(config: dict) -> dict:
@@ -70,11 +78,14 @@ def with_legacy_returns(config: dict) -> dict:
 
 def env_cost_model(env: dict | None) -> CostModel:
     """The cost model of a saved ``[env]`` table (a run's config.json, a checkpoint's
-    config): its commission and returns; a table from before ``returns`` existed means
-    simple returns (:data:`LEGACY_RETURNS`), what such runs trained on."""
+    config): its commission, returns and gaps; a table from before ``returns`` existed
+    means simple returns (:data:`LEGACY_RETURNS`), what such runs trained on; one from
+    before ``gaps`` existed is evaluated with positions carried through gaps (training
+    episodes never hold an unavailable bar, so the rule did not shape the policy)."""
     env = env or {}
     return CostModel(commission=float(env.get("commission", PAPER_COMMISSION)),
-                     returns=str(env.get("returns", LEGACY_RETURNS)))
+                     returns=str(env.get("returns", LEGACY_RETURNS)),
+                     gaps=str(env.get("gaps", CARRY)))
 
 
 @dataclass(frozen=True)

@@ -41,7 +41,9 @@ def agent_positions(agent, panel, env_settings: dict | None = None) -> np.ndarra
                          f"checkpoint's network expects {agent.actor.config.obs_dim}")
     env_settings = dict(env_settings or {})
     commission = float(env_settings.get("commission", PAPER_COMMISSION))
-    env_cfg = EnvConfig(cost_model=CostModel(commission=commission), split="all")
+    # The gap rule decides the position the policy sees after an outage (held or flat).
+    gaps = str(env_settings.get("gaps", "carry"))
+    env_cfg = EnvConfig(cost_model=CostModel(commission=commission, gaps=gaps), split="all")
     env = TradingVectorEnv.evaluation(panel, split="all", config=env_cfg)
     state = None
 

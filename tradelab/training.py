@@ -71,7 +71,8 @@ def evaluate_pnl(ppo: RecurrentPPO, panel, costs) -> dict[str, float]:
         if part.n_bars < 2:
             out[f"{split}_pnl"] = math.nan
             continue
-        pos = agent_positions(agent, part, {"commission": costs.commission})
+        pos = agent_positions(agent, part, {"commission": costs.commission,
+                                            "gaps": costs.gaps})
         out[f"{split}_pnl"] = backtest_panel(panel, pos, split, costs).total
     return out
 

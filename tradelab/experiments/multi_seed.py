@@ -96,7 +96,7 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
     run = TrainingRun(out_dir, cfg, panel, panel_info=info, resume=resume)
     result = run.run(cfg.ppo.epochs, hparams=False)  # written below, from the backtests
     agent = RecurrentAgent.load(out_dir / FINAL)
-    env = {"commission": cfg.env.commission}
+    env = {"commission": cfg.env.commission, "gaps": cfg.env.gaps}
     meta = {"strategy": f"ppo lambda={cfg.ppo.lam:g}", "lam": cfg.ppo.lam,
             "seed": cfg.ppo.seed, "epochs": result.epochs}
     overall = evaluate_positions(panel, lambda part: agent_positions(agent, part, env),
