@@ -139,8 +139,9 @@ def run(pos: np.ndarray, x: np.ndarray, close: bool, cost_model: CostModel,
     only): the bars where the pair can be traded; elsewhere the kernel applies
     ``cost_model.gaps`` (:mod:`backtests.gaps`): ``"carry"`` keeps the position held
     before and pays ``x`` (and ``gain``) as given there (the caller's returns across the
-    gap), ``"flat"`` forces the position flat and counts the return as 0. ``parts`` > 1: the pairs are split into that many
-    ranges, run through ``mapper(fn, args)`` (e.g. on threads: the call releases the GIL)."""
+    gap), ``"flat"`` forces the position flat and counts the return as 0. ``parts`` > 1:
+    the pairs are split into that many ranges, run through ``mapper(fn, args)`` (e.g. on
+    threads: the call releases the GIL)."""
     if _KERNEL is None:
         raise RuntimeError(_WHERE)
     t, p = pos.shape

@@ -35,9 +35,10 @@ trade, no commission) and the reward pays its return across the gap (0 inside it
 whole move from the last close before it to the first after it at the bar before prices
 come back: :mod:`backtests.gaps`); under ``gaps="flat"`` the position is forced flat
 (closing a held position pays the commission as usual) and the return is 0. Either way
-the rewards are the backtester's Eq. 6 PnL of the positions held. ``info["episode_start"]`` is True where the returned observation starts a fresh
-stretch of available bars (after a reset, or at a pair's listing bar / after an outage), so
-a recurrent policy can reset its state there.
+the rewards are the backtester's Eq. 6 PnL of the positions held.
+``info["episode_start"]`` is True where the returned observation starts a fresh stretch
+of available bars (after a reset, or at a pair's listing bar / after an outage), so a
+recurrent policy can reset its state there.
 
 Training mode (``TradingVectorEnv(panel, num_envs)``): each env draws a (pair, start bar)
 uniformly among the windows of ``episode_length`` bars inside the split where the pair is
