@@ -302,7 +302,12 @@ def suite_metrics(batch: VariantBatch, positions: np.ndarray, spec: SuiteSpec,
     both, pairs pooled; the reference: shift 0 for shifts, else the unperturbed run),
     ``flip_rate`` (position changes per available bar, pairs pooled) and ``bars``.
     ``cost_model``: the run's (commission stress scales it; presets keep its returns).
-    A split with no bar has NaN values."""
+    A split with no bar has NaN values. The suite keeps the rule its dropout and delay
+    perturbations are defined with: positions flat wherever a bar is unavailable
+    (``gaps="flat"``, whatever the run's cost model says)."""
+    from dataclasses import replace
+
+    cost_model = replace(cost_model, gaps="flat")
     p = batch.panel
     pos = np.asarray(positions, np.int8)
     own = batch.own()
@@ -324,7 +329,7 @@ def suite_metrics(batch: VariantBatch, positions: np.ndarray, spec: SuiteSpec,
             elif pert.kind == "commission":
                 costs = cost_model.scaled(pert.strength)
             elif pert.kind == "preset":
-                costs = CostModel.preset(pert.name, cost_model.returns)
+                costs = replace(CostModel.preset(pert.name, cost_model.returns), gaps="flat")
             br = None if p.bar_range is None else p.bar_range[:n, cols]
             if costs.uses_range and br is None:
                 raise ValueError(f"{pert.label}: the panel has no bar ranges (built before "

@@ -26,6 +26,7 @@ import numpy as np
 
 from backtests.costs import CostModel
 from backtests.engine import backtest
+from backtests.gaps import gap_returns, split_close_path
 from backtests.stacking import stack_splits
 from backtests.table_one import method_name
 
@@ -79,7 +80,9 @@ def batch_pnl(batch: ShiftBatch, positions: np.ndarray,
     """(S, K, P) Eq. 6 PnL of ``positions`` (rows x columns of the stacked panel);
     NaN where a split has no bars in the period."""
     p = batch.panel
-    res = backtest(positions, p.returns, cost_model, available=p.available)
+    # The return across a column's gaps comes from its own closes (gaps="carry").
+    ret = gap_returns(p.returns, p.available, split_close_path(p.close), cost_model)
+    res = backtest(positions, ret, cost_model, available=p.available)
     # Only each column's own rows count: a split ends at its last bar, as in
     # backtest_panel (no closing commission on the padding rows after it).
     own = np.arange(p.n_bars)[:, None] < batch.row_end[None, :]

@@ -147,8 +147,8 @@ def test_stacked_batch_equals_each_variant_on_its_own(panel):
                            ("dropout 0.02", "dropout 0.02")):
         for split in ("train", "test"):
             part = variants[variant].split(split)
-            res = backtest(momentum(part), part.returns, CostModel(commission=C), PPY,
-                           part.available)
+            res = backtest(momentum(part), part.returns,   # the suite's rule: flat at gaps
+                           CostModel(commission=C, gaps="flat"), PPY, part.available)
             assert out[label, split]["pnl"] == pytest.approx(res.total, abs=1e-12)
             book = res.pnl.sum(axis=1)
             assert out[label, split]["sharpe"] == pytest.approx(

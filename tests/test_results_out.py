@@ -79,10 +79,12 @@ def test_round_trips_of_many_pairs_sum_to_the_backtest_and_match_vectorbt(panel)
     np.testing.assert_allclose(per_pair[list(res.pair_names)], res.total_per_pair,
                                rtol=0, atol=1e-12)
     assert (trades["bars_held"] == trades["exit_bar"] - trades["entry_bar"]).all()
-    # No trip spans a bar where the pair is unavailable (positions are forced flat there).
+    # A trip holds one position from entry to exit, through any outage it spans
+    # (gaps="carry": an outage stops trading, it does not close the position).
     for row in trades.itertuples():
         j = res.pair_names.index(row.pair)
-        assert res.available[row.entry_bar:row.exit_bar, j].all()
+        held = res.positions[row.entry_bar:row.exit_bar, j]
+        assert (held == (1 if row.side == "long" else -1)).all()
     # vectorbt's own trade records of the same portfolio: same trips, times and prices.
     # (vectorbt lists them by column, then by entry, as we do.)
     rec = res.to_vectorbt().trades.records_readable

@@ -58,6 +58,7 @@ def _check_steps(steps, panel, n_envs, commission):
     observations exactly at dones, fresh (flat) observations after them."""
     prev = np.zeros(n_envs, np.int8)
     since = np.zeros(n_envs, int)
+    train = panel.split("train")        # its last bar is unavailable: features 0 there
     for s in steps:
         info = s["last"]
         pos, bar, pair = info["position"], info["bar"], info["pair"]
@@ -70,7 +71,7 @@ def _check_steps(steps, panel, n_envs, commission):
             if s["dones"][i]:
                 assert inf["TimeLimit.truncated"] is True
                 np.testing.assert_array_equal(inf["terminal_observation"]["features"],
-                                              panel.features[bar[i] + 1, pair[i]])
+                                              train.features[bar[i] + 1, pair[i]])
                 np.testing.assert_array_equal(inf["terminal_observation"]["position"],
                                               np.eye(3)[{0: 0, 1: 1, -1: 2}[pos[i]]])
         done = s["dones"]

@@ -28,8 +28,11 @@ def panels():
 
 
 def _pandas_hold_pnl(shift: int, split: str, period=None) -> float:
-    """Sum over pairs of the returns C_{t+1}/C_t - 1 of complete shifted hourly bars, on bars
-    t whose neighbours t-1 and t+1 exist (the panel's availability rule), by open time."""
+    """Sum over pairs of the Eq. 6 PnL (no costs) of buy-and-hold carried through gaps, from
+    complete shifted hourly bars: long from a pair's first available bar (bar t with
+    neighbours t-1 and t+1, the panel's availability rule; a train split's last bar is
+    unavailable), earning C_{t+1}/C_t - 1 on available bars and, elsewhere, the move of the
+    last known closes inside the split (and period)."""
     from data_pipeline.synthetic import generate_minutes, preset_config
 
     cfg = preset_config("tiny")
@@ -43,10 +46,23 @@ def _pandas_hold_pnl(shift: int, split: str, period=None) -> float:
         ok_prev = gap == pd.Timedelta("1h")
         ok_next = gap.shift(-1) == pd.Timedelta("1h")
         ret = (bars.shift(-1) / bars - 1)[ok_prev & ok_next]
-        ret = ret[ret.index < split_at] if split == "train" else ret[ret.index >= split_at]
+        grid = pd.date_range(bars.index[0], bars.index[-1], freq="1h")
+        inside = grid < split_at if split == "train" else grid >= split_at
         if period is not None:
-            ret = ret[(ret.index >= period[0]) & (ret.index < period[1])]
-        total += float(ret.sum())
+            inside &= (grid >= period[0]) & (grid < period[1])
+        grid = grid[inside]
+        if not len(grid):
+            continue
+        avail = grid.isin(ret.index)
+        if split == "train" and bars.index[-1] >= split_at and period is None:
+            avail[-1] = False                      # the bar before the test period
+        if not avail.any():
+            continue
+        filled = bars.reindex(grid).ffill().to_numpy()
+        nxt = np.append(filled[1:], filled[-1])    # no close after the window
+        across = np.nan_to_num(nxt / filled - 1.0)
+        earned = np.where(avail, ret.reindex(grid).to_numpy(), across)
+        total += float(earned[int(np.argmax(avail)):].sum())
     return total
 
 
