@@ -9,7 +9,8 @@ Kinds (:class:`Perturbation`; the strength's unit in brackets):
   standard deviation); not clipped afterwards;
 - ``dropout`` [probability per bar]: each bar of each pair goes missing with that
   probability and is treated as the pipeline treats a missing bar: the bars whose feature
-  or return needs it (t - 1, t, t + 1) become unavailable, the position is held flat there
+  or return needs it (t - 1, t, t + 1) become unavailable, nobody can trade there (the
+  run's ``gaps`` rule: the position is carried through, or held flat with ``"flat"``)
   and a recurrent policy starts afresh after them (``info["episode_start"]``);
 - ``delay`` [bars]: the position decided after bar t is executed k bars later (the agent is
   unchanged and sees the position it decided); flat where the decision would come from
@@ -40,12 +41,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from backtests.costs import PRESETS, CostModel
 from backtests.engine import backtest
+from backtests.gaps import gap_returns, split_close_path
 from backtests.stacking import stack_splits
 
 SPLITS = ("train", "test")
@@ -302,12 +304,9 @@ def suite_metrics(batch: VariantBatch, positions: np.ndarray, spec: SuiteSpec,
     both, pairs pooled; the reference: shift 0 for shifts, else the unperturbed run),
     ``flip_rate`` (position changes per available bar, pairs pooled) and ``bars``.
     ``cost_model``: the run's (commission stress scales it; presets keep its returns).
-    A split with no bar has NaN values. The suite keeps the rule its dropout and delay
-    perturbations are defined with: positions flat wherever a bar is unavailable
-    (``gaps="flat"``, whatever the run's cost model says)."""
-    from dataclasses import replace
-
-    cost_model = replace(cost_model, gaps="flat")
+    A split with no bar has NaN values. Unavailable bars follow the run's ``gaps`` rule:
+    under ``"carry"`` a position is held through them (a dropped bar cannot be traded) and
+    earns the return across them from the column's own closes."""
     p = batch.panel
     pos = np.asarray(positions, np.int8)
     own = batch.own()
@@ -329,19 +328,22 @@ def suite_metrics(batch: VariantBatch, positions: np.ndarray, spec: SuiteSpec,
             elif pert.kind == "commission":
                 costs = cost_model.scaled(pert.strength)
             elif pert.kind == "preset":
-                costs = replace(CostModel.preset(pert.name, cost_model.returns), gaps="flat")
+                costs = replace(CostModel.preset(pert.name, cost_model.returns),
+                                gaps=cost_model.gaps)
             br = None if p.bar_range is None else p.bar_range[:n, cols]
             if costs.uses_range and br is None:
                 raise ValueError(f"{pert.label}: the panel has no bar ranges (built before "
                                  "they existed): rebuild it with tradelab data build")
-            res = backtest(vp, p.returns[:n, cols], costs, periods_per_year, va,
-                           bar_range=br)
+            ret = gap_returns(p.returns[:n, cols], va, split_close_path(p.close[:n, cols]),
+                              costs)
+            res = backtest(vp, ret, costs, periods_per_year, va, bar_range=br)
             pnl = np.where(own[:n, cols], res.pnl, 0.0)
             book = pnl.sum(axis=1)
             both = va & ref_avail
-            changes = np.zeros_like(vp)
-            changes[1:] = vp[1:] != vp[:-1]
-            changes[:1] = vp[:1] != 0  # (a split with no bars in the period has no rows)
+            held = res.positions               # vp, or carried through the gaps
+            changes = np.zeros_like(held)
+            changes[1:] = held[1:] != held[:-1]
+            changes[:1] = held[:1] != 0  # (a split with no bars in the period has no rows)
             n_av = int(va.sum())
             bars = int(batch.bars[batch.splits.index(split),
                                   batch.variants.index(variant_name(pert))])

@@ -11,6 +11,7 @@ import pytest
 
 from backtests.costs import CostModel
 from backtests.engine import backtest
+from backtests.gaps import gap_returns, split_close_path
 from backtests.perturb import (
     Perturbation,
     SuiteSpec,
@@ -55,7 +56,26 @@ def _suite(panel, policy, spec, cm=CostModel(commission=C)):
     return {(r["label"], r["split"]): r for r in recs}, variants
 
 
-def _eq6(pos, ret, c=C):
+def _carried(pos, part):
+    """gaps="carry" by hand, bar by bar: at an unavailable bar the previous position, and
+    the move of the last known closes inside the split (none after its last bar)."""
+    t, p = pos.shape
+    held, earned = np.zeros_like(pos), np.zeros((t, p))
+    known = np.full(p, np.nan)
+    for i in range(t):  # test-only reference loop
+        known = np.where(np.isfinite(part.close[i]), part.close[i], known)
+        nxt = part.close[i + 1] if i + 1 < t else np.full(p, np.nan)
+        nxt = np.where(np.isfinite(nxt), nxt, known)
+        av = part.available[i]
+        held[i] = np.where(av, pos[i], held[i - 1] if i else 0)
+        with np.errstate(invalid="ignore"):
+            earned[i] = np.where(av, part.returns[i], np.nan_to_num(nxt / known - 1.0))
+    return held, earned
+
+
+def _eq6(pos, part, c=C):
+    """Eq. 6 PnL (simple returns) of ``pos`` on the split ``part`` under gaps="carry"."""
+    pos, ret = _carried(pos, part)
     prev = np.vstack([np.zeros((1, pos.shape[1]), pos.dtype), pos[:-1]])
     return float((pos * ret).sum() - c * np.abs(pos - prev).sum())
 
@@ -80,10 +100,10 @@ def test_noise_sigma_zero_is_the_unperturbed_run_and_sigma_flips_by_hand(panel):
         flipped.sum() / a.sum())
     assert 0 < out["noise 0.5", "test"]["position_change"] < 0.5
     pos = (np.sign(noisy_close[t0:]) * a).astype(np.int8)
-    assert out["noise 0.5", "test"]["pnl"] == pytest.approx(_eq6(pos, test.returns), abs=1e-12)
+    assert out["noise 0.5", "test"]["pnl"] == pytest.approx(_eq6(pos, test), abs=1e-12)
 
 
-def test_dropped_bars_are_held_flat(panel):
+def test_dropped_bars_cannot_be_traded(panel):
     spec = SuiteSpec(noise=(), dropout=(0.05,), delay=(), commission=(), presets=())
     out, variants = _suite(panel, always_long, spec)
     d = variants["dropout 0.05"]
@@ -95,11 +115,15 @@ def test_dropped_bars_are_held_flat(panel):
     assert 0.08 < share < 0.2
     assert (d.features[~d.available] == 0).all() and (d.returns[~d.available] == 0).all()
     test = d.split("test")
-    pos = test.available.astype(np.int8)                     # long where it still can be
-    assert out["dropout 0.05", "test"]["pnl"] == pytest.approx(_eq6(pos, test.returns),
-                                                               abs=1e-12)
+    pos = test.available.astype(np.int8)      # long where it can trade, held in between
+    assert out["dropout 0.05", "test"]["pnl"] == pytest.approx(_eq6(pos, test), abs=1e-12)
     assert out["dropout 0.05", "test"]["position_change"] == 0.0   # where both have a bar
-    assert out["dropout 0.05", "test"]["pnl"] != out["none", "test"]["pnl"]
+    # Carried through, an always-long book never needs to trade at a dropped bar: the same
+    # PnL; under the flat rule every dropped bar closes and reopens it.
+    assert out["dropout 0.05", "test"]["pnl"] == pytest.approx(out["none", "test"]["pnl"],
+                                                               abs=1e-12)
+    flat, _ = _suite(panel, always_long, spec, CostModel(commission=C, gaps="flat"))
+    assert flat["dropout 0.05", "test"]["pnl"] != flat["none", "test"]["pnl"]
 
 
 def test_one_bar_delay_of_perfect_foresight_is_the_shifted_position(panel):
@@ -110,8 +134,8 @@ def test_one_bar_delay_of_perfect_foresight_is_the_shifted_position(panel):
     want = np.zeros_like(r, dtype=np.int8)
     for t in range(1, len(r)):                    # sign(r_{t-1}) when t-1 and t have bars
         want[t] = np.where(a[t] & a[t - 1], np.sign(r[t - 1]), 0)
-    assert out["delay 1", "test"]["pnl"] == pytest.approx(_eq6(want, r), abs=1e-12)
-    assert out["none", "test"]["pnl"] == pytest.approx(_eq6(perfect(test), r), abs=1e-12)
+    assert out["delay 1", "test"]["pnl"] == pytest.approx(_eq6(want, test), abs=1e-12)
+    assert out["none", "test"]["pnl"] == pytest.approx(_eq6(perfect(test), test), abs=1e-12)
     assert out["delay 1", "test"]["pnl"] < out["none", "test"]["pnl"]
     # the delayed decisions differ wherever perfect foresight changed its mind
     np.testing.assert_array_equal(delayed(perfect(test), a, 1), want)
@@ -123,8 +147,8 @@ def test_cost_stress_and_presets_by_hand(panel):
                      presets=("paper", "binance-spot", "zero"))
     out, _ = _suite(panel, momentum, spec, CostModel(commission=C, returns="log"))
     test = panel.split("test")
-    pos = momentum(test)
-    g = np.log1p(test.returns)
+    pos, earned = _carried(momentum(test), test)
+    g = np.log1p(earned)
     prev = np.vstack([np.zeros((1, 3), np.int8), pos[:-1]])
     traded = np.abs(pos - prev)
     gross = float((pos * g).sum())
@@ -147,8 +171,9 @@ def test_stacked_batch_equals_each_variant_on_its_own(panel):
                            ("dropout 0.02", "dropout 0.02")):
         for split in ("train", "test"):
             part = variants[variant].split(split)
-            res = backtest(momentum(part), part.returns,   # the suite's rule: flat at gaps
-                           CostModel(commission=C, gaps="flat"), PPY, part.available)
+            cm = CostModel(commission=C)
+            ret = gap_returns(part.returns, part.available, split_close_path(part.close), cm)
+            res = backtest(momentum(part), ret, cm, PPY, part.available)
             assert out[label, split]["pnl"] == pytest.approx(res.total, abs=1e-12)
             book = res.pnl.sum(axis=1)
             assert out[label, split]["sharpe"] == pytest.approx(

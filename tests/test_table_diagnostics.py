@@ -106,8 +106,10 @@ def test_experiment_table_has_diagnostics_references_and_both_readings(cli, tmp_
                                   CostModel(returns="simple")).total
             assert m_simple["per_seed"][seed]["test_pnl"] == pytest.approx(want, abs=1e-12)
     bh = {x["name"]: x for x in simple["references"]}["buy_and_hold"]
+    # One entry per pair, held to the split's end (gaps="carry": no exit at its last,
+    # unavailable bar; the tiny market has no outage inside the test period).
     assert bh["test"]["total_pnl"] == pytest.approx(panel.split("test").returns[
-        panel.split("test").available].sum() - 2e-5 * 2 * panel.n_pairs, abs=1e-9)
+        panel.split("test").available].sum() - 2e-5 * panel.n_pairs, abs=1e-9)
     assert "table1-simple.md" in " ".join(r.stdout.split())
 
 
