@@ -275,3 +275,18 @@ def test_gaps_option_in_the_run_config(tmp_path):
     # A saved [env] table from before the option is evaluated carried.
     assert env_cost_model({"commission": 1e-3}).gaps == "carry"
     assert env_cost_model({"gaps": "flat"}).gaps == "flat"
+
+
+def test_bad_gaps_in_a_config_is_one_line_exit_2(cli, tmp_path):
+    from tradelab.config import default_config_path
+
+    text = default_config_path().read_text()
+    assert '\ngaps = "carry"' in text
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace('\ngaps = "carry"', '\ngaps = "hold"'))
+    out = tmp_path / "run"
+    res = cli("train", "--config", bad, "--features", tmp_path / "none", "--epochs", "1",
+              "--out", out)
+    assert res.exit_code == 2
+    assert res.stderr.strip() == f"error: {bad}: env.gaps must be one of carry, flat, got 'hold'"
+    assert not out.exists()
