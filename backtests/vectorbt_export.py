@@ -16,8 +16,10 @@ Then, per pair, vectorbt's value at row t + 1 plus the fee it paid there equals
 ``res.equity[t]`` (our equity is the value at the close of bar t + 1 *before* trading
 there; vectorbt's is after), so the final values agree exactly (no order on the last row)
 and :func:`equity_from_portfolio` gives our curve back; both to 1e-9 (tested). Prices a
-pair does not have (before its listing, in an outage) are filled from the nearest bar: no
-position is held there (the engine forces it flat), so no value depends on them. One
+pair does not have (before its listing, in an outage) are filled from the nearest bar:
+before a listing no position is held; in an outage a position carried through it
+(``gaps="carry"``) is marked at the last close before it, as the engine marks it (under
+``gaps="flat"`` none is held there). One
 difference remains by design: an account a short wipes out stays at 0 here, while vectorbt
 rejects its further orders.
 
