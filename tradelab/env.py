@@ -100,7 +100,9 @@ class EnvConfig:
             envs give diverse starts. Ignored in evaluation mode (whole split).
         cost_model: the trading costs (:class:`~backtests.costs.CostModel`; default the
             paper's commission c = 2e-5 per unit of position change: a flip long -> short
-            pays 2c) and the return the reward pays (its ``returns``: "simple" or "log").
+            pays 2c), the return the reward pays (its ``returns``: "simple" or "log") and
+            what a position does where the pair cannot be traded (its ``gaps``: "carry",
+            held through at no cost, the default, or "flat").
         hold_keeps_position: False: actions are targets short/flat/long; True: hold keeps
             the current position.
         split: 'train', 'test' or 'all': the part of the panel the env runs on.
