@@ -138,6 +138,8 @@ def test_buy_and_hold_matches_vectorbts_benchmark_through_outages():
     np.testing.assert_allclose(1 + pf.total_return().to_numpy(), (1 + bench) / (1 + c),
                                rtol=1e-9)
     np.testing.assert_allclose(res.equity[-1], (1 + bench) / (1 + c), rtol=1e-9)
+    free = backtest_panel(panel, buy_and_hold(panel), cost_model=CostModel(0.0)).to_vectorbt()
+    np.testing.assert_allclose(free.total_return().to_numpy(), bench, rtol=1e-9)
     # The old rule: every outage closes the position and pays a fee to reopen it.
     old = backtest_panel(panel, buy_and_hold(panel, gaps="flat"),
                          cost_model=CostModel(c, gaps="flat"))
