@@ -392,8 +392,9 @@ def _no_bad_held_price(close: np.ndarray, held: np.ndarray) -> None:
     near[:-1] |= held != 0
     near[1:] |= held != 0
     if (bad & near).any():
-        raise ValueError("close prices are missing or not positive at bars where a "
-                         "position is held: pass `available` consistent with `close`")
+        raise ValueError("close prices are not positive finite numbers at bars where a "
+                         "position is held (a missing price is NaN): fix them, or pass "
+                         "`available` False there")
 
 
 # Bars per block of the transposing copy: a block of (T, P) input (384 x 14 x 8 B = 43 KB)

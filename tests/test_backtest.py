@@ -428,8 +428,10 @@ def test_close_path_pair_groups_and_fallbacks(monkeypatch, kernel):
         close3[200, 2] = bad
         pos3 = pos.copy()
         pos3[190:210, 2] = 1
-        with pytest.raises(ValueError, match="close prices are missing"):
+        with pytest.raises(ValueError, match="close prices are .*not positive"):
             backtest(pos3, close=close3, cost_model=CostModel(c))
+        with pytest.raises(ValueError, match="close prices are missing"):   # the flat rule
+            backtest(pos3, close=close3, cost_model=CostModel(c, gaps="flat"))
 
 
 def _numpy_result(monkeypatch, *args, **kwargs):
@@ -524,8 +526,10 @@ def test_kernel_threads_wipe_out_and_fallbacks(monkeypatch):
     for bad in (np.inf, 0.0, -3.0):                       # (NaN: unavailable, flat)
         close3 = close.copy()
         close3[200, 3] = bad
-        with pytest.raises(ValueError, match="close prices are missing"):
+        with pytest.raises(ValueError, match="close prices are .*not positive"):
             backtest(pos3, close=close3, cost_model=CostModel(c))
+        with pytest.raises(ValueError, match="close prices are missing"):   # the flat rule
+            backtest(pos3, close=close3, cost_model=CostModel(c, gaps="flat"))
     close3 = close.copy()
     close3[0, 3] = np.nan                                 # C_0 (checked on its own): bar 0
     got = backtest(pos3, close=close3, cost_model=CostModel(c))      # is unavailable, so flat
