@@ -533,7 +533,7 @@ def test_kernel_threads_wipe_out_and_fallbacks(monkeypatch):
     close3 = close.copy()
     close3[0, 3] = np.nan                                 # C_0 (checked on its own): bar 0
     got = backtest(pos3, close=close3, cost_model=CostModel(c))      # is unavailable, so flat
-    assert not got.available[0, 3] and got.positions[0, 3] == 0 and len(calls) == 8
+    assert not got.available[0, 3] and got.positions[0, 3] == 0 and len(calls) == 11
     _assert_same(got, _numpy_result(monkeypatch, pos3, close=close3, cost_model=CostModel(c)))
     ret = close[1:] / close[:-1] - 1
     ret[50, 0] = np.inf                                   # returns: not finite -> masked
