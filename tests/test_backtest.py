@@ -294,10 +294,21 @@ def test_close_prices_with_late_listing_and_gaps():
     panel = random_panel(300, 3, seed=6, listing=(0, 80, 0), outage=(2, 100, 120))
     pos = _random_paths(300, 3, 6)
     close = np.vstack([panel.close, np.full((1, 3), np.nan)])   # C_0..C_T
-    a = backtest(pos, panel.returns, CostModel(1e-3), available=panel.available)
-    b = backtest(pos, panel.returns, CostModel(1e-3), available=panel.available, close=close)
+    flat = CostModel(1e-3, gaps="flat")
+    a = backtest(pos, panel.returns, flat, available=panel.available)
+    b = backtest(pos, panel.returns, flat, available=panel.available, close=close)
     np.testing.assert_allclose(b.equity, a.equity, rtol=1e-11)
     np.testing.assert_array_equal(b.pnl, a.pnl)
+    # Carried through the gaps: the return across them from the closes given, or the same
+    # returns handed in at the unavailable bars.
+    from backtests.gaps import carry_returns
+    carry = CostModel(1e-3)
+    across = np.where(panel.available, panel.returns, carry_returns(close))
+    a = backtest(pos, across, carry, available=panel.available)
+    b = backtest(pos, panel.returns, carry, available=panel.available, close=close)
+    np.testing.assert_allclose(b.equity, a.equity, rtol=1e-11)
+    np.testing.assert_array_equal(b.pnl, a.pnl)
+    assert (b.positions[100:121, 2] == pos[99, 2]).all()          # held through the outage
     # Holding where the close is missing is an error, not a silent NaN.
     with pytest.raises(ValueError, match="close prices are missing"):
         backtest(np.ones((300, 3)), panel.returns, close=close)
@@ -417,8 +428,10 @@ def test_close_path_pair_groups_and_fallbacks(monkeypatch, kernel):
         close3[200, 2] = bad
         pos3 = pos.copy()
         pos3[190:210, 2] = 1
-        with pytest.raises(ValueError, match="close prices are missing"):
+        with pytest.raises(ValueError, match="close prices are .*not positive"):
             backtest(pos3, close=close3, cost_model=CostModel(c))
+        with pytest.raises(ValueError, match="close prices are missing"):   # the flat rule
+            backtest(pos3, close=close3, cost_model=CostModel(c, gaps="flat"))
 
 
 def _numpy_result(monkeypatch, *args, **kwargs):
@@ -513,12 +526,14 @@ def test_kernel_threads_wipe_out_and_fallbacks(monkeypatch):
     for bad in (np.inf, 0.0, -3.0):                       # (NaN: unavailable, flat)
         close3 = close.copy()
         close3[200, 3] = bad
-        with pytest.raises(ValueError, match="close prices are missing"):
+        with pytest.raises(ValueError, match="close prices are .*not positive"):
             backtest(pos3, close=close3, cost_model=CostModel(c))
+        with pytest.raises(ValueError, match="close prices are missing"):   # the flat rule
+            backtest(pos3, close=close3, cost_model=CostModel(c, gaps="flat"))
     close3 = close.copy()
     close3[0, 3] = np.nan                                 # C_0 (checked on its own): bar 0
     got = backtest(pos3, close=close3, cost_model=CostModel(c))      # is unavailable, so flat
-    assert not got.available[0, 3] and got.positions[0, 3] == 0 and len(calls) == 8
+    assert not got.available[0, 3] and got.positions[0, 3] == 0 and len(calls) == 11
     _assert_same(got, _numpy_result(monkeypatch, pos3, close=close3, cost_model=CostModel(c)))
     ret = close[1:] / close[:-1] - 1
     ret[50, 0] = np.inf                                   # returns: not finite -> masked
@@ -567,5 +582,72 @@ def test_cost_model_is_validated_typed_and_recorded(tmp_path):
     res = backtest(np.array([1, -1, 0]), np.zeros(3), CostModel(1e-3))
     np.testing.assert_allclose(res.costs[:, 0], [1e-3, 2e-3, 1e-3])   # |change| * c
     doc = json.loads((write_result(res, tmp_path / "r") / "metrics.json").read_text())
-    assert doc["meta"]["cost_model"] == {"commission": 1e-3, "returns": "simple"}
+    assert doc["meta"]["cost_model"] == {"commission": 1e-3, "returns": CostModel().returns,
+                                         "gaps": "carry"}
+    # gaps: carry (default) or flat; a record from before the option was computed flat.
+    with pytest.raises(ValueError, match="gaps must be one of carry, flat"):
+        CostModel(gaps="hold")
+    assert CostModel.from_dict({"commission": 1e-3}).gaps == "flat"
+    assert CostModel.from_dict(CostModel(gaps="flat").to_dict()) == CostModel(gaps="flat")
     assert doc["meta"]["commission"] == 1e-3
+
+
+def _carry_reference(pos, close, avail, cm):
+    """Eq. 6 PnL under gaps="carry" bar by bar, from the closes: at an unavailable bar the
+    position of the bar before is kept, and it earns the move of the last known closes."""
+    t, p = pos.shape
+    held = np.zeros((t, p), np.int8)
+    pnl = np.zeros((t, p))
+    known = np.full(p, np.nan)
+    for i in range(t):  # test-only reference loop
+        known = np.where(np.isfinite(close[i]), close[i], known)
+        nxt = np.where(np.isfinite(close[i + 1]), close[i + 1], known)
+        prev = held[i - 1] if i else np.zeros(p, np.int8)
+        held[i] = np.where(avail[i], pos[i], prev)
+        with np.errstate(invalid="ignore"):
+            r = np.nan_to_num(nxt / known - 1.0)
+        g = np.log1p(r) if cm.log_returns else r
+        pnl[i] = held[i] * g - np.abs(held[i] - prev) * cm.unit_cost
+    return held, pnl
+
+
+@pytest.mark.parametrize("gaps", ["carry", "flat"])
+@pytest.mark.parametrize("cm", [CostModel(1e-3), CostModel(2e-5, returns="log"),
+                                CostModel(1e-3, range_spread=0.05, short_rate=1e-4,
+                                          long_rate=2e-5)], ids=["paper", "log", "full"])
+def test_gap_rules_kernel_equals_numpy_and_a_loop(monkeypatch, gaps, cm):
+    """Outages and late listings, under both gap rules: the kernel (which applies the rule
+    itself, from the positions as given) equals the numpy path, bar by bar; both equal a
+    loop over bars under carry and the old forced-flat arithmetic under flat."""
+    from dataclasses import replace
+
+    from backtests.gaps import carry_returns
+
+    cm = replace(cm, gaps=gaps)
+    panel = random_panel(700, 4, seed=9, listing=(0, 90, 0, 0), outage=(2, 300, 340))
+    avail = panel.available.copy()
+    avail[500:520, 0] = False                  # a second, shorter gap (closes present)
+    pos = _random_paths(700, 4, 9, stay=0.7)
+    close = np.vstack([panel.close, np.full((1, 4), np.nan)])
+    ret = np.where(avail, panel.returns, carry_returns(close))
+    rng = np.random.default_rng(9).uniform(0, 0.02, (700, 4))
+    runs = {}
+    for kernel in ("numpy", "c") if fused.available() else ("numpy",):
+        monkeypatch.setenv(fused.ENV, kernel)
+        monkeypatch.setattr(fused, "BLOCK_BYTES", 1)      # blocks of 16 bars
+        calls = _spy(monkeypatch)
+        runs[kernel] = backtest(pos, ret, cm, available=avail, bar_range=rng)
+        assert calls == ([False] if kernel == "c" else [])
+        monkeypatch.undo()
+    ref = runs["numpy"]
+    for got in runs.values():
+        _assert_same(got, ref)
+        np.testing.assert_array_equal(got.positions, ref.positions)
+    if gaps == "flat":
+        np.testing.assert_array_equal(ref.positions, pos * avail)
+    elif not cm.holds and not cm.uses_range:
+        held, want = _carry_reference(pos, close, avail, cm)
+        np.testing.assert_array_equal(ref.positions, held)
+        np.testing.assert_allclose(ref.pnl, want, rtol=0, atol=1e-15)
+        # Held through the outage: no position change inside it.
+        assert (np.diff(ref.positions[299:341, 2].astype(int)) == 0).all()
