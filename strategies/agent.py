@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from strategies.checkpoint import load_checkpoint, save_checkpoint
+from strategies.checkpoint import TRAINED_ON_KEY, load_checkpoint, save_checkpoint
 from strategies.networks import NetConfig, RecurrentNet, build_actor_critic
 from strategies.rollout import ObsAdapter
 
@@ -27,8 +27,9 @@ class RecurrentAgent:
     """A recurrent actor (and its critic, for values) ready for inference."""
 
     def __init__(self, actor: RecurrentNet, critic: RecurrentNet | None, adapter: ObsAdapter,
-                 config: dict | None = None, seed: int = 0):
+                 config: dict | None = None, seed: int = 0, trained_on: dict | None = None):
         self.actor = actor.eval()
+        self.trained_on = trained_on  # what it trained on (strategies.checkpoint.trained_on)
         self.critic = critic.eval() if critic is not None else None
         self.adapter = adapter
         self.config = config or {}
@@ -85,6 +86,8 @@ class RecurrentAgent:
             "critic": self.critic.state_dict() if self.critic is not None else {},
             "config_json": _json(self.config),
         }
+        if self.trained_on is not None:
+            payload[TRAINED_ON_KEY] = self.trained_on
         return save_checkpoint(path, payload)
 
     @classmethod
@@ -103,8 +106,10 @@ class RecurrentAgent:
         else:
             actor_sd, critic_sd = payload["actor"], payload["critic"]
         config = json.loads(payload.get("config_json", "{}"))
-        return cls.from_networks(net, int(payload["n_actions"]), actor_sd, critic_sd,
-                                 ObsAdapter(fkey, pkey), config, backend)
+        agent = cls.from_networks(net, int(payload["n_actions"]), actor_sd, critic_sd,
+                                  ObsAdapter(fkey, pkey), config, backend)
+        agent.trained_on = payload.get(TRAINED_ON_KEY)
+        return agent
 
     @classmethod
     def from_networks(cls, net: NetConfig, n_actions: int, actor_sd: dict, critic_sd: dict,

@@ -1,32 +1,188 @@
-"""Checkpoints of PPO runs and models: atomic writes, safe loads (``weights_only=True``).
+"""Checkpoints of PPO runs and models: atomic writes, verified safe loads.
 
-A training checkpoint (``torch.save`` of plain containers, tensors, numbers and strings, so
-``torch.load(..., weights_only=True)`` reads it) holds:
+A checkpoint is a ``torch.save`` of plain containers (dicts, lists), tensors, numbers and
+strings only, so ``torch.load(..., weights_only=True)`` reads it without running any code.
+A training checkpoint holds:
     format, epoch, config_json (the full TrainConfig), network, n_actions, adapter,
     trainer (weights of actor and critic, optimiser state, torch / sampling / numpy RNG
-    states, epoch and env-step counters), panel (fingerprint, meta, feature statistics).
-Writes are atomic (temp file + rename), so a killed run never leaves a torn checkpoint.
-An agent is rebuilt from a loaded payload by :meth:`strategies.agent.RecurrentAgent.from_payload`.
+    states, epoch and env-step counters), panel (fingerprint, meta, feature statistics),
+    trained_on (what the run trained on: :func:`trained_on`), digest.
+
+``digest`` is ``"sha256:<64 hex>"`` over everything else in the file
+(:func:`payload_digest`): :func:`save_checkpoint` adds it, :func:`load_checkpoint` checks
+it on every load, so a file changed or damaged after it was written (a flipped byte in a
+weight, an edited config string) is refused with :class:`CheckpointError` instead of
+trading with silently different weights. The digest guards against damage, not against
+someone who rewrites it on purpose: it is a checksum, not a signature.
+
+Files written before checkpoints carried a digest load with a logged warning (they cannot
+be checked). Writes are atomic (temp file + rename), so a killed run never leaves a torn
+checkpoint. An agent is rebuilt from a loaded payload by
+:meth:`strategies.agent.RecurrentAgent.from_payload`.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import pickle
+import struct
 from pathlib import Path
 
 import torch
 
 from data_pipeline.atomic import atomic_path
+from data_pipeline.errors import DataError
 
 log = logging.getLogger(__name__)
 
 LAST = "last.pt"
 FINAL = "final.pt"
+DIGEST_KEY = "digest"
+TRAINED_ON_KEY = "trained_on"
+_ALGORITHM = "sha256"
+_warned_undigested: set[str] = set()
 
 
+class CheckpointError(DataError):
+    """A checkpoint file failed its digest check (changed or damaged after it was saved)."""
+
+
+# ------------------------------------------------------------------ digest
+def payload_digest(payload: dict) -> str:
+    """``"sha256:<hex>"`` of a checkpoint payload, every entry but ``digest`` itself.
+
+    Canonical form, independent of dict order and of how torch lays the file out: the
+    payload is walked with dict keys sorted; each leaf feeds its path and type, then
+    - a tensor: its dtype, shape and raw bytes (C order, native byte order);
+    - a string: its UTF-8 bytes; a ``*_json`` string (the config, the panel's meta and
+      feature statistics) re-serialised with sorted keys first;
+    - an int, bool or None: its decimal text; a float: its exact ``float.hex()``.
+    So two payloads get the same digest exactly when they hold the same tensors and values.
+    """
+    h = hashlib.sha256()
+    _feed(h, (), {k: v for k, v in payload.items() if k != DIGEST_KEY})
+    return f"{_ALGORITHM}:{h.hexdigest()}"
+
+
+def _feed(h, path: tuple, value) -> None:
+    def put(tag: str, data: bytes) -> None:
+        head = json.dumps([tag, [str(p) for p in path]]).encode()
+        h.update(struct.pack("<QQ", len(head), len(data)))
+        h.update(head)
+        h.update(data)
+
+    if isinstance(value, dict):
+        put("dict", str(len(value)).encode())
+        for key, item in sorted(value.items(), key=lambda kv: (type(kv[0]).__name__,
+                                                               str(kv[0]))):
+            _feed(h, (*path, f"{type(key).__name__}:{key}"), item)
+    elif isinstance(value, (list, tuple)):
+        put(type(value).__name__, str(len(value)).encode())
+        for i, item in enumerate(value):
+            _feed(h, (*path, i), item)
+    elif isinstance(value, torch.Tensor):
+        t = value.detach().cpu().contiguous()
+        put(f"tensor {t.dtype} {list(t.shape)}", _tensor_bytes(t))
+    elif isinstance(value, str):
+        put("str", _canonical_json(value).encode() if str(path[-1] if path else "")
+            .endswith("_json") else value.encode())
+    elif isinstance(value, bool) or value is None:
+        put(type(value).__name__, str(value).encode())
+    elif isinstance(value, int):
+        put("int", str(value).encode())
+    elif isinstance(value, float):
+        put("float", value.hex().encode())
+    elif isinstance(value, bytes):
+        put("bytes", value)
+    else:  # weights_only loads nothing else; a writer passing it is a bug here
+        raise TypeError(f"checkpoint entry {'/'.join(map(str, path))} has type "
+                        f"{type(value).__name__}, not a tensor, container, number or string")
+
+
+def _tensor_bytes(t: torch.Tensor) -> bytes:
+    if t.numel() == 0:
+        return b""
+    # A uint8 view reads the raw bytes of any dtype (bfloat16 and bool included).
+    return t.reshape(-1).view(torch.uint8).numpy().tobytes()
+
+
+def _canonical_json(text: str) -> str:
+    try:
+        return json.dumps(json.loads(text), sort_keys=True, separators=(",", ":"))
+    except ValueError:  # not JSON after all: its text as it is
+        return text
+
+
+def with_digest(payload: dict) -> dict:
+    """A copy of ``payload`` carrying its :func:`payload_digest`."""
+    out = {k: v for k, v in payload.items() if k != DIGEST_KEY}
+    out[DIGEST_KEY] = payload_digest(out)
+    return out
+
+
+def verify_digest(path: str | Path, payload: dict) -> None:
+    """Raise :class:`CheckpointError` naming ``path`` unless the payload's recorded digest
+    matches its content; a payload without one (written before digests) loads with a
+    warning, once per file."""
+    recorded = payload.get(DIGEST_KEY)
+    if recorded is None:
+        key = str(Path(path).resolve())
+        if key not in _warned_undigested:
+            _warned_undigested.add(key)
+            log.warning("%s carries no digest (written by a tradelab before checkpoints "
+                        "were verified): it loads unchecked; retrain to get a verified "
+                        "checkpoint", path)
+        return
+    if not isinstance(recorded, str) or recorded != payload_digest(payload):
+        raise CheckpointError(f"{path}: checkpoint digest mismatch: the file was changed or "
+                              "damaged after it was saved; retrain or restore it")
+
+
+# ------------------------------------------------------------------ what it trained on
+def trained_on(panel, *, returns: str | None = None,
+               feature_stats: dict | None = None) -> dict:
+    """What a checkpoint records about the data it was trained on (JSON-able).
+
+    Args:
+        panel: the :class:`~data_pipeline.panel.MarketPanel` of the training env.
+        returns: the return reading of the reward ("log" or "simple"), as the env used it.
+        feature_stats: the normalisation statistics of the panel's features
+            (``FeatureStats.to_dict()``, the ``.stats.json`` beside the panel), if known.
+
+    Returns a dict: ``kind`` ("synthetic" or "exchange"), ``source`` (for synthetic data
+    ``preset``, ``seed``; for exchange data the ``exchange`` when the panel records it and
+    the ``store`` folder), ``pairs``, ``timeframe``, ``shift_minutes``,
+    ``feature_stats_digest`` (:func:`feature_stats_digest`, None when unknown),
+    ``returns``, ``fingerprint`` (the panel's content hash)."""
+    meta = dict(getattr(panel, "meta", {}) or {})
+    kind = "synthetic" if bool(panel.synthetic) else "exchange"
+    keys = ("preset", "seed", "signal", "store") if kind == "synthetic" else (
+        "exchange", "store")
+    return {
+        "kind": kind,
+        "source": {k: meta[k] for k in keys if k in meta},
+        "pairs": [str(p) for p in panel.pairs],
+        "timeframe": str(panel.timeframe),
+        "shift_minutes": int(panel.shift_minutes),
+        "feature_stats_digest": (None if feature_stats is None
+                                 else feature_stats_digest(feature_stats)),
+        "returns": None if returns is None else str(returns),
+        "fingerprint": str(panel.fingerprint()),
+    }
+
+
+def feature_stats_digest(stats: dict) -> str:
+    """``"sha256:<hex>"`` of feature statistics (``FeatureStats.to_dict()``), keys sorted."""
+    text = json.dumps(stats, sort_keys=True, separators=(",", ":"))
+    return f"{_ALGORITHM}:{hashlib.sha256(text.encode()).hexdigest()}"
+
+
+# ------------------------------------------------------------------ files
 def save_checkpoint(path: str | Path, payload: dict) -> Path:
-    """``torch.save`` to ``path`` via a temp file and an atomic rename."""
+    """``torch.save`` of ``payload`` with its digest, via a temp file and an atomic rename."""
+    payload = with_digest(payload)
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)
     return Path(path)
@@ -46,10 +202,11 @@ def resolve_checkpoint(path: str | Path) -> Path:
 
 
 def load_checkpoint(path: str | Path) -> dict:
-    """Read a checkpoint safely (``weights_only=True``); clear error if it is not one.
+    """Read a checkpoint safely (``weights_only=True``) and check its digest.
 
     A file holding pickled Python objects (which could run code when loaded) is refused
-    with one line, never loaded with ``weights_only=False``."""
+    with one line, never loaded with ``weights_only=False``; a file whose content no longer
+    matches its digest raises :class:`CheckpointError` naming it."""
     path = resolve_checkpoint(path)
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
@@ -67,6 +224,11 @@ def load_checkpoint(path: str | Path) -> dict:
     if not isinstance(payload, dict) or not str(payload.get("format", "")).startswith(
             "tradelab-ppo"):
         raise ValueError(f"{path} is not a tradelab PPO checkpoint (no 'format' tag)")
+    try:
+        verify_digest(path, payload)
+    except TypeError:  # an entry no writer of ours produces: the file was edited
+        raise CheckpointError(f"{path}: checkpoint digest mismatch: the file was changed or "
+                              "damaged after it was saved; retrain or restore it") from None
     return payload
 
 

@@ -318,7 +318,7 @@ class RecurrentPPO:
     def save(self, path: str | Path) -> Path:
         """Write the whole model (config, networks, optimizer and RNG state) atomically;
         :meth:`load` restores it, and training continues bit-identically."""
-        from strategies.checkpoint import save_checkpoint
+        from strategies.checkpoint import TRAINED_ON_KEY, save_checkpoint
 
         payload = {
             "format": FORMAT, "config_json": json.dumps(asdict(self.config), sort_keys=True),
@@ -326,7 +326,21 @@ class RecurrentPPO:
             "adapter": [self.adapter.features_key, self.adapter.position_key],
             "trainer": self.state_dict(),
         }
+        record = self._trained_on()
+        if record is not None:
+            payload[TRAINED_ON_KEY] = record
         return save_checkpoint(path, payload)
+
+    def _trained_on(self) -> dict | None:
+        """What the env trains on, for an env over a market panel (tradelab's trading env
+        has ``panel`` and ``config.cost_model.returns``); None for any other env."""
+        from strategies.checkpoint import trained_on
+
+        panel = getattr(self.env, "panel", None)
+        if panel is None or not hasattr(panel, "fingerprint"):
+            return None
+        costs = getattr(getattr(self.env, "config", None), "cost_model", None)
+        return trained_on(panel, returns=getattr(costs, "returns", None))
 
     @classmethod
     def load(cls, path: str | Path, env=None) -> RecurrentPPO:

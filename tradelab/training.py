@@ -29,7 +29,14 @@ from pathlib import Path
 import numpy as np
 
 from data_pipeline.atomic import atomic_path, write_text_atomic
-from strategies.checkpoint import FINAL, LAST, load_checkpoint, save_checkpoint
+from strategies.checkpoint import (
+    FINAL,
+    LAST,
+    TRAINED_ON_KEY,
+    load_checkpoint,
+    save_checkpoint,
+    trained_on,
+)
 from strategies.ppo import EpochMetrics, NonFiniteLossError, RecurrentPPO
 from tradelab.config import TrainConfig, with_legacy_returns
 from tradelab.errors import ConfigError, TradelabError
@@ -102,6 +109,9 @@ class TrainingRun:
                            "meta_json": json.dumps(panel.meta, sort_keys=True, default=str),
                            **{k: json.dumps(v, default=str) if not isinstance(v, str) else v
                               for k, v in (panel_info or {}).items()}}
+        stats = self.panel_info.get("feature_stats_json")
+        self.trained_on = trained_on(panel, returns=cfg.env.returns,
+                                     feature_stats=json.loads(stats) if stats else None)
         self.ppo = build_trading_ppo(panel, cfg)
         if resume:
             self._resume()
@@ -163,7 +173,7 @@ class TrainingRun:
             "config_json": json.dumps(self.cfg.to_dict(), sort_keys=True),
             "network": self.ppo.net_config.to_dict(), "n_actions": self.ppo.n_actions,
             "adapter": ["features", "position"], "trainer": self.ppo.state_dict(),
-            "panel": self.panel_info,
+            "panel": self.panel_info, TRAINED_ON_KEY: self.trained_on,
         }
 
     def checkpoint(self, final: bool = False) -> Path:
