@@ -13,15 +13,25 @@ from pathlib import Path
 import numpy as np
 
 from strategies.agent import RecurrentAgent
-from strategies.checkpoint import load_checkpoint
+from strategies.checkpoint import TRAINED_ON_KEY, load_checkpoint
 
 
-def checkpoint_positions(path: str | Path, panel) -> np.ndarray:
+def checkpoint_positions(path: str | Path, panel, *, allow_other_panel: bool = False,
+                         panel_stats: dict | None = None) -> np.ndarray:
     """Deterministic positions (T, P) int8 in {-1, 0, 1} of a checkpoint's policy on every
     bar of ``panel`` (row = panel bar, column = pair), all pairs in one batch.
 
-    The env settings (commission, action semantics) come from the checkpoint's config."""
+    The checkpoint's digest is checked (:func:`strategies.checkpoint.load_checkpoint`) and
+    the panel against what it trained on (:func:`tradelab.provenance
+    .check_checkpoint_panel`: another kind of data, other pairs or another timeframe is
+    refused unless ``allow_other_panel``; ``panel_stats``, the panel's feature statistics,
+    name a different feature scaling). The env settings (commission, action semantics)
+    come from the checkpoint's config."""
+    from tradelab.provenance import check_checkpoint_panel
+
     payload = load_checkpoint(path)
+    check_checkpoint_panel(payload.get(TRAINED_ON_KEY), panel, checkpoint=path,
+                           panel_stats=panel_stats, allow_other_panel=allow_other_panel)
     agent = RecurrentAgent.from_payload(payload)
     return agent_positions(agent, panel, payload_env_config(payload))
 

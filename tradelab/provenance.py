@@ -1,5 +1,6 @@
 """What a run folder records so any figure can be traced back and rerun: package versions,
-the git commit of the code, and a fingerprint of the data."""
+the git commit of the code, a fingerprint of the data; and whether a checkpoint may be
+evaluated on a panel (:func:`check_checkpoint_panel`)."""
 
 from __future__ import annotations
 
@@ -55,3 +56,92 @@ def provenance(panel=None) -> dict:
     if panel is not None:
         out["data"] = data_fingerprint(panel)
     return out
+
+
+# ------------------------------------------------------------------ checkpoint vs panel
+ALLOW_OPTION = "--allow-other-panel"
+
+
+def panel_stats_near(panel_file: str | Path) -> dict | None:
+    """The feature statistics (``.stats.json``) that `tradelab data build` wrote beside a
+    panel file, as a dict; None when there is none."""
+    import json
+
+    from data_pipeline.features import stats_path
+
+    path = stats_path(panel_file)
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def describe_data(kind: str, source: dict, pairs, timeframe: str) -> str:
+    """``synthetic data (preset tiny, seed 0), 3 pairs, 1h bars`` and the like."""
+    bits = [f"{k} {source[k]}" for k in ("preset", "seed", "exchange") if k in source]
+    names = list(pairs)
+    shown = ", ".join(names[:4]) + (f" and {len(names) - 4} more" if len(names) > 4 else "")
+    where = f" ({', '.join(bits)})" if bits else ""
+    return f"{kind} data{where}, pairs {shown}, {timeframe} bars"
+
+
+def check_checkpoint_panel(record: dict | None, panel, *, checkpoint: str | Path,
+                           panel_stats: dict | None = None,
+                           allow_other_panel: bool = False) -> list[str]:
+    """Refuse a panel of another kind than the checkpoint trained on, and name a different
+    feature scaling.
+
+    ``record``: the checkpoint's ``trained_on`` (:func:`strategies.checkpoint.trained_on`;
+    None for checkpoints written before it existed: nothing can be checked, a warning says
+    so). Another kind of data (synthetic vs exchange), pairs it never trained on or another
+    timeframe raise :class:`~tradelab.errors.ConfigError` in one line naming the checkpoint
+    and ``--allow-other-panel``, unless ``allow_other_panel`` (then a warning is logged).
+    Feature statistics other than the training ones (their digests differ), or unknown for
+    this panel, are always logged as a warning. Returns the warnings logged."""
+    import logging
+
+    from strategies.checkpoint import feature_stats_digest
+    from tradelab.errors import ConfigError
+
+    log = logging.getLogger(__name__)
+    warnings: list[str] = []
+    if record is None:
+        warnings.append(f"{checkpoint} records nothing about the data it trained on (written "
+                        "by an older tradelab): this panel cannot be checked against it")
+        for w in warnings:
+            log.warning("%s", w)
+        return warnings
+    kind = "synthetic" if bool(panel.synthetic) else "exchange"
+    diffs = []
+    if record.get("kind") != kind:
+        diffs.append(f"this panel is {kind} data")
+    trained_pairs = list(record.get("pairs") or [])
+    new = [p for p in panel.pairs if p not in trained_pairs]
+    if new:
+        diffs.append(f"this panel has pairs it never trained on ({', '.join(new)})")
+    if record.get("timeframe") != panel.timeframe:
+        diffs.append(f"this panel has {panel.timeframe} bars")
+    if diffs:
+        trained = describe_data(str(record.get("kind")), record.get("source") or {},
+                                trained_pairs, str(record.get("timeframe")))
+        line = f"{checkpoint} was trained on {trained}; {'; '.join(diffs)}"
+        if not allow_other_panel:
+            raise ConfigError(f"{line}: refusing to evaluate it on this panel; pass "
+                              f"{ALLOW_OPTION} to do it anyway")
+        warnings.append(f"{line} ({ALLOW_OPTION} given: evaluating it anyway)")
+    want = record.get("feature_stats_digest")
+    if want is not None:
+        have = None if panel_stats is None else feature_stats_digest(panel_stats)
+        if have is None:
+            warnings.append(f"{checkpoint} trained on features scaled with statistics "
+                            f"{want[:19]}; this panel's statistics are unknown (no .stats.json "
+                            "beside it), so the scale of its inputs cannot be checked")
+        elif have != want:
+            warnings.append(f"this panel's features are scaled with other statistics "
+                            f"({have[:19]}) than {checkpoint} trained with ({want[:19]}): "
+                            "its inputs are on another scale than in training")
+    for w in warnings:
+        log.warning("%s", w)
+    return warnings

@@ -44,8 +44,10 @@ def load_panel(features: Path, shift: int, timeframe: str = "1h"):
     return panel
 
 
-def strategy_positions(strategy: str, panel, seed: int):
-    """Positions (T, P) of a baseline name or a checkpoint path on ``panel``."""
+def strategy_positions(strategy: str, panel, seed: int, *, allow_other_panel: bool = False,
+                       panel_stats: dict | None = None):
+    """Positions (T, P) of a baseline name or a checkpoint path on ``panel`` (a checkpoint
+    is checked against the panel: :func:`tradelab.policies.checkpoint_positions`)."""
     from strategies.baselines import BASELINES, baseline_positions
 
     key = strategy.strip().lower().replace("-", "_")
@@ -57,7 +59,8 @@ def strategy_positions(strategy: str, panel, seed: int):
                          f"({', '.join(BASELINES)}) nor an existing checkpoint path")
     from tradelab.policies import checkpoint_positions
 
-    return checkpoint_positions(path, panel), str(path)
+    return checkpoint_positions(path, panel, allow_other_panel=allow_other_panel,
+                                panel_stats=panel_stats), str(path)
 
 
 def backtest_command(
@@ -88,6 +91,11 @@ def backtest_command(
                                        "range as spread) or zero; --commission then "
                                        "overrides its commission. Default: a checkpoint's "
                                        "own costs, else paper."),
+    allow_other_panel: bool = typer.Option(False, "--allow-other-panel",
+                                           help="Backtest a checkpoint on another kind of "
+                                           "panel than it trained on (synthetic vs exchange "
+                                           "data, other pairs, another timeframe); refused "
+                                           "without it."),
 ) -> None:
     """Backtest a strategy on one split of a panel: metrics table and result folder."""
     import dataclasses
@@ -107,7 +115,9 @@ def backtest_command(
     part = panel.split(split)
     if part.n_bars == 0:
         raise ValueError(f"the panel has no bars in the {split!r} split")
-    positions, label = strategy_positions(strategy, part, seed)
+    positions, label = strategy_positions(
+        strategy, part, seed, allow_other_panel=allow_other_panel,
+        panel_stats=_panel_stats(features, shift))
     saved = _saved_costs(label)
     if costs is not None:
         saved = CostModel.preset(str(costs), saved.returns)
@@ -140,6 +150,16 @@ def backtest_command(
     con.print(table)
     con.print(f"total Eq. 6 PnL on {cost_model.returns} returns (sum over pairs): "
               f"[bold]{res.total:+.4f}[/]; results in {out_dir}")
+
+
+def _panel_stats(features: Path | None, shift: int) -> dict | None:
+    """The feature statistics beside the backtested panel (None when it has none)."""
+    from data_pipeline.panel import panel_path
+    from tradelab.paths import default_features
+    from tradelab.provenance import panel_stats_near
+
+    return panel_stats_near(panel_path(features if features is not None
+                                       else default_features(), "1h", shift))
 
 
 def _saved_costs(label: str):
