@@ -97,12 +97,17 @@ def test_every_variant_from_a_candle_store_equals_the_same_from_the_data(experim
     1-minute candles with the runs' feature statistics: on the synthetic market's own
     minutes those are the bars the experiment's data gives, so every row agrees. A pair the
     store cannot build at every shift is left out of all rows, and reported."""
+    from data_pipeline.marker import marker_key, write_marker
     from data_pipeline.resample import resample
     from data_pipeline.store import CandleStore
     from data_pipeline.synthetic import iter_minutes, preset_config
 
     minutes = dict(iter_minutes(preset_config("tiny"), 0))
     store = CandleStore(tmp_path / "store")
+    # recorded as synthetic, as `tradelab data synth` does: the agents trained on synthetic
+    # data, and candles of another kind would need --allow-other-panel
+    write_marker(store.root, {marker_key(p, "1m"): {"preset": "tiny", "seed": 0}
+                              for p in minutes})
     for pair, frame in minutes.items():
         store.write(pair, "1m", frame, synthetic=True)
     spec = SuiteSpec(noise=(0.5,), dropout=(0.05,), delay=(), commission=(), presets=(),
@@ -133,6 +138,8 @@ def test_every_variant_from_a_candle_store_equals_the_same_from_the_data(experim
     # row (the unperturbed one too), the others are built from their 1m candles
     coarse = CandleStore(tmp_path / "coarse")
     first = next(iter(minutes))
+    write_marker(coarse.root, {marker_key(p, "1h" if p == first else "1m"): {"preset": "tiny"}
+                               for p in minutes})
     for pair, frame in minutes.items():
         if pair == first:
             coarse.write(pair, "1h", resample(frame, "1h", 0), synthetic=True)

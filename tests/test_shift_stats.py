@@ -105,7 +105,7 @@ def test_position_change_of_a_fixed_and_a_random_policy(minutes, trained):
     assert moving[1, 1] == 0.0 and 0.55 < moving[1, 0] < 0.78 and 0.55 < moving[1, 2] < 0.78
 
 
-def test_sweep_from_a_1m_store_uses_the_runs_statistics(tmp_path, minutes):
+def test_sweep_from_a_1m_store_uses_the_runs_statistics(tmp_path, minutes, cli):
     """End to end: an experiment on the synthetic market, then `tradelab shift --candles`
     from a store of 1m candles. With the whole period stored, shift 0 is the run's own
     backtest; with a window (no bar before the split, one pair missing), the sweep runs
@@ -121,7 +121,21 @@ def test_sweep_from_a_1m_store_uses_the_runs_statistics(tmp_path, minutes):
     full = CandleStore(tmp_path / "full")
     for p, df in minutes.items():
         full.write(p, "1m", df)
-    summary = run_shift_sweep(root, [-5, 0, 5], candles=full.root, out=root / "shift-1m")
+    # the store's candles are not labelled synthetic: exchange data to the sweep, which
+    # the synthetic-trained agents are evaluated on only when that is asked for
+    with pytest.raises(ValueError, match="this panel is exchange data.*--allow-other-panel"):
+        run_shift_sweep(root, [-5, 0, 5], candles=full.root, out=root / "refused")
+    assert not (root / "refused").exists()
+    res = cli("shift", "--run", root, "--shifts", "0", "--candles", full.root, "--out",
+              root / "cli")
+    errors = [ln for ln in res.stderr.splitlines() if ln.startswith("error:")]
+    assert res.exit_code == 2 and len(errors) == 1, res.stderr  # (after the progress bar)
+    assert "--allow-other-panel" in errors[0] and not (root / "cli").exists()
+    res = cli("shift", "--run", root, "--shifts", "0", "--candles", full.root, "--out",
+              root / "cli", "--allow-other-panel")
+    assert res.exit_code == 0, res.stdout + res.stderr
+    summary = run_shift_sweep(root, [-5, 0, 5], candles=full.root, out=root / "shift-1m",
+                              allow_other_panel=True)
     done = json.loads((root / "runs" / "lambda0_seed0" / "done.json").read_text())["result"]
     m = summary["methods"]["0.0"]
     assert m["test"]["mean"][1] == pytest.approx(done["test_pnl"], abs=1e-12)
@@ -135,7 +149,8 @@ def test_sweep_from_a_1m_store_uses_the_runs_statistics(tmp_path, minutes):
     for p in pairs[:-1]:
         win.write(p, "1m", _window(minutes[p]))
     win.write(pairs[-1], "1h", resample(minutes[pairs[-1]], "1h", 0))  # no 1m: left out
-    summary = run_shift_sweep(root, range(-15, 16), candles=win.root, out=root / "w")
+    summary = run_shift_sweep(root, range(-15, 16), candles=win.root, out=root / "w",
+                              allow_other_panel=True)
     assert summary["pairs"] == pairs[:-1]
     assert pairs[-1] in summary["source"]["skipped_pairs"]
     assert sum(summary["bars"]["train"]) == 0 and min(summary["bars"]["test"]) > 150

@@ -62,3 +62,18 @@ def agent_positions(agent, panel, env_settings: dict | None = None) -> np.ndarra
         return actions
 
     return rollout_positions(env, policy)
+
+
+def check_runs_on_panel(checkpoints, panel, *, panel_stats: dict | None = None,
+                        allow_other_panel: bool = False) -> None:
+    """:func:`tradelab.provenance.check_checkpoint_panel` for each of ``checkpoints`` (files
+    or run folders) on ``panel``, before any is evaluated: a sweep or suite over another
+    kind of data than the agents trained on is refused unless ``allow_other_panel``."""
+    from strategies.checkpoint import resolve_checkpoint
+    from tradelab.provenance import check_checkpoint_panel
+
+    for ckpt in checkpoints:
+        path = resolve_checkpoint(ckpt)
+        check_checkpoint_panel(load_checkpoint(path).get(TRAINED_ON_KEY), panel,
+                               checkpoint=path, panel_stats=panel_stats,
+                               allow_other_panel=allow_other_panel)

@@ -282,7 +282,8 @@ def _print_shift(summary: dict, out: Path) -> None:
 
 
 def _sweep(run: Path, shifts: str, period: str | None, workers: int = 1,
-           candles: Path | None = None, out: Path | None = None) -> dict:
+           candles: Path | None = None, out: Path | None = None,
+           allow_other_panel: bool = False) -> dict:
     from tradelab.experiments.shift_sweep import SHIFT_DIR, parse_range, run_shift_sweep
     from tradelab.logs import console
 
@@ -295,7 +296,8 @@ def _sweep(run: Path, shifts: str, period: str | None, workers: int = 1,
             bar.update(task, total=n, completed=i, info=name)
 
         summary = run_shift_sweep(run, ks, period, progress=progress, workers=workers,
-                                  candles=candles, out=out)
+                                  candles=candles, out=out,
+                                  allow_other_panel=allow_other_panel)
     console.print(f"shift sweep done in {time.perf_counter() - t0:.1f} s")
     _print_shift(summary, out if out is not None else run / SHIFT_DIR)
     return summary
@@ -318,9 +320,13 @@ def shift_command(
                                         "experiment's data."),
     out: Path | None = typer.Option(None, "--out", help="Folder of the sweep's files "
                                     "(default: RUN/shift, which the dashboard shows)."),
+    allow_other_panel: bool = typer.Option(False, "--allow-other-panel",
+                                           help="Sweep --candles of another kind than the "
+                                           "agents trained on (synthetic vs exchange); "
+                                           "refused without it."),
 ) -> None:
     """Evaluate the trained agents on bars shifted by k minutes (no retraining): Fig. 1."""
-    _sweep(run, shifts, period, workers, candles, out)
+    _sweep(run, shifts, period, workers, candles, out, allow_other_panel)
     print_next(_console(), next_command("dashboard", str(run)))
 
 

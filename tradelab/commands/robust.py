@@ -95,6 +95,10 @@ def robustness_command(
                                         "statistics (shifts on real data)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the noise and dropout draws (the "
                              "same for every agent)."),
+    allow_other_panel: bool = typer.Option(False, "--allow-other-panel",
+                                           help="Evaluate on --candles of another kind "
+                                           "than the agents trained on (synthetic vs "
+                                           "exchange); refused without it."),
     out: Path | None = typer.Option(None, "--out", help="Folder of the suite's files "
                                     "(default RUN/robustness, which the dashboard shows)."),
 ) -> None:
@@ -117,7 +121,7 @@ def robustness_command(
                             "batched)", total=None, info="")
         summary = run_robustness(run, spec, period, features, out, progress=lambda i, n, name:
                                  bar.update(task, total=n, completed=i, info=name),
-                                 candles=candles)
+                                 candles=candles, allow_other_panel=allow_other_panel)
     console.print(f"robustness suite done in {time.perf_counter() - t0:.1f} s")
     print_suite(summary, out if out is not None else run / ROBUST_DIR)
     print_next(_console(), next_command("dashboard", str(run)))

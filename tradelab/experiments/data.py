@@ -137,6 +137,7 @@ def candle_shifted_panels(store_dir, stats: FeatureStats, shifts: Iterable[int],
     shift (1m for all 31, 5m for steps of 5); pairs the store cannot build are skipped and
     reported (a DataError if none is left)."""
     from data_pipeline.errors import DataError
+    from data_pipeline.marker import marker_key, read_marker
     from data_pipeline.panels import PanelRecipe, ShiftedPanels, coarsest_source
     from data_pipeline.store import CandleStore
 
@@ -156,8 +157,13 @@ def candle_shifted_panels(store_dir, stats: FeatureStats, shifts: Iterable[int],
                         f"{shifts} for any of the agents' pairs ({', '.join(stats.pairs)}): "
                         "import 1m (or 5m, for shifts in steps of 5) candles")
     candles = ((pair, store.read(pair, tf), tf) for pair, tf in sources.items())
-    recipe = PanelRecipe(timeframe, stats.train_end,
-                         meta={"source": "store", "store": str(store.root),
+    # Synthetic series are labelled so (as `tradelab data build` does): a checkpoint's
+    # panel check compares the kind of data it trained on with this.
+    marker = read_marker(store.root)["series"]
+    synthetic = [p for p, tf in sources.items() if marker_key(p, tf) in marker]
+    recipe = PanelRecipe(timeframe, stats.train_end, synthetic=bool(synthetic),
+                         meta={"source": "synthetic" if synthetic else "store",
+                               "store": str(store.root), "synthetic_pairs": synthetic,
                                "source_timeframes": sources,
                                "stats": "the trained agents'"})
     built = ShiftedPanels.from_candles(candles, shifts, recipe, stats)

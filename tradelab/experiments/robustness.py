@@ -112,8 +112,8 @@ def candle_panels(root: Path, jobs, data: dict, candles: str | Path, shifts
 
 def run_robustness(root: str | Path, spec: SuiteSpec = SuiteSpec(), period: str | None = None,
                    features: str | Path | None = None, out: str | Path | None = None,
-                   progress: Callable | None = None, candles: str | Path | None = None
-                   ) -> dict:
+                   progress: Callable | None = None, candles: str | Path | None = None,
+                   allow_other_panel: bool = False) -> dict:
     """The perturbation suite of every finished run of the experiment at ``root``; writes
     ``out`` (default ``root/robustness/``, module docstring) and returns the summary.
 
@@ -121,7 +121,9 @@ def run_robustness(root: str | Path, spec: SuiteSpec = SuiteSpec(), period: str 
     candle store (:func:`candle_panels`), so that all rows cover the same bars (e.g. a
     window of 1-minute candles); else the variants come from the experiment's data, and
     ``spec.shifts`` needs shifted panels there (synthetic, or a features folder holding
-    them). ``period``: START..END keeps the bars opening inside it (both splits);
+    them); candles of another kind than the agents trained on (synthetic vs exchange) are
+    refused unless ``allow_other_panel``. ``period``: START..END keeps the bars opening
+    inside it (both splits);
     ``features``: the unshifted panel from another folder (checked to be the runs' panel);
     ``progress(done, total, name)`` after each agent."""
     import pandas as pd
@@ -146,6 +148,13 @@ def run_robustness(root: str | Path, spec: SuiteSpec = SuiteSpec(), period: str 
     if candles is not None:
         shifted, source = candle_panels(root, jobs, exp.data, candles, spec.shifts)
         panel = shifted.pop(0)
+        from tradelab.experiments.data import data_stats
+        from tradelab.experiments.shift_sweep import run_stats
+        from tradelab.policies import check_runs_on_panel
+
+        stats = run_stats(root / RUNS_DIR, jobs) or data_stats(exp.data)  # candle_panels'
+        check_runs_on_panel([root / RUNS_DIR / j.name for j in jobs], panel,
+                            panel_stats=stats.to_dict(), allow_other_panel=allow_other_panel)
     else:
         panel = suite_panel(root, features)
         data = dict(exp.data)

@@ -197,7 +197,7 @@ def run_shift_sweep(root: str | Path, shifts: Iterable[int] = range(-15, 16),
                     period: str | None = None, progress: Callable | None = None,
                     baselines: Iterable[str] = ("buy_and_hold",),
                     workers: int = 1, candles: str | Path | None = None,
-                    out: str | Path | None = None) -> dict:
+                    out: str | Path | None = None, allow_other_panel: bool = False) -> dict:
     """The shift sweep of every finished run of the experiment at ``root``; writes
     ``out`` (default ``root/shift/``; see the module docstring) and returns the summary
     dict.
@@ -205,6 +205,8 @@ def run_shift_sweep(root: str | Path, shifts: Iterable[int] = range(-15, 16),
     ``candles``: a candle store to build the shifted bars from (each pair from its
     coarsest timeframe that tiles every shift; pairs it cannot build are skipped and
     listed), normalised with the agents' statistics; default: the experiment's own data.
+    Candles of another kind than the agents trained on (synthetic vs exchange) are refused
+    unless ``allow_other_panel`` (:func:`tradelab.policies.check_runs_on_panel`).
     ``workers`` > 1 evaluates that many agents at once in spawned processes (each builds
     the stacked batch once); 1 runs in this process. ``progress(done, total, name)`` is
     called after each agent."""
@@ -226,6 +228,11 @@ def run_shift_sweep(root: str | Path, shifts: Iterable[int] = range(-15, 16),
     source = {"data": spec.data, "stats": None if stats is None else stats.to_dict(),
               "candles": None if candles is None else str(candles)}
     panels, origin = _sweep_panels(source, shifts)
+    if candles is not None:
+        from tradelab.policies import check_runs_on_panel
+
+        check_runs_on_panel([runs_dir / j.name for j in jobs], panels[shifts[0]],
+                            panel_stats=source["stats"], allow_other_panel=allow_other_panel)
     batch = stack_shifts(panels, SPLITS, rng)
     if int(batch.bars.sum()) == 0:
         raise ValueError(f"--period {period} holds no bar of the data "
