@@ -1,6 +1,8 @@
 """Checkpoints of the previous version (format tradelab-ppo-train-v1, tests/data/
 checkpoint_v1): they load for inference with the same outputs on every backend, backtest
-from the CLI, and refuse to resume with an error that names the format."""
+from the CLI, and refuse to resume with an error that names the format. They predate the
+digest and the record of what they trained on: they load with a warning that says they
+cannot be checked."""
 
 from __future__ import annotations
 
@@ -44,15 +46,21 @@ def test_v1_run_refuses_to_resume_naming_the_format(tmp_path):
         TrainingRun(run, cfg, synthetic_panel("tiny", seed=0), resume=True)
 
 
-def test_v1_checkpoint_backtests_from_the_cli(cli, tmp_path):
+def test_v1_checkpoint_backtests_from_the_cli(cli, tmp_path, monkeypatch):
     from data_pipeline.panel import panel_path
     from data_pipeline.synthetic import synthetic_panel
+    from strategies import checkpoint
+
+    monkeypatch.setattr(checkpoint, "_warned_undigested", set())  # warned once per process
 
     synthetic_panel("tiny", seed=0).save(panel_path(tmp_path / "features", "1h", 0))
     res = cli("backtest", "--strategy", V1 / "last.pt", "--features", tmp_path / "features",
               "--out", tmp_path / "bt")
     assert res.exit_code == 0, res.stdout + res.stderr
     assert (tmp_path / "bt").is_dir()
+    err = " ".join(res.stderr.split())
+    assert "carries no digest" in err and "loads unchecked" in err
+    assert "records nothing about the data it trained on" in err
 
 
 def _small_config(tmp_path: Path) -> Path:

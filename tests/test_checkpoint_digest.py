@@ -283,3 +283,27 @@ def test_a_different_feature_scaling_is_always_named(trained, cli, tmp_path):
     err = " ".join(res.stderr.split())
     assert res.exit_code == 0 and "scaled with other statistics" in err
     assert "this panel is exchange data" in err
+
+
+def test_an_exchange_model_on_the_synthetic_market_is_refused(trained, cli, tmp_path):
+    """The reverse, through ``RecurrentPPO.save`` (which records the env's panel): a model
+    of the trading env over exchange data is refused on the synthetic market's panel."""
+    from strategies.config import PPOConfig
+    from strategies.networks import NetConfig
+    from strategies.ppo import RecurrentPPO
+    from tradelab.env import EnvConfig, TradingVectorEnv
+
+    ex = MarketPanel.load(panel_path(_exchange_copy(trained, tmp_path / "ex")))
+    env = TradingVectorEnv(ex, num_envs=4, config=EnvConfig(episode_length=32), seed=0)
+    model = RecurrentPPO(env, PPOConfig(n_envs=4, minibatch_envs=2, rollout_len=16),
+                         NetConfig.trading())
+    path = model.save(tmp_path / "model.pt")
+    rec = load_checkpoint(path)["trained_on"]
+    assert rec["kind"] == "exchange" and rec["pairs"] == list(ex.pairs)
+    assert rec["returns"] == env.config.cost_model.returns
+    res = cli("backtest", "--strategy", path, "--features", trained / "features", "--out",
+              tmp_path / "a")
+    assert res.exit_code == 2
+    err = " ".join(res.stderr.split())
+    assert f"{path} was trained on exchange data" in err
+    assert "this panel is synthetic data" in err
