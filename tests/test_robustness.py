@@ -150,6 +150,14 @@ def test_every_variant_from_a_candle_store_equals_the_same_from_the_data(experim
     assert "no stored candles" in part["source"]["skipped_pairs"][first]
     pairs = pd.read_parquet(tmp_path / "part" / "robustness_pnl.parquet")
     assert first not in set(pairs["pair"])
+    # candles the store does not record as synthetic are exchange data: refused for these
+    # synthetic-trained agents unless allow_other_panel (--allow-other-panel)
+    unlabelled = CandleStore(tmp_path / "unlabelled")
+    for pair, frame in minutes.items():
+        unlabelled.write(pair, "1m", frame)
+    with pytest.raises(ValueError, match="this panel is exchange data.*--allow-other-panel"):
+        run_robustness(experiment, spec, out=tmp_path / "other", candles=unlabelled.root)
+    assert not (tmp_path / "other").exists()
     # bad input: no store there; candles and features together
     res = cli("robustness", experiment, "--noise", "none", "--dropout", "none", "--delay",
               "none", "--commission", "none", "--presets", "none", "--shifts", "-7",
