@@ -43,6 +43,11 @@ DIGEST_KEY = "digest"
 TRAINED_ON_KEY = "trained_on"
 _ALGORITHM = "sha256"
 _warned_undigested: set[str] = set()
+# The top-level entries of the checkpoints written before the digest existed: an undigested
+# file with any other entry (``trained_on``, or a digest key whose name was damaged) is
+# not an old file but a damaged new one.
+_PRE_DIGEST_KEYS = frozenset({"format", "epoch", "config_json", "network", "n_actions",
+                              "adapter", "trainer", "panel", "actor", "critic"})
 
 
 class CheckpointError(DataError):
@@ -124,9 +129,13 @@ def with_digest(payload: dict) -> dict:
 
 def verify_digest(path: str | Path, payload: dict) -> None:
     """Raise :class:`CheckpointError` naming ``path`` unless the payload's recorded digest
-    matches its content; a payload without one (written before digests) loads with a
-    warning, once per file."""
+    matches its content; a payload without one (written before digests: only the entries
+    those had) loads with a warning, once per file."""
     recorded = payload.get(DIGEST_KEY)
+    if recorded is None and not set(payload) <= _PRE_DIGEST_KEYS:
+        raise CheckpointError(f"{path}: checkpoint digest mismatch: the file was changed or "
+                              "damaged after it was saved (its digest is missing); retrain "
+                              "or restore it")
     if recorded is None:
         key = str(Path(path).resolve())
         if key not in _warned_undigested:

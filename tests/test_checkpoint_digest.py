@@ -166,6 +166,19 @@ def test_an_edited_config_string_is_refused(trained, tmp_path):
         load_checkpoint(bad)
 
 
+def test_a_damaged_digest_entry_is_refused(trained, tmp_path):
+    """The digest's own name damaged (so the file seems to carry none) is not taken for an
+    older, undigested checkpoint."""
+    src = trained / "run" / "final.pt"
+    data = src.read_bytes()
+    name = b"X\x06\x00\x00\x00digest"  # the pickled key (BINUNICODE, 6 bytes)
+    assert data.count(name) == 1
+    bad = tmp_path / "renamed.pt"
+    bad.write_bytes(data.replace(name, b"X\x06\x00\x00\x00digesu"))
+    with pytest.raises(CheckpointError, match="digest mismatch.*digest is missing"):
+        load_checkpoint(bad)
+
+
 def test_recurrent_ppo_and_agent_loads_check_the_digest(tmp_path):
     from strategies.agent import RecurrentAgent
     from strategies.config import PPOConfig
@@ -204,12 +217,16 @@ def test_the_digest_is_canonical():
 
 def test_a_checkpoint_without_a_digest_loads_with_a_warning(trained, tmp_path, caplog):
     payload = load_checkpoint(trained / "run" / "final.pt")
-    del payload["digest"]
+    del payload["digest"], payload["trained_on"]  # as written before either existed
     old = tmp_path / "old.pt"
     torch.save(payload, old)
     with caplog.at_level(logging.WARNING):
         assert load_checkpoint(old)["epoch"] == payload["epoch"]
     assert f"{old} carries no digest" in caplog.text
+    payload["trained_on"] = {}  # an entry only digested files have: not an old file
+    torch.save(payload, old)
+    with pytest.raises(CheckpointError, match="digest is missing"):
+        load_checkpoint(old)
 
 
 # ------------------------------------------------------------------ which panel
