@@ -104,6 +104,12 @@ def train_command(
     feat_dir = features if features is not None else default_features()
     ppath = panel_path(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
     panel = load_built_panel(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
+    from tradelab.sizes import check_train_memory
+
+    # before the env, the networks or a file of the run: absurd sizes exit 2 naming the key
+    check_train_memory(cfg, panel.features.shape[2], panel.n_pairs, panel.n_bars,
+                       source=str(resume / "config.json" if resume is not None
+                                  else config or ""))
     info: dict = {"path": str(ppath)}
     try:
         from data_pipeline.features import stats_path
