@@ -137,6 +137,8 @@ def cartpole_command(
                                        "(default: the CPU count)."),
     out: Path | None = typer.Option(None, "--out", help="Result folder (default: "
                                     "runs/cartpole or runs/cartpole_novel)."),
+    yes: bool = typer.Option(False, "--yes", help="Run a grid of more than 1,000 runs (a "
+                             "guard against a typo such as --seeds 0-100000)."),
 ) -> None:
     """Baseline vs contractive recurrent PPO on CartPole (paper Table II) under each
     protocol, with sb3-contrib as an optional reference: per-evaluation scores, the table
@@ -172,6 +174,15 @@ def cartpole_command(
     lams = [lam] if lam is not None else parse_lambdas(lambdas)
     if lam is not None and lam < 0:
         raise ConfigError(f"--lambda must be >= 0, got {lam}")
+    from tradelab.sizes import check_grid, count_seeds
+
+    # the grid's size from the range bounds, before a list of a typo's 10**8 seeds exists
+    n_protos = len([p for p in protocol.split(",") if p.strip()])
+    n_seeds, n_sb3 = count_seeds(seeds), count_seeds(sb3_seeds) if sb3_seeds.strip() else 0
+    if n_seeds is not None and n_sb3 is not None:
+        check_grid(len(noises) * (n_protos * len(lams) * n_seeds + n_sb3),
+                   f"--seeds {seeds!r}" + (f" and --sb3-seeds {sb3_seeds!r}" if n_sb3 else "")
+                   + f" x --lambdas {lambdas!r} x --protocol {protocol!r}", yes)
     seed_list = parse_seeds(seeds)
     sb3_list = parse_seeds(sb3_seeds) if sb3_seeds.strip() else []
     for name, val in (("--timesteps", timesteps), ("--eval-every", eval_every),

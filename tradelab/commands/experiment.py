@@ -58,6 +58,36 @@ def _lambdas(text: str) -> list[float]:
     return parse_lambdas(text)
 
 
+YES_HELP = "Run a grid of more than 1,000 runs (a guard against a typo such as 0-100000)."
+
+
+def _grid_seeds(seeds: str, lams: list[float], lambdas: str, yes: bool,
+                per_seed: int = 1) -> list[int]:
+    """The seeds of ``--seeds``, after the grid's size (``per_seed`` runs per seed and
+    lambda, e.g. folds) is checked from the range bounds: a typo such as 0-100000000 is
+    refused before a list of its seeds exists (:func:`tradelab.sizes.check_grid`)."""
+    from tradelab.sizes import check_grid, count_seeds
+
+    n = count_seeds(seeds)
+    if n is not None:
+        check_grid(n * len(lams) * per_seed, f"--seeds {seeds!r} x --lambdas {lambdas!r}",
+                   yes)
+    return _seeds(seeds)
+
+
+def _check_run_memory(config: dict, n_runs: int, engine: str, workers: int | None) -> None:
+    """Refuse a grid whose runs at once (the local pool's processes) need more memory
+    than this machine has (:func:`tradelab.sizes.check_train_memory`), before any file."""
+    import os
+
+    from tradelab.config import TrainConfig
+    from tradelab.sizes import check_train_memory
+
+    at_once = 1 if engine == "ray" else max(1, min(workers or os.cpu_count() or 1, n_runs))
+    how = f"--workers {workers}" if workers else f"--workers, default all {at_once} cores"
+    check_train_memory(TrainConfig.from_dict(config), runs_at_once=at_once, how=how)
+
+
 def _data_spec(features: Path | None, synthetic: str | None, synth_seed: int) -> dict:
     from dataclasses import asdict
 
@@ -223,6 +253,7 @@ def experiment_command(
     report_returns: list[Returns] | None = typer.Option(
         None, "--report-returns", help="Also tabulate the same agents' positions under this "
         "reading of Eq. 6's return (repeatable): table1-<reading>.md, nothing retrained."),
+    yes: bool = typer.Option(False, "--yes", help=YES_HELP),
 ) -> None:
     """Train every (lambda, seed), backtest train and test, write Table I (resumable)."""
     from tradelab.errors import ConfigError
@@ -235,9 +266,12 @@ def experiment_command(
         if importlib.util.find_spec("ray") is None:
             raise ConfigError("--engine ray needs Ray: pip install 'tradelab[ray]' (or use "
                               "--engine local)")
-    lams, seed_list = _lambdas(lambdas), _seeds(seeds)  # bad lists fail before any file
+    lams = _lambdas(lambdas)  # bad lists and absurd grids fail before any file
+    seed_list = _grid_seeds(seeds, lams, lambdas, yes)
     data = _data_spec(features, synthetic, synth_seed)
-    spec = ExperimentSpec(config=_train_config(config, returns=returns), lambdas=lams,
+    train_config = _train_config(config, returns=returns)
+    _check_run_memory(train_config, len(lams) * len(seed_list), engine, workers)
+    spec = ExperimentSpec(config=train_config, lambdas=lams,
                           seeds=seed_list,
                           epochs=epochs, data=data)
     table = _run_grid(spec, out, engine, workers, address)
@@ -282,10 +316,14 @@ def _print_shift(summary: dict, out: Path) -> None:
 
 
 def _sweep(run: Path, shifts: str, period: str | None, workers: int = 1,
-           candles: Path | None = None, out: Path | None = None) -> dict:
+           candles: Path | None = None, out: Path | None = None, yes: bool = False) -> dict:
     from tradelab.experiments.shift_sweep import SHIFT_DIR, parse_range, run_shift_sweep
     from tradelab.logs import console
+    from tradelab.sizes import check_grid, count_range
 
+    n_shifts = count_range(shifts)  # from the bounds: no list of a typo's 10**8 shifts
+    if n_shifts is not None:
+        check_grid(n_shifts, f"--shifts {shifts!r}", yes, what="shifts")
     ks = parse_range(shifts)
     t0 = time.perf_counter()
     with _progress() as bar:
@@ -318,9 +356,10 @@ def shift_command(
                                         "experiment's data."),
     out: Path | None = typer.Option(None, "--out", help="Folder of the sweep's files "
                                     "(default: RUN/shift, which the dashboard shows)."),
+    yes: bool = typer.Option(False, "--yes", help="Sweep more than 1,000 shifts."),
 ) -> None:
     """Evaluate the trained agents on bars shifted by k minutes (no retraining): Fig. 1."""
-    _sweep(run, shifts, period, workers, candles, out)
+    _sweep(run, shifts, period, workers, candles, out, yes)
     print_next(_console(), next_command("dashboard", str(run)))
 
 
@@ -393,6 +432,7 @@ def demo_command(
                                        "all cores)."),
     check: bool = typer.Option(False, "--check", help="Check the page in headless Chromium "
                                "and save a screenshot."),
+    yes: bool = typer.Option(False, "--yes", help=YES_HELP),
 ) -> None:
     """The whole pipeline on the SYNTHETIC market, offline, in a few minutes.
 
@@ -403,11 +443,18 @@ def demo_command(
     from tradelab.experiments.data import DataSpec
     from tradelab.experiments.multi_seed import ExperimentSpec
     from tradelab.experiments.shift_sweep import parse_range
+    from tradelab.sizes import check_grid, count_range
 
     preset = str(preset)
     t0 = time.perf_counter()
     con = _console()
+    seed_list = _grid_seeds(seeds, [0.0, 0.3], "0,0.3", yes)  # before the features
+    n_shifts = count_range(shifts)
+    if n_shifts is not None:
+        check_grid(n_shifts, f"--shifts {shifts!r}", yes, what="shifts")
     ks = parse_range(shifts)
+    demo_config = _train_config(None, demo=True)
+    _check_run_memory(demo_config, 2 * len(seed_list), "local", workers)
     con.print(f"[bold yellow]SYNTHETIC[/] demo on preset '{preset}': nothing is downloaded")
     feat = out / "features"
     synth = asdict(DataSpec(kind="synthetic", preset=preset))
@@ -421,13 +468,13 @@ def demo_command(
     else:
         con.print(f"1. features: reusing {feat}")
     data = asdict(DataSpec(kind="features", features=str(feat.resolve())))
-    spec = ExperimentSpec(config=_train_config(None, demo=True), lambdas=[0.0, 0.3],
-                          seeds=_seeds(seeds), epochs=epochs, data=data)
+    spec = ExperimentSpec(config=demo_config, lambdas=[0.0, 0.3],
+                          seeds=seed_list, epochs=epochs, data=data)
     con.print("2. training + backtests")
     table = _run_grid(spec, out, "local", workers, None)
     _print_table(table, out, True)
     con.print("3. shift sweep")
-    _sweep(out, shifts, None)
+    _sweep(out, shifts, None, yes=yes)
     con.print("4. dashboard")
     page = _dashboard(out, None, check)
     wall = time.perf_counter() - t0

@@ -97,6 +97,7 @@ def robustness_command(
                              "same for every agent)."),
     out: Path | None = typer.Option(None, "--out", help="Folder of the suite's files "
                                     "(default RUN/robustness, which the dashboard shows)."),
+    yes: bool = typer.Option(False, "--yes", help="Evaluate more than 1,000 perturbations."),
 ) -> None:
     """Evaluate the trained agents under noise, dropped bars, delay, cost stress and shifts,
     at several strengths, with no retraining: PnL, Sharpe and decision stability."""
@@ -107,6 +108,16 @@ def robustness_command(
     if candles is not None and not Path(candles).is_dir():
         raise FileNotFoundError(f"no candle store at {candles}: import candles (tradelab data "
                                 "import / download) or leave out --candles")
+    from tradelab.sizes import check_grid, count_range
+
+    n_lists = sum(len([p for p in text.split(",") if p.strip()])
+                  for text in (noise, dropout, delay, commission, presets))
+    n_shifts = (0 if shifts.strip().lower() in ("auto", "", "none")
+                else count_range(shifts))  # from the bounds: no list of 10**8 shifts
+    if n_shifts is not None:
+        check_grid(n_lists + n_shifts, "--shifts x --noise x --dropout x --delay x "
+                   "--commission x --presets" if n_shifts < 1000 else f"--shifts {shifts!r}",
+                   yes, what="perturbations")
     spec = _suite_spec(noise, dropout, delay, commission, presets, shifts, seed,
                        read_spec(run).data, from_candles=candles is not None)
     t0 = time.perf_counter()
@@ -123,7 +134,8 @@ def robustness_command(
     print_next(_console(), next_command("dashboard", str(run)))
 
 
-def _walk_grid(spec, out: Path, engine: str, workers: int | None, address: str | None):
+def _walk_grid(spec, out: Path, engine: str, workers: int | None, address: str | None,
+               yes: bool = False):
     """Run the walk-forward with a progress bar over the epochs of every fold's runs."""
     import threading
 
@@ -151,7 +163,9 @@ def _walk_grid(spec, out: Path, engine: str, workers: int | None, address: str |
 
         def on_start(jobs):
             from tradelab.runner import is_done
+            from tradelab.sizes import check_grid
 
+            check_grid(len(jobs), "--train/--test/--step x --lambdas x --seeds", yes)
             state["counter"] = EpochCounter(out / RUNS_DIR, [j.name for j in jobs], epochs)
             state["total"] = len(jobs)
             state["n"] = sum(is_done(out / RUNS_DIR, j) for j in jobs)
@@ -248,13 +262,20 @@ def walkforward_command(
                                        "(default: all cores)."),
     out: Path = typer.Option(Path("runs/walkforward"), "--out", help="Walk-forward folder; "
                              "rerun with the same options to resume."),
+    yes: bool = typer.Option(False, "--yes", help="Run more than 1,000 runs (folds x "
+                             "lambdas x seeds)."),
 ) -> None:
     """Walk-forward: a retraining per fold and (lambda, seed), feature statistics per fold
     from its training bars only, per-fold and stitched out-of-sample PnL (resumable)."""
     from dataclasses import asdict
 
     from backtests.walkforward import FoldSpec
-    from tradelab.commands.experiment import _lambdas, _seeds, _train_config
+    from tradelab.commands.experiment import (
+        _check_run_memory,
+        _grid_seeds,
+        _lambdas,
+        _train_config,
+    )
     from tradelab.errors import ConfigError
     from tradelab.experiments.walkforward import WalkForwardSpec
     from tradelab.paths import default_store
@@ -279,11 +300,18 @@ def walkforward_command(
         fold_spec = FoldSpec(train, test, step, anchored, folds, start, end)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    spec = WalkForwardSpec(config=_train_config(config), folds=asdict(fold_spec),
-                           lambdas=_lambdas(lambdas), seeds=_seeds(seeds), epochs=epochs,
+    lams = _lambdas(lambdas)
+    # folds x lambdas x seeds: the folds are known here only when --folds caps them; the
+    # laid-out count is checked again once the data's span is known (_walk_grid)
+    seed_list = _grid_seeds(seeds, lams, lambdas, yes, per_seed=folds or 1)
+    train_config = _train_config(config)
+    _check_run_memory(train_config, len(lams) * len(seed_list) * (folds or 1), engine,
+                      workers)
+    spec = WalkForwardSpec(config=train_config, folds=asdict(fold_spec),
+                           lambdas=lams, seeds=seed_list, epochs=epochs,
                            data=data, min_train_bars=min_train_bars)
     t0 = time.perf_counter()
-    summary = _walk_grid(spec, out, engine, workers, address)
+    summary = _walk_grid(spec, out, engine, workers, address, yes)
     from tradelab.logs import console
 
     console.print(f"walk-forward done in {time.perf_counter() - t0:.1f} s")
