@@ -63,20 +63,36 @@ experiment.register(app)
 robust.register(app)
 
 
+def _fail(message: str) -> None:
+    from rich.markup import escape
+
+    from tradelab.logs import console
+
+    # escape: messages name TOML tables such as [download], which are not markup
+    console.print(f"[bold red]error:[/] {escape(' '.join(message.split()))}")
+    sys.exit(2)
+
+
 def main() -> None:
-    """Entry point: known error types become one red line and a non-zero exit."""
-    from tradelab.errors import ERROR_TYPES
+    """Entry point: known error types become one red line and a non-zero exit.
+
+    Operating-system errors (read-only folder, full disk, a file where a folder should
+    be, permission denied) become one line naming the path, the option that chose it
+    and the fix (:func:`tradelab.errors.os_error_line`), exit 2; an OSError our code
+    raised with its own message (no errno) prints that message."""
+    from tradelab.errors import ERROR_TYPES, os_error_line
 
     try:
         app()
     except ERROR_TYPES as exc:
-        from rich.markup import escape
-
-        from tradelab.logs import console
-
-        # escape: messages name TOML tables such as [download], which are not markup
-        console.print(f"[bold red]error:[/] {escape(' '.join(str(exc).split()))}")
-        sys.exit(2)
+        _fail(str(exc))
+    except OSError as exc:
+        line = os_error_line(exc)
+        if line is None and exc.errno is None and exc.args:
+            line = str(exc)  # e.g. FileExistsError("result folder ... pick another --out")
+        if line is None:
+            raise
+        _fail(line)
 
 
 if __name__ == "__main__":

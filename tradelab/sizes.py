@@ -156,10 +156,10 @@ def check_parts(parts: list[Part], runs_at_once: int = 1, how: str = "",
     if total <= avail:
         return
     big = max(parts, key=lambda p: p.nbytes)
-    at_once = f" x {runs_at_once} runs at once ({how})" if runs_at_once > 1 else ""
+    at_once = f" for {runs_at_once} runs at once, {how}" if runs_at_once > 1 else ""
     whole = (f" ({fmt_bytes(total)} in all{at_once})"
              if total > 1.5 * big.nbytes or at_once else "")
-    fix = f"lower {big.option}" + (f" or {how.split()[0]}" if at_once else "")
+    fix = f"lower {big.option}" + (" or --workers" if at_once else "")
     prefix = f"{source}: " if source else ""
     raise ConfigError(f"{prefix}{big.setting} needs about {fmt_bytes(big.nbytes)} for "
                       f"{big.what}{whole}, this machine has {fmt_bytes(avail)} available; "

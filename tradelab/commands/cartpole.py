@@ -206,6 +206,9 @@ def cartpole_command(
     asked = {p.name: p.to_dict() for p in protos}
     if sb3_proto is not None:
         asked[f"sb3-{sb3_proto.name}"] = sb3_proto.to_dict()
+    from tradelab.paths import check_writable_folder
+
+    check_writable_folder(root, "--out")
     known = check_folder(root, env_id, asked)
     # sb3-contrib runs take ~10x ours: first, so that they do not trail at the end.
     jobs = [Job(sb3_job_name(env_id, nz, s, sb3_proto.name), cartpole_sb3.JOB_TARGET,

@@ -84,7 +84,7 @@ def _check_run_memory(config: dict, n_runs: int, engine: str, workers: int | Non
     from tradelab.sizes import check_train_memory
 
     at_once = 1 if engine == "ray" else max(1, min(workers or os.cpu_count() or 1, n_runs))
-    how = f"--workers {workers}" if workers else f"--workers, default all {at_once} cores"
+    how = f"--workers {workers}" if workers else f"--workers default: all {at_once} cores"
     check_train_memory(TrainConfig.from_dict(config), runs_at_once=at_once, how=how)
 
 
@@ -268,6 +268,9 @@ def experiment_command(
                               "--engine local)")
     lams = _lambdas(lambdas)  # bad lists and absurd grids fail before any file
     seed_list = _grid_seeds(seeds, lams, lambdas, yes)
+    from tradelab.paths import check_writable_folder
+
+    check_writable_folder(out, "--out")  # a file or read-only folder: before any training
     data = _data_spec(features, synthetic, synth_seed)
     train_config = _train_config(config, returns=returns)
     _check_run_memory(train_config, len(lams) * len(seed_list), engine, workers)
@@ -325,6 +328,10 @@ def _sweep(run: Path, shifts: str, period: str | None, workers: int = 1,
     if n_shifts is not None:
         check_grid(n_shifts, f"--shifts {shifts!r}", yes, what="shifts")
     ks = parse_range(shifts)
+    if out is not None:
+        from tradelab.paths import check_writable_folder
+
+        check_writable_folder(out, "--out")
     t0 = time.perf_counter()
     with _progress() as bar:
         task = bar.add_task(f"shift sweep ({len(ks)} shifts, batched)", total=None, info="")
@@ -454,6 +461,9 @@ def demo_command(
         check_grid(n_shifts, f"--shifts {shifts!r}", yes, what="shifts")
     ks = parse_range(shifts)
     demo_config = _train_config(None, demo=True)
+    from tradelab.paths import check_writable_folder
+
+    check_writable_folder(out, "--out")
     _check_run_memory(demo_config, 2 * len(seed_list), "local", workers)
     con.print(f"[bold yellow]SYNTHETIC[/] demo on preset '{preset}': nothing is downloaded")
     feat = out / "features"

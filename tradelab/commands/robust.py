@@ -118,6 +118,10 @@ def robustness_command(
         check_grid(n_lists + n_shifts, "--shifts x --noise x --dropout x --delay x "
                    "--commission x --presets" if n_shifts < 1000 else f"--shifts {shifts!r}",
                    yes, what="perturbations")
+    if out is not None:
+        from tradelab.paths import check_writable_folder
+
+        check_writable_folder(out, "--out")
     spec = _suite_spec(noise, dropout, delay, commission, presets, shifts, seed,
                        read_spec(run).data, from_candles=candles is not None)
     t0 = time.perf_counter()
@@ -305,6 +309,9 @@ def walkforward_command(
     # laid-out count is checked again once the data's span is known (_walk_grid)
     seed_list = _grid_seeds(seeds, lams, lambdas, yes, per_seed=folds or 1)
     train_config = _train_config(config)
+    from tradelab.paths import check_writable_folder
+
+    check_writable_folder(out, "--out")
     _check_run_memory(train_config, len(lams) * len(seed_list) * (folds or 1), engine,
                       workers)
     spec = WalkForwardSpec(config=train_config, folds=asdict(fold_spec),
