@@ -113,28 +113,31 @@ def os_error_line(exc: OSError, argv: Sequence[str] | None = None,
     point = (f"point {name} at" if name else
              "point the option that names it (--store, --out, --features) or "
              "TRADELAB_DATA at")
-    src = f"{who}: " if who else ""
-    if who and " " in who and _same(path, Path(who.split(" ", 1)[1])):
-        src, path = "", Path(who)  # "--store ro/store is on a read-only file system"
+    src, shown = (f"{who}: " if who else ""), path
+    if who and who.startswith("--") and _same(path, Path(who.split(" ", 1)[1])):
+        src, shown = "", who  # "--store ro/store is on a read-only file system"
     if code in (errno.ENOTDIR, errno.EEXIST) and path is not None:
         culprit = _file_in_the_way(path)
         if culprit is not None:
+            if _same(culprit, path):
+                return f"{src}{shown} is a file, not a folder: {point} a folder, or move " \
+                       "the file away"
             return (f"{src}{culprit} is a file, not a folder (needed for {path}): {point} a "
                     "folder, or move the file away")
         if code == errno.EEXIST:
             return None
     if code == errno.EISDIR and path is not None:
-        return f"{src}{path} is a folder, not a file: {point} a file"
+        return f"{src}{shown} is a folder, not a file: {point} a file"
     if code == errno.EROFS:
-        where = path if path is not None else "the output"
+        where = shown if path is not None else "the output"
         return (f"{src}{where} is on a read-only file system: {point} a writable folder, or "
                 "remount it read-write")
     if code in _DENIED:
-        where = path if path is not None else "the output"
+        where = shown if path is not None else "the output"
         return (f"{src}permission denied for {where}: {point} a folder you can write to, or "
                 "fix its permissions")
     if code in _FULL:
-        where = f" writing {path}" if path is not None else ""
+        where = f" writing {shown}" if path is not None else ""
         return (f"{src}no space left on the device{where}: free some space (df -h) or "
                 f"{point} another disk, then rerun")
     if code == errno.ENAMETOOLONG and path is not None:
