@@ -424,3 +424,16 @@ def test_os_error_line_names_tradelab_data_and_the_file_in_the_way(tmp_path):
     assert "no space left" in os_error_line(OSError("write failed: [Errno 28] No space "
                                                     "left on device"), [], environ={})
     assert os_error_line(OSError(errno.ECONNRESET, "reset"), [], environ={}) is None
+
+
+def test_cartpole_protocol_too_big_for_the_machine(cli, work):
+    proto = work / "big.toml"
+    proto.write_text('[protocol]\nname = "big"\n[ppo]\nn_envs = 1000000000\n'
+                     "minibatch_envs = 1000000000\n")
+    before = snapshot(work)
+    res = cli("cartpole", "--protocol", proto, "--seeds", "0", "--out", work / "out")
+    assert res.exit_code == 2, res.stderr
+    line = one_red_line(res)
+    assert line.startswith("error: --protocol big: [ppo] minibatch_envs = 1000000000"), line
+    assert "this machine has" in line and "lower [ppo] minibatch_envs" in line
+    assert snapshot(work) == before

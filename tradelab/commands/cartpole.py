@@ -195,6 +195,15 @@ def cartpole_command(
                      "eval_episodes": eval_episodes}
     protos = parse_protocols(protocol, lr_schedule=lr_schedule, clip_schedule=clip_schedule,
                              **run_overrides)
+    from tradelab.sizes import check_parts, train_parts
+
+    n_workers_at_once = max(1, min(workers or os.cpu_count() or 1,
+                                   len(protos) * len(noises) * len(lams) * len(seed_list)))
+    for p in protos:  # CartPole's 4 observations; before any folder or process
+        check_parts(train_parts(p.ppo, p.network, n_features=4), n_workers_at_once,
+                    f"--workers {workers}" if workers else
+                    f"--workers default: all {n_workers_at_once} cores",
+                    source=f"--protocol {p.name}")
     sb3_proto = load_protocol("zoo").with_overrides(**run_overrides) if sb3_list else None
     if sb3_list:
         cartpole_sb3.require_sb3()
