@@ -392,6 +392,19 @@ def test_full_disk_leaves_no_half_written_file(cli, work, candles_csv, mounts):
         assert not [p for p in files if p.suffix in (".tmp", ".parquet")], files
 
 
+def test_full_disk_while_building_panels_leaves_no_temp_file(cli, work, mounts):
+    """`data build` writes panels through data_pipeline.atomic: on ENOSPC its temp file is
+    removed and the line names the panel it was writing."""
+    assert cli("data", "synth", "--preset", "tiny", "--store", work / "store").exit_code == 0
+    full = mounts(work / "full", "size=64k")
+    res = cli("data", "build", "--store", work / "store", "--out", full / "feat")
+    assert res.exit_code == 2, res.stderr
+    line = one_red_line(res)
+    assert f"--out {full / 'feat'}: no space left on the device writing " \
+           f"{full / 'feat' / '1h_shift+0.npz'}" in line, line
+    assert [p for p in full.rglob("*") if p.is_file()] == []
+
+
 # ------------------------------------------------------------------ the one line itself
 @pytest.mark.parametrize("code,filename,argv,expect", [
     (errno.EROFS, "/mnt/ro/store/.locks", ["data", "synth", "--store", "/mnt/ro/store"],
