@@ -450,3 +450,15 @@ def test_cartpole_protocol_too_big_for_the_machine(cli, work):
     assert line.startswith("error: --protocol big: [ppo] minibatch_envs = 1000000000"), line
     assert "this machine has" in line and "lower [ppo] minibatch_envs" in line
     assert snapshot(work) == before
+
+
+def test_walkforward_counts_its_folds_before_building_them(cli, work):
+    """--test 1h --step 1h over the tiny market's 60 days: 1,320 folds x 1 x 1 runs,
+    counted from the preset's period before a fold panel is built."""
+    res = cli("walkforward", "--synthetic", "tiny", "--train", "5D", "--test", "1h",
+              "--step", "1h", "--seeds", "0", "--lambdas", "0", "--out", work / "wf")
+    assert res.exit_code == 2, res.stderr
+    line = one_red_line(res)
+    assert "x 1320 folds (--train/--test/--step) is 1,320 runs" in line, line
+    assert "pass --yes" in line and "--folds N" in line
+    assert list(work.iterdir()) == []

@@ -215,17 +215,18 @@ def count_range(text: str) -> int | None:
 
 
 def check_grid(n_runs: int, option: str, yes: bool, what: str = "runs",
-               available: int | None = None) -> None:
+               available: int | None = None, lower: str | None = None) -> None:
     """Refuse a grid of ``n_runs`` (``option`` names what sets its size, e.g.
     ``--seeds '0-100000' x --lambdas '0,0.3'``) whose bookkeeping alone exceeds the
     available memory, and one of more than :data:`GRID_CONFIRM` runs unless ``yes``
-    (``--yes``)."""
+    (``--yes``). ``lower`` names what to lower (default: the first word of ``option``)."""
+    lower = lower or option.split()[0]
     need = n_runs * RUN_BOOKKEEPING_BYTES
     avail = available_memory() if available is None else available
     if need > avail:
         raise ConfigError(f"{option} is {n_runs:,} {what}, which need about "
                           f"{fmt_bytes(need)} of bookkeeping alone, this machine has "
-                          f"{fmt_bytes(avail)} available; lower {option.split()[0]}")
+                          f"{fmt_bytes(avail)} available; lower {lower}")
     if n_runs > GRID_CONFIRM and not yes:
         raise ConfigError(f"{option} is {n_runs:,} {what} (more than {GRID_CONFIRM:,}): "
-                          f"pass --yes to run them all, or lower {option.split()[0]}")
+                          f"pass --yes to run them all, or lower {lower}")

@@ -62,7 +62,7 @@ YES_HELP = "Run a grid of more than 1,000 runs (a guard against a typo such as 0
 
 
 def _grid_seeds(seeds: str, lams: list[float], lambdas: str, yes: bool,
-                per_seed: int = 1) -> list[int]:
+                per_seed: int = 1, per_seed_name: str = "") -> list[int]:
     """The seeds of ``--seeds``, after the grid's size (``per_seed`` runs per seed and
     lambda, e.g. folds) is checked from the range bounds: a typo such as 0-100000000 is
     refused before a list of its seeds exists (:func:`tradelab.sizes.check_grid`)."""
@@ -70,8 +70,10 @@ def _grid_seeds(seeds: str, lams: list[float], lambdas: str, yes: bool,
 
     n = count_seeds(seeds)
     if n is not None:
-        check_grid(n * len(lams) * per_seed, f"--seeds {seeds!r} x --lambdas {lambdas!r}",
-                   yes)
+        check_grid(n * len(lams) * per_seed, f"--seeds {seeds!r} x --lambdas {lambdas!r}"
+                   + (f" x {per_seed_name}" if per_seed_name else ""), yes,
+                   lower="--seeds or the folds (--folds N, a longer --step)"
+                   if per_seed_name else None)
     return _seeds(seeds)
 
 

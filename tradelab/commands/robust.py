@@ -236,6 +236,34 @@ def print_walkforward(summary: dict, out: Path) -> None:
               "walkforward_folds.parquet, walkforward_oos.parquet")
 
 
+def _fold_count(data: dict, fold_spec) -> int | None:
+    """How many folds ``fold_spec`` lays out over the data's span, read from the synthetic
+    preset's period or the store's series ranges (timestamps only) before anything is
+    built; None where it cannot be told (no fold fits, an unreadable store: the
+    walk-forward then says why, and the count is checked again once the bars are loaded)."""
+    import pandas as pd
+
+    from backtests.walkforward import make_folds
+
+    try:
+        if data["kind"] == "synthetic":
+            from data_pipeline.synthetic import preset_config
+
+            cfg = preset_config(data["preset"])
+            start, end = pd.Timestamp(cfg.start), pd.Timestamp(cfg.end)
+        else:
+            from data_pipeline.store import CandleStore
+
+            infos = [i for i in CandleStore(data["store"]).info() if i.rows]
+            if not infos:
+                return None
+            start = min(i.first for i in infos)
+            end = max(i.last for i in infos) + pd.Timedelta(minutes=1)
+        return len(make_folds(fold_spec, start, end))
+    except (ValueError, KeyError, OSError):
+        return None
+
+
 def walkforward_command(
     candles: Path | None = typer.Option(None, "--candles", help="Candle store of the bars "
                                         "(1h, or finer candles resampled); default "
@@ -305,15 +333,16 @@ def walkforward_command(
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     lams = _lambdas(lambdas)
-    # folds x lambdas x seeds: the folds are known here only when --folds caps them; the
-    # laid-out count is checked again once the data's span is known (_walk_grid)
-    seed_list = _grid_seeds(seeds, lams, lambdas, yes, per_seed=folds or 1)
+    # folds x lambdas x seeds, the folds laid out over the data's span before a fold panel
+    # is built (checked again on the loaded bars in _walk_grid)
+    n_folds = _fold_count(data, fold_spec) or folds or 1
+    seed_list = _grid_seeds(seeds, lams, lambdas, yes, per_seed=n_folds,
+                            per_seed_name=f"{n_folds} folds (--train/--test/--step)")
     train_config = _train_config(config)
     from tradelab.paths import check_writable_folder
 
     check_writable_folder(out, "--out")
-    _check_run_memory(train_config, len(lams) * len(seed_list) * (folds or 1), engine,
-                      workers)
+    _check_run_memory(train_config, len(lams) * len(seed_list) * n_folds, engine, workers)
     spec = WalkForwardSpec(config=train_config, folds=asdict(fold_spec),
                            lambdas=lams, seeds=seed_list, epochs=epochs,
                            data=data, min_train_bars=min_train_bars)
