@@ -245,6 +245,7 @@ def test_store_or_out_pointing_at_a_file(cli, work, features, candles_csv):
     rows = [
         (["data", "import", candles_csv, "--pair", "BTC/USDT", "--store", afile], "--store"),
         (["data", "synth", "--preset", "tiny", "--store", afile], "--store"),
+        (["data", "info", "--store", afile], "--store"),
         (["data", "synth", "--preset", "tiny", "--store", afile / "below"], "--store"),
         (["backtest", "-s", "buy_and_hold", "--features", features, "--out", afile], "--out"),
         (["experiment", "--synthetic", "tiny", "--seeds", "0", "--lambdas", "0", "--epochs",

@@ -61,10 +61,9 @@ def default_runs() -> Path:
     return Path("runs")
 
 
-def check_writable_folder(path: str | Path, option: str) -> Path:
-    """Refuse ``option PATH`` (e.g. ``--out runs/x``) before any work when the folder
-    cannot be made or written: PATH or a folder above it is a file, or the nearest
-    existing folder is read-only or not writable. Returns PATH.
+def check_folder_option(path: str | Path, option: str) -> Path:
+    """Refuse ``option PATH`` when PATH or a folder above it is a file (a store or output
+    folder cannot be there; a read would report it "empty"). Returns PATH.
 
     Raises:
         ConfigError: one line naming the option, the path and the fix.
@@ -75,6 +74,18 @@ def check_writable_folder(path: str | Path, option: str) -> Path:
         what = "" if culprit == path else f" ({culprit} is a file)"
         raise ConfigError(f"{option} {path} is not a folder{what}: point {option} at a "
                           "folder, or move the file away")
+    return path
+
+
+def check_writable_folder(path: str | Path, option: str) -> Path:
+    """Refuse ``option PATH`` (e.g. ``--out runs/x``) before any work when the folder
+    cannot be made or written: PATH or a folder above it is a file, or the nearest
+    existing folder is read-only or not writable. Returns PATH.
+
+    Raises:
+        ConfigError: one line naming the option, the path and the fix.
+    """
+    path = check_folder_option(path, option)
     existing = next(p for p in (path, *path.parents, Path(".")) if p.is_dir())
     if not os.access(existing, os.W_OK | os.X_OK):
         try:

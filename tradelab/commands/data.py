@@ -10,9 +10,9 @@ _STORE_HELP = "Candle store folder (default: $TRADELAB_DATA/store, i.e. ./data/s
 
 
 def _store_dir(store: Path | None) -> Path:
-    from tradelab.paths import default_store
+    from tradelab.paths import check_folder_option, default_store
 
-    return store if store is not None else default_store()
+    return check_folder_option(store, "--store") if store is not None else default_store()
 
 
 def _fmt_ts(ts) -> str:
