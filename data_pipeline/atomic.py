@@ -19,15 +19,11 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     try:
         yield tmp
         os.replace(tmp, path)
-    except BaseException as exc:
+    except BaseException:
         try:
             tmp.unlink(missing_ok=True)
         except OSError:  # a read-only folder: nothing was written there either
             pass
-        if isinstance(exc, OSError) and exc.filename is None:
-            # pyarrow's "No space left on device" names no file: name the target, so the
-            # CLI's one line can say where (tradelab.errors.os_error_line)
-            exc.filename = str(path)
         raise
 
 
