@@ -115,9 +115,10 @@ def robustness_command(
     n_shifts = (0 if shifts.strip().lower() in ("auto", "", "none")
                 else count_range(shifts))  # from the bounds: no list of 10**8 shifts
     if n_shifts is not None:
-        check_grid(n_lists + n_shifts, "--shifts x --noise x --dropout x --delay x "
-                   "--commission x --presets" if n_shifts < 1000 else f"--shifts {shifts!r}",
-                   yes, what="perturbations")
+        big_shifts = n_shifts >= n_lists
+        check_grid(n_lists + n_shifts, f"--shifts {shifts!r}" if big_shifts else
+                   "--noise, --dropout, --delay, --commission and --presets", yes,
+                   what="perturbations", lower=None if big_shifts else "those lists")
     if out is not None:
         from tradelab.paths import check_writable_folder
 
