@@ -137,6 +137,8 @@ def cartpole_command(
                                        "(default: the CPU count)."),
     out: Path | None = typer.Option(None, "--out", help="Result folder (default: "
                                     "runs/cartpole or runs/cartpole_novel)."),
+    yes: bool = typer.Option(False, "--yes", help="Run a grid of more than 1,000 runs (a "
+                             "guard against a typo such as --seeds 0-100000)."),
 ) -> None:
     """Baseline vs contractive recurrent PPO on CartPole (paper Table II) under each
     protocol, with sb3-contrib as an optional reference: per-evaluation scores, the table
@@ -172,6 +174,15 @@ def cartpole_command(
     lams = [lam] if lam is not None else parse_lambdas(lambdas)
     if lam is not None and lam < 0:
         raise ConfigError(f"--lambda must be >= 0, got {lam}")
+    from tradelab.sizes import check_grid, count_seeds
+
+    # the grid's size from the range bounds, before a list of a typo's 10**8 seeds exists
+    n_protos = len([p for p in protocol.split(",") if p.strip()])
+    n_seeds, n_sb3 = count_seeds(seeds), count_seeds(sb3_seeds) if sb3_seeds.strip() else 0
+    if n_seeds is not None and n_sb3 is not None:
+        check_grid(len(noises) * (n_protos * len(lams) * n_seeds + n_sb3),
+                   f"--seeds {seeds!r}" + (f" and --sb3-seeds {sb3_seeds!r}" if n_sb3 else "")
+                   + f" x --lambdas {lambdas!r} x --protocol {protocol!r}", yes)
     seed_list = parse_seeds(seeds)
     sb3_list = parse_seeds(sb3_seeds) if sb3_seeds.strip() else []
     for name, val in (("--timesteps", timesteps), ("--eval-every", eval_every),
@@ -184,6 +195,15 @@ def cartpole_command(
                      "eval_episodes": eval_episodes}
     protos = parse_protocols(protocol, lr_schedule=lr_schedule, clip_schedule=clip_schedule,
                              **run_overrides)
+    from tradelab.sizes import check_parts, train_parts
+
+    n_workers_at_once = max(1, min(workers or os.cpu_count() or 1,
+                                   len(protos) * len(noises) * len(lams) * len(seed_list)))
+    for p in protos:  # CartPole's 4 observations; before any folder or process
+        check_parts(train_parts(p.ppo, p.network, n_features=4), n_workers_at_once,
+                    f"--workers {workers}" if workers else
+                    f"--workers default: all {n_workers_at_once} cores",
+                    source=f"--protocol {p.name}")
     sb3_proto = load_protocol("zoo").with_overrides(**run_overrides) if sb3_list else None
     if sb3_list:
         cartpole_sb3.require_sb3()
@@ -195,6 +215,9 @@ def cartpole_command(
     asked = {p.name: p.to_dict() for p in protos}
     if sb3_proto is not None:
         asked[f"sb3-{sb3_proto.name}"] = sb3_proto.to_dict()
+    from tradelab.paths import check_writable_folder
+
+    check_writable_folder(root, "--out")
     known = check_folder(root, env_id, asked)
     # sb3-contrib runs take ~10x ours: first, so that they do not trail at the end.
     jobs = [Job(sb3_job_name(env_id, nz, s, sb3_proto.name), cartpole_sb3.JOB_TARGET,
