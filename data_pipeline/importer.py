@@ -450,13 +450,12 @@ def plan_import(paths: Iterable[str | Path], pair: str | None = None,
     a folder is skipped (listed in ``skipped``: READMEs, index files, checksums).
     """
     from data_pipeline.filenames import parse_candle_name
-    from data_pipeline.pairs import pair_to_key
+    from data_pipeline.pairs import check_pair
 
     if timeframe is not None:
         timeframe_ms(timeframe)
     if pair is not None:
-        pair = pair.strip().upper()
-        pair_to_key(pair)  # BASE/QUOTE or a clear error
+        pair = check_pair(pair, "--pair")  # BASE/QUOTE of letters and digits, before a read
     files, other = _expand(paths)
     skipped = [(f, "not a candle file extension") for f in other]
     groups: dict[tuple[str, str], SeriesImport] = {}
@@ -470,6 +469,8 @@ def plan_import(paths: Iterable[str | Path], pair: str | None = None,
                 skipped.append((path, "name not recognised"))
                 continue
             name = None
+        if name is not None and pair is None:
+            check_pair(name.pair, f"{path}: the pair in the file's name")
         if name is not None and pair is not None and name.pair != pair:
             raise CandleError(f"{path}: the name says {name.pair} but --pair is {pair}; "
                               "import it separately (or drop --pair to take each file's "

@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from importlib.metadata import version
 from pathlib import Path
 
 import pytest
@@ -19,8 +18,10 @@ TRADELAB = Path(sys.executable).parent / "tradelab"
 
 
 def test_version(cli):
+    import tradelab
+
     r = cli("--version")
-    assert r.exit_code == 0 and r.stdout.strip() == f"tradelab {version('tradelab')}"
+    assert r.exit_code == 0 and r.stdout.strip() == f"tradelab {tradelab.__version__}"
 
 
 def _completions(command_path: list[str], option: str, incomplete: str = "") -> list[str]:

@@ -21,6 +21,8 @@ from __future__ import annotations
 import importlib
 from pathlib import Path
 
+# The version, in one place: pyproject.toml reads it (dynamic version), `tradelab --version`
+# prints it, and the installed metadata (importlib.metadata.version) is built from it.
 __version__ = "0.2.0"
 
 # name -> module that defines it

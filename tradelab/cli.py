@@ -31,13 +31,11 @@ app.add_typer(data_app, name="data")
 
 
 def version_text() -> str:
-    """``tradelab X.Y.Z`` (the installed distribution's version), or the source tree's."""
-    from importlib.metadata import PackageNotFoundError, version
+    """``tradelab X.Y.Z``: ``tradelab.__version__``, the one place of the version (the
+    package metadata reads it at build time, pyproject.toml's dynamic version)."""
+    from tradelab import __version__
 
-    try:
-        return f"tradelab {version('tradelab')}"
-    except PackageNotFoundError:  # run from a source tree that is not installed
-        return "tradelab (not installed: version unknown)"
+    return f"tradelab {__version__}"
 
 
 def _version(value: bool) -> None:

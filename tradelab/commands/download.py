@@ -18,11 +18,18 @@ from tradelab.commands.choices import Source
 _STORE_HELP = "Candle store folder (default: $TRADELAB_DATA/store, i.e. ./data/store)."
 
 
-def _split_pairs(values: list[str] | None) -> tuple[str, ...] | None:
+def _split_pairs(values: list[str] | None, option: str = "--pairs"
+                 ) -> tuple[str, ...] | None:
+    """``--pairs BTC/USDT,ETH/USDT`` (or repeated) -> the checked names; an empty item
+    (``BTC/USDT,,ETH/USDT``) or a name that is not BASE/QUOTE is refused."""
+    import re
+
+    from data_pipeline.pairs import check_pairs
+
     if not values:
         return None
-    out = [p.strip().upper() for v in values for p in v.replace(" ", ",").split(",")]
-    return tuple(p for p in out if p)
+    return check_pairs([p for v in values for p in re.split(r"\s*,\s*|\s+", v.strip())],
+                       option)
 
 
 def download_command(
@@ -90,7 +97,8 @@ def download_command(
         if value is not None:
             dl_table[key] = value
     if isinstance(dl_table.get("pairs"), str):
-        dl_table["pairs"] = _split_pairs([dl_table["pairs"]])
+        dl_table["pairs"] = _split_pairs([dl_table["pairs"]],
+                                         f"{config} [download] pairs")
     where = f"{config} " if config else ""
     ex_cfg = ExchangeConfig.from_mapping(ex_table, f"{where}[exchange]")
     dl_cfg = DownloadConfig.from_mapping(dl_table, f"{where}[download]")

@@ -220,8 +220,12 @@ def build_command(
     from tradelab.errors import DataError
     from tradelab.paths import default_features
 
+    from data_pipeline.pairs import check_pairs
+
     t0 = time.perf_counter()
     timeframe_minutes(timeframe)
+    if pairs:
+        check_pairs(pairs, "--pair")  # before any store is read
     if clip < 0.1:
         raise DataError(f"--clip must be >= 0.1 (standard deviations), got {clip:g}")
     split = None if split_date is None else _parse_split(split_date)
@@ -235,7 +239,7 @@ def build_command(
             split_date = given.train_end
     candles = _store(store)
     out_dir = out if out is not None else default_features()
-    names = list(pairs) if pairs else candles.pairs()
+    names = list(check_pairs(pairs, "--pair")) if pairs else candles.pairs()
     if given is not None:
         missing = [p for p in names if p not in given.pairs]
         if pairs and missing:
