@@ -97,8 +97,11 @@ class PPOConfig:
         if self.backend not in BACKENDS:
             raise ConfigError(f"ppo.backend {self.backend!r} unknown: use "
                               f"{', '.join(BACKENDS)}")
-        if not self.lr > 0:
-            raise ConfigError(f"ppo.lr must be > 0, got {self.lr}")
+        # Adam/RAdam move each weight by about lr per step: above 1 the first update
+        # wrecks the network (lr = 1e308 is a non-finite loss at epoch 1), so it is
+        # refused with the config, before any run folder is written.
+        if not 0 < self.lr <= 1:
+            raise ConfigError(f"ppo.lr must be in (0, 1] (paper: 5e-5), got {self.lr:g}")
         for name in ("gamma", "gae_lambda"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"ppo.{name} must be in [0, 1], got {getattr(self, name)}")

@@ -197,9 +197,10 @@ class TrainingRun:
                 try:
                     m: EpochMetrics = self.ppo.train_epoch()
                 except NonFiniteLossError as exc:
-                    raise TrainingDivergedError(
-                        f"training stopped: {exc}. The last good checkpoint is "
-                        f"{self.out / LAST} (epoch {_saved_epoch(self.out / LAST)})") from exc
+                    kept = (f"The last good checkpoint is {self.out / LAST} (epoch "
+                            f"{_saved_epoch(self.out / LAST)})" if (self.out / LAST).exists()
+                            else "No checkpoint was written yet")
+                    raise TrainingDivergedError(f"training stopped: {exc}. {kept}") from exc
                 row = m.as_dict()
                 row["rollout_pnl"] = row["rollout_reward"]
                 if eval_every and (m.epoch % eval_every == 0 or m.epoch == total):

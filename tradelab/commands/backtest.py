@@ -6,7 +6,8 @@ from pathlib import Path
 
 import typer
 
-from tradelab.commands.checks import finite
+from tradelab.commands.checks import finite, int_range, require_available
+from tradelab.commands.checks import seed as seed_option
 from tradelab.commands.choices import Costs, Returns, Split
 
 # Columns of the printed table (all metrics go to metrics.json).
@@ -66,7 +67,8 @@ def backtest_command(
                                  "perfect_foresight, momentum) or the path of a PPO "
                                  "checkpoint."),
     split: Split = typer.Option(Split.TEST, "--split", help="Period: train, test or all."),
-    shift: int = typer.Option(0, "--shift", help="Bar offset k in minutes (-15..15) of the "
+    shift: int = typer.Option(0, "--shift", callback=int_range(-15, 15),
+                              help="Bar offset k in minutes (-15..15) of the "
                               "panel to use."),
     features: Path | None = typer.Option(None, "--features", help="Folder of built panels "
                                          "(default: $TRADELAB_DATA/features)."),
@@ -74,7 +76,8 @@ def backtest_command(
                                     "runs/backtests/<strategy>_<split>_shift<k>, a checkpoint "
                                     "named after its run folder: <run>_<file>). A folder "
                                     "holding another strategy's result is never replaced."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the random baseline."),
+    seed: int = typer.Option(0, "--seed", callback=seed_option,
+                             help="Seed of the random baseline."),
     commission: float | None = typer.Option(None, "--commission", callback=finite,
                                             help="c of Eq. 6 per "
                                             "unit of position change (default: the "
@@ -103,10 +106,12 @@ def backtest_command(
     split = str(split)
     if not -15 <= shift <= 15:
         raise ValueError(f"--shift must be in -15..15 minutes, got {shift}")
-    panel = load_panel(features if features is not None else default_features(), shift)
+    from data_pipeline.panel import panel_path
+
+    feat_dir = features if features is not None else default_features()
+    panel = load_panel(feat_dir, shift)
+    require_available(panel, split, panel_path(feat_dir, "1h", shift))
     part = panel.split(split)
-    if part.n_bars == 0:
-        raise ValueError(f"the panel has no bars in the {split!r} split")
     positions, label = strategy_positions(strategy, part, seed)
     saved = _saved_costs(label)
     if costs is not None:

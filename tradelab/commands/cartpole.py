@@ -6,42 +6,57 @@ from pathlib import Path
 
 import typer
 
-from tradelab.commands.checks import finite, finite_list, schedule
+from tradelab.commands.checks import (
+    MAX_STEPS,
+    MAX_WORKERS,
+    finite,
+    finite_list,
+    int_range,
+    schedule,
+)
 
 
-def parse_seeds(text: str) -> list[int]:
-    """'0-4' -> [0..4]; '0,2,5' -> [0, 2, 5]; '3' -> [3]."""
+def parse_seeds(text: str, option: str = "--seeds") -> list[int]:
+    """'0-4' -> [0..4]; '0,2,5' -> [0, 2, 5]; '3' -> [3]; each in 0..2**32-1, distinct,
+    no empty item."""
     from tradelab.errors import ConfigError
+    from tradelab.items import SEED_MAX, bound_text, split_items
 
-    seeds: list[int] = []
+    items = split_items(text, option, "0-4 or 0,1,2")
+    bounds: list[tuple[int, int]] = []
     try:
-        for part in text.split(","):
-            part = part.strip()
-            if "-" in part:
+        for part in items:
+            if "-" in part[1:]:  # a range (a leading '-' is a negative number)
                 lo, hi = (int(p) for p in part.split("-", 1))
                 if hi < lo:
                     raise ValueError
-                seeds.extend(range(lo, hi + 1))
+                bounds.append((lo, hi))
             else:
-                seeds.append(int(part))
+                bounds.append((int(part), int(part)))
     except ValueError:
-        raise ConfigError(f"--seeds {text!r}: use a range like 0-4 or a list like 0,1,2 "
+        raise ConfigError(f"{option} {text!r}: use a range like 0-4 or a list like 0,1,2 "
                           "of non-negative integers") from None
-    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
-        raise ConfigError(f"--seeds {text!r}: need distinct non-negative integers")
+    if min(lo for lo, _ in bounds) < 0 or max(hi for _, hi in bounds) > SEED_MAX:
+        raise ConfigError(f"{option} {text!r}: every seed must be an integer in "
+                          f"0..{bound_text(SEED_MAX)}")
+    seeds = [s for lo, hi in bounds for s in range(lo, hi + 1)]
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"{option} {text!r}: need distinct non-negative integers")
     return seeds
 
 
-def parse_lambdas(text: str) -> list[float]:
+def parse_lambdas(text: str, option: str = "--lambdas") -> list[float]:
     from tradelab.errors import ConfigError
+    from tradelab.items import split_items
 
+    items = split_items(text, option, "0,0.3")
     try:
-        lams = [float(p) for p in text.split(",") if p.strip()]
+        lams = [float(p) for p in items]
     except ValueError:
-        raise ConfigError(f"--lambdas {text!r}: use numbers like 0,0.3") from None
-    finite_list(text, lams, "--lambdas")
+        raise ConfigError(f"{option} {text!r}: use numbers like 0,0.3") from None
+    finite_list(text, lams, option)
     if not lams or min(lams) < 0 or len(set(lams)) != len(lams):
-        raise ConfigError(f"--lambdas {text!r}: need distinct non-negative numbers")
+        raise ConfigError(f"{option} {text!r}: need distinct non-negative numbers")
     return lams
 
 
@@ -58,8 +73,9 @@ def parse_protocols(text: str, **overrides) -> list:
     names must be distinct."""
     from tradelab.errors import ConfigError
     from tradelab.experiments.cartpole_protocol import load_protocol
+    from tradelab.items import split_items
 
-    specs = [p.strip() for p in text.split(",") if p.strip()]
+    specs = split_items(text, "--protocol", "paper,zoo") if text.strip() else []
     if not specs:
         raise ConfigError(f"--protocol {text!r}: name at least one of paper, zoo or a "
                           ".toml file")
@@ -125,15 +141,19 @@ def cartpole_command(
     sb3_seeds: str = typer.Option("", "--sb3-seeds", help="Seeds of the sb3-contrib "
                                   "RecurrentPPO reference runs with the zoo protocol "
                                   "(e.g. 0-4; default: none; needs sb3-contrib)."),
-    timesteps: int | None = typer.Option(None, "--timesteps", help="Env steps per run "
+    timesteps: int | None = typer.Option(None, "--timesteps", callback=int_range(1, MAX_STEPS),
+                                         help="Env steps per run "
                                          "(default: the protocol's, 100000)."),
-    eval_every: int | None = typer.Option(None, "--eval-every", help="Env steps between "
+    eval_every: int | None = typer.Option(None, "--eval-every", callback=int_range(1, MAX_STEPS),
+                                          help="Env steps between "
                                           "deterministic evaluations (default: 10000)."),
-    eval_episodes: int | None = typer.Option(None, "--eval-episodes", help="Episodes per "
+    eval_episodes: int | None = typer.Option(None, "--eval-episodes", callback=int_range(1, 10**6),
+                                             help="Episodes per "
                                              "evaluation (default: 10)."),
     no_velocity: bool = typer.Option(False, "--no-velocity", help="CartPoleNoVel: observe "
                                      "only cart position and pole angle."),
-    workers: int | None = typer.Option(None, "--workers", help="Parallel processes "
+    workers: int | None = typer.Option(None, "--workers", callback=int_range(1, MAX_WORKERS),
+                                       help="Parallel processes "
                                        "(default: the CPU count)."),
     out: Path | None = typer.Option(None, "--out", help="Result folder (default: "
                                     "runs/cartpole or runs/cartpole_novel)."),
@@ -173,7 +193,7 @@ def cartpole_command(
     if lam is not None and lam < 0:
         raise ConfigError(f"--lambda must be >= 0, got {lam}")
     seed_list = parse_seeds(seeds)
-    sb3_list = parse_seeds(sb3_seeds) if sb3_seeds.strip() else []
+    sb3_list = parse_seeds(sb3_seeds, "--sb3-seeds") if sb3_seeds.strip() else []
     for name, val in (("--timesteps", timesteps), ("--eval-every", eval_every),
                       ("--eval-episodes", eval_episodes)):
         if val is not None and val < 1:

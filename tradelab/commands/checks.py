@@ -42,3 +42,52 @@ def schedule(ctx: typer.Context, param: typer.CallbackParam, value: str | None):
         name = max(param.opts, key=len) if param.opts else param.name
         raise ConfigError(f"{name} {value!r}: use {' or '.join(SCHEDULES)}")
     return value
+
+
+def int_range(lo: int, hi: int):
+    """Typer callback factory for an integer option: ``lo <= value <= hi`` or one red
+    line '--name must be an integer in lo..hi, got value' (None passes). Every integer
+    option of the CLI has one (``tests/test_bad_input.py`` walks the command tree): without
+    it, -1 or 2**64 reach numpy/torch/C and end in their messages ('expected non-negative
+    integer', 'Overflow when unpacking long long')."""
+    from tradelab.items import check_int
+
+    def check(ctx: typer.Context, param: typer.CallbackParam, value: int | None):
+        if value is not None:
+            check_int(value, max(param.opts, key=len) if param.opts else param.name, lo, hi)
+        return value
+
+    check.bounds = (lo, hi)  # read by the tests
+    return check
+
+
+def _seed_bounds():
+    from tradelab.items import SEED_MAX
+
+    return 0, SEED_MAX
+
+
+seed = int_range(*_seed_bounds())
+"""Callback of every seed option: 0..2**32-1."""
+
+# Upper bounds of the counts, far above any real use, below where C and numpy overflow.
+MAX_EPOCHS = 10**7
+MAX_WORKERS = 4096
+MAX_STEPS = 10**12
+
+
+def require_available(panel, split: str, source: object) -> None:
+    """Raise :class:`~tradelab.errors.DataError` when ``panel`` has no available bar (no
+    pair with a bar and its successor) in ``split``: a backtest of it is all zeros, a
+    training run has nothing to learn from. ``source`` names the panel (its file)."""
+    from tradelab.errors import DataError
+
+    part = panel.split(split)
+    if part.n_bars and part.available.any():
+        return
+    why = ("no bars" if part.n_bars == 0 else
+           f"{part.n_bars:,} bars but none available (every pair is missing or in an outage "
+           "there)")
+    raise DataError(f"the panel {source} has {why} in the {split!r} split of "
+                    f"{', '.join(panel.pairs)}; pick another --split, or rebuild it (tradelab "
+                    "data build --split-date / --pair) over data that has candles there")

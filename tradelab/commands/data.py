@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from tradelab.commands.checks import int_range
+
 _STORE_HELP = "Candle store folder (default: $TRADELAB_DATA/store, i.e. ./data/store)."
 
 
@@ -109,7 +111,8 @@ def import_command(
 
 def info_command(
     store: Path | None = typer.Option(None, "--store", help=_STORE_HELP),
-    top: int = typer.Option(3, "--gaps", min=0, help="How many of the largest gaps to list."),
+    top: int = typer.Option(3, "--gaps", callback=int_range(0, 10**9),
+                            help="How many of the largest gaps to list."),
 ) -> None:
     """List the stored series: pair, timeframe, range (UTC), rows and gaps."""
     from rich.table import Table

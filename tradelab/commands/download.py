@@ -12,7 +12,7 @@ from pathlib import Path
 
 import typer
 
-from tradelab.commands.checks import finite
+from tradelab.commands.checks import finite, int_range
 from tradelab.commands.choices import Source
 
 _STORE_HELP = "Candle store folder (default: $TRADELAB_DATA/store, i.e. ./data/store)."
@@ -52,23 +52,24 @@ def download_command(
         "server), e.g. https://data-api.binance.vision."),
     sandbox: bool | None = typer.Option(None, "--sandbox/--no-sandbox",
                                         help="Use the exchange's testnet."),
-    timeout_ms: int | None = typer.Option(None, "--timeout-ms",
+    timeout_ms: int | None = typer.Option(None, "--timeout-ms", callback=int_range(1, 10**7),
                                           help="Per-request timeout in ms (default 30000)."),
     proxy: str | None = typer.Option(None, "--proxy",
                                      help="HTTP(S) or socks5 proxy URL for all requests."),
     rate_limit_ms: float | None = typer.Option(
         None, "--rate-limit-ms", callback=finite,
         help="Override ccxt's ms per request-cost unit."),
-    concurrency: int | None = typer.Option(None, "--concurrency",
+    concurrency: int | None = typer.Option(None, "--concurrency", callback=int_range(1, 1024),
                                            help="Requests of one pair in flight (default 16)."),
-    max_retries: int | None = typer.Option(None, "--max-retries",
+    max_retries: int | None = typer.Option(None, "--max-retries", callback=int_range(0, 1000),
                                            help="Retries per request (default 6)."),
     source: Source | None = typer.Option(
         None, "--source", help="api (ccxt) or archive (Binance bulk archive + ccxt top-up)."),
     archive_url: str | None = typer.Option(
         None, "--archive-url", help="Archive base URL (default https://data.binance.vision)."),
     write_every_rows: int | None = typer.Option(
-        None, "--write-every-rows", help="Rows buffered per store write (default 50000)."),
+        None, "--write-every-rows", callback=int_range(1, 10**9),
+            help="Rows buffered per store write (default 50000)."),
     progress: bool = typer.Option(True, "--progress/--no-progress",
                                   help="Progress bar per pair."),
 ) -> None:

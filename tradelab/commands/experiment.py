@@ -8,6 +8,8 @@ from pathlib import Path
 
 import typer
 
+from tradelab.commands.checks import MAX_EPOCHS, MAX_WORKERS, int_range
+from tradelab.commands.checks import seed as seed_option
 from tradelab.commands.choices import DemoPreset, Engine, Preset, Returns
 from tradelab.commands.hints import next_command, print_next
 
@@ -200,20 +202,23 @@ def experiment_command(
     seeds: str = typer.Option("0-4", "--seeds", help="Seeds: a range 0-4 or a list 0,1,2."),
     lambdas: str = typer.Option("0,0.3", "--lambdas", help="Contractive weights; 0 = "
                                 "baseline PPO."),
-    epochs: int | None = typer.Option(None, "--epochs", min=1, help="Epochs per run "
+    epochs: int | None = typer.Option(None, "--epochs", callback=int_range(1, MAX_EPOCHS),
+                                      help="Epochs per run "
                                       "(default: the config's: 150, chosen on validation; "
                                       "the paper's 2000)."),
     features: Path | None = typer.Option(None, "--features", help="Folder of built panels "
                                          "(default: $TRADELAB_DATA/features)."),
     synthetic: Preset | None = typer.Option(None, "--synthetic", help="Run on the synthetic "
                                          "market instead: tiny, small, demo or full."),
-    synth_seed: int = typer.Option(0, "--synthetic-seed", help="Seed of the synthetic "
+    synth_seed: int = typer.Option(0, "--synthetic-seed", callback=seed_option,
+                                   help="Seed of the synthetic "
                                    "market."),
     engine: Engine = typer.Option(Engine.LOCAL, "--engine", help="local (process pool) or "
                                   "ray."),
     address: str | None = typer.Option(None, "--address", help="Ray cluster address "
                                        "(default: a local Ray instance)."),
-    workers: int | None = typer.Option(None, "--workers", min=1, help="Local processes "
+    workers: int | None = typer.Option(None, "--workers", callback=int_range(1, MAX_WORKERS),
+                                       help="Local processes "
                                        "(default: all cores)."),
     out: Path = typer.Option(Path("runs/experiment"), "--out", help="Experiment folder; "
                              "rerun with the same options to resume."),
@@ -307,7 +312,8 @@ def shift_command(
                                "LOW..HIGH:STEP or a list."),
     period: str | None = typer.Option(None, "--period", help="Only bars opening in "
                                       "START..END (UTC dates), e.g. 2021-03-15..2021-06-01."),
-    workers: int = typer.Option(1, "--workers", min=1, help="Agents evaluated at once in "
+    workers: int = typer.Option(1, "--workers", callback=int_range(1, MAX_WORKERS),
+                                help="Agents evaluated at once in "
                                 "separate processes (each loads the shifted data once; "
                                 "pays off for many agents on many cores)."),
     candles: Path | None = typer.Option(None, "--candles", help="Build the shifted bars "
@@ -387,9 +393,11 @@ def demo_command(
                                       "demo (6 pairs, 9 months), small (6 pairs, 6 months) "
                                       "or tiny (4 pairs, 60 days)."),
     seeds: str = typer.Option("0,1", "--seeds", help="Training seeds per method."),
-    epochs: int = typer.Option(DEMO_EPOCHS, "--epochs", min=1, help="Epochs per run."),
+    epochs: int = typer.Option(DEMO_EPOCHS, "--epochs", callback=int_range(1, MAX_EPOCHS),
+                               help="Epochs per run."),
     shifts: str = typer.Option("-15..15", "--shifts", help="Shifts of the sweep (minutes)."),
-    workers: int | None = typer.Option(None, "--workers", min=1, help="Processes (default: "
+    workers: int | None = typer.Option(None, "--workers", callback=int_range(1, MAX_WORKERS),
+                                       help="Processes (default: "
                                        "all cores)."),
     check: bool = typer.Option(False, "--check", help="Check the page in headless Chromium "
                                "and save a screenshot."),

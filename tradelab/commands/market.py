@@ -7,7 +7,8 @@ from pathlib import Path
 
 import typer
 
-from tradelab.commands.checks import finite
+from tradelab.commands.checks import finite, int_range
+from tradelab.commands.checks import seed as seed_option
 from tradelab.commands.choices import Preset
 from tradelab.commands.hints import next_command, print_next
 
@@ -42,7 +43,8 @@ def synth_command(
                                help="tiny (4 pairs, 60 days), small (6 pairs, 6 months, late "
                                "listings and an outage), demo (6 pairs, Sep 2020 - Jun 2021), "
                                "full (14 pairs, 2017-08-17 .. 2022-02-12)."),
-    seed: int = typer.Option(0, "--seed", help="Random seed: same seed, same market."),
+    seed: int = typer.Option(0, "--seed", callback=seed_option,
+                             help="Random seed: same seed, same market."),
     signal: float | None = typer.Option(None, "--signal", callback=finite,
                                         help="Planted hourly momentum strength (default "
                                         "0.1; tiny 0.15); 0 = pure noise."),
@@ -183,7 +185,7 @@ def _source_timeframe(candles, pair: str, timeframe: str, shifts: list[int]) -> 
 
 def build_command(
     timeframe: str = typer.Option("1h", "--timeframe", help="Bar size of the panel."),
-    shift: int = typer.Option(0, "--shift", min=-15, max=15,
+    shift: int = typer.Option(0, "--shift", callback=int_range(-15, 15),
                               help="Shift k of the bars in minutes: [HH:00+k, HH:00+k+60)."),
     all_shifts: bool = typer.Option(False, "--all-shifts",
                                     help="Build all 31 shifts -15..+15 in one pass."),
@@ -213,14 +215,13 @@ def build_command(
     from rich.table import Table
 
     from data_pipeline.features import stats_path
+    from data_pipeline.pairs import check_pairs
     from data_pipeline.panel import panel_path
     from data_pipeline.panels import PanelRecipe, ShiftedPanels, resample_pairs
     from data_pipeline.synthetic import marker_key, read_marker
     from data_pipeline.timeframes import timeframe_minutes
     from tradelab.errors import DataError
     from tradelab.paths import default_features
-
-    from data_pipeline.pairs import check_pairs
 
     t0 = time.perf_counter()
     timeframe_minutes(timeframe)

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import typer
 
+from tradelab.commands.checks import MAX_EPOCHS, MAX_WORKERS, int_range
+from tradelab.commands.checks import seed as seed_option
 from tradelab.commands.hints import next_command, print_next
 
 
@@ -18,26 +20,77 @@ def _console():
     return out if out.is_terminal else Console(width=200)
 
 
-def _suite_spec(noise: str, dropout: str, delay: str, commission: str, presets: str,
-                shifts: str, seed: int, data: dict, from_candles: bool = False):
-    from backtests.perturb import SuiteSpec
+_SUITE_RULES = {  # option -> (rule, what a value must be)
+    "--noise": (lambda v: v >= 0, "a sigma >= 0 (z-score units)"),
+    "--dropout": (lambda v: 0 <= v < 1, "a probability in [0, 1)"),
+    "--delay": (lambda v: v >= 0 and v == int(v), "a whole number of bars >= 0"),
+    "--commission": (lambda v: v >= 0, "a factor >= 0"),
+}
+
+
+def _suite_lists(noise: str, dropout: str, delay: str, commission: str, presets: str
+                 ) -> dict:
+    """The suite's strengths from the options, each value checked against its option's
+    rule (the error names the option: --noise, not the SuiteSpec field)."""
+    from backtests.costs import PRESETS
     from tradelab.errors import ConfigError
-    from tradelab.experiments.robustness import default_shifts, parse_floats
+    from tradelab.experiments.robustness import parse_floats
+    from tradelab.items import split_items
+
+    out = {}
+    for option, text in (("--noise", noise), ("--dropout", dropout), ("--delay", delay),
+                         ("--commission", commission)):
+        try:
+            values = parse_floats(text, option)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+        ok, what = _SUITE_RULES[option]
+        for v in values:
+            if not ok(v):
+                raise ConfigError(f"{option} {text!r}: {v:g} is not {what}")
+        out[option.lstrip("-")] = values
+    out["delay"] = tuple(int(k) for k in out["delay"])
+    names = [] if presets.strip().lower() in ("", "none") else split_items(
+        presets, "--presets", "paper,zero (or none)")
+    for name in names:
+        if name not in PRESETS:
+            raise ConfigError(f"--presets {presets!r}: unknown cost preset {name!r}: use "
+                              f"some of {', '.join(PRESETS)} (or none)")
+    out["presets"] = tuple(names)
+    return out
+
+
+def _suite_shifts(shifts: str) -> tuple[int, ...] | None:
+    """The --shifts option: None for 'auto' (decided by the data), () for none, else the
+    shifts without 0, each in -59..59 minutes."""
+    from tradelab.errors import ConfigError
     from tradelab.experiments.shift_sweep import parse_range
 
+    text = shifts.strip().lower()
+    if text == "auto":
+        return None
+    if text in ("", "none"):
+        return ()
     try:
-        ks = (default_shifts(data, from_candles) if shifts.strip() == "auto"
-              else () if shifts.strip().lower() in ("", "none")
-              else tuple(k for k in parse_range(shifts) if k != 0))
-        return SuiteSpec(
-            noise=parse_floats(noise, "--noise"), dropout=parse_floats(dropout, "--dropout"),
-            delay=tuple(int(k) for k in parse_floats(delay, "--delay")),
-            commission=parse_floats(commission, "--commission"),
-            presets=tuple(p.strip() for p in presets.split(",") if p.strip()
-                          and p.strip().lower() != "none"),
-            shifts=ks, seed=seed)
+        ks = tuple(k for k in parse_range(shifts) if k != 0)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    bad = [k for k in ks if not -59 <= k <= 59]
+    if bad:
+        raise ConfigError(f"--shifts {shifts!r}: {bad[0]} is not a shift in minutes "
+                          "(-59..59)")
+    return ks
+
+
+def _suite_spec(lists: dict, shifts: tuple[int, ...] | None, seed: int, data: dict,
+                from_candles: bool = False):
+    """The :class:`~backtests.perturb.SuiteSpec` of checked options (:func:`_suite_lists`,
+    :func:`_suite_shifts`); 'auto' shifts are decided here from the experiment's data."""
+    from backtests.perturb import SuiteSpec
+    from tradelab.experiments.robustness import default_shifts
+
+    ks = default_shifts(data, from_candles) if shifts is None else shifts
+    return SuiteSpec(**lists, shifts=ks, seed=seed)
 
 
 def print_suite(summary: dict, out: Path) -> None:
@@ -93,7 +146,8 @@ def robustness_command(
                                         "unshifted bars too, from this candle store's 1m or "
                                         "5m candles, normalised with the runs' feature "
                                         "statistics (shifts on real data)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the noise and dropout draws (the "
+    seed: int = typer.Option(0, "--seed", callback=seed_option, help="Seed of the noise and "
+                             "dropout draws (the "
                              "same for every agent)."),
     out: Path | None = typer.Option(None, "--out", help="Folder of the suite's files "
                                     "(default RUN/robustness, which the dashboard shows)."),
@@ -104,11 +158,16 @@ def robustness_command(
     from tradelab.experiments.robustness import ROBUST_DIR, run_robustness
     from tradelab.logs import console
 
+    lists = _suite_lists(noise, dropout, delay, commission, presets)  # options first
+    ks = _suite_shifts(shifts)
+    if period is not None:
+        from tradelab.experiments.shift_sweep import parse_period
+
+        parse_period(period)
     if candles is not None and not Path(candles).is_dir():
         raise FileNotFoundError(f"no candle store at {candles}: import candles (tradelab data "
                                 "import / download) or leave out --candles")
-    spec = _suite_spec(noise, dropout, delay, commission, presets, shifts, seed,
-                       read_spec(run).data, from_candles=candles is not None)
+    spec = _suite_spec(lists, ks, seed, read_spec(run).data, from_candles=candles is not None)
     t0 = time.perf_counter()
     from tradelab.commands.experiment import _progress
 
@@ -230,7 +289,8 @@ def walkforward_command(
     step: str = typer.Option("3M", "--step", help="Distance between folds (>= --test)."),
     anchored: bool = typer.Option(False, "--anchored", help="Every train window starts at "
                                   "the data's start (default: rolling windows)."),
-    folds: int | None = typer.Option(None, "--folds", min=1, help="Keep the last N folds "
+    folds: int | None = typer.Option(None, "--folds", callback=int_range(1, 10**6),
+                                     help="Keep the last N folds "
                                      "(folds are laid out from the end of the data)."),
     start: str | None = typer.Option(None, "--start", help="Use data from this date on."),
     end: str | None = typer.Option(None, "--end", help="Use data before this date."),
@@ -238,13 +298,16 @@ def walkforward_command(
                                        "(default: the shipped paper config)."),
     lambdas: str = typer.Option("0,0.3", "--lambdas", help="Contractive weights."),
     seeds: str = typer.Option("0-2", "--seeds", help="Seeds: 0-2 or 0,1,2."),
-    epochs: int | None = typer.Option(None, "--epochs", min=1, help="Epochs per run "
+    epochs: int | None = typer.Option(None, "--epochs", callback=int_range(1, MAX_EPOCHS),
+                                      help="Epochs per run "
                                       "(default: the config's)."),
-    min_train_bars: int = typer.Option(720, "--min-train-bars", min=2, help="Available "
+    min_train_bars: int = typer.Option(720, "--min-train-bars", callback=int_range(2, 10**9),
+                                       help="Available "
                                        "training bars a pair needs in a fold."),
     engine: str = typer.Option("local", "--engine", help="local (process pool) or ray."),
     address: str | None = typer.Option(None, "--address", help="Ray cluster address."),
-    workers: int | None = typer.Option(None, "--workers", min=1, help="Local processes "
+    workers: int | None = typer.Option(None, "--workers", callback=int_range(1, MAX_WORKERS),
+                                       help="Local processes "
                                        "(default: all cores)."),
     out: Path = typer.Option(Path("runs/walkforward"), "--out", help="Walk-forward folder; "
                              "rerun with the same options to resume."),
@@ -261,6 +324,7 @@ def walkforward_command(
 
     if engine not in ("local", "ray"):
         raise ConfigError(f"--engine {engine!r}: use local or ray")
+    lams, seed_list = _lambdas(lambdas), _seeds(seeds)  # bad lists fail before any file
     if candles is not None and synthetic is not None:
         raise ConfigError("give either --candles STORE or --synthetic PRESET, not both")
     if synthetic is not None:
@@ -280,10 +344,13 @@ def walkforward_command(
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     spec = WalkForwardSpec(config=_train_config(config), folds=asdict(fold_spec),
-                           lambdas=_lambdas(lambdas), seeds=_seeds(seeds), epochs=epochs,
+                           lambdas=lams, seeds=seed_list, epochs=epochs,
                            data=data, min_train_bars=min_train_bars)
     t0 = time.perf_counter()
-    summary = _walk_grid(spec, out, engine, workers, address)
+    from tradelab.commands.cleanup import removed_on_failure
+
+    with removed_on_failure(out):
+        summary = _walk_grid(spec, out, engine, workers, address)
     from tradelab.logs import console
 
     console.print(f"walk-forward done in {time.perf_counter() - t0:.1f} s")

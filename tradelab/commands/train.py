@@ -6,7 +6,14 @@ from pathlib import Path
 
 import typer
 
-from tradelab.commands.checks import finite, schedule
+from tradelab.commands.checks import (
+    MAX_EPOCHS,
+    finite,
+    int_range,
+    require_available,
+    schedule,
+)
+from tradelab.commands.checks import seed as seed_option
 from tradelab.commands.choices import Returns
 from tradelab.commands.hints import print_next
 
@@ -17,7 +24,8 @@ def train_command(
     lam: float | None = typer.Option(None, "--lambda", callback=finite,
                                      help="Contractive-loss weight (paper: 0.3; 0 = baseline "
                                      "PPO). Overrides the config."),
-    seed: int | None = typer.Option(None, "--seed", help="Seed of torch, numpy and the envs."),
+    seed: int | None = typer.Option(None, "--seed", callback=seed_option,
+                                    help="Seed of torch, numpy and the envs."),
     lr_schedule: str | None = typer.Option(None, "--lr-schedule", callback=schedule,
                                            help="constant or linear (lr x progress "
                                            "remaining, sb3's; RL Zoo's lin_X). Overrides "
@@ -25,7 +33,8 @@ def train_command(
     clip_schedule: str | None = typer.Option(None, "--clip-schedule", callback=schedule,
                                              help="constant or linear clip epsilon. Overrides "
                                              "the config's ppo.clip_schedule."),
-    epochs: int | None = typer.Option(None, "--epochs", help="Total epochs (default: the "
+    epochs: int | None = typer.Option(None, "--epochs", callback=int_range(1, MAX_EPOCHS),
+                                      help="Total epochs (default: the "
                                       "config's, 150; the paper: 2000). With --resume: the "
                                       "run's new total, to extend it."),
     out: Path | None = typer.Option(None, "--out", help="Run folder (default: "
@@ -42,21 +51,11 @@ def train_command(
     import json
 
     import torch
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
 
     from data_pipeline.panel import load_built_panel, panel_path
     from tradelab.config import TrainConfig, load_train_config, with_legacy_returns
     from tradelab.errors import ConfigError
-    from tradelab.logs import console
     from tradelab.paths import default_features, default_runs
-    from tradelab.training import TrainingRun
 
     torch.set_num_threads(1)  # tiny LSTMs: one thread is fastest and deterministic
     if resume is not None:
@@ -96,6 +95,7 @@ def train_command(
                                                                    returns=str(returns)))
         out_dir = out if out is not None else (
             default_runs() / "train" / f"lambda{cfg.ppo.lam:g}_seed{cfg.ppo.seed}")
+        saved_total = None
     if epochs is not None:
         if epochs < 1:
             raise ConfigError(f"--epochs must be >= 1, got {epochs}")
@@ -104,6 +104,7 @@ def train_command(
     feat_dir = features if features is not None else default_features()
     ppath = panel_path(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
     panel = load_built_panel(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
+    require_available(panel, "train", ppath)  # before the run folder is made
     info: dict = {"path": str(ppath)}
     try:
         from data_pipeline.features import stats_path
@@ -113,6 +114,29 @@ def train_command(
             info["feature_stats_json"] = spath.read_text()
     except ImportError:
         pass
+
+    from tradelab.commands.cleanup import removed_on_failure
+
+    # A fresh run that fails before its first checkpoint (a config that diverges at the
+    # first update, Ctrl-C) leaves no folder with a config.json of a run that never was.
+    with removed_on_failure(None if resume is not None else out_dir):
+        _train(out_dir, cfg, panel, ppath, info, resume, features, saved_total)
+
+
+def _train(out_dir: Path, cfg, panel, ppath: Path, info: dict, resume: Path | None,
+           features: Path | None, saved_total: int | None) -> None:
+    """Run (or resume) the training run and print its progress and next step."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from tradelab.logs import console
+    from tradelab.training import TrainingRun
 
     run = TrainingRun(out_dir, cfg, panel, panel_info=info, resume=resume is not None)
     total = cfg.ppo.epochs

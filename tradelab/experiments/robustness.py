@@ -290,13 +290,16 @@ def robustness_markdown(summary: dict) -> str:
 
 
 def parse_floats(text: str, what: str) -> tuple[float, ...]:
-    """'0.1,0.5' -> (0.1, 0.5); '' or 'none' -> (); finite numbers only (ValueError naming
-    ``what``)."""
+    """'0.1,0.5' -> (0.1, 0.5); '' or 'none' -> (); finite numbers only, no empty item
+    (ValueError naming ``what``)."""
+    from tradelab.items import split_items
+
     text = text.strip()
     if text.lower() in ("", "none"):
         return ()
+    items = split_items(text, what, "0.1,0.5 (or none)")
     try:
-        vals = tuple(float(x) for x in text.split(",") if x.strip())
+        vals = tuple(float(x) for x in items)
     except ValueError:
         raise ValueError(f"{what} {text!r}: give a comma list of numbers") from None
     if not all(math.isfinite(v) for v in vals):

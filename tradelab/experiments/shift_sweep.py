@@ -63,17 +63,21 @@ SHIFT_MD = "shift.md"
 
 
 def parse_range(text: str, what: str = "--shifts") -> list[int]:
-    """'-15..15' -> [-15, ..., 15]; '-15..15:5' steps by 5; '0,5,-5' lists."""
+    """'-15..15' -> [-15, ..., 15]; '-15..15:5' steps by 5; '0,5,-5' lists (no empty
+    item)."""
+    from tradelab.items import split_items
+
     text = text.strip()
+    items = None if ".." in text else split_items(text, what, "-15..15 or 0,5,-5")
     try:
-        if ".." in text:
+        if items is None:
             lo, _, rest = text.partition("..")
             hi, _, step = rest.partition(":")
             lo_i, hi_i, st = int(lo), int(hi), int(step or 1)
             if st < 1 or hi_i < lo_i:
                 raise ValueError
             return list(range(lo_i, hi_i + 1, st))
-        return sorted({int(x) for x in text.split(",") if x.strip()})
+        return sorted({int(x) for x in items})
     except ValueError:
         raise ValueError(f"{what} {text!r}: use LOW..HIGH (e.g. -15..15), LOW..HIGH:STEP or "
                          "a comma list of integers") from None

@@ -194,20 +194,29 @@ def _fold_dir(root: Path, fold: Fold) -> Path:
     return root / FOLDS_DIR / fold.name / "features"
 
 
-def write_fold_panels(spec: WalkForwardSpec, root: Path) -> tuple[list[Fold], dict]:
-    """Build (or check) every fold's panel under ``root/folds/``; returns the folds and
-    per fold its pairs and skipped pairs. A stored panel that differs from the rebuilt one
-    (other data) is an error."""
+def build_fold_panels(spec: WalkForwardSpec) -> tuple[list[Fold], list[tuple]]:
+    """Every fold's (panel, stats, skipped), built in memory: a window longer than the data
+    or a fold without pairs fails here, before anything is written."""
+    tf = spec.data.get("timeframe", "1h")
+    bars = hourly_bars(spec.data, tf)
+    folds = make_folds(spec.fold_spec, *_span(bars))
+    return folds, [fold_panel(bars, fold, tf, spec.min_train_bars,
+                              spec.data["kind"] == "synthetic") for fold in folds]
+
+
+def write_fold_panels(spec: WalkForwardSpec, root: Path, built: tuple | None = None
+                      ) -> tuple[list[Fold], dict]:
+    """Write (or check) every fold's panel under ``root/folds/`` (``built``: the result of
+    :func:`build_fold_panels`, else built here); returns the folds and per fold its pairs
+    and skipped pairs. A stored panel that differs from the rebuilt one (other data) is an
+    error."""
     from data_pipeline.features import stats_path
     from data_pipeline.panel import MarketPanel, panel_path
 
     tf = spec.data.get("timeframe", "1h")
-    bars = hourly_bars(spec.data, tf)
-    folds = make_folds(spec.fold_spec, *_span(bars))
+    folds, panels = built if built is not None else build_fold_panels(spec)
     info = {}
-    for fold in folds:
-        panel, stats, skipped = fold_panel(bars, fold, tf, spec.min_train_bars,
-                                           spec.data["kind"] == "synthetic")
+    for fold, (panel, stats, skipped) in zip(folds, panels, strict=True):
         path = panel_path(_fold_dir(root, fold), tf, 0)
         if path.exists():
             if MarketPanel.load(path).fingerprint() != panel.fingerprint():
@@ -264,8 +273,9 @@ def run_walkforward(spec: WalkForwardSpec, root: str | Path, engine: str = "loca
 
     root = Path(root)
     _check_spec(root, spec)
+    built = build_fold_panels(spec)  # a bad window fails before the folder is made
     root.mkdir(parents=True, exist_ok=True)
-    folds, info = write_fold_panels(spec, root)
+    folds, info = write_fold_panels(spec, root, built)
     if not (root / WF_FILE).exists():
         write_json(root / WF_FILE, {"spec": spec.to_dict(), "folds": info,
                                     "provenance": provenance()})
