@@ -272,8 +272,13 @@ def _read_parquet(path: Path) -> tuple[pd.DataFrame, dict[str, object]]:
     return raw, _pick_columns(list(raw.columns), source)
 
 
-def read_candle_file(path: str | Path, timeframe: str) -> pd.DataFrame:
+def read_candle_file(path: str | Path, timeframe: str,
+                     timeframe_from: str = "--timeframe") -> pd.DataFrame:
     """Read one candle file into the candle schema and validate it.
+
+    The file's bar size is inferred from its timestamps (:func:`infer_interval`): a file
+    of two bar sizes, or of another bar size than ``timeframe``, is refused
+    (``timeframe_from`` says where the timeframe came from, for the message).
 
     Returns columns :data:`CANDLE_COLUMNS` (``timestamp`` as ``datetime64[ns, UTC]``, values
     float64) with a RangeIndex, sorted by timestamp. Raises :class:`CandleError` naming the
@@ -298,25 +303,78 @@ def read_candle_file(path: str | Path, timeframe: str) -> pd.DataFrame:
     if len(ts) > 1 and (np.diff(ts) < 0).all():
         log.info("%s: newest-first file, reversing it", path)
         df = df.iloc[::-1]
+    _check_interval(df, timeframe, str(path), row_label, timeframe_from)
     validate_candles(df, timeframe, source=str(path), row_label=row_label)
-    _check_bar_size(df, timeframe, str(path))
     return df.reset_index(drop=True)
 
 
-def _check_bar_size(df: pd.DataFrame, timeframe: str, source: str) -> None:
-    """Catch e.g. hourly bars imported as 1m: on-grid, but never one bar apart."""
-    if len(df) < 3:
+# A run of this many equal spacings is a bar size of the file (a "regime"); shorter runs of
+# a wider spacing are holes (outages, bars without trades), never a second bar size.
+REGIME_BARS = 10
+
+
+def infer_interval(ts: np.ndarray) -> tuple[int, list[tuple[int, int, int]]]:
+    """The bar size of strictly increasing open times ``ts`` (int64 ns) and its regimes.
+
+    Regimes: the runs of at least :data:`REGIME_BARS` equal spacings, as (first spacing
+    index, run length, spacing ns). The bar size is the spacing of the longest regime, or
+    the smallest spacing when there is none (a short or irregular file). A file of one bar
+    size has regimes of one spacing and no spacing below its bar size.
+    """
+    d = np.diff(ts)
+    change = np.flatnonzero(d[1:] != d[:-1]) + 1
+    starts = np.r_[0, change]
+    lengths = np.diff(np.r_[starts, len(d)])
+    regimes = [(int(a), int(n), int(d[a])) for a, n in zip(starts, lengths, strict=True)
+               if n >= REGIME_BARS]
+    if regimes:
+        return max(regimes, key=lambda r: (r[1], -r[0]))[2], regimes
+    return int(d.min()), regimes
+
+
+def _check_interval(df: pd.DataFrame, timeframe: str, source: str, row_label: str,
+                    timeframe_from: str) -> None:
+    """The file's own bar size (:func:`infer_interval`) must be one, and the timeframe's:
+    a file mixing 1m and 5m candles, or hourly bars imported as 1m, is refused naming the
+    bar sizes seen and the first line of the other one. Files with unsorted or missing
+    timestamps are left to :func:`validate_candles`, which names those rows."""
+    if len(df) < 3 or df["timestamp"].isna().any():
         return
     ts = df["timestamp"].to_numpy(dtype="datetime64[ns]").view(np.int64)
-    smallest = int(np.diff(ts).min())
-    bar = timeframe_ms(timeframe) * 1_000_000
-    if smallest > bar:
-        step = _span(smallest)
+    d = np.diff(ts)
+    if (d <= 0).any():
+        return
+    interval, regimes = infer_interval(ts)
+    labels = df.index
+    fix = ("a file holds candles of one bar size: split it and import each part with its "
+           "own --timeframe")
+    other = next((r for r in regimes if r[2] != interval), None)
+    if other is not None:
+        first = next(r for r in regimes if r[2] == interval)
+        a, b = sorted((first, other))
         raise CandleError(
-            f"{source}: consecutive bars are never less than {step} apart, but --timeframe is "
-            f"{timeframe}; give the file's real bar size (e.g. --timeframe "
-            f"{_timeframe_name(smallest)})"
-        )
+            f"{source}: candles of two bar sizes: from {row_label} {labels[a[0]]} they are "
+            f"{_span(a[2])} apart, from {row_label} {labels[b[0] + 1]} {_span(b[2])} apart "
+            f"({b[1]} in a row); {fix}")
+    closer = np.flatnonzero(d < interval)
+    if closer.size:
+        i = int(closer[0])
+        raise CandleError(
+            f"{source}: candles of two bar sizes: mostly {_span(interval)} apart, but "
+            f"{row_label} {labels[i + 1]} is {_span(d[i])} after the previous one "
+            f"({closer.size} such spacing(s)); {fix}")
+    bar = timeframe_ms(timeframe) * 1_000_000
+    if interval < bar:
+        raise CandleError(
+            f"{source}: the candles are {_span(interval)} apart, but the timeframe is "
+            f"{timeframe} ({timeframe_from}); give the file's real bar size (e.g. "
+            f"--timeframe {_timeframe_name(interval)})")
+    if interval > bar:
+        step = _span(interval)
+        raise CandleError(
+            f"{source}: consecutive bars are never less than {step} apart, but the timeframe "
+            f"is {timeframe} ({timeframe_from}); give the file's real bar size (e.g. "
+            f"--timeframe {_timeframe_name(interval)})")
 
 
 def _timeframe_name(ns: int) -> str:
@@ -352,12 +410,13 @@ def import_files(
 
 
 def _combine(paths: list[Path], timeframe: str,
-             on_file: Callable[[Path], None] | None = None) -> pd.DataFrame:
+             on_file: Callable[[Path], None] | None = None,
+             timeframe_from: str = "--timeframe") -> pd.DataFrame:
     """Read and validate ``paths`` (one series) and combine them: overlaps must agree,
     identical rows are kept once; the result is validated as a whole."""
     frames = []
     for path in paths:
-        df = read_candle_file(path, timeframe)
+        df = read_candle_file(path, timeframe, timeframe_from)
         df["_file"] = str(path)
         frames.append(df)
         if on_file is not None:
@@ -391,13 +450,15 @@ class SeriesImport:
         pair, timeframe: the series. files: its files, in the order given.
         rows: candles read (after combining overlaps). added: new rows written (0 until
             written). first, last: the range read (UTC). layout: how the names were read
-            ('--pair' when given on the command line).
+            ('--pair' when given on the command line). timeframe_from: where the
+            timeframe came from ('--timeframe', the file's name, the default), for errors.
     """
 
     pair: str
     timeframe: str
     files: list[Path] = field(default_factory=list)
     layout: str = ""
+    timeframe_from: str = "--timeframe"
     rows: int = 0
     added: int = 0
     first: pd.Timestamp | None = None
@@ -480,7 +541,10 @@ def plan_import(paths: Iterable[str | Path], pair: str | None = None,
                               f"--timeframe is {timeframe}; give the file's real bar size")
         key = (pair or name.pair, timeframe or (name.timeframe if name else "1m"))
         layout = "--pair" if pair is not None else name.layout
-        series = groups.setdefault(key, SeriesImport(*key, layout=layout))
+        where = ("--timeframe" if timeframe is not None else "from the file's name"
+                 if name is not None else "the default with --pair; pass --timeframe")
+        series = groups.setdefault(key, SeriesImport(*key, layout=layout,
+                                                     timeframe_from=where))
         series.files.append(path)
     if not groups:
         where = ", ".join(str(p) for p in paths)
@@ -532,7 +596,7 @@ def import_paths(store: CandleStore, plan: ImportPlan, *, overwrite: bool = Fals
     for s in plan.series:
         store.series_dir(s.pair, s.timeframe)  # bad pair / timeframe before any reading
     for s in plan.series:
-        combined = _combine(s.files, s.timeframe, on_file)
+        combined = _combine(s.files, s.timeframe, on_file, s.timeframe_from)
         _check_against_store(store, s, combined, overwrite)
         s.rows = len(combined)
         s.first, s.last = combined["timestamp"].iloc[0], combined["timestamp"].iloc[-1]

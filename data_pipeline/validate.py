@@ -35,6 +35,15 @@ _WEEK_ORIGIN_NS = 4 * 86_400_000 * _NS_PER_MS
 # seconds is 1970), so it is refused rather than stored as 1970 data.
 EARLIEST = pd.Timestamp("2009-01-01", tz="UTC")
 _EARLIEST_NS = int(EARLIEST.value)
+# A bar opens at or before the present. Later than now + one bar (at least an hour, for
+# clocks that disagree) is a time column in local time, the wrong unit, or made up
+# (2099): refused, like the years before 2009.
+FUTURE_TOLERANCE = pd.Timedelta(hours=1)
+# Prices and volumes no market has: BTC quoted in Indonesian rupiah is ~1.6e9, a meme
+# token's volume per bar ~1e13. 1e300 is a corrupt or made-up file (and overflows the
+# products of the backtest and the features to inf).
+MAX_PRICE = 1e12
+MAX_VOLUME = 1e20
 
 
 class CandleError(ValueError):
@@ -122,6 +131,7 @@ def validate_candles(
     *,
     offset_ms: int = 0,
     row_label: str = "row",
+    now: pd.Timestamp | None = None,
 ) -> None:
     """Check ``df`` against the candle schema and rules; raise :class:`CandleError` if not.
 
@@ -133,12 +143,19 @@ def validate_candles(
         offset_ms: grid offset, for bars deliberately shifted from the hour.
         row_label: how rows are named in the message ('row', or 'line' for file lines);
             the row is named by ``df``'s index label.
+        now: the present (default: the clock), for the rule on future timestamps.
 
     The message names the first bad row (index label and timestamp), the rule it breaks
-    and how many rows break that rule. Rules: no NaN/inf; prices > 0; volume >= 0;
-    high >= max(open, close); low <= min(open, close); no timestamp before
-    :data:`EARLIEST` (2009: a unit mix-up); timestamps strictly increasing (sorted, no
-    duplicates); each timestamp on the grid (holes of whole bars are fine).
+    and how many rows break that rule. Rules: no NaN/inf; prices > 0 and at most
+    :data:`MAX_PRICE`; volume >= 0 and at most :data:`MAX_VOLUME`; high >= max(open,
+    close); low <= min(open, close); no timestamp before :data:`EARLIEST` (2009: a unit
+    mix-up) or after ``now`` + max(one bar, :data:`FUTURE_TOLERANCE`); timestamps strictly
+    increasing (sorted, no duplicates); each timestamp on the grid (holes of whole bars
+    are fine).
+
+    This is the one validator of every way candles enter: the importer (each file and the
+    files combined), the store's writes and reads, the Binance archive and the
+    downloader's answers (through the store's write).
     """
     bar_ns = timeframe_ms(timeframe) * _NS_PER_MS
     missing = [c for c in CANDLE_COLUMNS if c not in df.columns]
@@ -183,7 +200,14 @@ def validate_candles(
         nonpos = finite & (values[:, :4] <= 0).any(axis=1)
         rules.append((nonpos, lambda i: f"non-positive price (open={o[i]:g}, high={h[i]:g}, "
                       f"low={lo[i]:g}, close={c[i]:g})"))
+        huge = finite & (values[:, :4] > MAX_PRICE).any(axis=1) & ~nonpos
+        rules.append((huge, lambda i: f"a price above {MAX_PRICE:g}, which no market has "
+                      f"(open={o[i]:g}, high={h[i]:g}, low={lo[i]:g}, close={c[i]:g}): a "
+                      "corrupt or made-up file"))
         rules.append((finite & (v < 0), lambda i: f"negative volume {v[i]:g}"))
+        rules.append((finite & (v > MAX_VOLUME), lambda i: (
+            f"volume {v[i]:g} is above {MAX_VOLUME:g}, which no market trades: a corrupt or "
+            "made-up file")))
         rules.append((finite & (h < np.maximum(o, c)),
                       lambda i: f"high {h[i]:g} is below max(open={o[i]:g}, close={c[i]:g})"))
         rules.append((finite & (lo > np.minimum(o, c)),
@@ -196,6 +220,14 @@ def validate_candles(
         "column is probably in another unit (seconds vs milliseconds) or an offset rather "
         "than an epoch time; give epoch seconds, milliseconds or microseconds since "
         "1970-01-01 UTC, or ISO dates")))
+    present = pd.Timestamp.now(tz="UTC") if now is None else pd.Timestamp(now)
+    present = present.tz_localize("UTC") if present.tzinfo is None else present
+    latest = present + max(pd.Timedelta(bar_ns, "ns"), FUTURE_TOLERANCE)
+    late = ok_ts & (ts > int(latest.value))
+    rules.append((late, lambda i: (
+        f"timestamp is in the future (now is {present:%Y-%m-%d %H:%M} UTC): a bar opens at "
+        "or before the present; the time column is probably local time, in another unit, "
+        "or made up. Give bar open times in UTC")))
     step = np.zeros(n, dtype=bool)
     step[1:] = ok_ts[1:] & ok_ts[:-1] & (ts[1:] <= ts[:-1])
 
