@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from tradelab.commands.checks import finite, int_range, require_available
+from tradelab.commands.checks import finite, int_range
 from tradelab.commands.checks import seed as seed_option
 from tradelab.commands.choices import Costs, Returns, Split
 
@@ -110,6 +110,8 @@ def backtest_command(
 
     feat_dir = features if features is not None else default_features()
     panel = load_panel(feat_dir, shift)
+    from tradelab.experiments.data import require_available
+
     require_available(panel, split, panel_path(feat_dir, "1h", shift))
     part = panel.split(split)
     positions, label = strategy_positions(strategy, part, seed)
@@ -125,11 +127,13 @@ def backtest_command(
     out_dir = out if out is not None else (
         default_runs() / "backtests" / f"{_folder_name(label)}_{split}_shift{shift:+d}")
     _refuse_other_result(out_dir, identity)
-    write_result(res, out_dir, meta={"strategy": label, "strategy_id": identity, "seed": seed},
-                 metrics=metrics)
+    from tradelab.commands.cleanup import removed_on_failure
     from tradelab.experiments.references import write_references
 
-    write_references(panel, out_dir, (split,), cost_model)  # the dashboard's reference lines
+    with removed_on_failure(out_dir):
+        write_result(res, out_dir, meta={"strategy": label, "strategy_id": identity,
+                                         "seed": seed}, metrics=metrics)
+        write_references(panel, out_dir, (split,), cost_model)  # the dashboard's lines
 
     table = Table(title=f"{label} on {split} ({part.n_bars:,} bars, shift {shift:+d} min"
                   f"{', SYNTHETIC data' if panel.synthetic else ''})")

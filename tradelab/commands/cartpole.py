@@ -163,17 +163,8 @@ def cartpole_command(
     (Markdown + JSON) with the share of seeds at 475 and a bootstrap interval of the
     contractive-minus-baseline difference, config and provenance in the result folder.
     Rerunning with the same --out skips finished runs."""
-    import json
-    import os
     import time
 
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-    )
     from rich.table import Table
 
     from backtests.table_two import write_summary
@@ -183,8 +174,7 @@ def cartpole_command(
     from tradelab.experiments.cartpole_protocol import load_protocol
     from tradelab.logs import console
     from tradelab.paths import default_runs
-    from tradelab.provenance import provenance
-    from tradelab.runner import Job, is_done, run_grid
+    from tradelab.runner import Job
 
     if both and noise is not None:
         raise ConfigError("--both conflicts with --noise/--no-noise: pick one")
@@ -225,35 +215,12 @@ def cartpole_command(
                  {"lam": lm, "seed": s, "noise": nz, "no_velocity": no_velocity,
                   "protocol": p.to_dict()})
              for p in protos for nz in noises for lm in lams for s in seed_list]
-    root.mkdir(parents=True, exist_ok=True)
-    from data_pipeline.atomic import write_text_atomic
+    from tradelab.commands.cleanup import removed_on_failure
 
-    config = {"env": env_id, "noises": noises, "lambdas": lams, "seeds": seed_list,
-              "sb3_seeds": sb3_list, "protocol_names": [p.name for p in protos],
-              "protocols": known}
-    write_text_atomic(root / "config.json", json.dumps(config, indent=2))
-    write_text_atomic(root / "provenance.json", json.dumps(provenance(), indent=2))
-
-    n_workers = workers or os.cpu_count() or 1
-    done_before = sum(is_done(root / "jobs", j) for j in jobs)
-    steps = sorted({p.run.timesteps for p in protos})
-    console.print(f"cartpole {env_id}: {len(jobs)} runs ({done_before} already done; "
-                  f"protocols {', '.join(p.name for p in protos)}"
-                  f"{f', sb3-contrib seeds {sb3_seeds}' if sb3_list else ''}) of "
-                  f"{'/'.join(f'{s:,}' for s in steps)} steps on "
-                  f"{min(n_workers, max(1, len(jobs) - done_before))} worker(s) -> {root}")
     start = time.perf_counter()
-    with Progress(TextColumn("[bold]runs"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("{task.fields[last]}"), TimeElapsedColumn(), console=console,
-                  transient=False) as bar:
-        task = bar.add_task("runs", total=len(jobs), completed=done_before, last="")
-
-        def on_done(job, result) -> None:
-            r = result["result"]
-            bar.update(task, advance=1,
-                       last=f"{job.name}: {r['final_score']:.0f} in {r['train_seconds']:.0f}s")
-
-        results = run_grid(jobs, root / "jobs", workers=n_workers, on_done=on_done)
+    with removed_on_failure(root):  # nothing trained yet on failure: no folder left
+        results = _run_cartpole(root, jobs, known, env_id, noises, lams, seed_list, sb3_list,
+                                sb3_seeds, protos, workers)
     wall = time.perf_counter() - start
     rows, comparisons = write_summary(root, [results[j.name]["result"] for j in jobs])
 
@@ -288,6 +255,55 @@ def cartpole_command(
     console.print(f"grid wall time {wall:.0f} s; results in {root} (summary.md, "
                   "summary.json, comparisons.json, evals.csv, evals.json, config.json, "
                   "provenance.json)")
+
+
+def _run_cartpole(root: Path, jobs: list, known: dict, env_id: str, noises, lams,
+                  seed_list, sb3_list, sb3_seeds: str, protos, workers: int | None) -> dict:
+    """Write the grid's config and provenance into ``root`` and run its jobs."""
+    import json
+    import os
+
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+    )
+
+    from data_pipeline.atomic import write_text_atomic
+    from tradelab.logs import console
+    from tradelab.provenance import provenance
+    from tradelab.runner import is_done, run_grid
+
+    root.mkdir(parents=True, exist_ok=True)
+
+    config = {"env": env_id, "noises": noises, "lambdas": lams, "seeds": seed_list,
+              "sb3_seeds": sb3_list, "protocol_names": [p.name for p in protos],
+              "protocols": known}
+    write_text_atomic(root / "config.json", json.dumps(config, indent=2))
+    write_text_atomic(root / "provenance.json", json.dumps(provenance(), indent=2))
+
+    n_workers = workers or os.cpu_count() or 1
+    done_before = sum(is_done(root / "jobs", j) for j in jobs)
+    steps = sorted({p.run.timesteps for p in protos})
+    console.print(f"cartpole {env_id}: {len(jobs)} runs ({done_before} already done; "
+                  f"protocols {', '.join(p.name for p in protos)}"
+                  f"{f', sb3-contrib seeds {sb3_seeds}' if sb3_list else ''}) of "
+                  f"{'/'.join(f'{s:,}' for s in steps)} steps on "
+                  f"{min(n_workers, max(1, len(jobs) - done_before))} worker(s) -> {root}")
+    with Progress(TextColumn("[bold]runs"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.fields[last]}"), TimeElapsedColumn(), console=console,
+                  transient=False) as bar:
+        task = bar.add_task("runs", total=len(jobs), completed=done_before, last="")
+
+        def on_done(job, result) -> None:
+            r = result["result"]
+            bar.update(task, advance=1,
+                       last=f"{job.name}: {r['final_score']:.0f} in {r['train_seconds']:.0f}s")
+
+        results = run_grid(jobs, root / "jobs", workers=n_workers, on_done=on_done)
+    return results
 
 
 def register(app: typer.Typer) -> None:

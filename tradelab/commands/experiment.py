@@ -245,7 +245,10 @@ def experiment_command(
     spec = ExperimentSpec(config=_train_config(config, returns=returns), lambdas=lams,
                           seeds=seed_list,
                           epochs=epochs, data=data)
-    table = _run_grid(spec, out, engine, workers, address)
+    from tradelab.commands.cleanup import removed_on_failure
+
+    with removed_on_failure(out):  # a failure before any run trained leaves no folder
+        table = _run_grid(spec, out, engine, workers, address)
     from tradelab.experiments.multi_seed import is_synthetic, retabulate
 
     _print_table(table, out, is_synthetic(out))
@@ -406,16 +409,26 @@ def demo_command(
 
     Features, training of PPO-LSTM (lambda 0) and PPO-LSTM contractive (lambda 0.3),
     backtests, the shift sweep and the dashboard."""
-    from dataclasses import asdict
-
-    from tradelab.experiments.data import DataSpec
-    from tradelab.experiments.multi_seed import ExperimentSpec
+    from tradelab.commands.cleanup import removed_on_failure
     from tradelab.experiments.shift_sweep import parse_range
 
     preset = str(preset)
     t0 = time.perf_counter()
     con = _console()
     ks = parse_range(shifts)
+    seed_list = _seeds(seeds)  # every option before the features are written
+    with removed_on_failure(out):
+        _demo(out, preset, shifts, ks, seed_list, epochs, workers, check, con, t0)
+
+
+def _demo(out: Path, preset: str, shifts: str, ks: list[int], seed_list: list[int],
+          epochs: int, workers: int | None, check: bool, con, t0: float) -> None:
+    """The demo's four steps (:func:`demo_command`), into ``out``."""
+    from dataclasses import asdict
+
+    from tradelab.experiments.data import DataSpec
+    from tradelab.experiments.multi_seed import ExperimentSpec
+
     con.print(f"[bold yellow]SYNTHETIC[/] demo on preset '{preset}': nothing is downloaded")
     feat = out / "features"
     synth = asdict(DataSpec(kind="synthetic", preset=preset))
@@ -430,7 +443,7 @@ def demo_command(
         con.print(f"1. features: reusing {feat}")
     data = asdict(DataSpec(kind="features", features=str(feat.resolve())))
     spec = ExperimentSpec(config=_train_config(None, demo=True), lambdas=[0.0, 0.3],
-                          seeds=_seeds(seeds), epochs=epochs, data=data)
+                          seeds=seed_list, epochs=epochs, data=data)
     con.print("2. training + backtests")
     table = _run_grid(spec, out, "local", workers, None)
     _print_table(table, out, True)

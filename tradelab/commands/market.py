@@ -211,10 +211,8 @@ def build_command(
     """Build feature panels (MarketPanel .npz + statistics JSON) from the store."""
     import time
 
-    import pandas as pd
     from rich.table import Table
 
-    from data_pipeline.features import stats_path
     from data_pipeline.pairs import check_pairs
     from data_pipeline.panel import panel_path
     from data_pipeline.panels import PanelRecipe, ShiftedPanels, resample_pairs
@@ -282,15 +280,11 @@ def build_command(
     for name in ("shift", "bars", "pairs", "first (UTC)", "train bars", "test bars",
                  "available", "file"):
         table.add_column(name)
-    for k in outputs:
-        panel = built.panel(k)
-        path = panel.save(panel_path(out_dir, timeframe, k))
-        built.stats.save(stats_path(path))
-        n_train = int(panel.train_mask.sum())
-        table.add_row(f"{k:+d}", f"{panel.n_bars:,}", str(panel.n_pairs),
-                      str(pd.Timestamp(panel.timestamps[0]))[:16], f"{n_train:,}",
-                      f"{panel.n_bars - n_train:,}", f"{100 * panel.available.mean():.1f}%",
-                      str(path))
+    from tradelab.commands.cleanup import removed_on_failure
+
+    with removed_on_failure(out_dir):
+        for k in outputs:
+            _save_panel(built, k, out_dir, timeframe, table)
     console = _console()
     if synthetic:
         console.print(f"[bold yellow]SYNTHETIC[/] data: {', '.join(synthetic)} come from the "
@@ -306,6 +300,23 @@ def build_command(
     if panel_path(out_dir, timeframe, 0).exists():  # train reads the unshifted panel
         steps.append(next_command("train", features=feats))
     print_next(console, *steps)
+
+
+def _save_panel(built, k: int, out_dir: Path, timeframe: str, table) -> None:
+    """Write the panel of shift ``k`` and its statistics; add its row to ``table``."""
+    import pandas as pd
+
+    from data_pipeline.features import stats_path
+    from data_pipeline.panel import panel_path
+
+    panel = built.panel(k)
+    path = panel.save(panel_path(out_dir, timeframe, k))
+    built.stats.save(stats_path(path))
+    n_train = int(panel.train_mask.sum())
+    table.add_row(f"{k:+d}", f"{panel.n_bars:,}", str(panel.n_pairs),
+                  str(pd.Timestamp(panel.timestamps[0]))[:16], f"{n_train:,}",
+                  f"{panel.n_bars - n_train:,}", f"{100 * panel.available.mean():.1f}%",
+                  str(path))
 
 
 def _parse_split(text: str):

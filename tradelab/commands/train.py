@@ -10,7 +10,6 @@ from tradelab.commands.checks import (
     MAX_EPOCHS,
     finite,
     int_range,
-    require_available,
     schedule,
 )
 from tradelab.commands.checks import seed as seed_option
@@ -104,6 +103,8 @@ def train_command(
     feat_dir = features if features is not None else default_features()
     ppath = panel_path(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
     panel = load_built_panel(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
+    from tradelab.experiments.data import require_available
+
     require_available(panel, "train", ppath)  # before the run folder is made
     info: dict = {"path": str(ppath)}
     try:

@@ -50,6 +50,23 @@ class DataSpec:
         return f"panels in {self.features}"
 
 
+def require_available(panel, split: str, source: object) -> None:
+    """Raise :class:`~tradelab.errors.DataError` when ``panel`` has no available bar (no
+    pair with a bar and its successor) in ``split``: a backtest of it is all zeros, a
+    training run has nothing to learn from. ``source`` names the panel (its file)."""
+    from tradelab.errors import DataError
+
+    part = panel.split(split)
+    if part.n_bars and part.available.any():
+        return
+    why = ("no bars" if part.n_bars == 0 else
+           f"{part.n_bars:,} bars but none available (every pair is missing or in an outage "
+           "there)")
+    raise DataError(f"the panel {source} has {why} in the {split!r} split of "
+                    f"{', '.join(panel.pairs)}; pick another --split, or rebuild it (tradelab "
+                    "data build --split-date / --pair) over data that has candles there")
+
+
 def _spec(data: DataSpec | dict) -> DataSpec:
     return data if isinstance(data, DataSpec) else DataSpec.from_dict(data)
 

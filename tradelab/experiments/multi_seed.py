@@ -39,7 +39,7 @@ from pathlib import Path
 from backtests.json_safe import json_safe, write_json
 from backtests.table_one import table_one, write_table
 from data_pipeline.atomic import atomic_path
-from tradelab.experiments.data import DataSpec, load_panel
+from tradelab.experiments.data import DataSpec, load_panel, require_available
 
 log = logging.getLogger(__name__)
 
@@ -218,10 +218,12 @@ def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local"
             diff = sorted(k for k in mine if old.get(k) != mine[k])
             raise ValueError(f"{root} holds an experiment with a different spec (differs in "
                              f"{diff}); resume it with the same options or use another --out")
-    root.mkdir(parents=True, exist_ok=True)
     panel = None
     if not spec_path.exists():
-        panel = load_panel(spec.data)
+        panel = load_panel(spec.data)  # a bad panel fails before the folder is made
+        require_available(panel, "train", DataSpec.from_dict(spec.data).describe())
+    root.mkdir(parents=True, exist_ok=True)
+    if panel is not None:
         write_market(panel, root / MARKET_FILE)
         write_json(spec_path, {"spec": spec.to_dict(), "provenance": provenance(panel)})
     if not _references_written(root):  # buy-and-hold / perfect foresight for the dashboard
