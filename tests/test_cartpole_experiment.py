@@ -349,7 +349,7 @@ def test_sb3_reference_row_through_the_cli(cli, tmp_path):
     (("--protocol", "zoo2"), "use paper, zoo or the path"),
     (("--protocol", "paper,paper"), "must be distinct"),
     (("--lr-schedule", "cosine"), "--lr-schedule 'cosine': use constant or linear"),
-    (("--clip-schedule", "x"), "--clip-schedule"), (("--sb3-seeds", "a"), "--seeds"),
+    (("--clip-schedule", "x"), "--clip-schedule"), (("--sb3-seeds", "a"), "--sb3-seeds 'a'"),
 ])
 def test_bad_arguments_exit_2_with_a_clear_message(cli, tmp_path, args, msg):
     res = cli("cartpole", *args, "--out", tmp_path / "x")
