@@ -182,7 +182,8 @@ def robustness_command(
     print_next(_console(), next_command("dashboard", str(run)))
 
 
-def _walk_grid(spec, out: Path, engine: str, workers: int | None, address: str | None):
+def _walk_grid(spec, out: Path, engine: str, workers: int | None, address: str | None,
+               built: tuple | None = None):
     """Run the walk-forward with a progress bar over the epochs of every fold's runs."""
     import threading
 
@@ -234,7 +235,8 @@ def _walk_grid(spec, out: Path, engine: str, workers: int | None, address: str |
         poller = threading.Thread(target=poll, name="walkforward-progress", daemon=True)
         poller.start()
         try:
-            return run_walkforward(spec, out, engine, workers, address, on_done, on_start)
+            return run_walkforward(spec, out, engine, workers, address, on_done, on_start,
+                                   built)
         finally:
             stop.set()
             poller.join()
@@ -348,9 +350,11 @@ def walkforward_command(
                            data=data, min_train_bars=min_train_bars)
     t0 = time.perf_counter()
     from tradelab.commands.cleanup import removed_on_failure
+    from tradelab.experiments.walkforward import build_fold_panels
 
+    built = build_fold_panels(spec)  # the folds fit the data before anything is shown
     with removed_on_failure(out):
-        summary = _walk_grid(spec, out, engine, workers, address)
+        summary = _walk_grid(spec, out, engine, workers, address, built)
     from tradelab.logs import console
 
     console.print(f"walk-forward done in {time.perf_counter() - t0:.1f} s")

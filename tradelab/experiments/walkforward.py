@@ -263,17 +263,19 @@ def _check_spec(root: Path, spec: WalkForwardSpec) -> None:
 
 def run_walkforward(spec: WalkForwardSpec, root: str | Path, engine: str = "local",
                     workers: int | None = None, address: str | None = None,
-                    on_done: Callable | None = None, on_start: Callable | None = None
-                    ) -> dict:
+                    on_done: Callable | None = None, on_start: Callable | None = None,
+                    built: tuple | None = None) -> dict:
     """Run (or resume) the walk-forward of ``spec`` under ``root`` and write its tables
     (module docstring); returns the summary. ``on_start(jobs)`` is called with the jobs
-    before they run (progress reporting), ``on_done(job, result)`` after each."""
+    before they run (progress reporting), ``on_done(job, result)`` after each. ``built``:
+    the folds' panels of :func:`build_fold_panels` when the caller built them already."""
     from tradelab.provenance import provenance
     from tradelab.runner import run_grid
 
     root = Path(root)
     _check_spec(root, spec)
-    built = build_fold_panels(spec)  # a bad window fails before the folder is made
+    if built is None:
+        built = build_fold_panels(spec)  # a bad window fails before the folder is made
     root.mkdir(parents=True, exist_ok=True)
     folds, info = write_fold_panels(spec, root, built)
     if not (root / WF_FILE).exists():
