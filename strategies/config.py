@@ -100,6 +100,9 @@ class PPOConfig:
         # Adam/RAdam move each weight by about lr per step: above 1 the first update
         # wrecks the network (lr = 1e308 is a non-finite loss at epoch 1), so it is
         # refused with the config, before any run folder is written.
+        if not 0 <= self.seed <= 2**32 - 1:  # numpy's, gymnasium's and torch's common range
+            raise ConfigError(f"ppo.seed must be an integer in 0..4294967295 (2**32-1), got "
+                              f"{self.seed}")
         if not 0 < self.lr <= 1:
             raise ConfigError(f"ppo.lr must be in (0, 1] (paper: 5e-5), got {self.lr:g}")
         for name in ("gamma", "gae_lambda"):

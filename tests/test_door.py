@@ -474,3 +474,15 @@ def test_removed_on_failure_keeps_what_it_did_not_make_and_what_can_resume(tmp_p
     with removed_on_failure(tmp_path / "ok"):
         (tmp_path / "ok").mkdir()
     assert (tmp_path / "ok").exists()
+
+
+@pytest.mark.parametrize("value", [-1, 2**32, 2**64])
+def test_a_config_seed_says_its_range(cli, tmp_path, value):
+    cfg = tmp_path / "seed.toml"
+    cfg.write_text(f"[ppo]\nseed = {value}\n")
+    res = cli("train", "--config", cfg, "--features", tmp_path / "none", "--out",
+              tmp_path / "run")
+    assert res.exit_code == 2
+    assert one_red_line(res) == (f"error: {cfg}: ppo.seed must be an integer in "
+                                 f"0..4294967295 (2**32-1), got {value}")
+    assert not (tmp_path / "run").exists()
