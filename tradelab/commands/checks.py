@@ -13,6 +13,7 @@ import math
 import typer
 
 from tradelab.errors import ConfigError
+from tradelab.items import SEED_MAX, check_int
 
 
 def finite(ctx: typer.Context, param: typer.CallbackParam, value: float | None):
@@ -47,11 +48,9 @@ def schedule(ctx: typer.Context, param: typer.CallbackParam, value: str | None):
 def int_range(lo: int, hi: int):
     """Typer callback factory for an integer option: ``lo <= value <= hi`` or one red
     line '--name must be an integer in lo..hi, got value' (None passes). Every integer
-    option of the CLI has one (``tests/test_bad_input.py`` walks the command tree): without
+    option of the CLI has one (``tests/test_door.py`` walks the command tree): without
     it, -1 or 2**64 reach numpy/torch/C and end in their messages ('expected non-negative
     integer', 'Overflow when unpacking long long')."""
-    from tradelab.items import check_int
-
     def check(ctx: typer.Context, param: typer.CallbackParam, value: int | None):
         if value is not None:
             check_int(value, max(param.opts, key=len) if param.opts else param.name, lo, hi)
@@ -61,17 +60,10 @@ def int_range(lo: int, hi: int):
     return check
 
 
-def _seed_bounds():
-    from tradelab.items import SEED_MAX
-
-    return 0, SEED_MAX
-
-
-seed = int_range(*_seed_bounds())
+seed = int_range(0, SEED_MAX)
 """Callback of every seed option: 0..2**32-1."""
 
 # Upper bounds of the counts, far above any real use, below where C and numpy overflow.
 MAX_EPOCHS = 10**7
 MAX_WORKERS = 4096
 MAX_STEPS = 10**12
-
