@@ -486,3 +486,14 @@ def test_a_config_seed_says_its_range(cli, tmp_path, value):
     assert one_red_line(res) == (f"error: {cfg}: ppo.seed must be an integer in "
                                  f"0..4294967295 (2**32-1), got {value}")
     assert not (tmp_path / "run").exists()
+
+
+def test_a_seed_range_is_counted_before_it_is_made(cli, tmp_path):
+    """0-4294967295 is valid seed by seed but 2**32 runs: refused from the count, at once
+    (expanding it first would take 34 GB)."""
+    res = cli("experiment", "--seeds", "0-4294967295", "--synthetic", "tiny", "--out",
+              tmp_path / "x")
+    assert res.exit_code == 2
+    assert one_red_line(res) == ("error: --seeds '0-4294967295': 4,294,967,296 seeds, at most "
+                                 "1,000,000 (each is a training run)")
+    assert not (tmp_path / "x").exists()

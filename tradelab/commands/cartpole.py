@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from tradelab.commands.checks import (
+    MAX_SEEDS,
     MAX_STEPS,
     MAX_WORKERS,
     finite,
@@ -39,6 +40,10 @@ def parse_seeds(text: str, option: str = "--seeds") -> list[int]:
     if min(lo for lo, _ in bounds) < 0 or max(hi for _, hi in bounds) > SEED_MAX:
         raise ConfigError(f"{option} {text!r}: every seed must be an integer in "
                           f"0..{bound_text(SEED_MAX)}")
+    count = sum(hi - lo + 1 for lo, hi in bounds)
+    if count > MAX_SEEDS:  # counted before the list is made: 0-4294967295 is 34 GB of ints
+        raise ConfigError(f"{option} {text!r}: {count:,} seeds, at most {MAX_SEEDS:,} (each "
+                          "is a training run)")
     seeds = [s for lo, hi in bounds for s in range(lo, hi + 1)]
     if len(set(seeds)) != len(seeds):
         raise ConfigError(f"{option} {text!r}: need distinct non-negative integers")

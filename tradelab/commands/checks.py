@@ -67,3 +67,4 @@ seed = int_range(0, SEED_MAX)
 MAX_EPOCHS = 10**7
 MAX_WORKERS = 4096
 MAX_STEPS = 10**12
+MAX_SEEDS = 10**6  # a seed list's length: each seed is a training run
