@@ -64,7 +64,7 @@ from data_pipeline.outages import (
     read_outages,
     write_outages,
 )
-from data_pipeline.pairs import key_to_pair, pair_to_key
+from data_pipeline.pairs import check_pair, key_to_pair, pair_to_key
 from data_pipeline.timeframes import timeframe_ms
 from data_pipeline.validate import (
     CANDLE_COLUMNS,
@@ -387,7 +387,13 @@ class CandleStore:
                 if not pair_dir.is_dir() or "-" not in key or "=" in key:
                     continue
                 if any(_MONTH_FILE.match(p.name) for p in pair_dir.iterdir()):
-                    out.append(_Series(key_to_pair(key), tf_dir.name))
+                    try:
+                        pair = check_pair(key_to_pair(key))
+                    except ValueError:  # written before pair names were checked
+                        log.warning("%s: not a pair folder (names are BASE-QUOTE of letters "
+                                    "and digits); skipped: rename or remove it", pair_dir)
+                        continue
+                    out.append(_Series(pair, tf_dir.name))
         return sorted(set(out), key=lambda s: (s.pair, timeframe_ms(s.timeframe)))
 
     def pairs(self, timeframe: str | None = None) -> list[str]:

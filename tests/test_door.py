@@ -497,3 +497,19 @@ def test_a_seed_range_is_counted_before_it_is_made(cli, tmp_path):
     assert one_red_line(res) == ("error: --seeds '0-4294967295': 4,294,967,296 seeds, at most "
                                  "1,000,000 (each is a training run)")
     assert not (tmp_path / "x").exists()
+
+
+def test_a_store_with_a_folder_of_a_bad_pair_name_still_lists_the_rest(cli, tmp_path,
+                                                                       good_csv):
+    """A store written before names were checked (``pair=BT C-USDT``): `data info` lists
+    the valid series and names the folder to rename or remove, instead of failing."""
+    import shutil
+
+    store = tmp_path / "store"
+    assert cli("data", "import", good_csv, "--pair", "BTC/USDT", "--store", store
+               ).exit_code == 0
+    shutil.copytree(store / "1m" / "pair=BTC-USDT", store / "1m" / "pair=BT C-USDT")
+    res = cli("data", "info", "--store", store)
+    assert res.exit_code == 0, res.stderr
+    assert "BTC/USDT" in res.stdout and "BT C" not in res.stdout
+    assert "not a pair folder" in " ".join(res.stderr.split())
