@@ -2,46 +2,67 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import typer
 
-from tradelab.commands.checks import finite, finite_list, schedule
+from tradelab.commands.checks import (
+    MAX_SEEDS,
+    MAX_STEPS,
+    MAX_WORKERS,
+    finite,
+    finite_list,
+    int_range,
+    schedule,
+)
 
 
-def parse_seeds(text: str) -> list[int]:
-    """'0-4' -> [0..4]; '0,2,5' -> [0, 2, 5]; '3' -> [3]."""
+def parse_seeds(text: str, option: str = "--seeds") -> list[int]:
+    """'0-4' -> [0..4]; '0,2,5' -> [0, 2, 5]; '3' -> [3]; each in 0..2**32-1, distinct,
+    no empty item."""
     from tradelab.errors import ConfigError
+    from tradelab.items import SEED_MAX, bound_text, split_items
 
-    seeds: list[int] = []
+    items = split_items(text, option, "0-4 or 0,1,2")
+    bounds: list[tuple[int, int]] = []
     try:
-        for part in text.split(","):
-            part = part.strip()
-            if "-" in part:
+        for part in items:
+            if "-" in part[1:]:  # a range (a leading '-' is a negative number)
                 lo, hi = (int(p) for p in part.split("-", 1))
                 if hi < lo:
                     raise ValueError
-                seeds.extend(range(lo, hi + 1))
+                bounds.append((lo, hi))
             else:
-                seeds.append(int(part))
+                bounds.append((int(part), int(part)))
     except ValueError:
-        raise ConfigError(f"--seeds {text!r}: use a range like 0-4 or a list like 0,1,2 "
+        raise ConfigError(f"{option} {text!r}: use a range like 0-4 or a list like 0,1,2 "
                           "of non-negative integers") from None
-    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
-        raise ConfigError(f"--seeds {text!r}: need distinct non-negative integers")
+    if min(lo for lo, _ in bounds) < 0 or max(hi for _, hi in bounds) > SEED_MAX:
+        raise ConfigError(f"{option} {text!r}: every seed must be an integer in "
+                          f"0..{bound_text(SEED_MAX)}")
+    count = sum(hi - lo + 1 for lo, hi in bounds)
+    if count > MAX_SEEDS:  # counted before the list is made: 0-4294967295 is 34 GB of ints
+        raise ConfigError(f"{option} {text!r}: {count:,} seeds, at most {MAX_SEEDS:,} (each "
+                          "is a training run)")
+    seeds = [s for lo, hi in bounds for s in range(lo, hi + 1)]
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"{option} {text!r}: need distinct non-negative integers")
     return seeds
 
 
-def parse_lambdas(text: str) -> list[float]:
+def parse_lambdas(text: str, option: str = "--lambdas") -> list[float]:
     from tradelab.errors import ConfigError
+    from tradelab.items import split_items
 
+    items = split_items(text, option, "0,0.3")
     try:
-        lams = [float(p) for p in text.split(",") if p.strip()]
+        lams = [float(p) for p in items]
     except ValueError:
-        raise ConfigError(f"--lambdas {text!r}: use numbers like 0,0.3") from None
-    finite_list(text, lams, "--lambdas")
+        raise ConfigError(f"{option} {text!r}: use numbers like 0,0.3") from None
+    finite_list(text, lams, option)
     if not lams or min(lams) < 0 or len(set(lams)) != len(lams):
-        raise ConfigError(f"--lambdas {text!r}: need distinct non-negative numbers")
+        raise ConfigError(f"{option} {text!r}: need distinct non-negative numbers")
     return lams
 
 
@@ -58,8 +79,9 @@ def parse_protocols(text: str, **overrides) -> list:
     names must be distinct."""
     from tradelab.errors import ConfigError
     from tradelab.experiments.cartpole_protocol import load_protocol
+    from tradelab.items import split_items
 
-    specs = [p.strip() for p in text.split(",") if p.strip()]
+    specs = split_items(text, "--protocol", "paper,zoo") if text.strip() else []
     if not specs:
         raise ConfigError(f"--protocol {text!r}: name at least one of paper, zoo or a "
                           ".toml file")
@@ -125,15 +147,19 @@ def cartpole_command(
     sb3_seeds: str = typer.Option("", "--sb3-seeds", help="Seeds of the sb3-contrib "
                                   "RecurrentPPO reference runs with the zoo protocol "
                                   "(e.g. 0-4; default: none; needs sb3-contrib)."),
-    timesteps: int | None = typer.Option(None, "--timesteps", help="Env steps per run "
+    timesteps: int | None = typer.Option(None, "--timesteps", callback=int_range(1, MAX_STEPS),
+                                         help="Env steps per run "
                                          "(default: the protocol's, 100000)."),
-    eval_every: int | None = typer.Option(None, "--eval-every", help="Env steps between "
+    eval_every: int | None = typer.Option(None, "--eval-every", callback=int_range(1, MAX_STEPS),
+                                          help="Env steps between "
                                           "deterministic evaluations (default: 10000)."),
-    eval_episodes: int | None = typer.Option(None, "--eval-episodes", help="Episodes per "
+    eval_episodes: int | None = typer.Option(None, "--eval-episodes", callback=int_range(1, 10**6),
+                                             help="Episodes per "
                                              "evaluation (default: 10)."),
     no_velocity: bool = typer.Option(False, "--no-velocity", help="CartPoleNoVel: observe "
                                      "only cart position and pole angle."),
-    workers: int | None = typer.Option(None, "--workers", help="Parallel processes "
+    workers: int | None = typer.Option(None, "--workers", callback=int_range(1, MAX_WORKERS),
+                                       help="Parallel processes "
                                        "(default: the CPU count)."),
     out: Path | None = typer.Option(None, "--out", help="Result folder (default: "
                                     "runs/cartpole or runs/cartpole_novel)."),
@@ -145,17 +171,8 @@ def cartpole_command(
     (Markdown + JSON) with the share of seeds at 475 and a bootstrap interval of the
     contractive-minus-baseline difference, config and provenance in the result folder.
     Rerunning with the same --out skips finished runs."""
-    import json
-    import os
     import time
 
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-    )
     from rich.table import Table
 
     from backtests.table_two import write_summary
@@ -165,8 +182,7 @@ def cartpole_command(
     from tradelab.experiments.cartpole_protocol import load_protocol
     from tradelab.logs import console
     from tradelab.paths import default_runs
-    from tradelab.provenance import provenance
-    from tradelab.runner import Job, is_done, run_grid
+    from tradelab.runner import Job
 
     if both and noise is not None:
         raise ConfigError("--both conflicts with --noise/--no-noise: pick one")
@@ -184,7 +200,7 @@ def cartpole_command(
                    f"--seeds {seeds!r}" + (f" and --sb3-seeds {sb3_seeds!r}" if n_sb3 else "")
                    + f" x --lambdas {lambdas!r} x --protocol {protocol!r}", yes)
     seed_list = parse_seeds(seeds)
-    sb3_list = parse_seeds(sb3_seeds) if sb3_seeds.strip() else []
+    sb3_list = parse_seeds(sb3_seeds, "--sb3-seeds") if sb3_seeds.strip() else []
     for name, val in (("--timesteps", timesteps), ("--eval-every", eval_every),
                       ("--eval-episodes", eval_episodes)):
         if val is not None and val < 1:
@@ -228,35 +244,12 @@ def cartpole_command(
                  {"lam": lm, "seed": s, "noise": nz, "no_velocity": no_velocity,
                   "protocol": p.to_dict()})
              for p in protos for nz in noises for lm in lams for s in seed_list]
-    root.mkdir(parents=True, exist_ok=True)
-    from data_pipeline.atomic import write_text_atomic
+    from tradelab.commands.cleanup import removed_on_failure
 
-    config = {"env": env_id, "noises": noises, "lambdas": lams, "seeds": seed_list,
-              "sb3_seeds": sb3_list, "protocol_names": [p.name for p in protos],
-              "protocols": known}
-    write_text_atomic(root / "config.json", json.dumps(config, indent=2))
-    write_text_atomic(root / "provenance.json", json.dumps(provenance(), indent=2))
-
-    n_workers = workers or os.cpu_count() or 1
-    done_before = sum(is_done(root / "jobs", j) for j in jobs)
-    steps = sorted({p.run.timesteps for p in protos})
-    console.print(f"cartpole {env_id}: {len(jobs)} runs ({done_before} already done; "
-                  f"protocols {', '.join(p.name for p in protos)}"
-                  f"{f', sb3-contrib seeds {sb3_seeds}' if sb3_list else ''}) of "
-                  f"{'/'.join(f'{s:,}' for s in steps)} steps on "
-                  f"{min(n_workers, max(1, len(jobs) - done_before))} worker(s) -> {root}")
     start = time.perf_counter()
-    with Progress(TextColumn("[bold]runs"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("{task.fields[last]}"), TimeElapsedColumn(), console=console,
-                  transient=False) as bar:
-        task = bar.add_task("runs", total=len(jobs), completed=done_before, last="")
-
-        def on_done(job, result) -> None:
-            r = result["result"]
-            bar.update(task, advance=1,
-                       last=f"{job.name}: {r['final_score']:.0f} in {r['train_seconds']:.0f}s")
-
-        results = run_grid(jobs, root / "jobs", workers=n_workers, on_done=on_done)
+    with removed_on_failure(root):  # nothing trained yet on failure: no folder left
+        results = _run_cartpole(root, jobs, known, env_id, noises, lams, seed_list, sb3_list,
+                                sb3_seeds, protos, workers)
     wall = time.perf_counter() - start
     rows, comparisons = write_summary(root, [results[j.name]["result"] for j in jobs])
 
@@ -291,6 +284,55 @@ def cartpole_command(
     console.print(f"grid wall time {wall:.0f} s; results in {root} (summary.md, "
                   "summary.json, comparisons.json, evals.csv, evals.json, config.json, "
                   "provenance.json)")
+
+
+def _run_cartpole(root: Path, jobs: list, known: dict, env_id: str, noises, lams,
+                  seed_list, sb3_list, sb3_seeds: str, protos, workers: int | None) -> dict:
+    """Write the grid's config and provenance into ``root`` and run its jobs."""
+    import json
+    import os
+
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+    )
+
+    from data_pipeline.atomic import write_text_atomic
+    from tradelab.logs import console
+    from tradelab.provenance import provenance
+    from tradelab.runner import is_done, run_grid
+
+    root.mkdir(parents=True, exist_ok=True)
+
+    config = {"env": env_id, "noises": noises, "lambdas": lams, "seeds": seed_list,
+              "sb3_seeds": sb3_list, "protocol_names": [p.name for p in protos],
+              "protocols": known}
+    write_text_atomic(root / "config.json", json.dumps(config, indent=2))
+    write_text_atomic(root / "provenance.json", json.dumps(provenance(), indent=2))
+
+    n_workers = workers or os.cpu_count() or 1
+    done_before = sum(is_done(root / "jobs", j) for j in jobs)
+    steps = sorted({p.run.timesteps for p in protos})
+    console.print(f"cartpole {env_id}: {len(jobs)} runs ({done_before} already done; "
+                  f"protocols {', '.join(p.name for p in protos)}"
+                  f"{f', sb3-contrib seeds {sb3_seeds}' if sb3_list else ''}) of "
+                  f"{'/'.join(f'{s:,}' for s in steps)} steps on "
+                  f"{min(n_workers, max(1, len(jobs) - done_before))} worker(s) -> {root}")
+    with Progress(TextColumn("[bold]runs"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.fields[last]}"), TimeElapsedColumn(), console=console,
+                  transient=False) as bar:
+        task = bar.add_task("runs", total=len(jobs), completed=done_before, last="")
+
+        def on_done(job, result) -> None:
+            r = result["result"]
+            bar.update(task, advance=1,
+                       last=f"{job.name}: {r['final_score']:.0f} in {r['train_seconds']:.0f}s")
+
+        results = run_grid(jobs, root / "jobs", workers=n_workers, on_done=on_done)
+    return results
 
 
 def register(app: typer.Typer) -> None:

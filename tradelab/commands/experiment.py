@@ -8,6 +8,8 @@ from pathlib import Path
 
 import typer
 
+from tradelab.commands.checks import MAX_EPOCHS, MAX_WORKERS, int_range
+from tradelab.commands.checks import seed as seed_option
 from tradelab.commands.choices import DemoPreset, Engine, Preset, Returns
 from tradelab.commands.hints import next_command, print_next
 
@@ -232,20 +234,23 @@ def experiment_command(
     seeds: str = typer.Option("0-4", "--seeds", help="Seeds: a range 0-4 or a list 0,1,2."),
     lambdas: str = typer.Option("0,0.3", "--lambdas", help="Contractive weights; 0 = "
                                 "baseline PPO."),
-    epochs: int | None = typer.Option(None, "--epochs", min=1, help="Epochs per run "
+    epochs: int | None = typer.Option(None, "--epochs", callback=int_range(1, MAX_EPOCHS),
+                                      help="Epochs per run "
                                       "(default: the config's: 150, chosen on validation; "
                                       "the paper's 2000)."),
     features: Path | None = typer.Option(None, "--features", help="Folder of built panels "
                                          "(default: $TRADELAB_DATA/features)."),
     synthetic: Preset | None = typer.Option(None, "--synthetic", help="Run on the synthetic "
                                          "market instead: tiny, small, demo or full."),
-    synth_seed: int = typer.Option(0, "--synthetic-seed", help="Seed of the synthetic "
+    synth_seed: int = typer.Option(0, "--synthetic-seed", callback=seed_option,
+                                   help="Seed of the synthetic "
                                    "market."),
     engine: Engine = typer.Option(Engine.LOCAL, "--engine", help="local (process pool) or "
                                   "ray."),
     address: str | None = typer.Option(None, "--address", help="Ray cluster address "
                                        "(default: a local Ray instance)."),
-    workers: int | None = typer.Option(None, "--workers", min=1, help="Local processes "
+    workers: int | None = typer.Option(None, "--workers", callback=int_range(1, MAX_WORKERS),
+                                       help="Local processes "
                                        "(default: all cores)."),
     out: Path = typer.Option(Path("runs/experiment"), "--out", help="Experiment folder; "
                              "rerun with the same options to resume."),
@@ -279,7 +284,10 @@ def experiment_command(
     spec = ExperimentSpec(config=train_config, lambdas=lams,
                           seeds=seed_list,
                           epochs=epochs, data=data)
-    table = _run_grid(spec, out, engine, workers, address)
+    from tradelab.commands.cleanup import removed_on_failure
+
+    with removed_on_failure(out):  # a failure before any run trained leaves no folder
+        table = _run_grid(spec, out, engine, workers, address)
     from tradelab.experiments.multi_seed import is_synthetic, retabulate
 
     _print_table(table, out, is_synthetic(out))
@@ -356,7 +364,8 @@ def shift_command(
                                "LOW..HIGH:STEP or a list."),
     period: str | None = typer.Option(None, "--period", help="Only bars opening in "
                                       "START..END (UTC dates), e.g. 2021-03-15..2021-06-01."),
-    workers: int = typer.Option(1, "--workers", min=1, help="Agents evaluated at once in "
+    workers: int = typer.Option(1, "--workers", callback=int_range(1, MAX_WORKERS),
+                                help="Agents evaluated at once in "
                                 "separate processes (each loads the shifted data once; "
                                 "pays off for many agents on many cores)."),
     candles: Path | None = typer.Option(None, "--candles", help="Build the shifted bars "
@@ -441,9 +450,11 @@ def demo_command(
                                       "demo (6 pairs, 9 months), small (6 pairs, 6 months) "
                                       "or tiny (4 pairs, 60 days)."),
     seeds: str = typer.Option("0,1", "--seeds", help="Training seeds per method."),
-    epochs: int = typer.Option(DEMO_EPOCHS, "--epochs", min=1, help="Epochs per run."),
+    epochs: int = typer.Option(DEMO_EPOCHS, "--epochs", callback=int_range(1, MAX_EPOCHS),
+                               help="Epochs per run."),
     shifts: str = typer.Option("-15..15", "--shifts", help="Shifts of the sweep (minutes)."),
-    workers: int | None = typer.Option(None, "--workers", min=1, help="Processes (default: "
+    workers: int | None = typer.Option(None, "--workers", callback=int_range(1, MAX_WORKERS),
+                                       help="Processes (default: "
                                        "all cores)."),
     check: bool = typer.Option(False, "--check", help="Check the page in headless Chromium "
                                "and save a screenshot."),
@@ -453,10 +464,7 @@ def demo_command(
 
     Features, training of PPO-LSTM (lambda 0) and PPO-LSTM contractive (lambda 0.3),
     backtests, the shift sweep and the dashboard."""
-    from dataclasses import asdict
-
-    from tradelab.experiments.data import DataSpec
-    from tradelab.experiments.multi_seed import ExperimentSpec
+    from tradelab.commands.cleanup import removed_on_failure
     from tradelab.experiments.shift_sweep import parse_range
     from tradelab.sizes import check_grid, count_range
 
@@ -473,6 +481,20 @@ def demo_command(
 
     check_writable_folder(out, "--out")
     _check_run_memory(demo_config, 2 * len(seed_list), "local", workers)
+    with removed_on_failure(out):  # every option was checked before the features are written
+        _demo(out, preset, shifts, ks, seed_list, epochs, workers, check, con, t0,
+              demo_config, yes)
+
+
+def _demo(out: Path, preset: str, shifts: str, ks: list[int], seed_list: list[int],
+          epochs: int, workers: int | None, check: bool, con, t0: float, demo_config,
+          yes: bool) -> None:
+    """The demo's four steps (:func:`demo_command`), into ``out``."""
+    from dataclasses import asdict
+
+    from tradelab.experiments.data import DataSpec
+    from tradelab.experiments.multi_seed import ExperimentSpec
+
     con.print(f"[bold yellow]SYNTHETIC[/] demo on preset '{preset}': nothing is downloaded")
     feat = out / "features"
     synth = asdict(DataSpec(kind="synthetic", preset=preset))

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import typer
 
-from tradelab.commands.checks import finite
+from tradelab.commands.checks import finite, int_range
+from tradelab.commands.checks import seed as seed_option
 from tradelab.commands.choices import Preset
 from tradelab.commands.hints import next_command, print_next
 
@@ -42,7 +43,8 @@ def synth_command(
                                help="tiny (4 pairs, 60 days), small (6 pairs, 6 months, late "
                                "listings and an outage), demo (6 pairs, Sep 2020 - Jun 2021), "
                                "full (14 pairs, 2017-08-17 .. 2022-02-12)."),
-    seed: int = typer.Option(0, "--seed", help="Random seed: same seed, same market."),
+    seed: int = typer.Option(0, "--seed", callback=seed_option,
+                             help="Random seed: same seed, same market."),
     signal: float | None = typer.Option(None, "--signal", callback=finite,
                                         help="Planted hourly momentum strength (default "
                                         "0.1; tiny 0.15); 0 = pure noise."),
@@ -183,7 +185,7 @@ def _source_timeframe(candles, pair: str, timeframe: str, shifts: list[int]) -> 
 
 def build_command(
     timeframe: str = typer.Option("1h", "--timeframe", help="Bar size of the panel."),
-    shift: int = typer.Option(0, "--shift", min=-15, max=15,
+    shift: int = typer.Option(0, "--shift", callback=int_range(-15, 15),
                               help="Shift k of the bars in minutes: [HH:00+k, HH:00+k+60)."),
     all_shifts: bool = typer.Option(False, "--all-shifts",
                                     help="Build all 31 shifts -15..+15 in one pass."),
@@ -209,10 +211,9 @@ def build_command(
     """Build feature panels (MarketPanel .npz + statistics JSON) from the store."""
     import time
 
-    import pandas as pd
     from rich.table import Table
 
-    from data_pipeline.features import stats_path
+    from data_pipeline.pairs import check_pairs
     from data_pipeline.panel import panel_path
     from data_pipeline.panels import PanelRecipe, ShiftedPanels, resample_pairs
     from data_pipeline.synthetic import marker_key, read_marker
@@ -222,6 +223,8 @@ def build_command(
 
     t0 = time.perf_counter()
     timeframe_minutes(timeframe)
+    if pairs:
+        check_pairs(pairs, "--pair")  # before any store is read
     if clip < 0.1:
         raise DataError(f"--clip must be >= 0.1 (standard deviations), got {clip:g}")
     split = None if split_date is None else _parse_split(split_date)
@@ -235,7 +238,7 @@ def build_command(
             split_date = given.train_end
     candles = _store(store)
     out_dir = out if out is not None else default_features()
-    names = list(pairs) if pairs else candles.pairs()
+    names = list(check_pairs(pairs, "--pair")) if pairs else candles.pairs()
     if given is not None:
         missing = [p for p in names if p not in given.pairs]
         if pairs and missing:
@@ -277,15 +280,11 @@ def build_command(
     for name in ("shift", "bars", "pairs", "first (UTC)", "train bars", "test bars",
                  "available", "file"):
         table.add_column(name)
-    for k in outputs:
-        panel = built.panel(k)
-        path = panel.save(panel_path(out_dir, timeframe, k))
-        built.stats.save(stats_path(path))
-        n_train = int(panel.train_mask.sum())
-        table.add_row(f"{k:+d}", f"{panel.n_bars:,}", str(panel.n_pairs),
-                      str(pd.Timestamp(panel.timestamps[0]))[:16], f"{n_train:,}",
-                      f"{panel.n_bars - n_train:,}", f"{100 * panel.available.mean():.1f}%",
-                      str(path))
+    from tradelab.commands.cleanup import removed_on_failure
+
+    with removed_on_failure(out_dir):
+        for k in outputs:
+            _save_panel(built, k, out_dir, timeframe, table)
     console = _console()
     if synthetic:
         console.print(f"[bold yellow]SYNTHETIC[/] data: {', '.join(synthetic)} come from the "
@@ -301,6 +300,23 @@ def build_command(
     if panel_path(out_dir, timeframe, 0).exists():  # train reads the unshifted panel
         steps.append(next_command("train", features=feats))
     print_next(console, *steps)
+
+
+def _save_panel(built, k: int, out_dir: Path, timeframe: str, table) -> None:
+    """Write the panel of shift ``k`` and its statistics; add its row to ``table``."""
+    import pandas as pd
+
+    from data_pipeline.features import stats_path
+    from data_pipeline.panel import panel_path
+
+    panel = built.panel(k)
+    path = panel.save(panel_path(out_dir, timeframe, k))
+    built.stats.save(stats_path(path))
+    n_train = int(panel.train_mask.sum())
+    table.add_row(f"{k:+d}", f"{panel.n_bars:,}", str(panel.n_pairs),
+                  str(pd.Timestamp(panel.timestamps[0]))[:16], f"{n_train:,}",
+                  f"{panel.n_bars - n_train:,}", f"{100 * panel.available.mean():.1f}%",
+                  str(path))
 
 
 def _parse_split(text: str):
