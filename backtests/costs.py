@@ -12,8 +12,8 @@ The cost term is :func:`position_change_cost`; ``c`` is ``CostModel.commission``
 per unit of notional traded (a flip long -> short trades 2 units and pays 2c).
 
 The paper leaves open what p_{t+1} is. ``CostModel.returns`` picks the reading:
-``"simple"``, p_{t+1} = C_{t+1}/C_t - 1, or ``"log"``, p_{t+1} = log(C_{t+1}/C_t)
-(:meth:`CostModel.eq6_returns`, computed as ``log1p`` of the simple return everywhere, so
+``"log"`` (the default everywhere: :data:`DEFAULT_RETURNS`), p_{t+1} = log(C_{t+1}/C_t),
+or ``"simple"``, p_{t+1} = C_{t+1}/C_t - 1 (:meth:`CostModel.eq6_returns`, computed as ``log1p`` of the simple return everywhere, so
 the env and the backtester get the same bits). With log returns, buy-and-hold over bars
 with no gap earns exactly log(last close / first close) per pair, which is what makes the
 paper's "test period selected to lead to a zero profit for buy-and-hold" possible on real
@@ -55,10 +55,19 @@ import numpy as np
 PAPER_COMMISSION = 2e-5
 # The readings of Eq. 6's return p_{t+1}: C_{t+1}/C_t - 1 ("simple") or log(C_{t+1}/C_t).
 RETURN_KINDS: tuple[str, ...] = ("log", "simple")
-# What CostModel() uses: the arithmetic of Eq. 6 on the returns it is given. The run config
-# ([env] returns, tradelab.config) and every command default to the reading chosen on the
-# evidence (docs/results-real-data.md): tradelab.config.DEFAULT_RETURNS.
+# The reading CostModel() uses, and with it every entry point: backtest(), backtest_panel(),
+# EnvConfig(), TradingVectorEnv, the gymnasium registration, SB3VecEnv, the run config
+# ([env] returns) and every command. Log returns: buy-and-hold then earns exactly
+# log(last / first close), the paper's "zero profit for buy-and-hold" test period is
+# possible on real closes, and one number means the same thing in every place that prints
+# it (docs/env-and-backtest.md, "Which return").
+DEFAULT_RETURNS = "log"
 SIMPLE = "simple"
+# What a PnL figure on each reading is, in words (headers, axes, result files).
+PNL_UNITS: dict[str, str] = {
+    "log": "sum of log returns on 1 unit of notional per pair",
+    "simple": "sum of simple returns on 1 unit of notional per pair",
+}
 # Binance spot's taker fee at the base VIP 0 tier without BNB discount: 0.1 % = 10 bp.
 BINANCE_TAKER = 1e-3
 # The binance-spot preset's half-spread + slippage as a share of the bar's range
@@ -76,9 +85,9 @@ class CostModel:
         commission: c of Eq. 6, paid per unit of position change |delta_t - delta_{t-1}|
             (a fraction of the notional traded: 2e-5 = 0.002 %). Finite and >= 0. In the
             compounded equity it is the fee rate on the traded value.
-        returns: the reading of Eq. 6's p_{t+1}: ``"simple"`` (C_{t+1}/C_t - 1, the
-            default of this class) or ``"log"`` (log(C_{t+1}/C_t)); see the module
-            docstring. The compounded equity is on simple returns either way.
+        returns: the reading of Eq. 6's p_{t+1}: ``"log"`` (log(C_{t+1}/C_t), the
+            default, :data:`DEFAULT_RETURNS`) or ``"simple"`` (C_{t+1}/C_t - 1); see the
+            module docstring. The compounded equity is on simple returns either way.
         half_spread_bp: half-spread or slippage per unit traded, in basis points of the
             notional (1 bp = 1e-4); added to u_t.
         range_spread: share of the bar's relative range (H_t - L_t) / C_t charged per
@@ -91,7 +100,7 @@ class CostModel:
     """
 
     commission: float = PAPER_COMMISSION
-    returns: str = SIMPLE
+    returns: str = DEFAULT_RETURNS
     half_spread_bp: float = 0.0
     range_spread: float = 0.0
     short_rate: float = 0.0
@@ -110,7 +119,7 @@ class CostModel:
                              f"of Eq. 6's p_t+1), got {self.returns!r}")
 
     @classmethod
-    def preset(cls, name: str, returns: str = SIMPLE) -> CostModel:
+    def preset(cls, name: str, returns: str = DEFAULT_RETURNS) -> CostModel:
         """The named preset of :data:`PRESETS` (``paper``, ``binance-spot``, ``zero``) on
         ``returns``; ValueError naming the presets for anything else."""
         if name not in PRESETS:
@@ -162,6 +171,12 @@ class CostModel:
         return replace(self, commission=self.commission * float(factor))
 
     @property
+    def pnl_unit(self) -> str:
+        """What this model's Eq. 6 PnL is in, in words (:data:`PNL_UNITS`): e.g. "sum of
+        log returns on 1 unit of notional per pair"."""
+        return PNL_UNITS[self.returns]
+
+    @property
     def log_returns(self) -> bool:
         """Whether Eq. 6 pays log returns."""
         return self.returns == "log"
@@ -202,8 +217,8 @@ class CostModel:
 _NUMBERS: tuple[str, ...] = ("commission", "half_spread_bp", "range_spread", "short_rate",
                               "long_rate")
 
-# The named cost models (on simple returns; CostModel.preset(name, returns) picks the
-# reading of Eq. 6's return).
+# The named cost models (on the default log returns; CostModel.preset(name, returns) picks
+# the reading of Eq. 6's return).
 PRESETS: dict[str, CostModel] = {
     "paper": CostModel(commission=PAPER_COMMISSION),
     "binance-spot": CostModel(commission=BINANCE_TAKER, range_spread=BINANCE_RANGE_SPREAD),

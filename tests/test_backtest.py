@@ -74,7 +74,7 @@ def test_eq6_matches_reference_loop():
         for i in range(t):
             d = int(pos[i, j]) if avail[i, j] else 0
             r = ret[i, j] if avail[i, j] else 0.0
-            ref[i, j] = d * r - abs(d - prev) * c
+            ref[i, j] = d * np.log1p(r) - abs(d - prev) * c   # log returns: the default
             prev = d
     np.testing.assert_allclose(res.pnl, ref, rtol=0, atol=1e-15)
     np.testing.assert_allclose(res.cum_pnl[-1], ref.sum(axis=0), rtol=0, atol=1e-12)
@@ -154,7 +154,8 @@ def test_metrics_on_hand_checkable_series():
     pos = np.array([0, 1, 1, 1, 0, -1, -1, 1])
     ret = np.array([0.01, 0.02, -0.01, 0.03, 0.05, -0.02, 0.01, 0.04])
     c = 0.001
-    res = backtest(pos, ret, CostModel(c), periods_per_year=100)
+    # The hand arithmetic below is on simple returns (log, the default, is checked elsewhere).
+    res = backtest(pos, ret, CostModel(c, returns="simple"), periods_per_year=100)
     m = compute_metrics(res)
     pp = m["per_pair"]["pair0"]
     pnl = np.array([0, .02 - c, -.01, .03, -c, .02 - c, -.01, .04 - 2 * c])
@@ -220,7 +221,7 @@ def test_pandas_front_end():
     res = backtest_frame(pos, ret, cost_model=CostModel(0.0))
     assert res.periods_per_year == pytest.approx(365)  # daily bars
     assert res.pairs == ("A/USDT", "B/USDT")
-    np.testing.assert_allclose(res.total_per_pair, ret.iloc[5:].sum().to_numpy())
+    np.testing.assert_allclose(res.total_per_pair, np.log1p(ret.iloc[5:]).sum().to_numpy())
     frames = res.frames()
     # Output timestamps are UTC-aware (a naive input index means UTC).
     assert frames["cum_pnl"].index.equals(pd.DatetimeIndex(idx, name="timestamp").tz_localize(
@@ -449,7 +450,7 @@ def test_kernel_equals_numpy_and_reference_loops(monkeypatch, t, p, fee, stay):
     pos = _random_paths(t, p, t + p, stay)
     close = _prices(t, p, t + p, vol=0.05)
     ret = close[1:] / close[:-1] - 1
-    costs = CostModel(fee)
+    costs = CostModel(fee, returns="simple")   # the reference below pays simple returns
     for got, ref in ((backtest(pos, close=close, cost_model=costs),
                       _numpy_result(monkeypatch, pos, close=close, cost_model=costs)),
                      (backtest(pos, ret, costs), _numpy_result(monkeypatch, pos, ret, costs))):
@@ -567,5 +568,5 @@ def test_cost_model_is_validated_typed_and_recorded(tmp_path):
     res = backtest(np.array([1, -1, 0]), np.zeros(3), CostModel(1e-3))
     np.testing.assert_allclose(res.costs[:, 0], [1e-3, 2e-3, 1e-3])   # |change| * c
     doc = json.loads((write_result(res, tmp_path / "r") / "metrics.json").read_text())
-    assert doc["meta"]["cost_model"] == {"commission": 1e-3, "returns": "simple"}
+    assert doc["meta"]["cost_model"] == {"commission": 1e-3, "returns": "log"}
     assert doc["meta"]["commission"] == 1e-3

@@ -43,10 +43,10 @@ def test_known_pnl(panel):
     stretches = (av & ~prev).sum(axis=0)
     assert (stretches == [1, 1, 2]).all()
     exits = (av & ~nxt).sum(axis=0)
-    want = panel.returns.sum(axis=0) - (stretches + exits) * c
+    want = np.log1p(panel.returns).sum(axis=0) - (stretches + exits) * c   # log returns
     np.testing.assert_allclose(bh.total_per_pair, want, atol=1e-12)
     pf = backtest_panel(panel, perfect_foresight(panel), cost_model=CostModel(commission=0.0))
-    np.testing.assert_allclose(pf.total_per_pair, np.abs(panel.returns).sum(axis=0))
+    np.testing.assert_allclose(pf.total_per_pair, np.abs(np.log1p(panel.returns)).sum(axis=0))
     rnd = backtest_panel(panel, random(panel, 0), cost_model=CostModel(commission=c))
     for res in (bh, rnd):
         assert np.all(pf.total_per_pair > res.total_per_pair)

@@ -32,7 +32,7 @@ def _pnl(cm: CostModel) -> np.ndarray:
 @pytest.mark.parametrize("kernel", KERNELS)
 def test_each_cost_part_against_a_hand_computation(kernel, monkeypatch):
     monkeypatch.setenv(fused.ENV, kernel)
-    gross = np.array([0.01, -0.02, -0.03, 0.0])
+    gross = POS * np.log1p(RET)                         # the default reading: log returns
     traded = np.array([1, 0, 2, 1])                    # |d_t - d_{t-1}|, flat before bar 0
     # commission: c per unit traded
     np.testing.assert_allclose(_pnl(CostModel(commission=1e-3)), gross - traded * 1e-3,
@@ -153,11 +153,11 @@ def test_paper_preset_is_eq6_exactly():
     res = backtest(pos, panel.returns, paper, available=panel.available)
     held = pos * panel.available
     prev = np.vstack([np.zeros((1, 4), np.int8), held[:-1]])
-    eq6 = held * panel.returns - np.abs(held - prev) * 2e-5
+    eq6 = held * np.log1p(panel.returns) - np.abs(held - prev) * 2e-5   # log by default
     np.testing.assert_array_equal(res.pnl, eq6)
     base = backtest(pos, panel.returns, CostModel(), available=panel.available)
     np.testing.assert_array_equal(res.equity, base.equity)
-    assert CostModel.preset("paper", "log").returns == "log"
+    assert CostModel.preset("paper", "simple").returns == "simple"
 
 
 def test_presets_and_validation():
@@ -173,7 +173,7 @@ def test_presets_and_validation():
         with pytest.raises(ValueError, match=f"{name} must be"):
             CostModel(**{name: -1.0})
     # Recorded: the extra parts only where they are not 0; read back either way.
-    assert CostModel().to_dict() == {"commission": 2e-5, "returns": "simple"}
+    assert CostModel().to_dict() == {"commission": 2e-5, "returns": "log"}
     full = FULL[2]
     assert CostModel.from_dict(full.to_dict()) == full
     assert spot.scaled(5).commission == pytest.approx(5e-3)

@@ -68,7 +68,8 @@ def test_reward_is_eq6_and_obs_layout(panel):
         np.testing.assert_array_equal(info["bar"], bar)
         np.testing.assert_array_equal(info["pair"], pair)
         np.testing.assert_array_equal(info["position"], actions - 1)
-        want = (actions - 1) * panel.returns[bar, pair] - np.abs(actions - 1 - prev) * 1e-3
+        want = ((actions - 1) * np.log1p(panel.returns[bar, pair])    # log: the default
+                - np.abs(actions - 1 - prev) * 1e-3)
         np.testing.assert_allclose(reward, want, rtol=0, atol=1e-15)
         assert not term.any()
         if trunc.any():

@@ -44,7 +44,7 @@ def test_round_trips_by_hand():
     res = backtest(pos, close=close, cost_model=CostModel(C), index=idx, pairs=["X/USDT"])
     trades = res.trades()
     assert list(trades.columns) == list(TRADE_COLUMNS)
-    r = close[1:] / close[:-1] - 1
+    r = np.log1p(close[1:] / close[:-1] - 1)     # Eq. 6 pays log returns by default
     want = pd.DataFrame({
         "side": ["long", "short", "long"],
         "entry_bar": [1, 3, 6], "exit_bar": [3, 5, 7],

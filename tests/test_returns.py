@@ -126,7 +126,8 @@ def test_env_reward_equals_backtest_pnl_under_both_readings(returns):
 
 def test_config_and_defaults():
     assert DEFAULT_RETURNS == "log"
-    assert CostModel().returns == "simple"  # the library's arithmetic default
+    assert CostModel().returns == "log"      # one default: the library's is the CLI's
+    assert CostModel.preset("binance-spot").returns == "log"
     cfg = load_train_config()                # the shipped config: log returns
     assert cfg.env.returns == "log" and cfg.env.cost_model() == CostModel(returns="log")
     with pytest.raises(ConfigError, match="env.returns"):
@@ -134,7 +135,7 @@ def test_config_and_defaults():
     with pytest.raises(ValueError, match="returns must be one of log, simple"):
         CostModel(returns="percent")
     # A saved [env] table from before the key trained on simple returns.
-    assert env_cost_model({"commission": 1e-4}) == CostModel(commission=1e-4)
+    assert env_cost_model({"commission": 1e-4}) == CostModel(commission=1e-4, returns="simple")
     assert env_cost_model({"commission": 1e-4, "returns": "log"}).returns == "log"
 
 

@@ -61,7 +61,8 @@ def _check_steps(steps, panel, n_envs, commission):
     for s in steps:
         info = s["last"]
         pos, bar, pair = info["position"], info["bar"], info["pair"]
-        want = pos * panel.returns[bar, pair] - np.abs(pos - prev) * commission
+        # Log returns: SB3VecEnv's default reading is the CLI's and tradelab train's.
+        want = pos * np.log1p(panel.returns[bar, pair]) - np.abs(pos - prev) * commission
         np.testing.assert_allclose(s["rewards"], want, rtol=0, atol=1e-15)
         since += 1
         np.testing.assert_array_equal(s["dones"], since == EPISODE)

@@ -11,7 +11,7 @@ import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from backtests.costs import PAPER_COMMISSION, RETURN_KINDS, CostModel
+from backtests.costs import DEFAULT_RETURNS, PAPER_COMMISSION, RETURN_KINDS, CostModel
 from data_pipeline.errors import ConfigError, check_field_types, reject_unknown_keys
 from strategies.config import PPOConfig
 from strategies.networks import NetConfig
@@ -20,8 +20,8 @@ from strategies.networks import NetConfig
 # test period "was selected to lead to a zero profit for a buy-and-hold trading strategy";
 # on real closes buy-and-hold earns about zero there with summed log returns and about 10
 # with simple ones (volatility drag), so its numbers are in log-return units
-# (docs/results-real-data.md has the measurements).
-DEFAULT_RETURNS = "log"
+# (docs/results-real-data.md has the measurements). One constant for the library and the
+# CLI: backtests.costs.DEFAULT_RETURNS (imported above, re-exported here).
 # A saved config (a run folder, a checkpoint) from before [env] returns existed trained on
 # simple returns.
 LEGACY_RETURNS = "simple"

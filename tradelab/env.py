@@ -15,8 +15,10 @@ so the sum of an episode's rewards is the paper's Eq. 6 PnL of its positions, id
 :func:`backtests.engine.backtest` on the same positions: both charge the cost term through
 :func:`backtests.costs.position_change_cost` with the config's
 :class:`~backtests.costs.CostModel` (c = its commission) and pay the return it reads
-(``cost_model.returns``: p_{t+1} = C_{t+1}/C_t - 1 for ``"simple"``, its log1p for
-``"log"``).
+(``cost_model.returns``: log(C_{t+1}/C_t), computed as log1p of ``panel.returns[t]``, for
+``"log"``, the default of :class:`EnvConfig`, of ``TradingVectorEnv``, of the gymnasium
+registration ``tradelab/Trading-v0`` and of ``tradelab.sb3.SB3VecEnv``, as of
+``tradelab train`` and ``backtest_panel``; ``panel.returns[t]`` itself for ``"simple"``).
 
 Observation (``Dict`` space), per env:
     ``features``: float32 (F,) ``panel.features[t]``, F = ``panel.features.shape[2]``
@@ -94,7 +96,9 @@ class EnvConfig:
             envs give diverse starts. Ignored in evaluation mode (whole split).
         cost_model: the trading costs (:class:`~backtests.costs.CostModel`; default the
             paper's commission c = 2e-5 per unit of position change: a flip long -> short
-            pays 2c) and the return the reward pays (its ``returns``: "simple" or "log").
+            pays 2c) and the return the reward pays (its ``returns``: "log", the default
+            :data:`backtests.costs.DEFAULT_RETURNS`, or "simple"); rewards are in the units
+            of :attr:`backtests.costs.CostModel.pnl_unit`.
         hold_keeps_position: False: actions are targets short/flat/long; True: hold keeps
             the current position.
         split: 'train', 'test' or 'all': the part of the panel the env runs on.
