@@ -2,7 +2,17 @@
 
 Units: PnL figures are Eq. 6 PnL, i.e. additive sums of per-bar returns on one unit of
 notional per pair (0.10 = 10 % of one unit), never compounded unless the name says
-``compounded``. "Overall" treats the P pairs as one book holding one unit per pair: its
+``compounded``; the returns summed are the result's reading (``cost_model.returns``: log
+returns by default, :data:`backtests.costs.DEFAULT_RETURNS`), so a PnL figure's unit is
+"sum of log returns" (:func:`metric_units` names every metric's unit; result files carry
+it). ``compounded_*`` figures are fractions of the compounded equity (shown as %).
+
+Names: a *trade* is a round trip (a run of one non-flat position from entry to exit, the
+rows of :meth:`BacktestResult.trades` and vectorbt's trade records); a bar where the
+position changes is a *position change* (a trip in and out of the market is two of them).
+Drawdown is given twice: ``max_drawdown`` in PnL units (of the additive cumulative PnL) and
+``compounded_max_drawdown`` as a fraction of the compounded equity's peak (what quantstats
+and empyrical call max drawdown). "Overall" treats the P pairs as one book holding one unit per pair: its
 per-bar PnL is the sum over pairs (so its total is the paper's headline figure), its
 position statistics pool the bars of all pairs.
 
@@ -34,16 +44,21 @@ METRICS: dict[str, str] = {
     "sharpe": "annualised Sharpe: mean / std (ddof 1) of per-bar PnL * sqrt(periods/yr), rf 0",
     "sortino": "annualised Sortino: mean / sqrt(mean(min(pnl, 0)^2)) * sqrt(periods/yr)",
     "max_drawdown": "largest fall of the additive cumulative PnL from its running peak "
-                    "(peak starts at 0), in PnL units",
+                    "(peak starts at 0), in PnL units (not a percentage: "
+                    "compounded_max_drawdown is)",
     "calmar": "annual_return / max_drawdown",
     "compounded_return": "final compounded equity - 1 (geometric, reinvested, fees on "
                          "traded value)",
     "compounded_max_drawdown": "largest fall of compounded equity from its peak, as a "
-                               "fraction of the peak (geometric)",
-    "n_trades": "bars at which the position changes (a long <-> short flip is one trade)",
+                               "fraction of the peak (geometric; quantstats' max drawdown)",
+    "n_trades": "round trips: runs of one non-flat position from entry to exit (a long <-> "
+                "short flip closes one and opens the next; one still open at the end counts)",
+    "n_position_changes": "bars at which the position changes (a long <-> short flip is one "
+                          "change; a round trip in and out is two)",
     "n_reversals": "direct long <-> short flips",
     "turnover": "sum of |delta_t - delta_{t-1}| (units of notional traded)",
-    "flip_rate": "fraction of bars at which the position changes (n_trades / bars): how "
+    "flip_rate": "fraction of bars at which the position changes (n_position_changes / "
+                 "bars): how "
                  "often the agent's decision changes",
     "exposure": "fraction of bars in the market (delta != 0)",
     "long_exposure": "fraction of bars long",
@@ -52,6 +67,32 @@ METRICS: dict[str, str] = {
     "avg_holding_bars": "mean length in bars of a run of one non-flat position",
     "n_bars": "bars counted",
 }
+
+
+# Each metric's unit; "pnl" stands for the PnL unit of the result's return reading
+# (backtests.costs.PNL_UNITS), resolved by metric_units.
+_UNITS: dict[str, str] = {
+    "total_pnl": "pnl", "gross_pnl": "pnl", "cost_drag": "pnl",
+    "annual_return": "pnl per year", "sharpe": "ratio (annualised)",
+    "sortino": "ratio (annualised)", "max_drawdown": "pnl", "calmar": "ratio",
+    "compounded_return": "fraction of the starting equity (0.1 = +10 %)",
+    "compounded_max_drawdown": "fraction of the peak equity (0.1 = 10 %)",
+    "n_trades": "round trips", "n_position_changes": "bars", "n_reversals": "bars",
+    "turnover": "units of notional", "flip_rate": "fraction of bars",
+    "exposure": "fraction of bars", "long_exposure": "fraction of bars",
+    "short_exposure": "fraction of bars", "hit_rate": "fraction of in-market bars",
+    "avg_holding_bars": "bars", "n_bars": "bars",
+}
+
+
+def metric_units(returns: str) -> dict[str, str]:
+    """``{metric: unit}`` for every metric of :data:`METRICS`, PnL figures in the unit of
+    the return reading ``returns`` ("log" or "simple"; e.g. "sum of log returns on 1 unit
+    of notional per pair")."""
+    from backtests.costs import PNL_UNITS
+
+    pnl = PNL_UNITS[returns]
+    return {k: _UNITS[k].replace("pnl", pnl) for k in METRICS}
 
 
 def _safe_div(a, b):
@@ -126,7 +167,7 @@ def _position_counts(pos: np.ndarray, ret: np.ndarray, mask: np.ndarray) -> dict
         return np.count_nonzero(a, axis=1)
 
     return {
-        "n_trades": cnt(change),
+        "n_position_changes": cnt(change),
         "n_reversals": cnt(step == 2),
         "turnover": cnt(step == 1) + 2 * cnt(step == 2),
         "in_market": cnt(in_mkt),
@@ -140,10 +181,11 @@ def _position_counts(pos: np.ndarray, ret: np.ndarray, mask: np.ndarray) -> dict
 
 def _position_stats(c: dict) -> dict[str, np.ndarray]:
     return {
-        "n_trades": c["n_trades"],
+        "n_trades": c["runs"],                 # round trips: one per run of a position
+        "n_position_changes": c["n_position_changes"],
         "n_reversals": c["n_reversals"],
         "turnover": c["turnover"].astype(np.float64),
-        "flip_rate": _safe_div(c["n_trades"], c["bars"]),
+        "flip_rate": _safe_div(c["n_position_changes"], c["bars"]),
         "exposure": _safe_div(c["in_market"], c["bars"]),
         "long_exposure": _safe_div(c["long"], c["bars"]),
         "short_exposure": _safe_div(c["short"], c["bars"]),

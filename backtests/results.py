@@ -5,7 +5,10 @@ docs/result-files.md).
 A folder holds
     metrics.json     {"meta": {...}, "overall": {metric: value}, "per_pair": {pair: {...}}}
                      (metric names and meanings: :data:`backtests.metrics.METRICS`;
-                     undefined values are null)
+                     undefined values are null); the meta states the return reading
+                     (``return_reading``: "log" or "simple"), the unit of every PnL
+                     figure (``pnl_unit``: "sum of log returns on 1 unit of notional per
+                     pair") and of every metric (``units``: {metric: unit})
     curves.parquet   long format, one row per (bar, pair): timestamp, pair, position (int8),
                      return, pnl, cost, cum_pnl, equity, and close (C_t, the bar's close,
                      NaN where the pair has no bar) when the result has prices
@@ -26,7 +29,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from backtests.json_safe import json_safe
-from backtests.metrics import compute_metrics
+from backtests.metrics import compute_metrics, metric_units
 from data_pipeline.atomic import atomic_path, write_bytes_atomic
 
 if TYPE_CHECKING:
@@ -34,7 +37,10 @@ if TYPE_CHECKING:
 
     from backtests.engine import BacktestResult
 
-FORMAT_VERSION = 1
+# 2: ``n_trades`` counts round trips and ``n_position_changes`` the bars where the position
+# changes; the meta states ``return_reading``, ``pnl_unit`` and ``units``. (1: ``n_trades``
+# counted position changes; readers rename it, dashboards.result_files.)
+FORMAT_VERSION = 2
 METRICS_FILE = "metrics.json"
 CURVES_FILE = "curves.parquet"
 PORTFOLIO_FILE = "portfolio.parquet"
@@ -94,6 +100,9 @@ def write_result(res: BacktestResult, out_dir: str | Path, meta: dict | None = N
     metrics = metrics if metrics is not None else compute_metrics(res)
     full_meta = {"format_version": FORMAT_VERSION, "commission": res.cost_model.commission,
                  "cost_model": res.cost_model.to_dict(),
+                 "return_reading": res.cost_model.returns,
+                 "pnl_unit": res.cost_model.pnl_unit,
+                 "units": metric_units(res.cost_model.returns),
                  "periods_per_year": res.periods_per_year, "n_bars": res.n_bars,
                  "pairs": list(res.pair_names), **res.meta, **(meta or {})}
     if res.index is not None and res.n_bars:

@@ -93,13 +93,49 @@ def read_result(path: str | Path) -> ResultFolder:
     if not has_result(path):
         raise FileNotFoundError(f"no backtest result at {path} ({METRICS_FILE} missing); "
                                 "write one with `tradelab backtest --out DIR`")
-    metrics = json.loads((path / METRICS_FILE).read_text())
+    metrics = upgrade_metrics(json.loads((path / METRICS_FILE).read_text()))
     trades = None
     if (path / TRADES_FILE).exists():
         trades = _utc_column(_utc_column(pd.read_parquet(path / TRADES_FILE), "entry_time"),
                              "exit_time")
     return ResultFolder(path, metrics, _utc_column(pd.read_parquet(path / CURVES_FILE)),
                         _utc_column(pd.read_parquet(path / PORTFOLIO_FILE)), trades)
+
+
+# What a PnL figure is in, per return reading (repeated from backtests.costs.PNL_UNITS:
+# this package must not import it; tests/test_result_files.py holds them equal).
+PNL_UNITS = {"log": "sum of log returns on 1 unit of notional per pair",
+             "simple": "sum of simple returns on 1 unit of notional per pair"}
+# Result folders from before the meta said: those that predate the key trained and
+# backtested on simple returns.
+LEGACY_RETURNS = "simple"
+
+
+def _upgrade_row(row: dict) -> dict:
+    """One metrics row (``{metric: value}``) in today's names: rows written before round
+    trips were counted held the position changes under ``n_trades``."""
+    if "n_trades" in row and "n_position_changes" not in row:
+        row = dict(row)
+        row["n_position_changes"] = row.pop("n_trades")
+        row["n_trades"] = None                       # round trips: not recorded then
+    return row
+
+
+def upgrade_metrics(doc: dict) -> dict:
+    """A metrics.json document in today's names and with its reading stated: old
+    ``n_trades`` (position changes) renamed :func:`_upgrade_row`, and ``meta`` given
+    ``return_reading`` and ``pnl_unit`` from its cost model where it predates them."""
+    meta = dict(doc.get("meta", {}))
+    reading = meta.get("return_reading") or (meta.get("cost_model") or {}).get(
+        "returns", LEGACY_RETURNS)
+    meta.setdefault("return_reading", reading)
+    meta.setdefault("pnl_unit", PNL_UNITS.get(reading, reading))
+    out = {**doc, "meta": meta}
+    if isinstance(doc.get("overall"), dict):
+        out["overall"] = _upgrade_row(doc["overall"])
+    if isinstance(doc.get("per_pair"), dict):
+        out["per_pair"] = {k: _upgrade_row(v) for k, v in doc["per_pair"].items()}
+    return out
 
 
 def _utc_column(df: pd.DataFrame, column: str = "timestamp") -> pd.DataFrame:
@@ -189,6 +225,9 @@ def finished_runs(root: str | Path) -> list[FinishedRun]:
     out = []
     for done in sorted((Path(root) / RUNS_DIR).glob(f"*/{DONE_FILE}")):
         res = json.loads(done.read_text())["result"]
+        for split in ("train", "test"):
+            if isinstance(res.get(split), dict):
+                res[split] = _upgrade_row(res[split])
         out.append(FinishedRun(float(res["lam"]), int(res["seed"]), done.parent, res))
     return sorted(out, key=lambda r: (r.lam, r.seed))
 

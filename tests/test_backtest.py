@@ -168,7 +168,10 @@ def test_metrics_on_hand_checkable_series():
     mdd = np.max(np.maximum.accumulate(np.maximum(cum, 0)) - cum)
     assert pp["max_drawdown"] == pytest.approx(mdd) and mdd > 0
     assert pp["calmar"] == pytest.approx(pnl.mean() * 100 / mdd)
-    assert pp["n_trades"] == 4 and pp["n_reversals"] == 1
+    # Trades are round trips (long, short, long: 3, as res.trades() rows); the position
+    # changes at 4 bars (in, long -> flat, flat -> short, short -> long).
+    assert pp["n_trades"] == 3 == len(res.trades()) and pp["n_reversals"] == 1
+    assert pp["n_position_changes"] == 4
     assert pp["turnover"] == pytest.approx(1 + 1 + 1 + 2)
     assert pp["cost_drag"] == pytest.approx(5 * c)
     assert pp["gross_pnl"] == pytest.approx(pnl.sum() + 5 * c)
@@ -194,6 +197,7 @@ def test_overall_metrics_pool_pairs_and_flat_is_undefined():
     ov = m["overall"]
     assert ov["total_pnl"] == pytest.approx(sum(v["total_pnl"] for v in m["per_pair"].values()))
     assert ov["n_trades"] == sum(v["n_trades"] for v in m["per_pair"].values())
+    assert ov["n_trades"] == len(res.trades())         # round trips, trades.parquet's rows
     book = res.pnl.sum(axis=1)
     assert ov["sharpe"] == pytest.approx(book.mean() / book.std(ddof=1) * np.sqrt(8760))
     # Per-pair stats skip unavailable bars: pair0 counts 200 bars.

@@ -57,7 +57,8 @@ def _suite(panel, policy, spec, cm=CostModel(commission=C)):
 
 def _eq6(pos, ret, c=C):
     prev = np.vstack([np.zeros((1, pos.shape[1]), pos.dtype), pos[:-1]])
-    return float((pos * ret).sum() - c * np.abs(pos - prev).sum())
+    # Eq. 6 on log returns, the default reading (ret: the panel's simple returns).
+    return float((pos * np.log1p(ret)).sum() - c * np.abs(pos - prev).sum())
 
 
 def test_noise_sigma_zero_is_the_unperturbed_run_and_sigma_flips_by_hand(panel):

@@ -28,7 +28,8 @@ def panels():
 
 
 def _pandas_hold_pnl(shift: int, split: str, period=None) -> float:
-    """Sum over pairs of the returns C_{t+1}/C_t - 1 of complete shifted hourly bars, on bars
+    """Sum over pairs of the log returns log(C_{t+1}/C_t) (the default reading) of complete
+    shifted hourly bars, on bars
     t whose neighbours t-1 and t+1 exist (the panel's availability rule), by open time."""
     from data_pipeline.synthetic import generate_minutes, preset_config
 
@@ -42,7 +43,7 @@ def _pandas_hold_pnl(shift: int, split: str, period=None) -> float:
         gap = bars.index.to_series().diff()
         ok_prev = gap == pd.Timedelta("1h")
         ok_next = gap.shift(-1) == pd.Timedelta("1h")
-        ret = (bars.shift(-1) / bars - 1)[ok_prev & ok_next]
+        ret = np.log(bars.shift(-1) / bars)[ok_prev & ok_next]
         ret = ret[ret.index < split_at] if split == "train" else ret[ret.index >= split_at]
         if period is not None:
             ret = ret[(ret.index >= period[0]) & (ret.index < period[1])]
@@ -86,7 +87,7 @@ def test_flat_is_zero_and_buy_and_hold_is_the_sum_of_shifted_returns(panels):
     costly = sweep(batch, {"hold": buy_and_hold}, CostModel(commission=1e-3))["hold"]
     costly = costly.sum(axis=2)
     n_trades = (got - costly) / 1e-3
-    assert np.all(n_trades >= 4) and np.allclose(n_trades, np.round(n_trades))
+    assert np.all(np.round(n_trades) >= 4) and np.allclose(n_trades, np.round(n_trades))
 
 
 def test_sub_period(panels):

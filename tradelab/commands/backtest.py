@@ -9,15 +9,25 @@ import typer
 from tradelab.commands.checks import finite
 from tradelab.commands.choices import Costs, Returns, Split
 
-# Columns of the printed table (all metrics go to metrics.json).
-_TABLE = (("total_pnl", "PnL", "{:+.4f}"), ("sharpe", "Sharpe", "{:.2f}"),
-          ("sortino", "Sortino", "{:.2f}"), ("max_drawdown", "MaxDD", "{:.4f}"),
-          ("calmar", "Calmar", "{:.2f}"), ("n_trades", "Trades", "{:,.0f}"),
-          ("flip_rate", "Flip/bar", "{:.3f}"), ("exposure", "Expo", "{:.2f}"),
-          ("long_exposure", "Long", "{:.2f}"), ("short_exposure", "Short", "{:.2f}"),
-          ("hit_rate", "Hit", "{:.3f}"), ("avg_holding_bars", "Hold(bars)", "{:.1f}"),
-          ("cost_drag", "Cost", "{:.4f}"), ("compounded_return", "Compounded", "{:+.2%}"))
+# Columns of the printed table (all metrics go to metrics.json, with their units):
+# (metric, header, format); "{r}" in a header is the return reading ("log" or "simple").
+_TABLE = (("total_pnl", "PnL (sum of {r} returns)", "{:+.4f}"),
+          ("sharpe", "Sharpe (ann.)", "{:.2f}"), ("sortino", "Sortino (ann.)", "{:.2f}"),
+          ("max_drawdown", "MaxDD (sum of {r} returns)", "{:.4f}"),
+          ("compounded_max_drawdown", "MaxDD (% of equity)", "{:.2%}"),
+          ("calmar", "Calmar", "{:.2f}"), ("n_trades", "Trades (round trips)", "{:,.0f}"),
+          ("n_position_changes", "Position changes", "{:,.0f}"),
+          ("flip_rate", "Changes/bar", "{:.3f}"), ("exposure", "Expo (share of bars)", "{:.2f}"),
+          ("long_exposure", "Long (share)", "{:.2f}"), ("short_exposure", "Short (share)",
+                                                        "{:.2f}"),
+          ("hit_rate", "Hit (share)", "{:.3f}"), ("avg_holding_bars", "Hold (bars)", "{:.1f}"),
+          ("cost_drag", "Cost (sum of {r} returns)", "{:.4f}"),
+          ("compounded_return", "Compounded (%)", "{:+.2%}"))
 
+
+def table_headers(returns: str) -> list[str]:
+    """The printed table's column headers for the return reading ``returns``."""
+    return [head.format(r=returns) for _, head, _ in _TABLE]
 
 def _console():
     from rich.console import Console
@@ -129,7 +139,7 @@ def backtest_command(
     table = Table(title=f"{label} on {split} ({part.n_bars:,} bars, shift {shift:+d} min"
                   f"{', SYNTHETIC data' if panel.synthetic else ''})")
     table.add_column("pair")
-    for _, head, _ in _TABLE:
+    for head in table_headers(cost_model.returns):
         table.add_column(head, justify="right")
     df = metrics_table(metrics)
     for row_name, row in df.iterrows():
@@ -138,6 +148,9 @@ def backtest_command(
         table.add_row(str(row_name), *cells, style="bold" if row_name == "ALL" else None)
     con = _console()
     con.print(table)
+    con.print(f"PnL, MaxDD and Cost: Eq. 6 PnL, {cost_model.pnl_unit} (additive; "
+              f"return reading: {cost_model.returns}); MaxDD (%) and Compounded: % of the "
+              "compounded equity; Trades: round trips (trades.parquet)")
     con.print(f"total Eq. 6 PnL on {cost_model.returns} returns (sum over pairs): "
               f"[bold]{res.total:+.4f}[/]; results in {out_dir}")
 
