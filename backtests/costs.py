@@ -13,7 +13,8 @@ per unit of notional traded (a flip long -> short trades 2 units and pays 2c).
 
 The paper leaves open what p_{t+1} is. ``CostModel.returns`` picks the reading:
 ``"log"`` (the default everywhere: :data:`DEFAULT_RETURNS`), p_{t+1} = log(C_{t+1}/C_t),
-or ``"simple"``, p_{t+1} = C_{t+1}/C_t - 1 (:meth:`CostModel.eq6_returns`, computed as ``log1p`` of the simple return everywhere, so
+or ``"simple"``, p_{t+1} = C_{t+1}/C_t - 1 (:meth:`CostModel.eq6_returns`, computed as
+``log1p`` of the simple return everywhere, so
 the env and the backtester get the same bits). With log returns, buy-and-hold over bars
 with no gap earns exactly log(last close / first close) per pair, which is what makes the
 paper's "test period selected to lead to a zero profit for buy-and-hold" possible on real

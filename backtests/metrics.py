@@ -12,7 +12,9 @@ rows of :meth:`BacktestResult.trades` and vectorbt's trade records); a bar where
 position changes is a *position change* (a trip in and out of the market is two of them).
 Drawdown is given twice: ``max_drawdown`` in PnL units (of the additive cumulative PnL) and
 ``compounded_max_drawdown`` as a fraction of the compounded equity's peak (what quantstats
-and empyrical call max drawdown). "Overall" treats the P pairs as one book holding one unit per pair: its
+and empyrical call max drawdown).
+
+"Overall" treats the P pairs as one book holding one unit per pair: its
 per-bar PnL is the sum over pairs (so its total is the paper's headline figure), its
 position statistics pool the bars of all pairs.
 

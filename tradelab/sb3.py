@@ -26,7 +26,8 @@ where the env's ``info["episode_start"]`` says.
 Rewards are float64, the env's Eq. 6 PnL per step, unchanged: on log returns unless the
 ``config``'s cost model says ``returns="simple"`` (``config=None`` is ``EnvConfig()``, whose
 reading is :data:`backtests.costs.DEFAULT_RETURNS`, "log", the one ``tradelab train`` and
-``tradelab backtest`` use), so an sb3 agent and a tradelab agent are scored in one unit. The batched info of the last
+``tradelab backtest`` use), so an sb3 agent and a tradelab agent are scored in one unit.
+The batched info of the last
 step (``position``, ``bar``, ``pair``, ``episode_start`` arrays) is kept as
 :attr:`SB3VecEnv.last_info`; ``per_env_info=True`` also copies ``position``/``bar``/
 ``pair`` into each env's info dict (slower at many envs).
