@@ -20,11 +20,32 @@ from data_pipeline.utc import naive_utc
 log = logging.getLogger(__name__)
 
 SPLITS = ("train", "test", "all")
-# Per-pair table: (metric in metrics.json, column name), seed means.
-PAIR_METRICS = (("total_pnl", "PnL"), ("sharpe", "Sharpe"), ("max_drawdown", "max DD"),
-                ("compounded_return", "compounded"), ("n_trades", "trades"),
-                ("flip_rate", "flip rate"), ("hit_rate", "hit rate"),
-                ("exposure", "exposure"), ("cost_drag", "cost"))
+# Per-pair table: (metric in metrics.json, column name), seed means; "{u}" is the PnL unit
+# of the results' return reading ("sum of log returns"), :func:`pnl_columns`.
+PAIR_METRICS = (("total_pnl", "PnL ({u})"), ("sharpe", "Sharpe (ann.)"),
+                ("max_drawdown", "max DD ({u})"),
+                ("compounded_max_drawdown", "max DD (% of equity)"),
+                ("compounded_return", "compounded (%)"), ("n_trades", "trades (round trips)"),
+                ("n_position_changes", "position changes"),
+                ("flip_rate", "changes per bar"), ("hit_rate", "hit rate (share)"),
+                ("exposure", "exposure (share of bars)"), ("cost_drag", "cost ({u})"))
+# The columns holding fractions of the compounded equity, shown as percentages.
+PERCENT_COLUMNS = ("max DD (% of equity)", "compounded (%)")
+
+
+def reading_of(res: ResultFolder) -> str:
+    """The return reading of a result folder ("log" or "simple"; the meta says, folders
+    from before it did read back as their cost model's, :func:`upgrade_metrics`)."""
+    return str(res.meta.get("return_reading", "simple"))
+
+
+def pnl_unit_label(readings) -> str:
+    """The short PnL unit of the table's and the axes' labels: "sum of log returns" for
+    one reading, "sum of returns: log / simple, see the reading column" for mixed ones."""
+    kinds = sorted(set(readings))
+    if len(kinds) == 1:
+        return f"sum of {kinds[0]} returns"
+    return "sum of returns, " + " or ".join(kinds)
 REFERENCE_LABELS = {"buy_and_hold": "buy and hold",
                     "perfect_foresight": "perfect foresight (look-ahead)"}
 
@@ -139,6 +160,8 @@ def per_pair_rows(methods: list[MethodRuns], refs: dict[str, dict[str, ResultFol
     rows = []
     groups = [(m.name, len(m.evals), m.evals) for m in methods]
     groups += [(REFERENCE_LABELS.get(n, n), 1, [by]) for n, by in refs.items()]
+    readings = {reading_of(res) for _, _, evals in groups for e in evals for res in e.values()}
+    unit = pnl_unit_label(readings or {"log"})
     for split in SPLITS:
         for name, n_seeds, evals in groups:
             docs = [e[split].metrics for e in evals if split in e]
@@ -147,7 +170,11 @@ def per_pair_rows(methods: list[MethodRuns], refs: dict[str, dict[str, ResultFol
             pairs = list(docs[0]["per_pair"]) + ["ALL"]
             for pair in pairs:
                 row = {"split": split, "pair": pair, "method": name, "seeds": n_seeds}
+                if len(readings) > 1:
+                    row["return reading"] = "/".join(sorted(
+                        {reading_of(e[split]) for e in evals if split in e}))
                 for key, col in PAIR_METRICS:
+                    col = col.format(u=unit)
                     vals = [(d["overall"] if pair == "ALL" else d["per_pair"].get(pair, {}))
                             .get(key) for d in docs]
                     vals = [v for v in vals if v is not None]

@@ -6,13 +6,16 @@ from __future__ import annotations
 
 import html
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 
 
-def _cell(value, digits: int) -> tuple[str, str, bool]:
-    """(shown text, sort value, is text) of one cell."""
+def _cell(value, digits: int, percent: bool = False) -> tuple[str, str, bool]:
+    """(shown text, sort value, is text) of one cell; ``percent``: a fraction shown as a
+    signed percentage with ``digits`` decimals (0.1 -> +10.00%), sorted by the fraction."""
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return "-", "", False
+    if percent and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return f"{value:+,.{digits}%}", f"{value:.7g}", False
     if isinstance(value, bool):
         return str(value).lower(), str(int(value)), False
     if isinstance(value, int):
@@ -24,9 +27,12 @@ def _cell(value, digits: int) -> tuple[str, str, bool]:
 
 
 def sortable_table(rows: Sequence[dict], digits: dict[str, int] | None = None,
-                   table_id: str = "") -> str:
+                   table_id: str = "", percent: Collection[str] = ()) -> str:
     """HTML of ``rows`` (dicts with the same keys, in column order). Floats are shown with
-    ``digits[column]`` decimals (default 3), None/NaN as '-'; text columns left-aligned."""
+    ``digits[column]`` decimals (default 3), None/NaN as '-'; text columns left-aligned;
+    the columns in ``percent`` hold fractions shown as percentages (0.1 -> +10.00%). The
+    table is never put in a fixed-height box: every row is on the page (and in a print or
+    a screenshot of it)."""
     if not rows:
         return '<p class="note">no rows</p>'
     keys = list(rows[0])
@@ -38,7 +44,8 @@ def sortable_table(rows: Sequence[dict], digits: dict[str, int] | None = None,
     for r in rows:
         cells = []
         for k in keys:
-            shown, v, is_text = _cell(r.get(k), digits.get(k, 3))
+            shown, v, is_text = _cell(r.get(k), digits.get(k, 2 if k in percent else 3),
+                                      k in percent)
             cls = ' class="text"' if is_text else ""
             cells.append(f'<td{cls} data-v="{html.escape(v, quote=True)}">'
                          f"{html.escape(shown)}</td>")

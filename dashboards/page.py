@@ -142,7 +142,7 @@ table.sortable th {{ cursor: pointer; background: #f3f3f3; position: sticky; top
 table.sortable th.asc::after {{ content: " \\25B2"; }}
 table.sortable th.desc::after {{ content: " \\25BC"; }}
 table.sortable td.text, table.sortable th.text {{ text-align: left; }}
-.tablewrap {{ max-height: 520px; overflow-y: auto; display: inline-block; }}
+.tablewrap {{ display: inline-block; max-width: 100%; overflow-x: auto; }}
 </style></head>
 <body>
 <h1>{title}</h1>

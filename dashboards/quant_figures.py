@@ -69,15 +69,24 @@ def _split_line(fig: go.Figure, split_ms: float | None, rows: Sequence[int]) -> 
                        xanchor="center", yanchor="bottom", font={"size": 11})
 
 
+def price_unit(pairs: Sequence[str]) -> str:
+    """The price axis' unit: the pairs' quote currency ("USDT" for BTC/USDT), or "quote
+    currency" when they differ."""
+    quotes = {p.split("/")[-1] for p in pairs if "/" in p}
+    return quotes.pop() if len(quotes) == 1 else "quote currency"
+
+
 def pnl_drawdown_figure(curves: dict, references: dict, pairs: Sequence[str],
-                        split_ms: float | None, max_points: int = 1500) -> go.Figure:
+                        split_ms: float | None, max_points: int = 1500,
+                        unit: str = "sum of log returns") -> go.Figure:
     """Cumulative PnL (top) and drawdown (bottom), train then test (each from 0).
 
     ``curves[method] = {"color", "splits": {split: {"t": (T,) datetime64, "mean": (T, P)
     seed-mean cumulative PnL per pair, "sum_std": (T,) std across seeds of the pair-summed
     curve or None}}}``; ``references[name] = {split: {"t": (T,), "cum": (T,) summed
     cumulative PnL}}`` (names of :data:`REFERENCE_STYLE`). Per-pair curves are in the
-    legend (click to show); perfect foresight starts hidden (it dwarfs the rest)."""
+    legend (click to show); perfect foresight starts hidden (it dwarfs the rest). ``unit``:
+    the PnL unit of the axes (the results' return reading, "sum of log returns")."""
     fig = make_subplots(rows=2, cols=1, shared_xaxes=True, row_heights=[0.68, 0.32],
                         vertical_spacing=0.05)
     pair_points = max(2, max_points // 2)
@@ -124,8 +133,8 @@ def pnl_drawdown_figure(curves: dict, references: dict, pairs: Sequence[str],
     _layout(fig, 640)
     fig.update_xaxes(type="date")
     fig.update_xaxes(title_text="bar open time (UTC)", row=2, col=1)
-    fig.update_yaxes(title_text="cumulative PnL (Eq. 6, sum over pairs)", row=1, col=1)
-    fig.update_yaxes(title_text="drawdown", row=2, col=1)
+    fig.update_yaxes(title_text=f"cumulative Eq. 6 PnL, all pairs ({unit})", row=1, col=1)
+    fig.update_yaxes(title_text=f"drawdown ({unit})", row=2, col=1)
     _split_line(fig, split_ms, rows=(1, 2))
     return fig
 
@@ -158,7 +167,8 @@ def _pair_menu(fig: go.Figure, owner: list[int], pairs: Sequence[str], what: str
 
 def positions_heat_figure(t, close: np.ndarray, pairs: Sequence[str], strips: list[dict],
                           split_ms: float | None, max_points: int = 1500,
-                          buckets: int = HEAT_BUCKETS) -> go.Figure:
+                          buckets: int = HEAT_BUCKETS, price_label: str | None = None
+                          ) -> go.Figure:
     """Price (top) and one heat strip per seed (bottom) for the pair chosen in a dropdown.
 
     ``t`` (T,) bar times; ``close`` (T, P); ``strips``: ``[{"label": "PPO-LSTM seed 0",
@@ -200,7 +210,7 @@ def positions_heat_figure(t, close: np.ndarray, pairs: Sequence[str], strips: li
     _layout(fig, 380 + 24 * n, hovermode="closest",
             margin={"l": left, "r": 20, "t": 40, "b": 40})
     fig.update_xaxes(type="date")
-    fig.update_yaxes(title_text="close", row=1, col=1)
+    fig.update_yaxes(title_text=price_label or f"close ({price_unit(pairs)})", row=1, col=1)
     fig.update_yaxes(autorange="reversed", row=2, col=1)
     _split_line(fig, split_ms, rows=(1, 2))
     return fig
@@ -230,19 +240,86 @@ def candles(close: np.ndarray, size: int) -> dict[str, np.ndarray]:
             "close": close[last]}
 
 
+# Above this many round trips of one method on one pair in the window, its trades are
+# drawn as a band shaded by the position held (green long, red short) instead of markers:
+# a policy that trades on every bar would otherwise draw one unreadable chain of markers.
+MARKER_TRADES = 40
+
+
+def held_positions(x_ms: np.ndarray, trades) -> np.ndarray:
+    """(T,) int8 position held at each bar of the window ``x_ms`` (epoch ms of the bars'
+    open times) by round trips ``trades`` (entry_time / exit_time / side): +1 long, -1
+    short, 0 flat; a trip holds from its entry bar up to (not including) its exit bar."""
+    pos = np.zeros(len(x_ms), np.int8)
+    if not len(trades):
+        return pos
+    a = np.searchsorted(x_ms, epoch_ms(trades["entry_time"]))
+    b = np.searchsorted(x_ms, epoch_ms(trades["exit_time"]))
+    side = np.where(trades["side"].to_numpy() == "long", 1, -1).astype(np.int8)
+    for lo, hi, d in zip(a, b, side, strict=True):   # trips in the window (<= its bars)
+        pos[lo:hi] = d
+    return pos
+
+
+def _trade_traces(fig: go.Figure, x: np.ndarray, step: float, tr, spec: dict, method: str,
+                  visible: bool, first: bool) -> int:
+    """The traces of one method's trips on one pair; returns how many were added.
+    Markers (entries, exits, and an open marker at the last bar for a trip still held
+    at the end: it was never exited) up to :data:`MARKER_TRADES` trips, a position band
+    above it."""
+    lo, hi = (float(x[0]), float(x[-1])) if len(x) else (0.0, 0.0)
+    label, color = spec["label"], spec["color"]
+    if len(tr) > MARKER_TRADES:
+        pos = held_positions(x, tr)
+        fig.add_trace(go.Bar(
+            x=x, y=np.abs(pos).astype(np.float32), width=step, yaxis="y2",
+            marker={"color": np.where(pos > 0, "#2ca02c", "#d62728").tolist(),
+                    "line": {"width": 0}}, opacity=0.22,
+            customdata=np.where(pos > 0, "long", np.where(pos < 0, "short", "flat")),
+            hovertemplate="%{x}<br>%{customdata}<extra>" + label + "</extra>",
+            name=f"{label}: position held (band; {len(tr)} trips, too many for markers)",
+            legendgroup=f"{method}/band", showlegend=first, visible=visible))
+        return 1
+    is_open = tr["is_open"].to_numpy(bool) if "is_open" in tr else np.zeros(len(tr), bool)
+    n = 0
+    for kind, when, price, symbol, fill in (
+            ("long entry", "entry_time", "entry_price", "triangle-up", "#2ca02c"),
+            ("short entry", "entry_time", "entry_price", "triangle-down", "#d62728"),
+            ("exit", "exit_time", "exit_price", "x-thin", None),
+            ("still open at the end", "exit_time", "exit_price", "circle-open", None)):
+        if kind == "exit":
+            sel = tr[~is_open]
+        elif kind.startswith("still open"):
+            sel = tr[is_open]
+        else:
+            sel = tr[tr["side"] == kind.split()[0]]
+        mx = epoch_ms(sel[when]) if len(sel) else np.zeros(0)
+        if kind.startswith("still open"):
+            mx = np.minimum(mx, hi)       # valued at the last close: drawn at the last bar
+        keep = (mx >= lo) & (mx <= hi)
+        fig.add_trace(go.Scatter(
+            x=mx[keep], y=_f32(sel[price].to_numpy()[keep]), mode="markers",
+            name=f"{label}: {kind}", legendgroup=f"{method}/{kind}",
+            showlegend=first, visible=visible,
+            marker={"symbol": symbol, "size": 9 if "entry" in kind else 8,
+                    "color": fill or color, "line": {"color": color, "width": 1.5}}))
+        n += 1
+    return n
+
+
 def trades_window_figure(t, close: np.ndarray, pairs: Sequence[str], markers: dict,
                          candle_bars: int | None = None) -> go.Figure:
     """A window of bars for the pair chosen in a dropdown: candlesticks of ``candle_bars``
-    bars (default :func:`candle_size`) built from the closes, the close line, and trade
-    markers. ``t`` (T,), ``close`` (T, P) for the window; ``markers[method] = {"color",
-    "label", "trades": DataFrame}`` with columns pair, side, entry_time, exit_time,
-    entry_price, exit_price (trips overlapping the window; marks outside it are dropped).
-    Click a legend entry to hide the candles or the line."""
+    bars (default :func:`candle_size`) built from the closes, the close line, and the
+    trades (:func:`_trade_traces`: markers, or a position band for a method with more than
+    :data:`MARKER_TRADES` trips on the pair). ``t`` (T,), ``close`` (T, P) for the window;
+    ``markers[method] = {"color", "label", "trades": DataFrame}`` with columns pair, side,
+    entry_time, exit_time, entry_price, exit_price, is_open (trips overlapping the window;
+    marks outside it are dropped). Click a legend entry to hide the candles or the line."""
     fig = go.Figure()
     x = epoch_ms(t)
     step = float(x[1] - x[0]) if len(x) > 1 else HOUR_MS
     k = candle_bars or candle_size(len(x))
-    lo, hi = (float(x[0]), float(x[-1])) if len(x) else (0.0, 0.0)
     owner: list[int] = []
     for pi, pair in enumerate(pairs):
         c = candles(close[:, pi], k)
@@ -259,29 +336,15 @@ def trades_window_figure(t, close: np.ndarray, pairs: Sequence[str], markers: di
         owner.append(pi)
         for method, spec in markers.items():
             trades = spec["trades"]
-            tr = trades[trades["pair"] == pair]
-            for kind, when, price, symbol, fill in (
-                    ("long entry", "entry_time", "entry_price", "triangle-up", "#2ca02c"),
-                    ("short entry", "entry_time", "entry_price", "triangle-down", "#d62728"),
-                    ("exit", "exit_time", "exit_price", "x-thin", None)):
-                sel = tr if kind == "exit" else tr[tr["side"] == kind.split()[0]]
-                if kind == "exit":
-                    sel = sel[~sel["is_open"]] if "is_open" in sel else sel
-                mx = epoch_ms(sel[when]) if len(sel) else np.zeros(0)
-                keep = (mx >= lo) & (mx <= hi)
-                fig.add_trace(go.Scatter(
-                    x=mx[keep], y=_f32(sel[price].to_numpy()[keep]), mode="markers",
-                    name=f"{spec['label']}: {kind}", legendgroup=f"{method}/{kind}",
-                    showlegend=pi == 0, visible=pi == 0,
-                    marker={"symbol": symbol, "size": 9 if kind != "exit" else 8,
-                            "color": fill or spec["color"],
-                            "line": {"color": spec["color"], "width": 1.5}}))
-                owner.append(pi)
+            added = _trade_traces(fig, x, step, trades[trades["pair"] == pair], spec, method,
+                                  pi == 0, pi == 0)
+            owner += [pi] * added
     _pair_menu(fig, owner, pairs, "trades in the window")
     _layout(fig, 540, hovermode="closest", xaxis={"type": "date", "rangeslider":
                                                   {"visible": False},
                                                   "title": "bar open time (UTC)"},
-            yaxis={"title": "price"}, legend={"orientation": "h", "y": -0.2,
-                                              "yanchor": "top"},
+            yaxis={"title": f"price ({price_unit(pairs)})"},
+            yaxis2={"overlaying": "y", "range": [0, 1], "visible": False, "fixedrange": True},
+            bargap=0, legend={"orientation": "h", "y": -0.2, "yanchor": "top"},
             margin={"l": 60, "r": 20, "t": 40, "b": 80})
     return fig

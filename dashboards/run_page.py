@@ -40,7 +40,8 @@ from dashboards.figures import (
     stability_figure,
     training_figure,
 )
-from dashboards.page import Section, table_figure, write_page
+from dashboards.html_table import sortable_table
+from dashboards.page import Section, write_page
 from dashboards.quant_sections import quant_sections
 from dashboards.result_files import (
     FinishedRun,
@@ -137,8 +138,8 @@ def _table_rows(table: dict) -> list[dict]:
         rows.append({"method": m["method"], "seeds": str(len(m["seeds"])),
                      "train PnL": _fmt(m["train_pnl"]), "test PnL": _fmt(m["test_pnl"]),
                      "test Sharpe": _fmt(t["sharpe"], 2),
-                     "test max drawdown": _fmt(t["max_drawdown"]),
-                     "test trades": _fmt(t["n_trades"], 0),
+                     "test max drawdown (PnL)": _fmt(t["max_drawdown"]),
+                     "test trades (round trips)": _fmt(t["n_trades"], 0),
                      "test flip rate": _fmt(t["flip_rate"], 4),
                      "test long/short/flat %": _shares(t),
                      "actor |z|": _fmt(d.get("z_abs")), "entropy": _fmt(d.get("entropy")),
@@ -150,8 +151,8 @@ def _table_rows(table: dict) -> list[dict]:
                      "train PnL": _fmt({"mean": r["train"].get("total_pnl")}),
                      "test PnL": _fmt({"mean": t.get("total_pnl")}),
                      "test Sharpe": _fmt({"mean": t.get("sharpe")}, 2),
-                     "test max drawdown": _fmt({"mean": t.get("max_drawdown")}),
-                     "test trades": _fmt({"mean": t.get("n_trades")}, 0),
+                     "test max drawdown (PnL)": _fmt({"mean": t.get("max_drawdown")}),
+                     "test trades (round trips)": _fmt({"mean": t.get("n_trades")}, 0),
                      "test flip rate": _fmt({"mean": t.get("flip_rate")}, 4),
                      "test long/short/flat %": _shares(t), "actor |z|": "-",
                      "entropy": "-", "penalty/loss": "-", "penalty/actor loss": "-"})
@@ -229,7 +230,8 @@ def experiment_sections(root: Path, max_points: int = MAX_POINTS, window: tuple 
             "Stability across shifts", stability_figure(summary, colors),
             "How much each seed's PnL varies over the shifts (lower is more robust)."))
         sections.append(Section("Shift stability table",
-                                table_figure(_stability_rows(summary))))
+                                html=sortable_table(_stability_rows(summary),
+                                                    table_id="shift-stability")))
     sections += robustness_sections(root, colors)  # robustness/, if the suite ran
     training = _training(runs)
     if training:
@@ -238,8 +240,13 @@ def experiment_sections(root: Path, max_points: int = MAX_POINTS, window: tuple 
                                 "skips the contractive term where lambda = 0).")))
     table = read_table_one(root)
     if table is not None:
-        sections.append(Section("Table I: PnL across seeds", table_figure(_table_rows(table)),
-                                _comparison_note(table) + " " + table.get("units", "")))
+        # An HTML table, not a Plotly one: Plotly's has a fixed height and scrolls inside
+        # it, so a printed or captured page would hide the last rows (the references).
+        sections.append(Section("Table I: PnL across seeds",
+                                note=_comparison_note(table) + " " + table.get("units", "")
+                                + " PnL columns: mean ± std across seeds in those units; "
+                                "trades: round trips.",
+                                html=sortable_table(_table_rows(table), table_id="table-one")))
     return sections, f"tradelab experiment: {root.name}", synthetic
 
 
@@ -292,8 +299,8 @@ def cartpole_sections(root: Path) -> tuple[list[Section], str]:
     if table is not None:
         keep = ("env", "protocol", "method", "lam", "noise", "eval_env", "seeds", "mean",
                 "std", "final_475", "reached", "time_to_475_s", "paper_mean", "paper_std")
-        sections.append(Section("Table II", table_figure(
-            [{k: r.get(k) for k in keep} for r in table])))
+        sections.append(Section("Table II", html=sortable_table(
+            [{k: r.get(k) for k in keep} for r in table], table_id="table-two")))
     return sections, f"tradelab CartPole: {root.name}"
 
 
