@@ -38,7 +38,7 @@ def _digits(unit: str) -> dict[str, int]:
     """Decimals of the per-pair table's columns (percentages: 2)."""
     return {f"PnL ({unit})": 4, "Sharpe (ann.)": 2, f"max DD ({unit})": 4,
             "changes per bar": 4, "hit rate (share)": 3, "exposure (share of bars)": 3,
-            f"cost ({unit})": 4}
+            f"cost ({unit})": 4, "trades (round trips)": 0, "position changes": 0}
 
 
 def quant_sections(methods: list[MethodRuns], refs: dict[str, dict[str, ResultFolder]],

@@ -16,6 +16,7 @@ import pandas as pd
 import pytest
 
 from dashboards.browser import dump_dom
+from dashboards.quant_figures import MARKER_TRADES
 from dashboards.result_files import read_result
 from data_pipeline.panel import panel_path
 from data_pipeline.synthetic import synthetic_panel
@@ -108,17 +109,22 @@ def test_backtest_folder_page_draws_the_result_files(cli, backtest_folder):
     pad = np.r_[pos, np.full(-len(pos) % size, np.nan)].reshape(-1, size)
     np.testing.assert_array_equal(z[0], np.round(100 * np.nanmean(pad, axis=1)))
     assert z.dtype == np.int8 and strip["y"] == ["random · seed 3"]
-    # Trade markers: the long entries of the first pair inside the window, from
-    # trades.parquet, at their entry prices.
+    # The random baseline trades on most bars: more than MARKER_TRADES trips of the first
+    # pair in the window, so they are drawn as a band shaded by the position held, which
+    # is the result file's position on each bar of the window (trades.parquet's trips).
     tr = res.trades
     lo, hi = pd.Timestamp("2021-02-20", tz="UTC"), pd.Timestamp("2021-02-23 23:00", tz="UTC")
-    want = tr[(tr["pair"] == pairs[0]) & (tr["side"] == "long") & (tr["entry_time"] >= lo)
-              & (tr["entry_time"] <= hi)]
-    assert len(want) > 5
-    marks = _trace(trades["fig"], "random seed 3: long entry")
-    np.testing.assert_array_equal(_arr(marks["x"]), want["entry_time"].astype(
-        "datetime64[ms, UTC]").astype("int64").to_numpy().astype(float))
-    np.testing.assert_array_equal(_arr(marks["y"]), want["entry_price"].to_numpy(np.float32))
+    mine = tr[(tr["pair"] == pairs[0]) & (tr["exit_time"] >= lo) & (tr["entry_time"] <= hi)]
+    assert len(mine) > MARKER_TRADES
+    band = next(t for t in trades["fig"]["data"] if t.get("name", "").startswith(
+        "random seed 3: position held (band"))
+    assert not any(t.get("name") == "random seed 3: long entry" for t in trades["fig"]["data"])
+    held = res.wide("position")[pairs[0]]
+    held = held[(held.index >= lo) & (held.index <= hi)].to_numpy()
+    assert len(held) == 96
+    np.testing.assert_array_equal(_arr(band["y"]), np.abs(held).astype(np.float32))
+    colors = np.asarray(band["marker"]["color"])
+    assert (colors[held > 0] == "#2ca02c").all() and (colors[held < 0] == "#d62728").all()
     candles = next(t for t in trades["fig"]["data"] if t["type"] == "candlestick")
     assert len(_arr(candles["open"])) == 96 and candles["name"].startswith("1h candles")
     # The per-pair table: one row per (split, method, pair or ALL), values from metrics.json.
@@ -180,3 +186,60 @@ def test_bad_windows_exit_2(cli, backtest_folder):
     assert r.exit_code == 2 and "window" in r.stderr and "0 bar(s)" in r.stderr
     r = cli("dashboard", backtest_folder, "--window", "last week")
     assert r.exit_code == 2 and "--window 'last week'" in r.stderr
+
+
+def test_the_table_and_axes_state_their_units(backtest_folder, tmp_path):
+    """Headers say the unit (PnL in log-return sums, compounded and equity drawdown in %,
+    trades as round trips); the compounded return is shown as the CLI prints it (+x.xx%);
+    every axis of the first figures has its unit."""
+    from dashboards.run_page import build_dashboard
+
+    html = build_dashboard(backtest_folder, tmp_path / "units.html").read_text()
+    res = read_result(backtest_folder)
+    body = html[html.index('id="pair-metrics"'):]
+    heads = re.findall(r"<th[^>]*>([^<]*)</th>", body[:body.index("</thead>")])
+    for want in ("PnL (sum of log returns)", "max DD (sum of log returns)",
+                 "max DD (% of equity)", "compounded (%)", "trades (round trips)",
+                 "position changes", "cost (sum of log returns)"):
+        assert want in heads, heads
+    rows = re.findall(r"<tr>(.*?)</tr>", body[body.index("<tbody>"):body.index("</tbody>")])
+    all_row = next(r for r in rows if 'data-v="ALL"' in r and 'data-v="random"' in r)
+    cells = re.findall(r"<td[^>]*>([^<]*)</td>", all_row)
+    shown = dict(zip(heads, cells, strict=True))
+    ov = res.metrics["overall"]
+    assert shown["compounded (%)"] == f"{ov['compounded_return']:+,.2%}"
+    assert shown["max DD (% of equity)"] == f"{ov['compounded_max_drawdown']:+,.2%}"
+    assert int(shown["trades (round trips)"].replace(",", "")) == len(res.trades)
+    figs = _figs(html)
+    pnl, heat, trades = figs[0]["fig"]["layout"], figs[1]["fig"]["layout"], figs[2]["fig"][
+        "layout"]
+    assert pnl["yaxis"]["title"]["text"].endswith("(sum of log returns)")
+    assert pnl["yaxis2"]["title"]["text"] == "drawdown (sum of log returns)"
+    assert pnl["xaxis2"]["title"]["text"] == "bar open time (UTC)"
+    assert heat["yaxis"]["title"]["text"] in ("close (USDT)", "price index (1 at the first bar)")
+    assert trades["yaxis"]["title"]["text"] == "price (USDT)"
+    assert trades["xaxis"]["title"]["text"] == "bar open time (UTC)"
+    # No fixed-height scroll box: every row of the tables is on the page.
+    style = html[html.index("<style>\nbody"):html.index("</style></head>")]
+    assert ".tablewrap" in style and "max-height" not in style
+
+
+def test_few_trades_are_markers_and_an_open_trip_is_drawn_open():
+    from dashboards.quant_figures import trades_window_figure
+
+    t = np.datetime64("2021-03-01T00:00", "ns") + np.arange(10) * np.timedelta64(1, "h")
+    close = np.linspace(100, 109, 10)[:, None]
+    ts = pd.DatetimeIndex(t).tz_localize("UTC")
+    end = ts[-1] + pd.Timedelta("1h")                       # an open trip's exit_time
+    trips = pd.DataFrame({
+        "pair": ["X/USDT"] * 2, "side": ["long", "short"],
+        "entry_time": [ts[1], ts[6]], "exit_time": [ts[4], end],
+        "entry_price": [101.0, 106.0], "exit_price": [104.0, 109.0], "is_open": [False, True]})
+    fig = trades_window_figure(t, close, ["X/USDT"],
+                               {"m": {"color": "#123456", "label": "m", "trades": trips}})
+    by = {tr.name: tr for tr in fig.data}
+    assert list(by["m: exit"].x) == [float(ts[4].value // 10**6)]     # the closed trip only
+    opened = by["m: still open at the end"]
+    assert list(opened.x) == [float(ts[-1].value // 10**6)]           # at the last bar
+    assert opened.marker.symbol == "circle-open"
+    assert not any(n.startswith("m: position held") for n in by)

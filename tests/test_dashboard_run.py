@@ -43,7 +43,8 @@ def test_experiment_dashboard_renders_in_chromium(experiment):
     assert "SYNTHETIC data" in html
     figs = _figure_json(html)
     titles = re.findall(r"<h2>([^<]+)</h2>", html)
-    assert len(figs) == 8 and len(titles) == 9      # + the per-pair table (HTML, no figure)
+    # + the per-pair table, the shift stability table and Table I (HTML tables, no figure)
+    assert len(figs) == 6 and len(titles) == 9
     assert titles[:3] == ["PnL and drawdown", "Metrics per pair", "Price and positions"]
     assert titles[3].startswith("Trades, ")
     assert "Temporal-shift robustness (Fig. 1)" in titles and "Training curves" in titles
@@ -52,12 +53,17 @@ def test_experiment_dashboard_renders_in_chromium(experiment):
     assert [b["label"] for b in menu] == ["BTC/USDT", "ETH/USDT", "XRP/USDT", "ADA/USDT"]
     table = json.loads((experiment / "table1.json").read_text())
     m = table["methods"][1]["test_pnl"]
-    assert f"{m['mean']:.3f} ± {m['std']:.3f}" in json.dumps(figs[-1], ensure_ascii=False)
+    one = html[html.index('id="table-one"'):]
+    one = one[:one.index("</table>")]
+    assert f"{m['mean']:.3f} ± {m['std']:.3f}" in one
+    # Every row of Table I is on the page (no fixed-height box hides the references).
+    n_rows = len(table["methods"]) + len(table.get("references", []))
+    assert one.count("<tr>") == n_rows + 1 and n_rows > len(table["methods"])
     check = check_page(page)
     assert check.ok, check
-    assert check.figures == 8
+    assert check.figures == 6
     dom = dump_dom(page)
-    assert dom.count('data-title="Download plot as a PNG"') == 8  # modebars are drawn...
+    assert dom.count('data-title="Download plot as a PNG"') == 6  # modebars are drawn...
     assert 'data-title="Share chart' not in dom  # ...without the upload-to-Cloud button
     png = screenshot(page, experiment / SCREENSHOT_NAME, height=3600)
     assert png.parent == experiment and png.stat().st_size > 50_000
@@ -117,7 +123,8 @@ def test_cartpole_dashboard(tmp_path):
     html = page.read_text()
     assert "Fig. 2" in html and "(b) noisy observations" in html
     check = check_page(page)
-    assert check.ok and check.figures == 2, check
+    assert check.ok and check.figures == 1, check          # Table II is an HTML table
+    assert 'id="table-two"' in html
 
 
 def test_uniform_envelope_keeps_extremes_and_time():
