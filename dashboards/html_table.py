@@ -9,13 +9,16 @@ import math
 from collections.abc import Collection, Sequence
 
 
-def _cell(value, digits: int, percent: bool = False) -> tuple[str, str, bool]:
+def _cell(value, digits: int, percent: bool = False, signed: bool = False
+          ) -> tuple[str, str, bool]:
     """(shown text, sort value, is text) of one cell; ``percent``: a fraction shown as a
-    signed percentage with ``digits`` decimals (0.1 -> +10.00%), sorted by the fraction."""
+    percentage with ``digits`` decimals (0.1 -> 10.00%, ``signed``: +10.00%, the CLI's
+    format of a return), sorted by the fraction."""
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return "-", "", False
     if percent and isinstance(value, (int, float)) and not isinstance(value, bool):
-        return f"{value:+,.{digits}%}", f"{value:.7g}", False
+        return (f"{value:+,.{digits}%}" if signed else f"{value:,.{digits}%}"), \
+            f"{value:.7g}", False
     if isinstance(value, bool):
         return str(value).lower(), str(int(value)), False
     if isinstance(value, int):
@@ -27,10 +30,12 @@ def _cell(value, digits: int, percent: bool = False) -> tuple[str, str, bool]:
 
 
 def sortable_table(rows: Sequence[dict], digits: dict[str, int] | None = None,
-                   table_id: str = "", percent: Collection[str] = ()) -> str:
+                   table_id: str = "", percent: Collection[str] = (),
+                   signed: Collection[str] = ()) -> str:
     """HTML of ``rows`` (dicts with the same keys, in column order). Floats are shown with
     ``digits[column]`` decimals (default 3), None/NaN as '-'; text columns left-aligned;
-    the columns in ``percent`` hold fractions shown as percentages (0.1 -> +10.00%). The
+    the columns in ``percent`` hold fractions shown as percentages (0.1 -> 10.00%; those
+    also in ``signed`` with a sign, +10.00%). The
     table is never put in a fixed-height box: every row is on the page (and in a print or
     a screenshot of it)."""
     if not rows:
@@ -45,7 +50,7 @@ def sortable_table(rows: Sequence[dict], digits: dict[str, int] | None = None,
         cells = []
         for k in keys:
             shown, v, is_text = _cell(r.get(k), digits.get(k, 2 if k in percent else 3),
-                                      k in percent)
+                                      k in percent, k in signed)
             cls = ' class="text"' if is_text else ""
             cells.append(f'<td{cls} data-v="{html.escape(v, quote=True)}">'
                          f"{html.escape(shown)}</td>")

@@ -138,7 +138,8 @@ h1 {{ font-size: 1.5em; }} h2 {{ font-size: 1.15em; margin-top: 2em; }}
 table.sortable {{ border-collapse: collapse; font-size: 0.85em; }}
 table.sortable th, table.sortable td {{ padding: 3px 8px; border-bottom: 1px solid #ddd;
   text-align: right; white-space: nowrap; }}
-table.sortable th {{ cursor: pointer; background: #f3f3f3; position: sticky; top: 0; }}
+table.sortable th {{ cursor: pointer; background: #f3f3f3; position: sticky; top: 0;
+  white-space: normal; max-width: 9em; vertical-align: bottom; }}
 table.sortable th.asc::after {{ content: " \\25B2"; }}
 table.sortable th.desc::after {{ content: " \\25BC"; }}
 table.sortable td.text, table.sortable th.text {{ text-align: left; }}

@@ -78,7 +78,8 @@ def quant_sections(methods: list[MethodRuns], refs: dict[str, dict[str, ResultFo
         f"and cost: Eq. 6 PnL, {unit} on 1 unit of notional per pair; max DD (% of "
         "equity) and compounded (%): of the compounded, reinvested equity; trades: round "
         "trips (trades.parquet's rows); position changes: bars where the position changes.",
-        html=sortable_table(rows, _digits(unit), "pair-metrics", PERCENT_COLUMNS)))
+        html=sortable_table(rows, _digits(unit), "pair-metrics", PERCENT_COLUMNS,
+                            signed=("compounded (%)",))))
     close, real = close_prices(market, methods, pairs, t, splits)
     strips = position_strips(methods, pairs, t, splits)
     price = (f"close ({price_unit(pairs)})" if real

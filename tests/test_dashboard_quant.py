@@ -208,7 +208,7 @@ def test_the_table_and_axes_state_their_units(backtest_folder, tmp_path):
     shown = dict(zip(heads, cells, strict=True))
     ov = res.metrics["overall"]
     assert shown["compounded (%)"] == f"{ov['compounded_return']:+,.2%}"
-    assert shown["max DD (% of equity)"] == f"{ov['compounded_max_drawdown']:+,.2%}"
+    assert shown["max DD (% of equity)"] == f"{ov['compounded_max_drawdown']:,.2%}"
     assert int(shown["trades (round trips)"].replace(",", "")) == len(res.trades)
     figs = _figs(html)
     pnl, heat, trades = figs[0]["fig"]["layout"], figs[1]["fig"]["layout"], figs[2]["fig"][

@@ -9,21 +9,18 @@ import typer
 from tradelab.commands.checks import finite
 from tradelab.commands.choices import Costs, Returns, Split
 
-# Columns of the printed table (all metrics go to metrics.json, with their units):
+# Columns of the printed table (every metric goes to metrics.json, with its unit):
 # (metric, header, format); "{r}" in a header is the return reading ("log" or "simple").
-_TABLE = (("total_pnl", "PnL (sum of {r} returns)", "{:+.4f}"),
+_TABLE = (("total_pnl", "PnL (sum {r} ret.)", "{:+.4f}"),
           ("sharpe", "Sharpe (ann.)", "{:.2f}"), ("sortino", "Sortino (ann.)", "{:.2f}"),
-          ("max_drawdown", "MaxDD (sum of {r} returns)", "{:.4f}"),
-          ("compounded_max_drawdown", "MaxDD (% of equity)", "{:.2%}"),
+          ("max_drawdown", "MaxDD (sum {r} ret.)", "{:.4f}"),
+          ("compounded_max_drawdown", "MaxDD (% equity)", "{:.2%}"),
           ("calmar", "Calmar", "{:.2f}"), ("n_trades", "Trades (round trips)", "{:,.0f}"),
           ("n_position_changes", "Position changes", "{:,.0f}"),
-          ("flip_rate", "Changes/bar", "{:.3f}"), ("exposure", "Expo (share of bars)", "{:.2f}"),
-          ("long_exposure", "Long (share)", "{:.2f}"), ("short_exposure", "Short (share)",
-                                                        "{:.2f}"),
-          ("hit_rate", "Hit (share)", "{:.3f}"), ("avg_holding_bars", "Hold (bars)", "{:.1f}"),
-          ("cost_drag", "Cost (sum of {r} returns)", "{:.4f}"),
+          ("exposure", "Expo (share of bars)", "{:.2f}"), ("hit_rate", "Hit (share)", "{:.3f}"),
+          ("avg_holding_bars", "Hold (bars)", "{:.1f}"),
+          ("cost_drag", "Cost (sum {r} ret.)", "{:.4f}"),
           ("compounded_return", "Compounded (%)", "{:+.2%}"))
-
 
 def table_headers(returns: str) -> list[str]:
     """The printed table's column headers for the return reading ``returns``."""
@@ -140,7 +137,7 @@ def backtest_command(
                   f"{', SYNTHETIC data' if panel.synthetic else ''})")
     table.add_column("pair")
     for head in table_headers(cost_model.returns):
-        table.add_column(head, justify="right")
+        table.add_column(head, justify="right", overflow="fold")
     df = metrics_table(metrics)
     for row_name, row in df.iterrows():
         vals = [None if v != v else v for v in (row[k] for k, _, _ in _TABLE)]  # NaN -> -
