@@ -99,7 +99,7 @@ def table_one(summaries: list[dict], references: dict | None = None,
                          "test": {m: r.get("test", {}).get(m) for m in TABLE_METRICS}})
     on = f" on {returns} returns" if returns else ""
     return {"methods": methods, "comparisons": comparisons, "references": refs,
-            "returns": returns,
+            "returns": returns, "return_reading": returns,
             "units": f"Eq. 6 PnL{on} summed over pairs (additive, one unit of notional per "
                      "pair)"}
 
@@ -126,8 +126,9 @@ def table_markdown(table: dict, synthetic: bool = False) -> str:
     lines = []
     if synthetic:
         lines += ["**SYNTHETIC data** (the built-in synthetic market, not an exchange).", ""]
-    lines += ["| method | seeds | train PnL | test PnL | test Sharpe | test max drawdown | "
-              "test trades | test flip rate | test long / short / flat % | actor abs(z) | "
+    lines += ["| method | seeds | train PnL | test PnL | test Sharpe | "
+              "test max drawdown (PnL) | test trades (round trips) | test flip rate | "
+              "test long / short / flat % | actor abs(z) | "
               "entropy | penalty / loss | penalty / actor loss |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for m in table["methods"]:

@@ -162,8 +162,8 @@ def _print_table(table: dict, out: Path, synthetic: bool, name: str = "table1") 
     on = f" on {table['returns']} returns" if table.get("returns") else ""
     t = Table(title=("SYNTHETIC data - " if synthetic else "")
               + f"Table I: Eq. 6 PnL{on} across seeds")
-    for col in ("method", "seeds", "train PnL", "test PnL", "test Sharpe", "test max DD",
-                "test trades", "test flip rate", "test L/S/F %", "|z|", "entropy",
+    for col in ("method", "seeds", "train PnL", "test PnL", "test Sharpe", "test max DD (PnL)",
+                "test trades (round trips)", "test flip rate", "test L/S/F %", "|z|", "entropy",
                 "pen/loss", "pen/actor"):
         t.add_column(col, justify="left" if col == "method" else "right")
     for m in table["methods"]:
