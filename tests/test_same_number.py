@@ -3,7 +3,8 @@
 The doors: the CLI (``tradelab backtest``: its printed total and metrics.json), Python
 (:func:`backtests.engine.backtest_panel` with its defaults), the env's rewards (an
 evaluation :class:`~tradelab.env.TradingVectorEnv` stepped with those positions as
-actions, rewards summed), the sb3 adapter (:class:`~tradelab.sb3.SB3VecEnv` likewise) and
+actions, rewards summed, and the gymnasium registration ``tradelab/Trading-v0`` per
+pair), the sb3 adapter (:class:`~tradelab.sb3.SB3VecEnv` likewise) and
 the dashboard's data (what its page reads from the result folder and what it embeds in the
 per-pair table). Every door runs on its own default return reading, so the test also
 holds them to one default (log returns).
@@ -56,6 +57,24 @@ def _env_totals(env, positions: np.ndarray) -> np.ndarray:
         _, reward, _, _, info = env.step((positions[k] + 1).astype(np.int64))
         assert (info["bar"] - m.offset == k).all()          # env i = pair i, bar k of the split
         total += reward
+    return total
+
+
+def _gym_totals(panel, positions: np.ndarray) -> np.ndarray:
+    """The same through the gymnasium registration: one ``tradelab/Trading-v0`` env per
+    pair (evaluation mode over the test split), each on its own default config."""
+    import gymnasium
+
+    total = np.zeros(panel.n_pairs)
+    for p in range(panel.n_pairs):
+        env = gymnasium.make("tradelab/Trading-v0", panel=panel, pair=p, evaluation=True,
+                             split="test", disable_env_checker=True)
+        assert env.unwrapped.config.cost_model.returns == DEFAULT_RETURNS
+        env.reset(seed=0)
+        for k in range(len(positions)):
+            _, reward, _, _, _ = env.step(int(positions[k, p]) + 1)
+            total[p] += reward
+        env.close()
     return total
 
 
@@ -135,6 +154,7 @@ def test_cli_python_env_sb3_and_dashboard_give_one_number(cli, panel, tmp_path, 
     # The env's rewards and the sb3 adapter's, on their own defaults.
     env_pairs = _env_totals(TradingVectorEnv.evaluation(panel, "test"), positions)
     sb3_pairs = _sb3_totals(SB3VecEnv.evaluation(panel, "test"), positions)
+    gym_pairs = _gym_totals(panel, positions)
 
     # The dashboard's data: the result folder it reads, the curves it draws, the table it
     # embeds.
@@ -156,6 +176,7 @@ def test_cli_python_env_sb3_and_dashboard_give_one_number(cli, panel, tmp_path, 
     np.testing.assert_allclose(cli_pairs, res.total_per_pair, rtol=0, atol=FLOAT)
     np.testing.assert_allclose(env_pairs, res.total_per_pair, rtol=0, atol=FLOAT)
     np.testing.assert_allclose(sb3_pairs, res.total_per_pair, rtol=0, atol=FLOAT)
+    np.testing.assert_allclose(gym_pairs, res.total_per_pair, rtol=0, atol=FLOAT)
     for got in (cli_total, env_pairs.sum(), sb3_pairs.sum(), drawn_total,
                 float(back.portfolio["cum_pnl"].iloc[-1]), back.metrics["overall"]["total_pnl"]):
         assert got == pytest.approx(res.total, abs=FLOAT)
