@@ -81,6 +81,14 @@ def band(x, mean, std, color: str, name: str, legendgroup: str, row=None, col=No
     return traces
 
 
+def summary_unit(summary: dict) -> str:
+    """The PnL unit of a summary file (shift sweep, perturbation suite, walk-forward) for
+    its axes: "sum of log returns" from its ``returns`` (or ``return_reading``), "sum of
+    returns" where an old file does not say."""
+    reading = summary.get("return_reading") or summary.get("returns")
+    return f"sum of {reading} returns" if reading else "sum of returns"
+
+
 def shift_figure(summary: dict, colors: dict[str, str]) -> go.Figure:
     """Fig. 1: mean +- std across seeds of the pair-summed PnL per shift, (a) test and
     (b) train, per method, with buy-and-hold as a reference."""
@@ -101,7 +109,7 @@ def shift_figure(summary: dict, colors: dict[str, str]) -> go.Figure:
                                      line={"color": "#888", "dash": "dash"}), row=1, col=col)
     _layout(fig, 420, hovermode="x")
     fig.update_xaxes(title_text="shift of the hourly bars (minutes)", dtick=5)
-    fig.update_yaxes(title_text="PnL (sum over pairs)", row=1, col=1)
+    fig.update_yaxes(title_text=f"PnL, all pairs ({summary_unit(summary)})", row=1, col=1)
     return fig
 
 
@@ -124,7 +132,8 @@ def stability_figure(summary: dict, colors: dict[str, str]) -> go.Figure:
                                  error_y={"type": "data", "array": err}, legendgroup=m["method"],
                                  showlegend=col == 1), row=1, col=col)
     _layout(fig, 380, barmode="group", hovermode="closest")
-    fig.update_yaxes(title_text="PnL spread (lower = more robust)", row=1, col=1)
+    fig.update_yaxes(title_text=f"PnL spread ({summary_unit(summary)}; lower = more robust)",
+                     row=1, col=1)
     return fig
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
-from dashboards.figures import _layout, _rgba, band, method_color
+from dashboards.figures import _layout, _rgba, band, method_color, summary_unit
 from dashboards.html_table import sortable_table
 from dashboards.page import Section
 from dashboards.result_files import read_robustness
@@ -34,7 +34,8 @@ def _curve_frame(frame, kind: str):
     return pd.concat([none, rows], ignore_index=True)
 
 
-def robustness_figure(frame, colors: dict[str, str], split: str = "test") -> go.Figure:
+def robustness_figure(frame, colors: dict[str, str], split: str = "test",
+                      unit: str = "sum of returns") -> go.Figure:
     """Row 1: the split's PnL per strength, row 2: the share of bars whose position changed
     against the reference run, one column per kind; mean line and ± 1 std band across seeds
     per method."""
@@ -57,12 +58,13 @@ def robustness_figure(frame, colors: dict[str, str], split: str = "test") -> go.
                  method, method, row=2, col=col, fig=fig, showlegend=False)
         fig.update_xaxes(title_text=CURVES[kind], row=2, col=col)
     _layout(fig, 560, hovermode="closest")
-    fig.update_yaxes(title_text=f"{split} PnL (sum over pairs)", row=1, col=1)
+    fig.update_yaxes(title_text=f"{split} PnL, all pairs ({unit})", row=1, col=1)
     fig.update_yaxes(title_text="position changed (% of bars)", row=2, col=1)
     return fig
 
 
-def presets_figure(frame, colors: dict[str, str], split: str = "test") -> go.Figure:
+def presets_figure(frame, colors: dict[str, str], split: str = "test",
+                   unit: str = "sum of returns") -> go.Figure:
     """The split's PnL under each cost preset (same positions), bars = mean across seeds,
     whiskers = std, per method."""
     part = frame[(frame["split"] == split) & (frame["kind"] == "preset")]
@@ -75,7 +77,7 @@ def presets_figure(frame, colors: dict[str, str], split: str = "test") -> go.Fig
                                       "array": np.nan_to_num(stats["std"].to_numpy())},
                              name=method, marker_color=_rgba(color, 0.75)))
     _layout(fig, 360, barmode="group", hovermode="closest")
-    fig.update_yaxes(title_text=f"{split} PnL (sum over pairs)")
+    fig.update_yaxes(title_text=f"{split} PnL, all pairs ({unit})")
     return fig
 
 
@@ -110,14 +112,15 @@ def robustness_sections(root, colors: dict[str, str]) -> list[Section]:
     summary, frame = found
     units = summary.get("units", "")
     out = [Section("Perturbation suite: PnL and decision stability over strength",
-                   robustness_figure(frame, colors),
+                   robustness_figure(frame, colors, unit=summary_unit(summary)),
                    "The trained agents without retraining, test split: Gaussian noise on "
                    "the z-scored features, randomly missing bars (held flat), execution "
                    "delay, commission stress and temporal shifts; top: PnL, bottom: share "
                    "of bars whose position differs from the unperturbed run (for shifts, "
                    "from shift 0). Mean ± std across seeds. " + units)]
     if (frame["kind"] == "preset").any():
-        out.append(Section("Cost presets on the same positions", presets_figure(frame, colors),
+        out.append(Section("Cost presets on the same positions", presets_figure(frame, colors,
+                                                                    unit=summary_unit(summary)),
                            "Test PnL of the same decisions under the paper's commission, "
                            "Binance spot (10 bp taker + a spread from the bar's range) and "
                            "no costs."))

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import plotly.graph_objects as go
 
-from dashboards.figures import MAX_POINTS, _layout, _rgba, band, method_color
+from dashboards.figures import MAX_POINTS, _layout, _rgba, band, method_color, summary_unit
 from dashboards.html_table import sortable_table
 from dashboards.page import Section
 from dashboards.result_files import read_walkforward
@@ -40,7 +40,8 @@ def stitched_figure(summary: dict, oos, colors: dict[str, str],
         fig.add_vline(x=float(ms), line={"color": "#999", "dash": "dot", "width": 1})
     _layout(fig, 420)
     fig.update_xaxes(type="date")
-    fig.update_yaxes(title_text="cumulative out-of-sample PnL (sum over pairs)")
+    fig.update_yaxes(title_text="cumulative out-of-sample PnL, all pairs "
+                     f"({summary_unit(summary)})")
     return fig
 
 
@@ -63,7 +64,7 @@ def fold_bars_figure(summary: dict, colors: dict[str, str]) -> go.Figure:
         fig.add_trace(go.Bar(x=folds, y=np.asarray(vals, np.float32), name=name,
                              marker_color="rgba(120,120,120,0.5)"))
     _layout(fig, 380, barmode="group", hovermode="closest")
-    fig.update_yaxes(title_text="test PnL of the fold (sum over pairs)")
+    fig.update_yaxes(title_text=f"test PnL of the fold, all pairs ({summary_unit(summary)})")
     return fig
 
 
