@@ -94,3 +94,17 @@ def test_old_result_folders_read_back_in_todays_names(tmp_path):
     assert back.metrics["overall"]["n_trades"] is None          # not recorded then
     assert back.meta["return_reading"] == "simple"
     assert back.meta["pnl_unit"] == PNL_UNITS["simple"]
+
+
+def test_the_cli_table_headers_state_the_reading_and_the_unit():
+    from tradelab.commands.backtest import _TABLE, table_headers
+
+    for reading in ("log", "simple"):
+        heads = table_headers(reading)
+        assert f"PnL (sum {reading} ret.)" in heads and f"MaxDD (sum {reading} ret.)" in heads
+        assert {"MaxDD (% equity)", "Compounded (%)", "Trades (round trips)",
+                "Position changes"} <= set(heads)
+    cols = dict((k, fmt) for k, _, fmt in _TABLE)
+    assert cols["compounded_return"].endswith("%}") and cols["compounded_max_drawdown"].endswith(
+        "%}")                                   # fractions printed as percentages
+    assert all(k in METRICS for k in cols)
