@@ -132,8 +132,7 @@ def stability_figure(summary: dict, colors: dict[str, str]) -> go.Figure:
                                  error_y={"type": "data", "array": err}, legendgroup=m["method"],
                                  showlegend=col == 1), row=1, col=col)
     _layout(fig, 380, barmode="group", hovermode="closest")
-    fig.update_yaxes(title_text=f"PnL spread ({summary_unit(summary)}; lower = more robust)",
-                     row=1, col=1)
+    fig.update_yaxes(title_text=f"PnL spread ({summary_unit(summary)})", row=1, col=1)
     return fig
 
 
@@ -145,9 +144,17 @@ TRAINING_PANELS = (("rollout_reward", "rollout reward (PnL per env and rollout)"
                    ("test_pnl", "deterministic test PnL (when evaluated)"))
 
 
-def training_figure(curves: dict, colors: dict[str, str]) -> go.Figure:
+# Each training panel's y-axis unit; "{u}" is the run's PnL unit ("sum of log returns").
+TRAINING_UNITS = {"rollout_reward": "PnL ({u})", "policy_loss": "loss (no unit)",
+                  "value_loss": "loss (squared PnL units)", "contractive": "L_c (no unit)",
+                  "entropy": "entropy (nats)", "test_pnl": "PnL ({u})"}
+
+
+def training_figure(curves: dict, colors: dict[str, str],
+                    unit: str = "sum of returns") -> go.Figure:
     """Per-epoch training curves, mean +- std across seeds per method.
-    ``curves[method] = {metric: (epochs (E,), values (N_seeds, E))}``."""
+    ``curves[method] = {metric: (epochs (E,), values (N_seeds, E))}``; ``unit``: the runs'
+    PnL unit for the reward and test-PnL axes ("sum of log returns")."""
     present = [(k, t) for k, t in TRAINING_PANELS
                if any(k in c and np.isfinite(c[k][1]).any() for c in curves.values())]
     n = max(1, len(present))
@@ -156,6 +163,7 @@ def training_figure(curves: dict, colors: dict[str, str]) -> go.Figure:
                         vertical_spacing=0.12 if rows > 1 else 0.1)
     for i, (key, _) in enumerate(present):
         r, c = i // 2 + 1, i % 2 + 1
+        fig.update_yaxes(title_text=TRAINING_UNITS[key].format(u=unit), row=r, col=c)
         for method, cur in curves.items():
             if key not in cur:
                 continue

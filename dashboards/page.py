@@ -137,7 +137,7 @@ h1 {{ font-size: 1.5em; }} h2 {{ font-size: 1.15em; margin-top: 2em; }}
 .note {{ color: #555; font-size: 0.9em; }} .banner {{ background: #fff3cd; padding: .5em 1em; }}
 table.sortable {{ border-collapse: collapse; font-size: 0.85em; }}
 table.sortable th, table.sortable td {{ padding: 3px 8px; border-bottom: 1px solid #ddd;
-  text-align: right; white-space: nowrap; }}
+  text-align: right; }}
 table.sortable th {{ cursor: pointer; background: #f3f3f3; position: sticky; top: 0;
   white-space: normal; max-width: 9em; vertical-align: bottom; }}
 table.sortable th.asc::after {{ content: " \\25B2"; }}

@@ -38,12 +38,15 @@ from dashboards.figures import (
     method_color,
     shift_figure,
     stability_figure,
+    summary_unit,
     training_figure,
 )
 from dashboards.html_table import sortable_table
 from dashboards.page import Section, write_page
 from dashboards.quant_sections import quant_sections
 from dashboards.result_files import (
+    EXPERIMENT_FILE,
+    LEGACY_RETURNS,
     FinishedRun,
     experiment_is_synthetic,
     finished_runs,
@@ -174,15 +177,18 @@ def _comparison_note(table: dict) -> str:
 
 
 def _stability_rows(summary: dict) -> list[dict]:
+    u = summary_unit(summary)
     rows = []
     for m in summary["methods"].values():
         for split in ("test", "train"):
             st = m[split]["stability"]
             rows.append({"method": m["method"], "split": split,
-                         "mean PnL over shifts": _fmt({"mean": st["mean_over_shifts"]}),
-                         "std across shifts": _fmt({"mean": st["std_across_shifts"]["mean"][0],
-                                                    "std": st["std_across_shifts"]["std"][0]}),
-                         "range across shifts": _fmt(
+                         f"mean PnL over shifts ({u})": _fmt(
+                             {"mean": st["mean_over_shifts"]}),
+                         f"std across shifts ({u})": _fmt(
+                             {"mean": st["std_across_shifts"]["mean"][0],
+                              "std": st["std_across_shifts"]["std"][0]}),
+                         f"range across shifts ({u})": _fmt(
                              {"mean": st["range_across_shifts"]["mean"][0],
                               "std": st["range_across_shifts"]["std"][0]})})
     return rows
@@ -235,7 +241,8 @@ def experiment_sections(root: Path, max_points: int = MAX_POINTS, window: tuple 
     sections += robustness_sections(root, colors)  # robustness/, if the suite ran
     training = _training(runs)
     if training:
-        sections.append(Section("Training curves", training_figure(training, colors),
+        sections.append(Section("Training curves", training_figure(
+            training, colors, _reading_unit(_experiment_reading(root))),
                                 ("Per epoch, mean ± std across seeds (the trainer "
                                 "skips the contractive term where lambda = 0).")))
     table = read_table_one(root)
@@ -269,11 +276,30 @@ def train_sections(root: Path, max_points: int = MAX_POINTS, window: tuple | Non
     run = FinishedRun(lam, seed, root, {})
     training = _training([run])
     if training:
+        reading = (cfg.get("env") or {}).get("returns", LEGACY_RETURNS)
         sections.append(Section("Training curves", training_figure(
-            training, {name: method_color(0)}), f"Per epoch of the run (seed {seed})."))
+            training, {name: method_color(0)}, _reading_unit(reading)),
+            f"Per epoch of the run (seed {seed})."))
     if not sections:
         raise FileNotFoundError(f"{root} has neither backtests (eval/) nor training metrics")
     return sections, f"tradelab train: {root.name} (lambda={lam:g}, seed {seed})", synthetic
+
+
+def _experiment_reading(root: Path) -> str | None:
+    """The return reading an experiment trained on (its spec's ``[env] returns``; an
+    experiment from before the key: simple returns), None if the spec does not say."""
+    import json
+
+    try:
+        spec = json.loads((root / EXPERIMENT_FILE).read_text())["spec"]
+    except (OSError, ValueError, KeyError):
+        return None
+    env = (spec.get("config") or {}).get("env") or {}
+    return str(env.get("returns", LEGACY_RETURNS))
+
+
+def _reading_unit(reading: str | None) -> str:
+    return f"sum of {reading} returns" if reading else "sum of returns"
 
 
 def backtest_sections(root: Path, max_points: int = MAX_POINTS, window: tuple | None = None
