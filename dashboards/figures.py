@@ -81,6 +81,14 @@ def band(x, mean, std, color: str, name: str, legendgroup: str, row=None, col=No
     return traces
 
 
+def summary_unit(summary: dict) -> str:
+    """The PnL unit of a summary file (shift sweep, perturbation suite, walk-forward) for
+    its axes: "sum of log returns" from its ``returns`` (or ``return_reading``), "sum of
+    returns" where an old file does not say."""
+    reading = summary.get("return_reading") or summary.get("returns")
+    return f"sum of {reading} returns" if reading else "sum of returns"
+
+
 def shift_figure(summary: dict, colors: dict[str, str]) -> go.Figure:
     """Fig. 1: mean +- std across seeds of the pair-summed PnL per shift, (a) test and
     (b) train, per method, with buy-and-hold as a reference."""
@@ -101,7 +109,7 @@ def shift_figure(summary: dict, colors: dict[str, str]) -> go.Figure:
                                      line={"color": "#888", "dash": "dash"}), row=1, col=col)
     _layout(fig, 420, hovermode="x")
     fig.update_xaxes(title_text="shift of the hourly bars (minutes)", dtick=5)
-    fig.update_yaxes(title_text="PnL (sum over pairs)", row=1, col=1)
+    fig.update_yaxes(title_text=f"PnL, all pairs ({summary_unit(summary)})", row=1, col=1)
     return fig
 
 
@@ -124,7 +132,7 @@ def stability_figure(summary: dict, colors: dict[str, str]) -> go.Figure:
                                  error_y={"type": "data", "array": err}, legendgroup=m["method"],
                                  showlegend=col == 1), row=1, col=col)
     _layout(fig, 380, barmode="group", hovermode="closest")
-    fig.update_yaxes(title_text="PnL spread (lower = more robust)", row=1, col=1)
+    fig.update_yaxes(title_text=f"PnL spread ({summary_unit(summary)})", row=1, col=1)
     return fig
 
 
@@ -136,9 +144,17 @@ TRAINING_PANELS = (("rollout_reward", "rollout reward (PnL per env and rollout)"
                    ("test_pnl", "deterministic test PnL (when evaluated)"))
 
 
-def training_figure(curves: dict, colors: dict[str, str]) -> go.Figure:
+# Each training panel's y-axis unit; "{u}" is the run's PnL unit ("sum of log returns").
+TRAINING_UNITS = {"rollout_reward": "PnL ({u})", "policy_loss": "loss (no unit)",
+                  "value_loss": "loss (squared PnL units)", "contractive": "L_c (no unit)",
+                  "entropy": "entropy (nats)", "test_pnl": "PnL ({u})"}
+
+
+def training_figure(curves: dict, colors: dict[str, str],
+                    unit: str = "sum of returns") -> go.Figure:
     """Per-epoch training curves, mean +- std across seeds per method.
-    ``curves[method] = {metric: (epochs (E,), values (N_seeds, E))}``."""
+    ``curves[method] = {metric: (epochs (E,), values (N_seeds, E))}``; ``unit``: the runs'
+    PnL unit for the reward and test-PnL axes ("sum of log returns")."""
     present = [(k, t) for k, t in TRAINING_PANELS
                if any(k in c and np.isfinite(c[k][1]).any() for c in curves.values())]
     n = max(1, len(present))
@@ -147,6 +163,7 @@ def training_figure(curves: dict, colors: dict[str, str]) -> go.Figure:
                         vertical_spacing=0.12 if rows > 1 else 0.1)
     for i, (key, _) in enumerate(present):
         r, c = i // 2 + 1, i % 2 + 1
+        fig.update_yaxes(title_text=TRAINING_UNITS[key].format(u=unit), row=r, col=c)
         for method, cur in curves.items():
             if key not in cur:
                 continue

@@ -38,11 +38,15 @@ from dashboards.figures import (
     method_color,
     shift_figure,
     stability_figure,
+    summary_unit,
     training_figure,
 )
-from dashboards.page import Section, table_figure, write_page
+from dashboards.html_table import sortable_table
+from dashboards.page import Section, write_page
 from dashboards.quant_sections import quant_sections
 from dashboards.result_files import (
+    EXPERIMENT_FILE,
+    LEGACY_RETURNS,
     FinishedRun,
     experiment_is_synthetic,
     finished_runs,
@@ -137,8 +141,8 @@ def _table_rows(table: dict) -> list[dict]:
         rows.append({"method": m["method"], "seeds": str(len(m["seeds"])),
                      "train PnL": _fmt(m["train_pnl"]), "test PnL": _fmt(m["test_pnl"]),
                      "test Sharpe": _fmt(t["sharpe"], 2),
-                     "test max drawdown": _fmt(t["max_drawdown"]),
-                     "test trades": _fmt(t["n_trades"], 0),
+                     "test max drawdown (PnL)": _fmt(t["max_drawdown"]),
+                     "test trades (round trips)": _fmt(t["n_trades"], 0),
                      "test flip rate": _fmt(t["flip_rate"], 4),
                      "test long/short/flat %": _shares(t),
                      "actor |z|": _fmt(d.get("z_abs")), "entropy": _fmt(d.get("entropy")),
@@ -150,8 +154,8 @@ def _table_rows(table: dict) -> list[dict]:
                      "train PnL": _fmt({"mean": r["train"].get("total_pnl")}),
                      "test PnL": _fmt({"mean": t.get("total_pnl")}),
                      "test Sharpe": _fmt({"mean": t.get("sharpe")}, 2),
-                     "test max drawdown": _fmt({"mean": t.get("max_drawdown")}),
-                     "test trades": _fmt({"mean": t.get("n_trades")}, 0),
+                     "test max drawdown (PnL)": _fmt({"mean": t.get("max_drawdown")}),
+                     "test trades (round trips)": _fmt({"mean": t.get("n_trades")}, 0),
                      "test flip rate": _fmt({"mean": t.get("flip_rate")}, 4),
                      "test long/short/flat %": _shares(t), "actor |z|": "-",
                      "entropy": "-", "penalty/loss": "-", "penalty/actor loss": "-"})
@@ -173,15 +177,18 @@ def _comparison_note(table: dict) -> str:
 
 
 def _stability_rows(summary: dict) -> list[dict]:
+    u = summary_unit(summary)
     rows = []
     for m in summary["methods"].values():
         for split in ("test", "train"):
             st = m[split]["stability"]
             rows.append({"method": m["method"], "split": split,
-                         "mean PnL over shifts": _fmt({"mean": st["mean_over_shifts"]}),
-                         "std across shifts": _fmt({"mean": st["std_across_shifts"]["mean"][0],
-                                                    "std": st["std_across_shifts"]["std"][0]}),
-                         "range across shifts": _fmt(
+                         f"mean PnL over shifts ({u})": _fmt(
+                             {"mean": st["mean_over_shifts"]}),
+                         f"std across shifts ({u})": _fmt(
+                             {"mean": st["std_across_shifts"]["mean"][0],
+                              "std": st["std_across_shifts"]["std"][0]}),
+                         f"range across shifts ({u})": _fmt(
                              {"mean": st["range_across_shifts"]["mean"][0],
                               "std": st["range_across_shifts"]["std"][0]})})
     return rows
@@ -229,17 +236,24 @@ def experiment_sections(root: Path, max_points: int = MAX_POINTS, window: tuple 
             "Stability across shifts", stability_figure(summary, colors),
             "How much each seed's PnL varies over the shifts (lower is more robust)."))
         sections.append(Section("Shift stability table",
-                                table_figure(_stability_rows(summary))))
+                                html=sortable_table(_stability_rows(summary),
+                                                    table_id="shift-stability")))
     sections += robustness_sections(root, colors)  # robustness/, if the suite ran
     training = _training(runs)
     if training:
-        sections.append(Section("Training curves", training_figure(training, colors),
+        sections.append(Section("Training curves", training_figure(
+            training, colors, _reading_unit(_experiment_reading(root))),
                                 ("Per epoch, mean ± std across seeds (the trainer "
                                 "skips the contractive term where lambda = 0).")))
     table = read_table_one(root)
     if table is not None:
-        sections.append(Section("Table I: PnL across seeds", table_figure(_table_rows(table)),
-                                _comparison_note(table) + " " + table.get("units", "")))
+        # An HTML table, not a Plotly one: Plotly's has a fixed height and scrolls inside
+        # it, so a printed or captured page would hide the last rows (the references).
+        sections.append(Section("Table I: PnL across seeds",
+                                note=_comparison_note(table) + " " + table.get("units", "")
+                                + " PnL columns: mean ± std across seeds in those units; "
+                                "trades: round trips.",
+                                html=sortable_table(_table_rows(table), table_id="table-one")))
     return sections, f"tradelab experiment: {root.name}", synthetic
 
 
@@ -262,11 +276,30 @@ def train_sections(root: Path, max_points: int = MAX_POINTS, window: tuple | Non
     run = FinishedRun(lam, seed, root, {})
     training = _training([run])
     if training:
+        reading = (cfg.get("env") or {}).get("returns", LEGACY_RETURNS)
         sections.append(Section("Training curves", training_figure(
-            training, {name: method_color(0)}), f"Per epoch of the run (seed {seed})."))
+            training, {name: method_color(0)}, _reading_unit(reading)),
+            f"Per epoch of the run (seed {seed})."))
     if not sections:
         raise FileNotFoundError(f"{root} has neither backtests (eval/) nor training metrics")
     return sections, f"tradelab train: {root.name} (lambda={lam:g}, seed {seed})", synthetic
+
+
+def _experiment_reading(root: Path) -> str | None:
+    """The return reading an experiment trained on (its spec's ``[env] returns``; an
+    experiment from before the key: simple returns), None if the spec does not say."""
+    import json
+
+    try:
+        spec = json.loads((root / EXPERIMENT_FILE).read_text())["spec"]
+    except (OSError, ValueError, KeyError):
+        return None
+    env = (spec.get("config") or {}).get("env") or {}
+    return str(env.get("returns", LEGACY_RETURNS))
+
+
+def _reading_unit(reading: str | None) -> str:
+    return f"sum of {reading} returns" if reading else "sum of returns"
 
 
 def backtest_sections(root: Path, max_points: int = MAX_POINTS, window: tuple | None = None
@@ -292,8 +325,8 @@ def cartpole_sections(root: Path) -> tuple[list[Section], str]:
     if table is not None:
         keep = ("env", "protocol", "method", "lam", "noise", "eval_env", "seeds", "mean",
                 "std", "final_475", "reached", "time_to_475_s", "paper_mean", "paper_std")
-        sections.append(Section("Table II", table_figure(
-            [{k: r.get(k) for k in keep} for r in table])))
+        sections.append(Section("Table II", html=sortable_table(
+            [{k: r.get(k) for k in keep} for r in table], table_id="table-two")))
     return sections, f"tradelab CartPole: {root.name}"
 
 

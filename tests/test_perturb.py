@@ -77,7 +77,8 @@ def _eq6(pos, part, c=C):
     """Eq. 6 PnL (simple returns) of ``pos`` on the split ``part`` under gaps="carry"."""
     pos, ret = _carried(pos, part)
     prev = np.vstack([np.zeros((1, pos.shape[1]), pos.dtype), pos[:-1]])
-    return float((pos * ret).sum() - c * np.abs(pos - prev).sum())
+    # Eq. 6 on log returns, the default reading (ret: the panel's simple returns).
+    return float((pos * np.log1p(ret)).sum() - c * np.abs(pos - prev).sum())
 
 
 def test_noise_sigma_zero_is_the_unperturbed_run_and_sigma_flips_by_hand(panel):

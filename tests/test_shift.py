@@ -28,11 +28,11 @@ def panels():
 
 
 def _pandas_hold_pnl(shift: int, split: str, period=None) -> float:
-    """Sum over pairs of the Eq. 6 PnL (no costs) of buy-and-hold carried through gaps, from
-    complete shifted hourly bars: long from a pair's first available bar (bar t with
-    neighbours t-1 and t+1, the panel's availability rule; a train split's last bar is
-    unavailable), earning C_{t+1}/C_t - 1 on available bars and, elsewhere, the move of the
-    last known closes inside the split (and period)."""
+    """Sum over pairs of the Eq. 6 PnL (no costs, log returns: the default reading) of
+    buy-and-hold carried through gaps, from complete shifted hourly bars: long from a pair's
+    first available bar (bar t with neighbours t-1 and t+1, the panel's availability rule; a
+    train split's last bar is unavailable), earning log(C_{t+1}/C_t) on available bars and,
+    elsewhere, the log move of the last known closes inside the split (and period)."""
     from data_pipeline.synthetic import generate_minutes, preset_config
 
     cfg = preset_config("tiny")
@@ -45,7 +45,7 @@ def _pandas_hold_pnl(shift: int, split: str, period=None) -> float:
         gap = bars.index.to_series().diff()
         ok_prev = gap == pd.Timedelta("1h")
         ok_next = gap.shift(-1) == pd.Timedelta("1h")
-        ret = (bars.shift(-1) / bars - 1)[ok_prev & ok_next]
+        ret = np.log(bars.shift(-1) / bars)[ok_prev & ok_next]
         grid = pd.date_range(bars.index[0], bars.index[-1], freq="1h")
         inside = grid < split_at if split == "train" else grid >= split_at
         if period is not None:
@@ -60,7 +60,7 @@ def _pandas_hold_pnl(shift: int, split: str, period=None) -> float:
             continue
         filled = bars.reindex(grid).ffill().to_numpy()
         nxt = np.append(filled[1:], filled[-1])    # no close after the window
-        across = np.nan_to_num(nxt / filled - 1.0)
+        across = np.nan_to_num(np.log(nxt / filled))
         earned = np.where(avail, ret.reindex(grid).to_numpy(), across)
         total += float(earned[int(np.argmax(avail)):].sum())
     return total
@@ -102,7 +102,7 @@ def test_flat_is_zero_and_buy_and_hold_is_the_sum_of_shifted_returns(panels):
     costly = sweep(batch, {"hold": buy_and_hold}, CostModel(commission=1e-3))["hold"]
     costly = costly.sum(axis=2)
     n_trades = (got - costly) / 1e-3
-    assert np.all(n_trades >= 4) and np.allclose(n_trades, np.round(n_trades))
+    assert np.all(np.round(n_trades) >= 4) and np.allclose(n_trades, np.round(n_trades))
 
 
 def test_sub_period(panels):
