@@ -23,10 +23,16 @@ For each pair (one after the other, sharing one exchange object and its rate lim
    interrupted run (kill -9, Ctrl-C, a window that keeps failing) leaves a store that is a
    gap-free prefix of the history: the rerun resumes from the last stored candle and ends
    with exactly the data of an uninterrupted run.
-6. Holes: every hole met while fetching is an outage the exchange confirmed and is
-   recorded (:mod:`data_pipeline.outages`); a hole inside the stored part of ``[since,
-   until)`` that is not recorded yet is fetched once (:mod:`data_pipeline.holes`): what
-   the exchange has is stored, the rest recorded.
+6. Outages are facts from the exchange, never inferences. Holes met while fetching, and
+   every unchecked hole of the stored series that overlaps ``[since, until)`` (plus the
+   outages an older tradelab recorded without evidence, wherever they are), are asked
+   about once more after the fetch (:mod:`data_pipeline.holes`): one request from the
+   hole's first bar to the stored candle after it. An answer whose first candle is that
+   stored one proves an outage and is recorded with it as evidence
+   (:mod:`data_pipeline.outages`); candles it does have are stored; an empty answer proves
+   nothing. Where a window began or ended, another process's window, or a resumed download
+   never records anything: a hole between two windows stays "not checked" until a download
+   whose range overlaps it (or ``tradelab data repair``) asks.
 7. Two downloads of one series never interleave: each pair's download holds the series'
    download lock (:meth:`CandleStore.download_lock`), so a second process waits and then
    fetches only what is still missing; every store write holds the series' write lock.
@@ -176,8 +182,10 @@ class PairReport:
     gaps / missing_bars: holes in the newly covered range (including the join with what
     was stored before): number of holes and bars missing in them.
     first / last: first new candle, newest stored candle (open times, UTC).
-    holes_checked / holes_filled: holes inside the stored range asked about again, and the
-    candles stored into them (rows the store lacked although the exchange has them).
+    holes_checked / holes_filled: holes asked about at the exchange (:mod:`data_pipeline.holes`),
+    and the candles stored into them (rows the store lacked although the exchange has them).
+    outages_found: holes (or parts) the exchange's answers proved outages.
+    holes_unanswered: holes still unchecked (an empty answer or a failed request).
     """
 
     pair: str
@@ -194,6 +202,8 @@ class PairReport:
     gap_list: list[tuple[pd.Timestamp, pd.Timestamp, int]] = field(default_factory=list)
     holes_checked: int = 0
     holes_filled: int = 0
+    outages_found: int = 0
+    holes_unanswered: int = 0
 
 
 @dataclass
@@ -357,33 +367,40 @@ async def download_pair_api(exchange: Any, store: Any, pair: str, cfg: DownloadC
     last = store.last_timestamp(pair, cfg.timeframe)
     if last is None:
         await _fetch_segment(ctx, store, pair, start, end, None, False, progress)
-        return _finish(report, store, pair, cfg)
-    last_ms = int(last.value // 1_000_000)
-    first_ms = int(store.series_info(pair, cfg.timeframe).first.value // 1_000_000)
-    if start < first_ms:
-        await _fetch_segment(ctx, store, pair, start, min(first_ms, end), first_ms, True,
-                             progress)
-    if report.status != "failed":
-        await _fetch_segment(ctx, store, pair, max(start, last_ms + bar), end, last_ms, False,
-                             progress)
-    if report.status != "failed":
+    else:
+        last_ms = int(last.value // 1_000_000)
+        first_ms = int(store.series_info(pair, cfg.timeframe).first.value // 1_000_000)
+        if start < first_ms:
+            # The stored candle is the segment's neighbour only when the segment reaches it.
+            await _fetch_segment(ctx, store, pair, start, min(first_ms, end),
+                                 first_ms if end >= first_ms else None, True, progress)
+        if report.status != "failed":
+            seg = max(start, last_ms + bar)
+            await _fetch_segment(ctx, store, pair, seg, end,
+                                 last_ms if seg == last_ms + bar else None, False, progress)
+    if report.status != "failed" and store.last_timestamp(pair, cfg.timeframe) is not None:
         await _check_holes(ctx, store, pair, start, end)
     return _finish(report, store, pair, cfg)
 
 
 async def _check_holes(ctx: _Ctx, store: Any, pair: str, start: int, end: int) -> None:
-    """Ask the exchange once about each unconfirmed hole inside ``[start, end)`` of the
-    stored series (:func:`data_pipeline.holes.refetch_holes`)."""
-    from data_pipeline.holes import refetch_holes
+    """Ask the exchange about the unchecked holes of the stored series that overlap
+    ``[start, end)`` and the unverified old records (:mod:`data_pipeline.holes`)."""
+    from data_pipeline.holes import check_holes, holes_to_check
 
     cfg, report = ctx.cfg, ctx.report
-    check = await refetch_holes(
-        store, pair, cfg.timeframe, start, end,
+    bar = timeframe_ms(cfg.timeframe)
+    info = await asyncio.to_thread(store.series_info, pair, cfg.timeframe)
+    check = await check_holes(
+        store, pair, cfg.timeframe, holes_to_check(info, start, end),
+        lambda a, b: fetch_window(ctx, pair, a, b + bar, 1),
         lambda a, b: fetch_full_window(ctx, pair, a, b), cfg.concurrency, cfg.limit,
         ctx.exchange.id)
     report.holes_checked += check.holes
     report.holes_filled += check.rows_added
     report.rows_added += check.rows_added
+    report.outages_found += len(check.outages)
+    report.holes_unanswered += check.unanswered
     if check.error is not None:
         exc = check.error
         report.status = "failed"
@@ -439,10 +456,8 @@ async def _fetch_segment(ctx: _Ctx, store: Any, pair: str, start: int, end: int,
     finally:
         if bar_ui is not None:
             bar_ui.close()
-    # Holes between fetched candles (and at the join with the stored ones) are what the
-    # exchange has not got: confirmed outages, never asked about again.
-    await asyncio.to_thread(store.record_outages, pair, cfg.timeframe, writer.gaps,
-                            ctx.exchange.id)
+    # Holes between fetched candles are only reported here: whether they are outages is
+    # asked afterwards, one request each (_check_holes); a window edge proves nothing.
     report.rows_added += writer.rows_added
     report.gap_list += writer.gaps
     if writer.first_ms is not None:

@@ -1,24 +1,39 @@
-"""Holes of a stored series that the exchange confirmed it does not have (outages).
+"""Holes of a stored series that the exchange answered it does not have (outages).
 
 A hole between stored candles is either an **outage** (the exchange has no candles there:
 maintenance, a trading halt) or a piece of history that is simply **not stored** (a range
-skipped by an import, or candles lost by an older tradelab when two downloads ran at
-once). Only a request to the exchange tells the two apart. ``tradelab data download``
-asks once: every hole it meets while downloading, and every older hole inside the range it
-is asked for, is fetched; what the exchange then does not return is recorded here, so a
-rerun does not ask again and ``tradelab data info`` can label each hole.
+outside every download's window, a range an import skipped, candles lost by a killed run).
+Only a request to the exchange tells the two apart, and only its answer is a fact: where a
+download's window began or ended, where another process's window lay, or where a resumed
+download picked up says nothing about the exchange. So a hole ``[start, end)`` becomes an
+outage only through :mod:`data_pipeline.holes`, which asks the exchange for the candles from
+``start`` to ``end`` (the stored candle after the hole) inclusive: an answer whose first
+candle is the one at ``end`` says there is none in the hole. That answer is kept with the
+record as its **evidence**. An empty answer proves nothing (the next candle exists, so an
+empty page is a fault) and records nothing.
 
 The record is ``<store>/<timeframe>/pair=<PAIR-KEY>/_outages.json`` (next to the month
 files, never read as candles; the leading underscore keeps pyarrow's and polars' dataset
 readers off it; tradelab 0.1 called it ``outages.json``, still read)::
 
-    {"outages": [{"start": "2021-01-02T03:00:00Z", "end": "2021-01-02T05:30:00Z",
-                  "bars": 150, "source": "binance"}]}
+    {"version": 2,
+     "outages": [{"start": "2021-01-02T03:00:00Z", "end": "2021-01-02T05:30:00Z",
+                  "bars": 150, "source": "binance",
+                  "evidence": {"since": "2021-01-02T03:00:00Z",
+                               "until": "2021-01-02T05:30:00Z",
+                               "first": "2021-01-02T05:30:00Z"}}]}
 
 ``start`` is the open time of the first missing bar, ``end`` the open time of the first
-bar after the hole (half-open, like :class:`data_pipeline.store.SeriesInfo` gaps). The file
-holds no clock time, so two downloads of the same history write the same bytes. It is
-written atomically, under the series' write lock (:meth:`CandleStore.record_outages`).
+bar after the hole (half-open, like :class:`data_pipeline.store.SeriesInfo` gaps).
+``evidence`` is the request (``since`` .. ``until``, open times, both inclusive) and the
+first candle its answer held (``first``). An entry is **verified** when its evidence covers
+it (``since <= start`` and ``end <= first <= until``), or when its source is ``synthetic``
+(the generator's holes are facts by construction). Entries without evidence were written by
+tradelab before version 2, which also recorded the edges of download windows as outages
+(issue 20): they count as unverified, are shown as such, and the next download of the series
+or ``tradelab data repair`` checks them again. The file holds no clock time, so two
+downloads of the same history write the same bytes. It is written atomically, under the
+series' write lock (:meth:`CandleStore.record_outages`).
 """
 
 from __future__ import annotations
@@ -34,6 +49,7 @@ from data_pipeline.atomic import write_text_atomic
 from data_pipeline.errors import DataError
 
 OUTAGES_FILE = "_outages.json"
+FORMAT_VERSION = 2  # entries carry the evidence of the exchange's answer
 LEGACY_OUTAGES_FILE = "outages.json"  # the name before the hive store layout
 
 # (start, end) of a confirmed hole, epoch nanoseconds, half-open.
@@ -52,7 +68,8 @@ def _iso(ns: int) -> str:
 
 def read_outages(series_dir: str | Path) -> list[dict]:
     """The recorded outages of one series folder, sorted by start (``[]`` when none).
-    Each entry: start, end (ISO UTC), bars, source. A malformed file is a
+    Each entry: start, end (ISO UTC), bars, source and, from version 2 on, evidence
+    (see the module docstring; :func:`verified`). A malformed file is a
     :class:`DataError` naming it."""
     path = Path(series_dir) / OUTAGES_FILE
     if not path.exists():
@@ -65,6 +82,12 @@ def read_outages(series_dir: str | Path) -> list[dict]:
         for e in entries:  # every entry must parse now, not in the middle of a download
             if _ns(e["end"]) <= _ns(e["start"]):
                 raise ValueError(f"entry {e} ends before it starts")
+            ev = e.get("evidence")
+            if ev is not None:
+                if not isinstance(ev, dict):
+                    raise ValueError(f"entry {e}: evidence is not an object")
+                for k in ("since", "until", "first"):
+                    _ns(ev[k])
     except (ValueError, KeyError, TypeError) as exc:
         raise DataError(f"{path} is not a valid outage record ({exc}); delete it and the "
                         "next `tradelab data download` checks the holes again") from None
@@ -83,34 +106,72 @@ def intervals(entries: Iterable[dict]) -> list[Interval]:
     return [(a, b) for a, b in merged]
 
 
+def verified(entry: dict) -> bool:
+    """Whether a recorded entry is a fact: the evidence of an exchange answer that covers it,
+    or a hole of the synthetic market. Entries of older tradelab versions (no evidence)
+    are not."""
+    if str(entry.get("source", "")) == "synthetic":
+        return True
+    ev = entry.get("evidence")
+    if not isinstance(ev, dict):
+        return False
+    try:
+        since, until, first = _ns(ev["since"]), _ns(ev["until"]), _ns(ev["first"])
+    except (KeyError, ValueError, TypeError):
+        return False
+    return since <= _ns(entry["start"]) and _ns(entry["end"]) <= first <= until
+
+
+def evidence(since_ns: int, until_ns: int, first_ns: int) -> dict:
+    """The evidence of one answer: the request's since .. until (open times, inclusive) and
+    the first candle the answer held."""
+    return {"since": _iso(since_ns), "until": _iso(until_ns), "first": _iso(first_ns)}
+
+
 def covered(start_ns: int, end_ns: int, known: list[Interval]) -> bool:
     """Whether the hole [start_ns, end_ns) lies inside one merged confirmed interval."""
     return any(a <= start_ns and end_ns <= b for a, b in known)
 
 
-def merge_entries(old: list[dict], gaps: Iterable[tuple[object, object, int]], source: str,
-                  bar_ns: int) -> list[dict]:
-    """``old`` plus ``gaps`` ((start, end, missing bars), timestamps) as entries of
-    ``source``; overlapping or touching intervals of one source are merged."""
-    by_source: dict[str, list[Interval]] = {}
-    for e in old:
-        by_source.setdefault(str(e.get("source", "")), []).append((_ns(e["start"]),
-                                                                   _ns(e["end"])))
-    for a, b, _ in gaps:
-        by_source.setdefault(source, []).append((_ns(a), _ns(b)))
-    out = []
-    for src, spans in by_source.items():
-        for a, b in intervals({"start": _iso(x), "end": _iso(y)} for x, y in spans):
-            out.append({"start": _iso(a), "end": _iso(b), "bars": int((b - a) // bar_ns),
-                        "source": src})
-    return sorted(out, key=lambda e: (_ns(e["start"]), e["source"]))
+def merge_entries(old: list[dict], new: Iterable[dict], drop: Iterable[Interval] = (),
+                  ) -> list[dict]:
+    """``old`` without the non-synthetic entries that overlap a span of ``drop`` (holes
+    just checked again: their old verdict is replaced), plus the ``new`` entries (each with
+    start, end, bars, source, evidence). An entry already recorded with the same start and
+    end is replaced by the new one. Sorted by start."""
+    drop = list(drop)
+    new = list(new)
+    spans = {(_ns(e["start"]), _ns(e["end"])) for e in new}
+
+    def keep(e: dict) -> bool:
+        a, b = _ns(e["start"]), _ns(e["end"])
+        if (a, b) in spans:
+            return False
+        if str(e.get("source", "")) == "synthetic":
+            return True
+        return not any(a < y and x < b for x, y in drop)
+
+    out = [e for e in old if keep(e)] + new
+    return sorted(out, key=lambda e: (_ns(e["start"]), str(e.get("source", ""))))
+
+
+def entry(start_ns: int, end_ns: int, bar_ns: int, source: str,
+          proof: dict | None) -> dict:
+    """One record entry for the hole [start_ns, end_ns) (``proof``: :func:`evidence`)."""
+    out = {"start": _iso(start_ns), "end": _iso(end_ns), "bars": int((end_ns - start_ns)
+                                                                   // bar_ns),
+           "source": source}
+    if proof is not None:
+        out["evidence"] = proof
+    return out
 
 
 def write_outages(series_dir: str | Path, entries: list[dict]) -> Path:
     """Write the record atomically (the caller holds the series' write lock); a record
     under the old name is removed once the new one is written."""
     path = Path(series_dir) / OUTAGES_FILE
-    out = write_text_atomic(path, json.dumps({"outages": entries}, indent=1) + "\n")
+    doc = {"version": FORMAT_VERSION, "outages": entries}
+    out = write_text_atomic(path, json.dumps(doc, indent=1) + "\n")
     (Path(series_dir) / LEGACY_OUTAGES_FILE).unlink(missing_ok=True)
     return out
 

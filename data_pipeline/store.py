@@ -3,7 +3,7 @@
 Layout (a hive-partitioned Parquet dataset per timeframe)::
 
     root/<timeframe>/pair=<PAIR-KEY>/<YYYY-MM>.parquet  e.g. store/1m/pair=BTC-USDT/2018-02.parquet
-    root/<timeframe>/pair=<PAIR-KEY>/_outages.json      holes the exchange confirmed
+    root/<timeframe>/pair=<PAIR-KEY>/_outages.json      outages, each with the exchange's answer
     root/.locks/<timeframe>-<PAIR-KEY>.lock             the series' write lock (empty file)
 
 so ``pyarrow.dataset.dataset("store/1m", partitioning="hive")`` and
@@ -59,9 +59,11 @@ from data_pipeline.outages import (
     LEGACY_OUTAGES_FILE,
     OUTAGES_FILE,
     covered,
+    entry,
     intervals,
     merge_entries,
     read_outages,
+    verified,
     write_outages,
 )
 from data_pipeline.pairs import key_to_pair, pair_to_key
@@ -103,8 +105,12 @@ class SeriesInfo:
     ``gaps`` lists holes as ``(start, end, missing_bars)``: ``start`` is the open time of the
     first missing bar, ``end`` the open time of the first bar after the hole (half-open, like
     :meth:`CandleStore.read`), ``missing_bars = (end - start) / bar``.
-    ``confirmed[i]`` is True when gap i lies inside an outage the exchange confirmed
-    (``outages.json``, :mod:`data_pipeline.outages`); False: not checked yet.
+    ``confirmed[i]`` is True when gap i lies inside a verified outage: the exchange answered
+    a request covering it with no candle in it (``_outages.json`` with its evidence,
+    :mod:`data_pipeline.outages`); False: not checked yet.
+    ``legacy[i]`` is True when gap i is not confirmed but overlaps an entry an older tradelab
+    recorded without evidence (an outage claimed, never proven: checked again by the next
+    download of the series and by ``tradelab data repair``).
     ``errors``: one message per month file that could not be read (only from
     :meth:`CandleStore.info`, which reports a corrupt file instead of failing; rows, range
     and gaps then describe the readable files).
@@ -118,6 +124,7 @@ class SeriesInfo:
     gaps: list[tuple[pd.Timestamp, pd.Timestamp, int]] = field(default_factory=list)
     confirmed: tuple[bool, ...] = ()
     errors: tuple[str, ...] = ()
+    legacy: tuple[bool, ...] = ()
 
     @property
     def missing_bars(self) -> int:
@@ -437,13 +444,18 @@ class CandleStore:
             for i in holes
         ]
         try:
-            known = intervals(read_outages(self.series_dir(pair, timeframe)))
+            entries = read_outages(self.series_dir(pair, timeframe))
         except ValueError as exc:
             if not tolerate_errors:
                 raise
             errors.append(str(exc))
-            known = []
+            entries = []
+        known = intervals(e for e in entries if verified(e))
+        claimed = intervals(e for e in entries if not verified(e))
         confirmed = tuple(covered(int(ts[i] + bar), int(ts[i + 1]), known) for i in holes)
+        legacy = tuple(not c and any(a < int(ts[i + 1]) and int(ts[i] + bar) < b
+                                     for a, b in claimed)
+                       for i, c in zip(holes, confirmed, strict=True))
         return SeriesInfo(
             pair=pair,
             timeframe=timeframe,
@@ -453,6 +465,7 @@ class CandleStore:
             gaps=gaps,
             confirmed=confirmed,
             errors=tuple(errors),
+            legacy=legacy,
         )
 
     def info(self) -> list[SeriesInfo]:
@@ -463,27 +476,40 @@ class CandleStore:
 
     # ------------------------------------------------------------------------- outages
     def outages(self, pair: str, timeframe: str) -> list[tuple[pd.Timestamp, pd.Timestamp]]:
-        """Holes the exchange confirmed for the series, merged, as half-open (start, end)
-        UTC timestamps (:mod:`data_pipeline.outages`)."""
-        spans = intervals(read_outages(self.series_dir(pair, timeframe)))
+        """The verified outages of the series (holes the exchange answered it has no candles
+        for, :mod:`data_pipeline.outages`), merged, as half-open (start, end) UTC
+        timestamps. Unverified entries of older tradelab versions are left out."""
+        entries = read_outages(self.series_dir(pair, timeframe))
+        spans = intervals(e for e in entries if verified(e))
         return [(pd.Timestamp(a, unit="ns", tz="UTC"), pd.Timestamp(b, unit="ns", tz="UTC"))
                 for a, b in spans]
 
     def record_outages(self, pair: str, timeframe: str,
-                       gaps: list[tuple[object, object, int]], source: str) -> None:
-        """Add holes ``(start, end, missing bars)`` that ``source`` (an exchange id)
-        confirmed it has no candles for to the series' outage record, under the write
-        lock. Nothing is written when they are all recorded already."""
-        if not gaps:
+                       gaps: list[tuple[object, object, int]], source: str,
+                       proofs: list[dict | None] | None = None,
+                       rechecked: list[tuple[object, object]] = ()) -> None:
+        """Record holes ``(start, end, missing bars)`` as outages of ``source`` (an exchange
+        id, or 'synthetic'), under the write lock.
+
+        ``proofs[i]``: the evidence of gap i (:func:`data_pipeline.outages.evidence`), the
+        exchange's answer that covers it; without it the entry is unverified (only the
+        synthetic market records holes without a proof). ``rechecked``: (start, end) spans
+        just asked about again: the entries overlapping them (all but synthetic ones) are
+        replaced by ``gaps``. Nothing is written when the record would not change."""
+        if not gaps and not rechecked:
             return
         folder = self.series_dir(pair, timeframe)
         bar = timeframe_ms(timeframe) * _NS_PER_MS
+        proofs = list(proofs) if proofs is not None else [None] * len(gaps)
+        new = [entry(_to_ns(a), _to_ns(b), bar, source, p)
+               for (a, b, _), p in zip(gaps, proofs, strict=True)]
+        drop = [(_to_ns(a), _to_ns(b)) for a, b in rechecked]
         with self.lock(pair, timeframe):
             old = read_outages(folder)
-            new = merge_entries(old, gaps, source, bar)
-            if new != old:
+            merged = merge_entries(old, new, drop)
+            if merged != old:
                 folder.mkdir(parents=True, exist_ok=True)
-                write_outages(folder, new)
+                write_outages(folder, merged)
 
     # ------------------------------------------------------------------------- writing
     def write(

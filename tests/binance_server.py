@@ -12,7 +12,9 @@ clock ``now_ms``: the candle containing ``now_ms`` is the still-open one and is 
 provisional values, as Binance does.
 
 Faults are injected per test with :meth:`FakeBinance.add_fault`: an HTTP status (429 with
-Retry-After, 5xx), a slow response (client timeout), truncated JSON, a dropped connection.
+Retry-After, 5xx), a slow response (client timeout), truncated JSON, a dropped connection,
+an empty page (``[]`` where there are candles), a short page; or at random, seeded, with
+``FakeBinance.chaos = Chaos(rate, seed)``.
 
 It also accepts proxy-style absolute request URIs (``GET http://host/path``), so it can
 stand in for an HTTP proxy and a test can see that requests went through it.
@@ -69,7 +71,9 @@ class Fault:
 
     kind: 'status' (HTTP ``status`` with ``body`` and ``headers``), 'slow' (sleep ``delay_s``
     before answering normally), 'truncate' (valid HTTP, JSON body cut in half), 'drop' (close
-    the connection without answering).
+    the connection without answering), 'empty' (a klines answer of ``[]`` with status 200,
+    although there are candles: an empty page), 'short' (a klines answer holding only the
+    first half of its candles, as an exchange that caps an answer below the limit).
     match: only requests whose query parameters contain these items (string values).
     """
 
@@ -83,6 +87,37 @@ class Fault:
     match: dict[str, str] = field(default_factory=dict)
     hits: int = 0
     sent_at: list[float] = field(default_factory=list)  # when each faulty answer went out
+
+
+CHAOS_KINDS = ("429", "500", "503", "truncate", "drop", "empty", "short", "slow")
+
+
+@dataclass
+class Chaos:
+    """Random faults: each klines request fails with probability ``rate``, in a way drawn
+    from ``kinds`` (see :data:`CHAOS_KINDS`: '429' with a short Retry-After, '500', '503',
+    and the :class:`Fault` kinds), from a generator seeded with ``seed`` (the draws follow
+    the order the requests arrive in). ``hits`` counts the faults sent, by kind."""
+
+    rate: float
+    seed: int = 0
+    kinds: tuple[str, ...] = CHAOS_KINDS
+    hits: dict[str, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self._rng = np.random.default_rng(self.seed)
+
+    def draw(self, path: str) -> Fault | None:
+        if path != "/api/v3/klines" or self._rng.random() >= self.rate:
+            return None
+        kind = str(self._rng.choice(list(self.kinds)))
+        self.hits[kind] = self.hits.get(kind, 0) + 1
+        if kind == "429":
+            return Fault(path, "status", status=429, headers={"Retry-After": "0.05"},
+                         body='{"code":-1003,"msg":"Too many requests"}')
+        if kind in ("500", "503"):
+            return Fault(path, "status", status=int(kind))
+        return Fault(path, kind, delay_s=0.05)
 
 
 def _unit(symbol: str, idx: np.ndarray, salt: int) -> np.ndarray:
@@ -144,6 +179,7 @@ class FakeBinance:
         self.latency_s = latency_s
         self.max_rows = max_rows  # an exchange that caps answers below the limit asked
         self.faults: list[Fault] = []
+        self.chaos: Chaos | None = None  # random faults (set and cleared by a test)
         self.requests: list[dict] = []
         self.corrupt_checksums: set[str] = set()
         self.missing_archives: set[str] = set()  # zip names answered with 404
@@ -327,6 +363,8 @@ class FakeBinance:
                         all(q.get(k) == v for k, v in f.match.items()):
                     f.hits += 1
                     return f
+            if self.chaos is not None:
+                return self.chaos.draw(path)
         return None
 
 
@@ -393,6 +431,11 @@ def _make_handler(server: FakeBinance):
                 status, payload = 200, {}
             else:
                 status, payload = 404, {"code": -1, "msg": f"no such endpoint {path}"}
+            if fault is not None and path == "/api/v3/klines" and status == 200:
+                if fault.kind == "empty":
+                    payload = []
+                elif fault.kind == "short":
+                    payload = payload[: len(payload) // 2]
             body = json.dumps(payload).encode()
             if fault is not None and fault.kind == "truncate":
                 body = body[: max(1, len(body) // 2)]

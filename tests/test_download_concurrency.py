@@ -155,6 +155,12 @@ def test_a_hole_the_exchange_has_is_refetched_once_and_outages_remembered(tmp_pa
         assert record.read_bytes() == clean_record  # the real outage only
         hole_reqs = [r for r in srv.kline_requests()[n0:] if r["params"]["limit"] == "200"]
         assert len(hole_reqs) == 5  # 1,000 bars in windows of 200
+        # ... after one request asked for the hole's first candle up to the stored one after
+        # it (the real outage, already proven, is not asked about again)
+        asked = [(int(r["params"]["startTime"]), int(r["params"]["endTime"]))
+                 for r in srv.kline_requests()[n0:]
+                 if r["params"]["limit"] == "1" and "endTime" in r["params"]]
+        assert asked == [(ms("2021-01-02 06:00"), ms("2021-01-02 22:40") + 59_999)]
         # nothing left to check: a rerun sends only its probe for older candles
         n1 = len(srv.kline_requests())
         (rep,) = download(cfg, ex, store)
@@ -162,13 +168,17 @@ def test_a_hole_the_exchange_has_is_refetched_once_and_outages_remembered(tmp_pa
         assert [r["params"]["limit"] for r in srv.kline_requests()[n1:]] == ["1"]
 
         # A store from before outages were recorded: its real outage is asked about once
-        # (one window), then recorded; no candle is added.
+        # (one request, whose first candle is the one after the hole), then recorded with
+        # that answer as evidence; no candle is added.
         record.unlink()
         n2 = len(srv.kline_requests())
         (rep,) = download(cfg, ex, store)
         assert rep.status == "up-to-date" and rep.holes_checked == 1 and rep.holes_filled == 0
-        asked = [r for r in srv.kline_requests()[n2:] if r["params"]["limit"] == "200"]
-        assert [int(r["params"]["startTime"]) for r in asked] == [HOLE[0]]
+        assert rep.outages_found == 1
+        asked = [r["params"] for r in srv.kline_requests()[n2:]
+                 if r["params"]["startTime"] == str(HOLE[0])]
+        assert asked == [{"symbol": "BTCUSDT", "interval": "1m", "startTime": str(HOLE[0]),
+                          "endTime": str(HOLE[1] + 59_999), "limit": "1"}]
         assert record.read_bytes() == clean_record
         res = cli("data", "info", "--store", tmp_path)
         assert "(150 bars, outage)" in " ".join(res.stdout.split()) and res.exit_code == 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import signal
 import subprocess
@@ -16,6 +17,7 @@ import pandas as pd
 import pytest
 
 import data_pipeline.store as store_mod
+from data_pipeline.outages import evidence
 from data_pipeline.store import CandleConflictError, CandleStore, SeriesNotFoundError
 from data_pipeline.validate import CANDLE_COLUMNS, CandleError
 
@@ -406,17 +408,37 @@ def test_outage_record_labels_gaps_and_is_idempotent(tmp_path):
     info = store.series_info("BTC/USDT", "1m")
     assert [g[2] for g in info.gaps] == [120, 5] and info.confirmed == (False, False)
     assert info.unchecked == info.gaps and info.outages == []
+    a, b, _ = info.gaps[0]
+    # an entry without the exchange's answer (what tradelab before 0.3 wrote) is a claim,
+    # not a fact: shown as unverified, not as an outage
     store.record_outages("BTC/USDT", "1m", [info.gaps[0]], "binance")
+    info = store.series_info("BTC/USDT", "1m")
+    assert info.confirmed == (False, False) and info.legacy == (True, False)
+    assert store.outages("BTC/USDT", "1m") == []
+    # with the evidence (a request from a to b answered with b first) it is one; the old
+    # verdict of the rechecked hole is replaced
+    proof = evidence(a.value, b.value, b.value)
+    store.record_outages("BTC/USDT", "1m", [info.gaps[0]], "binance", [proof], [(a, b)])
     record = tmp_path / "1m" / "pair=BTC-USDT" / "_outages.json"
     first = record.read_bytes()
+    assert json.loads(first)["version"] == 2 and len(json.loads(first)["outages"]) == 1
     info = store.series_info("BTC/USDT", "1m")
     assert info.confirmed == (True, False) and info.outages == [info.gaps[0]]
+    assert info.legacy == (False, False)
     assert store.outages("BTC/USDT", "1m") == [(utc("2018-02-01 10:00"), utc("2018-02-01 12:00"))]
-    store.record_outages("BTC/USDT", "1m", [info.gaps[0]], "binance")  # already known
+    store.record_outages("BTC/USDT", "1m", [info.gaps[0]], "binance", [proof])  # known
     assert record.read_bytes() == first
-    # a hole only partly inside a confirmed outage is still unchecked
+    # evidence that does not cover the entry (the answer's first candle inside it) is none
+    store.record_outages("BTC/USDT", "1m", [(utc("2018-02-02 05:00"), utc("2018-02-02 05:05"),
+                                             5)], "binance",
+                         [evidence(utc("2018-02-02 05:00").value, utc("2018-02-02 05:05").value,
+                                   utc("2018-02-02 05:03").value)])
+    assert store.series_info("BTC/USDT", "1m").confirmed == (True, False)
+    # a hole only partly inside a verified outage is still unchecked
     store.record_outages("BTC/USDT", "1m", [(utc("2018-02-02 05:00"), utc("2018-02-02 05:03"),
-                                             3)], "binance")
+                                             3)], "binance",
+                         [evidence(utc("2018-02-02 05:00").value, utc("2018-02-02 05:05").value,
+                                   utc("2018-02-02 05:03").value)])
     assert store.series_info("BTC/USDT", "1m").confirmed == (True, False)
     record.write_text("{not json")
     with pytest.raises(ValueError, match=r"outages\.json is not a valid outage record"):

@@ -14,6 +14,7 @@ import pandas as pd
 import pyarrow.dataset as ds
 import pytest
 
+from data_pipeline.outages import evidence
 from data_pipeline.store import CandleError, CandleStore
 from tests.test_store import make_candles
 
@@ -28,8 +29,9 @@ def _fill(root: Path) -> dict[str, pd.DataFrame]:
         df[["open", "high", "low", "close"]] += i  # pairs differ
         store.write(pair, "1m", df)
         truth[pair] = store.read(pair, "1m")
-    store.record_outages("BTC/USDT", "1m", [("2018-02-01", "2018-02-01 01:00", 60)],
-                         "binance")
+    a, b = pd.Timestamp("2018-02-01", tz="UTC"), pd.Timestamp("2018-02-01 01:00", tz="UTC")
+    store.record_outages("BTC/USDT", "1m", [(a, b, 60)], "binance",
+                         [evidence(a.value, b.value, b.value)])
     return truth
 
 

@@ -28,12 +28,18 @@ def _console():
 
 
 def _gap_text(info, top: int) -> str:
-    """The ``top`` largest gaps, each labelled: an outage the exchange confirmed, or a
+    """The ``top`` largest gaps, each labelled: an outage (the exchange answered it has no
+    candles there), an outage an older tradelab claimed without asking (unverified), or a
     hole nobody has checked yet."""
-    flags = list(info.confirmed) + [False] * (len(info.gaps) - len(info.confirmed))
-    largest = sorted(zip(info.gaps, flags, strict=True), key=lambda g: (-g[0][2], g[0][0]))
-    return "\n".join(f"{_fmt_ts(a)} .. {_fmt_ts(b)} ({n:,} bars, "
-                     f"{'outage' if ok else 'not checked'})" for (a, b, n), ok in largest[:top])
+    n_gaps = len(info.gaps)
+    flags = list(info.confirmed) + [False] * (n_gaps - len(info.confirmed))
+    old = list(getattr(info, "legacy", ())) + [False] * (n_gaps - len(getattr(info, "legacy",
+                                                                              ())))
+    labels = ["outage" if ok else "unverified outage record" if o else "not checked"
+              for ok, o in zip(flags, old, strict=True)]
+    largest = sorted(zip(info.gaps, labels, strict=True), key=lambda g: (-g[0][2], g[0][0]))
+    return "\n".join(f"{_fmt_ts(a)} .. {_fmt_ts(b)} ({n:,} bars, {label})"
+                     for (a, b, n), label in largest[:top])
 
 
 def import_command(
@@ -138,9 +144,11 @@ def info_command(
                       note)
     out.print(table)
     if any(s.unchecked for s in infos):
-        out.print("not checked: holes no download has asked the exchange about yet; "
-                  "`tradelab data download` over that range asks once, stores what the "
-                  "exchange has and records the rest as outages")
+        out.print("not checked: holes the exchange has not been asked about yet (or whose "
+                  "outage record an older tradelab wrote without asking: 'unverified'); "
+                  "`tradelab data download` over that range, or `tradelab data repair`, asks, "
+                  "stores what the exchange has and records as outages only what its answers "
+                  "prove")
     errors = [e for s in infos for e in s.errors]
     if errors:
         from rich.markup import escape
