@@ -371,6 +371,9 @@ class FakeBinance:
 def _make_handler(server: FakeBinance):
     class Handler(BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.1"
+        # Headers and body go out in separate writes; with Nagle's algorithm on, the body
+        # then waits for the client's delayed ACK (~40 ms a request on Linux).
+        disable_nagle_algorithm = True
 
         def log_message(self, *args) -> None:  # keep test output quiet
             pass

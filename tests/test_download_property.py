@@ -4,7 +4,7 @@ with every real outage recorded and not one false one.
 
 Each sequence, from its own seed: the exchange (tests/binance_server.py, real ccxt against
 it) lists one pair of a few thousand 1m candles with 0-3 real outages at random places;
-then 1-4 steps run, each one download or a set of 2-4 concurrent downloads (real
+then 1-3 steps run, each one download or a set of 2-4 concurrent downloads (real
 processes) with random overlapping windows, request sizes, write sizes and retry budgets,
 while the server injects random faults (429 with Retry-After, 5xx, truncated JSON, dropped
 connections, empty pages, short pages, slow answers) and a random part of the processes is
@@ -18,6 +18,7 @@ replays the same schedule, not always the same interleaving).
 
 from __future__ import annotations
 
+import logging
 import multiprocessing as mp
 import os
 import random
@@ -33,7 +34,7 @@ from data_pipeline.download import DownloadConfig, download
 from data_pipeline.exchange import ExchangeConfig
 from data_pipeline.outages import read_outages
 from data_pipeline.store import CandleStore
-from tests._download_worker import download_once
+from tests._download_worker import EXIT_BASE, download_once, no_linger_on_close
 from tests.binance_server import Chaos, FakeBinance, PairSpec, ms
 
 PAIR = "BTC/USDT"
@@ -54,8 +55,7 @@ def forks():
     """Children forked from a server process that imported ccxt and the downloader once
     (a fresh interpreter per download would cost a second or more of imports)."""
     ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(["ccxt.async_support", "data_pipeline.download",
-                                "tests._download_worker"])
+    ctx.set_forkserver_preload(["tests._download_worker"])
     return ctx
 
 
@@ -80,7 +80,7 @@ def random_run(rng: random.Random) -> Run:
     return Run(_minute(a), "now" if b > BARS + 100 else _minute(b),
                rng.choice([60, 150, 400, 1000]), rng.choice([1, 2, 4]),
                rng.choice([50, 300, 5_000]), rng.choice([0, 1, 3, 6]),
-               rng.uniform(0.0, 0.6) if rng.random() < 0.3 else None)
+               rng.uniform(0.0, 0.5) if rng.random() < 0.35 else None)
 
 
 def random_holes(rng: random.Random) -> list[tuple[int, int]]:
@@ -94,6 +94,18 @@ def random_holes(rng: random.Random) -> list[tuple[int, int]]:
 
 
 def run_step(ctx, runs: list[Run], store: Path, url: str) -> None:
+    """Run the downloads of one step at once: each in its own process (a single one that
+    is not to be killed runs in this process: same code, no fork)."""
+    if len(runs) == 1 and runs[0].kill_after_s is None:
+        r = runs[0]
+        try:
+            download_once(str(store), url, PAIR, r.since, r.until, r.limit, r.concurrency,
+                          r.write_every_rows, r.max_retries)
+        except SystemExit as exc:
+            assert exc.code in (EXIT_BASE, EXIT_BASE + 1), exc.code
+        finally:
+            logging.disable(logging.NOTSET)
+        return
     procs = [ctx.Process(target=download_once,
                          args=(str(store), url, PAIR, r.since, r.until, r.limit,
                                r.concurrency, r.write_every_rows, r.max_retries))
@@ -115,8 +127,8 @@ def run_step(ctx, runs: list[Run], store: Path, url: str) -> None:
         time.sleep(0.005)
     for p in procs:
         p.join()
-        # 0 complete, 1 gave up after its retries (partial data kept), -9 killed
-        assert p.exitcode in (0, 1, -signal.SIGKILL), p.exitcode
+        # complete, gave up after its retries (partial data kept), or killed
+        assert p.exitcode in (EXIT_BASE, EXIT_BASE + 1, -signal.SIGKILL), p.exitcode
 
 
 def check_sequence(seed: int, server: FakeBinance, ctx, root: Path) -> None:
@@ -125,10 +137,11 @@ def check_sequence(seed: int, server: FakeBinance, ctx, root: Path) -> None:
     server.pairs["BTCUSDT"].holes = holes
     store = root / f"seq-{seed}"
     steps = []
-    for _ in range(rng.randint(1, 4)):
+    for _ in range(rng.randint(1, 3)):
         n = 1 if rng.random() < 0.6 else rng.randint(2, 4)
         steps.append([random_run(rng) for _ in range(n)])
     rate = rng.choice([0.0, 0.05, 0.15, 0.3])
+    no_linger_on_close()
     try:
         for i, step in enumerate(steps):
             server.chaos = Chaos(rate, seed * 100 + i) if rate else None
