@@ -372,6 +372,9 @@ def _check_split(bars: dict, split, timeframe: str, why: str, need_train: bool =
 
 
 def register(app: typer.Typer) -> None:
-    """Add ``synth`` and ``build`` to the ``data`` sub-app."""
+    """Add ``synth``, ``build`` and ``repair`` to the ``data`` sub-app."""
+    from tradelab.commands import repair
+
     app.command("synth")(synth_command)
     app.command("build")(build_command)
+    repair.register(app)

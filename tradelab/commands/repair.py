@@ -1,0 +1,87 @@
+"""`tradelab data repair`: ask the exchange again about every hole of the stored series.
+
+Stores written before outages carried the exchange's answer as evidence can hold false
+outage records (candles never fetched, recorded as missing at the exchange). This command
+checks every hole of every exchange series (:mod:`data_pipeline.repair`), stores what the
+exchange has, records as outages only what its answers prove, and prints one line.
+
+Exit codes: 0 every hole answered; 1 some holes stay unanswered (a failed request or an
+empty answer: rerun); 2 bad options, or the exchange cannot be reached.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from tradelab.commands.checks import finite
+
+_STORE_HELP = "Candle store folder (default: $TRADELAB_DATA/store, i.e. ./data/store)."
+
+
+def repair_command(
+    store: Path | None = typer.Option(None, "--store", help=_STORE_HELP),
+    pairs: list[str] | None = typer.Option(
+        None, "--pairs", "-p", help="Only these pairs, comma-separated or repeated "
+        "(default: every stored pair)."),
+    timeframe: str | None = typer.Option(None, "--timeframe",
+                                         help="Only this bar size (default: all stored)."),
+    exchange: str | None = typer.Option(None, "--exchange",
+                                        help="ccxt exchange id (default binance)."),
+    config: Path | None = typer.Option(
+        None, "--config", help="TOML file with an 'exchange' table; options given here "
+        "override it."),
+    api_url: str | None = typer.Option(
+        None, "--api-url", help="Replace the exchange's API origin (mirror, proxy, test "
+        "server)."),
+    timeout_ms: int | None = typer.Option(None, "--timeout-ms",
+                                          help="Per-request timeout in ms (default 30000)."),
+    proxy: str | None = typer.Option(None, "--proxy",
+                                     help="HTTP(S) or socks5 proxy URL for all requests."),
+    rate_limit_ms: float | None = typer.Option(
+        None, "--rate-limit-ms", callback=finite,
+        help="Override ccxt's ms per request-cost unit."),
+    concurrency: int = typer.Option(16, "--concurrency", min=1,
+                                    help="Requests in flight at once."),
+    max_retries: int = typer.Option(6, "--max-retries", min=0,
+                                    help="Retries per request."),
+) -> None:
+    """Re-check every hole and outage record of the store against the exchange."""
+    import asyncio
+
+    from data_pipeline.exchange import ExchangeConfig, load_toml
+    from data_pipeline.repair import repair_async, summary
+    from data_pipeline.store import CandleStore
+    from data_pipeline.timeframes import timeframe_ms
+    from tradelab.commands.download import _split_pairs
+    from tradelab.logs import console
+    from tradelab.paths import default_store
+
+    table = load_toml(config) if config is not None else {}
+    ex_table = dict(table.get("exchange", {}))
+    for key, value in (("name", exchange), ("api_url", api_url), ("timeout_ms", timeout_ms),
+                       ("proxy", proxy), ("rate_limit_ms", rate_limit_ms)):
+        if value is not None:
+            ex_table[key] = value
+    ex_cfg = ExchangeConfig.from_mapping(ex_table, f"{config} [exchange]" if config
+                                         else "[exchange]")
+    if timeframe is not None:
+        timeframe_ms(timeframe)
+    candles = CandleStore(store if store is not None else default_store())
+    if not candles.info():
+        console.print(f"the store at {candles.root} is empty: nothing to repair")
+        return
+    reports = asyncio.run(repair_async(ex_cfg, candles, _split_pairs(pairs), timeframe,
+                                       concurrency, max_retries))
+    for r in reports:
+        if r.error:
+            console.print(f"[red]{r.pair} {r.timeframe}:[/] {r.error}")
+    typer.echo(summary(reports, ex_cfg.name))
+    if any(r.error or r.unanswered for r in reports):
+        raise typer.Exit(1)
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``repair`` to the ``data`` sub-app."""
+    app.command("repair")(repair_command)
