@@ -13,8 +13,11 @@ other:
   :meth:`data_pipeline.store.CandleStore.write` and around the outage record: held for one
   write (milliseconds to seconds);
 - the **download lock** (``<tf>-<PAIR-KEY>.download.lock``) held by ``tradelab data
-  download`` for the whole download of a pair, so a second downloader of the same series
-  waits until the first is done and then fetches only what is still missing.
+  download`` (and ``tradelab data repair``) for the whole download of a pair, so a second
+  downloader of the same series waits until the first is done and then fetches only what
+  is still missing. ``tradelab data build`` takes it **shared** while it reads the series
+  (:func:`shared_locks_or_busy`): builds read side by side, a download waits for them, and
+  a build never reads a series a download is still writing.
 
 A writer that finds a lock taken **waits** for it (and logs that it does). One thread may
 not take the same lock twice (``flock`` would deadlock on itself): that raises
@@ -117,14 +120,43 @@ async def exclusive_lock_async(path: str | Path, what: str,
     fd = _open(path)
     try:
         if not _try_lock(fd):
-            log.warning("%s: another tradelab process is downloading it; waiting until it "
-                        "is done (lock %s)", what, path)
+            log.warning("%s: another tradelab process is downloading it (or `tradelab data "
+                        "build` is reading it); waiting until it is done (lock %s)", what,
+                        path)
             while not _try_lock(fd):
                 await asyncio.sleep(poll_s)
             log.info("%s: the other download finished; continuing from what it stored", what)
         yield
     finally:
         os.close(fd)
+
+
+@contextmanager
+def shared_locks_or_busy(paths: dict[str, Path]) -> Iterator[list[str]]:
+    """Take a shared lock on each file of ``paths`` ({name: lock file}) without waiting, and
+    hold them all for the block. Yields the names whose lock another process holds
+    exclusively (a download of that series is under way): those are not locked, and the
+    caller decides (``tradelab data build`` refuses to read them). An empty list: every
+    lock is held, so no download can start on those series until the block ends."""
+    if _no_fcntl():
+        yield []
+        return
+    fds: list[int] = []
+    busy: list[str] = []
+    try:
+        for name, path in paths.items():
+            fd = _open(Path(path))
+            try:
+                fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                busy.append(name)
+                continue
+            fds.append(fd)
+        yield busy
+    finally:
+        for fd in fds:
+            os.close(fd)
 
 
 def pid_alive(pid: int) -> bool:

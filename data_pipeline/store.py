@@ -53,7 +53,13 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from data_pipeline.locks import exclusive_lock, exclusive_lock_async, lock_path, pid_alive
+from data_pipeline.locks import (
+    exclusive_lock,
+    exclusive_lock_async,
+    lock_path,
+    pid_alive,
+    shared_locks_or_busy,
+)
 from data_pipeline.marker import marker_key, read_marker
 from data_pipeline.outages import (
     LEGACY_OUTAGES_FILE,
@@ -92,6 +98,11 @@ _NS_PER_MS = 1_000_000
 
 class SeriesNotFoundError(CandleError):
     """The store has no data for the requested pair and timeframe."""
+
+
+class SeriesBusyError(CandleError):
+    """A series is being written by a download right now (``tradelab data build`` refuses
+    to read it half-written)."""
 
 
 class CandleConflictError(CandleError):
@@ -264,6 +275,30 @@ class CandleStore:
         key = f"{timeframe}-{pair_to_key(pair)}.download.lock"
         return exclusive_lock_async(lock_path(self.root, key),
                                     f"{pair} {timeframe} in {self.root}")
+
+    def reading(self, series: list[tuple[str, str]]):
+        """Context manager for reading whole series ``[(pair, timeframe), ...]`` while no
+        download writes them: their download locks are taken shared for the block (a
+        download that starts meanwhile waits until it ends). Raises
+        :class:`SeriesBusyError` naming the series a download is writing right now,
+        before anything is read (:func:`data_pipeline.locks.shared_locks_or_busy`)."""
+        from contextlib import contextmanager
+
+        paths = {f"{p} {tf}": lock_path(self.root, f"{tf}-{pair_to_key(p)}.download.lock")
+                 for p, tf in series}
+
+        @contextmanager
+        def hold():
+            with shared_locks_or_busy(paths) as busy:
+                if busy:
+                    raise SeriesBusyError(
+                        f"{', '.join(busy)} in the store at {self.root} "
+                        f"{'is' if len(busy) == 1 else 'are'} being downloaded by another "
+                        "tradelab process right now; a panel built now would hold a "
+                        "half-written series: run it again when the download has finished")
+                yield
+
+        return hold()
 
     def _month_files(self, pair: str, timeframe: str, folder: Path | None = None
                      ) -> list[Path]:

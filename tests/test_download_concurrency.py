@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -221,3 +222,60 @@ def test_failure_messages_name_the_pair_once_and_say_what_to_check(tmp_path, cli
     assert len(line) == 1 and "Traceback" not in res.stderr
     assert "connection refused" in line[0] and "check --api-url" in line[0] \
         and "--proxy" in line[0]
+
+
+@pytest.mark.slow
+def test_build_refuses_a_series_a_download_is_writing(tmp_path, cli):
+    """`data build` while a real `data download` process is writing BTC: one line naming
+    the series, exit 2, no panel; after the download, the same build works. While a build
+    reads, a download of its series waits (the build holds the download locks shared)."""
+    store, out = tmp_path / "store", tmp_path / "features"
+    build = ("data", "build", "--store", store, "--out", out, "--timeframe", "1h",
+             "--split-date", "2021-01-02 12:00")
+    with make_server(latency_s=0.1) as srv:
+        cfg = config_file(tmp_path / "c.toml", srv)
+        download(fast_download(pairs=("ETH/USDT",)), fast_exchange(srv), CandleStore(store))
+        r = cli(*build, "--pair", "ETH/USDT")  # (also loads the build's modules: it is quick
+        assert r.exit_code == 0, r.stderr      # enough below to meet the download)
+        shutil.rmtree(out)
+        cmd = command(store, cfg)
+        cmd[6] = "BTC/USDT"
+        env = {**os.environ, "PYTHONPATH": str(ROOT)}
+        proc = subprocess.Popen([*cmd, "--concurrency", "1"], cwd=ROOT, env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            folder = store / "1m" / "pair=BTC-USDT"
+            deadline = time.monotonic() + 120
+            while not list(folder.glob("*.parquet")) and time.monotonic() < deadline:
+                time.sleep(0.05)  # until the download has written its first candles
+            assert proc.poll() is None, "the download ended before the build could run"
+            r = cli(*build)
+            assert proc.poll() is None, "the download ended before the build could run"
+            assert r.exit_code == 2
+            (line,) = [ln for ln in r.stderr.splitlines() if ln.strip()]
+            assert "BTC/USDT 1m in the store at" in " ".join(r.stderr.split())
+            assert "being downloaded by another tradelab process right now" in \
+                " ".join(r.stderr.split())
+            assert not out.exists()
+        finally:
+            stdout, stderr = proc.communicate(timeout=240)
+        assert proc.returncode == 0, stdout + stderr
+        r = cli(*build)
+        assert r.exit_code == 0, r.stdout + r.stderr
+        assert sorted(p.name for p in out.glob("*.npz")) == ["1h_shift+0.npz"]
+        # a download of a series the build reads waits for the reading to end
+        with CandleStore(store).reading([("XRP/USDT", "1m")]):
+            cmd[6] = "XRP/USDT"
+            proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True)
+            said = ""
+            while "is reading it" not in " ".join(said.split()):
+                line = proc.stderr.readline()  # its log: it says that it waits, and why
+                assert line, f"the download ended without waiting: {said}"
+                said += line
+            time.sleep(0.5)
+            assert proc.poll() is None and not (store / "1m" / "pair=XRP-USDT").exists()
+        stdout, stderr = proc.communicate(timeout=240)
+        assert proc.returncode == 0, stdout + stderr
+        pd.testing.assert_frame_equal(CandleStore(store).read("XRP/USDT", "1m"),
+                                      srv.truth("XRP/USDT", SINCE, "2030-01-01"))

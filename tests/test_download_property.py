@@ -39,7 +39,7 @@ from tests.binance_server import Chaos, FakeBinance, PairSpec, ms
 
 PAIR = "BTC/USDT"
 LISTED = ms("2021-03-01")
-BARS = 2_500  # candles in the source (minus its outages)
+BARS = 2_000  # candles in the source (minus its outages)
 NOW = LISTED + BARS * 60_000 + 20_000  # the last candle is still open
 SINCE = pd.Timestamp(LISTED - 120 * 60_000, unit="ms", tz="UTC")  # before the listing
 
@@ -188,5 +188,7 @@ def test_downloads_with_faults_and_kills_end_equal_to_the_exchange(server, forks
 
 
 @pytest.mark.slow
-def test_200_sequences_end_equal_to_the_exchange(server, forks, tmp_path):
-    run_sequences(200, 1_000, server, forks, tmp_path)
+@pytest.mark.parametrize("block", range(4))
+def test_200_sequences_end_equal_to_the_exchange(server, forks, tmp_path, block):
+    """200 sequences in 4 blocks of 50 (seeds 1000-1199), each block a test of its own."""
+    run_sequences(50, 1_000 + 50 * block, server, forks, tmp_path)

@@ -260,7 +260,10 @@ def build_command(
     meta = {"source": "synthetic" if synthetic else "store", "store": str(candles.root),
             "source_timeframes": sources, "synthetic_pairs": synthetic}
     recipe = PanelRecipe(timeframe, split, clip=clip, synthetic=bool(synthetic), meta=meta)
-    with _progress() as bar:
+    # A download still writing one of these series would give a panel of a half-written
+    # series: refused, naming it (exit 2). While the series are read their download locks
+    # are held shared, so a download that starts now waits until the reading is done.
+    with candles.reading([(p, sources[p]) for p in names]), _progress() as bar:
         task = bar.add_task("resampling", total=len(names))
 
         def stored_candles():
