@@ -141,6 +141,10 @@ def _print_summary(reports, cfg, root: Path) -> None:
             note = (f"filled {r.holes_filled:,} candles into {r.holes_checked:,} hole(s) of "
                     "the stored range that the exchange does have" + (f"; {note}" if note
                                                                       else ""))
+        if r.holes_unanswered:
+            note = (f"{r.holes_unanswered:,} hole(s) not answered (empty page or failed "
+                    "request): still 'not checked', rerun to ask again" + (f"; {note}" if note
+                                                                            else ""))
         table.add_row(
             r.pair, f"[{colours.get(r.status, 'white')}]{r.status}[/]", f"{r.rows_added:,}",
             f"{r.archive_rows:,}", f"{r.requests:,}", f"{r.retries:,}", f"{r.gaps:,}",
