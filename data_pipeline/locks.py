@@ -120,8 +120,8 @@ async def exclusive_lock_async(path: str | Path, what: str,
     fd = _open(path)
     try:
         if not _try_lock(fd):
-            log.warning("%s: another tradelab process is downloading it (or `tradelab data "
-                        "build` is reading it); waiting until it is done (lock %s)", what,
+            log.warning("%s: another tradelab process is downloading it; waiting until it "
+                        "is done (or until `tradelab data build` has read it; lock %s)", what,
                         path)
             while not _try_lock(fd):
                 await asyncio.sleep(poll_s)

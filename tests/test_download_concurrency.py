@@ -269,7 +269,7 @@ def test_build_refuses_a_series_a_download_is_writing(tmp_path, cli):
             proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
                                     stderr=subprocess.PIPE, text=True)
             said = ""
-            while "is reading it" not in " ".join(said.split()):
+            while "`tradelab data build` has read it" not in " ".join(said.split()):
                 line = proc.stderr.readline()  # its log: it says that it waits, and why
                 assert line, f"the download ended without waiting: {said}"
                 said += line

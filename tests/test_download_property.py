@@ -55,7 +55,8 @@ def forks():
     """Children forked from a server process that imported ccxt and the downloader once
     (a fresh interpreter per download would cost a second or more of imports)."""
     ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(["tests._download_worker"])
+    # pytest too: a child started under the `pytest` script re-runs that script first
+    ctx.set_forkserver_preload(["pytest", "tests._download_worker"])
     return ctx
 
 
