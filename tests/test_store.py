@@ -409,7 +409,7 @@ def test_outage_record_labels_gaps_and_is_idempotent(tmp_path):
     assert [g[2] for g in info.gaps] == [120, 5] and info.confirmed == (False, False)
     assert info.unchecked == info.gaps and info.outages == []
     a, b, _ = info.gaps[0]
-    # an entry without the exchange's answer (what tradelab before 0.3 wrote) is a claim,
+    # an entry without the exchange's answer (what older tradelab versions wrote) is a claim,
     # not a fact: shown as unverified, not as an outage
     store.record_outages("BTC/USDT", "1m", [info.gaps[0]], "binance")
     info = store.series_info("BTC/USDT", "1m")
