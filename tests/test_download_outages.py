@@ -172,3 +172,14 @@ def test_an_empty_page_inside_the_history_is_fetched_again(tmp_path):
         assert rep.status == "ok" and rep.holes_filled == 200
         assert_store_equals_truth(store, srv, "BTC/USDT", "2021-01-02")
         assert store.series_info("BTC/USDT", "1m").confirmed == (True,)  # the real one
+
+
+def test_data_repair_refuses_a_pair_the_store_does_not_hold(cli, tmp_path):
+    with make_server() as srv:
+        download(fast_download(pairs=("ETH/USDT",)), fast_exchange(srv), CandleStore(tmp_path))
+        n = len(srv.requests)
+        r = cli("data", "repair", "--store", tmp_path, "--pairs", "BTC/USDT", "--api-url",
+                srv.url)
+        assert r.exit_code == 2 and len(srv.requests) == n
+        assert "--pairs BTC/USDT: not in the store at" in " ".join(r.stderr.split())
+        assert "(it has: ETH/USDT); nothing was asked" in " ".join(r.stderr.split())

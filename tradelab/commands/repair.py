@@ -72,8 +72,17 @@ def repair_command(
     if not candles.info():
         console.print(f"the store at {candles.root} is empty: nothing to repair")
         return
-    reports = asyncio.run(repair_async(ex_cfg, candles, _split_pairs(pairs), timeframe,
-                                       concurrency, max_retries))
+    wanted = _split_pairs(pairs)
+    missing = [p for p in wanted or () if p not in candles.pairs(timeframe)]
+    if missing:
+        from tradelab.errors import DataError
+
+        have = ", ".join(candles.pairs(timeframe)) or "nothing"
+        raise DataError(f"--pairs {','.join(missing)}: not in the store at {candles.root}"
+                        f"{f' at --timeframe {timeframe}' if timeframe else ''} (it has: "
+                        f"{have}); nothing was asked")
+    reports = asyncio.run(repair_async(ex_cfg, candles, wanted, timeframe, concurrency,
+                                       max_retries))
     for r in reports:
         if r.error:
             console.print(f"[red]{r.pair} {r.timeframe}:[/] {r.error}")
