@@ -145,7 +145,12 @@ def shared_locks_or_busy(paths: dict[str, Path]) -> Iterator[list[str]]:
     busy: list[str] = []
     try:
         for name, path in paths.items():
-            fd = _open(Path(path))
+            try:
+                fd = _open(Path(path))
+            except OSError as exc:  # a read-only store: nobody downloads into it through us
+                log.warning("cannot open the lock %s (%s); reading %s without it", path,
+                            exc.strerror or exc, name)
+                continue
             try:
                 fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
             except BlockingIOError:
