@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -155,6 +156,12 @@ def test_a_hole_the_exchange_has_is_refetched_once_and_outages_remembered(tmp_pa
         assert record.read_bytes() == clean_record  # the real outage only
         hole_reqs = [r for r in srv.kline_requests()[n0:] if r["params"]["limit"] == "200"]
         assert len(hole_reqs) == 5  # 1,000 bars in windows of 200
+        # ... after one request asked for the hole's first candle up to the stored one after
+        # it (the real outage, already proven, is not asked about again)
+        asked = [(int(r["params"]["startTime"]), int(r["params"]["endTime"]))
+                 for r in srv.kline_requests()[n0:]
+                 if r["params"]["limit"] == "1" and "endTime" in r["params"]]
+        assert asked == [(ms("2021-01-02 06:00"), ms("2021-01-02 22:40") + 59_999)]
         # nothing left to check: a rerun sends only its probe for older candles
         n1 = len(srv.kline_requests())
         (rep,) = download(cfg, ex, store)
@@ -162,13 +169,17 @@ def test_a_hole_the_exchange_has_is_refetched_once_and_outages_remembered(tmp_pa
         assert [r["params"]["limit"] for r in srv.kline_requests()[n1:]] == ["1"]
 
         # A store from before outages were recorded: its real outage is asked about once
-        # (one window), then recorded; no candle is added.
+        # (one request, whose first candle is the one after the hole), then recorded with
+        # that answer as evidence; no candle is added.
         record.unlink()
         n2 = len(srv.kline_requests())
         (rep,) = download(cfg, ex, store)
         assert rep.status == "up-to-date" and rep.holes_checked == 1 and rep.holes_filled == 0
-        asked = [r for r in srv.kline_requests()[n2:] if r["params"]["limit"] == "200"]
-        assert [int(r["params"]["startTime"]) for r in asked] == [HOLE[0]]
+        assert rep.outages_found == 1
+        asked = [r["params"] for r in srv.kline_requests()[n2:]
+                 if r["params"]["startTime"] == str(HOLE[0])]
+        assert asked == [{"symbol": "BTCUSDT", "interval": "1m", "startTime": str(HOLE[0]),
+                          "endTime": str(HOLE[1] + 59_999), "limit": "1"}]
         assert record.read_bytes() == clean_record
         res = cli("data", "info", "--store", tmp_path)
         assert "(150 bars, outage)" in " ".join(res.stdout.split()) and res.exit_code == 0
@@ -211,3 +222,60 @@ def test_failure_messages_name_the_pair_once_and_say_what_to_check(tmp_path, cli
     assert len(line) == 1 and "Traceback" not in res.stderr
     assert "connection refused" in line[0] and "check --api-url" in line[0] \
         and "--proxy" in line[0]
+
+
+@pytest.mark.slow
+def test_build_refuses_a_series_a_download_is_writing(tmp_path, cli):
+    """`data build` while a real `data download` process is writing BTC: one line naming
+    the series, exit 2, no panel; after the download, the same build works. While a build
+    reads, a download of its series waits (the build holds the download locks shared)."""
+    store, out = tmp_path / "store", tmp_path / "features"
+    build = ("data", "build", "--store", store, "--out", out, "--timeframe", "1h",
+             "--split-date", "2021-01-02 12:00")
+    with make_server(latency_s=0.1) as srv:
+        cfg = config_file(tmp_path / "c.toml", srv)
+        download(fast_download(pairs=("ETH/USDT",)), fast_exchange(srv), CandleStore(store))
+        r = cli(*build, "--pair", "ETH/USDT")  # (also loads the build's modules: it is quick
+        assert r.exit_code == 0, r.stderr      # enough below to meet the download)
+        shutil.rmtree(out)
+        cmd = command(store, cfg)
+        cmd[6] = "BTC/USDT"
+        env = {**os.environ, "PYTHONPATH": str(ROOT)}
+        proc = subprocess.Popen([*cmd, "--concurrency", "1"], cwd=ROOT, env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            folder = store / "1m" / "pair=BTC-USDT"
+            deadline = time.monotonic() + 120
+            while not list(folder.glob("*.parquet")) and time.monotonic() < deadline:
+                time.sleep(0.05)  # until the download has written its first candles
+            assert proc.poll() is None, "the download ended before the build could run"
+            r = cli(*build)
+            assert proc.poll() is None, "the download ended before the build could run"
+            assert r.exit_code == 2
+            (line,) = [ln for ln in r.stderr.splitlines() if ln.strip()]
+            assert "BTC/USDT 1m in the store at" in " ".join(r.stderr.split())
+            assert "being downloaded by another tradelab process right now" in \
+                " ".join(r.stderr.split())
+            assert not out.exists()
+        finally:
+            stdout, stderr = proc.communicate(timeout=240)
+        assert proc.returncode == 0, stdout + stderr
+        r = cli(*build)
+        assert r.exit_code == 0, r.stdout + r.stderr
+        assert sorted(p.name for p in out.glob("*.npz")) == ["1h_shift+0.npz"]
+        # a download of a series the build reads waits for the reading to end
+        with CandleStore(store).reading([("XRP/USDT", "1m")]):
+            cmd[6] = "XRP/USDT"
+            proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True)
+            said = ""
+            while "`tradelab data build` has read it" not in " ".join(said.split()):
+                line = proc.stderr.readline()  # its log: it says that it waits, and why
+                assert line, f"the download ended without waiting: {said}"
+                said += line
+            time.sleep(0.5)
+            assert proc.poll() is None and not (store / "1m" / "pair=XRP-USDT").exists()
+        stdout, stderr = proc.communicate(timeout=240)
+        assert proc.returncode == 0, stdout + stderr
+        pd.testing.assert_frame_equal(CandleStore(store).read("XRP/USDT", "1m"),
+                                      srv.truth("XRP/USDT", SINCE, "2030-01-01"))

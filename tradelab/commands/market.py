@@ -263,7 +263,10 @@ def build_command(
     meta = {"source": "synthetic" if synthetic else "store", "store": str(candles.root),
             "source_timeframes": sources, "synthetic_pairs": synthetic}
     recipe = PanelRecipe(timeframe, split, clip=clip, synthetic=bool(synthetic), meta=meta)
-    with _progress() as bar:
+    # A download still writing one of these series would give a panel of a half-written
+    # series: refused, naming it (exit 2). While the series are read their download locks
+    # are held shared, so a download that starts now waits until the reading is done.
+    with candles.reading([(p, sources[p]) for p in names]), _progress() as bar:
         task = bar.add_task("resampling", total=len(names))
 
         def stored_candles():
@@ -388,6 +391,9 @@ def _check_split(bars: dict, split, timeframe: str, why: str, need_train: bool =
 
 
 def register(app: typer.Typer) -> None:
-    """Add ``synth`` and ``build`` to the ``data`` sub-app."""
+    """Add ``synth``, ``build`` and ``repair`` to the ``data`` sub-app."""
+    from tradelab.commands import repair
+
     app.command("synth")(synth_command)
     app.command("build")(build_command)
+    repair.register(app)
