@@ -127,7 +127,8 @@ def test_fmt_bytes_and_the_machine_memory():
 
 def test_grid_counts_come_from_the_range_bounds():
     t0 = time.perf_counter()
-    assert count_seeds("0-1000000000000000") == 10**15 + 1  # never a list: instant
+    assert count_seeds("0-4000000000") == 4 * 10**9 + 1  # never a list: instant
+    assert count_seeds("0-4294967296") is None  # past 2**32-1: the parser names the range
     assert count_range("-1000000000000..1000000000000:2") == 10**12 + 1
     assert time.perf_counter() - t0 < 0.1
     assert count_seeds("0-4") == 5 and count_seeds("0,2,5") == 3 and count_seeds("3") == 1
@@ -274,7 +275,7 @@ def test_build_out_pointing_at_a_file(cli, work):
     res = cli("data", "build", "--store", work / "store", "--out", work / "afile")
     assert res.exit_code == 2
     line = one_red_line(res)
-    assert f"--out {work / 'afile'} is a file, not a folder" in line, line
+    assert f"--out {work / 'afile'} is not a folder" in line, line
     assert snapshot(work) == before
 
 

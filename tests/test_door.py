@@ -490,12 +490,18 @@ def test_a_config_seed_says_its_range(cli, tmp_path, value):
 
 def test_a_seed_range_is_counted_before_it_is_made(cli, tmp_path):
     """0-4294967295 is valid seed by seed but 2**32 runs: refused from the count, at once
-    (expanding it first would take 34 GB)."""
+    (expanding it first would take 34 GB): by the grid's size check where the command has
+    one (experiment), else by the parser's cap of 1,000,000 seeds."""
     res = cli("experiment", "--seeds", "0-4294967295", "--synthetic", "tiny", "--out",
               tmp_path / "x")
     assert res.exit_code == 2
-    assert one_red_line(res) == ("error: --seeds '0-4294967295': 4,294,967,296 seeds, at most "
-                                 "1,000,000 (each is a training run)")
+    assert one_red_line(res).startswith("error: --seeds '0-4294967295' x --lambdas '0,0.3' "
+                                        "is 8,589,934,592 runs")
+    from tradelab.commands.cartpole import parse_seeds
+    from tradelab.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="4,294,967,296 seeds, at most 1,000,000"):
+        parse_seeds("0-4294967295")
     assert not (tmp_path / "x").exists()
 
 

@@ -180,20 +180,21 @@ def count_seeds(text: str) -> int | None:
     """How many seeds ``--seeds`` TEXT names ('0-4' -> 5, '0,2,5' -> 3), counted from the
     range bounds without expanding them; None when TEXT does not parse (the parser then
     gives the error)."""
+    from tradelab.items import SEED_MAX
+
     total = 0
     for part in text.split(","):
         part = part.strip()
         try:
             if "-" in part[1:]:
                 lo, hi = (int(p) for p in part.split("-", 1))
-                if hi < lo:
-                    return None
-                total += hi - lo + 1
             else:
-                int(part)
-                total += 1
+                lo = hi = int(part)
         except ValueError:
             return None
+        if hi < lo or lo < 0 or hi > SEED_MAX:  # not a valid list: its parser says why
+            return None
+        total += hi - lo + 1
     return total
 
 

@@ -238,6 +238,9 @@ def build_command(
             split_date = given.train_end
     candles = _store(store)
     out_dir = out if out is not None else default_features()
+    from tradelab.paths import check_writable_folder
+
+    check_writable_folder(out_dir, "--out")  # before the series' locks are taken
     names = list(check_pairs(pairs, "--pair")) if pairs else candles.pairs()
     if given is not None:
         missing = [p for p in names if p not in given.pairs]

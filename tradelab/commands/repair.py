@@ -15,7 +15,7 @@ from pathlib import Path
 
 import typer
 
-from tradelab.commands.checks import finite
+from tradelab.commands.checks import finite, int_range
 
 _STORE_HELP = "Candle store folder (default: $TRADELAB_DATA/store, i.e. ./data/store)."
 
@@ -35,16 +35,16 @@ def repair_command(
     api_url: str | None = typer.Option(
         None, "--api-url", help="Replace the exchange's API origin (mirror, proxy, test "
         "server)."),
-    timeout_ms: int | None = typer.Option(None, "--timeout-ms",
+    timeout_ms: int | None = typer.Option(None, "--timeout-ms", callback=int_range(1, 10**7),
                                           help="Per-request timeout in ms (default 30000)."),
     proxy: str | None = typer.Option(None, "--proxy",
                                      help="HTTP(S) or socks5 proxy URL for all requests."),
     rate_limit_ms: float | None = typer.Option(
         None, "--rate-limit-ms", callback=finite,
         help="Override ccxt's ms per request-cost unit."),
-    concurrency: int = typer.Option(16, "--concurrency", min=1,
+    concurrency: int = typer.Option(16, "--concurrency", callback=int_range(1, 1024),
                                     help="Requests in flight at once."),
-    max_retries: int = typer.Option(6, "--max-retries", min=0,
+    max_retries: int = typer.Option(6, "--max-retries", callback=int_range(0, 1000),
                                     help="Retries per request."),
 ) -> None:
     """Re-check every hole and outage record of the store against the exchange."""
