@@ -57,7 +57,7 @@ import pandas as pd
 from data_pipeline.errors import ConfigError, DataError, check_field_types, reject_unknown_keys
 from data_pipeline.exchange import ExchangeConfig, make_exchange
 from data_pipeline.ordered_writer import OrderedWriter, utc_timestamp
-from data_pipeline.pairs import PAPER_PAIRS, pair_to_key
+from data_pipeline.pairs import PAPER_PAIRS, check_pairs
 from data_pipeline.timeframes import timeframe_ms
 
 log = logging.getLogger(__name__)
@@ -139,8 +139,9 @@ class DownloadConfig:
         for name in ("backoff_base_s", "backoff_max_s"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"download {name} must be >= 0, got {getattr(self, name)}")
-        for pair in self.pairs:
-            pair_to_key(pair)  # 'BTCUSDT' or 'BTC-USDT' -> a clear error naming the form
+        # 'BTCUSDT', 'BTC-USDT', nan in a TOML list -> a clear error naming the key; 'btc/usdt'
+        # is BTC/USDT (what the exchange lists), and a pair given twice is refused.
+        self.pairs = check_pairs(self.pairs, "download.pairs")
         # parse now: a bad date fails before any request
         if str(self.until).strip().lower() != "now" and self.until_ms(0) <= self.since_ms:
             raise ConfigError(f"--until {self.until} is not after --since {self.since}")

@@ -58,3 +58,19 @@ def write_marker(store_root: str | Path, series: dict[str, dict]) -> Path:
                           "(data_pipeline.synthetic); they are not exchange data.")
         record["series"].update(series)
         return write_text_atomic(path, json.dumps(record, indent=2, sort_keys=True))
+
+
+def forget_series(store_root: str | Path, key: str) -> bool:
+    """Drop the entry ``key`` ('PAIR TF') from the store's synthetic record, atomically and
+    under the marker lock; True when there was one. For a label left by a `tradelab data
+    synth` run that failed or was killed after recording the series but before writing any
+    of its candles: exchange candles written there later must not be labelled synthetic."""
+    path = Path(store_root) / MARKER_FILE
+    if not path.exists():
+        return False
+    with exclusive_lock(lock_path(store_root, "SYNTHETIC.lock"), f"{path}"):
+        record = read_marker(store_root)
+        if record["series"].pop(key, None) is None:
+            return False
+        write_text_atomic(path, json.dumps(record, indent=2, sort_keys=True))
+        return True

@@ -60,7 +60,7 @@ from data_pipeline.locks import (
     pid_alive,
     shared_locks_or_busy,
 )
-from data_pipeline.marker import marker_key, read_marker
+from data_pipeline.marker import forget_series, marker_key, read_marker
 from data_pipeline.outages import (
     LEGACY_OUTAGES_FILE,
     OUTAGES_FILE,
@@ -590,9 +590,19 @@ class CandleStore:
 
     def _refuse_synthetic(self, pair: str, timeframe: str, folder: Path) -> None:
         """Exchange candles must not go into a series of the synthetic market."""
-        recipe = read_marker(self.root)["series"].get(marker_key(key_to_pair(
-            pair_to_key(pair)), timeframe))
-        if recipe is not None and self._month_files(pair, timeframe, folder):
+        key = marker_key(key_to_pair(pair_to_key(pair)), timeframe)
+        recipe = read_marker(self.root)["series"].get(key)
+        if recipe is not None and not self._month_files(pair, timeframe, folder):
+            # A label without candles: a synth run that failed (full disk) or was killed
+            # before writing this series. Left in place it would label these exchange
+            # candles, and every panel built from them, SYNTHETIC.
+            if forget_series(self.root, key):
+                log.warning("%s %s in the store at %s was recorded as synthetic but holds no "
+                            "candles (a `tradelab data synth` that did not finish): dropped "
+                            "that record; these candles are exchange data", pair, timeframe,
+                            self.root)
+            return
+        if recipe is not None:
             what = ", ".join(f"{k} {recipe[k]}" for k in ("preset", "seed") if k in recipe)
             raise CandleError(
                 f"{pair} {timeframe} in the store at {self.root} holds SYNTHETIC candles"

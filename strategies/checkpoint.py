@@ -228,8 +228,12 @@ def load_checkpoint(path: str | Path) -> dict:
         raise ValueError(f"{path} is not a readable tradelab checkpoint (not a PyTorch "
                          "checkpoint file)") from None
     except Exception as exc:  # noqa: BLE001 - any unpickling failure means "not ours"
-        raise ValueError(f"{path} is not a readable tradelab checkpoint "
-                         f"({type(exc).__name__}: {_first_line(exc)})") from None
+        # torch's own words name its internals (miniz, PytorchStreamReader, KeyError: 101);
+        # they go to the debug log, the line says what the user can do.
+        log.debug("torch.load(%s): %s: %s", path, type(exc).__name__, _first_line(exc))
+        what = "it is empty" if _size(path) == 0 else "truncated, damaged or not a checkpoint"
+        raise ValueError(f"{path} is not a readable tradelab checkpoint ({what}): retrain "
+                         "or restore it") from None
     if not isinstance(payload, dict) or not str(payload.get("format", "")).startswith(
             "tradelab-ppo"):
         raise ValueError(f"{path} is not a tradelab PPO checkpoint (no 'format' tag)")
@@ -239,6 +243,13 @@ def load_checkpoint(path: str | Path) -> dict:
         raise CheckpointError(f"{path}: checkpoint digest mismatch: the file was changed or "
                               "damaged after it was saved; retrain or restore it") from None
     return payload
+
+
+def _size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except OSError:
+        return -1
 
 
 def _first_line(exc: BaseException) -> str:

@@ -42,6 +42,13 @@ def _under(path: Path, root: Path) -> bool:
         return False
 
 
+def _makes_way_for(path: Path, value: Path) -> bool:
+    """``path`` is a folder above ``value`` that does not exist yet (``--out new/sub/x.html``
+    failing at ``mkdir new/sub``): the option still chose it."""
+    return (not os.path.lexists(path) and _under(value, path)
+            and os.path.abspath(path) != os.path.abspath(value))
+
+
 def _chooser(path: Path, argv: Sequence[str], environ) -> str | None:
     """What chose ``path``: ``--store DIR`` (an option of ``argv`` whose value holds the
     path), ``TRADELAB_DATA=DIR``, or None. The longest (most specific) match wins."""
@@ -54,7 +61,8 @@ def _chooser(path: Path, argv: Sequence[str], environ) -> str | None:
             if i + 1 >= len(argv):
                 continue
             value = argv[i + 1]
-        if value and not value.startswith("-") and _under(path, Path(value)):
+        if value and not value.startswith("-") and (
+                _under(path, Path(value)) or _makes_way_for(path, Path(value))):
             found.append((len(os.path.abspath(value)), f"{name} {value}"))
     data = environ.get("TRADELAB_DATA")
     if data and _under(path, Path(data)):
@@ -80,6 +88,16 @@ def _path_from_traceback(exc: BaseException) -> Path | None:
                 found = Path(value)
         tb = tb.tb_next
     return found
+
+
+# data_pipeline.atomic and the store write '.NAME.<pid>[.<hex>].tmp' beside NAME and rename
+# it: an error on that file is an error writing NAME (the name the user chose).
+_TEMP = re.compile(r"^\.(?P<name>.+?)\.\d+(?:\.[0-9a-f]{8})?\.tmp$")
+
+
+def _target_of_temp(path: Path | None) -> Path | None:
+    match = _TEMP.match(path.name) if path is not None else None
+    return path.with_name(match["name"]) if match else path
 
 
 def _same(a: Path | None, b: Path) -> bool:
@@ -108,6 +126,7 @@ def os_error_line(exc: OSError, argv: Sequence[str] | None = None,
     if code is None:
         return None
     path = Path(raw) if raw is not None else _path_from_traceback(exc)
+    path = _target_of_temp(path)
     who = _chooser(path, argv, environ) if path is not None else None
     name = who.split(" ", 1)[0].split("=", 1)[0] if who else None
     point = (f"point {name} at" if name else

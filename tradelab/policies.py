@@ -37,8 +37,16 @@ def checkpoint_positions(path: str | Path, panel, *, allow_other_panel: bool = F
 
 
 def payload_env_config(payload: dict) -> dict:
+    """The ``[env]`` table a checkpoint trained with. A ``RecurrentPPO.save()`` model keeps
+    only its PPO config, no env table; its return reading then comes from the record of
+    what it trained on (``trained_on.returns``), not from the legacy default (simple),
+    so its backtest is in the unit its rewards were."""
     cfg = json.loads(payload.get("config_json", "{}"))
-    return cfg.get("env", {})
+    env = dict(cfg.get("env", {}) or {})
+    trained = payload.get(TRAINED_ON_KEY) or {}
+    if "returns" not in env and trained.get("returns") in ("log", "simple"):
+        env["returns"] = trained["returns"]
+    return env
 
 
 def agent_positions(agent, panel, env_settings: dict | None = None) -> np.ndarray:

@@ -33,6 +33,21 @@ def finite_list(text: str, values: list[float], option: str) -> list[float]:
     return values
 
 
+def timeframe(ctx: typer.Context, param: typer.CallbackParam, value: str | None):
+    """Typer callback of every ``--timeframe``: a bar size such as 1m, 5m, 1h (None
+    passes), refused in one line naming the option before any file is read."""
+    if value is not None:
+        from data_pipeline.timeframes import timeframe_ms
+
+        try:
+            timeframe_ms(str(value))
+        except ValueError:
+            name = max(param.opts, key=len) if param.opts else param.name
+            raise ConfigError(f"{name} {value!r} is not a bar size: use a number and a unit "
+                              "m/h/d/w, e.g. 1m, 5m, 1h") from None
+    return value
+
+
 SCHEDULES = ("constant", "linear")
 
 

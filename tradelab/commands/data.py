@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from tradelab.commands.checks import int_range
+from tradelab.commands.checks import timeframe as timeframe_option
 
 _STORE_HELP = "Candle store folder (default: $TRADELAB_DATA/store, i.e. ./data/store)."
 
@@ -53,7 +54,7 @@ def import_command(
                                     "BTC/USDT. Default: read from each file's name "
                                     "(BTC_USDT-1h.csv.gz, BTCUSDT-1m-2021-03.zip, "
                                     "binance_BTCUSDT_1h.csv)."),
-    timeframe: str | None = typer.Option(None, "--timeframe",
+    timeframe: str | None = typer.Option(None, "--timeframe", callback=timeframe_option,
                                          help="Bar size of every file: 1m, 5m, 1h, ... "
                                          "Default: from each file's name (1m with --pair "
                                          "when the name has none)."),

@@ -13,6 +13,7 @@ from pathlib import Path
 import typer
 
 from tradelab.commands.checks import finite, int_range
+from tradelab.commands.checks import timeframe as timeframe_option
 from tradelab.commands.choices import Source
 
 _STORE_HELP = "Candle store folder (default: $TRADELAB_DATA/store, i.e. ./data/store)."
@@ -40,7 +41,8 @@ def download_command(
                                      help="First bar open time, UTC (default 2017-08-17)."),
     until: str | None = typer.Option(
         None, "--until", help="End (exclusive), UTC date/time or 'now' (default 2022-02-12)."),
-    timeframe: str | None = typer.Option(None, "--timeframe", help="Bar size (default 1m)."),
+    timeframe: str | None = typer.Option(None, "--timeframe", callback=timeframe_option,
+                                         help="Bar size (default 1m)."),
     exchange: str | None = typer.Option(None, "--exchange",
                                         help="ccxt exchange id (default binance)."),
     store: Path | None = typer.Option(None, "--store", help=_STORE_HELP),

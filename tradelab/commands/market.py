@@ -9,6 +9,7 @@ import typer
 
 from tradelab.commands.checks import finite, int_range
 from tradelab.commands.checks import seed as seed_option
+from tradelab.commands.checks import timeframe as timeframe_option
 from tradelab.commands.choices import Preset
 from tradelab.commands.hints import next_command, print_next
 
@@ -184,7 +185,8 @@ def _source_timeframe(candles, pair: str, timeframe: str, shifts: list[int]) -> 
 
 
 def build_command(
-    timeframe: str = typer.Option("1h", "--timeframe", help="Bar size of the panel."),
+    timeframe: str = typer.Option("1h", "--timeframe", callback=timeframe_option,
+                                   help="Bar size of the panel."),
     shift: int = typer.Option(0, "--shift", callback=int_range(-15, 15),
                               help="Shift k of the bars in minutes: [HH:00+k, HH:00+k+60)."),
     all_shifts: bool = typer.Option(False, "--all-shifts",

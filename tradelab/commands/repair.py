@@ -16,6 +16,7 @@ from pathlib import Path
 import typer
 
 from tradelab.commands.checks import finite, int_range
+from tradelab.commands.checks import timeframe as timeframe_option
 
 _STORE_HELP = "Candle store folder (default: $TRADELAB_DATA/store, i.e. ./data/store)."
 
@@ -25,7 +26,7 @@ def repair_command(
     pairs: list[str] | None = typer.Option(
         None, "--pairs", "-p", help="Only these pairs, comma-separated or repeated "
         "(default: every stored pair)."),
-    timeframe: str | None = typer.Option(None, "--timeframe",
+    timeframe: str | None = typer.Option(None, "--timeframe", callback=timeframe_option,
                                          help="Only this bar size (default: all stored)."),
     exchange: str | None = typer.Option(None, "--exchange",
                                         help="ccxt exchange id (default binance)."),

@@ -103,10 +103,12 @@ def train_command(
     feat_dir = features if features is not None else default_features()
     ppath = panel_path(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
     panel = load_built_panel(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
-    from tradelab.experiments.data import require_available
+    from tradelab.experiments.data import check_episode_fits, require_available
     from tradelab.sizes import check_train_memory
 
-    require_available(panel, "train", ppath)  # before the run folder is made
+    require_available(panel, "train", ppath, fix="rebuild it")  # before the run folder
+    source = resume / "config.json" if resume is not None else config
+    check_episode_fits(cfg.env.episode_length, panel, f"{source}: " if source else "")
 
     # before the env, the networks or a file of the run: absurd sizes exit 2 naming the key
     check_train_memory(cfg, panel.features.shape[2], panel.n_pairs, panel.n_bars,

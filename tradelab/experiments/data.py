@@ -50,10 +50,12 @@ class DataSpec:
         return f"panels in {self.features}"
 
 
-def require_available(panel, split: str, source: object) -> None:
+def require_available(panel, split: str, source: object,
+                       fix: str = "pick another --split, or rebuild it") -> None:
     """Raise :class:`~tradelab.errors.DataError` when ``panel`` has no available bar (no
     pair with a bar and its successor) in ``split``: a backtest of it is all zeros, a
-    training run has nothing to learn from. ``source`` names the panel (its file)."""
+    training run has nothing to learn from. ``source`` names the panel (its file);
+    ``fix`` starts the remedy (a command without --split says "rebuild it")."""
     from tradelab.errors import DataError
 
     part = panel.split(split)
@@ -63,8 +65,22 @@ def require_available(panel, split: str, source: object) -> None:
            f"{part.n_bars:,} bars but none available (every pair is missing or in an outage "
            "there)")
     raise DataError(f"the panel {source} has {why} in the {split!r} split of "
-                    f"{', '.join(panel.pairs)}; pick another --split, or rebuild it (tradelab "
+                    f"{', '.join(panel.pairs)}; {fix} (tradelab "
                     "data build --split-date / --pair) over data that has candles there")
+
+
+def check_episode_fits(episode_length: int, panel, where: str = "") -> None:
+    """Refuse, naming the config key, an ``[env] episode_length`` longer than the panel's
+    training period (``where``: e.g. 'FILE: '); the env would refuse it later, by its
+    Python name (EnvConfig.episode_length)."""
+    from tradelab.errors import ConfigError
+
+    n_train = panel.split("train").n_bars
+    if int(episode_length) > n_train:
+        raise ConfigError(f"{where}[env] episode_length = {episode_length} is longer than "
+                          f"the panel's training period ({n_train:,} {panel.timeframe} bars): "
+                          "lower [env] episode_length, or build a panel with a longer "
+                          "training period (tradelab data build --split-date)")
 
 
 def _spec(data: DataSpec | dict) -> DataSpec:

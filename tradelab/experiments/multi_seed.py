@@ -39,7 +39,12 @@ from pathlib import Path
 from backtests.json_safe import json_safe, write_json
 from backtests.table_one import table_one, write_table
 from data_pipeline.atomic import atomic_path
-from tradelab.experiments.data import DataSpec, load_panel, require_available
+from tradelab.experiments.data import (
+    DataSpec,
+    check_episode_fits,
+    load_panel,
+    require_available,
+)
 
 log = logging.getLogger(__name__)
 
@@ -221,7 +226,12 @@ def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local"
     panel = None
     if not spec_path.exists():
         panel = load_panel(spec.data)  # a bad panel fails before the folder is made
-        require_available(panel, "train", DataSpec.from_dict(spec.data).describe())
+        data = DataSpec.from_dict(spec.data)
+        source = (data.describe() if data.kind == "synthetic" else
+                  Path(data.features) / "1h_shift+0.npz")
+        for split in ("train", "test"):  # Table I backtests both: a test of zeros is no row
+            require_available(panel, split, source, fix="rebuild it")
+        check_episode_fits(spec.config["env"]["episode_length"], panel)
     root.mkdir(parents=True, exist_ok=True)
     if panel is not None:
         write_market(panel, root / MARKET_FILE)
