@@ -230,3 +230,11 @@ def test_result_json_of_the_recurrent_ppo_backtest_says_log(cli, tmp_path, tiny_
     assert not any('"returns": "simple"' in t for t in texts), texts
     for t in texts:
         json.loads(t)
+
+
+def test_a_negative_commission_names_the_option(cli, tmp_path, tiny_features):
+    res = cli("backtest", "--strategy", "buy_and_hold", "--features", tiny_features,
+              "--commission", "-1", "--out", tmp_path / "bt")
+    assert res.exit_code == 2
+    assert one_red_line(res) == "error: --commission must be >= 0, got -1"
+    assert not (tmp_path / "bt").exists()

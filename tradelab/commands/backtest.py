@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from tradelab.commands.checks import finite, int_range
+from tradelab.commands.checks import finite_non_negative, int_range
 from tradelab.commands.checks import seed as seed_option
 from tradelab.commands.choices import Costs, Returns, Split
 
@@ -89,7 +89,8 @@ def backtest_command(
                                     "holding another strategy's result is never replaced."),
     seed: int = typer.Option(0, "--seed", callback=seed_option,
                              help="Seed of the random baseline."),
-    commission: float | None = typer.Option(None, "--commission", callback=finite,
+    commission: float | None = typer.Option(None, "--commission",
+                                            callback=finite_non_negative,
                                             help="c of Eq. 6 per "
                                             "unit of position change (default: the "
                                             "paper's 2e-5)."),

@@ -24,6 +24,16 @@ def finite(ctx: typer.Context, param: typer.CallbackParam, value: float | None):
     return value
 
 
+def finite_non_negative(ctx: typer.Context, param: typer.CallbackParam,
+                        value: float | None):
+    """Typer callback: :func:`finite`, and >= 0 (a commission), named by the option."""
+    value = finite(ctx, param, value)
+    if value is not None and value < 0:
+        name = max(param.opts, key=len) if param.opts else param.name
+        raise ConfigError(f"{name} must be >= 0, got {value:g}")
+    return value
+
+
 def finite_list(text: str, values: list[float], option: str) -> list[float]:
     """Raise :class:`ConfigError` when a parsed list option holds NaN or +-inf."""
     bad = [v for v in values if not math.isfinite(v)]
