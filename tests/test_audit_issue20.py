@@ -238,3 +238,21 @@ def test_a_negative_commission_names_the_option(cli, tmp_path, tiny_features):
     assert res.exit_code == 2
     assert one_red_line(res) == "error: --commission must be >= 0, got -1"
     assert not (tmp_path / "bt").exists()
+
+
+def test_resume_on_another_panel_names_the_one_it_trained_on(cli, tmp_path, tiny_features):
+    config = tmp_path / "small.toml"
+    config.write_text(SMALL)
+    run = tmp_path / "run"
+    assert cli("train", "--config", config, "--features", tiny_features, "--out",
+               run).exit_code == 0
+    other = tmp_path / "other"
+    synthetic_panel("tiny", seed=1).save(panel_path(other, "1h", 0))
+    before = tree_hash(run)
+    res = cli("train", "--resume", run, "--epochs", "2", "--features", other)
+    assert res.exit_code == 2
+    line = one_red_line(res)
+    assert "the market panel differs" in line, line
+    assert line.endswith(f"it trained on {panel_path(tiny_features, '1h', 0)}: pass "
+                         f"--features {tiny_features}"), line
+    assert tree_hash(run) == before

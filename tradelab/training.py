@@ -152,9 +152,13 @@ class TrainingRun:
             raise ConfigError(f"cannot resume {self.out}: config differs from the saved run "
                               f"in {diff}")
         if payload["panel"]["fingerprint"] != self.fingerprint:
+            was = payload["panel"].get("path")
+            hint = (f"; it trained on {was}: pass --features {Path(was).parent}"
+                    if was else "")
             raise ConfigError(f"cannot resume {self.out}: the market panel differs from the "
                               f"one it was trained on (fingerprint "
-                              f"{payload['panel']['fingerprint']} vs {self.fingerprint})")
+                              f"{payload['panel']['fingerprint']} vs {self.fingerprint})"
+                              f"{hint}")
         self.ppo.load_state_dict(payload["trainer"])
         _truncate_csv(self.out / "metrics.csv", self.ppo.epoch)
         saved_total = json.loads(payload["config_json"])["ppo"].get("epochs")
