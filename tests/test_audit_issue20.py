@@ -256,3 +256,13 @@ def test_resume_on_another_panel_names_the_one_it_trained_on(cli, tmp_path, tiny
     assert line.endswith(f"it trained on {panel_path(tiny_features, '1h', 0)}: pass "
                          f"--features {tiny_features}"), line
     assert tree_hash(run) == before
+
+
+def test_synth_into_a_file_prints_no_banner_before_its_error(cli, tmp_path):
+    (tmp_path / "afile").write_text("x")
+    res = cli("data", "synth", "--preset", "tiny", "--store", tmp_path / "afile")
+    assert res.exit_code == 2
+    assert one_red_line(res) == (f"error: --store {tmp_path / 'afile'} is not a folder: "
+                                 "point --store at a folder, or move the file away")
+    assert res.stdout.strip() == ""  # was: the SYNTHETIC market banner, then the error
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]

@@ -71,6 +71,10 @@ def synth_command(
 
     cfg = preset_config(str(preset), signal=signal)
     candles = _store(store)
+    if store is not None:  # a file or a read-only folder: one line, before the banner
+        from tradelab.paths import check_writable_folder
+
+        check_writable_folder(store, "--store")
     marker = read_marker(candles.root)["series"]
     recipe = {"preset": cfg.name, "seed": int(seed), "signal": float(cfg.signal)}
     split = str(pd.Timestamp(cfg.train_end))[:16]
