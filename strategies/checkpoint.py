@@ -24,6 +24,7 @@ checkpoint. An agent is rebuilt from a loaded payload by
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import logging
 import pickle
@@ -192,8 +193,13 @@ def feature_stats_digest(stats: dict) -> str:
 def save_checkpoint(path: str | Path, payload: dict) -> Path:
     """``torch.save`` of ``payload`` with its digest, via a temp file and an atomic rename."""
     payload = with_digest(payload)
+    # Serialised in memory, written with plain file I/O: torch's own writer reports a full
+    # disk as a RuntimeError ("enforce fail at inline_container.cc ... unexpected pos"),
+    # a plain write as OSError(ENOSPC), which the CLI turns into one line naming the path.
+    buf = io.BytesIO()
+    torch.save(payload, buf)
     with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+        tmp.write_bytes(buf.getvalue())
     return Path(path)
 
 

@@ -19,6 +19,7 @@ from data_pipeline.marker import MARKER_FILE, read_marker, write_marker
 from data_pipeline.panel import MarketPanel, panel_path
 from data_pipeline.synthetic import synthetic_panel
 from tests.test_bad_input import one_red_line, tree_hash
+from tests.test_bad_input_os import mounts  # noqa: F401 - the tmpfs fixture
 from tests.test_door import minutes, write_csv
 from tradelab.errors import os_error_line
 
@@ -266,3 +267,50 @@ def test_synth_into_a_file_prints_no_banner_before_its_error(cli, tmp_path):
                                  "point --store at a folder, or move the file away")
     assert res.stdout.strip() == ""  # was: the SYNTHETIC market banner, then the error
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_full_disk_line_for_an_output_file_option():
+    exc = OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), "/big/.d.html.9.tmp")
+    line = os_error_line(exc, ["dashboard", "r", "--out", "/big/d.html"], environ={})
+    assert line.startswith("--out /big/d.html: no space left on the device writing "
+                           "/big/d.html: free some space (df -h) or point --out at"), line
+
+
+def test_a_checkpoint_on_a_full_disk_is_an_os_error_not_torch_s_runtime_error(tmp_path,
+                                                                              monkeypatch):
+    """torch.save's writer reported ENOSPC as 'RuntimeError: [enforce fail at
+    inline_container.cc] unexpected pos', a traceback (exit 1) out of `tradelab train`."""
+    import pathlib
+
+    from strategies.checkpoint import load_checkpoint, save_checkpoint
+
+    payload = {"format": "tradelab-ppo-agent-v1", "w": __import__("torch").ones(3)}
+    good = save_checkpoint(tmp_path / "ok.pt", payload)
+    assert load_checkpoint(good)["w"].tolist() == [1.0, 1.0, 1.0]
+
+    def full(self, data):  # what a full disk does to a plain write
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(pathlib.Path, "write_bytes", full)
+    with pytest.raises(OSError) as info:
+        save_checkpoint(tmp_path / "last.pt", payload)
+    assert info.value.errno == errno.ENOSPC
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ok.pt"]  # no temp file left
+    line = os_error_line(info.value, ["train", "--out", str(tmp_path)], environ={})
+    assert line == (f"--out {tmp_path}: no space left on the device writing "
+                    f"{tmp_path / 'last.pt'}: free some space (df -h) or point --out at "
+                    "another disk, then rerun"), line
+
+
+def test_train_on_a_full_disk_is_one_line_and_leaves_no_run(cli, tmp_path, tiny_features,
+                                                            mounts):  # noqa: F811
+    """The real thing: a 40 kB tmpfs; the first checkpoint does not fit."""
+    full = mounts(tmp_path / "full", "size=40k")
+    config = tmp_path / "small.toml"
+    config.write_text(SMALL)
+    res = cli("train", "--config", config, "--features", tiny_features, "--out", full / "r")
+    assert res.exit_code == 2, res.stderr
+    line = one_red_line(res)
+    assert line.startswith(f"error: --out {full / 'r'}: no space left on the device "
+                           f"writing {full / 'r'}"), line
+    assert list(full.iterdir()) == []  # the run folder of a run that never was is removed

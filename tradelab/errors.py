@@ -156,6 +156,8 @@ def os_error_line(exc: OSError, argv: Sequence[str] | None = None,
         return (f"{src}permission denied for {where}: {point} a folder you can write to, or "
                 "fix its permissions")
     if code in _FULL:
+        if path is not None and shown is not path:  # shown is "--out FILE": say it first
+            src, shown = f"{shown}: ", path
         where = f" writing {shown}" if path is not None else ""
         return (f"{src}no space left on the device{where}: free some space (df -h) or "
                 f"{point} another disk, then rerun")
