@@ -314,3 +314,14 @@ def test_train_on_a_full_disk_is_one_line_and_leaves_no_run(cli, tmp_path, tiny_
     assert line.startswith(f"error: --out {full / 'r'}: no space left on the device "
                            f"writing {full / 'r'}"), line
     assert list(full.iterdir()) == []  # the run folder of a run that never was is removed
+
+
+def test_walkforward_fold_without_enough_training_bars_names_the_options(cli, tmp_path):
+    out = tmp_path / "wf"
+    res = cli("walkforward", "--synthetic", "tiny", "--train", "30D", "--test", "10D",
+              "--seeds", "0", "--lambdas", "0", "--epochs", "1", "--out", out)
+    assert res.exit_code == 2
+    line = one_red_line(res)
+    assert "fold00: no pair has 720 available training bars (--min-train-bars; the most " \
+           "is 718): lengthen --train or lower --min-train-bars" in line, line
+    assert not out.exists()

@@ -168,6 +168,11 @@ def fold_panel(bars: dict, fold: Fold, timeframe: str = "1h",
         skipped.update({p: f"{n} available training bars in {fold.name} (< {min_train_bars})"
                         for p, n in few.items()})
         kept = {p: b for p, b in kept.items() if p not in few}
+        if not kept:  # say which option decides it, and by how much
+            raise ValueError(f"{fold.name}: no pair has {min_train_bars:,} available "
+                             f"training bars (--min-train-bars; the most is "
+                             f"{max(few.values()):,}): lengthen --train or lower "
+                             "--min-train-bars")
         panel, stats = _masked_panel(kept, fold, timeframe, synthetic)
     return panel, stats, skipped
 
