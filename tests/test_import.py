@@ -258,7 +258,7 @@ def test_cli_bad_input_exits_2_and_keeps_store(cli, tmp_path):
     assert res.exit_code == 2 and has(res, "BASE/QUOTE")
     res = cli("data", "import", good, "--pair", "BTC/USDT", "--timeframe", "1x",
               "--store", store)
-    assert res.exit_code == 2 and has(res, "unknown timeframe")
+    assert res.exit_code == 2 and has(res, "--timeframe '1x' is not a bar size")
     assert hash_tree(store) == before
 
 
