@@ -426,7 +426,9 @@ class CandleStore:
             for pair_dir in tf_dir.iterdir():
                 # pair=BTC-USDT (hive layout) or BTC-USDT (the old layout, not moved yet)
                 key = pair_dir.name.removeprefix(f"{PAIR_PARTITION}=")
-                if not pair_dir.is_dir() or "-" not in key or "=" in key:
+                # ("pair=A=B-USDT", written before names were checked, reaches the warning
+                # below: skipped silently, its candles would vanish without a word)
+                if not pair_dir.is_dir() or "-" not in key:
                     continue
                 if any(_MONTH_FILE.match(p.name) for p in pair_dir.iterdir()):
                     try:

@@ -325,3 +325,19 @@ def test_walkforward_fold_without_enough_training_bars_names_the_options(cli, tm
     assert "fold00: no pair has 720 available training bars (--min-train-bars; the most " \
            "is 718): lengthen --train or lower --min-train-bars" in line, line
     assert not out.exists()
+
+
+def test_the_issue_s_own_orphan_folder_is_named_by_data_info(cli, tmp_path):
+    """Why 7's case exactly: `--pair 'A=B/USDT'` (before names were checked) wrote
+    pair=A=B-USDT/, which `data info` skipped without a word (a '=' in the key)."""
+    import shutil
+
+    store = tmp_path / "store"
+    csv = write_csv(minutes(100), tmp_path / "x.csv")
+    assert cli("data", "import", csv, "--pair", "BTC/USDT", "--store", store).exit_code == 0
+    shutil.copytree(store / "1m" / "pair=BTC-USDT", store / "1m" / "pair=A=B-USDT")
+    res = cli("data", "info", "--store", store)
+    assert res.exit_code == 0, res.stderr
+    said = "".join(res.stderr.split())  # rich wraps long paths
+    assert f"{store / '1m' / 'pair=A=B-USDT'}:notapairfolder" in said, res.stderr
+    assert "BTC/USDT" in res.stdout and "A=B" not in res.stdout
