@@ -68,6 +68,7 @@ SHAPES = [(7, 5, 3, 32), (6, 4, 4, 64), (5, 3, 3, 64), (6, 5, 5, 24), (5, 3, 3, 
           (4, 3, 4, 6)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["f64", "f32"])
 @pytest.mark.parametrize("shape", SHAPES, ids=lambda s: "T{}B{}F{}H{}".format(*s))
 def test_norms_and_gradients_match_reference(variant, dtype, shape):

@@ -27,12 +27,14 @@ def _build_and_run(cc: str, tmp_path: Path, runner: list[str]) -> str:
     return out.stdout
 
 
+@pytest.mark.slow
 @pytest.mark.tool("gcc")
 def test_baseline_lstm_matches_a_double_precision_lstm_here(tmp_path):
     out = _build_and_run("gcc", tmp_path, [])
     assert out.strip().endswith("ok") and out.count("float32") == 3
 
 
+@pytest.mark.slow
 @pytest.mark.tool("aarch64-cross")
 def test_baseline_lstm_on_aarch64_neon_under_qemu(tmp_path):
     cc, qemu = shutil.which("aarch64-linux-gnu-gcc"), shutil.which("qemu-aarch64")

@@ -52,6 +52,7 @@ def archive_requests(srv: FakeBinance) -> list[str]:
     return [r["path"] for r in srv.requests if r["path"].startswith("/data/")]
 
 
+@pytest.mark.slow
 def test_archive_months_then_api_top_up_equals_truth(server, tmp_path):
     store = CandleStore(tmp_path)
     report = run(server, store)
@@ -69,6 +70,7 @@ def test_archive_months_then_api_top_up_equals_truth(server, tmp_path):
     assert any(p.endswith("BTCUSDT-1m-2024-11.zip") for p in paths)  # 404: before listing
 
 
+@pytest.mark.slow
 def test_archive_resume_fetches_only_new_months(server5m, tmp_path):
     server = server5m
     store = CandleStore(tmp_path)
@@ -84,6 +86,7 @@ def test_archive_resume_fetches_only_new_months(server5m, tmp_path):
                                   server.truth("BTC/USDT", "2024-11-15", "2030-01-01"))
 
 
+@pytest.mark.slow
 def test_a_month_missing_from_the_archive_comes_from_the_api(server5m, tmp_path):
     server = server5m
     server.missing_archives.add("BTCUSDT-5m-2025-01.zip")
@@ -99,6 +102,7 @@ def test_a_month_missing_from_the_archive_comes_from_the_api(server5m, tmp_path)
     assert min(int(r["params"]["startTime"]) for r in windows) == ms("2025-01-01")
 
 
+@pytest.mark.slow
 def test_checksum_mismatch_is_rejected_and_nothing_stored(server, tmp_path, cli):
     server.corrupt_checksums.add("BTCUSDT-1m-2024-12.zip")
     store = CandleStore(tmp_path / "s")
@@ -116,6 +120,7 @@ def test_checksum_mismatch_is_rejected_and_nothing_stored(server, tmp_path, cli)
     assert CandleStore(tmp_path / "s").pairs() == []
 
 
+@pytest.mark.slow
 def test_mismatch_in_a_later_month_keeps_the_verified_prefix(server5m, tmp_path):
     server = server5m
     server.corrupt_checksums.add("BTCUSDT-5m-2025-01.zip")

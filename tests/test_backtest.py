@@ -120,6 +120,7 @@ def test_compounded_equity_matches_cash_loop(fee):
                                rtol=1e-10, atol=0)
 
 
+@pytest.mark.slow
 @pytest.mark.usefixtures("kernel")
 def test_compounded_equity_matches_vectorbt():
     vbt = pytest.importorskip("vectorbt")

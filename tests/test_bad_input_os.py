@@ -159,6 +159,7 @@ def test_train_refuses_a_config_too_big_for_the_machine(cli, work, features, tab
     assert snapshot(work) == before  # no run folder, no config.json
 
 
+@pytest.mark.slow
 def test_experiment_with_10_to_the_8_seeds_is_refused_at_once(work):
     """The issue's case, as a process of its own: it printed nothing and reached 8 GB RSS
     in 30 s; now one line in about the time Python needs to start."""
@@ -240,6 +241,7 @@ def test_tradelab_data_that_is_not_a_folder_is_an_error_everywhere(cli, tmp_path
 
 
 # ------------------------------------------------------------------ a file in the way
+@pytest.mark.slow
 def test_store_or_out_pointing_at_a_file(cli, work, features, candles_csv):
     afile = work / "afile"
     afile.write_text("keep")

@@ -193,6 +193,7 @@ def _metrics(path):
         return list(csv.DictReader(fh))
 
 
+@pytest.mark.slow
 def test_tiny_grid_through_the_cli_writes_everything_and_resumes(cli, tmp_path):
     out = tmp_path / "grid"
     res = cli(*GRID, "--out", out)
@@ -256,6 +257,7 @@ def test_tiny_grid_through_the_cli_writes_everything_and_resumes(cli, tmp_path):
     assert [r["loss"] for r in m_solo] == [r["loss"] for r in m_grid]
 
 
+@pytest.mark.slow
 def test_zoo_protocol_schedules_reach_the_trainer_and_evaluation_uses_frozen_stats(
         cli, tmp_path):
     """--protocol zoo: lr and clip decay as sb3's progress remaining (1 - steps done /
@@ -298,6 +300,7 @@ def test_zoo_protocol_schedules_reach_the_trainer_and_evaluation_uses_frozen_sta
     assert [float(r["clip_eps"]) for r in rows] == [0.2, 0.2]
 
 
+@pytest.mark.slow
 def test_zoo_protocol_learns_cartpole():
     """The zoo protocol, normalisation wrapper in the loop, for 20k steps with 5 passes
     instead of 20 (the test budget): the deterministic policy must balance (>= 100 steps;
@@ -309,6 +312,7 @@ def test_zoo_protocol_learns_cartpole():
     assert r["final_score"] >= 100, scores
 
 
+@pytest.mark.slow
 def test_sb3_reference_row_through_the_cli(cli, tmp_path):
     pytest.importorskip("sb3_contrib")
     from tradelab.experiments.cartpole_protocol import load_protocol

@@ -37,6 +37,7 @@ def _page(tmp_path, broken=False):
     return path
 
 
+@pytest.mark.slow
 @pytest.mark.tool("chromium")
 def test_page_renders_in_headless_chromium(tmp_path):
     path = _page(tmp_path)
@@ -49,6 +50,7 @@ def test_page_renders_in_headless_chromium(tmp_path):
     assert png.stat().st_size > 10_000
 
 
+@pytest.mark.slow
 @pytest.mark.tool("chromium")
 def test_browser_check_catches_javascript_errors(tmp_path):
     check = check_page(_page(tmp_path, broken=True))

@@ -74,6 +74,7 @@ def _trace(fig: dict, name: str, n: int = 0) -> dict:
     return [t for t in fig["data"] if t.get("name") == name][n]
 
 
+@pytest.mark.slow
 @pytest.mark.tool("chromium")
 def test_backtest_folder_page_draws_the_result_files(cli, backtest_folder):
     out = backtest_folder
@@ -138,6 +139,7 @@ def test_backtest_folder_page_draws_the_result_files(cli, backtest_folder):
                                             rel=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.tool("chromium")
 def test_the_per_pair_table_sorts_in_chromium(backtest_folder, tmp_path):
     html = (backtest_folder / "dashboard.html").read_text()
@@ -157,6 +159,7 @@ def test_the_per_pair_table_sorts_in_chromium(backtest_folder, tmp_path):
     assert 'class="num desc"' in table
 
 
+@pytest.mark.slow
 @pytest.mark.tool("chromium")
 def test_train_run_page_backtests_its_checkpoint(cli, features, tmp_path):
     cfg = tmp_path / "small.toml"

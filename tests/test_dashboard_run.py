@@ -35,6 +35,7 @@ def _figure_json(html: str) -> list[dict]:
     return json.loads(html[start:end])
 
 
+@pytest.mark.slow
 @pytest.mark.tool("chromium")
 def test_experiment_dashboard_renders_in_chromium(experiment):
     page = build_dashboard(experiment)
@@ -84,6 +85,7 @@ print(build_dashboard(sys.argv[1]))
 """
 
 
+@pytest.mark.slow
 def test_dashboard_builds_from_a_copied_result_folder_alone(experiment, tmp_path):
     """The result files only (no checkpoints, no TensorBoard logs, nothing of the code that
     wrote them): the page has every section the original folder's page has."""
@@ -112,6 +114,7 @@ def test_dashboard_refuses_a_folder_that_is_not_a_result(tmp_path):
         build_dashboard(tmp_path / "missing")
 
 
+@pytest.mark.slow
 @pytest.mark.tool("chromium")
 def test_cartpole_dashboard(tmp_path):
     from backtests.table_two import write_summary

@@ -7,7 +7,10 @@ import json
 import re
 from pathlib import Path
 
+import pytest
 
+
+@pytest.mark.slow
 def test_demo_runs_the_whole_pipeline(cli, tmp_path):
     out = tmp_path / "demo"
     r = cli("demo", "--out", out, "--preset", "tiny", "--seeds", "0", "--epochs", "1",

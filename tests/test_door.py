@@ -292,6 +292,7 @@ def test_the_walker_finds_the_integer_options():
     assert len(found) >= 26
 
 
+@pytest.mark.slow
 def test_every_integer_option_refuses_values_outside_its_range(cli, tmp_path, monkeypatch):
     """Below the range and far above it (2**64: numpy/torch/C overflow), each integer
     option gives '--option must be an integer in LO..HI, got V' before anything runs."""

@@ -63,6 +63,7 @@ def assert_store_equals_truth(store: CandleStore, srv: FakeBinance, pair: str,
     pd.testing.assert_frame_equal(got, want)
 
 
+@pytest.mark.slow
 def test_stored_data_equals_server_truth_after_faults(server, tmp_path):
     for fault in (
         Fault("/api/v3/klines", "status", status=429, times=2, headers={"Retry-After": "0.1"},
@@ -102,6 +103,7 @@ def test_exchange_that_returns_fewer_candles_than_asked(tmp_path):
         assert_store_equals_truth(store, srv, "BTC/USDT")
 
 
+@pytest.mark.slow
 def test_retry_after_pauses_all_requests(tmp_path):
     with make_server(latency_s=0.05) as srv:  # answers take 50 ms; the 429 comes at once
         fault = srv.add_fault(Fault("/api/v3/klines", "status", status=429, times=1,
@@ -131,6 +133,7 @@ def test_open_candle_never_stored(server, tmp_path):
     assert_store_equals_truth(store, server, "BTC/USDT")
 
 
+@pytest.mark.slow
 def test_incremental_second_call_fetches_only_new_candles(server, tmp_path):
     store = CandleStore(tmp_path)
     cfg, ex = fast_download(), fast_exchange(server)
@@ -196,6 +199,7 @@ def test_errors_retrying_cannot_fix_fail_the_pair_at_once(server, tmp_path):
     assert store.pairs() == ["BTC/USDT"]
 
 
+@pytest.mark.slow
 def test_earlier_since_backfills_and_stays_gap_free_when_cut_off(server, tmp_path):
     store = CandleStore(tmp_path)
     ex = fast_exchange(server)
@@ -224,6 +228,7 @@ def test_earlier_since_backfills_and_stays_gap_free_when_cut_off(server, tmp_pat
     assert rep2.gaps == 1 and rep2.missing_bars == 150
 
 
+@pytest.mark.slow
 def test_in_process_cancellation_then_resume_equals_uninterrupted(tmp_path):
     with make_server(latency_s=0.01) as srv:
         cfg = fast_download(pairs=("XRP/USDT",), limit=100, concurrency=3,
@@ -273,6 +278,7 @@ def _start_and_interrupt(cmd, srv: FakeBinance, after_requests: int, sig: int):
     return proc.returncode, err
 
 
+@pytest.mark.slow
 def test_kill9_and_ctrl_c_midway_then_rerun_equals_uninterrupted(tmp_path, cli):
     with make_server(latency_s=0.02) as srv:
         cfg = _write_config(tmp_path / "tradelab.toml", srv, limit=100, concurrency=2,
@@ -322,6 +328,7 @@ def test_cli_unknown_pair_is_skipped_and_others_go_on(server, tmp_path, cli):
     assert store.last_timestamp("BTC/USDT", "1m") == pd.Timestamp("2021-01-02 23:59", tz="UTC")
 
 
+@pytest.mark.slow
 def test_cli_exit_codes(server, tmp_path, cli):
     cfg = _write_config(tmp_path / "c.toml", server, max_retries=1)
     common = ["--since", SINCE, "--until", "2021-01-02", "--config", cfg, "--no-progress"]
@@ -396,6 +403,7 @@ def test_requests_go_through_the_proxy(server, tmp_path):
     assert_store_equals_truth(store, server, "BTC/USDT", end="2021-01-01 06:00")
 
 
+@pytest.mark.slow
 def test_concurrent_requests_overlap(tmp_path):
     """With latency, concurrency > 1 keeps several requests in flight at once (and 1 keeps
     one); the result is the same."""

@@ -79,6 +79,7 @@ def clean(tmp_path_factory):
     return tmp / "store", truth
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n", [2, 4])
 def test_simultaneous_downloads_equal_one_clean_run(tmp_path, clean, n):
     clean_root, truth = clean
@@ -107,6 +108,7 @@ with exclusive_lock(lock_path(sys.argv[2], "1m-XRP-USDT.download.lock"), "XRP"):
 """
 
 
+@pytest.mark.slow
 def test_a_second_download_waits_for_the_first_and_says_so(tmp_path):
     with make_server() as srv:
         holder = subprocess.Popen([sys.executable, "-c", _HOLD_DOWNLOAD_LOCK, str(ROOT),
@@ -126,6 +128,7 @@ def test_a_second_download_waits_for_the_first_and_says_so(tmp_path):
                                       srv.truth("XRP/USDT", SINCE, "2030-01-01"))
 
 
+@pytest.mark.slow
 def test_a_hole_the_exchange_has_is_refetched_once_and_outages_remembered(tmp_path, cli):
     with make_server() as srv:
         store = CandleStore(tmp_path)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 
 import pandas as pd
+import pytest
 
 import data_pipeline.store as store_mod
 from data_pipeline.download import download
@@ -41,6 +42,7 @@ def dl(cli, srv, store, since, until):
                "--no-progress")
 
 
+@pytest.mark.slow
 def test_three_downloads_one_after_another_lose_nothing(cli, tmp_path):
     """Issue 20's reproduction: 05-01..05-14, then 04-02..04-10, then 04-02..05-14. The
     third must fetch the range between the first two windows, not call it an outage."""
@@ -103,6 +105,7 @@ def assert_repaired(store: CandleStore, srv) -> None:
     assert all(store.series_info("BTC/USDT", "1m").confirmed)
 
 
+@pytest.mark.slow
 def test_data_repair_rechecks_every_old_record(cli, tmp_path):
     with make_server() as srv:
         store = old_store_with_a_false_outage(tmp_path, srv)

@@ -184,6 +184,7 @@ def run_sequences(n: int, first_seed: int, server, forks, tmp_path) -> None:
                                  f"TRADELAB_PROPERTY_SEED={seed}): {exc}") from exc
 
 
+@pytest.mark.slow
 def test_downloads_with_faults_and_kills_end_equal_to_the_exchange(server, forks, tmp_path):
     run_sequences(10, 1, server, forks, tmp_path)
 

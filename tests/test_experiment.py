@@ -85,6 +85,7 @@ class _Interrupt(Exception):
     pass
 
 
+@pytest.mark.slow
 def test_experiment_runs_resumes_and_writes_table(tmp_path):
     root = tmp_path / "exp"
     spec = _spec(seeds=(0,))
@@ -132,6 +133,7 @@ def test_experiment_runs_resumes_and_writes_table(tmp_path):
         run_experiment(_spec(seeds=(0, 1)), root, workers=1)
 
 
+@pytest.mark.slow
 def test_interrupted_training_resumes_from_checkpoint(tmp_path):
     """A run killed mid-training (last.pt written, no done.json) continues from its
     checkpoint and ends with the numbers of an uninterrupted run."""
@@ -147,6 +149,7 @@ def test_interrupted_training_resumes_from_checkpoint(tmp_path):
     assert resumed["test_pnl"] == full["test_pnl"] and resumed["train"] == full["train"]
 
 
+@pytest.mark.slow
 def test_experiment_on_local_ray(tmp_path):
     ray = pytest.importorskip("ray")
     ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)

@@ -47,6 +47,7 @@ def run_ok(cli, argv):
     return res
 
 
+@pytest.mark.slow
 def test_defaults_synth_build_backtest_train_backtest(cli, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("TRADELAB_DATA", raising=False)
@@ -82,6 +83,7 @@ def test_defaults_synth_build_backtest_train_backtest(cli, tmp_path, monkeypatch
     assert "on test" in res.stdout
 
 
+@pytest.mark.slow
 def test_chosen_folders_and_a_shift_appear_in_the_next_steps(cli, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     store, feats = tmp_path / "my store", tmp_path / "my features"  # spaces: quoted
@@ -104,6 +106,7 @@ def test_chosen_folders_and_a_shift_appear_in_the_next_steps(cli, tmp_path, monk
     run_ok(cli, again)
 
 
+@pytest.mark.slow
 def test_experiment_then_shift_then_dashboard_as_printed(cli, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "small.toml").write_text(SMALL)
@@ -129,6 +132,7 @@ def tiny_store(cli, tmp_path):
 @pytest.mark.parametrize("split, side", [("2030-01-01", "test"), ("2021-03-01 23:00", "test"),
                                          ("2020-06-01", "training"),
                                          ("2021-01-01", "training")])
+@pytest.mark.slow
 def test_a_split_outside_the_data_is_an_error_and_keeps_the_panel(cli, tmp_path, tiny_store,
                                                                   split, side):
     out = tmp_path / "features"

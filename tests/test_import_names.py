@@ -161,6 +161,7 @@ def test_one_bad_file_anywhere_changes_nothing(tmp_path):
     assert hash_tree(store.root) == before
 
 
+@pytest.mark.slow
 def test_cli_folder_import_table_and_refusals(cli, tmp_path):
     def text(res) -> str:
         return " ".join((res.stdout + res.stderr).split())

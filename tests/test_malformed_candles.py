@@ -155,6 +155,7 @@ def test_the_valid_file_imports(cli, tmp_path):
     assert len(store.read("BTC/USDT", "1m")) == 1440 + 200
 
 
+@pytest.mark.slow
 def test_every_malformed_file_is_refused_and_the_store_is_unchanged(cli, tmp_path, cases):
     root = tmp_path / "s"
     CandleStore(root).write("BTC/USDT", "1m", make_candles("2021-01-01", "2021-01-02"))

@@ -260,6 +260,7 @@ def _cartpole_eval(ppo: RecurrentPPO, n: int = 8, seed: int = 123) -> float:
     return float(returns.mean())
 
 
+@pytest.mark.slow
 def test_cartpole_learns():
     """Paper III-B-2 settings (8 envs x 32 steps, Adam 1e-3, c1 0.5, c2 0, lambda 0.3,
     gamma 0.98 / GAE 0.8 as RL-Zoo) for ~20k steps instead of 100k, with 5 passes instead
@@ -290,6 +291,7 @@ def _momentum_pnl(panel, split):
     return backtest_panel(panel, np.sign(part.features[:, :, 2]).astype(np.int8), split).total
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lam,epochs", [(0.0, 50), (0.3, 80)])
 def test_trading_agent_learns_planted_signal(lam, epochs):
     """The tiny synthetic market plants hourly momentum; the rule "long after an up bar,

@@ -31,6 +31,7 @@ def experiment(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 def test_suite_of_a_trained_experiment(experiment):
     seen = []
     summary = run_robustness(experiment, SPEC, progress=lambda i, n, name: seen.append(name))
@@ -69,6 +70,7 @@ def test_suite_of_a_trained_experiment(experiment):
     assert saved["spec"]["shifts"] == [5] and saved["synthetic"] is True
 
 
+@pytest.mark.slow
 def test_robustness_cli_and_dashboard(experiment, cli, tmp_path):
     res = cli("robustness", experiment, "--noise", "0.5", "--dropout", "0.02", "--delay",
               "1", "--commission", "1,5", "--shifts", "none", "--out", tmp_path / "r")
@@ -91,6 +93,7 @@ def test_robustness_cli_and_dashboard(experiment, cli, tmp_path):
     assert "Cost presets on the same positions" in html
 
 
+@pytest.mark.slow
 def test_every_variant_from_a_candle_store_equals_the_same_from_the_data(experiment,
                                                                         tmp_path, cli):
     """--candles builds every observation variant (the unshifted bars too) from a store's

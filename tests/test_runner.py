@@ -15,6 +15,7 @@ def _calls(log):
     return sorted(json.loads(line)["x"] for line in log.read_text().splitlines())
 
 
+@pytest.mark.slow
 def test_local_pool_runs_all_jobs_in_worker_processes(tmp_path, monkeypatch):
     log = tmp_path / "calls.log"
     monkeypatch.setenv("GRID_LOG", str(log))
@@ -48,6 +49,7 @@ def test_duplicate_names_and_unknown_engine(tmp_path):
         run_grid(_jobs(1), tmp_path, engine="spark")
 
 
+@pytest.mark.slow
 def test_ray_engine_on_a_local_instance(tmp_path, monkeypatch):
     import ray  # the optional extra: pip install 'tradelab[ray]' (the test command installs it)
 

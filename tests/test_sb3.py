@@ -99,6 +99,7 @@ def test_sb3_ppo_trains_on_the_batched_env(panel):
                                rtol=0, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_sb3_contrib_recurrent_ppo_trains_and_backtests_equal(panel):
     venv = SB3VecEnv.from_panel(panel, num_envs=8, seed=1, episode_length=EPISODE)
     rec = _Record(venv)

@@ -88,6 +88,7 @@ def test_shifted_panels_use_unshifted_statistics(panels):
     assert all(p.meta["stats_shift_minutes"] == 0 for p in panels.values())
 
 
+@pytest.mark.slow
 def test_flat_is_zero_and_buy_and_hold_is_the_sum_of_shifted_returns(panels):
     batch = stack_shifts(panels)
     assert batch.panel.n_pairs == 2 * len(SHIFTS) * 4
@@ -116,6 +117,7 @@ def test_sub_period(panels):
     np.testing.assert_allclose(pnl[0].sum(axis=1), want, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_sweep_of_a_trained_experiment(tmp_path):
     from tests.test_experiment import tiny_config
 

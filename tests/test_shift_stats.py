@@ -105,6 +105,7 @@ def test_position_change_of_a_fixed_and_a_random_policy(minutes, trained):
     assert moving[1, 1] == 0.0 and 0.55 < moving[1, 0] < 0.78 and 0.55 < moving[1, 2] < 0.78
 
 
+@pytest.mark.slow
 def test_sweep_from_a_1m_store_uses_the_runs_statistics(tmp_path, minutes, cli):
     """End to end: an experiment on the synthetic market, then `tradelab shift --candles`
     from a store of 1m candles. With the whole period stored, shift 0 is the run's own
@@ -183,6 +184,7 @@ def test_features_folder_with_refitted_statistics_is_refused(tmp_path, trained):
         _check_stats({0: base, 5: base}, data, stats)
 
 
+@pytest.mark.slow
 def test_data_build_stats_option(cli, tmp_path, minutes, trained):
     """`data build --all-shifts --stats FILE` on a store holding only a 1m window after the
     split: panels on the training scale (refused without --stats: no training bars)."""

@@ -206,6 +206,7 @@ _WRITER_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n_writers", [2, 4])
 def test_concurrent_writer_processes_lose_nothing(tmp_path, n_writers):
     """Real processes appending the same history in different chunk sizes at once: every
@@ -239,6 +240,7 @@ _HOLDER_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_a_second_writer_waits_for_the_lock_and_other_series_do_not(tmp_path, three_months,
                                                                     caplog):
     store = CandleStore(tmp_path)
@@ -288,6 +290,7 @@ _KILL_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_kill_9_leaves_valid_store_and_rerun_completes(tmp_path):
     truth = make_candles("2018-01-25", "2018-03-05")
     root = tmp_path / "store"

@@ -108,6 +108,7 @@ def _open_and_read(root: str, pair: str, barrier, out) -> None:
     out.put((pair, len(CandleStore(root).read(pair, "1m"))))
 
 
+@pytest.mark.slow
 def test_processes_opening_an_old_store_at_once_all_read_it(tmp_path):
     truth = _fill(tmp_path)
     _to_legacy(tmp_path)

@@ -94,6 +94,7 @@ def test_zero_signal_has_no_edge(seed):
     assert abs(_rule_tstat(synthetic_panel("tiny", seed=seed, signal=0.0))) < 3.0
 
 
+@pytest.mark.slow
 def test_signal_strength_orders_edge():
     ts = [np.mean([_rule_tstat(synthetic_panel("tiny", seed=s, signal=g)) for s in range(3)])
           for g in (0.0, 0.05, 0.15)]
@@ -156,6 +157,7 @@ def test_bad_config_is_refused():
         SynthConfig(start="2021-01-01 00:30")
 
 
+@pytest.mark.slow
 def test_cli_synth_then_build(cli, tmp_path):
     from data_pipeline.features import FeatureStats, stats_path
     from data_pipeline.panel import MarketPanel, panel_path

@@ -54,6 +54,7 @@ def test_training_diagnostics_average_the_last_epochs(tmp_path):
         == {"long": 0.5, "short": 0.2, "flat": pytest.approx(0.3)}
 
 
+@pytest.mark.slow
 def test_experiment_table_has_diagnostics_references_and_both_readings(cli, tmp_path):
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY_TOML)

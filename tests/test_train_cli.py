@@ -59,6 +59,7 @@ def _same(a, b):
     return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
+@pytest.mark.slow
 def test_train_writes_metrics_tensorboard_checkpoints_and_backtests(cli, features,
                                                                    small_config, tmp_path):
     out = tmp_path / "run"
@@ -94,6 +95,7 @@ def test_train_writes_metrics_tensorboard_checkpoints_and_backtests(cli, feature
     assert (back.wide("position").to_numpy() == positions).all()
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted_and_same_seed_same_result(cli, features, small_config,
                                                                tmp_path):
     base = ["train", "--config", small_config, "--features", features]
@@ -121,6 +123,7 @@ def test_resume_equals_uninterrupted_and_same_seed_same_result(cli, features, sm
     assert not _same(_weights(tmp_path / "d" / "final.pt"), _weights(tmp_path / "e" / "final.pt"))
 
 
+@pytest.mark.slow
 def test_nan_loss_stops_with_message_and_keeps_last_good_checkpoint(cli, features,
                                                                     small_config, tmp_path,
                                                                     monkeypatch):
@@ -164,6 +167,7 @@ def _files(run_dir):
     return {p.name: p.read_bytes() for p in sorted(run_dir.iterdir()) if p.is_file()}
 
 
+@pytest.mark.slow
 def test_resume_with_epochs_refuses_a_smaller_total_and_extends_a_larger_one(
         cli, features, small_config, tmp_path):
     run = tmp_path / "run"
@@ -193,6 +197,7 @@ def test_resume_with_epochs_refuses_a_smaller_total_and_extends_a_larger_one(
     assert _same(_weights(run / "final.pt"), _weights(tmp_path / "six" / "final.pt"))
 
 
+@pytest.mark.slow
 def test_checkpoint_backtests_of_two_runs_never_share_a_folder(cli, features, small_config,
                                                                tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -220,6 +225,7 @@ def test_checkpoint_backtests_of_two_runs_never_share_a_folder(cli, features, sm
                a_dir).exit_code == 2
 
 
+@pytest.mark.slow
 def test_schedule_options_reach_the_trainer(cli, features, small_config, tmp_path):
     """--lr-schedule / --clip-schedule linear: the update after epoch k of 4 uses
     value x (1 - k / 4) (sb3's progress remaining after the rollout), as metrics.csv logs;

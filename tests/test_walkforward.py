@@ -147,6 +147,7 @@ def test_per_fold_and_stitched_statistics_by_hand():
     assert base["stitched"]["test_sharpe"]["mean"] == pytest.approx(want)
 
 
+@pytest.mark.slow
 def test_a_walkforward_through_the_runner(tmp_path, cli):
     from tests.test_experiment import tiny_config
 
