@@ -1,6 +1,6 @@
 """Perturbations at evaluation (backtests.perturb) on known policies: noise sigma 0 is the
 unperturbed run and a larger sigma flips exactly the decisions a hand computation says;
-dropped bars are held flat; a one-bar delay of perfect foresight is the hand-computed
+dropped bars cannot be traded (the position is carried through them); a one-bar delay of perfect foresight is the hand-computed
 shifted position; cost stress by hand; the stacked batch equals evaluating each variant on
 its own."""
 
