@@ -1,8 +1,8 @@
 """Perturbations at evaluation (backtests.perturb) on known policies: noise sigma 0 is the
 unperturbed run and a larger sigma flips exactly the decisions a hand computation says;
-dropped bars cannot be traded (the position is carried through them); a one-bar delay of perfect foresight is the hand-computed
-shifted position; cost stress by hand; the stacked batch equals evaluating each variant on
-its own."""
+dropped bars cannot be traded (the position is carried through them); a one-bar delay of
+perfect foresight is the hand-computed shifted position; cost stress by hand; the stacked
+batch equals evaluating each variant on its own."""
 
 from __future__ import annotations
 
