@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from data_pipeline.errors import ConfigError, check_field_types
+from strategies.sizes import check_network
 
 LSTMState = tuple[torch.Tensor, torch.Tensor]
 
@@ -140,6 +141,8 @@ class RecurrentNet(nn.Module):
         if config.obs_dim is None:
             raise ConfigError("NetConfig.obs_dim is unset: build the networks with "
                               "config.for_inputs(obs_dim, pos_dim) (RecurrentPPO does)")
+        # lstm_hidden=10**8 is one line naming it, not an allocation traceback
+        check_network(config, out_dim)
         self.config = config
         self.out_dim = out_dim
         self.lstm = nn.LSTM(config.obs_dim, config.lstm_hidden)

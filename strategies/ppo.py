@@ -35,8 +35,10 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import gymnasium
 import numpy as np
 import torch
+from gymnasium.vector import VectorEnv
 
 from data_pipeline.errors import ConfigError
 from strategies import backend as backends
@@ -44,6 +46,7 @@ from strategies.config import PPOConfig
 from strategies.envs import as_vector_env, n_actions
 from strategies.networks import NetConfig, RecurrentNet, build_actor_critic
 from strategies.rollout import ObsAdapter, Rollout, RolloutWorker
+from strategies.sizes import check_ppo
 from strategies.update import Minibatch, NonFiniteLossError, Terms
 
 log = logging.getLogger(__name__)
@@ -83,6 +86,15 @@ class EpochMetrics:
         return dict(self.__dict__)
 
 
+def _single_spaces(env) -> tuple:
+    """One env's observation and action spaces of a vector env or a single env."""
+    if isinstance(env, VectorEnv):
+        return env.single_observation_space, env.single_action_space
+    if not isinstance(env, gymnasium.Env):
+        raise TypeError(f"expected a gymnasium Env or VectorEnv, got {type(env).__name__}")
+    return env.observation_space, env.action_space
+
+
 class RecurrentPPO:
     """Recurrent PPO (separate LSTM actor and critic) with the contractive loss.
 
@@ -95,18 +107,25 @@ class RecurrentPPO:
         config: PPO hyperparameters (``config.backend`` picks the implementation).
         net: the network architecture; ``obs_dim`` and the position input are taken from
             the env (default: the paper's trading network, :meth:`NetConfig.trading`).
+
+    Sizes whose memory estimate (:func:`strategies.sizes.train_parts`: the rollout
+    buffer, both networks with gradients and optimiser state, a minibatch's activations,
+    the envs' state) exceeds what this machine has available are refused before anything
+    is allocated, in one :class:`~data_pipeline.errors.ConfigError` (a ``ValueError``)
+    naming the field to lower (``PPOConfig.n_envs``, ``NetConfig.lstm_hidden``, ...).
     """
 
     def __init__(self, env, config: PPOConfig | None = None, net: NetConfig | None = None,
                  *, _spaces: tuple | None = None):
         self.config = config = config or PPOConfig()
-        self.env = as_vector_env(env, config.n_envs) if env is not None else None
-        obs_space, act_space = (_spaces if _spaces is not None else
-                                (self.env.single_observation_space,
-                                 self.env.single_action_space))
+        obs_space, act_space = (_spaces if _spaces is not None else _single_spaces(env))
         self.adapter, obs_dim, pos_dim = ObsAdapter.for_space(obs_space)
         self.n_actions = n_actions(act_space)
         self.net_config = (net or NetConfig.trading()).for_inputs(obs_dim, pos_dim)
+        # Before the env copies, the networks and the optimiser: an estimate above the
+        # available memory is one line naming the PPOConfig / NetConfig field.
+        check_ppo(config, self.net_config, obs_dim, with_env=env is not None)
+        self.env = as_vector_env(env, config.n_envs) if env is not None else None
         self.backend = backends.select(config.backend)
         torch.manual_seed(config.seed)  # weight initialisation
         self.actor, self.critic = build_actor_critic(self.net_config, self.n_actions,

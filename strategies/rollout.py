@@ -17,6 +17,7 @@ import torch
 from gymnasium import spaces
 
 from strategies.networks import LSTMState, RecurrentNet
+from strategies.sizes import check_rollout
 
 
 @dataclass(frozen=True)
@@ -127,6 +128,7 @@ class RolloutWorker:
         self.actor_state = actor.initial_state(self.n)
         self.critic_state = critic.initial_state(self.n)
         self.episode_acc = np.zeros(self.n)
+        self._fits = 0  # the longest rollout already checked against the memory
 
     def reset(self, seed: int | None) -> None:
         """Reset every env (seeded) and the LSTM states."""
@@ -147,9 +149,16 @@ class RolloutWorker:
         with the critic's value of the final observation, from the critic's state before
         the reset. ``no_grad`` rather than ``inference_mode`` so that the update may feed
         the buffers to autograd.
+
+        A ``t_len`` whose buffer would not fit in the available memory is refused first,
+        naming it (:func:`strategies.sizes.check_rollout`; once per length, not per epoch).
         """
         if self.obs is None:
             raise RuntimeError("call reset() before collect()")
+        if t_len > self._fits:
+            check_rollout(self.n, t_len, self.actor.config.obs_dim or 1,
+                          self.actor.config.lstm_hidden)
+            self._fits = t_len
         self.actor.eval()
         self.critic.eval()
         n = self.n

@@ -58,6 +58,11 @@ episode's last obs, the next ``step`` resets those envs, ignores their actions a
 reward 0 with ``info["autoreset"]`` True and ``info["bar"]`` -1 for them).
 ``reset(options={"reset_mask": mask})`` restarts only the envs of ``mask`` (bool (N,)).
 
+Sizes: a ``num_envs`` whose per-env arrays would not fit in the memory this machine has
+available is refused before anything is allocated, in one
+:class:`~data_pipeline.errors.ConfigError` (a ``ValueError``) naming ``num_envs``
+(:func:`tradelab.sizes.check_env`).
+
 No panel: the env refuses to guess (``ValueError``). ``synthetic=True`` (or a preset name
 such as ``"small"``) runs on the built-in SYNTHETIC market (preset ``tiny`` by default) and
 logs a warning saying so.
@@ -84,6 +89,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from backtests.costs import CostModel, position_change_cost
 from backtests.gaps import gap_returns, split_close_path
 from data_pipeline.panel import MarketPanel
+from tradelab.sizes import check_env
 
 log = logging.getLogger(__name__)
 
@@ -271,6 +277,9 @@ class TradingVectorEnv(VectorEnv):
             num_envs = m.n_pairs
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        # Before the batched spaces and per-env arrays: num_envs=10**12 is one line
+        # naming num_envs (a ConfigError, a ValueError), not an allocation traceback.
+        check_env(int(num_envs), int(panel.features.shape[2]))
         self.num_envs = int(num_envs)
         self.single_observation_space = _observation_space(panel)
         self.single_action_space = spaces.Discrete(3)

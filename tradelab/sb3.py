@@ -43,6 +43,7 @@ from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from tradelab.env import TradingVectorEnv
+from tradelab.sizes import check_env
 
 
 class SB3VecEnv(VecEnv):
@@ -62,6 +63,8 @@ class SB3VecEnv(VecEnv):
         if env.autoreset_mode != AutoresetMode.SAME_STEP:
             raise ValueError("SB3VecEnv needs a TradingVectorEnv with autoreset_mode SAME_STEP "
                              "(sb3 restarts an env in the step its episode ends)")
+        # sb3's per-env lists and info dicts: refused naming num_envs before they exist
+        check_env(env.num_envs, env.single_observation_space["features"].shape[0], sb3=True)
         self.env = env
         self.per_env_info = bool(per_env_info)
         self.last_info: dict[str, np.ndarray] = {}
@@ -72,7 +75,12 @@ class SB3VecEnv(VecEnv):
     def from_panel(cls, panel, num_envs: int = 128, config=None, seed: int | None = None,
                    per_env_info: bool = False, **overrides: Any) -> SB3VecEnv:
         """A training-mode env over ``panel`` (``TradingVectorEnv(panel, num_envs, config,
-        seed, **overrides)``) behind the sb3 API."""
+        seed, **overrides)``) behind the sb3 API; a ``num_envs`` whose per-env arrays and
+        info dicts would not fit in the available memory is refused first, naming it."""
+        from data_pipeline.panel import MarketPanel
+
+        if isinstance(panel, MarketPanel) and isinstance(num_envs, int) and num_envs >= 1:
+            check_env(num_envs, int(panel.features.shape[2]), sb3=True)
         return cls(TradingVectorEnv(panel, num_envs, config, seed, **overrides), per_env_info)
 
     @classmethod
