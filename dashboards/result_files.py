@@ -138,6 +138,19 @@ def upgrade_metrics(doc: dict) -> dict:
     return out
 
 
+def _with_reading(summary: dict, reading: str | None = None) -> dict:
+    """A run's summary (done.json's ``result``) or metrics row with ``return_reading`` and
+    ``pnl_unit`` stated: from its ``returns`` (or ``reading``) where it predates them, a
+    summary with neither being one of a run on simple returns (:data:`LEGACY_RETURNS`)."""
+    if summary.get("return_reading") and summary.get("pnl_unit"):
+        return summary
+    out = dict(summary)
+    got = out.get("return_reading") or out.get("returns") or reading or LEGACY_RETURNS
+    out.setdefault("return_reading", got)
+    out["pnl_unit"] = out.get("pnl_unit") or PNL_UNITS.get(got, got)
+    return out
+
+
 def _utc_column(df: pd.DataFrame, column: str = "timestamp") -> pd.DataFrame:
     """``df`` with ``column`` UTC-aware (files written before timestamps carried their zone
     hold naive UTC times)."""
@@ -224,7 +237,7 @@ def finished_runs(root: str | Path) -> list[FinishedRun]:
     """The finished runs of an experiment folder, sorted by lambda then seed."""
     out = []
     for done in sorted((Path(root) / RUNS_DIR).glob(f"*/{DONE_FILE}")):
-        res = json.loads(done.read_text())["result"]
+        res = _with_reading(json.loads(done.read_text())["result"])
         for split in ("train", "test"):
             if isinstance(res.get(split), dict):
                 res[split] = _upgrade_row(res[split])
@@ -241,12 +254,19 @@ def run_evaluation(run: FinishedRun, split: str) -> ResultFolder | None:
 
 def training_rows(run_dir: str | Path) -> list[dict[str, str]]:
     """The run's per-epoch training metrics (``metrics.csv``, one dict of strings per
-    epoch; empty if the file is missing)."""
+    epoch; empty if the file is missing), each with the ``return_reading`` and
+    ``pnl_unit`` of its PnL and reward columns: the file's own columns, or for a file
+    written before it had them, the run's ``config.json`` ``[env] returns``."""
     path = Path(run_dir) / TRAINING_METRICS_FILE
     if not path.exists():
         return []
     with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
+        rows = list(csv.DictReader(fh))
+    if rows and not rows[0].get("return_reading"):
+        cfg = _json_if_exists(Path(run_dir) / TRAIN_CONFIG_FILE) or {}
+        reading = (cfg.get("env") or {}).get("returns")
+        rows = [_with_reading(r, reading) for r in rows]
+    return rows
 
 
 def read_market(root: str | Path) -> pd.DataFrame | None:

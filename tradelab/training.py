@@ -3,7 +3,9 @@
 Run folder layout::
 
     DIR/config.json        the TrainConfig of the run
-    DIR/metrics.csv        one row per epoch (see strategies.ppo.EpochMetrics, + eval PnL)
+    DIR/metrics.csv        one row per epoch (see strategies.ppo.EpochMetrics, + eval PnL),
+                           its last two columns the reading of every PnL/reward figure
+                           in it (:func:`reading_fields`: return_reading, pnl_unit)
     DIR/tb/                TensorBoard event files: tags grouped train/, rollout/, eval/,
                            and the run's hyperparameters with its final PnL
                            (:mod:`tradelab.tensorboard`)
@@ -84,6 +86,15 @@ def evaluate_pnl(ppo: RecurrentPPO, panel, costs) -> dict[str, float]:
     return out
 
 
+def reading_fields(cost_model) -> dict[str, str]:
+    """What a result file's PnL and reward figures are in, as two fields: the return
+    reading of Eq. 6 (``return_reading``: "log" or "simple", the run's ``[env] returns``)
+    and its unit in words (``pnl_unit``: :attr:`backtests.costs.CostModel.pnl_unit`, e.g.
+    "sum of log returns on 1 unit of notional per pair"). The same keys as a backtest's
+    metrics.json meta."""
+    return {"return_reading": cost_model.returns, "pnl_unit": cost_model.pnl_unit}
+
+
 @dataclass
 class TrainResult:
     epochs: int
@@ -156,7 +167,8 @@ class TrainingRun:
                               f"one it was trained on (fingerprint "
                               f"{payload['panel']['fingerprint']} vs {self.fingerprint})")
         self.ppo.load_state_dict(payload["trainer"])
-        _truncate_csv(self.out / "metrics.csv", self.ppo.epoch)
+        _truncate_csv(self.out / "metrics.csv", self.ppo.epoch,
+                      reading_fields(self.cfg.env.cost_model()))
         saved_total = json.loads(payload["config_json"])["ppo"].get("epochs")
         if saved_total != self.cfg.ppo.epochs:  # an explicit new total: the run is that now
             write_text_atomic(self.out / "config.json", json.dumps(self.cfg.to_dict(),
@@ -202,6 +214,7 @@ class TrainingRun:
         writer = SummaryWriter(str(self.out / "tb"), purge_step=self.ppo.epoch + 1)
         row: dict = {}
         every = self.cfg.run.checkpoint_every
+        reading = reading_fields(self.cfg.env.cost_model())  # constant columns of each row
         eval_every = self.cfg.run.eval_every
         try:
             while self.ppo.epoch < total:
@@ -218,6 +231,7 @@ class TrainingRun:
                     row.update(evaluate_pnl(self.ppo, self.panel, self.cfg.env.cost_model()))
                 else:
                     row.update(train_pnl=math.nan, test_pnl=math.nan)
+                row.update(reading)
                 _append_csv(self.out / "metrics.csv", row)
                 for key, val in row.items():
                     if key != "epoch" and isinstance(val, float) and math.isfinite(val):
@@ -255,26 +269,38 @@ def _saved_epoch(path: Path) -> str:
 
 
 def _append_csv(path: Path, row: dict) -> None:
-    new = not path.exists()
+    """Append ``row`` under the file's own header (a file from an older version keeps its
+    columns: values it has no column for are left out, columns the row lacks are
+    empty), or write the header first."""
+    header = None
+    if path.exists() and path.stat().st_size:
+        with open(path, newline="") as fh:
+            header = next(csv.reader(fh), None)
     with open(path, "a", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(row))
-        if new:
+        w = csv.DictWriter(fh, fieldnames=header or list(row), restval="",
+                           extrasaction="ignore")
+        if header is None:
             w.writeheader()
         w.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in row.items()})
 
 
-def _truncate_csv(path: Path, epoch: int) -> None:
+def _truncate_csv(path: Path, epoch: int, constants: dict | None = None) -> None:
     """Keep only rows of epochs <= ``epoch`` (a killed run may have logged past its last
-    checkpoint)."""
+    checkpoint); ``constants`` (the run's :func:`reading_fields`) are added as columns
+    where the file, written by an older version, lacks them, so that a resumed run's
+    rows state their reading too."""
     if not path.exists():
         return
     with open(path, newline="") as fh:
-        rows = list(csv.DictReader(fh))
+        reader = csv.DictReader(fh)
+        rows = list(reader)
+        fields = list(reader.fieldnames or [])
     if not rows:
         return
-    keep = [r for r in rows if int(r["epoch"]) <= epoch]
+    extra = {k: v for k, v in (constants or {}).items() if k not in fields}
+    keep = [{**r, **extra} for r in rows if int(r["epoch"]) <= epoch]
     with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w = csv.DictWriter(fh, fieldnames=fields + list(extra))
         w.writeheader()
         w.writerows(keep)
 

@@ -66,8 +66,10 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
         epochs: total epochs (default ``config.ppo.epochs``).
 
     Returns:
-        JSON-able summary: lam, seed, epochs, train_pnl, test_pnl, each split's overall
-        backtest metrics and the training's collapse diagnostics
+        JSON-able summary: lam, seed, epochs, the return reading (``returns`` and
+        ``return_reading``: "log" or "simple") and the unit of its PnL figures
+        (``pnl_unit``), train_pnl, test_pnl, each split's overall backtest metrics and the
+        training's collapse diagnostics
         (:func:`tradelab.experiments.diagnostics.training_diagnostics`).
     """
     from backtests.evaluation import evaluate_positions
@@ -78,7 +80,7 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
     from tradelab.experiments.diagnostics import training_diagnostics
     from tradelab.policies import agent_positions
     from tradelab.provenance import provenance
-    from tradelab.training import TrainingRun
+    from tradelab.training import TrainingRun, reading_fields
 
     out_dir = Path(out_dir)
     cfg = TrainConfig.from_dict(config, source=f"{out_dir}/config").replace(
@@ -106,7 +108,7 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
            for split in ("train", "test")}
     run.write_hparams({"train_pnl": pnl["train"], "test_pnl": pnl["test"]})
     return json_safe({"lam": cfg.ppo.lam, "seed": cfg.ppo.seed, "epochs": result.epochs,
-                      "returns": cfg.env.returns,
+                      "returns": cfg.env.returns, **reading_fields(cfg.env.cost_model()),
                       "train_pnl": pnl["train"], "test_pnl": pnl["test"],
                       "train": overall.get("train", {}), "test": overall.get("test", {}),
                       "diagnostics": training_diagnostics(out_dir / "metrics.csv")})
