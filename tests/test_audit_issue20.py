@@ -11,6 +11,7 @@ import dataclasses
 import errno
 import json
 import os
+import subprocess
 
 import numpy as np
 import pytest
@@ -19,7 +20,7 @@ from data_pipeline.marker import MARKER_FILE, read_marker, write_marker
 from data_pipeline.panel import MarketPanel, panel_path
 from data_pipeline.synthetic import synthetic_panel
 from tests.test_bad_input import one_red_line, tree_hash
-from tests.test_bad_input_os import mounts  # noqa: F401 - the tmpfs fixture
+from tests.test_bad_input_os import _mount
 from tests.test_door import minutes, write_csv
 from tradelab.errors import os_error_line
 
@@ -302,10 +303,21 @@ def test_a_checkpoint_on_a_full_disk_is_an_os_error_not_torch_s_runtime_error(tm
                     "another disk, then rerun"), line
 
 
+@pytest.fixture
+def full_disk(tmp_path):
+    """A 40 kB tmpfs (skipped where it cannot be mounted). Unmounted lazily: the failed
+    run's TensorBoard writer may still hold a file open on it in this process."""
+    where = tmp_path / "full"
+    _mount(where, "size=40k")
+    yield where
+    if subprocess.run(["umount", str(where)], capture_output=True).returncode != 0:
+        subprocess.run(["umount", "-l", str(where)], capture_output=True)
+
+
 def test_train_on_a_full_disk_is_one_line_and_leaves_no_run(cli, tmp_path, tiny_features,
-                                                            mounts):  # noqa: F811
+                                                            full_disk):
     """The real thing: a 40 kB tmpfs; the first checkpoint does not fit."""
-    full = mounts(tmp_path / "full", "size=40k")
+    full = full_disk
     config = tmp_path / "small.toml"
     config.write_text(SMALL)
     res = cli("train", "--config", config, "--features", tiny_features, "--out", full / "r")
