@@ -224,7 +224,11 @@ def test_a_grid_whose_runs_at_once_do_not_fit_names_workers(cli, work):
 @pytest.mark.parametrize("args", [["data", "info"], ["data", "build"],
                                   ["data", "synth", "--preset", "tiny"],
                                   ["train", "--epochs", "1"], ["backtest", "-s", "buy_and_hold"],
-                                  ["walkforward", "--seeds", "0"]])
+                                  ["walkforward", "--seeds", "0"],
+                                  # commands that never read it refuse it too
+                                  ["experiment", "--synthetic", "tiny", "--epochs", "1"],
+                                  ["dashboard", "RUN"], ["shift", "--run", "RUN"],
+                                  ["robustness", "RUN"], ["cartpole", "--seeds", "0"]])
 @pytest.mark.parametrize("value", ["FILE", "FILE/below", ""])
 def test_tradelab_data_that_is_not_a_folder_is_an_error_everywhere(cli, tmp_path,
                                                                    monkeypatch, args, value):
@@ -238,6 +242,13 @@ def test_tradelab_data_that_is_not_a_folder_is_an_error_everywhere(cli, tmp_path
     assert ("is set but empty" in line) if value == "" else ("is not a folder" in line)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["FILE"]  # no ./store, no ./data
     assert (tmp_path / "FILE").read_text() == "not a folder"
+
+
+def test_help_still_works_with_a_bad_tradelab_data(cli, tmp_path, monkeypatch):
+    (tmp_path / "FILE").write_text("not a folder")
+    monkeypatch.setenv("TRADELAB_DATA", str(tmp_path / "FILE"))
+    res = cli("train", "--help")
+    assert res.exit_code == 0 and "--epochs" in res.stdout
 
 
 # ------------------------------------------------------------------ a file in the way

@@ -49,6 +49,10 @@ def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug log
           version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
                                        help="Print the version and exit.")) -> None:
     setup_logging(verbose)
+    if not {"--help", "-h"} & set(sys.argv[1:]):
+        from tradelab.paths import data_root
+
+        data_root()  # a TRADELAB_DATA that is no folder is an error for every command
 
 
 download.register(data_app)
