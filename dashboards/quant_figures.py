@@ -133,7 +133,7 @@ def pnl_drawdown_figure(curves: dict, references: dict, pairs: Sequence[str],
     _layout(fig, 640)
     fig.update_xaxes(type="date")
     fig.update_xaxes(title_text="bar open time (UTC)", row=2, col=1)
-    fig.update_yaxes(title_text=f"cumulative Eq. 6 PnL, all pairs ({unit})", row=1, col=1)
+    fig.update_yaxes(title_text=f"cumulative PnL ({unit})", row=1, col=1)
     fig.update_yaxes(title_text=f"drawdown ({unit})", row=2, col=1)
     _split_line(fig, split_ms, rows=(1, 2))
     return fig
