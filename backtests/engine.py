@@ -29,7 +29,7 @@ of numpy's latency-bound ``cumsum`` chain) and the equity ``cash + units * C`` w
 over the prices (one repeat of the per-run pairs).
 
 Timing: ``returns[t]`` is the return earned by holding ``positions[t]`` (p_{t+1} =
-C_{t+1}/C_t - 1 in DESIGN.md's convention; the caller aligns once, the engine never
+C_{t+1}/C_t - 1, docs/env-and-backtest.md's convention; the caller aligns once, the engine never
 shifts). The position before the first bar is flat.
 
 Eq. 6 (additive, arithmetic, one unit of notional per pair, no reinvestment):

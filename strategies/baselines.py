@@ -6,7 +6,7 @@ trade: under ``gaps="carry"`` (default, :mod:`backtests.gaps`) the position of t
 available bar is held there (flat before the pair's first available bar), under
 ``gaps="flat"`` the position is flat there (the rule before the option). The backtester
 applies its cost model's rule to any positions, so this only decides what the array shows.
-Timing as everywhere (DESIGN.md): delta_t is held over bar t -> t+1 and earns
+Timing as everywhere (docs/env-and-backtest.md): delta_t is held over bar t -> t+1 and earns
 ``panel.returns[t]``.
 
 - flat: never in the market (PnL 0, the zero line).

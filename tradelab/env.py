@@ -1,8 +1,8 @@
 """The trading environment: one pair (`TradingEnv`) or N pairs/episodes as one numpy batch
 (`TradingVectorEnv`), both over a :class:`~data_pipeline.panel.MarketPanel`.
 
-Timing (DESIGN.md): the observation at bar t holds the F features of bar t (data up to bar
-t's close; F = 3 for the pipeline's panels) and the one-hot of the position delta_{t-1}
+Timing (docs/env-and-backtest.md): the observation at bar t holds the F features of bar
+t (data up to bar t's close; F = 3 for the pipeline's panels) and the one-hot of the position delta_{t-1}
 held into bar t. The action chosen
 after bar t closes sets delta_t, which earns p_{t+1} = C_{t+1}/C_t - 1 (``panel.returns[t]``):
 
