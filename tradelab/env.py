@@ -2,8 +2,8 @@
 (`TradingVectorEnv`), both over a :class:`~data_pipeline.panel.MarketPanel`.
 
 Timing (docs/env-and-backtest.md): the observation at bar t holds the F features of bar
-t (data up to bar t's close; F = 3 for the pipeline's panels) and the one-hot of the position delta_{t-1}
-held into bar t. The action chosen
+t (data up to bar t's close; F = 3 for the pipeline's panels) and the one-hot of the
+position delta_{t-1} held into bar t. The action chosen
 after bar t closes sets delta_t, which earns p_{t+1} = C_{t+1}/C_t - 1 (``panel.returns[t]``):
 
     reward_t = delta_t * p_{t+1} - |delta_t - delta_{t-1}| * c,    delta before an episode = 0
