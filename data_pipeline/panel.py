@@ -6,8 +6,8 @@ there, so downstream code never meets a NaN.
 
 Timing (docs/env-and-backtest.md): bar t is labelled by its open time; ``features[t]``
 use data up to bar t's close only; ``returns[t] = C_{t+1} / C_t - 1`` is what a position
-chosen after bar t closes earns. ``available[t]`` is True only when both bar t and bar t+1 exist, so the last
-bar of the grid is never available.
+chosen after bar t closes earns. ``available[t]`` is True only when both bar t and bar t+1
+exist, so the last bar of the grid is never available.
 """
 
 from __future__ import annotations
