@@ -33,6 +33,38 @@ def _split_pairs(values: list[str] | None, option: str = "--pairs"
                        option)
 
 
+def api_url_option():
+    """--api-url, --timeout-ms, --proxy and --rate-limit-ms: the exchange options that
+    `data download` and `data repair` share (one typer default per command)."""
+    return typer.Option(None, "--api-url", help="Replace the exchange's API origin (mirror, "
+                        "proxy, test server), e.g. https://data-api.binance.vision.")
+
+
+def timeout_ms_option():
+    return typer.Option(None, "--timeout-ms", callback=int_range(1, 10**7),
+                        help="Per-request timeout in ms (default 30000).")
+
+
+def proxy_option():
+    return typer.Option(None, "--proxy", help="HTTP(S) or socks5 proxy URL for all requests.")
+
+
+def rate_limit_option():
+    return typer.Option(None, "--rate-limit-ms", callback=finite,
+                        help="Override ccxt's ms per request-cost unit.")
+
+
+def exchange_config(table: dict, config: Path | None, **options):
+    """The ``[exchange]`` table of a TOML file's TABLE with the options given on the command
+    line (those not None) over it, checked (:class:`data_pipeline.exchange.ExchangeConfig`)."""
+    from data_pipeline.exchange import ExchangeConfig
+
+    ex_table = dict(table.get("exchange", {}))
+    ex_table.update({key: value for key, value in options.items() if value is not None})
+    return ExchangeConfig.from_mapping(ex_table, f"{config} [exchange]" if config
+                                       else "[exchange]")
+
+
 def download_command(
     pairs: list[str] | None = typer.Option(
         None, "--pairs", "-p",
@@ -49,18 +81,12 @@ def download_command(
     config: Path | None = typer.Option(
         None, "--config", help="TOML file with 'exchange' and 'download' tables; options "
         "given here override it."),
-    api_url: str | None = typer.Option(
-        None, "--api-url", help="Replace the exchange's API origin (mirror, proxy, test "
-        "server), e.g. https://data-api.binance.vision."),
+    api_url: str | None = api_url_option(),
     sandbox: bool | None = typer.Option(None, "--sandbox/--no-sandbox",
                                         help="Use the exchange's testnet."),
-    timeout_ms: int | None = typer.Option(None, "--timeout-ms", callback=int_range(1, 10**7),
-                                          help="Per-request timeout in ms (default 30000)."),
-    proxy: str | None = typer.Option(None, "--proxy",
-                                     help="HTTP(S) or socks5 proxy URL for all requests."),
-    rate_limit_ms: float | None = typer.Option(
-        None, "--rate-limit-ms", callback=finite,
-        help="Override ccxt's ms per request-cost unit."),
+    timeout_ms: int | None = timeout_ms_option(),
+    proxy: str | None = proxy_option(),
+    rate_limit_ms: float | None = rate_limit_option(),
     concurrency: int | None = typer.Option(None, "--concurrency", callback=int_range(1, 1024),
                                            help="Requests of one pair in flight (default 16)."),
     max_retries: int | None = typer.Option(None, "--max-retries", callback=int_range(0, 1000),
@@ -77,21 +103,15 @@ def download_command(
 ) -> None:
     """Download candles into the store; resumes from the last stored candle."""
     from data_pipeline.download import DownloadConfig, download_async, exit_code
-    from data_pipeline.exchange import ExchangeConfig, load_toml
+    from data_pipeline.exchange import load_toml
     from data_pipeline.store import CandleStore
     from tradelab.paths import default_store
 
     # Other tables ([train], [env], ...) may share the file: only these two are read here.
     table = load_toml(config) if config is not None else {}
-    ex_table = dict(table.get("exchange", {}))
     dl_table = dict(table.get("download", {}))
     store_dir = store or (Path(dl_table.pop("store")) if "store" in dl_table else None)
     dl_table.pop("store", None)
-    for key, value in (("name", exchange), ("api_url", api_url), ("sandbox", sandbox),
-                       ("timeout_ms", timeout_ms), ("proxy", proxy),
-                       ("rate_limit_ms", rate_limit_ms)):
-        if value is not None:
-            ex_table[key] = value
     for key, value in (("pairs", _split_pairs(pairs)), ("since", since), ("until", until),
                        ("timeframe", timeframe),
                        ("source", None if source is None else str(source)),
@@ -103,7 +123,8 @@ def download_command(
         dl_table["pairs"] = _split_pairs([dl_table["pairs"]],
                                          f"{config} [download] pairs")
     where = f"{config} " if config else ""
-    ex_cfg = ExchangeConfig.from_mapping(ex_table, f"{where}[exchange]")
+    ex_cfg = exchange_config(table, config, name=exchange, api_url=api_url, sandbox=sandbox,
+                             timeout_ms=timeout_ms, proxy=proxy, rate_limit_ms=rate_limit_ms)
     dl_cfg = DownloadConfig.from_mapping(dl_table, f"{where}[download]")
     candles = CandleStore(store_dir or default_store())
 

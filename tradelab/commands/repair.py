@@ -15,8 +15,15 @@ from pathlib import Path
 
 import typer
 
-from tradelab.commands.checks import finite, int_range
+from tradelab.commands.checks import int_range
 from tradelab.commands.checks import timeframe as timeframe_option
+from tradelab.commands.download import (
+    api_url_option,
+    exchange_config,
+    proxy_option,
+    rate_limit_option,
+    timeout_ms_option,
+)
 
 _STORE_HELP = "Candle store folder (default: $TRADELAB_DATA/store, i.e. ./data/store)."
 
@@ -33,16 +40,10 @@ def repair_command(
     config: Path | None = typer.Option(
         None, "--config", help="TOML file with an 'exchange' table; options given here "
         "override it."),
-    api_url: str | None = typer.Option(
-        None, "--api-url", help="Replace the exchange's API origin (mirror, proxy, test "
-        "server)."),
-    timeout_ms: int | None = typer.Option(None, "--timeout-ms", callback=int_range(1, 10**7),
-                                          help="Per-request timeout in ms (default 30000)."),
-    proxy: str | None = typer.Option(None, "--proxy",
-                                     help="HTTP(S) or socks5 proxy URL for all requests."),
-    rate_limit_ms: float | None = typer.Option(
-        None, "--rate-limit-ms", callback=finite,
-        help="Override ccxt's ms per request-cost unit."),
+    api_url: str | None = api_url_option(),
+    timeout_ms: int | None = timeout_ms_option(),
+    proxy: str | None = proxy_option(),
+    rate_limit_ms: float | None = rate_limit_option(),
     concurrency: int = typer.Option(16, "--concurrency", callback=int_range(1, 1024),
                                     help="Requests in flight at once."),
     max_retries: int = typer.Option(6, "--max-retries", callback=int_range(0, 1000),
@@ -51,7 +52,7 @@ def repair_command(
     """Re-check every hole and outage record of the store against the exchange."""
     import asyncio
 
-    from data_pipeline.exchange import ExchangeConfig, load_toml
+    from data_pipeline.exchange import load_toml
     from data_pipeline.repair import repair_async, summary
     from data_pipeline.store import CandleStore
     from data_pipeline.timeframes import timeframe_ms
@@ -60,13 +61,8 @@ def repair_command(
     from tradelab.paths import default_store
 
     table = load_toml(config) if config is not None else {}
-    ex_table = dict(table.get("exchange", {}))
-    for key, value in (("name", exchange), ("api_url", api_url), ("timeout_ms", timeout_ms),
-                       ("proxy", proxy), ("rate_limit_ms", rate_limit_ms)):
-        if value is not None:
-            ex_table[key] = value
-    ex_cfg = ExchangeConfig.from_mapping(ex_table, f"{config} [exchange]" if config
-                                         else "[exchange]")
+    ex_cfg = exchange_config(table, config, name=exchange, api_url=api_url,
+                             timeout_ms=timeout_ms, proxy=proxy, rate_limit_ms=rate_limit_ms)
     if timeframe is not None:
         timeframe_ms(timeframe)
     candles = CandleStore(store if store is not None else default_store())
