@@ -42,13 +42,7 @@ def held_positions(positions: np.ndarray, available: np.ndarray, cost_model: Cos
         return pos * avail
     if avail.all():
         return pos
-    t, p = pos.shape
-    # Row of the last available bar at or before each bar (-1: none yet).
-    last = np.where(avail, np.arange(t)[:, None], -1)
-    np.maximum.accumulate(last, axis=0, out=last)
-    held = pos[np.maximum(last, 0), np.arange(p)[None, :]]
-    held[last < 0] = 0
-    return held
+    return _forward_filled(pos, avail, 0)
 
 
 def filled_closes(close: np.ndarray) -> np.ndarray:
@@ -58,11 +52,17 @@ def filled_closes(close: np.ndarray) -> np.ndarray:
     ok = np.isfinite(c) & (c > 0)
     if ok.all():
         return c
-    n, p = c.shape
-    last = np.where(ok, np.arange(n)[:, None], -1)
+    return _forward_filled(c, ok, np.nan)
+
+
+def _forward_filled(values: np.ndarray, ok: np.ndarray, before) -> np.ndarray:
+    """(N, P) ``values`` where ``ok``, else the value of the last ok row at or before (per
+    column), ``before`` where no row is ok yet; vectorised, no loop over rows."""
+    n, p = values.shape
+    last = np.where(ok, np.arange(n)[:, None], -1)  # the last ok row so far (-1: none yet)
     np.maximum.accumulate(last, axis=0, out=last)
-    out = c[np.maximum(last, 0), np.arange(p)[None, :]]
-    out[last < 0] = np.nan
+    out = values[np.maximum(last, 0), np.arange(p)[None, :]]
+    out[last < 0] = before
     return out
 
 
