@@ -2,7 +2,7 @@
 in one place.
 
 Everything that charges costs takes them from a :class:`CostModel`: the trading env's
-reward (:mod:`tradelab.env`), the backtester's numpy paths and its C kernel
+reward (:mod:`tradelab.envs.trading`), the backtester's numpy paths and its C kernel
 (:mod:`backtests.engine`, :mod:`backtests.fused`), the metrics' cost drag and the result
 files. Eq. 6 of the paper (additive PnL on one unit of notional per pair):
 

@@ -18,7 +18,7 @@ on forward-filled closes.
 ``"flat"``: the position is forced flat at unavailable bars (closing a held position pays
 the commission) and the return there counts as 0: the rule before ``gaps`` existed.
 
-The env (:mod:`tradelab.env`) and the backtester (:mod:`backtests.engine`) both call these
+The env (:mod:`tradelab.envs.trading`) and the backtester (:mod:`backtests.engine`) both call these
 functions, so an episode's rewards and the backtest's Eq. 6 PnL agree bit for bit under
 either rule. Arrays are (T, P) (bars, pairs); no loop over bars.
 """

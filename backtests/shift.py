@@ -11,7 +11,7 @@ A bar belongs to the train or test period by its own open time.
 
 The shifted panels come from :class:`data_pipeline.panels.ShiftedPanels` (features with
 the unshifted training statistics); the sweep of trained agents, with its result files, is
-:func:`tradelab.experiments.shift_sweep.run_shift_sweep`.
+:func:`tradelab.experiments.trading.shift_sweep.run_shift_sweep`.
 
 PnL units: Eq. 6 PnL summed over pairs (additive, one unit of notional per pair).
 """

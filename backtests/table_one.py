@@ -28,7 +28,7 @@ TABLE_MD = "table1.md"
 TABLE_METRICS: tuple[str, ...] = ("total_pnl", "sharpe", "max_drawdown", "n_trades",
                                   "flip_rate", "long_exposure", "short_exposure",
                                   "exposure")
-# Training diagnostics of each run (tradelab.experiments.diagnostics), mean +- std.
+# Training diagnostics of each run (tradelab.experiments.trading.diagnostics), mean +- std.
 DIAGNOSTICS: tuple[str, ...] = ("z_abs", "entropy", "penalty_ratio", "penalty_actor_ratio")
 # Reference strategies' display names, in table order.
 REFERENCE_NAMES: dict[str, str] = {"buy_and_hold": "buy-and-hold",
@@ -44,7 +44,7 @@ def method_name(lam: float) -> str:
 def table_one(summaries: list[dict], references: dict | None = None,
               returns: str | None = None) -> dict:
     """Table I across seeds from run summaries (one dict per run, as
-    :func:`tradelab.experiments.multi_seed.train_and_evaluate` returns: ``lam``, ``seed``,
+    :func:`tradelab.experiments.trading.grid.train_and_evaluate` returns: ``lam``, ``seed``,
     ``train_pnl``, ``test_pnl`` and each split's overall backtest metrics under ``train``
     and ``test``).
 

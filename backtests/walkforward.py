@@ -11,7 +11,7 @@ bars of consecutive folds stitch into one series. Lengths are ``"24M"`` (months)
 (days), ``"2W"`` (weeks) or ``"36h"`` (hours).
 
 No look-ahead across a fold boundary: a fold's model and feature statistics see only bars
-opening in [train_start, test_start) (``tradelab.experiments.walkforward`` builds each
+opening in [train_start, test_start) (``tradelab.experiments.trading.walkforward`` builds each
 fold's panel from those bars; the last training bar, whose return would need the first test
 bar's close, is not a training bar), and its test PnL only bars in [test_start, test_end).
 

@@ -15,7 +15,7 @@ def train_sb3(timesteps: int, seed: int, noise: bool = False, no_velocity: bool 
     from sb3_contrib import RecurrentPPO
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from tradelab.cartpole import CartPoleConfig, make_cartpole
+    from tradelab.experiments.cartpole.env import CartPoleConfig, make_cartpole
 
     torch.set_num_threads(1)
     cfg = CartPoleConfig(noise=noise, no_velocity=no_velocity)

@@ -59,7 +59,7 @@ def run_ours(path: str, timesteps: int, seed: int, noise: bool, no_velocity: boo
     import torch
 
     torch.set_num_threads(1)
-    from tradelab.experiments.cartpole_grid import run_cartpole
+    from tradelab.experiments.cartpole.grid import run_cartpole
 
     run_cartpole(None, lam, seed, timesteps=256, eval_every=256)  # imports, first calls
     t0 = time.process_time()
@@ -81,7 +81,7 @@ def profile_ours(path: str, timesteps: int, seed: int, lam: float, top: int) -> 
     import torch
 
     torch.set_num_threads(1)
-    from tradelab.experiments.cartpole_grid import run_cartpole
+    from tradelab.experiments.cartpole.grid import run_cartpole
 
     prof = cProfile.Profile()
     prof.enable()

@@ -37,8 +37,8 @@ TARGET = 1.15
 def _cartpole(lam: float):
     from strategies.networks import NetConfig
     from strategies.ppo import RecurrentPPO
-    from tradelab.cartpole import BatchedCartPole
-    from tradelab.experiments.cartpole_grid import paper_ppo_config
+    from tradelab.experiments.cartpole.env import BatchedCartPole
+    from tradelab.experiments.cartpole.grid import paper_ppo_config
 
     cfg = paper_ppo_config(lam, seed=0)
     return RecurrentPPO(BatchedCartPole(cfg.n_envs, seed=0), cfg, NetConfig.cartpole())

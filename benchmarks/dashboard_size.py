@@ -31,10 +31,10 @@ def make_experiment(root: Path, n_seeds: int, epochs: int = 2000) -> None:
     from backtests.table_one import table_one, write_table
     from data_pipeline.synthetic import synthetic_panel
     from tradelab.config import load_train_config
-    from tradelab.experiments.data import DataSpec
-    from tradelab.experiments.multi_seed import ExperimentSpec, run_name, write_market
-    from tradelab.experiments.references import write_references
-    from tradelab.experiments.shift_sweep import SHIFT_DIR
+    from tradelab.experiments.trading.data import DataSpec
+    from tradelab.experiments.trading.grid import ExperimentSpec, run_name, write_market
+    from tradelab.experiments.trading.references import write_references
+    from tradelab.experiments.trading.shift_sweep import SHIFT_DIR
     from tradelab.provenance import provenance
 
     t0 = time.perf_counter()

@@ -19,7 +19,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks._market import random_market  # noqa: E402
-from tradelab.env import EnvConfig, TradingEnv, TradingVectorEnv  # noqa: E402
+from tradelab.envs.trading import EnvConfig, TradingEnv, TradingVectorEnv  # noqa: E402
 
 
 def _time_vector(env, actions: np.ndarray, repeats: int = 3) -> float:

@@ -66,7 +66,7 @@ def main() -> None:
     from sb3_contrib import RecurrentPPO
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from tradelab.env import EnvConfig, TradingEnv
+    from tradelab.envs.trading import EnvConfig, TradingEnv
 
     env_cfg = EnvConfig(episode_length=t_len, split="train")   # the paper's commission
     venv = DummyVecEnv([lambda: TradingEnv(panel, env_cfg) for _ in range(n)])

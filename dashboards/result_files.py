@@ -3,10 +3,11 @@ result folder alone (no retraining, no import of the code that wrote it: dashboa
 nothing of ours but ``data_pipeline``).
 
 The formats are documented in ``docs/result-files.md``; the writers are
-:mod:`backtests.results` (a backtest folder), :mod:`tradelab.experiments.multi_seed` (an
+:mod:`backtests.results` (a backtest folder), :mod:`tradelab.experiments.trading.grid` (an
 experiment folder: spec, runs, market prices), :mod:`backtests.table_one` (Table I),
-:mod:`tradelab.experiments.shift_sweep` (the shift sweep) and :mod:`backtests.table_two`
-with :mod:`tradelab.experiments.cartpole_grid` (a CartPole grid). The file names below are
+:mod:`tradelab.experiments.trading.shift_sweep` (the shift sweep) and
+:mod:`tradelab.experiments.cartpole.table_two`
+with :mod:`tradelab.experiments.cartpole.grid` (a CartPole grid). The file names below are
 repeated from the writers on purpose (this package must not import them);
 ``tests/test_result_files.py`` holds both sides to the same names.
 """
@@ -27,7 +28,7 @@ METRICS_FILE = "metrics.json"
 CURVES_FILE = "curves.parquet"
 PORTFOLIO_FILE = "portfolio.parquet"
 TRADES_FILE = "trades.parquet"
-# An experiment folder (tradelab.experiments.multi_seed, tradelab.runner).
+# An experiment folder (tradelab.experiments.trading.grid, tradelab.runner).
 EXPERIMENT_FILE = "experiment.json"
 MARKET_FILE = "market.parquet"
 RUNS_DIR = "runs"
@@ -36,19 +37,19 @@ TRAINING_METRICS_FILE = "metrics.csv"
 EVAL_DIR = "eval"
 TABLE_ONE_FILE = "table1.json"
 SHIFT_SUMMARY_FILE = "shift/shift.json"
-# The perturbation suite (tradelab.experiments.robustness) inside an experiment folder.
+# The perturbation suite (tradelab.experiments.trading.robustness) inside an experiment folder.
 ROBUSTNESS_SUMMARY_FILE = "robustness/robustness.json"
 ROBUSTNESS_FILE = "robustness/robustness.parquet"
-# A walk-forward folder (tradelab.experiments.walkforward).
+# A walk-forward folder (tradelab.experiments.trading.walkforward).
 WALKFORWARD_FILE = "walkforward.json"
 WALKFORWARD_SUMMARY_FILE = "walkforward_summary.json"
 WALKFORWARD_OOS_FILE = "walkforward_oos.parquet"
-# Reference backtests next to a result (tradelab.experiments.references).
+# Reference backtests next to a result (tradelab.experiments.trading.references).
 REFERENCE_DIR = "reference"
 REFERENCES = ("buy_and_hold", "perfect_foresight")
 # A `tradelab train` run folder (tradelab.training.TrainingRun).
 TRAIN_CONFIG_FILE = "config.json"
-# A CartPole grid folder (backtests.table_two.write_summary).
+# A CartPole grid folder (tradelab.experiments.cartpole.table_two.write_summary).
 CARTPOLE_EVALS_FILE = "evals.csv"
 CARTPOLE_SUMMARY_FILE = "summary.json"
 

@@ -28,8 +28,8 @@ from strategies.ppo import RecurrentPPO
 from strategies.rollout import ObsAdapter, RolloutWorker
 from strategies.sizes import PYTHON, TOML, train_parts
 from tradelab import sizes as cli_sizes
-from tradelab.env import TradingVectorEnv
-from tradelab.sb3 import SB3VecEnv
+from tradelab.envs.sb3 import SB3VecEnv
+from tradelab.envs.trading import TradingVectorEnv
 
 _PAGE = os.sysconf("SC_PAGE_SIZE")
 

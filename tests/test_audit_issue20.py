@@ -71,7 +71,7 @@ def test_recurrent_ppo_save_model_backtests_in_the_reading_it_trained_on(cli, tm
     """RecurrentPPO.save keeps its PPO config only, no [env] table: `tradelab backtest`
     took that for a legacy run and scored a log-return agent on simple returns."""
     from strategies.ppo import PPOConfig, RecurrentPPO
-    from tradelab.env import TradingVectorEnv
+    from tradelab.envs.trading import TradingVectorEnv
 
     env = TradingVectorEnv(panel_path(tiny_features, "1h", 0), num_envs=2)
     assert env.config.cost_model.returns == "log"
@@ -155,7 +155,7 @@ def test_an_unreadable_checkpoint_is_one_line_without_torch_internals(cli, tmp_p
                                                                       tiny_features,
                                                                       content, why):
     from strategies.ppo import PPOConfig, RecurrentPPO
-    from tradelab.env import TradingVectorEnv
+    from tradelab.envs.trading import TradingVectorEnv
 
     bad = tmp_path / "bad.pt"
     if content == "half":
@@ -221,7 +221,7 @@ def test_os_error_on_a_folder_to_be_made_names_the_option(tmp_path):
 def test_result_json_of_the_recurrent_ppo_backtest_says_log(cli, tmp_path, tiny_features):
     """The same unit in the result files as in the printed line."""
     from strategies.ppo import PPOConfig, RecurrentPPO
-    from tradelab.env import TradingVectorEnv
+    from tradelab.envs.trading import TradingVectorEnv
 
     env = TradingVectorEnv(panel_path(tiny_features, "1h", 0), num_envs=2)
     path = RecurrentPPO(env, PPOConfig(n_envs=2, minibatch_envs=2)).save(tmp_path / "m.pt")

@@ -2,7 +2,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from tradelab.cartpole import (
+from tradelab.experiments.cartpole.env import (
     PAPER_SIGMA,
     BatchedCartPole,
     CartPoleConfig,

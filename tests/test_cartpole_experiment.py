@@ -13,9 +13,8 @@ import pytest
 import torch
 
 from backtests.stats import bootstrap_diff
-from backtests.table_two import compare, summarize, table_markdown
-from tradelab.cartpole import BatchedCartPole, CartPoleConfig
-from tradelab.experiments.cartpole_grid import (
+from tradelab.experiments.cartpole.env import BatchedCartPole, CartPoleConfig
+from tradelab.experiments.cartpole.grid import (
     actor_policy,
     evaluate_actor,
     evaluate_policy,
@@ -23,6 +22,7 @@ from tradelab.experiments.cartpole_grid import (
     paper_ppo_config,
     run_cartpole,
 )
+from tradelab.experiments.cartpole.table_two import compare, summarize, table_markdown
 
 
 def _angle_policy(obs: np.ndarray, start: np.ndarray) -> np.ndarray:
@@ -315,8 +315,8 @@ def test_zoo_protocol_learns_cartpole():
 @pytest.mark.slow
 def test_sb3_reference_row_through_the_cli(cli, tmp_path):
     pytest.importorskip("sb3_contrib")
-    from tradelab.experiments.cartpole_protocol import load_protocol
-    from tradelab.experiments.cartpole_sb3 import sb3_settings
+    from tradelab.experiments.cartpole.protocol import load_protocol
+    from tradelab.experiments.cartpole.sb3_reference import sb3_settings
 
     kw = sb3_settings(load_protocol("zoo"))
     assert (kw["n_steps"], kw["batch_size"], kw["n_epochs"], kw["gamma"],

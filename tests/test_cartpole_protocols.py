@@ -9,7 +9,7 @@ import inspect
 import pytest
 
 from data_pipeline.errors import ConfigError
-from tradelab.experiments.cartpole_protocol import (
+from tradelab.experiments.cartpole.protocol import (
     CartPoleProtocol,
     load_protocol,
     shipped_path,

@@ -183,7 +183,7 @@ def test_recurrent_ppo_and_agent_loads_check_the_digest(tmp_path):
     from strategies.agent import RecurrentAgent
     from strategies.config import PPOConfig
     from strategies.ppo import RecurrentPPO
-    from tradelab.cartpole import BatchedCartPole
+    from tradelab.experiments.cartpole.env import BatchedCartPole
 
     model = RecurrentPPO(BatchedCartPole(4, seed=0), PPOConfig(n_envs=4, minibatch_envs=2,
                                                                rollout_len=16, seed=0))
@@ -308,7 +308,7 @@ def test_an_exchange_model_on_the_synthetic_market_is_refused(trained, cli, tmp_
     from strategies.config import PPOConfig
     from strategies.networks import NetConfig
     from strategies.ppo import RecurrentPPO
-    from tradelab.env import EnvConfig, TradingVectorEnv
+    from tradelab.envs.trading import EnvConfig, TradingVectorEnv
 
     ex = MarketPanel.load(panel_path(_exchange_copy(trained, tmp_path / "ex")))
     env = TradingVectorEnv(ex, num_envs=4, config=EnvConfig(episode_length=32), seed=0)

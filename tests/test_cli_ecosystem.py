@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 import typer
 
+from tradelab.commands._common import EpochCounter
 from tradelab.commands.choices import DemoPreset, Engine, Preset, Source, Split
-from tradelab.experiments.progress import EpochCounter
 
 TRADELAB = Path(sys.executable).parent / "tradelab"
 

@@ -200,7 +200,7 @@ def test_presets_and_validation():
 @pytest.mark.parametrize("cm", [CostModel.preset("binance-spot", "log"), FULL[2]],
                          ids=["binance-spot", "all"])
 def test_env_rewards_equal_backtest_pnl_bit_for_bit(cm):
-    from tradelab.env import EnvConfig, TradingVectorEnv, rollout_positions
+    from tradelab.envs.trading import EnvConfig, TradingVectorEnv, rollout_positions
 
     panel = _built_panel()
     env = TradingVectorEnv.evaluation(panel, "test", EnvConfig(cost_model=cm))

@@ -12,9 +12,9 @@ import pytest
 
 from dashboards.browser import check_page, dump_dom, screenshot
 from dashboards.run_page import SCREENSHOT_NAME, build_dashboard
-from tradelab.experiments.data import DataSpec
-from tradelab.experiments.multi_seed import ExperimentSpec, run_experiment
-from tradelab.experiments.shift_sweep import run_shift_sweep
+from tradelab.experiments.trading.data import DataSpec
+from tradelab.experiments.trading.grid import ExperimentSpec, run_experiment
+from tradelab.experiments.trading.shift_sweep import run_shift_sweep
 
 
 @pytest.fixture(scope="module")
@@ -117,8 +117,8 @@ def test_dashboard_refuses_a_folder_that_is_not_a_result(tmp_path):
 @pytest.mark.slow
 @pytest.mark.tool("chromium")
 def test_cartpole_dashboard(tmp_path):
-    from backtests.table_two import write_summary
-    from tradelab.experiments.cartpole_grid import run_cartpole
+    from tradelab.experiments.cartpole.grid import run_cartpole
+    from tradelab.experiments.cartpole.table_two import write_summary
 
     results = [run_cartpole(tmp_path / f"r{i}", lam=lam, seed=0, noise=noise, timesteps=512,
                             eval_every=256, eval_episodes=2, ppo_passes=1)

@@ -12,7 +12,7 @@ from gymnasium.utils.env_checker import check_env
 from backtests.costs import CostModel
 from backtests.engine import backtest, backtest_panel
 from tests._panels import random_panel
-from tradelab.env import EnvConfig, TradingEnv, TradingVectorEnv, rollout_positions
+from tradelab.envs.trading import EnvConfig, TradingEnv, TradingVectorEnv, rollout_positions
 
 
 @pytest.fixture(scope="module")

@@ -15,8 +15,8 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.wrappers.vector import FlattenObservation, NormalizeReward
 
 from tests._panels import random_panel
-from tradelab.env import EnvConfig, TradingEnv, TradingVectorEnv, autoreset_mode_of
-from tradelab.render import POSITION_COLORS, draw_episode
+from tradelab.envs.render import POSITION_COLORS, draw_episode
+from tradelab.envs.trading import EnvConfig, TradingEnv, TradingVectorEnv, autoreset_mode_of
 
 
 @pytest.fixture(scope="module")
@@ -94,13 +94,13 @@ def test_autoreset_mode_names(panel):
 
 
 def test_make_without_a_panel_refuses_unless_synthetic_is_asked_for(caplog):
-    import tradelab.env  # noqa: F401  (registers the id)
+    import tradelab.envs.trading  # noqa: F401  (registers the id)
 
     with pytest.raises(ValueError, match="synthetic=True"):
         gymnasium.make("tradelab/Trading-v0")
     with pytest.raises(ValueError, match="synthetic=True"):
         TradingVectorEnv(num_envs=2)
-    with caplog.at_level(logging.WARNING, logger="tradelab.env"):
+    with caplog.at_level(logging.WARNING, logger="tradelab.envs.trading"):
         env = gymnasium.make("tradelab/Trading-v0", synthetic=True, episode_length=32)
     assert "SYNTHETIC" in caplog.text
     assert env.unwrapped._vec.panel.synthetic

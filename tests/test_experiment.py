@@ -12,8 +12,8 @@ import pytest
 
 from backtests.stats import bootstrap_diff, welch_t
 from backtests.table_one import table_markdown, table_one
-from tradelab.experiments.data import DataSpec
-from tradelab.experiments.multi_seed import ExperimentSpec, run_experiment
+from tradelab.experiments.trading.data import DataSpec
+from tradelab.experiments.trading.grid import ExperimentSpec, run_experiment
 
 
 def tiny_config() -> dict:
@@ -137,7 +137,7 @@ def test_experiment_runs_resumes_and_writes_table(tmp_path):
 def test_interrupted_training_resumes_from_checkpoint(tmp_path):
     """A run killed mid-training (last.pt written, no done.json) continues from its
     checkpoint and ends with the numbers of an uninterrupted run."""
-    from tradelab.experiments.multi_seed import train_and_evaluate
+    from tradelab.experiments.trading.grid import train_and_evaluate
 
     spec = _spec()
     kw = {"config": spec.config, "data": spec.data, "lam": 0.3, "seed": 0}

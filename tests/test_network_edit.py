@@ -14,7 +14,7 @@ from strategies.backend import native_unavailable_reason, select
 from strategies.config import PPOConfig
 from strategies.networks import NetConfig, RecurrentNet, SeededDropout
 from strategies.ppo import RecurrentPPO
-from tradelab.cartpole import BatchedCartPole
+from tradelab.experiments.cartpole.env import BatchedCartPole
 
 _original_init = RecurrentNet.__init__
 

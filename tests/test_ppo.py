@@ -44,7 +44,7 @@ def test_rollout_values_and_truncation_bootstraps_equal_replaying_the_critic():
     """The rollout's values, its truncation bootstraps (critic on the final observation
     from the state before the reset), its advantages and the carried critic state equal
     replaying the critic step by step over the recorded observations."""
-    from tradelab.cartpole import BatchedCartPole, CartPoleConfig
+    from tradelab.experiments.cartpole.env import BatchedCartPole, CartPoleConfig
 
     cfg = PPOConfig(n_envs=4, rollout_len=16, epochs=1, ppo_passes=1, minibatch_envs=4,
                     gamma=0.98, gae_lambda=0.8, reset_each_epoch=False, seed=0)
@@ -162,7 +162,7 @@ def test_update_equals_the_written_out_algorithm():
     import copy
 
     from strategies.contractive import contractive_loss
-    from tradelab.cartpole import BatchedCartPole
+    from tradelab.experiments.cartpole.env import BatchedCartPole
 
     cfg = PPOConfig(n_envs=4, rollout_len=16, epochs=3, ppo_passes=5, minibatch_envs=4,
                     lr=1e-3, optimizer="adam", gamma=0.98, gae_lambda=0.8, c1=0.5, c2=0.01,
@@ -242,7 +242,7 @@ def test_dropout_on_in_update_off_in_rollout(monkeypatch):
 def _cartpole_eval(ppo: RecurrentPPO, n: int = 8, seed: int = 123) -> float:
     """Mean return of the first episode of n envs under the deterministic policy."""
     from strategies.agent import RecurrentAgent
-    from tradelab.cartpole import BatchedCartPole
+    from tradelab.experiments.cartpole.env import BatchedCartPole
 
     env = BatchedCartPole(n, seed=seed)
     agent = RecurrentAgent(ppo.actor, None, ObsAdapter.box())
@@ -266,7 +266,7 @@ def test_cartpole_learns():
     gamma 0.98 / GAE 0.8 as RL-Zoo) for ~20k steps instead of 100k, with 5 passes instead
     of 20 to fit the test budget. A random policy lasts ~22 steps; the threshold of 100
     (4.5x random, a fifth of the maximum) is reached only by a policy that balances."""
-    from tradelab.cartpole import BatchedCartPole
+    from tradelab.experiments.cartpole.env import BatchedCartPole
 
     torch.manual_seed(0)
     cfg = PPOConfig(n_envs=8, rollout_len=32, epochs=80, ppo_passes=5, minibatch_envs=8,
@@ -318,7 +318,7 @@ def test_trading_agent_learns_planted_signal(lam, epochs):
 def test_agent_predict_save_load_roundtrip(tmp_path):
     from data_pipeline.synthetic import synthetic_panel
     from strategies.agent import RecurrentAgent
-    from tradelab.env import TradingVectorEnv
+    from tradelab.envs.trading import TradingVectorEnv
     from tradelab.policies import agent_positions
 
     panel = synthetic_panel("tiny", seed=0)

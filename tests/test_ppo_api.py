@@ -13,7 +13,7 @@ from strategies import backend as backends
 from strategies.config import PPOConfig
 from strategies.networks import NetConfig
 from strategies.ppo import RecurrentPPO
-from tradelab.cartpole import BatchedCartPole
+from tradelab.experiments.cartpole.env import BatchedCartPole
 
 SMALL = PPOConfig(n_envs=4, rollout_len=16, epochs=3, ppo_passes=2, minibatch_envs=2,
                   lr=1e-3, optimizer="adam", gamma=0.98, gae_lambda=0.8, c1=0.5, c2=0.0,

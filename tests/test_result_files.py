@@ -4,10 +4,11 @@ docs/result-files.md."""
 
 from __future__ import annotations
 
-from backtests import results, table_one, table_two
+from backtests import results, table_one
 from dashboards import result_files as reader
 from tradelab import runner
-from tradelab.experiments import multi_seed, references, robustness, shift_sweep, train_eval
+from tradelab.experiments.cartpole import table_two
+from tradelab.experiments.trading import grid, references, robustness, shift_sweep, train_eval
 
 
 def test_reader_and_writers_name_the_same_files():
@@ -18,10 +19,10 @@ def test_reader_and_writers_name_the_same_files():
     assert reader.REFERENCE_DIR == references.REFERENCE_DIR
     assert reader.REFERENCES == references.REFERENCES
     assert reader.EVAL_DIR == train_eval.EVAL_DIR
-    assert reader.EXPERIMENT_FILE == multi_seed.SPEC_FILE
-    assert reader.MARKET_FILE == multi_seed.MARKET_FILE
-    assert reader.RUNS_DIR == multi_seed.RUNS_DIR
-    assert reader.EVAL_DIR == multi_seed.EVAL_DIR
+    assert reader.EXPERIMENT_FILE == grid.SPEC_FILE
+    assert reader.MARKET_FILE == grid.MARKET_FILE
+    assert reader.RUNS_DIR == grid.RUNS_DIR
+    assert reader.EVAL_DIR == grid.EVAL_DIR
     assert reader.DONE_FILE == runner.DONE
     assert reader.TABLE_ONE_FILE == table_one.TABLE_JSON
     assert reader.SHIFT_SUMMARY_FILE == f"{shift_sweep.SHIFT_DIR}/{shift_sweep.SHIFT_JSON}"

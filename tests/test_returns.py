@@ -13,7 +13,7 @@ from backtests.engine import backtest, backtest_panel
 from strategies.baselines import baseline_positions
 from tests._panels import random_panel
 from tradelab.config import DEFAULT_RETURNS, TrainConfig, env_cost_model, load_train_config
-from tradelab.env import EnvConfig, TradingVectorEnv
+from tradelab.envs.trading import EnvConfig, TradingVectorEnv
 from tradelab.errors import ConfigError
 
 KERNELS = ["numpy"] + (["c"] if fused.available() else [])

@@ -11,9 +11,9 @@ import pandas as pd
 import pytest
 
 from backtests.perturb import SuiteSpec
-from tradelab.experiments.data import DataSpec
-from tradelab.experiments.multi_seed import ExperimentSpec, run_experiment
-from tradelab.experiments.robustness import run_robustness
+from tradelab.experiments.trading.data import DataSpec
+from tradelab.experiments.trading.grid import ExperimentSpec, run_experiment
+from tradelab.experiments.trading.robustness import run_robustness
 
 TINY = asdict(DataSpec(kind="synthetic", preset="tiny"))
 SPEC = SuiteSpec(noise=(0.0, 1.0), dropout=(0.05,), delay=(1,), commission=(1.0, 10.0),

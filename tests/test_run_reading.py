@@ -16,8 +16,8 @@ import pytest
 
 from backtests.costs import PNL_UNITS, CostModel
 from dashboards.result_files import finished_runs, training_rows
-from tradelab.experiments.data import DataSpec
-from tradelab.experiments.multi_seed import JOB_TARGET, run_name
+from tradelab.experiments.trading.data import DataSpec
+from tradelab.experiments.trading.grid import JOB_TARGET, run_name
 from tradelab.runner import Job, execute
 
 DATA = asdict(DataSpec(kind="synthetic", preset="tiny"))
@@ -68,7 +68,7 @@ def test_done_json_and_metrics_csv_state_the_reading(tmp_path, returns):
 
 def test_resuming_a_run_of_an_older_metrics_file_adds_the_reading_to_its_rows(tmp_path):
     from tradelab.config import TrainConfig
-    from tradelab.experiments.data import load_panel
+    from tradelab.experiments.trading.data import load_panel
     from tradelab.training import TrainingRun
 
     cfg = TrainConfig.from_dict(tiny_config("log"))

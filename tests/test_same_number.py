@@ -2,9 +2,9 @@
 
 The doors: the CLI (``tradelab backtest``: its printed total and metrics.json), Python
 (:func:`backtests.engine.backtest_panel` with its defaults), the env's rewards (an
-evaluation :class:`~tradelab.env.TradingVectorEnv` stepped with those positions as
+evaluation :class:`~tradelab.envs.trading.TradingVectorEnv` stepped with those positions as
 actions, rewards summed, and the gymnasium registration ``tradelab/Trading-v0`` per
-pair), the sb3 adapter (:class:`~tradelab.sb3.SB3VecEnv` likewise) and
+pair), the sb3 adapter (:class:`~tradelab.envs.sb3.SB3VecEnv` likewise) and
 the dashboard's data (what its page reads from the result folder and what it embeds in the
 per-pair table). Every door runs on its own default return reading, so the test also
 holds them to one default (log returns).
@@ -32,8 +32,8 @@ from dashboards.run_page import build_dashboard
 from data_pipeline.panel import panel_path
 from strategies.baselines import baseline_positions
 from tests._panels import random_panel
-from tradelab.env import EnvConfig, TradingVectorEnv
-from tradelab.sb3 import SB3VecEnv
+from tradelab.envs.sb3 import SB3VecEnv
+from tradelab.envs.trading import EnvConfig, TradingVectorEnv
 
 STRATEGIES = (("buy_and_hold", 0), ("momentum", 0), ("random", 3))
 # The printed total has 4 decimals; the files and arrays agree to float rounding.

@@ -1,4 +1,4 @@
-"""The batched trading env behind sb3's VecEnv API (tradelab.sb3): real sb3 PPO and
+"""The batched trading env behind sb3's VecEnv API (tradelab.envs.sb3): real sb3 PPO and
 sb3-contrib RecurrentPPO train on it, its rewards are the backtester's Eq. 6 PnL, dones /
 terminal observations / episode starts follow sb3's semantics."""
 
@@ -18,8 +18,8 @@ from stable_baselines3.common.vec_env import VecMonitor  # noqa: E402
 from backtests.costs import CostModel  # noqa: E402
 from backtests.engine import backtest  # noqa: E402
 from tests._panels import random_panel  # noqa: E402
-from tradelab.env import EnvConfig, TradingVectorEnv  # noqa: E402
-from tradelab.sb3 import SB3VecEnv  # noqa: E402
+from tradelab.envs.sb3 import SB3VecEnv  # noqa: E402
+from tradelab.envs.trading import EnvConfig, TradingVectorEnv  # noqa: E402
 
 EPISODE = 48
 

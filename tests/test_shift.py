@@ -14,9 +14,9 @@ import pytest
 from backtests.costs import CostModel
 from backtests.shift import stack_shifts, sweep
 from strategies.baselines import buy_and_hold, flat
-from tradelab.experiments.data import DataSpec, load_panel, shifted_panels
-from tradelab.experiments.multi_seed import ExperimentSpec, run_experiment
-from tradelab.experiments.shift_sweep import parse_period, parse_range, run_shift_sweep
+from tradelab.experiments.trading.data import DataSpec, load_panel, shifted_panels
+from tradelab.experiments.trading.grid import ExperimentSpec, run_experiment
+from tradelab.experiments.trading.shift_sweep import parse_period, parse_range, run_shift_sweep
 
 TINY = asdict(DataSpec(kind="synthetic", preset="tiny"))
 SHIFTS = [-15, -7, 0, 5, 15]

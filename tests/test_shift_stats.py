@@ -19,8 +19,8 @@ from data_pipeline.resample import resample
 from data_pipeline.store import CandleStore
 from data_pipeline.synthetic import generate_minutes, preset_config
 from strategies.baselines import buy_and_hold, random
-from tradelab.env import TradingVectorEnv
-from tradelab.experiments.data import DataSpec
+from tradelab.envs.trading import TradingVectorEnv
+from tradelab.experiments.trading.data import DataSpec
 
 CFG = preset_config("tiny")
 SPLIT = CFG.train_end                         # 2021-02-15
@@ -112,8 +112,8 @@ def test_sweep_from_a_1m_store_uses_the_runs_statistics(tmp_path, minutes, cli):
     backtest; with a window (no bar before the split, one pair missing), the sweep runs
     on the window's test bars only, the missing pair listed."""
     from tests.test_experiment import tiny_config
-    from tradelab.experiments.multi_seed import ExperimentSpec, run_experiment
-    from tradelab.experiments.shift_sweep import run_shift_sweep
+    from tradelab.experiments.trading.grid import ExperimentSpec, run_experiment
+    from tradelab.experiments.trading.shift_sweep import run_shift_sweep
 
     root = tmp_path / "exp"
     spec = ExperimentSpec(config=tiny_config(), lambdas=[0.0], seeds=[0], epochs=2,
@@ -168,7 +168,7 @@ def test_sweep_from_a_1m_store_uses_the_runs_statistics(tmp_path, minutes, cli):
 def test_features_folder_with_refitted_statistics_is_refused(tmp_path, trained):
     from data_pipeline.features import stats_path
     from data_pipeline.panel import panel_path
-    from tradelab.experiments.shift_sweep import _check_stats
+    from tradelab.experiments.trading.shift_sweep import _check_stats
 
     base, stats = trained
     feats = tmp_path / "features"

@@ -13,7 +13,7 @@ import pytest
 from backtests.costs import CostModel
 from backtests.engine import backtest_panel
 from data_pipeline.features import build_panel
-from tradelab.env import EnvConfig, TradingVectorEnv
+from tradelab.envs.trading import EnvConfig, TradingVectorEnv
 
 START = pd.Timestamp("2021-03-01 00:00", tz="UTC")
 SPLIT = "2021-03-11 00:00"                      # bar 240 opens the test period

@@ -14,7 +14,7 @@ from backtests.costs import CostModel
 from backtests.engine import backtest_panel
 from data_pipeline.synthetic import synthetic_panel
 from strategies.baselines import baseline_positions
-from tradelab.experiments.diagnostics import position_shares, training_diagnostics
+from tradelab.experiments.trading.diagnostics import position_shares, training_diagnostics
 
 TINY_TOML = """
 [ppo]

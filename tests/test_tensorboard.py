@@ -92,8 +92,8 @@ def test_tags_are_grouped_and_hparams_carry_the_final_pnl(tmp_path):
 
 
 def test_experiment_runs_write_the_backtests_pnl_as_hparam_metrics(tmp_path):
-    from tradelab.experiments.data import DataSpec
-    from tradelab.experiments.multi_seed import train_and_evaluate
+    from tradelab.experiments.trading.data import DataSpec
+    from tradelab.experiments.trading.grid import train_and_evaluate
 
     cfg = _config(tmp_path, eval_every=0)          # no evaluation during training
     out = tmp_path / "lambda0.3_seed4"

@@ -1,4 +1,5 @@
-"""tradelab.vec_normalize: sb3's VecNormalize for our batched CartPole, checked against a
+"""tradelab.experiments.cartpole.vec_normalize: sb3's VecNormalize for our batched CartPole,
+checked against a
 hand computation of the running statistics and against sb3's own VecNormalize fed the same
 observation stream."""
 
@@ -8,8 +9,8 @@ import numpy as np
 import pytest
 
 from data_pipeline.errors import ConfigError
-from tradelab.cartpole import BatchedCartPole, CartPoleConfig
-from tradelab.vec_normalize import (
+from tradelab.experiments.cartpole.env import BatchedCartPole, CartPoleConfig
+from tradelab.experiments.cartpole.vec_normalize import (
     NormalizeConfig,
     RunningMeanStd,
     VecNormalize,

@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 
 from backtests.walkforward import Fold, FoldSpec, make_folds, parse_length, summarize
-from tradelab.experiments.walkforward import (
+from tradelab.experiments.trading.walkforward import (
     WalkForwardSpec,
     fold_panel,
     hourly_bars,
@@ -96,7 +96,7 @@ def test_no_look_ahead_across_a_fold_boundary(bars):
     z = tr.features[tr.available]
     assert np.abs(z.mean(axis=0)).max() < 0.05
     # the pair-wise training windows of the env never reach the test period
-    from tradelab.env import EnvConfig, TradingVectorEnv
+    from tradelab.envs.trading import EnvConfig, TradingVectorEnv
 
     env = TradingVectorEnv(panel, 8, EnvConfig(episode_length=32, split="train"), seed=0)
     last = env._starts // panel.n_pairs + 32 - 1 + env.market.offset

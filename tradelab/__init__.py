@@ -37,8 +37,8 @@ _EXPORTS = {
     "backtest_panel": "backtests.engine",
     "BacktestResult": "backtests.engine",
     "CostModel": "backtests.costs",
-    "TradingEnv": "tradelab.env",
-    "TradingVectorEnv": "tradelab.env",
+    "TradingEnv": "tradelab.envs.trading",
+    "TradingVectorEnv": "tradelab.envs.trading",
     "TrainConfig": "tradelab.config",
 }
 

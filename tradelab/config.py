@@ -36,7 +36,8 @@ LEGACY_RETURNS = "simple"
 
 @dataclass(frozen=True)
 class EnvSettings:
-    """Trading env settings used by ``tradelab train`` (passed to ``tradelab.env.EnvConfig``).
+    """Trading env settings used by ``tradelab train`` (passed to
+    ``tradelab.envs.trading.EnvConfig``).
 
     Attributes:
         episode_length: bars per training episode.

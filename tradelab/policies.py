@@ -52,7 +52,7 @@ def payload_env_config(payload: dict) -> dict:
 def agent_positions(agent, panel, env_settings: dict | None = None) -> np.ndarray:
     """Positions (T, P) int8 of ``agent``'s argmax policy over all bars of ``panel``."""
     from backtests.costs import PAPER_COMMISSION, CostModel
-    from tradelab.env import EnvConfig, TradingVectorEnv, rollout_positions
+    from tradelab.envs.trading import EnvConfig, TradingVectorEnv, rollout_positions
 
     if panel.features.shape[2] != agent.actor.config.obs_dim:
         raise ValueError(f"the panel has {panel.features.shape[2]} features per bar but the "

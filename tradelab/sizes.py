@@ -16,8 +16,8 @@ over n_envs 32-2048, rollout_len 64-512, lstm_hidden 32-1024 on both backends, s
 that fits is not refused and an absurd one (1000x too big) always is.
 
 The Python API checks the same way at its constructors, naming the parameter instead of
-the option: :func:`check_env` in :class:`~tradelab.env.TradingVectorEnv` (so the
-gymnasium registration's ``make_vec``) and :class:`~tradelab.sb3.SB3VecEnv`
+the option: :func:`check_env` in :class:`~tradelab.envs.trading.TradingVectorEnv` (so the
+gymnasium registration's ``make_vec``) and :class:`~tradelab.envs.sb3.SB3VecEnv`
 (``num_envs=...``), :mod:`strategies.sizes` in ``RecurrentNet``, ``RecurrentPPO`` and
 the rollout worker (``NetConfig.lstm_hidden=...``, ``PPOConfig.n_envs=...``). The reader
 of the available memory and the refusal are :mod:`data_pipeline.memory`'s, shared by all.
@@ -70,7 +70,7 @@ SB3_BYTES_PER_ENV = 1_000
 
 
 def env_bytes_per_env(n_features: int) -> int:
-    """Bytes one env of :class:`~tradelab.env.TradingVectorEnv` holds: its batched
+    """Bytes one env of :class:`~tradelab.envs.trading.TradingVectorEnv` holds: its batched
     observation and action spaces (bounds and flags of F + 3 floats, 72 + 10 F bytes),
     its state (pair, bar, step, position) and one step's observations twice (the
     returned and the final ones), reward and index temporaries (~100 + 8 F bytes).
@@ -83,8 +83,8 @@ def env_bytes_per_env(n_features: int) -> int:
 
 def check_env(num_envs: int, n_features: int, sb3: bool = False,
               available: int | None = None) -> None:
-    """Refuse a :class:`~tradelab.env.TradingVectorEnv` (``sb3``: behind
-    :class:`~tradelab.sb3.SB3VecEnv`) of ``num_envs`` envs whose per-env arrays exceed the
+    """Refuse a :class:`~tradelab.envs.trading.TradingVectorEnv` (``sb3``: behind
+    :class:`~tradelab.envs.sb3.SB3VecEnv`) of ``num_envs`` envs whose per-env arrays exceed the
     available memory, in one :class:`ConfigError` naming ``num_envs``."""
     per = env_bytes_per_env(n_features) + (SB3_BYTES_PER_ENV if sb3 else 0)
     what = ("the env's per-env arrays and sb3's per-env info dicts" if sb3

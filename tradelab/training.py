@@ -53,9 +53,9 @@ class TrainingDivergedError(TradelabError):
 
 
 def build_trading_ppo(panel, cfg: TrainConfig) -> RecurrentPPO:
-    """Recurrent PPO on a training-mode :class:`tradelab.env.TradingVectorEnv` over the
+    """Recurrent PPO on a training-mode :class:`tradelab.envs.trading.TradingVectorEnv` over the
     panel's train split."""
-    from tradelab.env import EnvConfig, TradingVectorEnv
+    from tradelab.envs.trading import EnvConfig, TradingVectorEnv
 
     env_cfg = EnvConfig(episode_length=cfg.env.episode_length,
                         cost_model=cfg.env.cost_model(), split="train")

@@ -127,7 +127,7 @@ def backtest_command(
 
     feat_dir = features if features is not None else default_features()
     panel = load_panel(feat_dir, shift)
-    from tradelab.experiments.data import require_available
+    from tradelab.experiments.trading.data import require_available
 
     require_available(panel, split, panel_path(feat_dir, "1h", shift))
     part = panel.split(split)
@@ -147,7 +147,7 @@ def backtest_command(
         default_runs() / "backtests" / f"{_folder_name(label)}_{split}_shift{shift:+d}")
     _refuse_other_result(out_dir, identity)
     from tradelab.commands.cleanup import removed_on_failure
-    from tradelab.experiments.references import write_references
+    from tradelab.experiments.trading.references import write_references
 
     with removed_on_failure(out_dir):
         write_result(res, out_dir, meta={"strategy": label, "strategy_id": identity,

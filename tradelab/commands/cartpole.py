@@ -78,7 +78,7 @@ def parse_protocols(text: str, **overrides) -> list:
     """'paper,zoo' or TOML paths -> protocols with the command-line overrides applied;
     names must be distinct."""
     from tradelab.errors import ConfigError
-    from tradelab.experiments.cartpole_protocol import load_protocol
+    from tradelab.experiments.cartpole.protocol import load_protocol
     from tradelab.items import split_items
 
     specs = split_items(text, "--protocol", "paper,zoo") if text.strip() else []
@@ -175,11 +175,11 @@ def cartpole_command(
 
     from rich.table import Table
 
-    from backtests.table_two import write_summary
     from tradelab.errors import ConfigError
-    from tradelab.experiments import cartpole_sb3
-    from tradelab.experiments.cartpole_grid import JOB_TARGET
-    from tradelab.experiments.cartpole_protocol import load_protocol
+    from tradelab.experiments.cartpole import sb3_reference as cartpole_sb3
+    from tradelab.experiments.cartpole.grid import JOB_TARGET
+    from tradelab.experiments.cartpole.protocol import load_protocol
+    from tradelab.experiments.cartpole.table_two import write_summary
     from tradelab.logs import console
     from tradelab.paths import default_runs
     from tradelab.runner import Job

@@ -97,7 +97,7 @@ def _data_spec(features: Path | None, synthetic: str | None, synth_seed: int) ->
 
     from data_pipeline.panel import panel_path
     from tradelab.errors import ConfigError
-    from tradelab.experiments.data import DataSpec
+    from tradelab.experiments.trading.data import DataSpec
     from tradelab.paths import default_features
 
     if features is not None and synthetic is not None:
@@ -138,7 +138,7 @@ def _train_config(config: Path | None, demo: bool = False,
 def _run_grid(spec, out: Path, engine: str, workers: int | None, address: str | None):
     import torch
 
-    from tradelab.experiments.multi_seed import run_experiment
+    from tradelab.experiments.trading.grid import run_experiment
     from tradelab.logs import console
 
     torch.set_num_threads(1)
@@ -148,7 +148,7 @@ def _run_grid(spec, out: Path, engine: str, workers: int | None, address: str | 
                   f"{epochs} epochs each, engine {engine} -> {out}")
     import threading
 
-    from tradelab.experiments.progress import EpochCounter
+    from tradelab.commands._common import EpochCounter
     from tradelab.runner import is_done
 
     jobs = spec.jobs()
@@ -264,7 +264,7 @@ def experiment_command(
 ) -> None:
     """Train every (lambda, seed), backtest train and test, write Table I (resumable)."""
     from tradelab.errors import ConfigError
-    from tradelab.experiments.multi_seed import ExperimentSpec
+    from tradelab.experiments.trading.grid import ExperimentSpec
 
     engine, synthetic = str(engine), None if synthetic is None else str(synthetic)
     if engine == "ray":
@@ -288,7 +288,7 @@ def experiment_command(
 
     with removed_on_failure(out):  # a failure before any run trained leaves no folder
         table = _run_grid(spec, out, engine, workers, address)
-    from tradelab.experiments.multi_seed import is_synthetic, retabulate
+    from tradelab.experiments.trading.grid import is_synthetic, retabulate
 
     _print_table(table, out, is_synthetic(out))
     for other in dict.fromkeys(str(r) for r in report_returns or ()):
@@ -331,7 +331,7 @@ def _print_shift(summary: dict, out: Path) -> None:
 def _sweep(run: Path, shifts: str, period: str | None, workers: int = 1,
            candles: Path | None = None, out: Path | None = None,
            allow_other_panel: bool = False, yes: bool = False) -> dict:
-    from tradelab.experiments.shift_sweep import SHIFT_DIR, parse_range, run_shift_sweep
+    from tradelab.experiments.trading.shift_sweep import SHIFT_DIR, parse_range, run_shift_sweep
     from tradelab.logs import console
     from tradelab.sizes import check_grid, count_range
 
@@ -390,8 +390,8 @@ def shift_command(
 def _dashboard(run_dir: Path, out: Path | None, check: bool, window: str | None = None,
                features: Path | None = None) -> Path:
     from dashboards.run_page import SCREENSHOT_NAME, build_dashboard
-    from tradelab.experiments.shift_sweep import parse_period
-    from tradelab.experiments.train_eval import evaluate_train_run, is_train_run
+    from tradelab.experiments.trading.shift_sweep import parse_period
+    from tradelab.experiments.trading.train_eval import evaluate_train_run, is_train_run
 
     con = _console()
     span = parse_period(window, "--window")
@@ -437,7 +437,7 @@ def dashboard_command(
 def _demo_features(out: Path, data: dict, shifts: list[int]) -> Path:
     """All shifted panels of the synthetic market into ``out`` (the `data build` layout)."""
     from data_pipeline.panel import panel_path
-    from tradelab.experiments.data import shifted_panels
+    from tradelab.experiments.trading.data import shifted_panels
 
     for k, panel in shifted_panels(data, shifts).items():
         panel.save(panel_path(out, panel.timeframe, k))
@@ -465,7 +465,7 @@ def demo_command(
     Features, training of PPO-LSTM (lambda 0) and PPO-LSTM contractive (lambda 0.3),
     backtests, the shift sweep and the dashboard."""
     from tradelab.commands.cleanup import removed_on_failure
-    from tradelab.experiments.shift_sweep import parse_range
+    from tradelab.experiments.trading.shift_sweep import parse_range
     from tradelab.sizes import check_grid, count_range
 
     preset = str(preset)
@@ -492,8 +492,8 @@ def _demo(out: Path, preset: str, shifts: str, ks: list[int], seed_list: list[in
     """The demo's four steps (:func:`demo_command`), into ``out``."""
     from dataclasses import asdict
 
-    from tradelab.experiments.data import DataSpec
-    from tradelab.experiments.multi_seed import ExperimentSpec
+    from tradelab.experiments.trading.data import DataSpec
+    from tradelab.experiments.trading.grid import ExperimentSpec
 
     con.print(f"[bold yellow]SYNTHETIC[/] demo on preset '{preset}': nothing is downloaded")
     feat = out / "features"

@@ -34,7 +34,7 @@ def _suite_lists(noise: str, dropout: str, delay: str, commission: str, presets:
     rule (the error names the option: --noise, not the SuiteSpec field)."""
     from backtests.costs import PRESETS
     from tradelab.errors import ConfigError
-    from tradelab.experiments.robustness import parse_floats
+    from tradelab.experiments.trading.robustness import parse_floats
     from tradelab.items import split_items
 
     out = {}
@@ -64,7 +64,7 @@ def _suite_shifts(shifts: str) -> tuple[int, ...] | None:
     """The --shifts option: None for 'auto' (decided by the data), () for none, else the
     shifts without 0, each in -59..59 minutes."""
     from tradelab.errors import ConfigError
-    from tradelab.experiments.shift_sweep import parse_range
+    from tradelab.experiments.trading.shift_sweep import parse_range
 
     text = shifts.strip().lower()
     if text == "auto":
@@ -87,7 +87,7 @@ def _suite_spec(lists: dict, shifts: tuple[int, ...] | None, seed: int, data: di
     """The :class:`~backtests.perturb.SuiteSpec` of checked options (:func:`_suite_lists`,
     :func:`_suite_shifts`); 'auto' shifts are decided here from the experiment's data."""
     from backtests.perturb import SuiteSpec
-    from tradelab.experiments.robustness import default_shifts
+    from tradelab.experiments.trading.robustness import default_shifts
 
     ks = default_shifts(data, from_candles) if shifts is None else shifts
     return SuiteSpec(**lists, shifts=ks, seed=seed)
@@ -98,7 +98,7 @@ def print_suite(summary: dict, out: Path) -> None:
     from rich.table import Table
 
     from backtests.stats import comparison_text
-    from tradelab.experiments.robustness import _pm
+    from tradelab.experiments.trading.robustness import _pm
 
     con = _console()
     title = ("SYNTHETIC data - " if summary.get("synthetic") else "") + \
@@ -159,8 +159,8 @@ def robustness_command(
 ) -> None:
     """Evaluate the trained agents under noise, dropped bars, delay, cost stress and shifts,
     at several strengths, with no retraining: PnL, Sharpe and decision stability."""
-    from tradelab.experiments.multi_seed import read_spec
-    from tradelab.experiments.robustness import ROBUST_DIR, run_robustness
+    from tradelab.experiments.trading.grid import read_spec
+    from tradelab.experiments.trading.robustness import ROBUST_DIR, run_robustness
     from tradelab.logs import console
     from tradelab.sizes import check_grid, count_range
 
@@ -176,7 +176,7 @@ def robustness_command(
     lists = _suite_lists(noise, dropout, delay, commission, presets)  # options first
     ks = _suite_shifts(shifts)
     if period is not None:
-        from tradelab.experiments.shift_sweep import parse_period
+        from tradelab.experiments.trading.shift_sweep import parse_period
 
         parse_period(period)
     if candles is not None and not Path(candles).is_dir():
@@ -208,9 +208,9 @@ def _walk_grid(spec, out: Path, engine: str, workers: int | None, address: str |
 
     import torch
 
+    from tradelab.commands._common import EpochCounter
     from tradelab.commands.experiment import _progress
-    from tradelab.experiments.progress import EpochCounter
-    from tradelab.experiments.walkforward import RUNS_DIR, run_walkforward
+    from tradelab.experiments.trading.walkforward import RUNS_DIR, run_walkforward
     from tradelab.logs import console
 
     torch.set_num_threads(1)
@@ -377,7 +377,7 @@ def walkforward_command(
         _train_config,
     )
     from tradelab.errors import ConfigError
-    from tradelab.experiments.walkforward import WalkForwardSpec
+    from tradelab.experiments.trading.walkforward import WalkForwardSpec
     from tradelab.paths import default_store
 
     if engine not in ("local", "ray"):
@@ -416,7 +416,7 @@ def walkforward_command(
                            data=data, min_train_bars=min_train_bars)
     t0 = time.perf_counter()
     from tradelab.commands.cleanup import removed_on_failure
-    from tradelab.experiments.walkforward import build_fold_panels
+    from tradelab.experiments.trading.walkforward import build_fold_panels
 
     built = build_fold_panels(spec)  # the folds fit the data before anything is shown
     with removed_on_failure(out):

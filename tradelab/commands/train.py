@@ -103,7 +103,7 @@ def train_command(
     feat_dir = features if features is not None else default_features()
     ppath = panel_path(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
     panel = load_built_panel(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
-    from tradelab.experiments.data import check_episode_fits, require_available
+    from tradelab.experiments.trading.data import check_episode_fits, require_available
     from tradelab.sizes import check_train_memory
 
     require_available(panel, "train", ppath, fix="rebuild it")  # before the run folder

@@ -1,6 +1,6 @@
 """Table II of the paper (section III-B): the CartPole sanity check's summary across seeds,
-from per-run result dicts (:func:`tradelab.experiments.cartpole_grid.run_cartpole` and the
-sb3-contrib reference :func:`tradelab.experiments.cartpole_sb3.run_sb3_cartpole`: the
+from per-run result dicts (:func:`tradelab.experiments.cartpole.grid.run_cartpole` and the
+sb3-contrib reference :func:`tradelab.experiments.cartpole.sb3_reference.run_sb3_cartpole`: the
 settings, ``by_eval_env`` with each evaluation env's ``final_score`` and ``time_to_475_s``,
 the evaluations); as Markdown, JSON and flat evaluation rows, and the grid folder's files
 (:func:`write_summary`).

@@ -2,9 +2,9 @@
 every finished run evaluated, without retraining, on hourly bars shifted by k minutes,
 k in -15..+15, with features z-scored by the training statistics of the *unshifted* bars.
 
-The data comes from the experiment's own data (:func:`tradelab.experiments.data.
+The data comes from the experiment's own data (:func:`tradelab.experiments.trading.data.
 shifted_panels`: synthetic, or a features folder holding every shifted panel) or from a
-candle store (``candles``: :func:`tradelab.experiments.data.candle_shifted_panels`, e.g.
+candle store (``candles``: :func:`tradelab.experiments.trading.data.candle_shifted_panels`, e.g.
 the 1m or 5m windows of real data). Either way every shifted panel is normalised with the
 statistics stored with the trained agents (their checkpoints' ``feature_stats_json``), so
 that a shift changes the bars and nothing else: panels built with other statistics are
@@ -47,12 +47,12 @@ from backtests.shift import (
 from backtests.table_one import method_name
 from data_pipeline.atomic import atomic_path, write_text_atomic
 from data_pipeline.features import FeatureStats
-from tradelab.experiments.data import (
+from tradelab.experiments.trading.data import (
     candle_shifted_panels,
     data_stats,
     shifted_panels,
 )
-from tradelab.experiments.multi_seed import RUNS_DIR, read_spec
+from tradelab.experiments.trading.grid import RUNS_DIR, read_spec
 
 log = logging.getLogger(__name__)
 

@@ -39,7 +39,7 @@ from pathlib import Path
 from backtests.json_safe import json_safe, write_json
 from backtests.table_one import table_one, write_table
 from data_pipeline.atomic import atomic_path
-from tradelab.experiments.data import (
+from tradelab.experiments.trading.data import (
     DataSpec,
     check_episode_fits,
     load_panel,
@@ -48,7 +48,7 @@ from tradelab.experiments.data import (
 
 log = logging.getLogger(__name__)
 
-JOB_TARGET = "tradelab.experiments.multi_seed:train_and_evaluate"
+JOB_TARGET = "tradelab.experiments.trading.grid:train_and_evaluate"
 SPEC_FILE = "experiment.json"
 MARKET_FILE = "market.parquet"
 RUNS_DIR = "runs"
@@ -75,14 +75,14 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
         ``return_reading``: "log" or "simple") and the unit of its PnL figures
         (``pnl_unit``), train_pnl, test_pnl, each split's overall backtest metrics and the
         training's collapse diagnostics
-        (:func:`tradelab.experiments.diagnostics.training_diagnostics`).
+        (:func:`tradelab.experiments.trading.diagnostics.training_diagnostics`).
     """
     from backtests.evaluation import evaluate_positions
     from strategies.agent import RecurrentAgent
     from strategies.checkpoint import FINAL, LAST
     from tradelab.config import TrainConfig
-    from tradelab.experiments.data import data_stats
-    from tradelab.experiments.diagnostics import training_diagnostics
+    from tradelab.experiments.trading.data import data_stats
+    from tradelab.experiments.trading.diagnostics import training_diagnostics
     from tradelab.policies import agent_positions
     from tradelab.provenance import provenance
     from tradelab.training import TrainingRun, reading_fields
@@ -240,7 +240,7 @@ def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local"
         write_json(spec_path, {"spec": spec.to_dict(), "provenance": provenance(panel)})
     if not _references_written(root):  # buy-and-hold / perfect foresight for the dashboard
         from tradelab.config import env_cost_model
-        from tradelab.experiments.references import write_references
+        from tradelab.experiments.trading.references import write_references
 
         write_references(panel if panel is not None else load_panel(spec.data), root,
                          cost_model=env_cost_model(spec.config["env"]))
@@ -305,7 +305,7 @@ def retabulate(root: str | Path, returns: str) -> dict:
 
 def _references_written(root: Path) -> bool:
     from backtests.results import METRICS_FILE
-    from tradelab.experiments.references import REFERENCES, reference_dir
+    from tradelab.experiments.trading.references import REFERENCES, reference_dir
 
     return all((reference_dir(root, name, "train") / METRICS_FILE).exists()
                for name in REFERENCES)

@@ -45,7 +45,7 @@ from backtests.stats import compare, comparison_text, mean_std
 from backtests.stats import format_mean_std as _pm
 from backtests.table_one import method_name
 from data_pipeline.atomic import atomic_path, write_text_atomic
-from tradelab.experiments.multi_seed import RUNS_DIR, SPEC_FILE, read_spec
+from tradelab.experiments.trading.grid import RUNS_DIR, SPEC_FILE, read_spec
 
 log = logging.getLogger(__name__)
 
@@ -74,7 +74,7 @@ def suite_panel(root: Path, features: str | Path | None = None):
     rebuilt with bar ranges, which the binance-spot preset needs): that panel must be the
     one the runs trained on (the fingerprint recorded in experiment.json)."""
     from data_pipeline.panel import load_built_panel
-    from tradelab.experiments.data import load_panel
+    from tradelab.experiments.trading.data import load_panel
 
     spec = read_spec(root)
     if features is None:
@@ -95,8 +95,8 @@ def candle_panels(root: Path, jobs, data: dict, candles: str | Path, shifts
     store ``candles`` (1m, or 5m for shifts in steps of 5) and normalised with the runs' own
     feature statistics (as ``tradelab shift --candles``), and where they came from. Pairs
     the store cannot build at every shift are left out (and reported) in all of them."""
-    from tradelab.experiments.data import candle_shifted_panels, data_stats
-    from tradelab.experiments.shift_sweep import run_stats
+    from tradelab.experiments.trading.data import candle_shifted_panels, data_stats
+    from tradelab.experiments.trading.shift_sweep import run_stats
 
     stats = run_stats(root / RUNS_DIR, jobs) or data_stats(data)
     if stats is None:
@@ -130,8 +130,8 @@ def run_robustness(root: str | Path, spec: SuiteSpec = SuiteSpec(), period: str 
     import torch
 
     from data_pipeline.timeframes import periods_per_year
-    from tradelab.experiments.data import shifted_panels
-    from tradelab.experiments.shift_sweep import parse_period
+    from tradelab.experiments.trading.data import shifted_panels
+    from tradelab.experiments.trading.shift_sweep import parse_period
     from tradelab.runner import is_done
 
     root = Path(root)
@@ -148,8 +148,8 @@ def run_robustness(root: str | Path, spec: SuiteSpec = SuiteSpec(), period: str 
     if candles is not None:
         shifted, source = candle_panels(root, jobs, exp.data, candles, spec.shifts)
         panel = shifted.pop(0)
-        from tradelab.experiments.data import data_stats
-        from tradelab.experiments.shift_sweep import run_stats
+        from tradelab.experiments.trading.data import data_stats
+        from tradelab.experiments.trading.shift_sweep import run_stats
         from tradelab.policies import check_runs_on_panel
 
         stats = run_stats(root / RUNS_DIR, jobs) or data_stats(exp.data)  # candle_panels'

@@ -16,7 +16,7 @@ A walk-forward folder::
                                    the folds with their pairs
     WF/folds/foldNN/features/      the fold's panel (1h_shift+0.npz) and its statistics
     WF/runs/foldNN_lambda<L>_seed<S>/   one experiment run per fold and (lambda, seed)
-                                   (tradelab.experiments.multi_seed.train_and_evaluate:
+                                   (tradelab.experiments.trading.grid.train_and_evaluate:
                                    checkpoints, eval/train/, eval/test/, done.json)
     WF/walkforward_folds.parquet   one row per (fold, lambda, seed): train/test PnL, Sharpe
     WF/walkforward_oos.parquet     the stitched out-of-sample series: one row per (lambda,
@@ -50,7 +50,7 @@ WF_RUNS = "walkforward_folds.parquet"
 WF_OOS = "walkforward_oos.parquet"
 FOLDS_DIR = "folds"
 RUNS_DIR = "runs"
-JOB_TARGET = "tradelab.experiments.multi_seed:train_and_evaluate"
+JOB_TARGET = "tradelab.experiments.trading.grid:train_and_evaluate"
 # A month of hourly bars: fewer training bars than this and a pair's statistics (and its
 # 256-bar training windows) say little.
 MIN_TRAIN_BARS = 720

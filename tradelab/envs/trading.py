@@ -17,7 +17,7 @@ so the sum of an episode's rewards is the paper's Eq. 6 PnL of its positions, id
 :class:`~backtests.costs.CostModel` (c = its commission) and pay the return it reads
 (``cost_model.returns``: log(C_{t+1}/C_t), computed as log1p of ``panel.returns[t]``, for
 ``"log"``, the default of :class:`EnvConfig`, of ``TradingVectorEnv``, of the gymnasium
-registration ``tradelab/Trading-v0`` and of ``tradelab.sb3.SB3VecEnv``, as of
+registration ``tradelab/Trading-v0`` and of ``tradelab.envs.sb3.SB3VecEnv``, as of
 ``tradelab train`` and ``backtest_panel``; ``panel.returns[t]`` itself for ``"simple"``).
 
 Observation (``Dict`` space), per env:
@@ -69,7 +69,7 @@ logs a warning saying so.
 
 Rendering: the single-pair :class:`TradingEnv` supports ``render_mode="rgb_array"`` (what
 sb3's ``make_vec_env`` asks for): an (H, W, 3) uint8 picture of the episode so far, the
-close price over a background coloured by the position (:mod:`tradelab.render`). The
+close price over a background coloured by the position (:mod:`tradelab.envs.render`). The
 vector env does not render (``metadata["render_modes"] == []``).
 """
 
@@ -453,7 +453,7 @@ class TradingEnv(gymnasium.Env):
     random windows of ``episode_length`` bars. After ``truncated`` call ``reset()``.
     ``synthetic=True`` (or a preset name) with no panel: the SYNTHETIC market (see the
     module docstring). ``render_mode="rgb_array"``: ``render()`` returns an (H, W, 3) uint8
-    picture of the episode so far (price over the positions, :mod:`tradelab.render`).
+    picture of the episode so far (price over the positions, :mod:`tradelab.envs.render`).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
@@ -522,7 +522,7 @@ class TradingEnv(gymnasium.Env):
         long, red short, white flat); None without a render mode."""
         if self.render_mode is None:
             return None
-        from tradelab.render import draw_episode
+        from tradelab.envs.render import draw_episode
 
         first, pair, held = self._history
         m = self._vec.market
@@ -566,8 +566,8 @@ def rollout_positions(env: TradingVectorEnv,
 
 def _register() -> None:
     if "tradelab/Trading-v0" not in gymnasium.registry:
-        gymnasium.register(id="tradelab/Trading-v0", entry_point="tradelab.env:TradingEnv",
-                           vector_entry_point="tradelab.env:TradingVectorEnv")
+        gymnasium.register(id="tradelab/Trading-v0", entry_point="tradelab.envs.trading:TradingEnv",
+                           vector_entry_point="tradelab.envs.trading:TradingVectorEnv")
 
 
 _register()

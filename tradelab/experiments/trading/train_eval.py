@@ -40,7 +40,7 @@ def evaluate_train_run(run_dir: str | Path, features: str | Path | None = None) 
     from strategies.checkpoint import load_checkpoint, resolve_checkpoint
     from tradelab.config import env_cost_model
     from tradelab.errors import ConfigError
-    from tradelab.experiments.references import write_references
+    from tradelab.experiments.trading.references import write_references
     from tradelab.policies import agent_positions, payload_env_config
 
     run_dir = Path(run_dir)

@@ -1,10 +1,11 @@
 """The paper's CartPole sanity check (section III-B, Table II): one training run and its
 evaluations. The grid of runs is ``tradelab cartpole`` (:mod:`tradelab.commands.cartpole`
-on :func:`tradelab.runner.run_grid`); the table across seeds is :mod:`backtests.table_two`;
-the sb3-contrib reference runs are :mod:`tradelab.experiments.cartpole_sb3`.
+on :func:`tradelab.runner.run_grid`); the table across seeds is
+:mod:`tradelab.experiments.cartpole.table_two`;
+the sb3-contrib reference runs are :mod:`tradelab.experiments.cartpole.sb3_reference`.
 
 One run (:func:`run_cartpole`) trains the recurrent PPO of :mod:`strategies.ppo` with a
-protocol (:mod:`tradelab.experiments.cartpole_protocol`: ``paper``, the paper's III-B-2
+protocol (:mod:`tradelab.experiments.cartpole.protocol`: ``paper``, the paper's III-B-2
 settings read literally, or ``zoo``, RL Baselines3 Zoo's ``ppo_lstm`` CartPoleNoVel-v1
 entry) and evaluates the deterministic policy every ``run.eval_every`` env steps on
 ``run.eval_episodes`` episodes played side by side as one batch.
@@ -26,13 +27,14 @@ The paper protocol (III-B-2 unless stated):
   the first rollout boundary at or past ``total_timesteps``, so the same count).
 
 The zoo protocol differs in three ways: the learning rate and the clip range decay
-linearly to 0 (sb3's progress remaining, once per rollout), and the training env is
-wrapped in :class:`tradelab.vec_normalize.VecNormalize` (running mean/variance of the
-observations; rewards scaled by the running std of the discounted return), whose
-statistics are frozen for every evaluation and saved with the run.
+linearly to 0 (sb3's progress remaining, once per rollout), and the training env
+is wrapped in :class:`tradelab.experiments.cartpole.vec_normalize.VecNormalize` (running
+mean/variance of the observations; rewards scaled by the running std of the discounted
+return), whose statistics are frozen for every evaluation and saved with the run.
 
-Evaluation: ``eval_episodes`` CartPoles in one :class:`~tradelab.cartpole.BatchedCartPole`,
-the argmax action of the actor, each env's FIRST episode counted (reward 1 per step, at
+Evaluation: ``eval_episodes`` CartPoles in one
+:class:`~tradelab.experiments.cartpole.env.BatchedCartPole`, the argmax action of the
+actor, each env's FIRST episode counted (reward 1 per step, at
 most 500). A run trained on noisy observations is evaluated twice at every evaluation, on
 the noisy env (``eval_env = "noisy"``) and on the clean one (``"clean"``): the paper does
 not say which it reported. The start states come from a seed fixed per run
@@ -53,12 +55,12 @@ from pathlib import Path
 
 import numpy as np
 
-from backtests.table_two import TARGET, csv_text, method_name
 from data_pipeline.atomic import write_text_atomic
+from tradelab.experiments.cartpole.table_two import TARGET, csv_text, method_name
 
 log = logging.getLogger(__name__)
 
-JOB_TARGET = "tradelab.experiments.cartpole_grid:run_cartpole"
+JOB_TARGET = "tradelab.experiments.cartpole.grid:run_cartpole"
 EVAL_SEED = 10_000  # evaluation env seed = EVAL_SEED + run seed (disjoint from training)
 FINAL_CHECKPOINT = "final.pt"
 NORMALIZER_JSON = "normalizer.json"
@@ -67,7 +69,7 @@ NORMALIZER_JSON = "normalizer.json"
 def paper_ppo_config(lam: float, seed: int, timesteps: int = 100_000,
                      ppo_passes: int = 20):
     """The PPO settings of the paper's CartPole run (the ``paper`` protocol)."""
-    from tradelab.experiments.cartpole_protocol import load_protocol
+    from tradelab.experiments.cartpole.protocol import load_protocol
 
     proto = load_protocol("paper")
     cfg = proto.ppo_config(lam, seed, timesteps)
@@ -77,7 +79,7 @@ def paper_ppo_config(lam: float, seed: int, timesteps: int = 100_000,
 def as_protocol(protocol):
     """A :class:`CartPoleProtocol` from itself, its ``to_dict()`` form, a shipped name or a
     TOML path; None is the paper protocol."""
-    from tradelab.experiments.cartpole_protocol import CartPoleProtocol, load_protocol
+    from tradelab.experiments.cartpole.protocol import CartPoleProtocol, load_protocol
 
     if protocol is None:
         return load_protocol("paper")
@@ -113,7 +115,7 @@ def evaluate_policy(policy: Policy, env_config, episodes: int, seed: int) -> np.
     step for the whole batch; ``start`` marks each env's first observation. Envs whose
     episode ended keep being stepped (auto-reset) but their rewards no longer count.
     """
-    from tradelab.cartpole import BatchedCartPole
+    from tradelab.experiments.cartpole.env import BatchedCartPole
 
     env = BatchedCartPole(episodes, env_config, seed=seed)
     obs, _ = env.reset(seed=seed)
@@ -215,8 +217,8 @@ def run_cartpole(out_dir: str | Path | None, lam: float, seed: int, noise: bool 
     import torch
 
     from strategies.ppo import RecurrentPPO
-    from tradelab.cartpole import BatchedCartPole, CartPoleConfig
-    from tradelab.vec_normalize import VecNormalize, frozen_obs_transform
+    from tradelab.experiments.cartpole.env import BatchedCartPole, CartPoleConfig
+    from tradelab.experiments.cartpole.vec_normalize import VecNormalize, frozen_obs_transform
 
     proto = as_protocol(protocol).with_overrides(timesteps=timesteps, eval_every=eval_every,
                                                  eval_episodes=eval_episodes)
@@ -288,8 +290,8 @@ def evaluate_saved(run_dir: str | Path, noise: bool, no_velocity: bool = False,
     """Deterministic evaluation of a finished run's ``final.pt`` with the normalisation
     statistics saved next to it (``normalizer.json``, frozen); (episodes,) rewards."""
     from strategies.ppo import RecurrentPPO
-    from tradelab.cartpole import CartPoleConfig
-    from tradelab.vec_normalize import frozen_obs_transform
+    from tradelab.experiments.cartpole.env import CartPoleConfig
+    from tradelab.experiments.cartpole.vec_normalize import frozen_obs_transform
 
     run_dir = Path(run_dir)
     model = RecurrentPPO.load(run_dir / FINAL_CHECKPOINT)

@@ -10,12 +10,13 @@ entry, ``VecNormalize`` included) and evaluated exactly like our runs.
 ``MlpLstmPolicy`` with ``lstm_hidden_size``, ``enable_critic_lstm=True`` (a separate critic
 LSTM), ``net_arch=dict(pi=[mlp_hidden], vf=[mlp_hidden])``, the activation,
 ``ortho_init=False`` and Adam's ``eps``; the training env is a ``DummyVecEnv`` of
-gymnasium CartPole-v1 with our observation wrapper (:func:`tradelab.cartpole.make_cartpole`),
+gymnasium CartPole-v1 with our observation wrapper
+(:func:`tradelab.experiments.cartpole.env.make_cartpole`),
 seeded like the zoo's ``make_vec_env`` (env i gets seed + i), wrapped in sb3's own
 ``VecNormalize`` when the protocol normalises. What does not map (a contractive weight,
 RAdam, resets per rollout, reward scaling, dropout) is refused.
 
-Evaluation: the same :func:`tradelab.experiments.cartpole_grid.evaluate_policy` batches,
+Evaluation: the same :func:`tradelab.experiments.cartpole.grid.evaluate_policy` batches,
 seeds and schedule as our runs (after the update of the rollout that crossed each
 ``eval_every`` multiple, and at the end), the deterministic ``model.predict`` on
 observations normalised by the training ``VecNormalize``'s current statistics
@@ -33,13 +34,13 @@ from pathlib import Path
 
 import numpy as np
 
-from backtests.table_two import csv_text
 from data_pipeline.atomic import write_text_atomic
 from data_pipeline.errors import ConfigError
+from tradelab.experiments.cartpole.table_two import csv_text
 
 log = logging.getLogger(__name__)
 
-JOB_TARGET = "tradelab.experiments.cartpole_sb3:run_sb3_cartpole"
+JOB_TARGET = "tradelab.experiments.cartpole.sb3_reference:run_sb3_cartpole"
 METHOD = "sb3-contrib"
 
 
@@ -110,7 +111,7 @@ def run_sb3_cartpole(out_dir: str | Path | None, seed: int, noise: bool = False,
                      eval_every: int | None = None, eval_episodes: int | None = None,
                      protocol="zoo") -> dict:
     """Train sb3-contrib's ``RecurrentPPO`` with ``protocol``'s settings and evaluate it like
-    :func:`tradelab.experiments.cartpole_grid.run_cartpole`; the same result keys (method
+    :func:`tradelab.experiments.cartpole.grid.run_cartpole`; the same result keys (method
     ``"sb3-contrib"``, lam 0). Writes ``evals.csv``, ``sb3_model.zip`` and, when
     normalising, ``vecnormalize.pkl`` (sb3's own files) into ``out_dir`` (None: nothing)."""
     require_sb3()
@@ -122,8 +123,8 @@ def run_sb3_cartpole(out_dir: str | Path | None, seed: int, noise: bool = False,
     from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-    from tradelab.cartpole import CartPoleConfig, make_cartpole
-    from tradelab.experiments.cartpole_grid import (
+    from tradelab.experiments.cartpole.env import CartPoleConfig, make_cartpole
+    from tradelab.experiments.cartpole.grid import (
         EVAL_SEED,
         EvalRow,
         as_protocol,

@@ -4,7 +4,7 @@ step all N envs as one numpy operation instead of N Python envs.
 
     from sb3_contrib import RecurrentPPO
     from stable_baselines3.common.vec_env import VecMonitor
-    from tradelab.sb3 import SB3VecEnv
+    from tradelab.envs.sb3 import SB3VecEnv
 
     venv = VecMonitor(SB3VecEnv.from_panel(panel, num_envs=64, seed=0))
     model = RecurrentPPO("MultiInputLstmPolicy", venv).learn(50_000)
@@ -14,7 +14,8 @@ infos)``; where ``dones[i]`` the env has already restarted, ``obs`` row i is the
 episode's first observation and ``infos[i]["terminal_observation"]`` the finished one's
 last (a dict of (F,) and (3,) arrays), with ``infos[i]["TimeLimit.truncated"]`` True
 (episodes end by time limit only, so sb3 bootstraps the value there). This is gymnasium's
-SAME_STEP auto-reset, so the adapter wraps a SAME_STEP :class:`~tradelab.env.TradingVectorEnv`.
+SAME_STEP auto-reset, so the adapter wraps a SAME_STEP
+:class:`~tradelab.envs.trading.TradingVectorEnv`.
 
 ``episode_start``: sb3 resets recurrent states where the previous step's ``dones`` is True
 (RecurrentPPO's ``episode_starts``). The trading env also starts a fresh stretch mid-episode
@@ -42,12 +43,12 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
-from tradelab.env import TradingVectorEnv
+from tradelab.envs.trading import TradingVectorEnv
 from tradelab.sizes import check_env
 
 
 class SB3VecEnv(VecEnv):
-    """A :class:`~tradelab.env.TradingVectorEnv` (SAME_STEP auto-reset) behind sb3's
+    """A :class:`~tradelab.envs.trading.TradingVectorEnv` (SAME_STEP auto-reset) behind sb3's
     ``VecEnv`` API; see the module docstring.
 
     Args:
@@ -58,7 +59,7 @@ class SB3VecEnv(VecEnv):
 
     def __init__(self, env: TradingVectorEnv, per_env_info: bool = False) -> None:
         if not isinstance(env, TradingVectorEnv):
-            raise TypeError(f"SB3VecEnv wraps a tradelab.env.TradingVectorEnv, got "
+            raise TypeError(f"SB3VecEnv wraps a tradelab.envs.trading.TradingVectorEnv, got "
                             f"{type(env).__name__}")
         if env.autoreset_mode != AutoresetMode.SAME_STEP:
             raise ValueError("SB3VecEnv needs a TradingVectorEnv with autoreset_mode SAME_STEP "

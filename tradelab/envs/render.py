@@ -2,7 +2,7 @@
 background coloured by the position held (green long, red short, white flat), drawn with
 numpy only (no plotting library), so ``render()`` is cheap and works headless.
 
-Used by :meth:`tradelab.env.TradingEnv.render` (``render_mode="rgb_array"``, what sb3's
+Used by :meth:`tradelab.envs.trading.TradingEnv.render` (``render_mode="rgb_array"``, what sb3's
 ``make_vec_env`` and gymnasium's video recorder ask for).
 """
 

@@ -5,7 +5,7 @@ Baselines3 Zoo's ``ppo_lstm`` CartPoleNoVel-v1 entry, as TOML files next to each
 A protocol file has the tables ``[protocol]`` (``name``, ``description``), ``[ppo]``
 (:class:`strategies.config.PPOConfig` keys), ``[optimizer]`` (``adam_eps``), ``[network]``
 (:class:`strategies.networks.NetConfig` keys), ``[normalize]``
-(:class:`tradelab.vec_normalize.NormalizeConfig` keys) and ``[run]``
+(:class:`tradelab.experiments.cartpole.vec_normalize.NormalizeConfig` keys) and ``[run]``
 (:class:`CartPoleRunSettings` keys). Every table and key is optional: what a file leaves
 out is the paper's CartPole configuration (:data:`PAPER_PPO`, Adam eps 1e-5,
 ``NetConfig.cartpole()``, no normalisation, 100,000 steps evaluated every 10,000 on 10
@@ -29,13 +29,13 @@ from pathlib import Path
 from data_pipeline.errors import ConfigError, check_field_types, reject_unknown_keys
 from strategies.config import PPOConfig
 from strategies.networks import NetConfig
-from tradelab.vec_normalize import NormalizeConfig
+from tradelab.experiments.cartpole.vec_normalize import NormalizeConfig
 
 SHIPPED = ("paper", "zoo")  # tradelab/configs/cartpole_<name>.toml
 
 # The paper's CartPole PPO settings (III-B-2) plus, for what it leaves open, RL Baselines3
 # Zoo's tuned CartPole values (gamma, GAE lambda) and sb3's defaults (module docs of
-# tradelab.experiments.cartpole_grid). lam, seed and epochs are placeholders set per run.
+# tradelab.experiments.cartpole.grid). lam, seed and epochs are placeholders set per run.
 PAPER_PPO = PPOConfig(n_envs=8, rollout_len=32, epochs=1, ppo_passes=20, minibatch_envs=8,
                       lr=1e-3, optimizer="adam", gamma=0.98, gae_lambda=0.8, clip_eps=0.2,
                       c1=0.5, c2=0.0, lam=0.0, max_grad_norm=0.5, normalize_advantages=True,

@@ -6,7 +6,7 @@ batches with the parallel update of Chan et al., starting from mean 0, variance 
 count of 1e-4, exactly as ``stable_baselines3.common.running_mean_std.RunningMeanStd``.
 
 :class:`VecNormalize` wraps a gymnasium SAME_STEP vector env (e.g.
-:class:`tradelab.cartpole.BatchedCartPole`), with sb3's semantics step by step:
+:class:`tradelab.experiments.cartpole.env.BatchedCartPole`), with sb3's semantics step by step:
 
 * observations: while ``training``, the statistics are first updated with the batch of
   raw observations that ``reset()`` / ``step()`` returned (N, F); then every observation
