@@ -31,7 +31,6 @@ from __future__ import annotations
 import numpy as np
 
 from backtests.costs import CostModel
-from backtests.scan import cumsum_pm
 
 
 class _Runs:
@@ -139,15 +138,3 @@ def equity_pm(pos_pm: np.ndarray, prices: np.ndarray, cost_model: CostModel,
         eq[np.logical_or.accumulate(bust, axis=1)] = 0.0
     return eq
 
-
-def backtest_pm(pos_pm: np.ndarray, ret_pm: np.ndarray, cost_model: CostModel,
-                rates_pm: np.ndarray | float, close_pm: np.ndarray | None = None
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(pnl, cum_pnl, equity), each (P, T) float64, of validated, masked pair-major int8
-    positions (P, T) and finite simple returns (P, T); ``close_pm`` (P, T + 1) the prices
-    (valid wherever a position is held or traded) or None (a price index from the
-    returns); ``rates_pm`` the per-unit trading costs (P, T) or one float."""
-    pnl = eq6_pnl(pos_pm, ret_pm, cost_model, rates_pm)
-    cum = cumsum_pm(pnl, np.empty_like(pnl))
-    eq = equity_pm(pos_pm, price_path(ret_pm, close_pm), cost_model, rates_pm)
-    return pnl, cum, eq

@@ -670,35 +670,6 @@ def _entry_tables(f: float) -> tuple[np.ndarray, np.ndarray]:
     return y, w
 
 
-def compounded_equity(positions: np.ndarray, returns: np.ndarray,
-                      cost_model: CostModel = CostModel(), bar_range=None) -> np.ndarray:
-    """(T, P) compounded account value (start 1) at the close of bar t+1, before trading
-    there; positions int (T, P) in {-1, 0, 1}, already masked. See the module docstring.
-
-    Between trades an account holds fixed cash a and fixed units b of the asset, so its
-    value is a + b * price: piecewise linear in the price index P_t = prod_{u<t}(1 + r_u).
-    Per segment (a run of one position) only the entry matters: the asset's share of the
-    value x before the trade (0 after flat, 1 after long, a drifted share after short), the
-    fee phi (as a share of the value) and the share y after the trade:
-        long:  y = 1, phi = (1 - x) c / (1 + c)   (all cash goes on notional + fee)
-        flat:  y = 0, phi = c |x|
-        short: y = -1 / (1 - phi), phi = c (1 + x)  (x is 0 or 1: a short follows flat/long)
-    Segment values compound with one cumprod over segments, and each bar is a + b P_{t+1}:
-    one scan over bars (the price index) and a repeat of the per-segment a and b.
-    """
-    pos = np.asarray(positions, np.int8)
-    if pos.shape[0] == 0:
-        return np.ones(pos.shape)
-    ret_pm = np.array(np.asarray(returns, np.float64).T, order="C", copy=True)
-    if not cost_model.is_flat:  # per-bar and holding costs: backtests.costed
-        rates = cost_model.trade_rates(bar_range)
-        pos_pm = np.ascontiguousarray(pos.T)
-        return costed.equity_pm(pos_pm, costed.price_path(ret_pm, None), cost_model,
-                                rates.T if np.ndim(rates) else rates).T
-    return _equity_from_returns(ret_pm, cost_model.unit_cost,
-                                _Segments(np.ascontiguousarray(pos.T))).T
-
-
 def _equity_from_returns(ret_pm: np.ndarray, f: float, sg: _Segments) -> np.ndarray:
     """Pair-major (P, T) equity from pair-major returns (overwritten: it becomes the price
     index P_{t+1} = prod_{u<=t}(1 + r_u) and then the equity)."""
@@ -772,10 +743,17 @@ def _bust(equity: np.ndarray) -> None:
 def _run_coefficients(p_entry: np.ndarray, p_end: np.ndarray, f: float,
                       sg: _Segments) -> np.ndarray:
     """(runs, 2) units of the asset (per unit of price) and cash held during each run,
-    from the price at its entry bar and after its last bar (any per-pair scale). Per run
-    (see :func:`compounded_equity`): the asset's share y of the value after the entry
-    trade, the share x before it, the fee as a share of the value f |d - x| (a long entry,
-    cash-limited: f / (1 + f) |1 - x|); values compound over the runs of a pair."""
+    from the price at its entry bar and after its last bar (any per-pair scale).
+
+    Between trades an account holds fixed cash a and fixed units b of the asset, so its
+    value is a + b * price: piecewise linear in the price index P_t = prod_{u<t}(1 + r_u).
+    Per run (a stretch of one position) only the entry matters: the asset's share of the
+    value x before the trade (0 after flat, 1 after long, a drifted share after short), the
+    fee phi (as a share of the value) and the share y after the trade:
+        long:  y = 1, phi = (1 - x) f / (1 + f)   (all cash goes on notional + fee)
+        flat:  y = 0, phi = f |x|
+        short: y = -1 / (1 - phi), phi = f (1 + x)  (x is 0 or 1: a short follows flat/long)
+    Values compound over the runs of a pair."""
     y_of, w_of = _entry_tables(f)
     y = y_of.take(sg.code)
     held = np.divide(p_end, p_entry)

@@ -40,7 +40,7 @@ available in both, pairs pooled) and the flip rate (position changes per availab
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -361,10 +361,3 @@ def suite_metrics(batch: VariantBatch, positions: np.ndarray, spec: SuiteSpec,
             })
     return out
 
-
-def evaluate_suite(batch: VariantBatch, positions_fn: Callable, spec: SuiteSpec,
-                   cost_model: CostModel, periods_per_year: float) -> list[dict]:
-    """:func:`suite_metrics` of ``positions_fn(stacked_panel) -> (T, C)``: one evaluation
-    pass of a strategy over every observation variant, split and pair."""
-    return suite_metrics(batch, positions_fn(batch.panel), spec, cost_model,
-                         periods_per_year)

@@ -123,11 +123,6 @@ def contractive_norms(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor, state: LS
 
 
 def contractive_loss(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor, state: LSTMState,
-                     starts: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-    """Eq. 4 averaged over batch and time (over the True entries of ``mask`` (T, B) when
-    given)."""
-    norms = contractive_norms(lstm, x, z, state, starts)
-    if mask is None:
-        return norms.mean()
-    m = mask.to(norms.dtype)
-    return (norms * m).sum() / m.sum().clamp_min(1.0)
+                     starts: torch.Tensor) -> torch.Tensor:
+    """Eq. 4 averaged over batch and time."""
+    return contractive_norms(lstm, x, z, state, starts).mean()

@@ -41,11 +41,6 @@ def as_vector_env(env, n_envs: int) -> VectorEnv:
                               vector_kwargs=kwargs)
 
 
-def single_spaces(env: VectorEnv) -> tuple[spaces.Space, spaces.Space]:
-    """One env's observation and action spaces of a vector env."""
-    return env.single_observation_space, env.single_action_space
-
-
 def n_actions(action_space: spaces.Space) -> int:
     """The number of actions of a single env's ``Discrete`` action space."""
     if isinstance(action_space, spaces.Discrete) and int(action_space.start) == 0:

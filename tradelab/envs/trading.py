@@ -410,9 +410,6 @@ class TradingVectorEnv(VectorEnv):
                                 "episode_start": start, "autoreset": pending}
         return self._obs(), reward, np.zeros(self.num_envs, bool), done, info
 
-    def close_extras(self, **kwargs: Any) -> None:
-        pass
-
     def _reward(self, target: np.ndarray, flat: np.ndarray) -> np.ndarray:
         """Eq. 6 of the step: gross, minus the trade cost, minus any holding cost (the
         backtester's order of operations, so rewards and PnL agree bit for bit)."""

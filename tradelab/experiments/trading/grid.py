@@ -309,12 +309,3 @@ def _references_written(root: Path) -> bool:
 
     return all((reference_dir(root, name, "train") / METRICS_FILE).exists()
                for name in REFERENCES)
-
-
-def run_summaries(root: str | Path) -> list[dict]:
-    """Summaries of the finished runs of an experiment folder."""
-    from tradelab.runner import is_done, read_result
-
-    spec = read_spec(root)
-    runs = Path(root) / RUNS_DIR
-    return [read_result(runs, j)["result"] for j in spec.jobs() if is_done(runs, j)]
