@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import zipfile
 import zlib
 from dataclasses import dataclass, field, replace
@@ -23,6 +24,8 @@ import numpy as np
 
 from data_pipeline.atomic import atomic_path
 from data_pipeline.errors import DataError
+
+log = logging.getLogger(__name__)
 
 FEATURE_NAMES: tuple[str, ...] = ("high_pct", "low_pct", "close_pct")
 
@@ -262,17 +265,30 @@ def panel_path(features_dir: str | Path, timeframe: str = "1h", shift_minutes: i
     return Path(features_dir) / f"{timeframe}_shift{shift_minutes:+d}.npz"
 
 
-def load_built_panel(features_dir: str | Path, timeframe: str = "1h",
-                     shift_minutes: int = 0) -> MarketPanel:
-    """The panel `tradelab data build` wrote for ``timeframe`` and ``shift_minutes``, with an
-    error that says how to make it when it is missing."""
-    path = panel_path(features_dir, timeframe, shift_minutes)
-    if not path.exists():
+def load_panel(path: str | Path, timeframe: str = "1h", shift_minutes: int = 0) -> MarketPanel:
+    """A :class:`MarketPanel` from a panel file (``.npz``) or from the features folder
+    `tradelab data build` wrote (its panel of ``timeframe`` and ``shift_minutes``,
+    :func:`panel_path`). The one panel loader: the library, the experiments and every
+    command read panels through it.
+
+    A missing file raises ``FileNotFoundError`` saying how to make it; a folder's panel that
+    holds another timeframe or shift than its file name says is loaded with a warning."""
+    path = Path(path)
+    if path.is_file() or path.suffix == ".npz":
+        if not path.exists():
+            raise FileNotFoundError(f"no market panel at {path}: give a panel file or the "
+                                    "features folder of `tradelab data build`")
+        return MarketPanel.load(path)
+    file = panel_path(path, timeframe, shift_minutes)
+    if not file.exists():
         shifts = " --all-shifts" if shift_minutes else ""
         raise FileNotFoundError(
-            f"no {timeframe} market panel with shift {shift_minutes:+d} at {path}: run "
+            f"no {timeframe} market panel with shift {shift_minutes:+d} at {file}: run "
             f"`tradelab data synth` (or download/import real candles) and then "
-            f"`tradelab data build --out {features_dir}{shifts}`, or point --features at the "
+            f"`tradelab data build --out {path}{shifts}`, or point --features at the "
             "folder that holds it")
-    return MarketPanel.load(path)
-
+    panel = MarketPanel.load(file)
+    if panel.shift_minutes != shift_minutes or panel.timeframe != timeframe:
+        log.warning("the panel for %s shift %+d (%s) holds %s bars with shift %+d",
+                    timeframe, shift_minutes, file, panel.timeframe, panel.shift_minutes)
+    return panel

@@ -68,11 +68,11 @@ def test_done_json_and_metrics_csv_state_the_reading(tmp_path, returns):
 
 def test_resuming_a_run_of_an_older_metrics_file_adds_the_reading_to_its_rows(tmp_path):
     from tradelab.config import TrainConfig
-    from tradelab.experiments.trading.data import load_panel
+    from tradelab.experiments.trading.data import experiment_panel
     from tradelab.training import TrainingRun
 
     cfg = TrainConfig.from_dict(tiny_config("log"))
-    panel = load_panel(DATA)
+    panel = experiment_panel(DATA)
     out = tmp_path / "run"
     TrainingRun(out, cfg, panel).run(1, hparams=False)
     # the file as an older version wrote it: no reading columns

@@ -14,7 +14,7 @@ import pytest
 from backtests.costs import CostModel
 from backtests.shift import stack_shifts, sweep
 from strategies.baselines import buy_and_hold, flat
-from tradelab.experiments.trading.data import DataSpec, load_panel, shifted_panels
+from tradelab.experiments.trading.data import DataSpec, experiment_panel, shifted_panels
 from tradelab.experiments.trading.grid import ExperimentSpec, run_experiment
 from tradelab.experiments.trading.shift_sweep import parse_period, parse_range, run_shift_sweep
 
@@ -81,7 +81,7 @@ def test_parse_range_and_period():
 def test_shifted_panels_use_unshifted_statistics(panels):
     from data_pipeline.synthetic import synthetic_panel
 
-    assert panels[0].fingerprint() == load_panel(TINY).fingerprint()
+    assert panels[0].fingerprint() == experiment_panel(TINY).fingerprint()
     assert panels[-7].fingerprint() == synthetic_panel("tiny", shift_minutes=-7).fingerprint()
     ts = pd.Timestamp(panels[-7].timestamps[0])
     assert ts.minute == 53  # bars open at HH:00 - 7 min

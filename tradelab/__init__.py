@@ -19,7 +19,6 @@ panels), ``strategies`` (networks, recurrent PPO, the contractive loss, baseline
 from __future__ import annotations
 
 import importlib
-from pathlib import Path
 
 # The version, in one place: pyproject.toml reads it (dynamic version), `tradelab --version`
 # prints it, and the installed metadata (importlib.metadata.version) is built from it.
@@ -28,6 +27,7 @@ __version__ = "0.2.0"
 # name -> module that defines it
 _EXPORTS = {
     "MarketPanel": "data_pipeline.panel",
+    "load_panel": "data_pipeline.panel",
     "synthetic_panel": "data_pipeline.synthetic",
     "RecurrentPPO": "strategies.ppo",
     "PPOConfig": "strategies.config",
@@ -42,22 +42,7 @@ _EXPORTS = {
     "TrainConfig": "tradelab.config",
 }
 
-__all__ = ["__version__", "load_panel", *_EXPORTS]
-
-
-def load_panel(path: str | Path, timeframe: str = "1h", shift_minutes: int = 0):
-    """A :class:`~data_pipeline.panel.MarketPanel` from a panel file (``.npz``) or from the
-    features folder ``tradelab data build`` wrote (its ``timeframe`` panel with
-    ``shift_minutes``)."""
-    from data_pipeline.panel import MarketPanel, load_built_panel
-
-    path = Path(path)
-    if path.is_dir():
-        return load_built_panel(path, timeframe, shift_minutes)
-    if not path.exists():
-        raise FileNotFoundError(f"no market panel at {path}: give a panel file or the "
-                                "features folder of `tradelab data build`")
-    return MarketPanel.load(path)
+__all__ = ["__version__", *_EXPORTS]
 
 
 def __getattr__(name: str):

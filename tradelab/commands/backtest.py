@@ -39,20 +39,6 @@ def _fmt(value, spec: str) -> str:
     return "-" if value is None else spec.format(value)
 
 
-def load_panel(features: Path, shift: int, timeframe: str = "1h"):
-    """The MarketPanel `tradelab data build` wrote for ``shift`` (clear error if missing)."""
-    from data_pipeline.panel import load_built_panel
-
-    panel = load_built_panel(features, timeframe, shift)
-    if panel.shift_minutes != shift or panel.timeframe != timeframe:
-        import logging
-
-        logging.getLogger(__name__).warning(
-            "the panel for %s shift %+d holds %s bars with shift %+d", timeframe, shift,
-            panel.timeframe, panel.shift_minutes)
-    return panel
-
-
 def strategy_positions(strategy: str, panel, seed: int, *, allow_other_panel: bool = False,
                        panel_stats: dict | None = None):
     """Positions (T, P) of a baseline name or a checkpoint path on ``panel`` (a checkpoint
@@ -126,7 +112,9 @@ def backtest_command(
     from data_pipeline.panel import panel_path
 
     feat_dir = features if features is not None else default_features()
-    panel = load_panel(feat_dir, shift)
+    from data_pipeline.panel import load_panel
+
+    panel = load_panel(feat_dir, "1h", shift)
     from tradelab.experiments.trading.data import require_available
 
     require_available(panel, split, panel_path(feat_dir, "1h", shift))

@@ -51,7 +51,7 @@ def train_command(
 
     import torch
 
-    from data_pipeline.panel import load_built_panel, panel_path
+    from data_pipeline.panel import load_panel, panel_path
     from tradelab.config import TrainConfig, load_train_config, with_legacy_returns
     from tradelab.errors import ConfigError
     from tradelab.paths import default_features, default_runs
@@ -102,7 +102,7 @@ def train_command(
 
     feat_dir = features if features is not None else default_features()
     ppath = panel_path(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
-    panel = load_built_panel(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
+    panel = load_panel(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
     from tradelab.experiments.trading.data import check_episode_fits, require_available
     from tradelab.sizes import check_train_memory
 

@@ -87,9 +87,11 @@ def _spec(data: DataSpec | dict) -> DataSpec:
     return data if isinstance(data, DataSpec) else DataSpec.from_dict(data)
 
 
-def load_panel(data: DataSpec | dict, shift_minutes: int = 0) -> MarketPanel:
-    """The experiment's :class:`~data_pipeline.panel.MarketPanel` (unshifted by default)."""
-    from data_pipeline.panel import load_built_panel
+def experiment_panel(data: DataSpec | dict, shift_minutes: int = 0) -> MarketPanel:
+    """The experiment's :class:`~data_pipeline.panel.MarketPanel` (unshifted by default):
+    the synthetic market it names, or its features folder's panel
+    (:func:`data_pipeline.panel.load_panel`)."""
+    from data_pipeline.panel import load_panel
 
     spec = _spec(data)
     if spec.kind == "synthetic":
@@ -97,7 +99,7 @@ def load_panel(data: DataSpec | dict, shift_minutes: int = 0) -> MarketPanel:
 
         return synthetic_panel(spec.preset, spec.seed, spec.signal, timeframe=spec.timeframe,
                                shift_minutes=shift_minutes)
-    return load_built_panel(spec.features, spec.timeframe, shift_minutes)
+    return load_panel(spec.features, spec.timeframe, shift_minutes)
 
 
 def shifted_panels(data: DataSpec | dict, shifts: Iterable[int]) -> dict[int, MarketPanel]:
@@ -115,7 +117,7 @@ def shifted_panels(data: DataSpec | dict, shifts: Iterable[int]) -> dict[int, Ma
         raise ValueError(f"shifts {bad} out of range: a shift is a minute offset within the "
                          "hour, e.g. -15..15")
     if spec.kind == "features":
-        panels = {k: load_panel(spec, k) for k in shifts}
+        panels = {k: experiment_panel(spec, k) for k in shifts}
         for k, p in panels.items():
             if int(p.meta.get("stats_shift_minutes", 0)) != 0:
                 raise ValueError(f"the shift {k:+d} panel in {spec.features} was normalised "

@@ -42,7 +42,7 @@ from data_pipeline.atomic import atomic_path
 from tradelab.experiments.trading.data import (
     DataSpec,
     check_episode_fits,
-    load_panel,
+    experiment_panel,
     require_available,
 )
 
@@ -92,7 +92,7 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
         lam=float(lam), seed=int(seed))
     if epochs is not None:
         cfg = cfg.replace(epochs=int(epochs))
-    panel = load_panel(data)
+    panel = experiment_panel(data)
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / "provenance.json", {**provenance(panel), "data_spec": data})
     resume = (out_dir / LAST).exists()
@@ -227,7 +227,7 @@ def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local"
                              f"{diff}); resume it with the same options or use another --out")
     panel = None
     if not spec_path.exists():
-        panel = load_panel(spec.data)  # a bad panel fails before the folder is made
+        panel = experiment_panel(spec.data)  # a bad panel fails before the folder is made
         data = DataSpec.from_dict(spec.data)
         source = (data.describe() if data.kind == "synthetic" else
                   Path(data.features) / "1h_shift+0.npz")
@@ -242,7 +242,7 @@ def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local"
         from tradelab.config import env_cost_model
         from tradelab.experiments.trading.references import write_references
 
-        write_references(panel if panel is not None else load_panel(spec.data), root,
+        write_references(panel if panel is not None else experiment_panel(spec.data), root,
                          cost_model=env_cost_model(spec.config["env"]))
     results = run_grid(spec.jobs(), root / RUNS_DIR, engine=engine, workers=workers,
                        address=address, on_done=on_done)
@@ -250,7 +250,7 @@ def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local"
     from tradelab.config import env_cost_model
 
     costs = env_cost_model(spec.config["env"])
-    refs = reference_metrics(panel if panel is not None else load_panel(spec.data), costs)
+    refs = reference_metrics(panel if panel is not None else experiment_panel(spec.data), costs)
     table = table_one(summaries, refs, costs.returns)
     write_table(table, root, is_synthetic(root))
     return table
@@ -277,7 +277,7 @@ def retabulate(root: str | Path, returns: str) -> dict:
 
     root = Path(root)
     spec = read_spec(root)
-    panel = load_panel(spec.data)
+    panel = experiment_panel(spec.data)
     costs = dataclasses.replace(env_cost_model(spec.config["env"]), returns=returns)
     runs = root / RUNS_DIR
     summaries = []

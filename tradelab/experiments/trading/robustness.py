@@ -73,13 +73,13 @@ def suite_panel(root: Path, features: str | Path | None = None):
     """The experiment's unshifted panel, or the one in ``features`` (e.g. the same data
     rebuilt with bar ranges, which the binance-spot preset needs): that panel must be the
     one the runs trained on (the fingerprint recorded in experiment.json)."""
-    from data_pipeline.panel import load_built_panel
-    from tradelab.experiments.trading.data import load_panel
+    from data_pipeline.panel import load_panel
+    from tradelab.experiments.trading.data import experiment_panel
 
     spec = read_spec(root)
     if features is None:
-        return load_panel(spec.data)
-    panel = load_built_panel(features, spec.data.get("timeframe", "1h"), 0)
+        return experiment_panel(spec.data)
+    panel = load_panel(features, spec.data.get("timeframe", "1h"), 0)
     doc = json.loads((root / SPEC_FILE).read_text())
     want = doc.get("provenance", {}).get("data", {}).get("hash")
     if want and panel.fingerprint() != want:

@@ -35,7 +35,7 @@ def evaluate_train_run(run_dir: str | Path, features: str | Path | None = None) 
     ``run_dir``. Raises FileNotFoundError (no panel found) or ConfigError (another panel)."""
     from backtests.evaluation import evaluate_positions
     from backtests.results import METRICS_FILE
-    from data_pipeline.panel import MarketPanel, load_built_panel
+    from data_pipeline.panel import MarketPanel, load_panel
     from strategies.agent import RecurrentAgent
     from strategies.checkpoint import load_checkpoint, resolve_checkpoint
     from tradelab.config import env_cost_model
@@ -54,7 +54,7 @@ def evaluate_train_run(run_dir: str | Path, features: str | Path | None = None) 
     info = payload.get("panel", {})
     if features is not None:
         run = cfg.get("run", {})
-        panel = load_built_panel(features, run.get("timeframe", "1h"),
+        panel = load_panel(features, run.get("timeframe", "1h"),
                                  int(run.get("shift_minutes", 0)))
     elif info.get("path") and Path(info["path"]).exists():
         panel = MarketPanel.load(info["path"])

@@ -301,7 +301,7 @@ def tabulate(root: str | Path) -> dict:
     import pandas as pd
 
     from backtests.engine import backtest_panel
-    from data_pipeline.panel import load_built_panel
+    from data_pipeline.panel import load_panel
     from data_pipeline.timeframes import periods_per_year
     from strategies.baselines import baseline_positions
     from tradelab.config import env_cost_model
@@ -334,7 +334,7 @@ def tabulate(root: str | Path) -> dict:
     if not rows:
         raise FileNotFoundError(f"no finished run in {root / RUNS_DIR}")
     for fold in folds:
-        panel = load_built_panel(_fold_dir(root, fold), spec.data.get("timeframe", "1h"), 0)
+        panel = load_panel(_fold_dir(root, fold), spec.data.get("timeframe", "1h"), 0)
         part = panel.split("test")
         bh = backtest_panel(panel, baseline_positions("buy_and_hold", part), "test", costs)
         refs.append({"name": "buy-and-hold", "fold": fold.index, "test_pnl": bh.total})
