@@ -39,7 +39,8 @@ def main() -> None:
 
     from data_pipeline.synthetic import synthetic_panel
     from strategies.config import PPOConfig
-    from tradelab.config import EnvSettings, TrainConfig
+    from tradelab.config import TrainConfig
+    from tradelab.envs.trading import EnvConfig
     from tradelab.training import build_trading_ppo
 
     n, t_len, mb = args.envs, args.steps, min(32, args.envs)
@@ -53,7 +54,7 @@ def main() -> None:
         for lam in (0.0, 0.3):
             cfg = TrainConfig(ppo=PPOConfig(n_envs=n, rollout_len=t_len, minibatch_envs=mb,
                                             ppo_passes=4, lam=lam, seed=0),
-                              env=EnvSettings(episode_length=t_len))
+                              env=EnvConfig(episode_length=t_len))
             ppo = build_trading_ppo(panel, cfg)
             ppo.train_epoch()  # warm-up
             t0, c0 = time.perf_counter(), time.process_time()

@@ -29,12 +29,13 @@ import numpy as np  # noqa: E402
 def _agent(panel, out: Path):
     from strategies.agent import RecurrentAgent
     from strategies.config import PPOConfig
-    from tradelab.config import EnvSettings, RunSettings, TrainConfig
+    from tradelab.config import RunSettings, TrainConfig
+    from tradelab.envs.trading import EnvConfig
     from tradelab.training import TrainingRun
 
     cfg = TrainConfig(ppo=PPOConfig(n_envs=8, rollout_len=64, epochs=1, ppo_passes=1,
                                     minibatch_envs=8),
-                      env=EnvSettings(episode_length=64),
+                      env=EnvConfig(episode_length=64),
                       run=RunSettings(checkpoint_every=1, eval_every=0))
     TrainingRun(out, cfg, panel).run(1, hparams=False)
     return RecurrentAgent.load(out / "final.pt")

@@ -46,10 +46,21 @@ def check_field_types(obj: object, prefix: str) -> None:
     that a TOML value such as ``lam = "abc"`` gets a message naming the key instead of a
     comparison error.
     """
+    from dataclasses import fields
+
+    check_table_types(type(obj), {f.name: getattr(obj, f.name) for f in fields(obj)}, prefix)
+
+
+def check_table_types(cls: type, table: dict, prefix: str) -> None:
+    """:func:`check_field_types` of a table (a TOML table, a dict) against the fields of the
+    dataclass ``cls`` before it is built: each key of ``table`` that is a field of ``cls``
+    is checked against that field's annotation; other keys are left alone."""
     import math
     from dataclasses import fields
 
-    for f in fields(obj):
+    for f in fields(cls):
+        if f.name not in table:
+            continue
         ann = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "")
         options = [a.strip() for a in ann.split("|")]
         optional = "None" in options
@@ -57,7 +68,7 @@ def check_field_types(obj: object, prefix: str) -> None:
         if len(options) != 1 or options[0] not in _SCALARS:
             continue
         kind = options[0]
-        value = getattr(obj, f.name)
+        value = table[f.name]
         if value is None and optional:
             continue
         ok = isinstance(value, _SCALARS[kind]) and (kind == "bool" or not isinstance(value,

@@ -267,10 +267,10 @@ def test_gaps_option_in_the_run_config(tmp_path):
     from data_pipeline.errors import ConfigError
     from tradelab.config import TrainConfig, env_cost_model, load_train_config
 
-    assert load_train_config().env.cost_model().gaps == "carry"
-    assert TrainConfig().env.cost_model().gaps == "carry"
+    assert load_train_config().env.cost_model.gaps == "carry"
+    assert TrainConfig().env.cost_model.gaps == "carry"
     cfg = TrainConfig.from_dict({"env": {"gaps": "flat"}})
-    assert cfg.env.cost_model() == CostModel(cfg.env.commission, cfg.env.returns, gaps="flat")
+    assert cfg.env.cost_model == CostModel(gaps="flat")
     with pytest.raises(ConfigError, match="env.gaps must be one of carry, flat"):
         TrainConfig.from_dict({"env": {"gaps": "hold"}})
     # A saved [env] table from before the option is evaluated carried.

@@ -19,11 +19,12 @@ from tradelab.experiments.trading.grid import ExperimentSpec, run_experiment
 def tiny_config() -> dict:
     """A TrainConfig dict small enough for a run in ~1-2 s on one core."""
     from strategies.config import PPOConfig
-    from tradelab.config import EnvSettings, RunSettings, TrainConfig
+    from tradelab.config import RunSettings, TrainConfig
+    from tradelab.envs.trading import EnvConfig
 
     return TrainConfig(ppo=PPOConfig(n_envs=4, rollout_len=32, epochs=2, ppo_passes=1,
                                      minibatch_envs=4, lr=1e-3),
-                       env=EnvSettings(episode_length=32),
+                       env=EnvConfig(episode_length=32),
                        run=RunSettings(checkpoint_every=1, eval_every=0)).to_dict()
 
 

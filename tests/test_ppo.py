@@ -12,7 +12,8 @@ from strategies.networks import NetConfig, build_actor_critic, lstm_sequence
 from strategies.ppo import RecurrentPPO
 from strategies.ppo_loss import ppo_loss
 from strategies.rollout import ObsAdapter, compute_gae
-from tradelab.config import EnvSettings, TrainConfig
+from tradelab.config import TrainConfig
+from tradelab.envs.trading import EnvConfig
 
 TRADING_NET = NetConfig.trading().for_inputs(3, 3)
 CARTPOLE_NET = NetConfig.cartpole(4)
@@ -209,7 +210,7 @@ def test_dropout_on_in_update_off_in_rollout(monkeypatch):
     from tradelab.training import build_trading_ppo
 
     cfg = TrainConfig(ppo=PPOConfig(n_envs=4, minibatch_envs=2, rollout_len=16, ppo_passes=1,
-                                    epochs=1), env=EnvSettings(episode_length=16))
+                                    epochs=1), env=EnvConfig(episode_length=16))
     ppo = build_trading_ppo(synthetic_panel("tiny", seed=0), cfg)
     seen, phase = [], ["rollout"]  # (phase, network, training) of every forward call
     step = type(ppo.actor).forward_step
@@ -305,11 +306,11 @@ def test_trading_agent_learns_planted_signal(lam, epochs):
     assert target > 2.0  # the planted signal is there
     cfg = TrainConfig(ppo=PPOConfig(n_envs=16, rollout_len=128, epochs=epochs, ppo_passes=4,
                                     minibatch_envs=8, lr=2e-3, lam=lam, seed=1),
-                      env=EnvSettings(episode_length=128))
+                      env=EnvConfig(episode_length=128))
     ppo = build_trading_ppo(panel, cfg)
     for _ in range(epochs):
         m = ppo.train_epoch()
-    pnl = evaluate_pnl(ppo, panel, cfg.env.commission)
+    pnl = evaluate_pnl(ppo, panel, cfg.env)
     assert pnl["train_pnl"] >= 0.4 * target, (pnl, target)
     if lam > 0:
         assert m.contractive > 0 and m.z_abs_mean > 0

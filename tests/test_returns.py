@@ -129,7 +129,7 @@ def test_config_and_defaults():
     assert CostModel().returns == "log"      # one default: the library's is the CLI's
     assert CostModel.preset("binance-spot").returns == "log"
     cfg = load_train_config()                # the shipped config: log returns
-    assert cfg.env.returns == "log" and cfg.env.cost_model() == CostModel(returns="log")
+    assert cfg.env.cost_model.returns == "log" and cfg.env.cost_model == CostModel(returns="log")
     with pytest.raises(ConfigError, match="env.returns"):
         TrainConfig.from_dict({"env": {"returns": "pct"}})
     with pytest.raises(ValueError, match="returns must be one of log, simple"):

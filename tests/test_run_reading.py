@@ -26,11 +26,12 @@ DATA = asdict(DataSpec(kind="synthetic", preset="tiny"))
 def tiny_config(returns: str) -> dict:
     """A TrainConfig dict of a run of ~1 s on one core, on ``returns``."""
     from strategies.config import PPOConfig
-    from tradelab.config import EnvSettings, RunSettings, TrainConfig
+    from tradelab.config import RunSettings, TrainConfig
+    from tradelab.envs.trading import EnvConfig
 
     return TrainConfig(ppo=PPOConfig(n_envs=4, rollout_len=16, epochs=2, ppo_passes=1,
                                      minibatch_envs=4, lr=1e-3, backend="reference"),
-                       env=EnvSettings(episode_length=16, returns=returns),
+                       env=EnvConfig.from_table({"episode_length": 16, "returns": returns}),
                        run=RunSettings(checkpoint_every=1, eval_every=0)).to_dict()
 
 

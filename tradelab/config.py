@@ -11,17 +11,12 @@ import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from backtests.costs import (
-    CARRY,
-    DEFAULT_RETURNS,
-    GAP_RULES,
-    PAPER_COMMISSION,
-    RETURN_KINDS,
-    CostModel,
-)
+from backtests.costs import DEFAULT_RETURNS as DEFAULT_RETURNS  # re-exported
+from backtests.costs import CostModel
 from data_pipeline.errors import ConfigError, check_field_types, reject_unknown_keys
 from strategies.config import PPOConfig
 from strategies.networks import NetConfig
+from tradelab.envs.trading import EnvConfig
 
 # Eq. 6's return in every run and command unless configured: log returns. The paper's
 # test period "was selected to lead to a zero profit for a buy-and-hold trading strategy";
@@ -34,48 +29,6 @@ from strategies.networks import NetConfig
 LEGACY_RETURNS = "simple"
 
 
-@dataclass(frozen=True)
-class EnvSettings:
-    """Trading env settings used by ``tradelab train`` (passed to
-    ``tradelab.envs.trading.EnvConfig``).
-
-    Attributes:
-        episode_length: bars per training episode.
-        commission: cost per unit of position change, a fraction of the notional traded
-            (default :data:`backtests.costs.PAPER_COMMISSION`, the paper's 2e-5); finite
-            and >= 0.
-        returns: the return Eq. 6 pays in the env's reward, the backtests and every
-            report: "log" (log(C_{t+1}/C_t), :data:`DEFAULT_RETURNS`) or "simple"
-            (C_{t+1}/C_t - 1). The compounded equity is on simple returns either way.
-        gaps: what a position does where a pair cannot be traded (an outage, before its
-            listing): "carry" (default) holds it through the gap and earns the return
-            across it, "flat" forces it flat (:mod:`backtests.gaps`).
-    """
-
-    episode_length: int = 256
-    commission: float = PAPER_COMMISSION
-    returns: str = DEFAULT_RETURNS
-    gaps: str = CARRY
-
-    def __post_init__(self) -> None:
-        check_field_types(self, "env")  # wrong types and NaN/inf name the key
-        if self.episode_length < 2:
-            raise ConfigError(f"env.episode_length must be >= 2, got {self.episode_length}")
-        if self.commission < 0:
-            raise ConfigError(f"env.commission must be >= 0, got {self.commission}")
-        if self.returns not in RETURN_KINDS:
-            raise ConfigError(f"env.returns must be one of {', '.join(RETURN_KINDS)}, got "
-                              f"{self.returns!r}")
-        if self.gaps not in GAP_RULES:
-            raise ConfigError(f"env.gaps must be one of {', '.join(GAP_RULES)}, got "
-                              f"{self.gaps!r}")
-
-    def cost_model(self) -> CostModel:
-        """The :class:`~backtests.costs.CostModel` of these settings (commission, returns,
-        gaps)."""
-        return CostModel(commission=self.commission, returns=self.returns, gaps=self.gaps)
-
-
 def with_legacy_returns(config: dict) -> dict:
     """A saved config dict (config.json of a run) with ``env.returns`` filled in as
     :data:`LEGACY_RETURNS` where it predates the key: such runs trained on simple returns."""
@@ -84,16 +37,18 @@ def with_legacy_returns(config: dict) -> dict:
     return {**config, "env": env}
 
 
+def saved_env_config(env: dict | None, source: str = "saved config") -> EnvConfig:
+    """The :class:`~tradelab.envs.trading.EnvConfig` of a saved ``[env]`` table (a run's
+    config.json, a checkpoint's config): a table from before ``returns`` existed means
+    simple returns (:data:`LEGACY_RETURNS`), what such runs trained on; one from before
+    ``gaps`` existed is evaluated with positions carried through gaps (training episodes
+    never hold an unavailable bar, so the rule did not shape the policy)."""
+    return EnvConfig.from_table({"returns": LEGACY_RETURNS, **(env or {})}, source)
+
+
 def env_cost_model(env: dict | None) -> CostModel:
-    """The cost model of a saved ``[env]`` table (a run's config.json, a checkpoint's
-    config): its commission, returns and gaps; a table from before ``returns`` existed
-    means simple returns (:data:`LEGACY_RETURNS`), what such runs trained on; one from
-    before ``gaps`` existed is evaluated with positions carried through gaps (training
-    episodes never hold an unavailable bar, so the rule did not shape the policy)."""
-    env = env or {}
-    return CostModel(commission=float(env.get("commission", PAPER_COMMISSION)),
-                     returns=str(env.get("returns", LEGACY_RETURNS)),
-                     gaps=str(env.get("gaps", CARRY)))
+    """The cost model of a saved ``[env]`` table (:func:`saved_env_config`)."""
+    return saved_env_config(env).cost_model
 
 
 @dataclass(frozen=True)
@@ -126,15 +81,17 @@ class TrainConfig:
 
     ppo: PPOConfig = field(default_factory=PPOConfig)
     network: NetConfig = field(default_factory=NetConfig.trading)
-    env: EnvSettings = field(default_factory=EnvSettings)
+    env: EnvConfig = field(default_factory=EnvConfig)
     run: RunSettings = field(default_factory=RunSettings)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The config as TOML-shaped tables (what config.json and checkpoints hold)."""
+        return {"ppo": asdict(self.ppo), "network": asdict(self.network),
+                "env": self.env.to_table(), "run": asdict(self.run)}
 
     @classmethod
     def from_dict(cls, data: dict, source: str = "config") -> TrainConfig:
-        sections = {"ppo": PPOConfig, "network": NetConfig, "env": EnvSettings,
+        sections = {"ppo": PPOConfig, "network": NetConfig, "env": EnvConfig,
                     "run": RunSettings}
         unknown = set(data) - set(sections)
         if unknown:
@@ -145,6 +102,9 @@ class TrainConfig:
             table = data.get(name, {})
             if not isinstance(table, dict):
                 raise ConfigError(f"{source}: [{name}] must be a table")
+            if klass is EnvConfig:  # its cost model's fields are keys of the table itself
+                parts[name] = EnvConfig.from_table(table, source)
+                continue
             reject_unknown_keys(klass, table, f"{source} [{name}]")
             try:
                 parts[name] = klass(**table)

@@ -55,34 +55,32 @@ class TrainingDivergedError(TradelabError):
 def build_trading_ppo(panel, cfg: TrainConfig) -> RecurrentPPO:
     """Recurrent PPO on a training-mode :class:`tradelab.envs.trading.TradingVectorEnv` over the
     panel's train split."""
-    from tradelab.envs.trading import EnvConfig, TradingVectorEnv
+    from dataclasses import replace
 
-    env_cfg = EnvConfig(episode_length=cfg.env.episode_length,
-                        cost_model=cfg.env.cost_model(), split="train")
-    env = TradingVectorEnv(panel, num_envs=cfg.ppo.n_envs, config=env_cfg, seed=cfg.ppo.seed)
+    from tradelab.envs.trading import TradingVectorEnv
+
+    env = TradingVectorEnv(panel, num_envs=cfg.ppo.n_envs, config=replace(cfg.env, split="train"),
+                           seed=cfg.ppo.seed)
     return RecurrentPPO(env, cfg.ppo, cfg.network)
 
 
-def evaluate_pnl(ppo: RecurrentPPO, panel, costs) -> dict[str, float]:
-    """Eq. 6 PnL (sum over pairs) of the deterministic policy on the train and test splits;
-    ``costs``: the run's :class:`~backtests.costs.CostModel` (a bare number: the commission,
-    on simple returns)."""
-    from backtests.costs import CostModel
+def evaluate_pnl(ppo: RecurrentPPO, panel, env) -> dict[str, float]:
+    """Eq. 6 PnL (sum over pairs) of the deterministic policy on the train and test splits,
+    run in the env of ``env`` (the run's :class:`~tradelab.envs.trading.EnvConfig`) and
+    backtested with its cost model."""
     from backtests.engine import backtest_panel
     from strategies.agent import RecurrentAgent
     from tradelab.policies import agent_positions
 
     agent = RecurrentAgent(ppo.actor, None, ppo.adapter)
-    costs = costs if isinstance(costs, CostModel) else CostModel(commission=float(costs))
     out = {}
     for split in ("train", "test"):
         part = panel.split(split)
         if part.n_bars < 2:
             out[f"{split}_pnl"] = math.nan
             continue
-        pos = agent_positions(agent, part, {"commission": costs.commission,
-                                            "gaps": costs.gaps})
-        out[f"{split}_pnl"] = backtest_panel(panel, pos, split, costs).total
+        pos = agent_positions(agent, part, env)
+        out[f"{split}_pnl"] = backtest_panel(panel, pos, split, env.cost_model).total
     return out
 
 
@@ -122,7 +120,7 @@ class TrainingRun:
                            **{k: json.dumps(v, default=str) if not isinstance(v, str) else v
                               for k, v in (panel_info or {}).items()}}
         stats = self.panel_info.get("feature_stats_json")
-        self.trained_on = trained_on(panel, returns=cfg.env.returns,
+        self.trained_on = trained_on(panel, returns=cfg.env.cost_model.returns,
                                      feature_stats=json.loads(stats) if stats else None)
         self.ppo = build_trading_ppo(panel, cfg)
         if resume:
@@ -172,7 +170,7 @@ class TrainingRun:
                               f"{hint}")
         self.ppo.load_state_dict(payload["trainer"])
         _truncate_csv(self.out / "metrics.csv", self.ppo.epoch,
-                      reading_fields(self.cfg.env.cost_model()))
+                      reading_fields(self.cfg.env.cost_model))
         saved_total = json.loads(payload["config_json"])["ppo"].get("epochs")
         if saved_total != self.cfg.ppo.epochs:  # an explicit new total: the run is that now
             write_text_atomic(self.out / "config.json", json.dumps(self.cfg.to_dict(),
@@ -218,7 +216,7 @@ class TrainingRun:
         writer = SummaryWriter(str(self.out / "tb"), purge_step=self.ppo.epoch + 1)
         row: dict = {}
         every = self.cfg.run.checkpoint_every
-        reading = reading_fields(self.cfg.env.cost_model())  # constant columns of each row
+        reading = reading_fields(self.cfg.env.cost_model)  # constant columns of each row
         eval_every = self.cfg.run.eval_every
         try:
             while self.ppo.epoch < total:
@@ -232,7 +230,7 @@ class TrainingRun:
                 row = m.as_dict()
                 row["rollout_pnl"] = row["rollout_reward"]
                 if eval_every and (m.epoch % eval_every == 0 or m.epoch == total):
-                    row.update(evaluate_pnl(self.ppo, self.panel, self.cfg.env.cost_model()))
+                    row.update(evaluate_pnl(self.ppo, self.panel, self.cfg.env))
                 else:
                     row.update(train_pnl=math.nan, test_pnl=math.nan)
                 row.update(reading)
@@ -251,7 +249,7 @@ class TrainingRun:
         if hparams:
             pnl = {k: row.get(k, math.nan) for k in ("train_pnl", "test_pnl")}
             if not all(isinstance(v, float) and math.isfinite(v) for v in pnl.values()):
-                pnl = evaluate_pnl(self.ppo, self.panel, self.cfg.env.cost_model())
+                pnl = evaluate_pnl(self.ppo, self.panel, self.cfg.env)
             self.write_hparams(pnl)
         return TrainResult(self.ppo.epoch, final, row)
 

@@ -176,14 +176,13 @@ def _saved_costs(label: str):
     (the paper's commission, :data:`tradelab.config.DEFAULT_RETURNS`)."""
     from backtests.costs import CostModel
     from strategies.baselines import BASELINES
-    from tradelab.config import DEFAULT_RETURNS, env_cost_model
+    from tradelab.config import DEFAULT_RETURNS
 
     if label in BASELINES:
         return CostModel(returns=DEFAULT_RETURNS)
-    from strategies.checkpoint import load_checkpoint, resolve_checkpoint
-    from tradelab.policies import payload_env_config
+    from tradelab.policies import load_agent
 
-    return env_cost_model(payload_env_config(load_checkpoint(resolve_checkpoint(label))))
+    return load_agent(label)[1].cost_model
 
 
 def _identity(label: str) -> str:

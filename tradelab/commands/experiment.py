@@ -126,11 +126,11 @@ def _train_config(config: Path | None, demo: bool = False,
 
     cfg = load_train_config(config)
     if returns is not None:  # --returns overrides the config's [env] returns
-        cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, returns=str(returns)))
+        cfg = dataclasses.replace(cfg, env=cfg.env.with_table(returns=str(returns)))
     if demo:
         cfg = dataclasses.replace(
             cfg, ppo=dataclasses.replace(cfg.ppo, **DEMO_PPO),
-            env=dataclasses.replace(cfg.env, **DEMO_ENV),
+            env=cfg.env.with_table(**DEMO_ENV),
             run=dataclasses.replace(cfg.run, eval_every=0, checkpoint_every=10))
     return cfg.to_dict()
 

@@ -75,9 +75,9 @@ def train_command(
             if value is not None and value != getattr(cfg.ppo, key):
                 raise ConfigError(f"{option} cannot change on --resume (the run was trained "
                                   f"with {key} = {getattr(cfg.ppo, key)!r})")
-        if returns is not None and str(returns) != cfg.env.returns:
+        if returns is not None and str(returns) != cfg.env.cost_model.returns:
             raise ConfigError(f"--returns cannot change on --resume (the run was trained "
-                              f"with env.returns = {cfg.env.returns!r})")
+                              f"with env.returns = {cfg.env.cost_model.returns!r})")
         out_dir = resume
         saved_total = cfg.ppo.epochs
     else:
@@ -90,8 +90,7 @@ def train_command(
         if returns is not None:
             import dataclasses
 
-            cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env,
-                                                                   returns=str(returns)))
+            cfg = dataclasses.replace(cfg, env=cfg.env.with_table(returns=str(returns)))
         out_dir = out if out is not None else (
             default_runs() / "train" / f"lambda{cfg.ppo.lam:g}_seed{cfg.ppo.seed}")
         saved_total = None

@@ -77,7 +77,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -86,8 +86,9 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from backtests.costs import CostModel, position_change_cost
+from backtests.costs import GAP_RULES, RETURN_KINDS, CostModel, position_change_cost
 from backtests.gaps import gap_returns, split_close_path
+from data_pipeline.errors import ConfigError, check_field_types, check_table_types
 from data_pipeline.panel import MarketPanel
 from tradelab.sizes import check_env
 
@@ -98,39 +99,100 @@ SELL, HOLD, BUY = 0, 1, 2
 POSITION_NAMES: tuple[str, ...] = ("flat", "long", "short")
 
 
-@dataclass
+@dataclass(frozen=True)
 class EnvConfig:
-    """Settings of the trading env.
+    """Settings of the trading env, and the ``[env]`` table of a run's TOML config
+    (:meth:`from_table`, :meth:`to_table`): the one env config of the library, the env, the
+    trainer and every loaded agent.
 
     Attributes:
-        episode_length: bars (steps) per training episode. 512 bars is ~3 weeks of hourly
-            bars: long enough for the LSTM to see several regimes, short enough that 128
-            envs give diverse starts. Ignored in evaluation mode (whole split).
+        episode_length: bars (steps) per training episode; >= 2. 256 bars (~10.7 days of
+            hourly bars), what ``tradelab/configs/ppo_trading.toml`` ships: many trades per
+            episode and 128 diverse windows per epoch; 512 bars with 64 envs (the same bars
+            per epoch) was no better on validation (docs/results-real-data.md, "episode
+            length"). Ignored in evaluation mode (whole split).
         cost_model: the trading costs (:class:`~backtests.costs.CostModel`; default the
             paper's commission c = 2e-5 per unit of position change: a flip long -> short
             pays 2c), the return the reward pays (its ``returns``: "log", the default
             :data:`backtests.costs.DEFAULT_RETURNS`, or "simple"; rewards are in the units
             of :attr:`backtests.costs.CostModel.pnl_unit`) and what a position does where
             the pair cannot be traded (its ``gaps``: "carry", held through at no cost, the
-            default, or "flat").
+            default, or "flat"). In the TOML table its fields are keys of ``[env]`` itself
+            (``commission``, ``returns``, ``gaps``, ...).
         hold_keeps_position: False: actions are targets short/flat/long; True: hold keeps
             the current position.
-        split: 'train', 'test' or 'all': the part of the panel the env runs on.
+        split: 'train', 'test' or 'all': the part of the panel the env runs on (not a TOML
+            key: training runs on 'train', evaluations choose theirs).
     """
 
-    episode_length: int = 512
+    episode_length: int = 256
     cost_model: CostModel = field(default_factory=CostModel)
     hold_keeps_position: bool = False
     split: str = "train"
 
     def __post_init__(self) -> None:
-        if int(self.episode_length) < 1:
-            raise ValueError(f"EnvConfig.episode_length must be >= 1, got {self.episode_length}")
+        check_field_types(self, "env")
+        if self.episode_length < 2:
+            raise ConfigError(f"env.episode_length must be >= 2, got {self.episode_length}")
         if not isinstance(self.cost_model, CostModel):
             raise TypeError(f"EnvConfig.cost_model must be a backtests.costs.CostModel, got "
                             f"{self.cost_model!r}")
         if self.split not in ("train", "test", "all"):
             raise ValueError(f"EnvConfig.split must be train, test or all, got {self.split!r}")
+
+    @classmethod
+    def from_table(cls, table: dict, source: str = "config") -> EnvConfig:
+        """The config of a TOML ``[env]`` table (or a saved one, config.json's ``env``):
+        keys ``episode_length``, ``hold_keeps_position`` and the fields of
+        :class:`~backtests.costs.CostModel` (``commission``, ``returns``, ``gaps``,
+        ``half_spread_bp``, ``range_spread``, ``short_rate``, ``long_rate``); a key left out
+        takes its default. An unknown key, a wrong type or a bad value raises
+        :class:`~data_pipeline.errors.ConfigError` naming ``source`` (the file) and the
+        key."""
+        unknown = sorted(set(table) - set(TABLE_KEYS))
+        if unknown:
+            raise ConfigError(f"{source} [env]: unknown key(s) {unknown}; known keys: "
+                              f"{sorted(TABLE_KEYS)}")
+        costs = {k: v for k, v in table.items() if k in _COST_KEYS}
+        own = {k: v for k, v in table.items() if k not in _COST_KEYS}
+        try:
+            check_table_types(CostModel, costs, "env")
+            for name, value in costs.items():
+                if name in ("returns", "gaps"):
+                    kinds = RETURN_KINDS if name == "returns" else GAP_RULES
+                    if value not in kinds:
+                        raise ConfigError(f"env.{name} must be one of {', '.join(kinds)}, "
+                                          f"got {value!r}")
+                elif value < 0:
+                    raise ConfigError(f"env.{name} must be >= 0, got {value}")
+            return cls(cost_model=CostModel(**costs), **own)
+        except ConfigError as exc:  # the message names the key, e.g. env.commission
+            raise ConfigError(f"{source}: {exc}") from None
+
+    def to_table(self) -> dict:
+        """The ``[env]`` table of this config (what :meth:`from_table` reads back):
+        ``episode_length`` and Eq. 6's ``commission``, ``returns`` and ``gaps`` always, the
+        other cost parts and ``hold_keeps_position`` where they differ from their defaults
+        (so a config that sets none of them is written as it always was)."""
+        costs = asdict(self.cost_model)
+        table = {"episode_length": self.episode_length,
+                 **{k: costs[k] for k in ("commission", "returns", "gaps")}}
+        default = asdict(CostModel())
+        table.update({k: v for k, v in costs.items() if k not in table and v != default[k]})
+        if self.hold_keeps_position:
+            table["hold_keeps_position"] = True
+        return table
+
+    def with_table(self, source: str = "option", **keys) -> EnvConfig:
+        """A copy with some ``[env]`` keys changed (``returns="simple"``,
+        ``episode_length=128``: CLI overrides), checked as :meth:`from_table` checks them."""
+        return replace(EnvConfig.from_table({**self.to_table(), **keys}, source),
+                       split=self.split)
+
+
+# The keys of an [env] table: the env's own settings and the cost model's fields.
+_COST_KEYS: tuple[str, ...] = tuple(f.name for f in fields(CostModel))
+TABLE_KEYS: tuple[str, ...] = ("episode_length", "hold_keeps_position", *_COST_KEYS)
 
 
 def autoreset_mode_of(mode: AutoresetMode | str) -> AutoresetMode:

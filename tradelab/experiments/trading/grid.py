@@ -78,12 +78,11 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
         (:func:`tradelab.experiments.trading.diagnostics.training_diagnostics`).
     """
     from backtests.evaluation import evaluate_positions
-    from strategies.agent import RecurrentAgent
     from strategies.checkpoint import FINAL, LAST
     from tradelab.config import TrainConfig
     from tradelab.experiments.trading.data import data_stats
     from tradelab.experiments.trading.diagnostics import training_diagnostics
-    from tradelab.policies import agent_positions
+    from tradelab.policies import agent_positions, load_agent
     from tradelab.provenance import provenance
     from tradelab.training import TrainingRun, reading_fields
 
@@ -102,18 +101,16 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
         info["feature_stats_json"] = json.dumps(stats.to_dict())
     run = TrainingRun(out_dir, cfg, panel, panel_info=info, resume=resume)
     result = run.run(cfg.ppo.epochs, hparams=False)  # written below, from the backtests
-    agent = RecurrentAgent.load(out_dir / FINAL)
-    env = {"commission": cfg.env.commission, "gaps": cfg.env.gaps}
+    agent, env = load_agent(out_dir / FINAL)
     meta = {"strategy": f"ppo lambda={cfg.ppo.lam:g}", "lam": cfg.ppo.lam,
             "seed": cfg.ppo.seed, "epochs": result.epochs}
     overall = evaluate_positions(panel, lambda part: agent_positions(agent, part, env),
-                                 out_dir / EVAL_DIR, cfg.env.cost_model(),
-                                 meta)
+                                 out_dir / EVAL_DIR, env.cost_model, meta)
     pnl = {split: overall.get(split, {}).get("total_pnl", math.nan)
            for split in ("train", "test")}
     run.write_hparams({"train_pnl": pnl["train"], "test_pnl": pnl["test"]})
     return json_safe({"lam": cfg.ppo.lam, "seed": cfg.ppo.seed, "epochs": result.epochs,
-                      "returns": cfg.env.returns, **reading_fields(cfg.env.cost_model()),
+                      "returns": cfg.env.cost_model.returns, **reading_fields(cfg.env.cost_model),
                       "train_pnl": pnl["train"], "test_pnl": pnl["test"],
                       "train": overall.get("train", {}), "test": overall.get("test", {}),
                       "diagnostics": training_diagnostics(out_dir / "metrics.csv")})

@@ -58,15 +58,12 @@ METRICS = ("pnl", "sharpe", "position_change", "flip_rate", "degradation")
 
 
 def _agent(run_dir: Path) -> tuple[Callable, CostModel]:
-    """The run's final agent as ``positions_fn(panel)`` and its cost model."""
-    from strategies.agent import RecurrentAgent
+    """The run's final agent as ``positions_fn(panel)``, in the env it trained in, and its
+    cost model (:func:`tradelab.policies.checkpoint_policy`)."""
     from strategies.checkpoint import FINAL
-    from tradelab.config import env_cost_model
-    from tradelab.policies import agent_positions
+    from tradelab.policies import checkpoint_policy
 
-    agent = RecurrentAgent.load(run_dir / FINAL)
-    env = agent.config.get("env") or {}
-    return lambda panel: agent_positions(agent, panel, env), env_cost_model(env)
+    return checkpoint_policy(run_dir / FINAL)
 
 
 def suite_panel(root: Path, features: str | Path | None = None):

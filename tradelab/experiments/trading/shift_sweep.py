@@ -105,17 +105,12 @@ def parse_period(text: str | None, what: str = "--period"
 
 
 def _agent_fn(run_dir: Path) -> tuple[Callable, CostModel]:
-    """The run's final agent as ``positions_fn(panel) -> (T, P)`` and the cost model it was
-    trained with (its checkpoint's env commission)."""
-    from strategies.agent import RecurrentAgent
+    """The run's final agent as ``positions_fn(panel) -> (T, P)``, in the env it trained in,
+    and the cost model it was trained with (:func:`tradelab.policies.checkpoint_policy`)."""
     from strategies.checkpoint import FINAL
-    from tradelab.config import env_cost_model
-    from tradelab.policies import agent_positions
+    from tradelab.policies import checkpoint_policy
 
-    agent = RecurrentAgent.load(run_dir / FINAL)
-    cost_model = env_cost_model(agent.config.get("env"))
-    return (lambda panel: agent_positions(agent, panel, {"commission": cost_model.commission}),
-            cost_model)
+    return checkpoint_policy(run_dir / FINAL)
 
 
 def run_stats(runs_dir: Path, jobs) -> FeatureStats | None:

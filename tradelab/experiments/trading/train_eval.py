@@ -36,12 +36,10 @@ def evaluate_train_run(run_dir: str | Path, features: str | Path | None = None) 
     from backtests.evaluation import evaluate_positions
     from backtests.results import METRICS_FILE
     from data_pipeline.panel import MarketPanel, load_panel
-    from strategies.agent import RecurrentAgent
     from strategies.checkpoint import load_checkpoint, resolve_checkpoint
-    from tradelab.config import env_cost_model
     from tradelab.errors import ConfigError
     from tradelab.experiments.trading.references import write_references
-    from tradelab.policies import agent_positions, payload_env_config
+    from tradelab.policies import agent_positions, load_agent
 
     run_dir = Path(run_dir)
     ckpt = resolve_checkpoint(run_dir)
@@ -67,9 +65,8 @@ def evaluate_train_run(run_dir: str | Path, features: str | Path | None = None) 
                           f"{info['fingerprint']}, this one {panel.fingerprint()}): pass the "
                           "--features folder it trained on")
     log.info("backtesting %s (epoch %d) on the train and test split", ckpt, epoch)
-    agent = RecurrentAgent.from_payload(payload)
-    env = payload_env_config(payload)
-    costs = env_cost_model(env)
+    agent, env = load_agent(payload)
+    costs = env.cost_model
     meta = {"strategy": f"ppo lambda={cfg['ppo']['lam']:g}", "lam": cfg["ppo"]["lam"],
             "seed": cfg["ppo"]["seed"], "epochs": epoch, "checkpoint": str(ckpt)}
     evaluate_positions(panel, lambda part: agent_positions(agent, part, env),
