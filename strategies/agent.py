@@ -18,7 +18,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from strategies.checkpoint import TRAINED_ON_KEY, load_checkpoint, save_checkpoint
+from strategies.checkpoint import (
+    TRAINED_ON_KEY,
+    checkpoint_payload,
+    load_checkpoint,
+    save_checkpoint,
+    upgrade_payload,
+)
 from strategies.networks import NetConfig, RecurrentNet, build_actor_critic
 from strategies.rollout import ObsAdapter
 
@@ -77,18 +83,15 @@ class RecurrentAgent:
         return (actions[0] if single else actions), (h.numpy().copy(), c.numpy().copy())
 
     def save(self, path: str | Path) -> Path:
-        """Write weights and config (a checkpoint without training state) atomically."""
-        payload = {
-            "format": "tradelab-ppo-agent-v1",
-            "network": self.actor.config.to_dict(), "n_actions": self.n_actions,
-            "adapter": [self.adapter.features_key, self.adapter.position_key],
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict() if self.critic is not None else {},
-            "config_json": _json(self.config),
-        }
-        if self.trained_on is not None:
-            payload[TRAINED_ON_KEY] = self.trained_on
-        return save_checkpoint(path, payload)
+        """Write weights and config atomically, in the one checkpoint format
+        (:mod:`strategies.checkpoint`), without a training state."""
+        trainer = {"actor": self.actor.state_dict(),
+                   "critic": self.critic.state_dict() if self.critic is not None else {}}
+        return save_checkpoint(path, checkpoint_payload(
+            config=self.config, network=self.actor.config.to_dict(),
+            n_actions=self.n_actions,
+            adapter=[self.adapter.features_key, self.adapter.position_key],
+            trainer=trainer, trained_on=self.trained_on))
 
     @classmethod
     def load(cls, path: str | Path, backend: str = "auto") -> RecurrentAgent:
@@ -98,13 +101,12 @@ class RecurrentAgent:
 
     @classmethod
     def from_payload(cls, payload: dict, backend: str = "auto") -> RecurrentAgent:
-        """An agent from a loaded checkpoint (:func:`strategies.checkpoint.load_checkpoint`)."""
+        """An agent from a loaded checkpoint (:func:`strategies.checkpoint.load_checkpoint`,
+        any format: :func:`strategies.checkpoint.upgrade_payload`)."""
+        payload = upgrade_payload(payload)
         net = NetConfig(**payload["network"])
         fkey, pkey = payload["adapter"]
-        if "trainer" in payload:
-            actor_sd, critic_sd = payload["trainer"]["actor"], payload["trainer"]["critic"]
-        else:
-            actor_sd, critic_sd = payload["actor"], payload["critic"]
+        actor_sd, critic_sd = payload["trainer"]["actor"], payload["trainer"]["critic"]
         config = json.loads(payload.get("config_json", "{}"))
         agent = cls.from_networks(net, int(payload["n_actions"]), actor_sd, critic_sd,
                                   ObsAdapter(fkey, pkey), config, backend)
@@ -123,6 +125,3 @@ class RecurrentAgent:
             critic.load_state_dict(critic_sd)
         return cls(actor, critic if critic_sd else None, adapter, config)
 
-
-def _json(obj) -> str:
-    return json.dumps(obj, sort_keys=True)

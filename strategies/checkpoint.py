@@ -1,12 +1,22 @@
-"""Checkpoints of PPO runs and models: atomic writes, verified safe loads.
+"""Checkpoints of PPO runs, models and agents: one format, atomic writes, verified safe
+loads.
 
 A checkpoint is a ``torch.save`` of plain containers (dicts, lists), tensors, numbers and
 strings only, so ``torch.load(..., weights_only=True)`` reads it without running any code.
-A training checkpoint holds:
-    format, epoch, config_json (the full TrainConfig), network, n_actions, adapter,
-    trainer (weights of actor and critic, optimiser state, torch / sampling / numpy RNG
-    states, epoch and env-step counters), panel (fingerprint, meta, feature statistics),
-    trained_on (what the run trained on: :func:`trained_on`), digest.
+Every writer (a training run, ``RecurrentPPO.save``, ``RecurrentAgent.save``) builds it
+with :func:`checkpoint_payload`, format :data:`FORMAT`:
+    format; config_json (the config tables: ``ppo`` always, ``network``, ``env``, ``run``
+    where the writer knows them; a training run's is the full TrainConfig); network,
+    n_actions, adapter (how to rebuild the networks and read observations); trainer (the
+    actor's and critic's weights, and for a resumable file the optimiser state, torch /
+    sampling / numpy RNG states, epoch and env-step counters); epoch; panel (fingerprint,
+    meta, feature statistics: training runs); trained_on (what it trained on:
+    :func:`trained_on`); digest.
+
+Files of the formats written before this one (``tradelab-ppo-train-v1``/``-v2``,
+``tradelab-ppo-model-v2``, ``tradelab-ppo-agent-v1``) load through one converter,
+:func:`upgrade_payload`, which :func:`load_checkpoint` applies after checking the digest;
+a converted payload records the format the file was written in (``source_format``).
 
 ``digest`` is ``"sha256:<64 hex>"`` over everything else in the file
 (:func:`payload_digest`): :func:`save_checkpoint` adds it, :func:`load_checkpoint` checks
@@ -40,6 +50,10 @@ log = logging.getLogger(__name__)
 
 LAST = "last.pt"
 FINAL = "final.pt"
+FORMAT = "tradelab-ppo-v3"
+# The formats of the files that resume training: v1 training states predate the
+# reference/native backends and the state layout they share.
+RESUMABLE_FORMATS: tuple[str, ...] = (FORMAT, "tradelab-ppo-train-v2", "tradelab-ppo-model-v2")
 DIGEST_KEY = "digest"
 TRAINED_ON_KEY = "trained_on"
 _ALGORITHM = "sha256"
@@ -150,6 +164,76 @@ def verify_digest(path: str | Path, payload: dict) -> None:
                               "damaged after it was saved; retrain or restore it")
 
 
+# ------------------------------------------------------------------ the format
+def checkpoint_payload(*, config: dict, network: dict, n_actions: int, adapter: list,
+                       trainer: dict, epoch: int = 0, panel: dict | None = None,
+                       trained_on: dict | None = None) -> dict:
+    """The payload of a checkpoint in the one format (:data:`FORMAT`), for
+    :func:`save_checkpoint`.
+
+    Args:
+        config: the config tables ({"ppo": {...}, "env": {...}, ...}), stored as JSON.
+        network: ``NetConfig.to_dict()``; n_actions: the actor's outputs; adapter: the
+            observation keys ``[features_key, position_key]``.
+        trainer: ``{"actor": state_dict, "critic": state_dict}``, plus the optimiser and RNG
+            states of ``RecurrentPPO.state_dict()`` for a file that resumes training.
+        epoch: epochs trained. panel: the training panel's provenance (training runs).
+        trained_on: :func:`trained_on` of the training panel, if known.
+    """
+    payload = {"format": FORMAT, "config_json": json.dumps(config, sort_keys=True),
+               "network": dict(network), "n_actions": int(n_actions),
+               "adapter": list(adapter), "trainer": trainer, "epoch": int(epoch)}
+    if panel is not None:
+        payload["panel"] = panel
+    if trained_on is not None:
+        payload[TRAINED_ON_KEY] = trained_on
+    return payload
+
+
+def upgrade_payload(payload: dict) -> dict:
+    """A loaded payload in the one format (:data:`FORMAT`), whatever format wrote it: the one
+    converter for older files. A payload of this format is returned as it is (digest
+    included); an older one is returned converted, without its digest (that was of the old
+    layout; :func:`load_checkpoint` checked it before) and with ``source_format``, the
+    format the file was written in.
+
+    - ``tradelab-ppo-train-v1`` / ``-v2`` (training runs): already this layout;
+    - ``tradelab-ppo-model-v2`` (``RecurrentPPO.save``): its config_json was the bare PPO
+      config, now the ``ppo`` table; its epoch was only in the trainer state;
+    - ``tradelab-ppo-agent-v1`` (``RecurrentAgent.save``): its weights were top-level
+      ``actor`` and ``critic`` entries, now the trainer's.
+    """
+    if payload.get("format") == FORMAT:
+        return payload
+    source = str(payload.get("format"))
+    out = {k: v for k, v in payload.items() if k != DIGEST_KEY}
+    if source == "tradelab-ppo-model-v2":
+        out["config_json"] = json.dumps({"ppo": json.loads(payload["config_json"])},
+                                        sort_keys=True)
+        out["epoch"] = int(payload["trainer"].get("epoch", 0))
+    elif source == "tradelab-ppo-agent-v1":
+        out["trainer"] = {"actor": out.pop("actor"), "critic": out.pop("critic")}
+    elif source not in ("tradelab-ppo-train-v1", "tradelab-ppo-train-v2"):
+        raise ValueError(f"unknown tradelab checkpoint format {source!r}: written by a newer "
+                         "tradelab? upgrade tradelab to load it")
+    out.setdefault("epoch", 0)
+    out["format"] = FORMAT
+    out["source_format"] = source
+    return out
+
+
+def source_format(payload: dict) -> str:
+    """The format the file of a loaded payload was written in."""
+    return str(payload.get("source_format", payload.get("format")))
+
+
+def resumable(payload: dict) -> bool:
+    """Whether a loaded payload holds a training state this version continues: written in
+    one of :data:`RESUMABLE_FORMATS`, with the optimiser state."""
+    return (source_format(payload) in RESUMABLE_FORMATS
+            and "optimizer" in payload.get("trainer", {}))
+
+
 # ------------------------------------------------------------------ what it trained on
 def trained_on(panel, *, returns: str | None = None,
                feature_stats: dict | None = None) -> dict:
@@ -217,7 +301,8 @@ def resolve_checkpoint(path: str | Path) -> Path:
 
 
 def load_checkpoint(path: str | Path) -> dict:
-    """Read a checkpoint safely (``weights_only=True``) and check its digest.
+    """Read a checkpoint safely (``weights_only=True``), check its digest and return it in
+    the one format (:func:`upgrade_payload`).
 
     A file holding pickled Python objects (which could run code when loaded) is refused
     with one line, never loaded with ``weights_only=False``; a file whose content no longer
@@ -248,7 +333,10 @@ def load_checkpoint(path: str | Path) -> dict:
     except TypeError:  # an entry no writer of ours produces: the file was edited
         raise CheckpointError(f"{path}: checkpoint digest mismatch: the file was changed or "
                               "damaged after it was saved; retrain or restore it") from None
-    return payload
+    try:
+        return upgrade_payload(payload)
+    except (KeyError, TypeError, AttributeError, ValueError) as exc:
+        raise ValueError(f"{path} is not a readable tradelab checkpoint ({exc})") from None
 
 
 def _size(path: Path) -> int:

@@ -51,8 +51,6 @@ from strategies.update import Minibatch, NonFiniteLossError, Terms
 
 log = logging.getLogger(__name__)
 
-FORMAT = "tradelab-ppo-model-v2"
-
 __all__ = ["EpochMetrics", "NonFiniteLossError", "RecurrentPPO"]
 
 
@@ -335,20 +333,21 @@ class RecurrentPPO:
             self.worker.episode_acc = carry["episode_acc"].numpy().copy()
 
     def save(self, path: str | Path) -> Path:
-        """Write the whole model (config, networks, optimizer and RNG state) atomically;
-        :meth:`load` restores it, and training continues bit-identically."""
-        from strategies.checkpoint import TRAINED_ON_KEY, save_checkpoint
+        """Write the whole model (config, networks, optimizer and RNG state) atomically, in
+        the one checkpoint format (:mod:`strategies.checkpoint`); :meth:`load` restores it,
+        and training continues bit-identically. An env with a config that has an ``[env]``
+        table (tradelab's trading env: ``config.to_table()``) has it saved too, so the model
+        is evaluated in the env it trained in."""
+        from strategies.checkpoint import checkpoint_payload, save_checkpoint
 
-        payload = {
-            "format": FORMAT, "config_json": json.dumps(asdict(self.config), sort_keys=True),
-            "network": self.net_config.to_dict(), "n_actions": self.n_actions,
-            "adapter": [self.adapter.features_key, self.adapter.position_key],
-            "trainer": self.state_dict(),
-        }
-        record = self._trained_on()
-        if record is not None:
-            payload[TRAINED_ON_KEY] = record
-        return save_checkpoint(path, payload)
+        config = {"ppo": asdict(self.config)}
+        env_config = getattr(self.env, "config", None)
+        if callable(getattr(env_config, "to_table", None)):
+            config["env"] = env_config.to_table()
+        return save_checkpoint(path, checkpoint_payload(
+            config=config, network=self.net_config.to_dict(), n_actions=self.n_actions,
+            adapter=[self.adapter.features_key, self.adapter.position_key],
+            trainer=self.state_dict(), epoch=self.epoch, trained_on=self._trained_on()))
 
     def _trained_on(self) -> dict | None:
         """What the env trains on, for an env over a market panel (tradelab's trading env
@@ -363,16 +362,18 @@ class RecurrentPPO:
 
     @classmethod
     def load(cls, path: str | Path, env=None) -> RecurrentPPO:
-        """A model written by :meth:`save` (``env``: the env to continue training on;
-        None: for :meth:`predict` only)."""
-        from strategies.checkpoint import load_checkpoint
+        """A model written by :meth:`save`, or a training run's checkpoint (``env``: the env
+        to continue training on; None: for :meth:`predict` only). A file without a training
+        state this version continues (an agent's weights, a v1 run) is refused, naming its
+        format."""
+        from strategies.checkpoint import load_checkpoint, resumable, source_format
 
         payload = load_checkpoint(path)
-        if payload.get("format") != FORMAT:
-            raise ConfigError(f"{path} is a {payload.get('format')!r} file, not a "
-                              f"RecurrentPPO.save() model ({FORMAT}); load run checkpoints "
+        if not resumable(payload):
+            raise ConfigError(f"{path} is a {source_format(payload)!r} file with no "
+                              "training state this version continues: load it for inference "
                               "with RecurrentAgent.load()")
-        config = PPOConfig(**json.loads(payload["config_json"]))
+        config = PPOConfig(**json.loads(payload["config_json"])["ppo"])
         net = NetConfig(**payload["network"])
         spaces_ = None
         if env is None:

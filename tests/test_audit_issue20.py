@@ -283,9 +283,9 @@ def test_a_checkpoint_on_a_full_disk_is_an_os_error_not_torch_s_runtime_error(tm
     inline_container.cc] unexpected pos', a traceback (exit 1) out of `tradelab train`."""
     import pathlib
 
-    from strategies.checkpoint import load_checkpoint, save_checkpoint
+    from strategies.checkpoint import FORMAT, load_checkpoint, save_checkpoint
 
-    payload = {"format": "tradelab-ppo-agent-v1", "w": __import__("torch").ones(3)}
+    payload = {"format": FORMAT, "w": __import__("torch").ones(3)}
     good = save_checkpoint(tmp_path / "ok.pt", payload)
     assert load_checkpoint(good)["w"].tolist() == [1.0, 1.0, 1.0]
 

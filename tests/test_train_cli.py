@@ -75,6 +75,7 @@ def test_train_writes_metrics_tensorboard_checkpoints_and_backtests(cli, feature
     assert any((out / "tb").iterdir())
     payload = load_checkpoint(out / "final.pt")
     assert payload["epoch"] == 4 and '"lam": 0.3' in payload["config_json"]
+    assert payload["format"] == "tradelab-ppo-v3" and "source_format" not in payload
     assert payload["panel"]["fingerprint"] == synthetic_panel("tiny", seed=0).fingerprint()
     assert (out / "last.pt").exists()
 

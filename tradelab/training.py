@@ -34,9 +34,12 @@ from data_pipeline.atomic import atomic_path, write_text_atomic
 from strategies.checkpoint import (
     FINAL,
     LAST,
-    TRAINED_ON_KEY,
+    RESUMABLE_FORMATS,
+    checkpoint_payload,
     load_checkpoint,
+    resumable,
     save_checkpoint,
+    source_format,
     trained_on,
 )
 from strategies.ppo import EpochMetrics, NonFiniteLossError, RecurrentPPO
@@ -44,8 +47,6 @@ from tradelab.config import TrainConfig, with_legacy_returns
 from tradelab.errors import ConfigError, TradelabError
 
 log = logging.getLogger(__name__)
-
-FORMAT = "tradelab-ppo-train-v2"  # v1: before the reference/native backends (not resumable)
 
 
 class TrainingDivergedError(TradelabError):
@@ -145,12 +146,12 @@ class TrainingRun:
                               f"it has trained {done} already and --epochs is the new total; "
                               f"give --epochs {done + 1} or more to extend it (nothing was "
                               "changed)")
-        if payload.get("format") != FORMAT:
+        if not resumable(payload):
             raise ConfigError(f"cannot resume {self.out}: its checkpoint is "
-                              f"{payload.get('format')!r}, written by an older tradelab; this "
-                              f"version resumes {FORMAT!r} runs only. The checkpoint still "
-                              "loads for backtests (tradelab backtest --strategy); start a "
-                              "new run to continue training")
+                              f"{source_format(payload)!r}, written by an older tradelab; "
+                              f"this version resumes {', '.join(map(repr, RESUMABLE_FORMATS))} "
+                              "runs only. The checkpoint still loads for backtests (tradelab "
+                              "backtest --strategy); start a new run to continue training")
         saved = with_legacy_returns(json.loads(payload["config_json"]))
         mine = self.cfg.to_dict()
         saved["ppo"].pop("epochs", None)
@@ -183,13 +184,11 @@ class TrainingRun:
         return self.ppo.epoch >= self.cfg.ppo.epochs and (self.out / FINAL).exists()
 
     def payload(self) -> dict:
-        return {
-            "format": FORMAT, "epoch": self.ppo.epoch,
-            "config_json": json.dumps(self.cfg.to_dict(), sort_keys=True),
-            "network": self.ppo.net_config.to_dict(), "n_actions": self.ppo.n_actions,
-            "adapter": ["features", "position"], "trainer": self.ppo.state_dict(),
-            "panel": self.panel_info, TRAINED_ON_KEY: self.trained_on,
-        }
+        return checkpoint_payload(
+            config=self.cfg.to_dict(), network=self.ppo.net_config.to_dict(),
+            n_actions=self.ppo.n_actions, adapter=["features", "position"],
+            trainer=self.ppo.state_dict(), epoch=self.ppo.epoch, panel=self.panel_info,
+            trained_on=self.trained_on)
 
     def checkpoint(self, final: bool = False) -> Path:
         path = save_checkpoint(self.out / LAST, self.payload())
