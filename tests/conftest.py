@@ -1,4 +1,8 @@
-"""Shared fixtures. Tests run on one torch thread: tiny LSTMs are fastest that way."""
+"""Shared fixtures. Tests run on one torch thread: tiny LSTMs are fastest that way.
+
+Helpers that tests import live beside this file: tests/_cli.py (the one red line, tree
+contents, the CLI's options by type), tests/_train.py (the small training budget and the
+tiny synthetic market), tests/_panels.py (random panels)."""
 
 from __future__ import annotations
 
@@ -33,6 +37,40 @@ def cli(capsys, monkeypatch):
         return CliResult(code, out.out, out.err)
 
     return run
+
+
+@pytest.fixture(scope="module")
+def tiny_features(tmp_path_factory):
+    """A features folder holding the tiny synthetic market (seed 0, 1h, no shift), one per
+    test module; tests read it, none writes into it."""
+    from tests._train import save_tiny_features
+
+    root = tmp_path_factory.mktemp("features")
+    save_tiny_features(root)
+    return root
+
+
+# --- Every ISA variant of strategies.accel ------------------------------------------------
+# A test that takes ``variant`` runs once per variant of the compiled kernels, with that
+# variant selected (skipped, with the reason, where the CPU cannot run it; a variant the
+# CPU runs but that is not built fails). The table is read when such a test is collected,
+# so a data-only install never imports strategies.accel.
+def pytest_generate_tests(metafunc):
+    if "variant" in metafunc.fixturenames:
+        from strategies.accel import _loader
+
+        metafunc.parametrize("variant", [
+            pytest.param(v, id=v, marks=pytest.mark.skipif(not ok, reason=str(why)))
+            for v, ok, why in _loader.variant_table()], indirect=True)
+
+
+@pytest.fixture
+def variant(request):
+    """The kernels of one ISA variant, selected for the test's duration."""
+    from strategies import accel
+
+    with accel.using(request.param) as kernels:
+        yield kernels
 
 
 @pytest.fixture(autouse=True, scope="session")

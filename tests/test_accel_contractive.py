@@ -11,30 +11,19 @@ import pytest
 import torch
 from torch import nn
 
-from strategies import accel, networks
 from strategies import contractive as reference
-from strategies.accel import _loader
+from strategies import networks
 from strategies.accel import contractive as penalty
 from strategies.accel import lstm as fused
 
 TOL = {torch.float64: dict(rtol=1e-10, atol=1e-12), torch.float32: dict(rtol=2e-5, atol=2e-5)}
 
 
-@pytest.fixture(params=[pytest.param(v, id=v, marks=pytest.mark.skipif(not ok, reason=str(why)))
-                        for v, ok, why in _loader.variant_table()])
-def variant(request):
-    """Runs the test on one ISA variant (skipped where the CPU cannot run it)."""
-    with accel.using(request.param) as kernels:
-        yield kernels
-
-
 def _ref_norms(lstm, x, state, starts):
-    """The reference norms on nn.LSTM's outputs: the lead's strategies.contractive.
-    contractive_norms once it is the plain-torch one, today contractive_norms_autograd."""
-    fn = getattr(reference, "contractive_norms_autograd", None) or reference.contractive_norms
+    """The reference norms (strategies.contractive, plain torch) on nn.LSTM's outputs."""
     z = networks.lstm_sequence(lstm, x, state, starts)
     assert not hasattr(z, fused.RUN_ATTR)
-    return z, fn(lstm, x, z, state, starts)
+    return z, reference.contractive_norms(lstm, x, z, state, starts)
 
 
 def _case(seed, dtype, t_len, b, f, hidden, scale=1.0):

@@ -12,21 +12,14 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from strategies import accel, networks
 from strategies import contractive as contractive_ref
-from strategies.accel import _loader, direct, mlp_head
+from strategies import networks
+from strategies import ppo_loss as ppo_loss_ref
+from strategies.accel import direct, mlp_head
 from strategies.networks import NetConfig, build_actor_critic
 
 TOL = {torch.float64: 1e-10, torch.float32: 2e-5}
 _ACT = {"relu": torch.relu, "tanh": torch.tanh, "silu": F.silu}
-
-
-@pytest.fixture(params=[pytest.param(v, id=v, marks=pytest.mark.skipif(not ok, reason=str(why)))
-                        for v, ok, why in _loader.variant_table()])
-def variant(request):
-    """Runs the test on one ISA variant (skipped where the CPU cannot run it)."""
-    with accel.using(request.param) as kernels:
-        yield kernels
 
 
 def _flat_grads(nets) -> torch.Tensor:
@@ -63,26 +56,6 @@ def _setup(dtype, seed=0, t_len=12, b=5, **net_kw):
     return actor, critic, flat, mb
 
 
-def _ref_ppo_loss(logits, values, actions, logp_old, adv, returns, clip_eps, c1, c2):
-    import strategies.ppo_loss as mod
-
-    fn = getattr(mod, "ppo_loss", None)
-    if fn is not None:  # the lead's plain-torch reference
-        return fn(logits, values, actions, logp_old, adv, returns, clip_eps, c1, c2)
-    log_probs = torch.log_softmax(logits, dim=-1)
-    logp = log_probs.gather(-1, actions[..., None])[..., 0]
-    entropy = -(log_probs.exp() * log_probs).sum(-1).mean()
-    log_ratio = logp - logp_old
-    ratio = log_ratio.exp()
-    policy = -torch.minimum(ratio * adv, ratio.clamp(1 - clip_eps, 1 + clip_eps) * adv).mean()
-    value = (values - returns).square().mean()
-    r = ratio.detach()
-    stats = torch.stack([policy.detach(), value.detach(), entropy.detach(),
-                         ((r - 1) - log_ratio.detach()).mean(),
-                         ((r - 1).abs() > clip_eps).to(logits.dtype).mean()])
-    return policy + c1 * value - c2 * entropy, stats
-
-
 def _reference(actor, critic, flat, mb, lam, clip_eps, c1, c2):
     """Loss + lam * penalty through the plain PyTorch reference, autograd into ``flat``."""
     flat.zero_()
@@ -92,14 +65,13 @@ def _reference(actor, critic, flat, mb, lam, clip_eps, c1, c2):
         w1, b1, w2, b2, act = mlp_head.fused_head_params(net)
         outs.append((z, F.linear(_ACT[act](F.linear(z, w1, b1)), w2, b2)))
     (z_a, logits), (_, values) = outs
-    loss, stats = _ref_ppo_loss(logits, values[..., 0], mb["actions"], mb["logp"],
-                                mb["advantages"], mb["returns"], clip_eps, c1, c2)
+    loss, stats = ppo_loss_ref.ppo_loss(logits, values[..., 0], mb["actions"], mb["logp"],
+                                        mb["advantages"], mb["returns"], clip_eps, c1, c2)
     contr = None
     total = loss
     if lam > 0:
-        fn = (getattr(contractive_ref, "contractive_norms_autograd", None)
-              or contractive_ref.contractive_norms)
-        contr = fn(actor.lstm, mb["x"], z_a, mb["actor_state"], mb["starts"]).mean()
+        contr = contractive_ref.contractive_norms(actor.lstm, mb["x"], z_a, mb["actor_state"],
+                                                  mb["starts"]).mean()
         total = loss + lam * contr
     total.backward()
     return loss.detach(), stats.detach(), contr, flat.clone()

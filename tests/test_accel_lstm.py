@@ -18,26 +18,6 @@ from strategies.accel import lstm as fused
 TOL = {torch.float64: dict(rtol=1e-10, atol=1e-12), torch.float32: dict(rtol=2e-5, atol=2e-5)}
 
 
-@pytest.fixture(params=[pytest.param(v, id=v, marks=pytest.mark.skipif(not ok, reason=str(why)))
-                        for v, ok, why in _loader.variant_table()])
-def variant(request):
-    """Runs the test on one ISA variant (skipped where the CPU cannot run it; a variant
-    the CPU runs but that is not built fails)."""
-    with accel.using(request.param) as kernels:
-        yield kernels
-
-
-def _ref_step(lstm: nn.LSTM, x, state, start):
-    """The reference step: the lead's strategies.networks.lstm_step when it exists, else
-    nn.LSTM one step from (h, c) zeroed where ``start``."""
-    ref = getattr(networks, "lstm_step", None)
-    if ref is not None:
-        return ref(lstm, x, state, start)
-    keep = (~start).to(x.dtype)[:, None] if start is not None else 1.0
-    _, (h, c) = lstm(x[None], ((state[0] * keep)[None], (state[1] * keep)[None]))
-    return h[0], c[0]
-
-
 def _ref_run(lstm, x, state, starts):
     z = networks.lstm_sequence(lstm, x, state, starts)
     assert not hasattr(z, fused.RUN_ATTR)  # a real reference, not this package's run
@@ -172,8 +152,8 @@ def test_step_matches_reference(variant, dtype, f, hidden, b):
     for st in (start, None):
         with torch.no_grad():
             h, c = fused.lstm_step(lstm, x, state, st)
-            h_r, c_r = _ref_step(lstm, x, state,
-                                 st if st is not None else torch.zeros(b, dtype=torch.bool))
+            none = torch.zeros(b, dtype=torch.bool)
+            h_r, c_r = networks.lstm_step(lstm, x, state, st if st is not None else none)
         torch.testing.assert_close(h, h_r, **TOL[dtype])
         torch.testing.assert_close(c, c_r, **TOL[dtype])
 
@@ -181,7 +161,7 @@ def test_step_matches_reference(variant, dtype, f, hidden, b):
 def _assert_step_matches(lstm, x, state, start):
     with torch.no_grad():
         h, c = fused.lstm_step(lstm, x, state, start)
-        h_r, c_r = _ref_step(lstm, x, state, start)
+        h_r, c_r = networks.lstm_step(lstm, x, state, start)
     torch.testing.assert_close(h, h_r, **TOL[torch.float32])
     torch.testing.assert_close(c, c_r, **TOL[torch.float32])
     return h

@@ -12,20 +12,10 @@ import pytest
 import torch
 from torch import nn
 
-from strategies import accel
-from strategies.accel import _loader
 from strategies.accel import mlp_head as head
 
 TOL = {torch.float64: dict(rtol=1e-11, atol=1e-12), torch.float32: dict(rtol=2e-5, atol=2e-5)}
 ACTS = {"relu": nn.ReLU, "tanh": nn.Tanh, "silu": nn.SiLU}
-
-
-@pytest.fixture(params=[pytest.param(v, id=v, marks=pytest.mark.skipif(not ok, reason=str(why)))
-                        for v, ok, why in _loader.variant_table()])
-def variant(request):
-    """Runs the test on one ISA variant (skipped where the CPU cannot run it)."""
-    with accel.using(request.param) as kernels:
-        yield kernels
 
 
 def _ref(hidden: int, mlp: int, out: int, act: str, dtype, seed: int) -> nn.Sequential:

@@ -9,44 +9,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from strategies import accel
-from strategies import ppo_loss as reference_module
-from strategies.accel import _loader
+from strategies import ppo_loss as reference
 from strategies.accel import ppo_loss as fused
 
 TOL = {torch.float64: dict(rtol=1e-12, atol=1e-12), torch.float32: dict(rtol=1e-5, atol=1e-6)}
-
-
-@pytest.fixture(params=[pytest.param(v, id=v, marks=pytest.mark.skipif(not ok, reason=str(why)))
-                        for v, ok, why in _loader.variant_table()])
-def variant(request):
-    """Runs the test on one ISA variant (skipped where the CPU cannot run it)."""
-    with accel.using(request.param) as kernels:
-        yield kernels
-
-
-def _local_reference(logits, values, actions, logp_old, adv, returns, clip_eps, c1, c2):
-    """The PPO loss in plain ops (autograd derives the gradient) and its diagnostics."""
-    log_probs = torch.log_softmax(logits, dim=-1)
-    logp = log_probs.gather(-1, actions[..., None])[..., 0]
-    entropy = -(log_probs.exp() * log_probs).sum(-1).mean()
-    log_ratio = logp - logp_old
-    ratio = log_ratio.exp()
-    surrogate = torch.minimum(ratio * adv, ratio.clamp(1 - clip_eps, 1 + clip_eps) * adv)
-    policy = -surrogate.mean()
-    value = (values - returns).square().mean()
-    r = ratio.detach()
-    stats = torch.stack([policy.detach(), value.detach(), entropy.detach(),
-                         ((r - 1) - log_ratio.detach()).mean(),
-                         ((r - 1).abs() > clip_eps).to(logits.dtype).mean()])
-    return policy + c1 * value - c2 * entropy, stats
-
-
-def _reference(*args):
-    """The lead's strategies.ppo_loss.ppo_loss (plain torch) when it exists, else the
-    local one."""
-    fn = getattr(reference_module, "ppo_loss", None) or _local_reference
-    return fn(*args)
 
 
 def _batch(n_act, dtype, seed, t_len=16, b=6):
@@ -70,7 +36,7 @@ def test_loss_stats_and_gradients_match_reference(variant, n_act, c2, dtype):
     logits, values, actions, logp_old, adv, ret = _batch(n_act, dtype, seed=n_act)
     args = (actions, logp_old, adv, ret, 0.2, 0.5, c2)
     la, va = logits.clone().requires_grad_(), values.clone().requires_grad_()
-    ref, ref_stats = _reference(la, va, *args)
+    ref, ref_stats = reference.ppo_loss(la, va, *args)
     ref.backward()
     lb, vb = logits.clone().requires_grad_(), values.clone().requires_grad_()
     loss, stats = fused.ppo_loss(lb, vb, *args)
