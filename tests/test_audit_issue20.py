@@ -19,20 +19,11 @@ import pytest
 from data_pipeline.marker import MARKER_FILE, read_marker, write_marker
 from data_pipeline.panel import MarketPanel, panel_path
 from data_pipeline.synthetic import synthetic_panel
-from tests.test_bad_input import one_red_line, tree_hash
+from tests._cli import one_red_line, tree_hash
+from tests._train import write_small_toml
 from tests.test_bad_input_os import _mount
 from tests.test_door import minutes, write_csv
 from tradelab.errors import os_error_line
-
-SMALL = ("[ppo]\nn_envs = 4\nminibatch_envs = 4\nrollout_len = 32\nepochs = 1\n"
-         "[env]\nepisode_length = 32\n")
-
-
-@pytest.fixture(scope="module")
-def tiny_features(tmp_path_factory):
-    root = tmp_path_factory.mktemp("features")
-    synthetic_panel("tiny", seed=0).save(panel_path(root, "1h", 0))
-    return root
 
 
 # ------------------------------------------- a synth that did not finish leaves no label
@@ -92,8 +83,7 @@ def test_experiment_refuses_a_panel_without_an_available_test_bar(cli, tmp_path)
     available[test] = False
     feats = tmp_path / "features"
     dataclasses.replace(panel, available=available).save(panel_path(feats, "1h", 0))
-    config = tmp_path / "small.toml"
-    config.write_text(SMALL)
+    config = write_small_toml(tmp_path / "small.toml")
     out = tmp_path / "exp"
     res = cli("experiment", "--features", feats, "--config", config, "--seeds", "0",
               "--lambdas", "0", "--epochs", "1", "--out", out)
@@ -128,8 +118,7 @@ def test_download_config_pairs_are_checked_like_the_option(cli, tmp_path):
 # ------------------------------------------ an episode longer than the training period
 def test_an_episode_longer_than_the_training_period_names_the_config_key(cli, tmp_path,
                                                                         tiny_features):
-    config = tmp_path / "long.toml"
-    config.write_text(SMALL.replace("episode_length = 32", "episode_length = 100000"))
+    config = write_small_toml(tmp_path / "long.toml", episode_length=100000)
     before = tree_hash(tmp_path)
     res = cli("train", "--config", config, "--features", tiny_features,
               "--out", tmp_path / "run")
@@ -243,8 +232,7 @@ def test_a_negative_commission_names_the_option(cli, tmp_path, tiny_features):
 
 
 def test_resume_on_another_panel_names_the_one_it_trained_on(cli, tmp_path, tiny_features):
-    config = tmp_path / "small.toml"
-    config.write_text(SMALL)
+    config = write_small_toml(tmp_path / "small.toml")
     run = tmp_path / "run"
     assert cli("train", "--config", config, "--features", tiny_features, "--out",
                run).exit_code == 0
@@ -318,8 +306,7 @@ def test_train_on_a_full_disk_is_one_line_and_leaves_no_run(cli, tmp_path, tiny_
                                                             full_disk):
     """The real thing: a 40 kB tmpfs; the first checkpoint does not fit."""
     full = full_disk
-    config = tmp_path / "small.toml"
-    config.write_text(SMALL)
+    config = write_small_toml(tmp_path / "small.toml")
     res = cli("train", "--config", config, "--features", tiny_features, "--out", full / "r")
     assert res.exit_code == 2, res.stderr
     line = one_red_line(res)

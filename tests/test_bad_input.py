@@ -7,53 +7,23 @@ in TOML naming the key; corrupt panels; refused checkpoints.
 
 from __future__ import annotations
 
-import hashlib
-import inspect
-import typing
 from pathlib import Path
 
 import pytest
-import typer
-import typer.models
 
-from tradelab.cli import app
+from tests._cli import one_red_line, typed_options
+from tests._train import write_small_toml
 
 NON_FINITE = ("nan", "inf", "-inf")
 
 
-def one_red_line(res) -> str:
-    """The error line; fails unless the output is exactly one 'error:' line, no traceback."""
-    assert "Traceback" not in res.stderr + res.stdout, res.stderr
-    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    errors = [ln for ln in lines if ln.startswith("error:")]
-    assert len(errors) == 1, res.stderr
-    return errors[0]
-
-
-def float_options() -> list[tuple[list[str], str]]:
-    """(command path, option flag) of every float option of the CLI: every parameter of a
-    registered command function whose annotation includes ``float``."""
-    found = []
-
-    def walk(t: typer.Typer, path: list[str]) -> None:
-        for info in t.registered_commands:
-            name = info.name or info.callback.__name__.replace("_", "-")
-            hints = typing.get_type_hints(info.callback)
-            for pname, param in inspect.signature(info.callback).parameters.items():
-                if not isinstance(param.default, typer.models.OptionInfo):
-                    continue
-                ann = hints[pname]
-                if float in (set(typing.get_args(ann)) or {ann}):
-                    found.append(([*path, name], max(param.default.param_decls, key=len)))
-        for group in t.registered_groups:
-            walk(group.typer_instance, [*path, group.name])
-
-    walk(app, [])
-    return found
+def _float_options() -> list[tuple[list[str], str]]:
+    """(command path, option flag) of every float option of the CLI."""
+    return [(path, flag) for path, flag, _ in typed_options(float)]
 
 
 def test_the_walker_finds_the_float_options():
-    found = {(" ".join(c), o) for c, o in float_options()}
+    found = {(" ".join(c), o) for c, o in _float_options()}
     assert {("train", "--lambda"), ("cartpole", "--lambda"), ("backtest", "--commission"),
             ("data synth", "--signal"), ("data build", "--clip"),
             ("data download", "--rate-limit-ms")} <= found
@@ -63,7 +33,7 @@ def test_the_walker_finds_the_float_options():
 def test_every_float_option_refuses_non_finite_numbers(cli, tmp_path, monkeypatch, value):
     monkeypatch.chdir(tmp_path)  # nothing may be written; if it were, it lands here
     monkeypatch.setenv("TRADELAB_DATA", str(tmp_path / "data"))
-    for command, option in float_options():
+    for command, option in _float_options():
         res = cli(*command, f"{option}={value}")
         assert res.exit_code == 2, (command, option, res.stdout, res.stderr)
         line = one_red_line(res)
@@ -131,15 +101,6 @@ def test_download_config_values_name_the_key(cli, tmp_path, text, message):
     assert not (tmp_path / "s").exists()
 
 
-def tree_hash(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
-
-
-SMALL = "[ppo]\nn_envs = 4\nminibatch_envs = 4\nrollout_len = 32\nepochs = 1\n" \
-        "[env]\nepisode_length = 32\n"
-
-
 @pytest.fixture(scope="module")
 def good_panel(tmp_path_factory):
     from data_pipeline.panel import panel_path
@@ -157,8 +118,7 @@ def _panel_arrays(path: Path) -> dict:
 
 
 def _train_and_backtest(cli, feats: Path, tmp_path: Path) -> list:
-    cfg = tmp_path / "small.toml"
-    cfg.write_text(SMALL)
+    cfg = write_small_toml(tmp_path / "small.toml")
     return [cli("backtest", "--strategy", "buy_and_hold", "--features", feats, "--out",
                 tmp_path / "bt"),
             cli("train", "--config", cfg, "--features", feats, "--out", tmp_path / "run")]

@@ -25,8 +25,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from data_pipeline.panel import panel_path
-from data_pipeline.synthetic import synthetic_panel
+from tests._cli import one_red_line, snapshot
 from tradelab.config import load_train_config
 from tradelab.errors import ConfigError, os_error_line
 from tradelab.sizes import (
@@ -41,27 +40,6 @@ from tradelab.sizes import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def one_red_line(res) -> str:
-    """The error line; fails unless the output is exactly one 'error:' line, no traceback."""
-    assert "Traceback" not in res.stderr + res.stdout, res.stderr
-    errors = [ln for ln in res.stderr.splitlines() if ln.startswith("error:")]
-    assert len(errors) == 1, res.stderr
-    return errors[0]
-
-
-def snapshot(root: Path) -> dict[str, bytes | None]:
-    """Every path under ``root`` with its bytes (None for folders)."""
-    return {str(p.relative_to(root)): (None if p.is_dir() else p.read_bytes())
-            for p in sorted(root.rglob("*"))}
-
-
-@pytest.fixture(scope="module")
-def features(tmp_path_factory):
-    root = tmp_path_factory.mktemp("features")
-    synthetic_panel("tiny", seed=0).save(panel_path(root, "1h", 0))
-    return root
 
 
 @pytest.fixture
@@ -145,13 +123,13 @@ def test_grid_counts_come_from_the_range_bounds():
     ("network", "lstm_hidden", 10**8, r"\[network\] lstm_hidden = 100000000"),
     ("ppo", "rollout_len", 10**11, r"\[ppo\] rollout_len = 100000000000"),
 ])
-def test_train_refuses_a_config_too_big_for_the_machine(cli, work, features, table, key,
+def test_train_refuses_a_config_too_big_for_the_machine(cli, work, tiny_features, table, key,
                                                           value, named):
     import re
 
     cfg = config_with(work, table, key, value)
     before = snapshot(work)
-    res = cli("train", "--config", cfg, "--features", features, "--out", work / "run")
+    res = cli("train", "--config", cfg, "--features", tiny_features, "--out", work / "run")
     assert res.exit_code == 2, res.stderr
     line = one_red_line(res)
     assert re.search(named, line), line
@@ -253,7 +231,7 @@ def test_help_still_works_with_a_bad_tradelab_data(cli, tmp_path, monkeypatch):
 
 # ------------------------------------------------------------------ a file in the way
 @pytest.mark.slow
-def test_store_or_out_pointing_at_a_file(cli, work, features, candles_csv):
+def test_store_or_out_pointing_at_a_file(cli, work, tiny_features, candles_csv):
     afile = work / "afile"
     afile.write_text("keep")
     rows = [
@@ -261,7 +239,7 @@ def test_store_or_out_pointing_at_a_file(cli, work, features, candles_csv):
         (["data", "synth", "--preset", "tiny", "--store", afile], "--store"),
         (["data", "info", "--store", afile], "--store"),
         (["data", "synth", "--preset", "tiny", "--store", afile / "below"], "--store"),
-        (["backtest", "-s", "buy_and_hold", "--features", features, "--out", afile], "--out"),
+        (["backtest", "-s", "buy_and_hold", "--features", tiny_features, "--out", afile], "--out"),
         (["experiment", "--synthetic", "tiny", "--seeds", "0", "--lambdas", "0", "--epochs",
           "1", "--out", afile], "--out"),
         (["experiment", "--synthetic", "tiny", "--seeds", "0", "--lambdas", "0", "--epochs",
@@ -340,7 +318,7 @@ def mounts():
         subprocess.run(["umount", str(where)], capture_output=True)
 
 
-def test_read_only_store_and_outputs(cli, work, features, candles_csv, mounts):
+def test_read_only_store_and_outputs(cli, work, tiny_features, candles_csv, mounts):
     ro = mounts(work / "ro", "ro,size=1m")
     assert not os.access(ro, os.W_OK)
     rows = [
@@ -348,7 +326,7 @@ def test_read_only_store_and_outputs(cli, work, features, candles_csv, mounts):
          f"--store {ro / 'store'}"),
         (["data", "synth", "--preset", "tiny", "--store", ro / "store"],
          f"--store {ro / 'store'}"),
-        (["backtest", "-s", "buy_and_hold", "--features", features, "--out", ro / "bt"],
+        (["backtest", "-s", "buy_and_hold", "--features", tiny_features, "--out", ro / "bt"],
          f"--out {ro / 'bt'}"),
         (["experiment", "--synthetic", "tiny", "--seeds", "0", "--lambdas", "0",
           "--epochs", "1", "--out", ro / "exp"], f"--out {ro / 'exp'}"),

@@ -16,6 +16,7 @@ import torch
 from data_pipeline.errors import ConfigError
 from strategies import backend as backends
 from strategies.agent import RecurrentAgent
+from tests._train import write_small_toml
 
 V1 = Path(__file__).parent / "data" / "checkpoint_v1"
 
@@ -64,8 +65,4 @@ def test_v1_checkpoint_backtests_from_the_cli(cli, tmp_path, monkeypatch):
 
 
 def _small_config(tmp_path: Path) -> Path:
-    path = tmp_path / "small.toml"
-    path.write_text("[ppo]\nn_envs = 4\nminibatch_envs = 2\nrollout_len = 32\nppo_passes = 1\n"
-                    "epochs = 2\nlr = 1e-3\n[env]\nepisode_length = 32\n[run]\n"
-                    "checkpoint_every = 1\neval_every = 0\n")
-    return path
+    return write_small_toml(tmp_path / "small.toml", minibatch_envs=2, epochs=2)

@@ -10,7 +10,6 @@ import hashlib
 import logging
 import shutil
 import struct
-import sys
 import zipfile
 from pathlib import Path
 
@@ -26,36 +25,8 @@ from strategies.checkpoint import (
     load_checkpoint,
     payload_digest,
 )
-
-SMALL = """
-[ppo]
-n_envs = 4
-minibatch_envs = 2
-rollout_len = 32
-ppo_passes = 1
-epochs = 2
-lr = 1e-3
-[env]
-episode_length = 32
-[run]
-checkpoint_every = 1
-eval_every = 0
-"""
-
-
-def _main(*args) -> int:
-    """``tradelab ARGS`` in-process (for module fixtures, where the ``cli`` fixture is not
-    available)."""
-    from tradelab.cli import main
-
-    argv, sys.argv = sys.argv, ["tradelab", *map(str, args)]
-    try:
-        main()
-    except SystemExit as exc:
-        return exc.code if isinstance(exc.code, int) else 1
-    finally:
-        sys.argv = argv
-    return 0
+from tests._cli import main_exit_code
+from tests._train import write_small_toml
 
 
 @pytest.fixture(scope="module")
@@ -66,9 +37,9 @@ def trained(tmp_path_factory):
     built = synthetic_shifted_panels(preset_config("tiny"), 0, [0])
     path = built.panel(0).save(panel_path(root / "features", "1h", 0))
     built.stats.save(stats_path(path))
-    (root / "small.toml").write_text(SMALL)
-    code = _main("train", "--config", root / "small.toml", "--features", root / "features",
-                 "--out", root / "run")
+    write_small_toml(root / "small.toml", minibatch_envs=2, epochs=2)
+    code = main_exit_code("train", "--config", root / "small.toml", "--features",
+                          root / "features", "--out", root / "run")
     assert code == 0
     return root
 

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import typer
 
+from tests._train import write_small_toml
 from tradelab.commands.choices import DemoPreset, Engine, Preset, Source, Split
 from tradelab.experiments.progress import EpochCounter
 
@@ -84,11 +85,9 @@ def test_epoch_counter_follows_a_real_training_run(tmp_path):
     from tradelab.runner import DONE
     from tradelab.training import TrainingRun
 
-    cfg_file = tmp_path / "c.toml"
-    cfg_file.write_text("[ppo]\nn_envs = 4\nminibatch_envs = 2\nrollout_len = 16\n"
-                        "ppo_passes = 1\nepochs = 3\n[env]\nepisode_length = 16\n"
-                        "[run]\ncheckpoint_every = 3\neval_every = 0\n")
-    cfg = load_train_config(cfg_file)
+    cfg = load_train_config(write_small_toml(
+        tmp_path / "c.toml", minibatch_envs=2, rollout_len=16, epochs=3, episode_length=16,
+        checkpoint_every=3))
     runs = tmp_path / "runs"
     counter = EpochCounter(runs, ["a", "b"], epochs=3)
     assert counter.total == 6 and counter.done() == 0

@@ -18,41 +18,18 @@ import pytest
 from dashboards.browser import dump_dom
 from dashboards.quant_figures import MARKER_TRADES
 from dashboards.result_files import read_result
-from data_pipeline.panel import panel_path
-from data_pipeline.synthetic import synthetic_panel
-
-SMALL = """
-[ppo]
-n_envs = 4
-minibatch_envs = 4
-rollout_len = 32
-ppo_passes = 1
-epochs = 2
-lr = 1e-3
-[env]
-episode_length = 32
-[run]
-checkpoint_every = 2
-eval_every = 0
-"""
+from tests._train import write_small_toml
 
 
 @pytest.fixture(scope="module")
-def features(tmp_path_factory):
-    root = tmp_path_factory.mktemp("features")
-    synthetic_panel("tiny", seed=0).save(panel_path(root, "1h", 0))
-    return root
-
-
-@pytest.fixture(scope="module")
-def backtest_folder(features, tmp_path_factory):
+def backtest_folder(tiny_features, tmp_path_factory):
     from typer.testing import CliRunner
 
     from tradelab.cli import app
 
     out = tmp_path_factory.mktemp("bt") / "random"
     res = CliRunner().invoke(app, ["backtest", "--strategy", "random", "--seed", "3",
-                                   "--features", str(features), "--out", str(out)])
+                                   "--features", str(tiny_features), "--out", str(out)])
     assert res.exit_code == 0, res.output
     return out
 
@@ -161,11 +138,10 @@ def test_the_per_pair_table_sorts_in_chromium(backtest_folder, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.tool("chromium")
-def test_train_run_page_backtests_its_checkpoint(cli, features, tmp_path):
-    cfg = tmp_path / "small.toml"
-    cfg.write_text(SMALL)
+def test_train_run_page_backtests_its_checkpoint(cli, tiny_features, tmp_path):
+    cfg = write_small_toml(tmp_path / "small.toml", epochs=2, checkpoint_every=2)
     run = tmp_path / "run"
-    assert cli("train", "--config", cfg, "--features", features, "--out", run,
+    assert cli("train", "--config", cfg, "--features", tiny_features, "--out", run,
                "--seed", "2").exit_code == 0
     r = cli("dashboard", run, "--check")
     assert r.exit_code == 0, r.stdout + r.stderr
@@ -176,7 +152,7 @@ def test_train_run_page_backtests_its_checkpoint(cli, features, tmp_path):
     assert titles[-1] == "Training curves"
     # The page's backtest is the checkpoint's own: the same numbers as `tradelab backtest`.
     bt = tmp_path / "bt"
-    assert cli("backtest", "--strategy", run / "final.pt", "--features", features,
+    assert cli("backtest", "--strategy", run / "final.pt", "--features", tiny_features,
                "--split", "test", "--out", bt).exit_code == 0
     assert read_result(run / "eval" / "test").metrics["overall"]["total_pnl"] == pytest.approx(
         read_result(bt).metrics["overall"]["total_pnl"], abs=1e-12)

@@ -19,7 +19,7 @@ from tradelab.experiments.shift_sweep import run_shift_sweep
 
 @pytest.fixture(scope="module")
 def experiment(tmp_path_factory):
-    from tests.test_experiment import tiny_config
+    from tests._train import tiny_config
 
     root = tmp_path_factory.mktemp("dash") / "exp"
     spec = ExperimentSpec(config=tiny_config(), lambdas=[0.0, 0.3], seeds=[0, 1], epochs=2,

@@ -8,19 +8,15 @@ option or file) and that nothing was written.
 from __future__ import annotations
 
 import dataclasses
-import inspect
-import typing
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
-import typer
-import typer.models
 
 from data_pipeline.validate import CandleError, normalize_candles, validate_candles
-from tests.test_bad_input import one_red_line, tree_hash
-from tradelab.cli import app
+from tests._cli import one_red_line, tree_hash, typed_options
+from tests._train import write_small_toml
 
 BAD_PAIRS = ["A=B/USDT", "BT C/USDT", "BTC-USDT", "BTCUSDT", "BTC/USDT:USDT", "BTC/",
              "/USDT", "BTC/US/DT", "BTC_/USDT", "ÄBC/USDT", "../X/USDT"]
@@ -261,30 +257,9 @@ def test_an_empty_list_item_is_refused_naming_the_option(cli, tmp_path, monkeypa
 
 # --------------------------------------------------------------------- integer options
 
-def int_options() -> list[tuple[list[str], str, object]]:
-    """(command path, option flag, callback) of every integer option of the CLI."""
-    found = []
-
-    def walk(t: typer.Typer, path: list[str]) -> None:
-        for info in t.registered_commands:
-            name = info.name or info.callback.__name__.replace("_", "-")
-            hints = typing.get_type_hints(info.callback)
-            for pname, param in inspect.signature(info.callback).parameters.items():
-                if not isinstance(param.default, typer.models.OptionInfo):
-                    continue
-                ann = hints[pname]
-                if int in (set(typing.get_args(ann)) or {ann}):
-                    found.append(([*path, name], max(param.default.param_decls, key=len),
-                                  param.default.callback))
-        for group in t.registered_groups:
-            walk(group.typer_instance, [*path, group.name])
-
-    walk(app, [])
-    return found
-
 
 def test_the_walker_finds_the_integer_options():
-    found = {(" ".join(c), o) for c, o, _ in int_options()}
+    found = {(" ".join(c), o) for c, o, _ in typed_options(int)}
     assert {("train", "--seed"), ("backtest", "--seed"), ("data synth", "--seed"),
             ("robustness", "--seed"), ("experiment", "--synthetic-seed"),
             ("train", "--epochs"), ("data download", "--concurrency"),
@@ -299,7 +274,7 @@ def test_every_integer_option_refuses_values_outside_its_range(cli, tmp_path, mo
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("TRADELAB_DATA", str(tmp_path / "data"))
     positional = {"robustness": [str(tmp_path / "run")]}
-    for command, option, callback in int_options():
+    for command, option, callback in typed_options(int):
         assert callback is not None and hasattr(callback, "bounds"), (command, option)
         lo, hi = callback.bounds
         for value in (lo - 1, 2**64):
@@ -372,10 +347,6 @@ def tiny():
     return synthetic_panel("tiny", seed=0)
 
 
-SMALL = ("[ppo]\nn_envs = 4\nminibatch_envs = 4\nrollout_len = 32\nppo_passes = 1\n"
-         "epochs = 1\n[env]\nepisode_length = 32\n[run]\neval_every = 0\n")
-
-
 def test_a_split_with_no_available_bar_is_an_error(cli, tmp_path, tiny):
     from data_pipeline.panel import panel_path
 
@@ -391,8 +362,7 @@ def test_a_split_with_no_available_bar_is_an_error(cli, tmp_path, tiny):
             f"the panel {path} has 1,080 bars but none available" in line, line
         assert f"in the {split!r} split" in line and "--split" in line
         assert tree_hash(feats) == before
-    cfg = tmp_path / "small.toml"
-    cfg.write_text(SMALL)
+    cfg = write_small_toml(tmp_path / "small.toml")
     feats = tmp_path / "features-train"
     res = cli("train", "--config", cfg, "--features", feats, "--out", tmp_path / "run")
     assert res.exit_code == 2
@@ -422,8 +392,7 @@ def test_train_with_an_absurd_lr_writes_nothing(cli, tmp_path, tiny):
 
     feats = tmp_path / "features"
     tiny.save(panel_path(feats, "1h", 0))
-    cfg = tmp_path / "lr.toml"
-    cfg.write_text(SMALL.replace("[ppo]\n", "[ppo]\nlr = 1e308\n"))
+    cfg = write_small_toml(tmp_path / "lr.toml", lr=1e308)
     res = cli("train", "--config", cfg, "--features", feats, "--out", tmp_path / "run")
     assert res.exit_code == 2
     assert one_red_line(res) == (f"error: {cfg}: ppo.lr must be in (0, 1] (paper: 5e-5), "
@@ -440,8 +409,7 @@ def test_a_run_that_diverges_before_its_first_checkpoint_leaves_no_folder(cli, t
 
     feats = tmp_path / "features"
     tiny.save(panel_path(feats, "1h", 0))
-    cfg = tmp_path / "c1.toml"
-    cfg.write_text(SMALL.replace("[ppo]\n", "[ppo]\nc1 = 1e308\n"))
+    cfg = write_small_toml(tmp_path / "c1.toml", c1=1e308)
     out = tmp_path / "runs" / "one"
     res = cli("train", "--config", cfg, "--features", feats, "--out", out)
     assert res.exit_code == 2

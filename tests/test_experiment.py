@@ -12,19 +12,9 @@ import pytest
 
 from backtests.stats import bootstrap_diff, welch_t
 from backtests.table_one import table_markdown, table_one
+from tests._train import tiny_config
 from tradelab.experiments.data import DataSpec
 from tradelab.experiments.multi_seed import ExperimentSpec, run_experiment
-
-
-def tiny_config() -> dict:
-    """A TrainConfig dict small enough for a run in ~1-2 s on one core."""
-    from strategies.config import PPOConfig
-    from tradelab.config import EnvSettings, RunSettings, TrainConfig
-
-    return TrainConfig(ppo=PPOConfig(n_envs=4, rollout_len=32, epochs=2, ppo_passes=1,
-                                     minibatch_envs=4, lr=1e-3),
-                       env=EnvSettings(episode_length=32),
-                       run=RunSettings(checkpoint_every=1, eval_every=0)).to_dict()
 
 
 def _summary(lam, seed, train, test, sharpe=1.0):

@@ -13,21 +13,7 @@ import pytest
 from data_pipeline.features import FeatureStats, stats_path
 from data_pipeline.panel import MarketPanel, panel_path
 from data_pipeline.synthetic import synthetic_panel
-
-SMALL = """
-[ppo]
-n_envs = 4
-minibatch_envs = 4
-rollout_len = 32
-ppo_passes = 1
-epochs = 1
-lr = 1e-3
-[env]
-episode_length = 32
-[run]
-checkpoint_every = 1
-eval_every = 0
-"""
+from tests._train import write_small_toml
 
 
 def next_steps(res, label: str = "next") -> list[list[str]]:
@@ -51,7 +37,7 @@ def run_ok(cli, argv):
 def test_defaults_synth_build_backtest_train_backtest(cli, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("TRADELAB_DATA", raising=False)
-    (tmp_path / "small.toml").write_text(SMALL)
+    write_small_toml(tmp_path / "small.toml")
     res = run_ok(cli, ["data", "synth", "--preset", "tiny"])
     assert "split date 2021-02-15 00:00 UTC" in res.stdout
     (build,) = next_steps(res)
@@ -87,7 +73,7 @@ def test_defaults_synth_build_backtest_train_backtest(cli, tmp_path, monkeypatch
 def test_chosen_folders_and_a_shift_appear_in_the_next_steps(cli, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     store, feats = tmp_path / "my store", tmp_path / "my features"  # spaces: quoted
-    (tmp_path / "small.toml").write_text(SMALL)
+    write_small_toml(tmp_path / "small.toml")
     res = run_ok(cli, ["data", "synth", "--preset", "tiny", "--store", store])
     (build,) = next_steps(res)
     assert build == ["data", "build", "--store", str(store)]
@@ -109,7 +95,7 @@ def test_chosen_folders_and_a_shift_appear_in_the_next_steps(cli, tmp_path, monk
 @pytest.mark.slow
 def test_experiment_then_shift_then_dashboard_as_printed(cli, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    (tmp_path / "small.toml").write_text(SMALL)
+    write_small_toml(tmp_path / "small.toml")
     res = run_ok(cli, ["experiment", "--synthetic", "tiny", "--config", "small.toml",
                        "--seeds", "0", "--lambdas", "0,0.3", "--workers", "1",
                        "--out", tmp_path / "exp"])

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import gzip
-import hashlib
 import zipfile
 from pathlib import Path
 
@@ -14,6 +13,7 @@ import pytest
 from data_pipeline.importer import import_files, read_candle_file
 from data_pipeline.store import CandleStore
 from data_pipeline.validate import CandleError
+from tests._cli import tree_hash
 
 
 def truth(start: str = "2024-12-31 22:00", n: int = 240, freq: str = "1min") -> pd.DataFrame:
@@ -40,11 +40,6 @@ def binance_rows(df: pd.DataFrame, unit: str = "ms") -> pd.DataFrame:
         "quote_volume": df["volume"] * df["close"], "trades": np.arange(n),
         "taker_base": df["volume"] / 2, "taker_quote": df["volume"], "ignore": np.zeros(n, int),
     })
-
-
-def hash_tree(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 @pytest.mark.parametrize("unit", ["ms", "us"])
@@ -191,7 +186,7 @@ def test_failed_import_leaves_store_byte_identical(tmp_path):
     good = tmp_path / "good.csv"
     binance_rows(df.iloc[:100]).to_csv(good, header=False, index=False)
     import_files(store, [good], "BTC/USDT", "1m")
-    before = hash_tree(store.root)
+    before = tree_hash(store.root)
     more = tmp_path / "more.csv"
     binance_rows(df.iloc[100:200]).to_csv(more, header=False, index=False)
     bad = df.iloc[200:].copy()
@@ -200,7 +195,7 @@ def test_failed_import_leaves_store_byte_identical(tmp_path):
     binance_rows(bad).to_csv(bad_path, header=False, index=False)
     with pytest.raises(CandleError, match=r"bad.csv: line 51 .*low"):
         import_files(store, [more, bad_path], "BTC/USDT", "1m")
-    assert hash_tree(store.root) == before
+    assert tree_hash(store.root) == before
     # Two files that disagree about a candle: named, nothing written.
     clash = df.iloc[150:160].copy()
     clash["volume"] += 1
@@ -215,7 +210,7 @@ def test_failed_import_leaves_store_byte_identical(tmp_path):
     stored_clash.to_csv(sc_path, index=False)
     with pytest.raises(CandleError, match="already stored with different values"):
         import_files(store, [sc_path], "BTC/USDT", "1m")
-    assert hash_tree(store.root) == before
+    assert tree_hash(store.root) == before
 
 
 def test_cli_import_and_info(cli, tmp_path):
@@ -246,7 +241,7 @@ def test_cli_bad_input_exits_2_and_keeps_store(cli, tmp_path):
     good = tmp_path / "good.csv"
     binance_rows(truth(n=60)).to_csv(good, header=False, index=False)
     assert cli("data", "import", good, "--pair", "BTC/USDT", "--store", store).exit_code == 0
-    before = hash_tree(store)
+    before = tree_hash(store)
     bad = _csv_with(tmp_path, lambda d: d.loc.__setitem__((3, "volume"), -2.0))
     res = cli("data", "import", good, bad, "--pair", "BTC/USDT", "--store", store)
     assert res.exit_code == 2
@@ -259,7 +254,7 @@ def test_cli_bad_input_exits_2_and_keeps_store(cli, tmp_path):
     res = cli("data", "import", good, "--pair", "BTC/USDT", "--timeframe", "1x",
               "--store", store)
     assert res.exit_code == 2 and has(res, "--timeframe '1x' is not a bar size")
-    assert hash_tree(store) == before
+    assert tree_hash(store) == before
 
 
 def test_cli_info_empty_store(cli, tmp_path):

@@ -16,7 +16,8 @@ from data_pipeline.filenames import parse_candle_name, split_symbol
 from data_pipeline.importer import import_paths, plan_import
 from data_pipeline.store import CandleStore
 from data_pipeline.validate import CandleError
-from tests.test_import import binance_rows, hash_tree, truth
+from tests._cli import tree_hash
+from tests.test_import import binance_rows, truth
 
 
 @pytest.mark.parametrize("name, pair, timeframe, layout", [
@@ -139,7 +140,7 @@ def test_one_bad_file_anywhere_changes_nothing(tmp_path):
     src, _ = _folder(tmp_path)
     store = CandleStore(tmp_path / "store")
     import_paths(store, plan_import([src / "BTC_USDT-1h.csv.gz"]))
-    before = hash_tree(store.root)
+    before = tree_hash(store.root)
     # a bad candle in the LAST series read: no earlier series may be written either
     cdd = src / "binance_ADAUSDT_1h.csv"
     lines = cdd.read_text().splitlines()
@@ -149,7 +150,7 @@ def test_one_bad_file_anywhere_changes_nothing(tmp_path):
     cdd.write_text("\n".join(lines) + "\n")
     with pytest.raises(CandleError, match="binance_ADAUSDT_1h.csv: line 6"):
         import_paths(store, plan_import([src]))
-    assert hash_tree(store.root) == before
+    assert tree_hash(store.root) == before
     # a file that disagrees with a stored candle of one series: nothing at all written
     cdd.unlink()
     h = pd.read_csv(gzip.open(src / "BTC_USDT-1h.csv.gz"))
@@ -158,7 +159,7 @@ def test_one_bad_file_anywhere_changes_nothing(tmp_path):
     with pytest.raises(CandleError, match="BTC/USDT 1h: the candle at .* already stored with "
                        "different values"):
         import_paths(store, plan_import([src]))
-    assert hash_tree(store.root) == before
+    assert tree_hash(store.root) == before
 
 
 @pytest.mark.slow
@@ -176,7 +177,7 @@ def test_cli_folder_import_table_and_refusals(cli, tmp_path):
         assert f"{len(want[pair, tf]):,}" in row
     assert "into 5 series from 7 file(s)" in text(res)
     assert "skipped 3 file(s)" in text(res) and "INDEX.csv" in text(res)
-    before = hash_tree(store)
+    before = tree_hash(store)
     # a file whose name cannot be read, named explicitly, without --pair
     plain = tmp_path / "candles.csv"
     binance_rows(truth(n=60)).to_csv(plain, header=False, index=False)
@@ -197,7 +198,7 @@ def test_cli_folder_import_table_and_refusals(cli, tmp_path):
     (empty / "notes.txt").write_text("x")
     res = cli("data", "import", empty, "--store", store)
     assert res.exit_code == 2 and "no candle files found" in text(res)
-    assert hash_tree(store) == before
+    assert tree_hash(store) == before
     # --pair with an unreadable name still works (the old way), 1m by default
     res = cli("data", "import", plain, "--pair", "SOL/USDT", "--store", store)
     assert res.exit_code == 0 and "new 1m candles for SOL/USDT" in text(res)

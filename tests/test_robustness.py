@@ -22,7 +22,7 @@ SPEC = SuiteSpec(noise=(0.0, 1.0), dropout=(0.05,), delay=(1,), commission=(1.0,
 
 @pytest.fixture(scope="module")
 def experiment(tmp_path_factory):
-    from tests.test_experiment import tiny_config
+    from tests._train import tiny_config
 
     root = tmp_path_factory.mktemp("robust") / "exp"
     spec = ExperimentSpec(config=tiny_config(), lambdas=[0.0, 0.3], seeds=[0, 1], epochs=2,

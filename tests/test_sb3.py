@@ -10,7 +10,6 @@ import pytest
 pytest.importorskip("stable_baselines3")
 sb3_contrib = pytest.importorskip("sb3_contrib")
 
-import torch  # noqa: E402
 from stable_baselines3 import PPO  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 from stable_baselines3.common.vec_env import VecMonitor  # noqa: E402
@@ -28,14 +27,6 @@ EPISODE = 48
 def panel():
     # Pair 2 has an outage at bars 300..309 (in the test split): a fresh stretch after it.
     return random_panel(n_bars=500, n_pairs=3, seed=4, outage=(2, 300, 309))
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 class _Record(BaseCallback):

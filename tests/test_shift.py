@@ -119,7 +119,7 @@ def test_sub_period(panels):
 
 @pytest.mark.slow
 def test_sweep_of_a_trained_experiment(tmp_path):
-    from tests.test_experiment import tiny_config
+    from tests._train import tiny_config
 
     root = tmp_path / "exp"
     spec = ExperimentSpec(config=tiny_config(), lambdas=[0.0, 0.3], seeds=[0], epochs=2,

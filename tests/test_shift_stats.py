@@ -111,7 +111,7 @@ def test_sweep_from_a_1m_store_uses_the_runs_statistics(tmp_path, minutes, cli):
     from a store of 1m candles. With the whole period stored, shift 0 is the run's own
     backtest; with a window (no bar before the split, one pair missing), the sweep runs
     on the window's test bars only, the missing pair listed."""
-    from tests.test_experiment import tiny_config
+    from tests._train import tiny_config
     from tradelab.experiments.multi_seed import ExperimentSpec, run_experiment
     from tradelab.experiments.shift_sweep import run_shift_sweep
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import signal
@@ -20,6 +19,7 @@ import data_pipeline.store as store_mod
 from data_pipeline.outages import evidence
 from data_pipeline.store import CandleConflictError, CandleStore, SeriesNotFoundError
 from data_pipeline.validate import CANDLE_COLUMNS, CandleError
+from tests._cli import tree_hash
 
 
 def make_candles(start: str, end: str, freq: str = "1min", seed: int = 0) -> pd.DataFrame:
@@ -35,11 +35,6 @@ def make_candles(start: str, end: str, freq: str = "1min", seed: int = 0) -> pd.
         "low": np.minimum(open_, close) - spread, "close": close,
         "volume": rng.exponential(5.0, n),
     })
-
-
-def tree_hash(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 @pytest.fixture

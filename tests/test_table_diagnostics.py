@@ -14,21 +14,8 @@ from backtests.costs import CostModel
 from backtests.engine import backtest_panel
 from data_pipeline.synthetic import synthetic_panel
 from strategies.baselines import baseline_positions
+from tests._train import write_small_toml
 from tradelab.experiments.diagnostics import position_shares, training_diagnostics
-
-TINY_TOML = """
-[ppo]
-n_envs = 4
-rollout_len = 32
-ppo_passes = 1
-minibatch_envs = 4
-lr = 1e-3
-[env]
-episode_length = 32
-[run]
-checkpoint_every = 2
-eval_every = 0
-"""
 
 
 def test_training_diagnostics_average_the_last_epochs(tmp_path):
@@ -56,8 +43,7 @@ def test_training_diagnostics_average_the_last_epochs(tmp_path):
 
 @pytest.mark.slow
 def test_experiment_table_has_diagnostics_references_and_both_readings(cli, tmp_path):
-    cfg = tmp_path / "tiny.toml"
-    cfg.write_text(TINY_TOML)
+    cfg = write_small_toml(tmp_path / "tiny.toml", epochs=None, checkpoint_every=2)
     out = tmp_path / "exp"
     r = cli("experiment", "--synthetic", "tiny", "--config", cfg, "--seeds", "0,1",
             "--lambdas", "0,0.3", "--epochs", "3", "--workers", "1", "--out", out,

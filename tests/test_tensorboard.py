@@ -8,44 +8,19 @@ import json
 from dataclasses import asdict
 
 import pytest
-import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensorboard.plugins.hparams import plugin_data_pb2
 
 from data_pipeline.synthetic import synthetic_panel
+from tests._train import write_small_toml
 from tradelab.config import load_train_config
 from tradelab.tensorboard import hparams_of, tag
 
-SMALL = """
-[ppo]
-n_envs = 8
-minibatch_envs = 4
-rollout_len = 32
-ppo_passes = 1
-epochs = 3
-lr = 1e-3
-lam = 0.3
-seed = 4
-[env]
-episode_length = 32
-[run]
-checkpoint_every = 3
-eval_every = {eval_every}
-"""
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 def _config(tmp_path, eval_every: int):
-    path = tmp_path / "small.toml"
-    path.write_text(SMALL.format(eval_every=eval_every))
-    return load_train_config(path)
+    return load_train_config(write_small_toml(
+        tmp_path / "small.toml", n_envs=8, epochs=3, lam=0.3, seed=4, checkpoint_every=3,
+        eval_every=eval_every))
 
 
 def _read(tb_dir):

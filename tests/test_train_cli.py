@@ -10,39 +10,18 @@ import torch
 from backtests.costs import CostModel
 from backtests.engine import backtest_panel
 from dashboards.result_files import read_result
-from data_pipeline.panel import panel_path
 from data_pipeline.synthetic import synthetic_panel
 from strategies.checkpoint import load_checkpoint
+from tests._train import write_small_toml
 from tradelab.policies import checkpoint_positions
-
-SMALL = """
-[ppo]
-n_envs = 8
-minibatch_envs = 4
-rollout_len = 48
-ppo_passes = 2
-epochs = 4
-lr = 1e-3
-[env]
-episode_length = 48
-[run]
-checkpoint_every = 2
-eval_every = 2
-"""
-
-
-@pytest.fixture(scope="module")
-def features(tmp_path_factory):
-    root = tmp_path_factory.mktemp("features")
-    synthetic_panel("tiny", seed=0).save(panel_path(root, "1h", 0))
-    return root
 
 
 @pytest.fixture
 def small_config(tmp_path):
-    path = tmp_path / "small.toml"
-    path.write_text(SMALL)
-    return path
+    """Long enough for a resume in the middle: 4 epochs of 8 envs x 48 bars, two passes,
+    a checkpoint and an evaluation every 2 epochs."""
+    return write_small_toml(tmp_path / "small.toml", n_envs=8, rollout_len=48, ppo_passes=2,
+                            epochs=4, episode_length=48, checkpoint_every=2, eval_every=2)
 
 
 def _rows(run_dir):
@@ -60,10 +39,10 @@ def _same(a, b):
 
 
 @pytest.mark.slow
-def test_train_writes_metrics_tensorboard_checkpoints_and_backtests(cli, features,
+def test_train_writes_metrics_tensorboard_checkpoints_and_backtests(cli, tiny_features,
                                                                    small_config, tmp_path):
     out = tmp_path / "run"
-    res = cli("train", "--config", small_config, "--features", features, "--out", out,
+    res = cli("train", "--config", small_config, "--features", tiny_features, "--out", out,
               "--lambda", "0.3", "--seed", "1")
     assert res.exit_code == 0, res.stderr + res.stdout
     rows = _rows(out)
@@ -80,7 +59,7 @@ def test_train_writes_metrics_tensorboard_checkpoints_and_backtests(cli, feature
 
     # `tradelab backtest --strategy CHECKPOINT`: the checkpoint's deterministic policy on
     # the test split, through the real policy runner, and its result folder.
-    res = cli("backtest", "--strategy", out / "final.pt", "--features", features,
+    res = cli("backtest", "--strategy", out / "final.pt", "--features", tiny_features,
               "--split", "test", "--out", tmp_path / "bt")
     assert res.exit_code == 0, res.stderr + res.stdout
     assert "PnL" in res.stdout
@@ -96,14 +75,14 @@ def test_train_writes_metrics_tensorboard_checkpoints_and_backtests(cli, feature
 
 
 @pytest.mark.slow
-def test_resume_equals_uninterrupted_and_same_seed_same_result(cli, features, small_config,
+def test_resume_equals_uninterrupted_and_same_seed_same_result(cli, tiny_features, small_config,
                                                                tmp_path):
-    base = ["train", "--config", small_config, "--features", features]
+    base = ["train", "--config", small_config, "--features", tiny_features]
     assert cli(*base, "--out", tmp_path / "a").exit_code == 0
     assert cli(*base, "--out", tmp_path / "b").exit_code == 0
     # "killed" after 2 epochs (the checkpoint of epoch 2 is the last one), then resumed.
     assert cli(*base, "--out", tmp_path / "c", "--epochs", "2").exit_code == 0
-    res = cli("train", "--resume", tmp_path / "c", "--features", features, "--epochs", "4")
+    res = cli("train", "--resume", tmp_path / "c", "--features", tiny_features, "--epochs", "4")
     assert res.exit_code == 0, res.stderr + res.stdout
 
     wa, wb, wc = (_weights(tmp_path / n / "final.pt") for n in "abc")
@@ -124,7 +103,7 @@ def test_resume_equals_uninterrupted_and_same_seed_same_result(cli, features, sm
 
 
 @pytest.mark.slow
-def test_nan_loss_stops_with_message_and_keeps_last_good_checkpoint(cli, features,
+def test_nan_loss_stops_with_message_and_keeps_last_good_checkpoint(cli, tiny_features,
                                                                     small_config, tmp_path,
                                                                     monkeypatch):
     from strategies.ppo import RecurrentPPO
@@ -139,27 +118,27 @@ def test_nan_loss_stops_with_message_and_keeps_last_good_checkpoint(cli, feature
 
     monkeypatch.setattr(RecurrentPPO, "minibatch_terms", poisoned)
     out = tmp_path / "nan"
-    res = cli("train", "--config", small_config, "--features", features, "--out", out)
+    res = cli("train", "--config", small_config, "--features", tiny_features, "--out", out)
     assert res.exit_code == 2
     assert "non-finite loss" in res.stderr and "last good checkpoint" in res.stderr
     assert load_checkpoint(out / "last.pt")["epoch"] == 2
     assert not (out / "final.pt").exists()
 
 
-def test_clear_errors(cli, features, small_config, tmp_path):
+def test_clear_errors(cli, tiny_features, small_config, tmp_path):
     res = cli("train", "--config", small_config, "--features", tmp_path / "nowhere",
               "--out", tmp_path / "x")
     assert res.exit_code == 2 and "no 1h market panel" in res.stderr
     bad = tmp_path / "bad.toml"
     bad.write_text("[ppo]\nlearning_rate = 1\n")
-    res = cli("train", "--config", bad, "--features", features, "--out", tmp_path / "y")
+    res = cli("train", "--config", bad, "--features", tiny_features, "--out", tmp_path / "y")
     assert res.exit_code == 2 and "learning_rate" in res.stderr
     bad.write_text("[ppo]\nn_envs = 10\nminibatch_envs = 4\n")
-    res = cli("train", "--config", bad, "--features", features, "--out", tmp_path / "y")
+    res = cli("train", "--config", bad, "--features", tiny_features, "--out", tmp_path / "y")
     assert res.exit_code == 2 and "must divide" in res.stderr
-    res = cli("train", "--resume", tmp_path / "missing", "--features", features)
+    res = cli("train", "--resume", tmp_path / "missing", "--features", tiny_features)
     assert res.exit_code == 2 and "cannot resume" in res.stderr
-    res = cli("backtest", "--strategy", small_config, "--features", features)
+    res = cli("backtest", "--strategy", small_config, "--features", tiny_features)
     assert res.exit_code == 2 and "not a readable tradelab checkpoint" in res.stderr
 
 
@@ -169,22 +148,22 @@ def _files(run_dir):
 
 @pytest.mark.slow
 def test_resume_with_epochs_refuses_a_smaller_total_and_extends_a_larger_one(
-        cli, features, small_config, tmp_path):
+        cli, tiny_features, small_config, tmp_path):
     run = tmp_path / "run"
-    base = ["train", "--config", small_config, "--features", features]
+    base = ["train", "--config", small_config, "--features", tiny_features]
     assert cli(*base, "--out", run).exit_code == 0  # 4 epochs, finished
     before = _files(run)
-    res = cli("train", "--resume", run, "--features", features, "--epochs", "2")
+    res = cli("train", "--resume", run, "--features", tiny_features, "--epochs", "2")
     assert res.exit_code == 2
     assert f"cannot resume {run} with 2 epochs: it has trained 4 already and --epochs is the " \
         "new total; give --epochs 5 or more" in " ".join(res.stderr.split())
     assert _files(run) == before, "a refused resume changes nothing"
-    res = cli("train", "--resume", run, "--features", features)  # finished: nothing to do
+    res = cli("train", "--resume", run, "--features", tiny_features)  # finished: nothing to do
     assert res.exit_code == 0, res.stderr
     assert "has already finished its 4 epochs: nothing to do, nothing rewritten" in \
         " ".join(res.stderr.split())
     assert _files(run) == before
-    res = cli("train", "--resume", run, "--features", features, "--epochs", "6")
+    res = cli("train", "--resume", run, "--features", tiny_features, "--epochs", "6")
     assert res.exit_code == 0, res.stderr
     assert f"extending {run} from 4 to 6 epochs in total" in " ".join(res.stderr.split())
     assert load_checkpoint(run / "final.pt")["epoch"] == 6
@@ -198,41 +177,41 @@ def test_resume_with_epochs_refuses_a_smaller_total_and_extends_a_larger_one(
 
 
 @pytest.mark.slow
-def test_checkpoint_backtests_of_two_runs_never_share_a_folder(cli, features, small_config,
+def test_checkpoint_backtests_of_two_runs_never_share_a_folder(cli, tiny_features, small_config,
                                                                tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     for name, seed in (("a", "1"), ("b", "2")):
-        assert cli("train", "--config", small_config, "--features", features, "--out",
+        assert cli("train", "--config", small_config, "--features", tiny_features, "--out",
                    tmp_path / name, "--epochs", "1", "--seed", seed).exit_code == 0
     for name in "ab":
         res = cli("backtest", "--strategy", tmp_path / name / "final.pt", "--features",
-                  features)
+                  tiny_features)
         assert res.exit_code == 0, res.stderr
     folders = sorted(p.name for p in (tmp_path / "runs" / "backtests").iterdir())
     assert folders == ["a_final_test_shift+0", "b_final_test_shift+0"]
     a_dir = tmp_path / "runs" / "backtests" / "a_final_test_shift+0"
     a_before = _files(a_dir)
-    res = cli("backtest", "--strategy", tmp_path / "b" / "final.pt", "--features", features,
+    res = cli("backtest", "--strategy", tmp_path / "b" / "final.pt", "--features", tiny_features,
               "--out", a_dir)
     assert res.exit_code == 2
     assert f"{a_dir} already holds the backtest of {tmp_path / 'a' / 'final.pt'}" in \
         " ".join(res.stderr.split())
     assert _files(a_dir) == a_before
     # the same checkpoint again is a rerun: allowed (a run folder names the same file too)
-    assert cli("backtest", "--strategy", tmp_path / "a" / "final.pt", "--features", features,
+    assert cli("backtest", "--strategy", tmp_path / "a" / "final.pt", "--features", tiny_features,
                "--out", a_dir).exit_code == 0
-    assert cli("backtest", "--strategy", "flat", "--features", features, "--out",
+    assert cli("backtest", "--strategy", "flat", "--features", tiny_features, "--out",
                a_dir).exit_code == 2
 
 
 @pytest.mark.slow
-def test_schedule_options_reach_the_trainer(cli, features, small_config, tmp_path):
+def test_schedule_options_reach_the_trainer(cli, tiny_features, small_config, tmp_path):
     """--lr-schedule / --clip-schedule linear: the update after epoch k of 4 uses
     value x (1 - k / 4) (sb3's progress remaining after the rollout), as metrics.csv logs;
     the same from the TOML; the default is constant; bad values and changes on resume
     are refused."""
     out = tmp_path / "lin"
-    res = cli("train", "--config", small_config, "--features", features, "--out", out,
+    res = cli("train", "--config", small_config, "--features", tiny_features, "--out", out,
               "--lr-schedule", "linear", "--clip-schedule", "linear")
     assert res.exit_code == 0, res.stderr
     rows = _rows(out)
@@ -243,13 +222,13 @@ def test_schedule_options_reach_the_trainer(cli, features, small_config, tmp_pat
     toml = tmp_path / "lin.toml"
     toml.write_text(small_config.read_text().replace("[ppo]\n", '[ppo]\nlr_schedule = '
                                                      '"linear"\n'))
-    assert cli("train", "--config", toml, "--features", features, "--out",
+    assert cli("train", "--config", toml, "--features", tiny_features, "--out",
                tmp_path / "toml").exit_code == 0
     assert [float(r["lr"]) for r in _rows(tmp_path / "toml")] == pytest.approx(
         [1e-3 * p for p in remaining])
     assert {float(r["clip_eps"]) for r in _rows(tmp_path / "toml")} == {0.2}
-    res = cli("train", "--config", small_config, "--features", features, "--out",
+    res = cli("train", "--config", small_config, "--features", tiny_features, "--out",
               tmp_path / "x", "--lr-schedule", "cosine")
     assert res.exit_code == 2 and "--lr-schedule 'cosine': use constant or linear" in res.stderr
-    res = cli("train", "--resume", out, "--features", features, "--clip-schedule", "constant")
+    res = cli("train", "--resume", out, "--features", tiny_features, "--clip-schedule", "constant")
     assert res.exit_code == 2 and "--clip-schedule cannot change on --resume" in res.stderr

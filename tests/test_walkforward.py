@@ -149,7 +149,7 @@ def test_per_fold_and_stitched_statistics_by_hand():
 
 @pytest.mark.slow
 def test_a_walkforward_through_the_runner(tmp_path, cli):
-    from tests.test_experiment import tiny_config
+    from tests._train import tiny_config
 
     spec = WalkForwardSpec(config=tiny_config(), folds=asdict(FoldSpec("20D", "10D", "10D",
                                                                        folds=2)),
