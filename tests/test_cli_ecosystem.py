@@ -12,8 +12,8 @@ import pytest
 import typer
 
 from tests._train import write_small_toml
+from tradelab.commands._common import EpochCounter
 from tradelab.commands.choices import DemoPreset, Engine, Preset, Source, Split
-from tradelab.experiments.progress import EpochCounter
 
 TRADELAB = Path(sys.executable).parent / "tradelab"
 

@@ -15,7 +15,7 @@ from backtests.engine import backtest_panel
 from data_pipeline.synthetic import synthetic_panel
 from strategies.baselines import baseline_positions
 from tests._train import write_small_toml
-from tradelab.experiments.diagnostics import position_shares, training_diagnostics
+from tradelab.experiments.trading.diagnostics import position_shares, training_diagnostics
 
 
 def test_training_diagnostics_average_the_last_epochs(tmp_path):
