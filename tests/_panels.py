@@ -24,13 +24,7 @@ def random_panel(n_bars: int = 400, n_pairs: int = 3, seed: int = 0,
     if outage is not None:
         p, a, b = outage
         close[a:b + 1, p] = np.nan
-    exists = np.isfinite(close)
-    available = np.zeros_like(exists)
-    available[:-1] = exists[:-1] & exists[1:]
-    with np.errstate(invalid="ignore"):
-        ret = np.zeros_like(close)
-        ret[:-1] = close[1:] / close[:-1] - 1.0
-    returns = np.where(available, ret, 0.0)
+    available, returns = availability_and_returns(close)
     pct = np.zeros_like(close)
     with np.errstate(invalid="ignore"):
         pct[1:] = close[1:] / close[:-1] - 1.0
@@ -44,3 +38,15 @@ def random_panel(n_bars: int = 400, n_pairs: int = 3, seed: int = 0,
                        close=close, features=features, returns=returns, available=available,
                        train_end=train_end, timeframe="1h", synthetic=True,
                        shift_minutes=shift_minutes)
+
+
+def availability_and_returns(close: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T, N) closes (NaN: no bar) -> availability (a bar is tradable where it and the next
+    bar have a close) and simple returns C_{t+1}/C_t - 1 (0 where unavailable)."""
+    exists = np.isfinite(close)
+    available = np.zeros_like(exists)
+    available[:-1] = exists[:-1] & exists[1:]
+    with np.errstate(invalid="ignore"):
+        ret = np.zeros_like(close)
+        ret[:-1] = close[1:] / close[:-1] - 1.0
+    return available, np.where(available, ret, 0.0)

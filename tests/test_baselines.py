@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -15,7 +17,7 @@ from strategies.baselines import (
     perfect_foresight,
     random,
 )
-from tests._panels import random_panel
+from tests._panels import availability_and_returns, random_panel
 
 
 @pytest.fixture(scope="module")
@@ -151,14 +153,6 @@ def test_buy_and_hold_matches_vectorbts_benchmark_through_outages():
 def _with_closes(panel, close):
     """``panel`` rebuilt on other closes (NaN: no bar), availability and returns as
     tests._panels builds them."""
-    from dataclasses import replace
-
-    exists = np.isfinite(close)
-    available = np.zeros_like(exists)
-    available[:-1] = exists[:-1] & exists[1:]
-    with np.errstate(invalid="ignore"):
-        ret = np.zeros_like(close)
-        ret[:-1] = close[1:] / close[:-1] - 1.0
+    available, returns = availability_and_returns(close)
     features = np.where(available[..., None], panel.features, 0.0).astype(np.float32)
-    return replace(panel, close=close, available=available,
-                   returns=np.where(available, ret, 0.0), features=features)
+    return replace(panel, close=close, available=available, returns=returns, features=features)

@@ -1,4 +1,4 @@
-"""The CLI's version, its choice-typed options and their shell completion, and the
+"""The CLI's choice-typed options and their shell completion, and the
 experiment's progress in epochs across all workers."""
 
 from __future__ import annotations
@@ -13,16 +13,9 @@ import typer
 
 from tests._train import write_small_toml
 from tradelab.commands._common import EpochCounter
-from tradelab.commands.choices import DemoPreset, Engine, Preset, Source, Split
+from tradelab.commands.choices import DemoPreset, Preset, Returns, Source, Split
 
 TRADELAB = Path(sys.executable).parent / "tradelab"
-
-
-def test_version(cli):
-    import tradelab
-
-    r = cli("--version")
-    assert r.exit_code == 0 and r.stdout.strip() == f"tradelab {tradelab.__version__}"
 
 
 def _completions(command_path: list[str], option: str, incomplete: str = "") -> list[str]:
@@ -52,12 +45,26 @@ def test_fixed_choice_options_complete_their_choices(path, option, choices):
                                                           if c.startswith(choices[1][:2])]
 
 
-def test_the_enums_repeat_the_synthetic_presets():
+def test_the_enums_repeat_the_library_names():
+    """The CLI's choice enums repeat names the library owns (so the CLI starts without
+    importing it): each member is one the library takes, and none is missing. (The choices
+    a user sees are pinned by the completion test above.)"""
+    from backtests.costs import RETURN_KINDS
+    from data_pipeline.download import DownloadConfig
     from data_pipeline.synthetic import PRESETS
+    from tests._panels import random_panel
 
     assert [p.value for p in Preset] == list(PRESETS)
-    assert set(DemoPreset) <= set(Preset) and Engine.RAY == "ray" and str(Split.ALL) == "all"
-    assert [s.value for s in Source] == ["api", "archive"]
+    assert set(DemoPreset) <= set(Preset)
+    assert [r.value for r in Returns] == list(RETURN_KINDS)
+    panel = random_panel(n_bars=60, n_pairs=2, seed=0)
+    parts = {s: panel.split(s) for s in Split}
+    assert parts[Split.ALL] is panel
+    assert len(parts[Split.TRAIN].timestamps) + len(parts[Split.TEST].timestamps) == 60
+    for source in Source:
+        assert DownloadConfig(source=source).source == source
+    with pytest.raises(ValueError, match="source must be 'api' or 'archive'"):
+        DownloadConfig(source="ftp")
 
 
 def test_shell_completion_completes_the_choices(tmp_path):

@@ -12,7 +12,7 @@ from backtests.costs import RETURN_KINDS, CostModel
 from backtests.engine import backtest, backtest_panel
 from strategies.baselines import baseline_positions
 from tests._panels import random_panel
-from tradelab.config import DEFAULT_RETURNS, TrainConfig, env_cost_model, load_train_config
+from tradelab.config import TrainConfig, env_cost_model, load_train_config
 from tradelab.envs.trading import EnvConfig, TradingVectorEnv
 from tradelab.errors import ConfigError
 
@@ -125,7 +125,6 @@ def test_env_reward_equals_backtest_pnl_under_both_readings(returns):
 
 
 def test_config_and_defaults():
-    assert DEFAULT_RETURNS == "log"
     assert CostModel().returns == "log"      # one default: the library's is the CLI's
     assert CostModel.preset("binance-spot").returns == "log"
     cfg = load_train_config()                # the shipped config: log returns
