@@ -63,8 +63,7 @@ def test_trades_are_round_trips_and_vectorbt_agrees():
     changes = int((np.diff(np.vstack([np.zeros((1, 3), np.int8), pos]), axis=0) != 0).sum())
     assert m["overall"]["n_position_changes"] == changes
     assert m["overall"]["n_trades"] < changes            # in and out is two changes
-    vbt = pytest.importorskip("vectorbt")
-    assert isinstance(vbt.__version__, str)
+    pytest.importorskip("vectorbt")  # to_vectorbt needs it
     assert len(res.to_vectorbt().trades.records_readable) == len(trips)
     # Drawdown twice: in PnL units (additive) and as a fraction of the compounded equity.
     cum = res.cum_pnl.sum(axis=1)
