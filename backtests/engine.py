@@ -462,9 +462,8 @@ def _run_close(pos: np.ndarray, close: np.ndarray, c: CostModel, info: dict,
             if not rg.min() > 0:                      # with C_0 > 0: all prices > 0
                 return np.nan                         # (NaN fails too; +inf: below)
             rg -= 1.0
-            np.multiply(pos_pm[a:b], rg, out=pg)
             runs = slice(segs.head[a], segs.last[b - 1] + 1)
-            np.subtract.at(pg.reshape(-1), segs.first[runs] - a * t, cost[runs])
+            _eq6(pos_pm[a:b], rg, segs.first[runs] - a * t, cost[runs], out=pg)
             cumsum_pm(pg, cum[a:b])
             return _affine_rows(close_pm[:, 1:], coef, segs, a, b)
 
@@ -529,13 +528,15 @@ def _map(fn, args: list[tuple], threads: int) -> list:
 _GROUP_BYTES = 1 << 20      # pairs per step of the close-price path: ~1 MB per array
 
 
-def _eq6(pos_pm: np.ndarray, ret_pm: np.ndarray, c: CostModel, segs: _Segments
-         ) -> np.ndarray:
-    """Pair-major (P, T) Eq. 6 PnL of simple returns ``ret_pm`` (paid as
-    ``c.eq6_returns``). The cost falls only on segment starts, so it is subtracted sparsely
-    there (a full-size temporary costs more than the arithmetic)."""
-    pnl = np.multiply(pos_pm, c.eq6_returns(ret_pm))
-    np.subtract.at(pnl.reshape(-1), segs.first, c.trade_cost(_TRADED.take(segs.code)))
+def _eq6(pos_pm: np.ndarray, gain_pm: np.ndarray, starts: np.ndarray, cost: np.ndarray,
+         out: np.ndarray | None = None) -> np.ndarray:
+    """Pair-major (P, T) Eq. 6 PnL (:func:`backtests.eq6.eq6_pnl` with one cost per unit
+    traded) of positions ``pos_pm`` on the returns Eq. 6 pays ``gain_pm`` (P, T), into
+    ``out`` if given. A position changes only where a run starts (flat index ``starts``,
+    its trade's cost ``cost``), so the cost is subtracted sparsely there (a full-size
+    temporary costs more than the arithmetic)."""
+    pnl = np.multiply(pos_pm, gain_pm, out=out)
+    np.subtract.at(pnl.reshape(-1), starts, cost)
     return pnl
 
 
@@ -569,7 +570,8 @@ def _run(pos: np.ndarray, ret: np.ndarray, c: CostModel, close: np.ndarray | Non
             available=np.ones(pos.shape, bool) if avail is None else avail, **info)
     with np.errstate(invalid="ignore" if check else None,  # a NaN/inf return: no warning
                      over="ignore" if check else None):   # from the pass thrown away
-        pnl = _eq6(pos_pm, ret_pm, c, segs)
+        pnl = _eq6(pos_pm, c.eq6_returns(ret_pm), segs.first,
+                   c.trade_cost(_TRADED.take(segs.code)))
         cum = cumsum_pm(pnl, np.empty_like(pnl))
     if check and not np.isfinite(cum[:, -1]).all():
         return None
