@@ -1,58 +1,22 @@
 """The trading-cost model: what a change of position costs, and which return Eq. 6 pays,
-in one place.
+in one place (:class:`CostModel`).
 
 Everything that charges costs takes them from a :class:`CostModel`: the trading env's
 reward (:mod:`tradelab.envs.trading`), the backtester's numpy paths and its C kernel
 (:mod:`backtests.engine`, :mod:`backtests.fused`), the metrics' cost drag and the result
-files. Eq. 6 of the paper (additive PnL on one unit of notional per pair):
-
-    pnl_t = delta_t * p_{t+1} - |delta_t - delta_{t-1}| * c
-
-The cost term is :func:`position_change_cost`; ``c`` is ``CostModel.commission``, charged
-per unit of notional traded (a flip long -> short trades 2 units and pays 2c).
-
-The paper leaves open what p_{t+1} is. ``CostModel.returns`` picks the reading:
-``"log"`` (the default everywhere: :data:`DEFAULT_RETURNS`), p_{t+1} = log(C_{t+1}/C_t),
-or ``"simple"``, p_{t+1} = C_{t+1}/C_t - 1 (:meth:`CostModel.eq6_returns`, computed as
-``log1p`` of the simple return everywhere, so
-the env and the backtester get the same bits). With log returns, buy-and-hold over bars
-with no gap earns exactly log(last close / first close) per pair, which is what makes the
-paper's "test period selected to lead to a zero profit for buy-and-hold" possible on real
-data (summed simple returns exceed it by about half the sum of squared returns). The
-compounded equity always compounds the simple returns: that is what an account earns.
-It lives here, beside the costs, because the two together are Eq. 6's free parameters
-and travel together to every place that evaluates it.
-
-``CostModel.gaps`` says what a position does at a bar where the pair cannot be traded
-(``available`` False: before its listing, around an exchange outage; :mod:`backtests.gaps`):
-``"carry"`` (the default) holds the position taken before the gap through it, with no
-trade and no commission, and pays the return across the gap (from the last known close
-before it to the first close after it) when the prices come back; ``"flat"`` forces the
-position flat there (closing a held position pays the commission) and counts the return
-as 0, the rule before ``gaps`` existed. An outage stops trading; it does not close a
-holder's position, so ``carry`` is what a holder earns.
-
-The costs have four parts (all per unit of notional; Eq. 6 generalised):
+files. Generalised Eq. 6, all per unit of notional:
 
     pnl_t = delta_t * p_{t+1} - |delta_t - delta_{t-1}| * u_t - h(delta_t)
     u_t   = commission + half_spread_bp * 1e-4 + range_spread * (H_t - L_t) / C_t
     h(d)  = short_rate if d < 0, long_rate if d > 0, else 0
 
-- ``commission``: a relative fee on the notional traded (the paper's c);
-- a half-spread or slippage per unit traded: ``half_spread_bp`` basis points, plus
-  ``range_spread`` times the bar's relative range (H_t - L_t) / C_t
-  (``MarketPanel.bar_range``), the range of the bar at whose close the trade is made;
-- ``short_rate``: a borrow rate per bar held short, and ``long_rate``: a funding rate per
-  bar held long (perpetuals), each a fraction of the position's notional per bar.
+With the extra parts at 0 (the default, preset ``paper``) ``u_t = c`` bit for bit: the
+paper's Eq. 6. ``CostModel.returns`` picks the reading of p_{t+1} (``"log"``, the default,
+or ``"simple"``), ``CostModel.gaps`` what a position does at an unavailable bar
+(``"carry"``, the default, or ``"flat"``; :mod:`backtests.gaps`).
 
-With the extra parts at 0 (the default and the ``paper`` preset) ``u_t = c`` bit for bit
-and the model is Eq. 6 exactly. The compounded equity charges ``u_t`` as the fee rate on
-the value traded and, per bar held, ``h`` times the notional held at the bar's start (taken
-from the account's cash). Presets (:data:`PRESETS`, :meth:`CostModel.preset`): ``paper``
-(c = 2e-5, the default), ``binance-spot`` (10 bp taker fee, a half-spread of 2 % of the
-bar's range) and ``zero``. Rates are per bar: the presets' are for any bar size, since
-they have no holding part.
-"""
+docs/env-and-backtest.md ("The cost model") is the reference: why log returns, the gap
+rule, the presets, names and units."""
 
 from __future__ import annotations
 

@@ -1,64 +1,21 @@
 """Vectorised backtester: the paper's Eq. 6 PnL and a compounded equity curve from
 positions and returns shaped (bars, pairs).
 
-Two implementations of the common case (``close`` alone or ``returns`` alone, finite
-positive prices / finite returns, or returns with ``available``): the fused C kernel
-(:mod:`backtests.fused`, ``backtests/_fused.c``: one pass over each pair's bars, compiled
-ahead of time by ``pip install``, no JIT and nothing compiled at first use), used when it
-is built, and the numpy code below, which is the reference the tests hold the kernel to,
-the fallback when the kernel is not built (``TRADELAB_BACKTEST_KERNEL=numpy`` forces it),
-and the only path for everything else (masked close prices, bad prices, errors).
-
-Bars where a pair cannot be traded (``available`` False) follow the cost model's ``gaps``
-rule (:mod:`backtests.gaps`): ``"carry"`` (default) holds the position through them and
-pays the return across the gap, ``"flat"`` forces it flat (the rule before the option).
-
-The numpy code: plain numpy (and BLAS through ``np.matmul``). The Python loops are over a
-few groups of pairs and over blocks of bars (a fixed count of numpy calls per block of
-hundreds or thousands of bars, to stay in cache and to keep BLAS calls small), never over
-single bars; and over pairs for the rare account a short wipes out.
-
-Layout: pair-major (P, T) memory (each pair's bars contiguous), the (T, P) results are
-transposed views of it. With ``close`` alone (:func:`_run_close`): a blocked transposing
-copy of the prices; the runs of one position per pair (one word-level flatnonzero); per
-run the (units, cash) held, from the prices at its entry and exit (the only sequential
-part is a cumulative product over runs, not bars); then per group of pairs: returns,
-Eq. 6 PnL (commission subtracted at run starts only), its cumulative sum
-(:func:`cumsum_pm`: BLAS products with a triangular matrix per block of 16 bars instead
-of numpy's latency-bound ``cumsum`` chain) and the equity ``cash + units * C`` written
-over the prices (one repeat of the per-run pairs).
-
-Timing: ``returns[t]`` is the return earned by holding ``positions[t]`` (p_{t+1} =
-C_{t+1}/C_t - 1, docs/env-and-backtest.md's convention; the caller aligns once, the engine never
-shifts). The position before the first bar is flat.
-
-Eq. 6 (additive, arithmetic, one unit of notional per pair, no reinvestment):
+``returns[t]`` is the return earned by holding ``positions[t]`` (p_{t+1} = C_{t+1}/C_t - 1;
+the caller aligns once, the engine never shifts); the position before the first bar is
+flat. Eq. 6 (additive, one unit of notional per pair, no reinvestment):
 
     pnl[t, p]  = positions[t, p] * g[t, p] - |positions[t, p] - positions[t-1, p]| * c
     cum_pnl    = cumsum over bars;  total = sum over bars and pairs (the paper's headline)
 
-with g = ``cost_model.eq6_returns(returns)``: the simple returns themselves
-(``CostModel.returns == "simple"``) or their logs, log1p(returns) (``"log"``; the two
-readings of the paper's p_{t+1}, :mod:`backtests.costs`). ``returns`` are always the simple
-returns C_{t+1}/C_t - 1: the compounded equity below compounds them under either reading.
+with g = ``cost_model.eq6_returns(returns)`` and the costs of :mod:`backtests.costs`. The
+compounded equity holds each position at the close it was traded at, as vectorbt's
+``targetpercent`` orders do. The fused C kernel (:mod:`backtests.fused`) runs the common
+case where it is built; the numpy code here is the reference it is held to and the path for
+everything else (``TRADELAB_BACKTEST_KERNEL=numpy`` forces it).
 
-The full cost model (:mod:`backtests.costs`) replaces c by the per-bar cost u_t (commission,
-half-spread, a share of the bar's range) and subtracts a holding cost per bar held (borrow
-on shorts, funding on longs); a model with those parts runs the C kernel with per-bar rates
-or, on the numpy path, :mod:`backtests.costed`. Eq. 6's own form (``CostModel.is_flat``,
-the paper's model) runs exactly the code below.
-
-Compounded equity (geometric, reinvested, one sub-account per pair starting at 1): the
-position delta_t is traded at the close C_t of bar t into a fraction delta_t of the account's
-value and then *held* (not rebalanced) until the position changes; each trade pays
-``commission`` times its traded value. A long entry is sized so that notional + fee equals
-the cash at hand (no leverage, so it is (value - fee) rather than value that ends up
-invested); a short entry sells delta * value worth of the asset. This is exactly vectorbt's
-``Portfolio.from_orders(size_type='targetpercent', fees=c)`` with an order only where the
-position changes; ``equity[t]`` is the account value at the close of bar t+1, before any
-trade there (the same point in time as ``cum_pnl[t]``). An account a short wipes out
-(value <= 0) stays at 0 from then on (vectorbt would instead reject further orders).
-"""
+docs/env-and-backtest.md ("The backtester", "Benchmarks") is the reference: the equity
+convention, unavailable bars, the memory layout and where the time goes."""
 
 from __future__ import annotations
 

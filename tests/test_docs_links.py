@@ -24,13 +24,14 @@ REPO_EXT = r"(?:py|md|toml|c|h|png|txt|cfg|in)"
 SOURCE_EXT = ("py", "c", "h")
 
 _LINK = re.compile(r"!?\[[^\]]*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
-_ROOTED = re.compile(
-    r"(?<![\w./~-])((?:%s)/[\w.{},*+-]*(?:/[\w.{},*+-]+)*\.%s)(?:::(\w+))?(?![\w/])"
-    % ("|".join(re.escape(r) for r in ROOTS), REPO_EXT))
-_UNROOTED = re.compile(
-    r"(?<![\w./~-])((?:[A-Za-z_][\w{},*-]*/)+[\w{},*-]+\.(?:%s))(?![\w/.])" % "|".join(SOURCE_EXT))
+_ROOT_ALT = "|".join(re.escape(r) for r in ROOTS)
+_ROOTED = re.compile(r"(?<![\w./~-])((?:" + _ROOT_ALT + r")/[\w.{},*+-]*(?:/[\w.{},*+-]+)*\."
+                     + REPO_EXT + r")(?:::(\w+))?(?![\w/])")
+_UNROOTED = re.compile(r"(?<![\w./~-])((?:[A-Za-z_][\w{},*-]*/)+[\w{},*-]+\.(?:"
+                       + "|".join(SOURCE_EXT) + r"))(?![\w/.])")
 _BARE = re.compile(r"(?<![\w./~{},-])([\w*{},-]+\.py)(?![\w/])")
-_DOTTED = re.compile(r"(?<![\w./-])((?:%s)(?:\.(?:[A-Za-z_]|\{[\w,]+\})(?:\w|\{[\w,]+\})*)+)" % "|".join(PACKAGES))
+_DOTTED = re.compile(r"(?<![\w./-])((?:" + "|".join(PACKAGES)
+                     + r")(?:\.(?:[A-Za-z_]|\{[\w,]+\})(?:\w|\{[\w,]+\})*)+)")
 
 
 def repo_files(root: Path) -> set[str]:
@@ -174,7 +175,7 @@ def _one_dotted_exists(name: str, root: Path) -> bool:
     names, classes = _module_names(source)
     if parts[i] not in names:
         # a lazily exported name (module __getattr__ over a table of strings) counts too
-        if not re.search(r"[\"']%s[\"']" % re.escape(parts[i]), source.read_text("utf-8")):
+        if not re.search("[\"']" + re.escape(parts[i]) + "[\"']", source.read_text("utf-8")):
             return False
     if i + 1 < len(parts) and parts[i] in classes:
         return parts[i + 1] in classes[parts[i]]
@@ -229,7 +230,7 @@ def broken_names(text: str, where: Path, root: Path, files: set[str], *,
         if not path_exists(name, files):
             bad.append(f"{where.name}: {name}")
         elif test and name.endswith(".py") and "*" not in name and "{" not in name:
-            if not re.search(r"def %s\b" % re.escape(test), (root / name).read_text("utf-8")):
+            if not re.search(r"def " + re.escape(test) + r"\b", (root / name).read_text("utf-8")):
                 bad.append(f"{where.name}: {name}::{test}")
     for m in _UNROOTED.finditer(text):
         name = m.group(1)
@@ -242,7 +243,7 @@ def broken_names(text: str, where: Path, root: Path, files: set[str], *,
             bad.append(f"{where.name}: {m.group(1)}")
     for m in _DOTTED.finditer(text):
         name = m.group(1).rstrip(".")
-        if re.match(r"\.(?:%s)\b" % REPO_EXT, text[m.end(): m.end() + 6]):
+        if re.match(r"\.(?:" + REPO_EXT + r")\b", text[m.end(): m.end() + 6]):
             continue
         if name.split(".")[-1] in ("py", "md", "toml", "json", "csv", "html", "npz"):
             continue
@@ -284,7 +285,8 @@ def _check(root: Path, text: str, *, markdown: bool = True) -> list[str]:
 def test_checker_accepts_what_exists(tmp_path):
     root = _tiny_repo(tmp_path)
     text = ("[a](a.md), [sizes](a.md#sizes---yes-and-the-check), [up](../strategies/ppo.py), "
-            "[web](https://example.org/x.md), `strategies/ppo.py`, `tests/test_ppo.py::test_learns`, "
+            "[web](https://example.org/x.md), `strategies/ppo.py`, "
+            "`tests/test_ppo.py::test_learns`, "
             "`tests/test_*.py`, `strategies/{ppo,__init__}.py`, `ppo.py` in prose, "
             "`strategies.ppo.RecurrentPPO.learn`, `strategies.ppo.RecurrentPPO.epoch`, "
             "strategies.ppo.helper, runs/x/summary.md, features/1h.npz")

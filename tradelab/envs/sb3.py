@@ -1,6 +1,6 @@
-"""The natively batched trading env as a Stable-Baselines3 ``VecEnv``, so sb3's ``PPO``,
-sb3-contrib's ``RecurrentPPO`` and sb3's wrappers (``VecMonitor``, ``VecNormalize``, ...)
-step all N envs as one numpy operation instead of N Python envs.
+"""The natively batched trading env as a Stable-Baselines3 ``VecEnv`` (:class:`SB3VecEnv`),
+so sb3's ``PPO``, sb3-contrib's ``RecurrentPPO`` and sb3's wrappers (``VecMonitor``,
+``VecNormalize``, ...) step all N envs as one numpy operation instead of N Python envs.
 
     from sb3_contrib import RecurrentPPO
     from stable_baselines3.common.vec_env import VecMonitor
@@ -9,30 +9,13 @@ step all N envs as one numpy operation instead of N Python envs.
     venv = VecMonitor(SB3VecEnv.from_panel(panel, num_envs=64, seed=0))
     model = RecurrentPPO("MultiInputLstmPolicy", venv).learn(50_000)
 
-Semantics are sb3's (``DummyVecEnv``'s): ``step_wait`` returns ``(obs, rewards, dones,
-infos)``; where ``dones[i]`` the env has already restarted, ``obs`` row i is the new
-episode's first observation and ``infos[i]["terminal_observation"]`` the finished one's
-last (a dict of (F,) and (3,) arrays), with ``infos[i]["TimeLimit.truncated"]`` True
-(episodes end by time limit only, so sb3 bootstraps the value there). This is gymnasium's
-SAME_STEP auto-reset, so the adapter wraps a SAME_STEP
-:class:`~tradelab.envs.trading.TradingVectorEnv`.
+Semantics are ``DummyVecEnv``'s (SAME_STEP auto-reset, ``terminal_observation``,
+``TimeLimit.truncated``); a fresh stretch after a listing or an outage is reported as done,
+so a recurrent policy resets where the env's ``info["episode_start"]`` says. Rewards are the
+env's Eq. 6 PnL per step, float64, in the env config's return reading (log by default), so
+an sb3 agent and a tradelab agent are scored in one unit.
 
-``episode_start``: sb3 resets recurrent states where the previous step's ``dones`` is True
-(RecurrentPPO's ``episode_starts``). The trading env also starts a fresh stretch mid-episode
-at a pair's first bar after a listing or an outage (evaluation mode only: training windows
-never cross a hole); the adapter reports those steps as done too (``TimeLimit.truncated``,
-the terminal observation is the stretch's first), so a recurrent sb3 policy resets exactly
-where the env's ``info["episode_start"]`` says.
-
-Rewards are float64, the env's Eq. 6 PnL per step, unchanged: on log returns unless the
-``config``'s cost model says ``returns="simple"`` (``config=None`` is ``EnvConfig()``, whose
-reading is :data:`backtests.costs.DEFAULT_RETURNS`, "log", the one ``tradelab train`` and
-``tradelab backtest`` use), so an sb3 agent and a tradelab agent are scored in one unit.
-The batched info of the last
-step (``position``, ``bar``, ``pair``, ``episode_start`` arrays) is kept as
-:attr:`SB3VecEnv.last_info`; ``per_env_info=True`` also copies ``position``/``bar``/
-``pair`` into each env's info dict (slower at many envs).
-"""
+docs/env-and-backtest.md ("With Stable-Baselines3") is the reference."""
 
 from __future__ import annotations
 

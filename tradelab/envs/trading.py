@@ -1,77 +1,17 @@
-"""The trading environment: one pair (`TradingEnv`) or N pairs/episodes as one numpy batch
-(`TradingVectorEnv`), both over a :class:`~data_pipeline.panel.MarketPanel`.
+"""The trading environment over a :class:`~data_pipeline.panel.MarketPanel`: one pair
+(:class:`TradingEnv`, registered with gymnasium as ``tradelab/Trading-v0``) or N pairs /
+episodes as one numpy batch (:class:`TradingVectorEnv`: random training windows, or one env
+per pair over a split with :meth:`TradingVectorEnv.evaluation`).
 
-Timing (docs/env-and-backtest.md): the observation at bar t holds the F features of bar
-t (data up to bar t's close; F = 3 for the pipeline's panels) and the one-hot of the
-position delta_{t-1} held into bar t. The action chosen
-after bar t closes sets delta_t, which earns p_{t+1} = C_{t+1}/C_t - 1 (``panel.returns[t]``):
+Per env and step: observation ``Dict`` with ``features`` float32 (F,) of bar t and
+``position`` float32 (3,), the one-hot of delta_{t-1} in the order (flat, long, short);
+action ``Discrete(3)`` (0 sell, 1 hold, 2 buy); reward float64, Eq. 6 of the step,
+``delta_t * p_{t+1} - |delta_t - delta_{t-1}| * c`` with the costs and the return reading of
+the config's :class:`~backtests.costs.CostModel`, so an episode's rewards sum to
+:func:`backtests.engine.backtest`'s PnL of its positions. Episodes end by time limit only.
 
-    reward_t = delta_t * p_{t+1} - |delta_t - delta_{t-1}| * c,    delta before an episode = 0
-
-(with the full cost model, c is the bar's u_t and a holding cost h(delta_t) is subtracted
-as well: :mod:`backtests.costs`, the same arithmetic as the backtester's)
-
-so the sum of an episode's rewards is the paper's Eq. 6 PnL of its positions, identical to
-:func:`backtests.engine.backtest` on the same positions: both charge the cost term through
-:func:`backtests.costs.position_change_cost` with the config's
-:class:`~backtests.costs.CostModel` (c = its commission) and pay the return it reads
-(``cost_model.returns``: log(C_{t+1}/C_t), computed as log1p of ``panel.returns[t]``, for
-``"log"``, the default of :class:`EnvConfig`, of ``TradingVectorEnv``, of the gymnasium
-registration ``tradelab/Trading-v0`` and of ``tradelab.envs.sb3.SB3VecEnv``, as of
-``tradelab train`` and ``backtest_panel``; ``panel.returns[t]`` itself for ``"simple"``).
-
-Observation (``Dict`` space), per env:
-    ``features``: float32 (F,) ``panel.features[t]``, F = ``panel.features.shape[2]``
-    (the pipeline's three: high_pct, low_pct, close_pct);
-    ``position``: float32 (3,) one-hot of delta_{t-1} in the order (flat, long, short).
-
-Actions ``Discrete(3)``: 0 sell, 1 hold, 2 buy.
-    ``hold_keeps_position=False`` (default): targets, sell -> short (-1), hold -> flat (0),
-    buy -> long (+1).
-    ``hold_keeps_position=True``: sell -> short, buy -> long, hold keeps delta_{t-1}.
-
-Unavailable bars (``panel.available[t, p]`` False: before a pair is listed, around an
-exchange outage, the last bar of a 'train' split): nobody can trade, whatever the action.
-Under the cost model's ``gaps="carry"`` (default) the position held before is kept (no
-trade, no commission) and the reward pays its return across the gap (0 inside it, the
-whole move from the last close before it to the first after it at the bar before prices
-come back: :mod:`backtests.gaps`); under ``gaps="flat"`` the position is forced flat
-(closing a held position pays the commission as usual) and the return is 0. Either way
-the rewards are the backtester's Eq. 6 PnL of the positions held.
-``info["episode_start"]`` is True where the returned observation starts a fresh stretch
-of available bars (after a reset, or at a pair's listing bar / after an outage), so a
-recurrent policy can reset its state there.
-
-Training mode (``TradingVectorEnv(panel, num_envs)``): each env draws a (pair, start bar)
-uniformly among the windows of ``episode_length`` bars inside the split where the pair is
-available on every bar, runs ``episode_length`` steps and auto-resets. Evaluation mode
-(``TradingVectorEnv.evaluation(panel, split)``): env i is pair i, from the split's first
-bar to its last bar, all pairs as one batch; the episode ends (truncated) at the split end.
-Episodes end by time limit, never by a terminal state: ``terminated`` is always False and
-``truncated`` True at the end (bootstrap the value there).
-
-Auto-reset (``autoreset_mode=``): ``SAME_STEP`` (default; what recurrent PPO and sb3 step:
-at a done step the returned obs is already the next episode's first, the last one is in
-``info["final_obs"]``) or ``NEXT_STEP`` (gymnasium's default, what its vector wrappers such
-as ``gymnasium.wrappers.vector.FlattenObservation`` require: the done step returns the
-episode's last obs, the next ``step`` resets those envs, ignores their actions and returns
-reward 0 with ``info["autoreset"]`` True and ``info["bar"]`` -1 for them).
-``reset(options={"reset_mask": mask})`` restarts only the envs of ``mask`` (bool (N,)).
-
-Sizes: a ``num_envs`` whose per-env arrays would not fit in the memory this machine has
-available is refused before anything is allocated, in one
-:class:`~data_pipeline.errors.ConfigError` (a ``ValueError``) naming ``num_envs``
-(:func:`tradelab.sizes.check_env`).
-
-No panel: the env refuses to guess (``ValueError``). ``synthetic=True`` (or a preset name
-such as ``"small"``) runs on the built-in SYNTHETIC market (preset ``tiny`` by default) and
-logs a warning saying so.
-
-Rendering: the single-pair :class:`TradingEnv` supports ``render_mode="rgb_array"`` (what
-sb3's ``make_vec_env`` asks for): an (H, W, 3) uint8 picture of the episode so far, the
-close price over a background coloured by the position (:mod:`tradelab.envs.render`). The
-vector env does not render (``metadata["render_modes"] == []``).
-"""
+docs/env-and-backtest.md ("The env") is the reference: the timing convention, unavailable
+bars, auto-reset modes, ``info`` keys, the size check, rendering."""
 
 from __future__ import annotations
 
