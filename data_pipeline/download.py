@@ -1,44 +1,17 @@
 """Download candle history through ccxt's async API into the :class:`CandleStore`.
 
-For each pair (one after the other, sharing one exchange object and its rate limiter):
-
-1. Check the pair is listed (``load_markets``); an unlisted pair is reported and skipped.
-2. Range: ``[since, until)`` by bar open time, starting after the newest stored candle
-   (resume / incremental), ending before the still-open candle (exchange server time), so
-   an open candle is never stored. If ``since`` is earlier than the stored history, that
-   part is backfilled first, newest window first (so it also stays gap-free when cut off).
-3. One probe request finds the first candle at or after the start (skips the years before
-   a late listing), then a **precomputed grid** of windows of ``limit`` (1000) bars covers
-   the rest. ``concurrency`` workers fetch windows in grid order; ccxt's throttler
-   (``enableRateLimit``) spaces the requests, so throughput is bounded by the exchange's
-   rate ceiling, not by round-trip latency. A window whose answer stops short of its end
-   gets a follow-up request (exchanges that cap below ``limit``; an empty follow-up is a
-   real hole).
-4. Transient errors (ccxt ``OperationFailed``: ``NetworkError`` with ``RequestTimeout``,
-   ``RateLimitExceeded``/``DDoSProtection``, ``ExchangeNotAvailable``, and ``BadResponse``
-   such as truncated JSON; Binance's code -1000 "unknown error") are retried with bounded
-   exponential back-off; a ``Retry-After`` header pauses all requests for that long.
-5. Windows complete out of order, but only the **contiguous completed prefix** is written
-   (via ``CandleStore.write``, every ``write_every_rows`` rows and at the end), so an
-   interrupted run (kill -9, Ctrl-C, a window that keeps failing) leaves a store that is a
-   gap-free prefix of the history: the rerun resumes from the last stored candle and ends
-   with exactly the data of an uninterrupted run.
-6. Outages are facts from the exchange, never inferences. Holes met while fetching, and
-   every unchecked hole of the stored series that overlaps ``[since, until)`` (plus the
-   outages an older tradelab recorded without evidence, wherever they are), are asked
-   about once more after the fetch (:mod:`data_pipeline.holes`): one request from the
-   hole's first bar to the stored candle after it. An answer whose first candle is that
-   stored one proves an outage and is recorded with it as evidence
-   (:mod:`data_pipeline.outages`); candles it does have are stored; an empty answer proves
-   nothing. Where a window began or ended, another process's window, or a resumed download
-   never records anything: a hole between two windows stays "not checked" until a download
-   whose range overlaps it (or ``tradelab data repair``) asks.
-7. Two downloads of one series never interleave: each pair's download holds the series'
-   download lock (:meth:`CandleStore.download_lock`), so a second process waits and then
-   fetches only what is still missing; every store write holds the series' write lock.
+For each pair (one after the other, sharing one exchange object and its rate limiter): check
+that the exchange lists it; fetch ``[since, until)`` by bar open time, after the newest
+stored candle and before the still-open one (resumable, incremental, backfilling older
+history newest window first), as a precomputed grid of ``limit``-bar windows fetched by
+``concurrency`` workers under ccxt's throttler, transient errors retried with bounded
+back-off; write only the contiguous completed prefix, so an interrupted run leaves a
+gap-free store; ask the exchange once more about every hole (:mod:`data_pipeline.holes`)
+and record only the outages its answer proves (:mod:`data_pipeline.outages`). Each pair's
+download holds the series' download lock, so two downloads of one series never interleave.
 
 Times are epoch milliseconds (UTC) internally; candles are ``[open_ms, o, h, l, c, v]``.
-"""
+docs/download.md ("How it works") is the reference."""
 
 from __future__ import annotations
 

@@ -1,42 +1,18 @@
 """The Parquet candle store: one series per (timeframe, pair), partitioned by month.
 
-Layout (a hive-partitioned Parquet dataset per timeframe)::
-
     root/<timeframe>/pair=<PAIR-KEY>/<YYYY-MM>.parquet  e.g. store/1m/pair=BTC-USDT/2018-02.parquet
     root/<timeframe>/pair=<PAIR-KEY>/_outages.json      outages, each with the exchange's answer
     root/.locks/<timeframe>-<PAIR-KEY>.lock             the series' write lock (empty file)
 
-so ``pyarrow.dataset.dataset("store/1m", partitioning="hive")`` and
-``polars.scan_parquet("store/1m/**/*.parquet", hive_partitioning=True)`` read every pair
-with the pair as a column (``pair`` = ``BTC-USDT``); :meth:`CandleStore.dataset` builds that
-dataset from the month files alone. Nothing else in a timeframe folder looks like data to
-them: the outage record and the temp files start with ``_`` or ``.``, which both skip.
+A hive-partitioned dataset per timeframe, so pyarrow and polars read every pair with the
+pair as a column. Each file holds the candles whose bar opens in that UTC month, in the
+schema of :mod:`data_pipeline.validate`, sorted and unique by timestamp. Every write holds
+the series' write lock (:mod:`data_pipeline.locks`) and replaces files atomically, oldest
+month first, so a killed writer leaves each file old or new and the store a valid prefix.
+Older stores (``root/<timeframe>/<PAIR-KEY>/``) are moved to this layout when a series is
+first opened. :meth:`CandleStore.read` returns ``timestamp`` as ``datetime64[ns, UTC]``.
 
-Older stores (tradelab 0.1: ``root/<timeframe>/<PAIR-KEY>/`` with ``outages.json``) are
-read as they are and moved to this layout the first time a series is opened (a rename of
-its folder under its write lock, nothing rewritten); a store that cannot be changed (read
-only) is read in place. :meth:`CandleStore.migrate` moves every series at once.
-
-Each file holds the candles whose bar *opens* in that UTC month, in the schema of
-:mod:`data_pipeline.validate` (``timestamp`` stored as ``timestamp[ms, UTC]``, prices and
-volume float64, zstd compression), sorted and unique by timestamp. Monthly partitions keep
-appends cheap: a download that adds the newest minutes rewrites only the last month.
-
-Concurrency: every read-merge-replace of :meth:`CandleStore.write` holds the series' write
-lock (``fcntl.flock``, :mod:`data_pipeline.locks`); a second writer of the same series
-waits for it, writers of other series never wait. So two processes writing one series
-(two downloads, a download and an import) can never lose each other's candles.
-
-Crash safety: every file is written to a temporary file
-``.<YYYY-MM>.parquet.<pid>.<random>.tmp`` in the same folder, flushed to disk and moved over
-the old one with ``os.replace`` (atomic), so a kill -9 at any moment leaves each file either
-old or new. A write spanning several months writes the oldest month first; interrupted, it
-leaves a valid store holding a prefix of the new data, and rerunning the same write gives
-exactly the final data. Temp files are never read; a write removes the leftovers of its own
-process id and of processes that no longer exist, never another live writer's.
-
-:meth:`CandleStore.read` returns ``timestamp`` as ``datetime64[ns, UTC]``.
-"""
+docs/store.md is the reference: layout, schema, concurrency, crash safety."""
 
 from __future__ import annotations
 
