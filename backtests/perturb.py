@@ -1,41 +1,18 @@
 """Perturbations at evaluation, with no retraining: what they do to a panel or to positions,
 the batch that evaluates all of them in one pass of a policy, and their metrics.
 
-Kinds (:class:`Perturbation`; the strength's unit in brackets):
+Kinds (:class:`Perturbation`; the strength's unit in brackets): ``none`` (the reference),
+``noise`` [sigma, z-score units], ``dropout`` [probability per bar], ``delay`` [bars],
+``commission`` [factor], ``preset`` (a cost preset of :data:`backtests.costs.PRESETS`) and
+``shift`` [minutes] (:mod:`backtests.shift`). The noise and the dropped bars are drawn once
+per strength from ``SuiteSpec.seed``, the same for every agent. Every (split, observation
+variant, pair) is one column of one stacked panel (:func:`stack_variants`), so one
+evaluation pass of an agent covers all of them; delay and cost stress reuse the
+unperturbed positions. :func:`suite_metrics` gives per (perturbation, split) the PnL, the
+Sharpe ratio, the decision stability and the flip rate.
 
-- ``none``: the unperturbed run, the reference of every other kind but ``shift``;
-- ``noise`` [sigma, z-score units]: Gaussian noise N(0, sigma^2) added to every feature of
-  every available bar (the features are z-scores, so sigma 0.5 is half a training
-  standard deviation); not clipped afterwards;
-- ``dropout`` [probability per bar]: each bar of each pair goes missing with that
-  probability and is treated as the pipeline treats a missing bar: the bars whose feature
-  or return needs it (t - 1, t, t + 1) become unavailable, nobody can trade there (the
-  run's ``gaps`` rule: the position is carried through, or held flat with ``"flat"``)
-  and a recurrent policy starts afresh after them (``info["episode_start"]``);
-- ``delay`` [bars]: the position decided after bar t is executed k bars later (the agent is
-  unchanged and sees the position it decided); flat where the decision would come from
-  before a hole in the data;
-- ``commission`` [factor]: the run's cost model with the commission multiplied by it;
-- ``preset`` (strength 0, named): one of the cost presets (:data:`backtests.costs.PRESETS`)
-  on the run's reading of Eq. 6's return;
-- ``shift`` [minutes]: the temporal shift of the hourly bars (:mod:`backtests.shift`), its
-  reference the shift-0 bars.
-
-Common random numbers: the noise and the dropped bars are drawn once per strength from
-``SuiteSpec.seed`` and are the same for every agent, so methods are compared on the same
-perturbed data.
-
-Batching (as the shift sweep): every (split, observation variant, pair) is one column of a
-single stacked panel (:func:`stack_variants`); the observation variants are the unperturbed
-panel, each noise sigma, each dropout rate and each shift, so one evaluation pass of an
-agent covers all of them on both splits. Delay and cost stress reuse the unperturbed
-positions (the policy's decisions do not depend on them) and cost only backtests.
-
-Metrics per (perturbation, split) (:func:`suite_metrics`): Eq. 6 PnL summed over pairs
-(and per pair), the annualised Sharpe ratio of the book's per-bar PnL, the decision
-stability (the share of bars whose position differs from the reference run's, over the bars
-available in both, pairs pooled) and the flip rate (position changes per available bar).
-"""
+docs/robustness.md ("Perturbations at evaluation") is the reference: what each kind does,
+its metrics."""
 
 from __future__ import annotations
 

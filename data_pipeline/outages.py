@@ -1,40 +1,17 @@
 """Holes of a stored series that the exchange answered it does not have (outages).
 
-A hole between stored candles is either an **outage** (the exchange has no candles there:
-maintenance, a trading halt) or a piece of history that is simply **not stored** (a range
-outside every download's window, a range an import skipped, candles lost by a killed run).
-Only a request to the exchange tells the two apart, and only its answer is a fact: where a
-download's window began or ended, where another process's window lay, or where a resumed
-download picked up says nothing about the exchange. So a hole ``[start, end)`` becomes an
-outage only through :mod:`data_pipeline.holes`, which asks the exchange for the candles from
-``start`` to ``end`` (the stored candle after the hole) inclusive: an answer whose first
-candle is the one at ``end`` says there is none in the hole. That answer is kept with the
-record as its **evidence**. An empty answer proves nothing (the next candle exists, so an
-empty page is a fault) and records nothing.
+A hole between stored candles is either an **outage** (the exchange has no candles there)
+or history that is simply **not stored**; only the exchange's answer tells them apart. So
+a hole ``[start, end)`` becomes an outage only through :mod:`data_pipeline.holes`, which
+asks for the candles from ``start`` to the stored candle at ``end``: an answer whose first
+candle is the one at ``end`` proves the hole, and is kept with the record as its
+**evidence**; an empty answer proves nothing and records nothing.
 
-The record is ``<store>/<timeframe>/pair=<PAIR-KEY>/_outages.json`` (next to the month
-files, never read as candles; the leading underscore keeps pyarrow's and polars' dataset
-readers off it; tradelab 0.1 called it ``outages.json``, still read)::
-
-    {"version": 2,
-     "outages": [{"start": "2021-01-02T03:00:00Z", "end": "2021-01-02T05:30:00Z",
-                  "bars": 150, "source": "binance",
-                  "evidence": {"since": "2021-01-02T03:00:00Z",
-                               "until": "2021-01-02T05:30:00Z",
-                               "first": "2021-01-02T05:30:00Z"}}]}
-
-``start`` is the open time of the first missing bar, ``end`` the open time of the first
-bar after the hole (half-open, like :class:`data_pipeline.store.SeriesInfo` gaps).
-``evidence`` is the request (``since`` .. ``until``, open times, both inclusive) and the
-first candle its answer held (``first``). An entry is **verified** when its evidence covers
-it (``since <= start`` and ``end <= first <= until``), or when its source is ``synthetic``
-(the generator's holes are facts by construction). Entries without evidence were written by
-tradelab before version 2, which also recorded the edges of download windows as outages
-(issue 20): they count as unverified, are shown as such, and the next download of the series
-or ``tradelab data repair`` checks them again. The file holds no clock time, so two
-downloads of the same history write the same bytes. It is written atomically, under the
-series' write lock (:meth:`CandleStore.record_outages`).
-"""
+The record is ``<store>/<timeframe>/pair=<PAIR-KEY>/_outages.json``, written atomically
+under the series' write lock (:meth:`CandleStore.record_outages`). Entries without evidence
+(written before format version 2) count as unverified until a download or ``tradelab data
+repair`` checks them again. docs/store.md ("Layout": the outage record) is the reference:
+the file's format and what "verified" means."""
 
 from __future__ import annotations
 

@@ -1,7 +1,8 @@
 """The docs name only what a clone has: every relative link in docs/*.md and README.md
 resolves to a file (and a heading, where it names one), and every repository path or dotted
-module name in the docs, the README and the docstrings and comments of the five packages
-exists. The checker is tested on made-up files first, so a pass means something."""
+module name in the docs, the README and the docstrings and comments of the five packages,
+tests/ and benchmarks/ exists. The checker is tested on made-up files first, so a pass
+means something."""
 
 from __future__ import annotations
 
@@ -47,7 +48,8 @@ def repo_files(root: Path) -> set[str]:
 
 
 def expand_braces(text: str) -> list[str]:
-    """``a_{b,c}.py`` -> ``a_b.py``, ``a_c.py`` (shell brace expansion, no nesting)."""
+    """``cartpole_{paper,zoo}.toml`` -> ``cartpole_paper.toml``, ``cartpole_zoo.toml`` (shell
+    brace expansion, no nesting)."""
     parts = re.split(r"\{([^{}]*)\}", text)
     if len(parts) == 1:
         return [text]
@@ -255,8 +257,8 @@ def broken_names(text: str, where: Path, root: Path, files: set[str], *,
 def _sources() -> list[tuple[Path, str, bool]]:
     out = [(p, p.read_text(encoding="utf-8"), True)
            for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]]
-    for pkg in PACKAGES:
-        for p in sorted((ROOT / pkg).rglob("*.py")):
+    for folder in (*PACKAGES, "tests", "benchmarks"):
+        for p in sorted((ROOT / folder).rglob("*.py")):
             out.append((p, python_prose(p.read_text(encoding="utf-8")), False))
     return out
 

@@ -1,47 +1,20 @@
 """The paper's CartPole sanity check (section III-B, Table II): one training run and its
-evaluations. The grid of runs is ``tradelab cartpole`` (:mod:`tradelab.commands.cartpole`
-on :func:`tradelab.runner.run_grid`); the table across seeds is
-:mod:`tradelab.experiments.cartpole.table_two`;
-the sb3-contrib reference runs are :mod:`tradelab.experiments.cartpole.sb3_reference`.
+evaluations (:func:`run_cartpole`). The grid of runs is ``tradelab cartpole`` on
+:func:`tradelab.runner.run_grid`; the table across seeds is
+:mod:`tradelab.experiments.cartpole.table_two`; the sb3-contrib reference runs are
+:mod:`tradelab.experiments.cartpole.sb3_reference`.
 
-One run (:func:`run_cartpole`) trains the recurrent PPO of :mod:`strategies.ppo` with a
-protocol (:mod:`tradelab.experiments.cartpole.protocol`: ``paper``, the paper's III-B-2
-settings read literally, or ``zoo``, RL Baselines3 Zoo's ``ppo_lstm`` CartPoleNoVel-v1
-entry) and evaluates the deterministic policy every ``run.eval_every`` env steps on
-``run.eval_episodes`` episodes played side by side as one batch.
+One run trains the recurrent PPO of :mod:`strategies.ppo` under a protocol
+(:mod:`tradelab.experiments.cartpole.protocol`: ``paper``, the paper's III-B-2 settings read
+literally, or ``zoo``, RL Baselines3 Zoo's ``ppo_lstm`` CartPoleNoVel-v1 entry, with linear
+schedules and :class:`~tradelab.experiments.cartpole.vec_normalize.VecNormalize`) and
+evaluates the deterministic policy every ``run.eval_every`` env steps on
+``run.eval_episodes`` episodes played side by side as one
+:class:`~tradelab.experiments.cartpole.env.BatchedCartPole` batch (a noisy run on the noisy
+and on the clean env).
 
-The paper protocol (III-B-2 unless stated):
-
-* networks: separate actor and critic, each LSTM(4 -> 64) -> Linear(64 -> 64) -> ReLU ->
-  Linear (``NetConfig.cartpole``); Adam, lr 1e-3 (eps 1e-5, sb3's);
-* 8 envs x 32 steps per rollout, 20 PPO epochs (``ppo_passes``) per rollout, clip 0.2,
-  entropy 0, value coefficient 0.5, lambda 0.3 (contractive) or 0 (baseline);
-* "batch 256": 8 envs x 32 steps = 256 steps per rollout, and our minibatches are whole
-  env sequences, so a batch of 256 steps is ``minibatch_envs = 8``: every pass is ONE
-  gradient step on the whole rollout (sb3-contrib's ``batch_size=256`` with
-  ``n_steps=32, n_envs=8`` does the same: one minibatch of 256 per epoch);
-* not in the paper, taken from RL Baselines3 Zoo's CartPole entries: gamma 0.98,
-  GAE lambda 0.8; sb3 defaults for the rest: gradient-norm clip 0.5, advantages z-scored
-  per minibatch, envs and LSTM states carried across rollouts (no reset per rollout);
-* 100,000 env steps: ``ceil(100000 / 256) = 391`` rollouts = 100,096 steps (sb3 stops at
-  the first rollout boundary at or past ``total_timesteps``, so the same count).
-
-The zoo protocol differs in three ways: the learning rate and the clip range decay
-linearly to 0 (sb3's progress remaining, once per rollout), and the training env
-is wrapped in :class:`tradelab.experiments.cartpole.vec_normalize.VecNormalize` (running
-mean/variance of the observations; rewards scaled by the running std of the discounted
-return), whose statistics are frozen for every evaluation and saved with the run.
-
-Evaluation: ``eval_episodes`` CartPoles in one
-:class:`~tradelab.experiments.cartpole.env.BatchedCartPole`, the argmax action of the
-actor, each env's FIRST episode counted (reward 1 per step, at
-most 500). A run trained on noisy observations is evaluated twice at every evaluation, on
-the noisy env (``eval_env = "noisy"``) and on the clean one (``"clean"``): the paper does
-not say which it reported. The start states come from a seed fixed per run
-(``EVAL_SEED + seed``), the same for both readings and every evaluation of a run. Time to
-475 is the training wall time (evaluation excluded) up to the first evaluation whose mean
-reaches 475.
-"""
+docs/cartpole.md ("Configuration", "Table II under both protocols") is the reference: every
+setting and where it comes from, the evaluation, time to 475."""
 
 from __future__ import annotations
 
