@@ -2,33 +2,15 @@
 or ``pip install 'tradelab[quant]'``), so its stats, trade records and plots run on our
 positions with our costs.
 
-The recipe that reproduces our compounded equity exactly (a naive ``targetpercent`` call
-orders every bar, i.e. rebalances, and differs by ~1% over a few years):
+The recipe that reproduces our compounded equity exactly: ``close`` (T + 1, P), ``size`` =
+``positions[t]`` only where the position changes (NaN elsewhere: hold, do not rebalance),
+``vbt.Portfolio.from_orders(close, size, size_type="targetpercent", fees=u,
+init_cash=1.0, direction="both", freq=bar)`` with u the cost model's per-bar trading cost;
+:func:`equity_from_portfolio` gives our curve back (both to 1e-9). A cost model with
+holding costs has no ``from_orders`` counterpart and is refused (ValueError).
 
-    close   (T + 1, P) prices C_0..C_T, labelled by bar open time (UTC): row t is bar t's
-            close, the price ``positions[t]`` trades at;
-    size    ``positions[t]`` at the bars where the position changes (from flat before bar
-            0), NaN elsewhere (no order: hold, do not rebalance); the last row NaN;
-    vbt.Portfolio.from_orders(close, size, size_type="targetpercent", fees=c,
-                              init_cash=1.0, direction="both", freq=bar)
-
-Then, per pair, vectorbt's value at row t + 1 plus the fee it paid there equals
-``res.equity[t]`` (our equity is the value at the close of bar t + 1 *before* trading
-there; vectorbt's is after), so the final values agree exactly (no order on the last row)
-and :func:`equity_from_portfolio` gives our curve back; both to 1e-9 (tested). Prices a
-pair does not have (before its listing, in an outage) are filled from the nearest bar:
-before a listing no position is held; in an outage a position carried through it
-(``gaps="carry"``) is marked at the last close before it, as the engine marks it (under
-``gaps="flat"`` none is held there). One
-difference remains by design: an account a short wipes out stays at 0 here, while vectorbt
-rejects its further orders.
-
-The full cost model (:mod:`backtests.costs`): the per-unit trading cost u_t (commission,
-half-spread, a share of the bar's range) is vectorbt's ``fees`` as a (T + 1, P) array, row
-t = u_t, and the same recipe reproduces our equity (tested). Holding costs (borrow,
-funding) have no counterpart in ``from_orders``: such a model is refused with a ValueError
-rather than exported without them.
-"""
+docs/env-and-backtest.md ("Results out") is the reference: the alignment of the two
+equity curves, prices a pair does not have, the one difference by design."""
 
 from __future__ import annotations
 

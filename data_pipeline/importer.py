@@ -1,33 +1,16 @@
 """Read candle files (CSV or Parquet, many layouts) and import them into the store.
 
-Accepted input:
+Accepted: Parquet and Feather with named columns, freqtrade's JSON, and CSV (plain or
+compressed, one CSV per zip as in Binance's archive) with a header (columns found by name,
+:data:`COLUMN_ALIASES`) or without (the first six columns are open time, OHLC, volume);
+bar open times as epoch seconds, milliseconds, microseconds or nanoseconds (by magnitude)
+or ISO 8601 text (naive means UTC). Errors name the file and the line (CSV, 1-based) or
+row (Parquet, Feather, JSON: 0-based) of the first bad candle.
 
-- **Parquet** (``.parquet``, ``.pq``) and **Feather** (``.feather``, freqtrade's default
-  format) with named columns (or a datetime index).
-- **JSON** in freqtrade's layout (``.json``, ``.json.gz``): a list of
-  ``[epoch_ms, open, high, low, close, volume]`` rows (or of objects with named keys).
-- **CSV**, comma-separated, plain or compressed (``.csv``, ``.txt``, ``.gz``, ``.zip`` with one
-  CSV inside, as in Binance's archive), **with a header** (columns found by name, see
-  :data:`COLUMN_ALIASES`; extra columns ignored) or **without** (the first six columns are
-  open time, open, high, low, close, volume: both plain OHLCV files and Binance's 12-column
-  kline layout ``open_time, open, high, low, close, volume, close_time, quote_volume,
-  trades, taker_base, taker_quote, ignore`` fit). A header is recognised by a non-number in
-  the first row's second column. A first line that is a web address (CryptoDataDownload
-  puts its URL above the header) is skipped.
-- **Timestamps**: bar open times as epoch seconds, milliseconds or microseconds (Binance
-  archives since 2025) or nanoseconds, detected per value by magnitude; or ISO 8601 text
-  (``2018-02-08 00:00:00``, ``2018-02-08T00:00:00Z``, with offsets); naive means UTC.
-- A file sorted newest-first (some vendors publish them so) is reversed; any other
-  disorder is an error.
-
-Errors name the file and the line (CSV, 1-based, header included) or row (Parquet,
-Feather, JSON: 0-based) of the first bad candle.
-
-Importing many files (:func:`import_paths`, ``tradelab data import DIR_OR_FILES...``):
-pair and timeframe come from each file's name (:mod:`data_pipeline.filenames`) unless
-given; every file of every series is read and validated, each series' files are combined
-and checked against what the store holds, and only then is anything written.
-"""
+:func:`import_paths` (``tradelab data import DIR_OR_FILES...``) reads pair and timeframe
+from each file's name (:mod:`data_pipeline.filenames`) unless given, and validates every
+file of every series before anything is written. docs/store.md ("Import") is the
+reference: every layout, the file names it reads, the summary it prints."""
 
 from __future__ import annotations
 
