@@ -11,6 +11,7 @@ import io
 import itertools
 import re
 import tokenize
+from functools import cache
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -96,6 +97,7 @@ def anchors(markdown: str) -> set[str]:
     return out
 
 
+@cache
 def _module_names(path: Path) -> tuple[set[str], dict[str, set[str]]]:
     """Top-level names a module defines or imports, and each top-level class's names."""
     tree = ast.parse(path.read_text(encoding="utf-8"))
@@ -131,6 +133,7 @@ def _bound(node: ast.stmt) -> set[str]:
     return set()
 
 
+@cache
 def extension_modules(root: Path) -> list[re.Pattern]:
     """The compiled modules setup.py declares (``Extension("pkg._mod", ...)``; an f-string
     part such as ``{isa}`` matches any word): named in docs, absent in a tree never built."""
@@ -174,7 +177,7 @@ def _one_dotted_exists(name: str, root: Path) -> bool:
         source = mod.with_suffix(".py")
     else:
         source = mod / "__init__.py"
-    names, classes = _module_names(source)
+    names, classes = _module_names(source.resolve())
     if parts[i] not in names:
         # a lazily exported name (module __getattr__ over a table of strings) counts too
         if not re.search("[\"']" + re.escape(parts[i]) + "[\"']", source.read_text("utf-8")):
@@ -254,6 +257,7 @@ def broken_names(text: str, where: Path, root: Path, files: set[str], *,
     return bad
 
 
+@cache
 def _sources() -> list[tuple[Path, str, bool]]:
     out = [(p, p.read_text(encoding="utf-8"), True)
            for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]]
@@ -332,8 +336,8 @@ def test_every_link_path_and_module_name_exists():
 
 
 def test_docs_do_not_point_outside_the_repository():
-    """No doc, README or docstring needs a file a clone lacks (a sibling ../shared folder,
-    design notes or the paper's text kept beside the repository)."""
+    """No doc, README or docstring needs a file a clone lacks (a folder beside the
+    repository, design notes or the paper's text kept there)."""
     pattern = re.compile(r"\.\./shared|DESIGN\.md|paper-contractive", re.IGNORECASE)
     bad = [f"{p.relative_to(ROOT).as_posix()}: {m.group(0)}"
            for p, text, _ in _sources() for m in pattern.finditer(text)]
