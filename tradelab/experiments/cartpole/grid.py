@@ -1,10 +1,10 @@
 """The paper's CartPole sanity check (section III-B, Table II): one training run and its
-evaluations (:func:`run_cartpole`). The grid of runs is ``tradelab cartpole`` on
-:func:`tradelab.runner.run_grid`; the table across seeds is
-:mod:`tradelab.experiments.cartpole.table_two`; the sb3-contrib reference runs are
-:mod:`tradelab.experiments.cartpole.sb3_reference`.
+evaluations. The grid of runs is ``tradelab cartpole`` (:mod:`tradelab.commands.cartpole`
+on :func:`tradelab.runner.run_grid`); the table across seeds is
+:mod:`tradelab.experiments.cartpole.table_two`;
+the sb3-contrib reference runs are :mod:`tradelab.experiments.cartpole.sb3_reference`.
 
-One run trains the recurrent PPO of :mod:`strategies.ppo` under a protocol
+One run (:func:`run_cartpole`) trains the recurrent PPO of :mod:`strategies.ppo` under a protocol
 (:mod:`tradelab.experiments.cartpole.protocol`: ``paper``, the paper's III-B-2 settings read
 literally, or ``zoo``, RL Baselines3 Zoo's ``ppo_lstm`` CartPoleNoVel-v1 entry, with linear
 schedules and :class:`~tradelab.experiments.cartpole.vec_normalize.VecNormalize`) and
