@@ -24,6 +24,8 @@ short's share y = -1 / (1 - u (1 + x)) depends on the share x left by the run be
 long or flat run whose share needs nothing earlier: two vectorised passes over the runs
 (long and flat runs first, then shorts and the shares they leave), no loop over bars.
 An account whose value reaches <= 0 stays at 0.
+
+See docs/env-and-backtest.md.
 """
 
 from __future__ import annotations

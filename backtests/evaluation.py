@@ -1,6 +1,8 @@
 """Backtest one strategy on the train and the test period of a panel, and write each
 period's result folder (what every run of an experiment and the dashboard size benchmark
-record)."""
+record).
+
+See docs/result-files.md."""
 
 from __future__ import annotations
 

@@ -10,6 +10,8 @@ also the reference the tests hold the kernel to.
 
 ``TRADELAB_BACKTEST_KERNEL`` (read at each call): unset or ``auto`` uses the kernel when it
 is built, ``numpy`` forces the numpy path, ``c`` requires the kernel (an error if missing).
+
+See docs/env-and-backtest.md.
 """
 
 from __future__ import annotations

@@ -21,6 +21,8 @@ the commission) and the return there counts as 0: the rule before ``gaps`` exist
 The env (:mod:`tradelab.envs.trading`) and the backtester (:mod:`backtests.engine`) both call these
 functions, so an episode's rewards and the backtest's Eq. 6 PnL agree bit for bit under
 either rule. Arrays are (T, P) (bars, pairs); no loop over bars.
+
+See docs/env-and-backtest.md.
 """
 
 from __future__ import annotations

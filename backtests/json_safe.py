@@ -1,6 +1,8 @@
 """JSON documents of results: NaN and infinities become ``null`` (JSON has neither),
 numpy scalars become Python numbers, and files are written atomically (temp file +
-rename), so a reader never sees half a file."""
+rename), so a reader never sees half a file.
+
+See docs/result-files.md."""
 
 from __future__ import annotations
 

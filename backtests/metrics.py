@@ -23,6 +23,8 @@ dilutes exposure nor adds zero-PnL bars to its Sharpe ratio), plus a bar where i
 forced to close or holds a position through an outage; overall uses every bar.
 
 All vectorised over pairs (axis 0 = bars); no loops over bars.
+
+See docs/env-and-backtest.md.
 """
 
 from __future__ import annotations

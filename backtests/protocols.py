@@ -1,6 +1,8 @@
 """What the exporters (:mod:`backtests.series`, :mod:`backtests.vectorbt_export`) read from
 a backtest: the part of :class:`backtests.engine.BacktestResult` they use, as a Protocol,
-so they need not import the engine (which imports them)."""
+so they need not import the engine (which imports them).
+
+See docs/env-and-backtest.md."""
 
 from __future__ import annotations
 

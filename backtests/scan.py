@@ -2,6 +2,8 @@
 do not run one dependent chain per pair (numpy's ``accumulate`` is latency-bound: ~3.5 ns
 a bar whatever the vector width). Used by the backtester (:mod:`backtests.engine`) and
 the metrics (:mod:`backtests.metrics`); results equal the sequential scans up to rounding.
+
+See docs/env-and-backtest.md.
 """
 
 from __future__ import annotations

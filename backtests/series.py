@@ -20,6 +20,8 @@ Two kinds (``kind=``):
 its start: compounded for "equity", summed for "pnl". quantstats and empyrical assume
 daily returns in their plots and defaults (252 or 365 periods a year), so hourly bars
 are best handed over as daily ones (``periods_per_year=365`` for 24/7 markets).
+
+See docs/env-and-backtest.md.
 """
 
 from __future__ import annotations

@@ -2,7 +2,9 @@
 percentile bootstrap interval of a difference of means, and rliable's probability of
 improvement P(X > Y) with its bootstrap interval; :func:`compare` gives all of them for one
 comparison of two methods. Inputs are one value per run (seed), e.g. each run's summed test
-PnL; nothing here knows where they came from."""
+PnL; nothing here knows where they came from.
+
+See docs/robustness.md."""
 
 from __future__ import annotations
 

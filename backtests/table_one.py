@@ -11,6 +11,8 @@ policy's entropy and the penalty-to-loss ratio at the end of training (each run'
 ``diagnostics``), and the share of test bars long, short and flat. References (no seeds):
 buy-and-hold, the one-bar momentum rule, flat and perfect foresight on the same panel and
 costs, when given.
+
+See docs/experiments.md.
 """
 
 from __future__ import annotations

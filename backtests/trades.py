@@ -28,6 +28,8 @@ Columns (:data:`TRADE_COLUMNS`):
     return        d * (exit_price / entry_price - 1): the compounded price move of the
                   trip, before costs
     is_open       True for a trip still held at the end of the data (valued at C_T)
+
+See docs/env-and-backtest.md.
 """
 
 from __future__ import annotations

@@ -17,6 +17,8 @@ bar's close, is not a training bar), and its test PnL only bars in [test_start, 
 
 PnL units: Eq. 6 PnL summed over the fold's pairs (additive, one unit of notional per
 pair).
+
+See docs/robustness.md.
 """
 
 from __future__ import annotations

@@ -1,1 +1,3 @@
-"""Plotly figures and self-contained HTML pages built from result files."""
+"""Plotly figures and self-contained HTML pages built from result files.
+
+See docs/experiments.md."""

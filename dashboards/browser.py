@@ -1,6 +1,8 @@
 """Open a page in headless Chromium and report whether every figure rendered without a
 JavaScript error; optionally save a screenshot. Used by the tests and ``tradelab dashboard
 --check``.
+
+See docs/experiments.md.
 """
 
 from __future__ import annotations

@@ -5,6 +5,8 @@ number comes from the result files (:mod:`dashboards.result_files`).
 A :class:`MethodRuns` is one line of a chart: a method (PPO-LSTM, PPO-LSTM contractive,
 a baseline, ...) with the backtests of each of its seeds by split. Experiments, train run
 folders and single backtest folders all become a list of them.
+
+See docs/experiments.md.
 """
 
 from __future__ import annotations

@@ -1,6 +1,8 @@
 """A plain HTML table that sorts by any column when its header is clicked (the page's own
 script, :mod:`dashboards.page`; Plotly's tables cannot sort). Every cell carries its raw
-value in ``data-v`` (numbers unrounded, so sorting is by value, not by the shown text)."""
+value in ``data-v`` (numbers unrounded, so sorting is by value, not by the shown text).
+
+See docs/experiments.md."""
 
 from __future__ import annotations
 

@@ -7,6 +7,8 @@ stored as typed (base64) arrays and time axes as epoch milliseconds.
 A small script on the page records JavaScript errors and marks each figure once Plotly has
 drawn it (``data-rendered="1"``), so a headless browser can check the page (see
 :func:`dashboards.browser.check_page`).
+
+See docs/experiments.md.
 """
 
 from __future__ import annotations

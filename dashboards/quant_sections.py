@@ -1,7 +1,9 @@
 """The sections every backtest page opens with, from a list of
 :class:`~dashboards.evaluations.MethodRuns` and the reference backtests: PnL with drawdown
 and reference lines, the per-pair metrics table (sortable), price with a position heat
-strip per seed, and a window of trades on candlesticks."""
+strip per seed, and a window of trades on candlesticks.
+
+See docs/experiments.md."""
 
 from __future__ import annotations
 

@@ -16,6 +16,8 @@ Months are fetched a few at a time and written in time order through the same or
 writer as the API path, so an interrupted run leaves a gap-free prefix. A month not (yet)
 published (404) before any data is taken as "not listed yet"; after data it ends the
 archive part and the API path tops up the rest.
+
+See docs/download.md.
 """
 
 from __future__ import annotations

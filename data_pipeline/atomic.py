@@ -1,5 +1,7 @@
 """Atomic file writes: write next to the target, then ``os.replace`` over it, so a reader (or
-a rerun after kill -9) sees the old file or the new one, never half of one."""
+a rerun after kill -9) sees the old file or the new one, never half of one.
+
+See docs/store.md."""
 
 from __future__ import annotations
 

@@ -6,6 +6,8 @@ at a mirror (e.g. ``https://data-api.binance.vision``) or a local caching proxy.
 
 Secrets are never needed for market data. If ``TRADELAB_API_KEY`` / ``TRADELAB_API_SECRET``
 are set in the environment they are passed to ccxt, never read from files and never logged.
+
+See docs/download.md.
 """
 
 from __future__ import annotations

@@ -22,6 +22,8 @@ returns 0 (see :mod:`data_pipeline.panel`).
 No look-ahead: feature values at t depend on bars t-1 and t and the (frozen) training
 statistics only; returns at t on bars t and t+1. Note that fitting the statistics uses the
 whole training period, as in the paper; test bars never influence them.
+
+See docs/market-data.md.
 """
 
 from __future__ import annotations

@@ -18,6 +18,8 @@ CryptoDataDownload also writes ``Binance_BTCUSDT_d.csv`` and ``..._minute.csv``:
 ``day`` read as 1d, ``minute`` as 1m, ``hour`` as 1h. A Binance symbol without a
 separator (``BTCUSDT``) is split at the longest known quote asset it ends with
 (:data:`QUOTE_ASSETS`); one that ends with none is an error that says to pass ``--pair``.
+
+See docs/store.md.
 """
 
 from __future__ import annotations

@@ -20,6 +20,8 @@ again) are replaced by the new answer.
 
 Times are epoch milliseconds (UTC) at this module's interface, like the downloader's;
 candles are ``[open_ms, o, h, l, c, v]`` rows.
+
+See docs/download.md.
 """
 
 from __future__ import annotations

@@ -9,6 +9,8 @@ label panels and to take the synthetic market's split date, and
 :meth:`data_pipeline.store.CandleStore.write` refuses exchange candles for a series listed
 here (synthetic and real candles never mix in one series). Kept apart from
 :mod:`data_pipeline.synthetic` so the store can read it without importing the generator.
+
+See docs/store.md.
 """
 
 from __future__ import annotations

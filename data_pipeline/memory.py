@@ -7,6 +7,8 @@ an absurd size then ends in one :class:`~data_pipeline.errors.ConfigError` (a
 ``ValueError``) naming the setting to lower, instantly, instead of an allocation
 traceback or a swapping machine. It lives in the lowest layer so that ``strategies`` and
 ``tradelab`` share the one reader of the available memory.
+
+See docs/experiments.md (sizes).
 """
 
 from __future__ import annotations

@@ -6,6 +6,8 @@ only ever hold a gap-free prefix of the history, so that an interrupted run resu
 the last stored candle. :class:`OrderedWriter` collects finished chunks and writes the
 contiguous prefix only. Candles are ``[open_ms, o, h, l, c, v]`` rows, epoch milliseconds
 (UTC).
+
+See docs/download.md.
 """
 
 from __future__ import annotations

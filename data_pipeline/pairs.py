@@ -5,6 +5,8 @@ A pair is ``BASE/QUOTE``, each side letters and digits only (what exchanges list
 (``A=B/USDT``, ``BTC-USDT``, ``BTC/USDT:USDT``, spaces) is refused by :func:`check_pair`
 before it can name a folder: the store's folders are ``pair=BASE-QUOTE``, and a name with
 ``=``, ``-`` or ``/`` in a side would be written where no reader finds it again.
+
+See docs/market-data.md.
 """
 
 from __future__ import annotations

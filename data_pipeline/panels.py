@@ -19,6 +19,8 @@ deviations about half those of the 4.5 years of 1h bars the agents trained on). 
 statistics stored with the trained agent instead; then a shift of 0 from those candles
 gives the agent exactly the observations of its training panel wherever the bars agree,
 and pairs with no candles before the split need no statistics of their own.
+
+See docs/market-data.md.
 """
 
 from __future__ import annotations

@@ -10,6 +10,8 @@ market are left alone (their holes are the generator's facts).
 
 Each series is repaired under its download lock, so a repair and a download of one series
 never run at once.
+
+See docs/download.md.
 """
 
 from __future__ import annotations

@@ -17,6 +17,8 @@ epoch) must tile the target bars, so s must divide both T and k. 1m data allows 
 grid (candle-in-bar x bar); running max/min/sum over each bar from its start (prefix) and
 to its end (suffix) make every shifted bar the combination of one bar's suffix and the next
 bar's prefix, so each extra shift costs O(number of bars).
+
+See docs/market-data.md.
 """
 
 from __future__ import annotations

@@ -21,6 +21,8 @@ Model, per minute i of pair p (all vectorised; loops only over regime blocks):
   ``signal=0`` leaves a pure random walk with regime drifts (null tests).
 - pairs start trading at (approximately) their real Binance USDT listing dates, and minutes
   inside exchange outages (2018-02-08/09, 2019-05-15) and optional random holes are absent.
+
+See docs/market-data.md.
 """
 
 from __future__ import annotations

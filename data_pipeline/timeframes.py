@@ -1,4 +1,6 @@
-"""Bar sizes as strings ('1m', '5m', '1h', '1d') and their length in milliseconds."""
+"""Bar sizes as strings ('1m', '5m', '1h', '1d') and their length in milliseconds.
+
+See docs/store.md."""
 
 from __future__ import annotations
 

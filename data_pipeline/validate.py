@@ -13,6 +13,8 @@ consecutive bars may be any whole number of bars apart, never less than one bar 
 
 This module does not import ``tradelab``: :class:`CandleError` is a ``ValueError``, which the
 CLI turns into one red line and exit code 2.
+
+See docs/store.md.
 """
 
 from __future__ import annotations

@@ -1,1 +1,3 @@
-"""Agents: recurrent PPO with the contractive loss, networks, checkpoints, baselines."""
+"""Agents: recurrent PPO with the contractive loss, networks, checkpoints, baselines.
+
+See docs/ppo.md."""

@@ -8,6 +8,8 @@
 trading env, an (N, F) array for Box envs); a single unbatched observation also works.
 ``state`` is ``(h, c)``, two float32 arrays (N, H), or None for a zero state; it is zeroed
 where ``episode_start`` is True. The networks run in eval mode: no dropout.
+
+See docs/ppo.md.
 """
 
 from __future__ import annotations

@@ -21,6 +21,8 @@ autograd derives the backward, so gradients reach every LSTM parameter through t
 through h_{t-1} (into the LSTM call that produced z) and through c_0.
 ``tests/test_contractive.py`` checks the closed form against
 ``torch.autograd.functional.jacobian`` of an LSTM cell.
+
+See docs/ppo.md.
 """
 
 from __future__ import annotations

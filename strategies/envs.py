@@ -5,6 +5,8 @@ its episode ends (gymnasium's SAME_STEP auto-reset, with the last observation in
 ``info["final_obs"]``). :func:`as_vector_env` accepts such a vector env as it is, and makes
 one from a single env (N copies through its registered spec, or the env itself when
 N = 1). :func:`n_actions` reads the number of discrete actions.
+
+See docs/ppo.md.
 """
 
 from __future__ import annotations

@@ -23,6 +23,8 @@ Dropout: the networks are in ``train()`` mode (dropout on) during the update and
 The user-facing surface follows sb3: ``RecurrentPPO(env, config)``, :meth:`learn`,
 :meth:`predict`, :meth:`save`, :meth:`load`. ``config.backend`` picks the reference
 (PyTorch) or the compiled implementation of the same algorithm (:mod:`strategies.backend`).
+
+See docs/ppo.md.
 """
 
 from __future__ import annotations

@@ -6,6 +6,8 @@ PyTorch; autograd differentiates it.
 with L_clip = -mean(min(r A, clip(r, 1 - eps, 1 + eps) A)), r = pi(a|s) / pi_old(a|s) the
 probability ratio and A the advantage; L_vf = mean((V - R)^2) against the GAE returns R;
 H the mean policy entropy.
+
+See docs/ppo.md.
 """
 
 from __future__ import annotations

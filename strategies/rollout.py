@@ -6,6 +6,8 @@ info`` with ``info["final_obs"]`` at done steps; :func:`strategies.envs.as_vecto
 wraps single envs). An :class:`ObsAdapter` turns its observations into LSTM features and
 an optional position one-hot: a Dict observation ``{"features": (N, F), "position": (N,
 P)}`` (the trading env) or a Box (N, F) (CartPole).
+
+See docs/ppo.md.
 """
 
 from __future__ import annotations

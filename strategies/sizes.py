@@ -16,6 +16,8 @@ first: an estimate above the memory this machine has available
 config file's keys (``[ppo] n_envs = ...``, :data:`TOML`) instead of the Python API's
 (:data:`PYTHON`). The estimates count the big arrays only and are 0.45-1.3x the measured
 peak RSS of one epoch (tradelab/sizes.py's module docstring has the measurement).
+
+See docs/experiments.md (sizes).
 """
 
 from __future__ import annotations

@@ -14,6 +14,8 @@ CLI stay quick)::
 The packages below this one: ``data_pipeline`` (download, store, resampling, features,
 panels), ``strategies`` (networks, recurrent PPO, the contractive loss, baselines),
 ``backtests`` (PnL, metrics, statistics), ``dashboards`` (HTML pages from result files).
+
+See docs/architecture.md.
 """
 
 from __future__ import annotations

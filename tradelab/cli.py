@@ -1,4 +1,6 @@
-"""The ``tradelab`` command line: subcommands grouped by stage."""
+"""The ``tradelab`` command line: subcommands grouped by stage.
+
+See docs/architecture.md."""
 
 from __future__ import annotations
 

@@ -2,6 +2,8 @@
 
 Read from TOML (``tradelab/configs/ppo_trading.toml`` is the shipped paper config); every
 unknown table or key is an error, so a typo is never silently ignored.
+
+See docs/ppo.md.
 """
 
 from __future__ import annotations

@@ -4,6 +4,8 @@ Defined in :mod:`data_pipeline.errors` (the lowest layer, which must not import 
 and re-exported here. :func:`os_error_line` turns an operating-system error (a read-only
 folder, a full disk, a file where a folder should be, permission denied) into one line
 naming the path, the option that chose it and the fix.
+
+See docs/bad-input.md.
 """
 
 from __future__ import annotations

@@ -1,4 +1,6 @@
-"""Logging set-up for the CLI. Library code only calls ``logging.getLogger(__name__)``."""
+"""Logging set-up for the CLI. Library code only calls ``logging.getLogger(__name__)``.
+
+See docs/architecture.md."""
 
 from __future__ import annotations
 

@@ -4,6 +4,8 @@
 (or a path one can be made at): an empty value or a file is an error, never a silent
 fallback. :func:`check_writable_folder` refuses an output option (``--out``) pointing at a
 file or a read-only place before a command starts its work.
+
+See docs/store.md.
 """
 
 from __future__ import annotations

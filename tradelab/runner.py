@@ -5,6 +5,8 @@ A job is finished when its folder holds ``done.json`` (written atomically as the
 act), so an interrupted grid rerun skips finished jobs and redoes only the others. Jobs run
 in separate processes with one torch thread each: tiny LSTMs are fastest that way, and
 processes fill the cores.
+
+See docs/experiments.md.
 """
 
 from __future__ import annotations

@@ -21,6 +21,8 @@ gymnasium registration's ``make_vec``) and :class:`~tradelab.envs.sb3.SB3VecEnv`
 (``num_envs=...``), :mod:`strategies.sizes` in ``RecurrentNet``, ``RecurrentPPO`` and
 the rollout worker (``NetConfig.lstm_hidden=...``, ``PPOConfig.n_envs=...``). The reader
 of the available memory and the refusal are :mod:`data_pipeline.memory`'s, shared by all.
+
+See docs/experiments.md (sizes).
 """
 
 from __future__ import annotations

@@ -16,6 +16,8 @@ Groups (:func:`tag`):
 Hyperparameters (:func:`hparams_of`): ``lambda`` and ``seed`` first, then every scalar of
 the config's [ppo], [network] and [env] tables as ``ppo.lr``, ``network.lstm_hidden``,
 ``env.commission``, ...
+
+See docs/experiments.md.
 """
 
 from __future__ import annotations

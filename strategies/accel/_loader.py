@@ -15,6 +15,8 @@ variant and the CPU's flags. :func:`load` loads any variant explicitly and
 :func:`using` makes one the active one for a while (tests and benchmarks compare them in
 one process: the libraries export only their entry points and are loaded RTLD_LOCAL, so
 they do not bind to each other).
+
+See docs/accel.md.
 """
 
 from __future__ import annotations

@@ -8,6 +8,8 @@ kept, so nothing is recomputed: one C pass for the norms, one for their DIRECT g
 then carries through the recurrence together with the other losses' gradients, in its
 single reverse pass and weight-gradient matmul. The reference is
 :func:`strategies.contractive.contractive_norms` (plain tensor ops, autograd).
+
+See docs/accel.md.
 """
 
 from __future__ import annotations

@@ -21,6 +21,8 @@ The networks are :class:`strategies.networks.RecurrentNet`: this module reads
 None) and ``net.pos_encoder`` (must be None). :func:`plan` says whether the
 direct path applies (kernels available, no position encoder, no active dropout, the flat
 layout it writes into); otherwise the caller uses autograd.
+
+See docs/accel.md.
 """
 
 from __future__ import annotations

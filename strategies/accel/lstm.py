@@ -23,6 +23,8 @@ The autograd Function also returns the gate activations and the cell states and 
 gradients on them: that is how the contractive penalty (:mod:`strategies.accel.contractive`)
 reuses them without recomputing the gates, its backward folding into this one (see
 :func:`lstm_run`).
+
+See docs/accel.md.
 """
 
 from __future__ import annotations

@@ -14,6 +14,8 @@ float32 tanh and silu use the inlined exp/tanh of float32 accuracy).
 
 Shapes: ``z`` (..., H) any leading shape and strides, ``w1`` (M, H), ``b1`` (M,), ``w2``
 (A, M), ``b2`` (A,); output (..., A). CPU float32 / float64 tensors of one dtype.
+
+See docs/accel.md.
 """
 
 from __future__ import annotations

@@ -17,6 +17,8 @@ replaces only the three overridable parts:
 Wherever a kernel does not apply (another LSTM layout, a dtype or device the kernels do
 not take, a head with more in it) the reference module runs: same numbers up to float
 rounding, only slower.
+
+See docs/accel.md.
 """
 
 from __future__ import annotations

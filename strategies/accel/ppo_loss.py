@@ -12,6 +12,8 @@ ratio and A the advantage: ``-mean(min(r A, clip(r, 1 - eps, 1 + eps) A)) + c1
 mean((values - returns)^2) - c2 mean(entropy)``; stats (5,) = (policy_loss, value_loss,
 entropy, approx_kl = mean((r - 1) - log r), clip_fraction = mean(|r - 1| > eps)), not
 differentiable. Any inf or NaN among the inputs makes the loss NaN.
+
+See docs/accel.md.
 """
 
 from __future__ import annotations

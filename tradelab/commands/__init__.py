@@ -2,4 +2,6 @@
 
 Heavy imports (torch, ccxt, plotly) happen inside the command functions so that
 ``tradelab --help`` stays fast.
+
+See docs/architecture.md.
 """

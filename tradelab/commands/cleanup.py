@@ -7,6 +7,8 @@ longer than the data found only when the data is read). A folder the command did
 create is never touched; one it created is removed on failure unless it holds a file
 matching ``keep`` (a checkpoint, by default: a run that trained some epochs is resumable
 and stays).
+
+See docs/bad-input.md.
 """
 
 from __future__ import annotations

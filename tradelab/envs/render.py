@@ -4,6 +4,8 @@ numpy only (no plotting library), so ``render()`` is cheap and works headless.
 
 Used by :meth:`tradelab.envs.trading.TradingEnv.render` (``render_mode="rgb_array"``, what sb3's
 ``make_vec_env`` and gymnasium's video recorder ask for).
+
+See docs/env-and-backtest.md.
 """
 
 from __future__ import annotations

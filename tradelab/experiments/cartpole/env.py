@@ -8,6 +8,8 @@ The noise only corrupts what the agent sees; the physics runs on the true state.
 
 ``CartPoleNoVel`` (RL Baselines3 Zoo's name) drops both velocities from the observation,
 so the agent must infer them from memory: there an LSTM matters.
+
+See docs/cartpole.md.
 """
 
 from __future__ import annotations

@@ -16,6 +16,8 @@ only ``[ppo] lr_schedule = "linear"`` is "the paper with a decaying learning rat
 (``--lambdas``, ``--seeds``, ``run.timesteps``) and are refused in a file. Unknown tables
 and keys, wrong types and bad values are a :class:`~data_pipeline.errors.ConfigError`
 naming them.
+
+See docs/cartpole.md.
 """
 
 from __future__ import annotations

@@ -23,6 +23,8 @@ observations normalised by the training ``VecNormalize``'s current statistics
 (``normalize_obs``, which never updates them).
 
 sb3-contrib is an optional dependency (``pip install -e '.[sb3]'``, also in ``[dev]``).
+
+See docs/cartpole.md.
 """
 
 from __future__ import annotations

@@ -16,6 +16,8 @@ does not say.
 One comparison per (env, protocol, training noise, evaluation env, contractive lambda):
 mean(contractive) - mean(baseline) of the final scores, a 95 % percentile bootstrap
 interval resampling the seeds of each group, and Welch's t-test (:mod:`backtests.stats`).
+
+See docs/cartpole.md.
 """
 
 from __future__ import annotations

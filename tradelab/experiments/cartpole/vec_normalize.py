@@ -24,6 +24,8 @@ count of 1e-4, exactly as ``stable_baselines3.common.running_mean_std.RunningMea
 The statistics are part of :meth:`get_state` (so a :class:`strategies.ppo.RecurrentPPO`
 checkpoint of a run that carries its env holds them) and of :meth:`stats_dict`
 (JSON-able), and come back with :meth:`set_state` / :meth:`from_stats`.
+
+See docs/cartpole.md.
 """
 
 from __future__ import annotations

@@ -3,6 +3,8 @@ its recipe, no files needed) or panels built by ``tradelab data build``.
 
 :class:`DataSpec` is JSON-able: it is sent to every job of a grid and recorded in the
 experiment folder, so a later sweep (or a rerun) loads exactly the same data.
+
+See docs/experiments.md.
 """
 
 from __future__ import annotations

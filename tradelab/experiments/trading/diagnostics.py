@@ -23,6 +23,8 @@ Both are 0 for lambda 0.
 
 Beside them, in the tables, the share of bars long, short and flat on each split comes
 from the backtests (``long_exposure``, ``short_exposure``, 1 - ``exposure``).
+
+See docs/experiments.md.
 """
 
 from __future__ import annotations

@@ -5,6 +5,8 @@ draws them as reference lines from files alone.
 
 Layout: ``ROOT/reference/<name>/<split>/`` (metrics.json, curves.parquet, ...;
 :func:`backtests.results.write_result`), ``<name>`` in :data:`REFERENCES`.
+
+See docs/experiments.md.
 """
 
 from __future__ import annotations

@@ -7,6 +7,8 @@ The panel is the one the run trained on: the path its checkpoint records (``trad
 train`` stores it), or ``features`` (a folder of built panels) when given; a panel whose
 fingerprint differs from the checkpoint's is refused. Evaluations already written for the
 checkpoint's epoch are reused.
+
+See docs/result-files.md.
 """
 
 from __future__ import annotations
