@@ -1,8 +1,8 @@
 """The docs name only what a clone has: every relative link in docs/*.md and README.md
 resolves to a file (and a heading, where it names one), and every repository path or dotted
-module name in the docs, the README and the docstrings and comments of the five packages,
-tests/ and benchmarks/ exists. The checker is tested on made-up files first, so a pass
-means something."""
+module name in the docs, the README, the docstrings and comments of the five packages,
+tests/ and benchmarks/, the TOML configs and .ci/run exists. The checker is tested on
+made-up files first, so a pass means something."""
 
 from __future__ import annotations
 
@@ -264,6 +264,11 @@ def _sources() -> list[tuple[Path, str, bool]]:
     for folder in (*PACKAGES, "tests", "benchmarks"):
         for p in sorted((ROOT / folder).rglob("*.py")):
             out.append((p, python_prose(p.read_text(encoding="utf-8")), False))
+    # the shipped and the documented configs, and the CI script: their comments name files too
+    for p in [*sorted((ROOT / "tradelab" / "configs").glob("*.toml")),
+              *sorted((ROOT / "docs").rglob("*.toml")), ROOT / ".ci" / "run"]:
+        if p.is_file():
+            out.append((p, p.read_text(encoding="utf-8"), False))
     return out
 
 
