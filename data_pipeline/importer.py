@@ -524,7 +524,7 @@ def plan_import(paths: Iterable[str | Path], pair: str | None = None,
         try:
             name = parse_candle_name(path)
         except CandleError:
-            if pair is None and (explicit or timeframe is None):
+            if pair is None:  # no pair from the name nor from --pair
                 if explicit:
                     raise
                 skipped.append((path, "name not recognised"))
@@ -539,8 +539,12 @@ def plan_import(paths: Iterable[str | Path], pair: str | None = None,
         if name is not None and timeframe is not None and name.timeframe != timeframe:
             raise CandleError(f"{path}: the name says {name.timeframe} candles but "
                               f"--timeframe is {timeframe}; give the file's real bar size")
-        key = (pair or name.pair, timeframe or (name.timeframe if name else "1m"))
-        layout = "--pair" if pair is not None else name.layout
+        if name is None:  # an unreadable name is kept (above) only under --pair
+            assert pair is not None
+            key, layout = (pair, timeframe or "1m"), "--pair"
+        else:
+            key = (pair or name.pair, timeframe or name.timeframe)
+            layout = "--pair" if pair is not None else name.layout
         where = ("--timeframe" if timeframe is not None else "from the file's name"
                  if name is not None else "the default with --pair; pass --timeframe")
         series = groups.setdefault(key, SeriesImport(*key, layout=layout,

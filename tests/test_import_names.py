@@ -135,6 +135,15 @@ def test_folder_of_every_layout_imports_each_series(tmp_path):
     assert sum(s.added for s in again) == 0
 
 
+def test_folder_with_timeframe_skips_unreadable_names(tmp_path):
+    # --timeframe without --pair: a file whose name gives no pair is skipped, as without it
+    (tmp_path / "BTC_USDT-1h.json").write_text(json.dumps([[1735689600000, 1, 2, 0.5, 1.5, 9]]))
+    (tmp_path / "notes.csv").write_text("pair,timeframe\n")
+    plan = plan_import([tmp_path], timeframe="1h")
+    assert [(s.pair, s.timeframe) for s in plan.series] == [("BTC/USDT", "1h")]
+    assert [p.name for p, _ in plan.skipped] == ["notes.csv"]
+
+
 def test_one_bad_file_anywhere_changes_nothing(tmp_path):
     src, _ = _folder(tmp_path)
     store = CandleStore(tmp_path / "store")
