@@ -78,6 +78,7 @@ def price_path(ret_pm: np.ndarray | None, close_pm: np.ndarray | None) -> np.nda
     starting at 1 that compounds the simple returns."""
     if close_pm is not None:
         return close_pm
+    assert ret_pm is not None, "price_path needs the returns when there are no closes"
     p, t = ret_pm.shape
     out = np.ones((p, t + 1))
     np.cumprod(1.0 + ret_pm, axis=1, out=out[:, 1:])

@@ -329,7 +329,7 @@ def backtest(positions, returns=None, cost_model: CostModel = CostModel(),
         if res is not None:
             return res
     close_pm = None if close is None else _pair_major(close)
-    if derived:
+    if derived and close_pm is not None:  # (derived: close was given)
         returns = _returns_pm(close_pm).T
     ret = _as_2d("returns", returns, np.float64)
     if pos.shape != ret.shape:
@@ -377,7 +377,9 @@ def backtest(positions, returns=None, cost_model: CostModel = CostModel(),
         res = _run_fused(raw_pos, ret, False, c, info, int(threads), rates, avail)
         if res is not None:
             return replace(res, positions=pos, available=avail)
-    return _run(pos, ret, c, close_pm, False, info, avail, rates=rates)
+    out = _run(pos, ret, c, close_pm, False, info, avail, rates=rates)
+    assert out is not None  # None only with check=True
+    return out
 
 
 def _no_bad_held_price(close: np.ndarray, held: np.ndarray) -> None:

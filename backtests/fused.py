@@ -120,7 +120,8 @@ def _optional_per_bar(name: str, a: np.ndarray | None, shape: tuple[int, int]
 def run(pos: np.ndarray, x: np.ndarray, close: bool, cost_model: CostModel,
         mapper: Callable[[Callable, list[tuple]], list] | None = None,
         parts: int = 1, gain: np.ndarray | None = None, rates: np.ndarray | None = None,
-        available: np.ndarray | None = None) -> tuple[int, tuple[np.ndarray | None, ...]]:
+        available: np.ndarray | None = None
+        ) -> tuple[int, tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray]]:
     """Run the kernel on int8 positions ``pos`` (T, P) and float64 ``x``: close prices
     (T + 1, P) if ``close``, else returns (T, P); any strides. Returns (status, (ret, pnl,
     cum_pnl, equity)), each pair-major (P, T) float64, views of one buffer (``ret`` None

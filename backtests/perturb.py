@@ -40,8 +40,9 @@ available in both, pairs pooled) and the flip rate (position changes per availab
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -49,6 +50,9 @@ from backtests.costs import PRESETS, CostModel
 from backtests.engine import backtest
 from backtests.gaps import gap_returns, split_close_path
 from backtests.stacking import stack_splits
+
+if TYPE_CHECKING:
+    from data_pipeline.panel import MarketPanel
 
 SPLITS = ("train", "test")
 KINDS: tuple[str, ...] = ("none", "noise", "dropout", "delay", "commission", "preset",
@@ -158,7 +162,7 @@ def _rng(seed: int, kind: str, index: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), KINDS.index(kind), int(index)])
 
 
-def noisy(panel, sigma: float, rng: np.random.Generator):
+def noisy(panel: MarketPanel, sigma: float, rng: np.random.Generator) -> MarketPanel:
     """``panel`` with N(0, sigma^2) added to every feature of every available bar (z-score
     units, not clipped); unavailable bars keep their 0. sigma 0 returns an equal panel."""
     from dataclasses import replace
@@ -169,7 +173,8 @@ def noisy(panel, sigma: float, rng: np.random.Generator):
     return replace(panel, features=feats.astype(np.float32))
 
 
-def dropped(panel, rate: float, rng: np.random.Generator):
+def dropped(panel: MarketPanel, rate: float, rng: np.random.Generator
+            ) -> tuple[MarketPanel, np.ndarray]:
     """``panel`` with each existing bar of each pair missing with probability ``rate``:
     bars t - 1, t and t + 1 of a missing bar t become unavailable (features and returns 0:
     the pipeline's treatment of a missing bar). Returns (panel, (T, P) bool of the bars
@@ -218,7 +223,7 @@ class VariantBatch:
         start, end: (S,) first and last nominal bar of each split (None if empty).
     """
 
-    panel: object
+    panel: MarketPanel
     variants: tuple[str, ...]
     splits: tuple[str, ...]
     pairs: tuple[str, ...]
@@ -239,7 +244,8 @@ class VariantBatch:
         return np.arange(self.panel.n_bars)[:, None] < self.row_end[None, :]
 
 
-def stack_variants(variants: dict[str, object], shift_minutes: dict[str, int] | None = None,
+def stack_variants(variants: Mapping[str, MarketPanel],
+                   shift_minutes: Mapping[str, int] | None = None,
                    splits: Iterable[str] = SPLITS,
                    period: tuple[np.datetime64, np.datetime64] | None = None
                    ) -> VariantBatch:
@@ -262,9 +268,9 @@ def variant_name(p: Perturbation) -> str:
     return p.label if p.kind in ("noise", "dropout", "shift") else "none"
 
 
-def observation_variants(panel, spec: SuiteSpec,
-                         shifted: dict[int, object] | None = None
-                         ) -> tuple[dict[str, object], dict[str, int]]:
+def observation_variants(panel: MarketPanel, spec: SuiteSpec,
+                         shifted: Mapping[int, MarketPanel] | None = None
+                         ) -> tuple[dict[str, MarketPanel], dict[str, int]]:
     """The panels a suite's agents are run on, by variant name (:func:`variant_name`), and
     each variant's shift in minutes: the unperturbed ``panel``, one noisy panel per sigma,
     one with dropped bars per rate (seeded by ``spec.seed``, the same for every agent) and

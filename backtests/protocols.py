@@ -12,15 +12,29 @@ from backtests.costs import CostModel
 
 
 class BacktestLike(Protocol):
-    """A :class:`~backtests.engine.BacktestResult` as the exporters see it ((T, P) arrays)."""
+    """A :class:`~backtests.engine.BacktestResult` as the exporters see it ((T, P) arrays).
+    Every member is read-only (properties), so the frozen dataclass fits."""
 
-    positions: np.ndarray
-    returns: np.ndarray
-    pnl: np.ndarray
-    equity: np.ndarray
-    cost_model: CostModel
-    periods_per_year: float
-    index: np.ndarray | None
+    @property
+    def positions(self) -> np.ndarray: ...
+
+    @property
+    def returns(self) -> np.ndarray: ...
+
+    @property
+    def pnl(self) -> np.ndarray: ...
+
+    @property
+    def equity(self) -> np.ndarray: ...
+
+    @property
+    def cost_model(self) -> CostModel: ...
+
+    @property
+    def periods_per_year(self) -> float: ...
+
+    @property
+    def index(self) -> np.ndarray | None: ...
 
     @property
     def n_bars(self) -> int: ...

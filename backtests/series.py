@@ -90,6 +90,7 @@ def strategy_returns(res: BacktestLike, kind: str = "equity",
     else:
         values = res.pnl if per_pair else res.pnl.mean(axis=1) if res.n_pairs else \
             np.zeros(res.n_bars)
+    out: pd.DataFrame | pd.Series
     if per_pair:
         out = pd.DataFrame(values, index=labels, columns=pd.Index(res.pair_names, name="pair"))
     else:

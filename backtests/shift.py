@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -29,6 +30,9 @@ from backtests.engine import backtest
 from backtests.gaps import gap_returns, split_close_path
 from backtests.stacking import stack_splits
 from backtests.table_one import method_name
+
+if TYPE_CHECKING:
+    from data_pipeline.panel import MarketPanel
 
 SPLITS = ("train", "test")
 
@@ -47,7 +51,7 @@ class ShiftBatch:
             belong to longer columns, and a position closed there must not be charged.
     """
 
-    panel: object
+    panel: MarketPanel
     splits: tuple[str, ...]
     shifts: tuple[int, ...]
     pairs: tuple[str, ...]
@@ -154,19 +158,20 @@ def summarize(pnl: dict[tuple[float, int], np.ndarray], shifts: list[int],
     with warnings.catch_warnings():  # empty splits (a --period) are NaN on purpose
         warnings.simplefilter("ignore", RuntimeWarning)
         out = _summarize(pnl, shifts, splits)
-        for entry in out["methods"].values() if changes else ():
-            lam = entry["lam"]
-            arr = np.stack([changes[lam, s] for s in entry["seeds"]])   # (N, S, K)
-            others = [i for i, k in enumerate(shifts) if k != 0]
-            for si, split in enumerate(splits):
-                mean, std = _stats(arr[:, si])
-                over = arr[:, si, others] if others else arr[:, si, :0]
-                entry[split]["position_change"] = {
-                    "mean": mean, "std": std,
-                    "per_seed": {str(s): arr[i, si].tolist()
-                                 for i, s in enumerate(entry["seeds"])},
-                    "mean_over_shifts": float(np.nanmean(over))
-                    if np.isfinite(over).any() else None}
+        if changes:
+            for entry in out["methods"].values():
+                lam = entry["lam"]
+                arr = np.stack([changes[lam, s] for s in entry["seeds"]])   # (N, S, K)
+                others = [i for i, k in enumerate(shifts) if k != 0]
+                for si, split in enumerate(splits):
+                    mean, std = _stats(arr[:, si])
+                    over = arr[:, si, others] if others else arr[:, si, :0]
+                    entry[split]["position_change"] = {
+                        "mean": mean, "std": std,
+                        "per_seed": {str(s): arr[i, si].tolist()
+                                     for i, s in enumerate(entry["seeds"])},
+                        "mean_over_shifts": float(np.nanmean(over))
+                        if np.isfinite(over).any() else None}
         return out
 
 

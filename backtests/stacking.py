@@ -9,10 +9,17 @@ are unavailable. A bar belongs to a split by its own open time.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Hashable, Iterable
+from collections.abc import Callable, Hashable, Iterable, Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from data_pipeline.panel import MarketPanel
+
+# a member's name: the shift in minutes, the variant's name
+K = TypeVar("K", bound=Hashable)
 
 _MIN = np.timedelta64(60_000_000_000, "ns")
 
@@ -33,7 +40,7 @@ class Stacked:
         start, end: (S,) first and last nominal bar of each split (None if empty).
     """
 
-    panel: object
+    panel: MarketPanel
     pairs: tuple[str, ...]
     bars: np.ndarray
     row_end: np.ndarray
@@ -42,9 +49,9 @@ class Stacked:
     end: tuple
 
 
-def stack_splits(members: dict[Hashable, object], splits: Iterable[str],
-                 column_name: Callable[[str, Hashable, str], str], meta: dict,
-                 shift_minutes: dict[Hashable, int] | None = None,
+def stack_splits(members: Mapping[K, MarketPanel], splits: Iterable[str],
+                 column_name: Callable[[str, K, str], str], meta: dict,
+                 shift_minutes: Mapping[K, int] | None = None,
                  period: tuple[np.datetime64, np.datetime64] | None = None,
                  what: str = "panel") -> Stacked:
     """Stack the ``splits`` of every member panel (same pairs, in ``members``' order).

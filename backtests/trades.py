@@ -117,8 +117,8 @@ def round_trips(positions: np.ndarray, returns: np.ndarray, prices: np.ndarray,
     if index is not None and t:
         times = utc_index(index)
         step = times[-1] - times[-2] if t > 1 else pd.Timedelta(hours=1)
-        times = times.append(pd.DatetimeIndex([times[-1] + step]))
-        entry_time, exit_time = times[s], times[e]
+        ends = times.append(pd.DatetimeIndex([times[-1] + step]))
+        entry_time, exit_time = ends[s], ends[e]
     else:
         entry_time = exit_time = pd.DatetimeIndex([pd.NaT] * len(s), tz="UTC")
     return pd.DataFrame({

@@ -92,14 +92,15 @@ def to_vectorbt(res: BacktestLike, close: np.ndarray | None = None, freq=None):
                          "per bar cannot be exported (backtest with them at 0 to compare)")
     vbt = _vectorbt()
     close_df, size_df = vectorbt_inputs(res, close)
-    rates = getattr(res, "trade_rates", cm.unit_cost)
-    if np.ndim(rates):
-        fees = np.zeros(close_df.shape)
-        fees[:-1] = rates
-        fees[-1] = rates[-1] if len(rates) else 0.0
-        fees = pd.DataFrame(fees, index=close_df.index, columns=close_df.columns)
+    rates = np.asarray(getattr(res, "trade_rates", cm.unit_cost), np.float64)
+    fees: pd.DataFrame | float
+    if rates.ndim:
+        table = np.zeros(close_df.shape)
+        table[:-1] = rates
+        table[-1] = rates[-1] if len(rates) else 0.0
+        fees = pd.DataFrame(table, index=close_df.index, columns=close_df.columns)
     else:
-        fees = rates
+        fees = float(rates)
     if freq is None:
         freq = (close_df.index[1] - close_df.index[0] if len(close_df) > 1
                 else pd.Timedelta(days=365) / res.periods_per_year)

@@ -44,7 +44,8 @@ def parse_length(text: str, what: str = "length") -> pd.DateOffset | pd.Timedelt
     n, unit = int(m.group(1)), m.group(2)
     if unit == "M":
         return pd.DateOffset(months=n)
-    return pd.Timedelta(**{{"W": "weeks", "D": "days", "h": "hours"}[unit]: n})
+    return {"W": pd.Timedelta(weeks=n), "D": pd.Timedelta(days=n),
+            "h": pd.Timedelta(hours=n)}[unit]
 
 
 @dataclass(frozen=True)

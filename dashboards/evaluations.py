@@ -74,7 +74,8 @@ def curves(methods: list[MethodRuns]) -> tuple[dict, tuple[str, ...]]:
     """``({method: {"color", "splits": {split: {"t", "mean" (T, P), "sum_std"}}}},
     pairs)``: seed-mean cumulative PnL per pair and the std across seeds of the summed
     curve (None for one seed)."""
-    out, pairs = {}, ()
+    out: dict = {}
+    pairs: tuple[str, ...] = ()
     for m in methods:
         splits = {}
         for split in m.splits():

@@ -42,7 +42,8 @@ def _layout(fig: go.Figure, height: int, **kw) -> go.Figure:
     return fig
 
 
-def _strided(x: np.ndarray, arrays: list[np.ndarray], max_points: int) -> dict:
+def _strided(x: np.ndarray, arrays: list[np.ndarray], max_points: int
+             ) -> tuple[dict, list[np.ndarray]]:
     """Every k-th point (k so that at most ``max_points`` remain) as x0/dx trace arguments
     when x is evenly spaced, else as x arrays."""
     n = len(x)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -124,8 +125,8 @@ def _fmt(ms: dict | None, digits: int = 3) -> str:
 
 def _shares(t: dict) -> str:
     """Test bars long / short / flat in percent (means across seeds), '-' if unknown."""
-    vals = [t.get(k) for k in ("long_exposure", "short_exposure", "exposure")]
-    vals = [v.get("mean") if isinstance(v, dict) else v for v in vals]
+    raw = [t.get(k) for k in ("long_exposure", "short_exposure", "exposure")]
+    vals: list[Any] = [v.get("mean") if isinstance(v, dict) else v for v in raw]
     if any(_missing(v) for v in vals):
         return "-"
     return f"{100 * vals[0]:.0f} / {100 * vals[1]:.0f} / {100 * (1 - vals[2]):.0f}"

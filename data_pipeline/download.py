@@ -294,7 +294,8 @@ def _root_cause(exc: BaseException) -> str:
     """What a network error comes down to, in words ('connection refused', ...)."""
     import socket
 
-    chain, seen = [], exc
+    chain: list[BaseException] = []
+    seen: BaseException | None = exc
     while seen is not None and len(chain) < 20:
         chain.append(seen)
         inner = getattr(seen, "os_error", None)  # aiohttp's ClientConnectorError

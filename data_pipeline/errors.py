@@ -4,6 +4,10 @@ layer so every package can raise them; the CLI turns them into one clear line an
 from __future__ import annotations
 
 import numbers
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
 
 
 class TradelabError(Exception):
@@ -35,7 +39,7 @@ _KIND = {"int": "a whole number", "float": "a number", "str": "a string",
          "bool": "true or false"}
 
 
-def check_field_types(obj: object, prefix: str) -> None:
+def check_field_types(obj: DataclassInstance, prefix: str) -> None:
     """Raise :class:`ConfigError` naming the key (``prefix.field``) for a field of the
     dataclass ``obj`` whose value does not fit its annotation, or a float field that is not
     finite (``math.isfinite``: NaN and +-inf are never a valid setting).

@@ -128,11 +128,12 @@ def parse_candle_name(path: str | Path) -> CandleFileName:
         if groups.get("base"):
             pair = f"{groups['base'].upper()}/{groups['quote'].upper()}"
         else:
-            pair = split_symbol(groups["symbol"])
-            if pair is None:
+            split = split_symbol(groups["symbol"])
+            if split is None:
                 raise CandleError(f"{path}: cannot tell base and quote apart in the symbol "
                                   f"{groups['symbol']!r} (it ends with none of the known "
                                   f"quote assets {', '.join(sorted(QUOTE_ASSETS))}); "
                                   f"{hint}")
+            pair = split
         return CandleFileName(pair=pair, timeframe=tf, layout=layout)
     raise CandleError(f"{path}: cannot tell the pair and timeframe from the name; {hint}")

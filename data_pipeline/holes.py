@@ -106,7 +106,7 @@ async def check_holes(store: Any, pair: str, timeframe: str, holes: list[tuple[i
              sum((b - a) // bar for a, b in holes))
     sem = asyncio.Semaphore(max(1, concurrency))
 
-    async def limited(coro_fn, *args):
+    async def limited(coro_fn: Fetch, *args: int) -> np.ndarray:
         async with sem:
             return await coro_fn(*args)
 
@@ -152,9 +152,9 @@ async def check_holes(store: Any, pair: str, timeframe: str, holes: list[tuple[i
         for ans in got:
             if isinstance(ans, BaseException):
                 result.error = result.error or ans
-        rows = [ans for ans in got if not isinstance(ans, BaseException) and len(ans)]
-        if rows:
-            rows = np.concatenate(rows)
+        chunks = [ans for ans in got if not isinstance(ans, BaseException) and len(ans)]
+        if chunks:
+            rows = np.concatenate(chunks)
             rows = rows[np.argsort(rows[:, 0], kind="stable")]
             result.rows_added += await asyncio.to_thread(store.write, pair, timeframe,
                                                          candles_frame(rows))

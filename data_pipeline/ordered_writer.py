@@ -53,7 +53,7 @@ class OrderedWriter:
         self.store, self.pair, self.timeframe = store, pair, timeframe
         self.bar = timeframe_ms(timeframe)
         self.every = write_every_rows
-        self.done: dict[int, np.ndarray] = {}
+        self.done: dict[int, np.ndarray | None] = {}  # None: no file for the slot (put)
         self.next_slot = 0
         self.pending: list[np.ndarray] = []
         self.pending_rows = 0

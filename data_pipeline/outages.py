@@ -47,6 +47,7 @@ import pandas as pd
 
 from data_pipeline.atomic import write_text_atomic
 from data_pipeline.errors import DataError
+from data_pipeline.validate import TimestampLike
 
 OUTAGES_FILE = "_outages.json"
 FORMAT_VERSION = 2  # entries carry the evidence of the exchange's answer
@@ -56,7 +57,7 @@ LEGACY_OUTAGES_FILE = "outages.json"  # the name before the hive store layout
 Interval = tuple[int, int]
 
 
-def _ns(ts: object) -> int:
+def _ns(ts: TimestampLike) -> int:
     t = pd.Timestamp(ts)
     t = t.tz_localize("UTC") if t.tzinfo is None else t.tz_convert("UTC")
     return int(t.as_unit("ns").value)

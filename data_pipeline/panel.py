@@ -93,10 +93,11 @@ class MarketPanel:
         if self.available.dtype != np.bool_:
             raise DataError(f"MarketPanel.available has dtype {self.available.dtype}, "
                             "expected bool")
-        checks = (("features", ~np.isfinite(self.features).all(axis=2), "is NaN or infinite"),
-                  ("returns", ~np.isfinite(self.returns), "is NaN or infinite"),
-                  ("close", self.available & ~(self.close > 0),
-                   "is not a positive price on an available bar"))
+        checks: tuple[tuple[str, np.ndarray, str], ...] = (
+            ("features", ~np.isfinite(self.features).all(axis=2), "is NaN or infinite"),
+            ("returns", ~np.isfinite(self.returns), "is NaN or infinite"),
+            ("close", self.available & ~(self.close > 0),
+             "is not a positive price on an available bar"))
         if self.bar_range is not None:
             checks += (("bar_range", ~(np.isfinite(self.bar_range) & (self.bar_range >= 0)),
                         "is not a finite number >= 0"),)
@@ -219,7 +220,8 @@ class MarketPanel:
                 fh, timestamps=self.timestamps.astype("datetime64[ns]").astype("int64"),
                 close=self.close, features=self.features, returns=self.returns,
                 available=self.available, header=np.frombuffer(
-                    json.dumps(header).encode(), dtype=np.uint8), **extra,
+                    json.dumps(header).encode(), dtype=np.uint8),
+                **extra,  # type: ignore[arg-type]  # arrays only; mypy also matches it to allow_pickle
             )
         return Path(path)
 

@@ -109,8 +109,8 @@ async def repair_async(exchange_cfg: ExchangeConfig, store: Any,
                     now = store.series_info(info.pair, info.timeframe)
                     check = await check_holes(
                         store, info.pair, info.timeframe, holes_to_check(now, everything=True),
-                        lambda a, b, c=ctx, p=info.pair, w=bar: fetch_window(c, p, a, b + w, 1),
-                        lambda a, b, c=ctx, p=info.pair: fetch_full_window(c, p, a, b),
+                        lambda a, b, c=ctx, p=info.pair, w=bar: fetch_window(c, p, a, b + w, 1),  # type: ignore[misc]  # mypy types no lambda with defaults (they bind this pass's ctx, pair)
+                        lambda a, b, c=ctx, p=info.pair: fetch_full_window(c, p, a, b),  # type: ignore[misc]  # as the line above
                         concurrency, limit, exchange.id)
             except (DownloadError, ValueError, ccxt_async.BaseError) as exc:
                 rep.error = _one_line(exc)[:300]

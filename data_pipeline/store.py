@@ -44,9 +44,11 @@ import logging
 import os
 import re
 import uuid
+from collections.abc import Sequence
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -79,9 +81,13 @@ from data_pipeline.validate import (
     TIMESTAMP_DTYPE,
     VALUE_COLUMNS,
     CandleError,
+    TimestampLike,
     normalize_candles,
     validate_candles,
 )
+
+if TYPE_CHECKING:
+    from pandas.api.typing import NaTType
 
 log = logging.getLogger(__name__)
 
@@ -129,8 +135,8 @@ class SeriesInfo:
 
     pair: str
     timeframe: str
-    first: pd.Timestamp
-    last: pd.Timestamp
+    first: pd.Timestamp | NaTType  # NaT: no readable candle
+    last: pd.Timestamp | NaTType
     rows: int
     gaps: list[tuple[pd.Timestamp, pd.Timestamp, int]] = field(default_factory=list)
     confirmed: tuple[bool, ...] = ()
@@ -178,7 +184,7 @@ def _month_bounds_ns(name: str) -> tuple[int, int]:
             int((m + 1).astype("datetime64[ns]").astype(np.int64)))
 
 
-def _to_ns(ts: object) -> int:
+def _to_ns(ts: TimestampLike) -> int:
     """A timestamp-like (str, datetime, pd.Timestamp; naive = UTC) -> epoch ns."""
     t = pd.Timestamp(ts)
     t = t.tz_localize("UTC") if t.tzinfo is None else t.tz_convert("UTC")
@@ -365,8 +371,8 @@ class CandleStore:
         self,
         pair: str,
         timeframe: str,
-        start: object | None = None,
-        end: object | None = None,
+        start: TimestampLike | None = None,
+        end: TimestampLike | None = None,
     ) -> pd.DataFrame:
         """Candles of ``pair`` at ``timeframe`` with ``start <= timestamp < end``.
 
@@ -413,7 +419,7 @@ class CandleStore:
         return None
 
     def _series_list(self) -> list[_Series]:
-        out = []
+        out: list[_Series] = []
         if not self.root.is_dir():
             return out
         for tf_dir in self.root.iterdir():
@@ -528,9 +534,9 @@ class CandleStore:
                 for a, b in spans]
 
     def record_outages(self, pair: str, timeframe: str,
-                       gaps: list[tuple[object, object, int]], source: str,
+                       gaps: Sequence[tuple[TimestampLike, TimestampLike, int]], source: str,
                        proofs: list[dict | None] | None = None,
-                       rechecked: list[tuple[object, object]] = ()) -> None:
+                       rechecked: Sequence[tuple[TimestampLike, TimestampLike]] = ()) -> None:
         """Record holes ``(start, end, missing bars)`` as outages of ``source`` (an exchange
         id, or 'synthetic'), under the write lock.
 

@@ -292,8 +292,8 @@ def _pair_minutes(cfg: SynthConfig, mk: _Market, pair: str, seed: int) -> pd.Dat
     minute = mk.m0 + first + np.arange(len(r), dtype=np.int64)
     keep = np.ones(len(r), bool)
     if cfg.outages:
-        for a, b in OUTAGES:
-            keep &= ~((minute >= _minutes(a)) & (minute < _minutes(b)))
+        for since, until in OUTAGES:
+            keep &= ~((minute >= _minutes(since)) & (minute < _minutes(until)))
     if cfg.random_gaps:
         starts = rng.integers(0, len(r), cfg.random_gaps)
         lengths = np.exp(rng.uniform(0, np.log(180), cfg.random_gaps)).astype(int)

@@ -17,6 +17,9 @@ CLI turns into one red line and exit code 2.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from datetime import date
+
 import numpy as np
 import pandas as pd
 
@@ -26,6 +29,9 @@ CANDLE_COLUMNS: tuple[str, ...] = ("timestamp", "open", "high", "low", "close", 
 PRICE_COLUMNS: tuple[str, ...] = ("open", "high", "low", "close")
 VALUE_COLUMNS: tuple[str, ...] = ("open", "high", "low", "close", "volume")
 TIMESTAMP_DTYPE = pd.DatetimeTZDtype(unit="ns", tz="UTC")
+# A point in time as the store's API takes it: what ``pd.Timestamp`` parses (an ISO string,
+# a datetime or pd.Timestamp, a numpy datetime64); naive means UTC.
+TimestampLike = str | date | np.datetime64
 
 _NS_PER_MS = 1_000_000
 # Weekly bars open on Mondays; 1970-01-01 was a Thursday, so the weekly grid starts 4 days in.
@@ -192,7 +198,7 @@ def validate_candles(
         cols = [VALUE_COLUMNS[j] for j in np.flatnonzero(nonfinite[i])]
         return f"{', '.join(cols)} is NaN or infinite"
 
-    rules: list[tuple[np.ndarray, object]] = [
+    rules: list[tuple[np.ndarray, Callable[[int], str]]] = [
         (nat | nonfinite.any(axis=1), describe_nan),
     ]
     finite = ~(nat | nonfinite.any(axis=1))
@@ -232,7 +238,7 @@ def validate_candles(
     step[1:] = ok_ts[1:] & ok_ts[:-1] & (ts[1:] <= ts[:-1])
 
     def describe_order(i: int) -> str:
-        prev = pd.Timestamp(ts[i - 1], tz="UTC")
+        prev = pd.Timestamp(int(ts[i - 1]), tz="UTC")
         what = "the same as" if ts[i] == ts[i - 1] else "earlier than"
         return (f"timestamp is {what} the previous row's {prev} "
                 f"(timestamps must be sorted and unique)")
@@ -251,14 +257,13 @@ def validate_candles(
 
     rules.append((off, describe_grid))
 
-    firsts = [(_first(mask), k) for k, (mask, _) in enumerate(rules)]
-    firsts = [(i, k) for i, k in firsts if i is not None]
+    firsts = [(i, k) for k, (mask, _) in enumerate(rules) if (i := _first(mask)) is not None]
     if not firsts:
         return
     i, k = min(firsts)
     mask, describe = rules[k]
     count = int(mask.sum())
-    stamp = "NaT" if nat[i] else str(pd.Timestamp(ts[i], tz="UTC"))
+    stamp = "NaT" if nat[i] else str(pd.Timestamp(int(ts[i]), tz="UTC"))
     more = f" ({count - 1} more row(s) with this problem)" if count > 1 else ""
     raise CandleError(
         f"{source}: {row_label} {df.index[i]} (timestamp {stamp}): {describe(i)}{more}"

@@ -64,8 +64,8 @@ def gate_preactivations(lstm: nn.LSTM, x: torch.Tensor, h_prev: torch.Tensor
                         ) -> torch.Tensor:
     """W_ih x_t + W_hh h_{t-1} + b, (T, B, 4H) in PyTorch's gate order (i, f, g, o), for
     inputs ``x`` (T, B, F) and previous outputs ``h_prev`` (T, B, H): one matmul."""
-    weight = torch.cat([lstm.weight_ih_l0, lstm.weight_hh_l0], 1)
-    bias = lstm.bias_ih_l0 + lstm.bias_hh_l0 if lstm.bias else None
+    weight = torch.cat([lstm.weight_ih_l0, lstm.weight_hh_l0], 1)  # type: ignore[list-item]  # torch types nn.LSTM's weights Tensor | Module
+    bias = lstm.bias_ih_l0 + lstm.bias_hh_l0 if lstm.bias else None  # type: ignore[operator]  # as above
     return nn.functional.linear(torch.cat([x, h_prev], -1), weight, bias)
 
 
@@ -110,12 +110,12 @@ def contractive_norms(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor, state: LS
              tc * o * (1.0 - o))                         # W_o; each (T, B, H)
     hidden = z.shape[-1]
     # w[j, k] = W_k[:, j], each a contiguous (H,) vector (fast to broadcast).
-    w = lstm.weight_ih_l0.view(4, hidden, -1).permute(2, 0, 1).contiguous()
+    w = lstm.weight_ih_l0.view(4, hidden, -1).permute(2, 0, 1).contiguous()  # type: ignore[operator]  # torch types nn.LSTM's weights Tensor | Module
     # Column j of dz_t/dx_t, one input feature at a time: F is small (3-5), and these
     # elementwise products beat a batched matmul of T*B*H (1 x 4) @ (4 x F) blocks.
-    sq = 0.0
+    sq: torch.Tensor | float = 0.0
     for j in range(w.shape[0]):
-        col = sum(a * w[j, k] for k, a in enumerate(alpha))
+        col: torch.Tensor = sum(a * w[j, k] for k, a in enumerate(alpha))  # type: ignore[assignment]  # a sum of 4 tensors, never its start 0
         sq = sq + col.square()
     # ||d(z*z)/dx||^2 = sum_h (2 z_h)^2 |row h|^2; the clamp keeps the sqrt's gradient
     # finite where the Jacobian is exactly zero.

@@ -33,7 +33,8 @@ def as_vector_env(env, n_envs: int) -> VectorEnv:
         raise TypeError(f"expected a gymnasium Env or VectorEnv, got {type(env).__name__}")
     kwargs = {"autoreset_mode": AutoresetMode.SAME_STEP}
     if n_envs == 1:
-        return gymnasium.vector.SyncVectorEnv([lambda: env], **kwargs)
+        return gymnasium.vector.SyncVectorEnv([lambda: env],
+                                              autoreset_mode=kwargs["autoreset_mode"])
     if env.spec is None:
         raise ConfigError(f"cannot make {n_envs} copies of an unregistered env: pass a "
                           "vector env, register the env, or use n_envs = 1")

@@ -148,7 +148,7 @@ class RecurrentNet(nn.Module):
         self.lstm = nn.LSTM(config.obs_dim, config.lstm_hidden)
         width = config.lstm_hidden
         if config.pos_dim > 0:
-            self.pos_encoder = nn.Linear(config.pos_dim, config.pos_hidden)
+            self.pos_encoder: nn.Linear | None = nn.Linear(config.pos_dim, config.pos_hidden)
             width += config.pos_hidden
         else:
             self.pos_encoder = None

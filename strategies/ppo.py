@@ -391,11 +391,12 @@ def _spaces_for(adapter: ObsAdapter, net: NetConfig, n_act: int) -> tuple:
     """Observation and action spaces matching a saved model (when loaded without env)."""
     from gymnasium import spaces
 
-    box = spaces.Box(-np.inf, np.inf, (net.obs_dim,), np.float32)
+    box = spaces.Box(-np.inf, np.inf, (net.obs_dim,), np.float32)  # type: ignore[arg-type]  # a saved net's obs_dim is set
+    obs: spaces.Space
     if adapter.features_key is None:
         obs = box
     else:
-        parts = {adapter.features_key: box}
+        parts: dict[str, spaces.Space] = {adapter.features_key: box}
         if adapter.position_key is not None:
             parts[adapter.position_key] = spaces.Box(0.0, 1.0, (net.pos_dim,), np.float32)
         obs = spaces.Dict(parts)

@@ -26,6 +26,7 @@ import os
 import platform
 from collections.abc import Iterator
 from types import SimpleNamespace
+from typing import Any
 
 import torch
 
@@ -93,7 +94,8 @@ class Kernels:
 
 def _cpuinfo() -> tuple[str | None, set[str]]:
     """(model name, flag words) from /proc/cpuinfo (Linux); (None, empty) elsewhere."""
-    model, words = None, set()
+    model: str | None = None
+    words: set[str] = set()
     try:
         with open("/proc/cpuinfo") as fh:
             for line in fh:
@@ -108,7 +110,7 @@ def _cpuinfo() -> tuple[str | None, set[str]]:
     return model, words
 
 
-_cpu_cache: dict[str, object] = {}
+_cpu_cache: dict[str, Any] = {}
 
 
 def cpu() -> dict:
@@ -243,7 +245,7 @@ def runnable() -> list[str]:
 
 # ---------------------------------------------------------------- the active variant
 
-_state: dict[str, object] = {}  # "kernels": Kernels | None, "reason", "forced"
+_state: dict[str, Any] = {}  # "kernels": Kernels | None, "reason", "forced"
 
 
 def _select() -> None:

@@ -26,7 +26,7 @@ layout it writes into); otherwise the caller uses autograd.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 import torch
 
@@ -62,10 +62,10 @@ def _net_plan(net: RecurrentNet, dtype: torch.dtype) -> _NetPlan | None:
         return None
     w_ih, w_hh = module.weight_ih_l0, module.weight_hh_l0
     b_ih, b_hh = module.bias_ih_l0, module.bias_hh_l0
-    params = [w_ih, w_hh, b_ih, b_hh, *head[:4]]
+    params: list[torch.Tensor] = [w_ih, w_hh, b_ih, b_hh, *head[:4]]  # type: ignore[list-item]  # torch types nn.LSTM's weights Tensor | Module
     if {id(p) for p in net.parameters()} != {id(p) for p in params}:
         return None  # parameters this path does not know about
-    grads = [p.grad for p in params]
+    grads = cast("list[torch.Tensor]", [p.grad for p in params])  # a None is refused below
     if any(g is None or not g.is_contiguous() or g.dtype != dtype for g in grads):
         return None
     if not all(p.dtype == dtype and p.is_contiguous() and p.is_cpu for p in params):
@@ -109,7 +109,7 @@ class DirectGradient:
         contr = g_act = g_c = None
         if self.lam > 0:
             norms, saved = contractive.run_norms(ka.act, ka.c, ka.tc, ka.z, ka.c0, starts,
-                                                 a.net.lstm.weight_ih_l0)
+                                                 a.net.lstm.weight_ih_l0)  # type: ignore[arg-type]  # torch types nn.LSTM's weights Tensor | Module
             contr = norms.mean()
             g_act, g_c, g_z_contr, _, g_w = contractive.run_norms_backward(
                 saved, torch.full_like(norms, self.lam / norms.numel()))

@@ -22,6 +22,7 @@ backend loads on the other.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any, cast
 
 import torch
 
@@ -57,7 +58,7 @@ class FlatParameters:
         self.param = torch.nn.Parameter(data)  # shares the storage
         self.param.grad = self.grad
         self.params = params
-        self._grad_views = [p.grad for p in params]
+        self._grad_views = cast("list[torch.Tensor]", [p.grad for p in params])  # set above
 
     def attach(self) -> None:
         """(Re)make every ``.grad`` a view of the buffer, e.g. after something set them to
@@ -76,7 +77,7 @@ class FlatParameters:
     def per_parameter_state(self, flat: dict) -> dict:
         """``optimizer.state_dict()`` of the flat parameter -> that of the list."""
         group = {**flat["param_groups"][0], "params": list(range(len(self.sizes)))}
-        state = {}
+        state: dict = {}
         for key, val in flat["state"].get(0, {}).items():
             split = torch.is_tensor(val) and val.dim() == 1  # else a scalar such as step
             parts = val.split(self.sizes) if split else [val] * len(self.sizes)
@@ -132,7 +133,7 @@ def fused_adam_step(optimizer: torch.optim.Optimizer, param: torch.nn.Parameter)
     beta1, beta2 = group["betas"]
     steps = [state["step"]]
     torch._foreach_add_(steps, 1)
-    torch._fused_adam_([param], [param.grad], [state["exp_avg"]], [state["exp_avg_sq"]],
+    torch._fused_adam_([param], [param.grad], [state["exp_avg"]], [state["exp_avg_sq"]],  # type: ignore[list-item]  # the first step() (above) made the grad
                        [], steps, amsgrad=False, lr=group["lr"], beta1=beta1, beta2=beta2,
                        weight_decay=group["weight_decay"], eps=group["eps"], maximize=False,
                        grad_scale=None, found_inf=None)
@@ -148,7 +149,8 @@ class FlatStep:
         self.flat = FlatParameters([*actor.parameters(), *critic.parameters()])
         # RAdam has no fused kernel: its single-tensor loop on one tensor is as cheap as
         # foreach. Adam: torch's fused CPU kernel (torch >= 2.4), else the loop.
-        self._opt_kw = {"foreach": False} if config.optimizer == "radam" else {"fused": True}
+        self._opt_kw: dict[str, Any] = ({"foreach": False} if config.optimizer == "radam"
+                                        else {"fused": True})
         opt_class = torch.optim.RAdam if config.optimizer == "radam" else torch.optim.Adam
         try:
             self.optimizer = opt_class([self.flat.param], lr=config.lr, **self._opt_kw)

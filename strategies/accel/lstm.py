@@ -39,12 +39,13 @@ PREP_ATTR = "_tradelab_accel_lstm_prepared"
 RUN_ATTR = "_tradelab_accel_lstm_run"
 
 
-def _params(lstm: nn.LSTM) -> tuple[torch.Tensor, ...]:
+def _params(lstm: nn.LSTM) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None,
+                                    torch.Tensor | None]:
     """(w_ih, w_hh, b_ih, b_hh) of ``lstm``; the biases None without bias."""
     d = lstm._parameters  # nn.Module.__getattr__ costs a dict walk per name
     if lstm.bias:
-        return d["weight_ih_l0"], d["weight_hh_l0"], d["bias_ih_l0"], d["bias_hh_l0"]
-    return d["weight_ih_l0"], d["weight_hh_l0"], None, None
+        return d["weight_ih_l0"], d["weight_hh_l0"], d["bias_ih_l0"], d["bias_hh_l0"]  # type: ignore[return-value]  # _parameters is typed Optional; an LSTM's are set
+    return d["weight_ih_l0"], d["weight_hh_l0"], None, None  # type: ignore[return-value]  # as above
 
 
 def _check(lstm: nn.LSTM) -> None:
@@ -203,7 +204,7 @@ def _backward(fns, act: torch.Tensor, c: torch.Tensor, tc: torch.Tensor, c0: tor
     w_hh, c0 = w_hh.contiguous(), c0.contiguous()
     g_z = g_z.contiguous()
     if g_act is not None:
-        g_act, g_c = g_act.contiguous(), g_c.contiguous()
+        g_act, g_c = g_act.contiguous(), g_c.contiguous()  # type: ignore[union-attr]  # both or neither
     fns.lstm_bwd(
         t_len, b, hidden, w_hh.data_ptr(), act.data_ptr(), c.data_ptr(), tc.data_ptr(),
         c0.data_ptr(), starts.data_ptr(), g_z.data_ptr(),

@@ -130,7 +130,7 @@ def forward_kept(z: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.
     """The C forward without autograd, keeping what :func:`backward_into` needs: returns
     (y (..., A), kept (N, M)). For a caller that runs the backward itself; ``z`` and the
     weights contiguous CPU tensors of one dtype."""
-    return _c_forward(active().fns(z.dtype).head_fwd, z, w1, b1, w2, b2, _code(act), True)
+    return _c_forward(active().fns(z.dtype).head_fwd, z, w1, b1, w2, b2, _code(act), True)  # type: ignore[return-value]  # keep=True: kept is a tensor
 
 
 def backward_into(z: torch.Tensor, w1: torch.Tensor, w2: torch.Tensor, kept: torch.Tensor,

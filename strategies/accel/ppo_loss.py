@@ -57,8 +57,8 @@ def loss_and_grad(logits: torch.Tensor, values: torch.Tensor, actions: torch.Ten
     res = out.numpy()
     if res[6] != 0:  # an inf or NaN in: the result is NaN, as the reference would give
         res[0] = math.nan
-    res = torch.from_numpy(res[:6]).to(dtype)
-    return res[0], res[1:], g_logits, g_values
+    terms = torch.from_numpy(res[:6]).to(dtype)
+    return terms[0], terms[1:], g_logits, g_values
 
 
 class _PPOLoss(torch.autograd.Function):
