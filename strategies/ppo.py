@@ -34,6 +34,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import gymnasium
 import numpy as np
@@ -50,6 +51,9 @@ from strategies.sizes import check_ppo
 from strategies.update import Minibatch, NonFiniteLossError, Terms
 
 log = logging.getLogger(__name__)
+
+if TYPE_CHECKING:
+    from strategies.agent import RecurrentAgent
 
 FORMAT = "tradelab-ppo-model-v2"
 
@@ -143,7 +147,7 @@ class RecurrentPPO:
                        if self.env is not None else None)
         self.epoch = 0  # epochs completed
         self.env_steps = 0
-        self._agent = None
+        self._agent: RecurrentAgent | None = None
         log.debug("RecurrentPPO: backend %s, networks %s", self.backend.label,
                   self.net_config)
 

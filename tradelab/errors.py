@@ -96,7 +96,9 @@ _TEMP = re.compile(r"^\.(?P<name>.+?)\.\d+(?:\.[0-9a-f]{8})?\.tmp$")
 
 
 def _target_of_temp(path: Path | None) -> Path | None:
-    match = _TEMP.match(path.name) if path is not None else None
+    if path is None:
+        return None
+    match = _TEMP.match(path.name)
     return path.with_name(match["name"]) if match else path
 
 
@@ -132,7 +134,8 @@ def os_error_line(exc: OSError, argv: Sequence[str] | None = None,
     point = (f"point {name} at" if name else
              "point the option that names it (--store, --out, --features) or "
              "TRADELAB_DATA at")
-    src, shown = (f"{who}: " if who else ""), path
+    src = f"{who}: " if who else ""
+    shown: Path | str | None = path
     if who and who.startswith("--") and _same(path, Path(who.split(" ", 1)[1])):
         src, shown = "", who  # "--store ro/store is on a read-only file system"
     if code in (errno.ENOTDIR, errno.EEXIST) and path is not None:

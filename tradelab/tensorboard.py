@@ -64,7 +64,7 @@ def write_hparams(tb_dir: str | Path, config: dict, final: dict[str, float], ste
     writer = SummaryWriter(str(tb_dir))
     try:
         for summary in (exp, ssi, sei):
-            writer.file_writer.add_summary(summary)
+            writer.file_writer.add_summary(summary)  # type: ignore[attr-defined]  # made by SummaryWriter(); torch types it None
         for key, value in metrics.items():
             writer.add_scalar(key, value, step)
     finally:

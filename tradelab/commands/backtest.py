@@ -120,7 +120,7 @@ def backtest_command(
     from backtests.results import write_result
     from tradelab.paths import default_features, default_runs
 
-    split = str(split)
+    split = str(split)  # type: ignore[assignment]  # the enum's value from here on
     if not -15 <= shift <= 15:
         raise ValueError(f"--shift must be in -15..15 minutes, got {shift}")
     from data_pipeline.panel import panel_path

@@ -220,7 +220,7 @@ def cartpole_command(
                     f"--workers {workers}" if workers else
                     f"--workers default: all {n_workers_at_once} cores",
                     source=f"--protocol {p.name}")
-    sb3_proto = load_protocol("zoo").with_overrides(**run_overrides) if sb3_list else None
+    sb3_proto = load_protocol("zoo").with_overrides(**run_overrides) if sb3_list else None  # type: ignore[arg-type]  # the run's int options
     if sb3_list:
         cartpole_sb3.require_sb3()
         cartpole_sb3.sb3_settings(sb3_proto)
@@ -236,9 +236,9 @@ def cartpole_command(
     check_writable_folder(root, "--out")
     known = check_folder(root, env_id, asked)
     # sb3-contrib runs take ~10x ours: first, so that they do not trail at the end.
-    jobs = [Job(sb3_job_name(env_id, nz, s, sb3_proto.name), cartpole_sb3.JOB_TARGET,
+    jobs = [Job(sb3_job_name(env_id, nz, s, sb3_proto.name), cartpole_sb3.JOB_TARGET,  # type: ignore[union-attr]  # set where sb3_list is
                 {"seed": s, "noise": nz, "no_velocity": no_velocity,
-                 "protocol": sb3_proto.to_dict()})
+                 "protocol": sb3_proto.to_dict()})  # type: ignore[union-attr]  # as above
             for nz in noises for s in sb3_list]
     jobs += [Job(job_name(env_id, nz, lm, s, p.name), JOB_TARGET,
                  {"lam": lm, "seed": s, "noise": nz, "no_velocity": no_velocity,

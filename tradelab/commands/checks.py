@@ -81,7 +81,7 @@ def int_range(lo: int, hi: int):
             check_int(value, max(param.opts, key=len) if param.opts else param.name, lo, hi)
         return value
 
-    check.bounds = (lo, hi)  # read by the tests
+    check.bounds = (lo, hi)  # type: ignore[attr-defined]  # an attribute of the function, read by the tests
     return check
 
 

@@ -89,7 +89,7 @@ def import_command(
                           ("named as", "left"), ("candles read", "right"),
                           ("new", "right"), ("series rows", "right"),
                           ("series range (UTC)", "left"), ("gaps", "right")):
-        table.add_column(name, justify=justify)
+        table.add_column(name, justify=justify)  # type: ignore[arg-type]  # left or right
     for s in series:
         info = candles.series_info(s.pair, s.timeframe)
         table.add_row(s.pair, s.timeframe, str(len(s.files)), s.layout, f"{s.rows:,}",
@@ -137,7 +137,7 @@ def info_command(
                           ("last (UTC)", "left"), ("rows", "right"), ("gaps", "right"),
                           ("missing bars", "right"), ("not checked", "right"),
                           ("largest gaps", "left")):
-        table.add_column(name, justify=justify)
+        table.add_column(name, justify=justify)  # type: ignore[arg-type]  # left or right
     for s in infos:
         note = _gap_text(s, top)
         if s.errors:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -129,8 +130,8 @@ def _train_config(config: Path | None, demo: bool = False,
         cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, returns=str(returns)))
     if demo:
         cfg = dataclasses.replace(
-            cfg, ppo=dataclasses.replace(cfg.ppo, **DEMO_PPO),
-            env=dataclasses.replace(cfg.env, **DEMO_ENV),
+            cfg, ppo=dataclasses.replace(cfg.ppo, **DEMO_PPO),  # type: ignore[arg-type]  # DEMO_PPO names numeric fields
+            env=dataclasses.replace(cfg.env, **DEMO_ENV),  # type: ignore[arg-type]  # DEMO_ENV an int field
             run=dataclasses.replace(cfg.run, eval_every=0, checkpoint_every=10))
     return cfg.to_dict()
 
@@ -155,7 +156,7 @@ def _run_grid(spec, out: Path, engine: str, workers: int | None, address: str | 
     counter = EpochCounter(out / "runs", [j.name for j in jobs], int(epochs))
     with _progress(eta=True) as bar:
         # Epochs done across all workers (their metrics.csv rows), polled while they train.
-        finished = {"n": sum(is_done(out / "runs", j) for j in jobs), "last": ""}
+        finished: dict[str, Any] = {"n": sum(is_done(out / "runs", j) for j in jobs), "last": ""}
         task = bar.add_task("epochs", total=counter.total, completed=counter.done(), info="")
         stop, lock = threading.Event(), threading.Lock()
 
@@ -266,7 +267,7 @@ def experiment_command(
     from tradelab.errors import ConfigError
     from tradelab.experiments.trading.grid import ExperimentSpec
 
-    engine, synthetic = str(engine), None if synthetic is None else str(synthetic)
+    engine, synthetic = str(engine), None if synthetic is None else str(synthetic)  # type: ignore[assignment]  # the enums' values from here on
     if engine == "ray":
         import importlib.util
 
@@ -468,7 +469,7 @@ def demo_command(
     from tradelab.experiments.trading.shift_sweep import parse_range
     from tradelab.sizes import check_grid, count_range
 
-    preset = str(preset)
+    preset = str(preset)  # type: ignore[assignment]  # the enum's value from here on
     t0 = time.perf_counter()
     con = _console()
     seed_list = _grid_seeds(seeds, [0.0, 0.3], "0,0.3", yes)  # before the features

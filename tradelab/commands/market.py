@@ -266,7 +266,7 @@ def build_command(
         split, split_why = _default_split(marker, [marker_key(p, sources[p])
                                                    for p in synthetic])
     else:
-        split_why = "--split-date" if stats_file is None or split_date != given.train_end \
+        split_why = "--split-date" if given is None or split_date != given.train_end \
             else f"the split of --stats {stats_file}"
 
     meta = {"source": "synthetic" if synthetic else "store", "store": str(candles.root),
@@ -358,7 +358,7 @@ def _default_split(marker: dict, keys: list[str]):
 
     if not keys:
         return pd.Timestamp(DEFAULT_SPLIT), "the default split date"
-    found = {}
+    found: dict[str, list[str]] = {}
     for key in keys:
         rec = marker[key]
         end = rec.get("train_end") or getattr(PRESETS.get(rec.get("preset")), "train_end",

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -37,7 +38,7 @@ def _suite_lists(noise: str, dropout: str, delay: str, commission: str, presets:
     from tradelab.experiments.trading.robustness import parse_floats
     from tradelab.items import split_items
 
-    out = {}
+    out: dict[str, tuple] = {}
     for option, text in (("--noise", noise), ("--dropout", dropout), ("--delay", delay),
                          ("--commission", commission)):
         try:
@@ -215,7 +216,7 @@ def _walk_grid(spec, out: Path, engine: str, workers: int | None, address: str |
 
     torch.set_num_threads(1)
     epochs = int(spec.epochs or spec.config["ppo"]["epochs"])
-    state = {"counter": None, "n": 0, "total": 0, "last": ""}
+    state: dict[str, Any] = {"counter": None, "n": 0, "total": 0, "last": ""}
     stop, lock = threading.Event(), threading.Lock()
     with _progress(eta=True) as bar:
         task = bar.add_task("epochs", total=None, info="folds")
@@ -321,8 +322,8 @@ def _fold_count(data: dict, fold_spec) -> int | None:
             infos = [i for i in CandleStore(data["store"]).info() if i.rows]
             if not infos:
                 return None
-            start = min(i.first for i in infos)
-            end = max(i.last for i in infos) + pd.Timedelta(minutes=1)
+            start = min(i.first for i in infos)  # type: ignore[assignment]  # a series with rows has a first bar (not NaT)
+            end = max(i.last for i in infos) + pd.Timedelta(minutes=1)  # type: ignore[assignment]  # as above
         return len(make_folds(fold_spec, start, end))
     except (ValueError, KeyError, OSError):
         return None

@@ -65,7 +65,7 @@ class SB3VecEnv(VecEnv):
             raise ValueError("SB3VecEnv needs a TradingVectorEnv with autoreset_mode SAME_STEP "
                              "(sb3 restarts an env in the step its episode ends)")
         # sb3's per-env lists and info dicts: refused naming num_envs before they exist
-        check_env(env.num_envs, env.single_observation_space["features"].shape[0], sb3=True)
+        check_env(env.num_envs, env.single_observation_space["features"].shape[0], sb3=True)  # type: ignore[index]  # a Box's shape is set
         self.env = env
         self.per_env_info = bool(per_env_info)
         self.last_info: dict[str, np.ndarray] = {}

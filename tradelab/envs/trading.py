@@ -281,7 +281,7 @@ class TradingVectorEnv(VectorEnv):
         # naming num_envs (a ConfigError, a ValueError), not an allocation traceback.
         check_env(int(num_envs), int(panel.features.shape[2]))
         self.num_envs = int(num_envs)
-        self.single_observation_space = _observation_space(panel)
+        self.single_observation_space: spaces.Dict = _observation_space(panel)
         self.single_action_space = spaces.Discrete(3)
         self.observation_space = gymnasium.vector.utils.batch_space(
             self.single_observation_space, self.num_envs)
@@ -292,7 +292,7 @@ class TradingVectorEnv(VectorEnv):
         self._length = m.n_bars if _eval else int(config.episode_length)
         if not _eval:
             self._starts = self._valid_starts(m, self._length)
-        self._np_random = np.random.default_rng(seed)
+        self._np_random: np.random.Generator = np.random.default_rng(seed)  # never None here
         self._np_random_seed = seed
         n = self.num_envs
         self._pair = np.arange(n, dtype=np.int64) % m.n_pairs

@@ -142,7 +142,7 @@ class CartPoleProtocol:
         name, ppo = self.name, self.ppo
         for key, value in (("lr_schedule", lr_schedule), ("clip_schedule", clip_schedule)):
             if value is not None and value != getattr(ppo, key):
-                ppo = dataclasses.replace(ppo, **{key: value})
+                ppo = dataclasses.replace(ppo, **{key: value})  # type: ignore[arg-type]  # key: a schedule, a str field
                 name += f"-{key.split('_')[0]}{value}"
         run = dataclasses.replace(self.run, **{k: v for k, v in (
             ("timesteps", timesteps), ("eval_every", eval_every),

@@ -203,12 +203,12 @@ class VecNormalize(VectorWrapper):
         return {"env": self.env.get_state(), "normalize": json.dumps(self.stats_dict())}
 
     def set_state(self, saved: dict) -> None:
-        self.env.set_state(saved["env"])
+        self.env.set_state(saved["env"])  # type: ignore[attr-defined]  # the wrapped env's own, as get_state
         self.load_stats(json.loads(saved["normalize"]))
 
     def current_obs(self) -> np.ndarray:
         """The normalised observation the last reset()/step() returned."""
-        return self.normalize_obs(self.env.current_obs())
+        return self.normalize_obs(self.env.current_obs())  # type: ignore[attr-defined]  # the wrapped env's own
 
 
 def normalize_with(obs_rms: RunningMeanStd, obs: np.ndarray, config: NormalizeConfig

@@ -97,7 +97,7 @@ def load_panel(data: DataSpec | dict, shift_minutes: int = 0) -> MarketPanel:
 
         return synthetic_panel(spec.preset, spec.seed, spec.signal, timeframe=spec.timeframe,
                                shift_minutes=shift_minutes)
-    return load_built_panel(spec.features, spec.timeframe, shift_minutes)
+    return load_built_panel(spec.features, spec.timeframe, shift_minutes)  # type: ignore[arg-type]  # kind 'features' has its folder (DataSpec)
 
 
 def shifted_panels(data: DataSpec | dict, shifts: Iterable[int]) -> dict[int, MarketPanel]:
@@ -137,7 +137,7 @@ def data_stats(data: DataSpec | dict) -> FeatureStats | None:
 
     spec = _spec(data)
     if spec.kind == "features":
-        path = stats_path(panel_path(spec.features, spec.timeframe, 0))
+        path = stats_path(panel_path(spec.features, spec.timeframe, 0))  # type: ignore[arg-type]  # as in load_panel
         return FeatureStats.load(path) if path.exists() else None
     from data_pipeline.synthetic import preset_config, synthetic_shifted_panels
 

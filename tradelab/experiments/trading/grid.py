@@ -96,7 +96,7 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / "provenance.json", {**provenance(panel), "data_spec": data})
     resume = (out_dir / LAST).exists()
-    info = {"data_spec": data}
+    info: dict[str, object] = {"data_spec": data}
     stats = data_stats(data)  # in every checkpoint: what the shift sweep normalises with
     if stats is not None:
         info["feature_stats_json"] = json.dumps(stats.to_dict())
@@ -230,7 +230,7 @@ def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local"
         panel = load_panel(spec.data)  # a bad panel fails before the folder is made
         data = DataSpec.from_dict(spec.data)
         source = (data.describe() if data.kind == "synthetic" else
-                  Path(data.features) / "1h_shift+0.npz")
+                  Path(data.features) / "1h_shift+0.npz")  # type: ignore[arg-type]  # kind 'features' has its folder (DataSpec)
         for split in ("train", "test"):  # Table I backtests both: a test of zeros is no row
             require_available(panel, split, source, fix="rebuild it")
         check_episode_fits(spec.config["env"]["episode_length"], panel)

@@ -154,7 +154,8 @@ def run_robustness(root: str | Path, spec: SuiteSpec = SuiteSpec(), period: str 
 
         stats = run_stats(root / RUNS_DIR, jobs) or data_stats(exp.data)  # candle_panels'
         check_runs_on_panel([root / RUNS_DIR / j.name for j in jobs], panel,
-                            panel_stats=stats.to_dict(), allow_other_panel=allow_other_panel)
+                            panel_stats=None if stats is None else stats.to_dict(),
+                            allow_other_panel=allow_other_panel)
     else:
         panel = suite_panel(root, features)
         data = dict(exp.data)

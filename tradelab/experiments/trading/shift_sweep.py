@@ -29,6 +29,7 @@ import json
 import logging
 from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -191,10 +192,12 @@ def _init_worker(source: dict, shifts: list[int], period: str | None) -> None:
 def _worker_pnl(run_dir: str) -> tuple[np.ndarray, np.ndarray, CostModel]:
     """(S, K, P) PnL and (S, K) position change of one run on the worker's batch, and the
     run's cost model."""
+    batch = _WORKER_BATCH
+    assert batch is not None, "the pool's initializer (_init_worker) builds it"
     fn, cost_model = _agent_fn(Path(run_dir))
-    positions = fn(_WORKER_BATCH.panel)
-    return (batch_pnl(_WORKER_BATCH, positions, cost_model),
-            position_change(_WORKER_BATCH, positions), cost_model)
+    positions = fn(batch.panel)
+    return (batch_pnl(batch, positions, cost_model),
+            position_change(batch, positions), cost_model)
 
 
 def run_shift_sweep(root: str | Path, shifts: Iterable[int] = range(-15, 16),
@@ -229,7 +232,8 @@ def run_shift_sweep(root: str | Path, shifts: Iterable[int] = range(-15, 16),
         raise FileNotFoundError(f"no finished run in {runs_dir}: run `tradelab experiment "
                                 f"--out {root}` first")
     stats = run_stats(runs_dir, jobs) or data_stats(spec.data)
-    source = {"data": spec.data, "stats": None if stats is None else stats.to_dict(),
+    source: dict[str, Any] = {"data": spec.data,
+                              "stats": None if stats is None else stats.to_dict(),
               "candles": None if candles is None else str(candles)}
     panels, origin = _sweep_panels(source, shifts)
     if candles is not None:

@@ -314,7 +314,9 @@ def tabulate(root: str | Path) -> dict:
                   np.datetime64(f["test_start"], "ns"), np.datetime64(f["test_end"], "ns"))
              for f in doc["folds"].values()]
     by_name = {f.name: f for f in folds}
-    rows, oos, refs = [], [], []
+    rows: list[dict] = []
+    oos_parts: list[pd.DataFrame] = []
+    refs: list[dict] = []
     costs = env_cost_model(spec.config.get("env"))
     for job in jobs(spec, root, folds):
         if not is_done(root / RUNS_DIR, job):
@@ -328,9 +330,9 @@ def tabulate(root: str | Path) -> dict:
                      "test_flip_rate": (res.get("test") or {}).get("flip_rate")})
         port = pd.read_parquet(root / RUNS_DIR / job.name / "eval" / "test" /
                                "portfolio.parquet")
-        oos.append(pd.DataFrame({"lam": float(job.kwargs["lam"]),
-                                 "seed": int(job.kwargs["seed"]), "fold": fold.index,
-                                 "timestamp": port["timestamp"], "pnl": port["pnl"]}))
+        oos_parts.append(pd.DataFrame({"lam": float(job.kwargs["lam"]),
+                                       "seed": int(job.kwargs["seed"]), "fold": fold.index,
+                                       "timestamp": port["timestamp"], "pnl": port["pnl"]}))
     if not rows:
         raise FileNotFoundError(f"no finished run in {root / RUNS_DIR}")
     for fold in folds:
@@ -339,7 +341,7 @@ def tabulate(root: str | Path) -> dict:
         bh = backtest_panel(panel, baseline_positions("buy_and_hold", part), "test", costs)
         refs.append({"name": "buy-and-hold", "fold": fold.index, "test_pnl": bh.total})
     runs = pd.DataFrame(rows)
-    oos = pd.concat(oos, ignore_index=True)
+    oos = pd.concat(oos_parts, ignore_index=True)
     tf = spec.data.get("timeframe", "1h")
     summary = summarize(runs, oos, folds, periods_per_year(tf), pd.DataFrame(refs))
     synthetic = spec.data["kind"] == "synthetic"
