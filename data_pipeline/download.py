@@ -54,7 +54,13 @@ from typing import Any, Protocol
 import numpy as np
 import pandas as pd
 
-from data_pipeline.errors import ConfigError, DataError, check_field_types, reject_unknown_keys
+from data_pipeline.errors import (
+    ConfigError,
+    DataError,
+    check_at_least,
+    check_field_types,
+    reject_unknown_keys,
+)
 from data_pipeline.exchange import ExchangeConfig, make_exchange
 from data_pipeline.ordered_writer import OrderedWriter, utc_timestamp
 from data_pipeline.pairs import PAPER_PAIRS, check_pairs
@@ -131,14 +137,9 @@ class DownloadConfig:
         timeframe_ms(self.timeframe)
         if self.source not in ("api", "archive"):
             raise ConfigError(f"source must be 'api' or 'archive', got {self.source!r}")
-        for name in ("limit", "concurrency", "write_every_rows", "archive_concurrency"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"download {name} must be >= 1, got {getattr(self, name)}")
-        if self.max_retries < 0:
-            raise ConfigError(f"download max_retries must be >= 0, got {self.max_retries}")
-        for name in ("backoff_base_s", "backoff_max_s"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"download {name} must be >= 0, got {getattr(self, name)}")
+        check_at_least(self, "download", 1, "limit", "concurrency", "write_every_rows",
+                       "archive_concurrency")
+        check_at_least(self, "download", 0, "max_retries", "backoff_base_s", "backoff_max_s")
         # 'BTCUSDT', 'BTC-USDT', nan in a TOML list -> a clear error naming the key; 'btc/usdt'
         # is BTC/USDT (what the exchange lists), and a pair given twice is refused.
         self.pairs = check_pairs(self.pairs, "download.pairs")

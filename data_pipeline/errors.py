@@ -68,3 +68,14 @@ def check_field_types(obj: object, prefix: str) -> None:
                               f"({type(value).__name__})")
         if kind == "float" and not math.isfinite(value):
             raise ConfigError(f"{prefix}.{f.name} must be a finite number, got {value}")
+
+
+def check_at_least(obj: object, prefix: str, low: float, *names: str) -> None:
+    """Raise :class:`ConfigError` ``prefix.name must be >= low, got value`` for the first of
+    the fields ``names`` of the config dataclass ``obj`` below ``low`` (a field left None,
+    "not set", is skipped). Call it after :func:`check_field_types`, so that every value
+    compared is a number."""
+    for name in names:
+        value = getattr(obj, name)
+        if value is not None and not value >= low:
+            raise ConfigError(f"{prefix}.{name} must be >= {low}, got {value}")

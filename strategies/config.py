@@ -6,10 +6,9 @@ The trading run's full config (PPO + network + env + bookkeeping, read from TOML
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
-from data_pipeline.errors import ConfigError, check_field_types
+from data_pipeline.errors import ConfigError, check_at_least, check_field_types
 
 OPTIMIZERS = ("radam", "adam")
 BACKENDS = ("auto", "reference", "native")
@@ -76,14 +75,8 @@ class PPOConfig:
 
     def __post_init__(self) -> None:
         check_field_types(self, "ppo")  # names the key of e.g. lam = "abc"
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, float) and not math.isfinite(value):
-                raise ConfigError(f"ppo.{f.name} must be a finite number, got {value}")
-        positive = ("n_envs", "rollout_len", "epochs", "ppo_passes", "minibatch_envs")
-        for name in positive:
-            if int(getattr(self, name)) < 1:
-                raise ConfigError(f"ppo.{name} must be >= 1, got {getattr(self, name)}")
+        check_at_least(self, "ppo", 1, "n_envs", "rollout_len", "epochs", "ppo_passes",
+                       "minibatch_envs")
         if self.n_envs % self.minibatch_envs:
             raise ConfigError(f"ppo.minibatch_envs ({self.minibatch_envs}) must divide "
                               f"ppo.n_envs ({self.n_envs}) so minibatch shapes stay fixed")
@@ -108,9 +101,7 @@ class PPOConfig:
         for name in ("gamma", "gae_lambda"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"ppo.{name} must be in [0, 1], got {getattr(self, name)}")
-        for name in ("clip_eps", "c1", "c2", "lam"):
-            if not getattr(self, name) >= 0:
-                raise ConfigError(f"ppo.{name} must be >= 0, got {getattr(self, name)}")
+        check_at_least(self, "ppo", 0, "clip_eps", "c1", "c2", "lam")
 
     def progress_remaining(self, env_steps: int) -> float:
         """sb3's progress remaining after ``env_steps`` env steps of this run: 1 at the

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from data_pipeline.errors import ConfigError, check_field_types
+from data_pipeline.errors import ConfigError, check_at_least, check_field_types
 from strategies.sizes import check_network
 
 LSTMState = tuple[torch.Tensor, torch.Tensor]
@@ -68,14 +68,8 @@ class NetConfig:
         if self.activation not in ACTIVATIONS:
             raise ConfigError(f"network activation {self.activation!r} unknown: use "
                               f"{', '.join(ACTIVATIONS)}")
-        if self.obs_dim is not None and self.obs_dim < 1:
-            raise ConfigError(f"network obs_dim must be >= 1, got {self.obs_dim}")
-        for name in ("lstm_hidden", "mlp_hidden"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"network {name} must be >= 1, got {getattr(self, name)}")
-        for name in ("pos_dim", "pos_hidden"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"network {name} must be >= 0, got {getattr(self, name)}")
+        check_at_least(self, "network", 1, "obs_dim", "lstm_hidden", "mlp_hidden")
+        check_at_least(self, "network", 0, "pos_dim", "pos_hidden")
         for name in ("mlp_dropout", "head_dropout"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ConfigError(f"network {name} must be in [0, 1), got "
