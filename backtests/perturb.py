@@ -48,7 +48,7 @@ import numpy as np
 from backtests.costs import PRESETS, CostModel
 from backtests.engine import backtest
 from backtests.gaps import gap_returns, split_close_path
-from backtests.stacking import stack_splits
+from backtests.stacking import Stacked, stack_splits
 
 SPLITS = ("train", "test")
 KINDS: tuple[str, ...] = ("none", "noise", "dropout", "delay", "commission", "preset",
@@ -204,39 +204,25 @@ def delayed(positions: np.ndarray, available: np.ndarray, k: int) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class VariantBatch:
-    """Observation variants of one panel as the columns of one stacked panel.
+class VariantBatch(Stacked):
+    """Observation variants of one panel as the columns of one stacked panel: a
+    :class:`backtests.stacking.Stacked` whose members are the variants (``bars`` is (S, V)),
+    column ``(s * V + v) * P + p`` is split s, variant v, pair p; row r of a split is its
+    r-th nominal bar (open time minus the variant's shift), rows past a split's end
+    unavailable.
 
-    Attributes:
-        panel: the stacked MarketPanel; column ``(s * V + v) * P + p`` is split s, variant
-            v, pair p; row r of a split is its r-th nominal bar (open time minus the
-            variant's shift), rows past a split's end unavailable.
-        variants: the V variant names; splits, pairs: the other axes.
-        bars: (S, V) bars of each split and variant inside the period.
-        row_end: (C,) one past the last row of each column's own bars.
-        n_rows: (S,) rows of each split (its nominal bars).
-        start, end: (S,) first and last nominal bar of each split (None if empty).
+    Attributes (besides :class:`~backtests.stacking.Stacked`'s):
+        variants: the V variant names; splits: the S split names.
     """
 
-    panel: object
     variants: tuple[str, ...]
     splits: tuple[str, ...]
-    pairs: tuple[str, ...]
-    bars: np.ndarray
-    row_end: np.ndarray
-    n_rows: np.ndarray
-    start: tuple
-    end: tuple
 
     def columns(self, split: str, variant: str) -> slice:
         """The columns of one split and variant (its P pairs)."""
         v, s = self.variants.index(variant), self.splits.index(split)
         n_v, n_p = len(self.variants), len(self.pairs)
         return slice((s * n_v + v) * n_p, (s * n_v + v + 1) * n_p)
-
-    def own(self) -> np.ndarray:
-        """(T, C) bool: the rows that are each column's own bars."""
-        return np.arange(self.panel.n_bars)[:, None] < self.row_end[None, :]
 
 
 def stack_variants(variants: dict[str, object], shift_minutes: dict[str, int] | None = None,
@@ -252,8 +238,7 @@ def stack_variants(variants: dict[str, object], shift_minutes: dict[str, int] | 
     st = stack_splits(variants, splits, lambda split, name, pair: f"{split}/{name}/{pair}",
                       {"stacked_variants": list(names)}, shift_minutes, period,
                       what="variant")
-    return VariantBatch(st.panel, names, splits, st.pairs, st.bars, st.row_end, st.n_rows,
-                        st.start, st.end)
+    return VariantBatch(**vars(st), variants=names, splits=splits)
 
 
 def variant_name(p: Perturbation) -> str:

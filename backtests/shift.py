@@ -27,34 +27,25 @@ import numpy as np
 from backtests.costs import CostModel
 from backtests.engine import backtest
 from backtests.gaps import gap_returns, split_close_path
-from backtests.stacking import stack_splits
+from backtests.stacking import Stacked, stack_splits
 from backtests.table_one import method_name
 
 SPLITS = ("train", "test")
 
 
 @dataclass(frozen=True)
-class ShiftBatch:
-    """All (split, shift, pair) series of a sweep as the columns of one panel.
+class ShiftBatch(Stacked):
+    """All (split, shift, pair) series of a sweep as the columns of one panel: a
+    :class:`backtests.stacking.Stacked` whose members are the shifts (``bars`` is (S, K)),
+    "pairs" named ``split/PAIR@+k``, column ``(s * K + k) * P + p``; row r of a split is
+    its r-th nominal hour (rows past a split's end are unavailable).
 
-    Attributes:
-        panel: stacked MarketPanel, ``n_columns`` "pairs" named ``split/PAIR@+k``; row r of
-            a split is its r-th nominal hour (rows past a split's end are unavailable).
-        splits, shifts, pairs: the axes; column ``(s * K + k) * P + p``.
-        bars: (S, K) bars of each split and shift inside the period.
-        start, end: (S,) first and last nominal hour of each split (None if empty).
-        row_end: (C,) one past the last row of each column's own bars: rows after it
-            belong to longer columns, and a position closed there must not be charged.
+    Attributes (besides :class:`~backtests.stacking.Stacked`'s):
+        splits, shifts: the S split names and the K shifts (minutes).
     """
 
-    panel: object
     splits: tuple[str, ...]
     shifts: tuple[int, ...]
-    pairs: tuple[str, ...]
-    bars: np.ndarray
-    start: tuple
-    end: tuple
-    row_end: np.ndarray
 
     def per_column(self, values: np.ndarray) -> np.ndarray:
         """(C,) values -> (S, K, P)."""
@@ -71,8 +62,7 @@ def stack_shifts(panels: dict, splits: Iterable[str] = SPLITS,
                       lambda split, k, pair: f"{split}/{pair}@{k:+d}",
                       {"stacked_shifts": list(shifts)}, {k: k for k in shifts}, period,
                       what="the shift")
-    return ShiftBatch(st.panel, splits, shifts, st.pairs, st.bars, st.start, st.end,
-                      st.row_end)
+    return ShiftBatch(**vars(st), splits=splits, shifts=shifts)
 
 
 def batch_pnl(batch: ShiftBatch, positions: np.ndarray,
@@ -85,8 +75,7 @@ def batch_pnl(batch: ShiftBatch, positions: np.ndarray,
     res = backtest(positions, ret, cost_model, available=p.available)
     # Only each column's own rows count: a split ends at its last bar, as in
     # backtest_panel (no closing commission on the padding rows after it).
-    own = np.arange(p.n_bars)[:, None] < batch.row_end[None, :]
-    out = batch.per_column(np.where(own, res.pnl, 0.0).sum(axis=0))
+    out = batch.per_column(np.where(batch.own(), res.pnl, 0.0).sum(axis=0))
     out[batch.bars == 0] = np.nan
     return out
 
@@ -106,8 +95,7 @@ def position_change(batch: ShiftBatch, positions: np.ndarray, reference: int = 0
         return out
     pos = np.asarray(positions).reshape(positions.shape[0], n_s, n_k, n_p)
     avail = batch.panel.available.reshape(-1, n_s, n_k, n_p)
-    own = np.arange(batch.panel.n_bars)[:, None] < batch.row_end[None, :]
-    avail = avail & own.reshape(-1, n_s, n_k, n_p)
+    avail = avail & batch.own().reshape(-1, n_s, n_k, n_p)
     r = batch.shifts.index(reference)
     both = avail & avail[:, :, r:r + 1, :]                      # (T, S, K, P)
     differ = (pos != pos[:, :, r:r + 1, :]) & both

@@ -41,6 +41,11 @@ class Stacked:
     start: tuple
     end: tuple
 
+    def own(self) -> np.ndarray:
+        """(T, C) bool: the rows that are each column's own bars (those below its
+        ``row_end``)."""
+        return np.arange(self.panel.n_bars)[:, None] < self.row_end[None, :]
+
 
 def stack_splits(members: dict[Hashable, object], splits: Iterable[str],
                  column_name: Callable[[str, Hashable, str], str], meta: dict,
