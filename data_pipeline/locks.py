@@ -83,6 +83,20 @@ def _try_lock(fd: int) -> bool:
 
 
 @contextmanager
+def _lock_file(path: Path) -> Iterator[int | None]:
+    """The open lock file ``path`` for the block, as a descriptor (None where there is no
+    fcntl: no locking); closing it afterwards releases whatever lock it got."""
+    if _no_fcntl():
+        yield None
+        return
+    fd = _open(path)
+    try:
+        yield fd
+    finally:
+        os.close(fd)
+
+
+@contextmanager
 def exclusive_lock(path: str | Path, what: str) -> Iterator[None]:
     """Hold an exclusive lock on the file ``path`` for the block; wait while another
     process (or thread) holds it. ``what`` names the locked thing in the log line."""
@@ -90,11 +104,10 @@ def exclusive_lock(path: str | Path, what: str) -> Iterator[None]:
     key = str(path.resolve())
     if key in _held_set():
         raise RuntimeError(f"this thread already holds the lock {path} ({what})")
-    if _no_fcntl():
-        yield
-        return
-    fd = _open(path)
-    try:
+    with _lock_file(path) as fd:
+        if fd is None:
+            yield
+            return
         if not _try_lock(fd):
             log.info("%s: another process is writing it; waiting for its lock (%s)", what,
                      path)
@@ -104,8 +117,6 @@ def exclusive_lock(path: str | Path, what: str) -> Iterator[None]:
             yield
         finally:
             _held_set().discard(key)
-    finally:
-        os.close(fd)  # releases the lock
 
 
 @asynccontextmanager
@@ -114,12 +125,8 @@ async def exclusive_lock_async(path: str | Path, what: str,
     """:func:`exclusive_lock` for a coroutine: waits by polling (``asyncio.sleep``), so the
     event loop keeps running and Ctrl-C (task cancellation) ends the wait at once."""
     path = Path(path)
-    if _no_fcntl():
-        yield
-        return
-    fd = _open(path)
-    try:
-        if not _try_lock(fd):
+    with _lock_file(path) as fd:
+        if fd is not None and not _try_lock(fd):
             log.warning("%s: another tradelab process is downloading it; waiting until it "
                         "is done (or until `tradelab data build` has read it; lock %s)", what,
                         path)
@@ -127,8 +134,6 @@ async def exclusive_lock_async(path: str | Path, what: str,
                 await asyncio.sleep(poll_s)
             log.info("%s: the other download finished; continuing from what it stored", what)
         yield
-    finally:
-        os.close(fd)
 
 
 @contextmanager
