@@ -26,6 +26,7 @@ import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
 from dashboards.page import epoch_ms, uniform_xy
+from dashboards.style import apply_layout, f32, rgba
 
 REFERENCE_STYLE = {"buy_and_hold": ("buy and hold", "#7f7f7f", "dash", True),
                    "perfect_foresight": ("perfect foresight (look-ahead bound)", "#bcbd22",
@@ -33,16 +34,7 @@ REFERENCE_STYLE = {"buy_and_hold": ("buy and hold", "#7f7f7f", "dash", True),
 HEAT_BUCKETS = 400  # buckets of a position heat strip over the whole period
 POSITION_SCALE = [[0.0, "#d62728"], [0.5, "#ffffff"], [1.0, "#2ca02c"]]
 HOUR_MS = 3_600_000.0
-
-
-def _f32(a) -> np.ndarray:
-    return np.asarray(a, dtype=np.float32)
-
-
-def _rgba(hex_color: str, alpha: float) -> str:
-    h = hex_color.lstrip("#")
-    r, g, b = (int(h[i:i + 2], 16) for i in (0, 2, 4))
-    return f"rgba({r},{g},{b},{alpha})"
+LEGEND_Y = -0.12  # the legend's offset under these figures' plot area (paper units)
 
 
 def drawdown(cum: np.ndarray) -> np.ndarray:
@@ -50,14 +42,6 @@ def drawdown(cum: np.ndarray) -> np.ndarray:
     below the running peak (<= 0; the peak includes the starting 0)."""
     cum = np.asarray(cum, np.float64)
     return cum - np.maximum.accumulate(np.maximum(cum, 0.0))
-
-
-def _layout(fig: go.Figure, height: int, **kw) -> go.Figure:
-    base = {"template": "plotly_white", "height": height, "hovermode": "x unified",
-            "margin": {"l": 60, "r": 20, "t": 40, "b": 40},
-            "legend": {"orientation": "h", "y": -0.12, "yanchor": "top"}}
-    fig.update_layout(**{**base, **kw})
-    return fig
 
 
 def _split_line(fig: go.Figure, split_ms: float | None, rows: Sequence[int]) -> None:
@@ -103,22 +87,22 @@ def pnl_drawdown_figure(curves: dict, references: dict, pairs: Sequence[str],
                 for j, (edge, fill) in enumerate(((total + std, None),
                                                   (total - std, "tonexty"))):
                     fig.add_trace(go.Scatter(
-                        **xb, y=_f32(edge[::k]), mode="lines", line={"width": 0},
-                        fill=fill, fillcolor=_rgba(color, 0.15) if j else None,
+                        **xb, y=f32(edge[::k]), mode="lines", line={"width": 0},
+                        fill=fill, fillcolor=rgba(color, 0.15) if j else None,
                         hoverinfo="skip", showlegend=False, legendgroup=method), row=1, col=1)
-            fig.add_trace(go.Scattergl(**uniform_xy(x, _f32(total), max_points), mode="lines",
+            fig.add_trace(go.Scattergl(**uniform_xy(x, f32(total), max_points), mode="lines",
                                        line={"color": color}, name=f"{method}: all pairs",
                                        legendgroup=method, showlegend=si == 0), row=1, col=1)
             for pi, pair in enumerate(pairs):
                 fig.add_trace(go.Scattergl(
-                    **uniform_xy(x, _f32(c["mean"][:, pi]), pair_points), mode="lines",
+                    **uniform_xy(x, f32(c["mean"][:, pi]), pair_points), mode="lines",
                     name=f"{method}: {pair}", line={"color": color, "width": 1, "dash": "dot"},
                     opacity=0.7, legendgroup=f"{method}/{pair}", showlegend=si == 0,
                     visible="legendonly"), row=1, col=1)
             fig.add_trace(go.Scattergl(
-                **uniform_xy(x, _f32(drawdown(total)), max_points), mode="lines",
+                **uniform_xy(x, f32(drawdown(total)), max_points), mode="lines",
                 line={"color": color, "width": 1}, fill="tozeroy",
-                fillcolor=_rgba(color, 0.25), name=f"{method}: drawdown", legendgroup=method,
+                fillcolor=rgba(color, 0.25), name=f"{method}: drawdown", legendgroup=method,
                 showlegend=False), row=2, col=1)
     for name, splits in references.items():
         label, color, dash, visible = REFERENCE_STYLE.get(name, (name, "#999", "dash", True))
@@ -126,11 +110,11 @@ def pnl_drawdown_figure(curves: dict, references: dict, pairs: Sequence[str],
             x = epoch_ms(r["t"])
             for row, y in ((1, r["cum"]), (2, drawdown(r["cum"]))):
                 fig.add_trace(go.Scattergl(  # references at half the methods' resolution
-                    **uniform_xy(x, _f32(y), max(2, max_points // 2)), mode="lines",
+                    **uniform_xy(x, f32(y), max(2, max_points // 2)), mode="lines",
                     name=label,
                     line={"color": color, "dash": dash, "width": 1.5}, legendgroup=name,
                     showlegend=si == 0 and row == 1, visible=visible), row=row, col=1)
-    _layout(fig, 640)
+    apply_layout(fig, 640, legend_y=LEGEND_Y)
     fig.update_xaxes(type="date")
     fig.update_xaxes(title_text="bar open time (UTC)", row=2, col=1)
     fig.update_yaxes(title_text=f"cumulative PnL ({unit})", row=1, col=1)
@@ -183,7 +167,7 @@ def positions_heat_figure(t, close: np.ndarray, pairs: Sequence[str], strips: li
     owner: list[int] = []
     stack = np.stack([s["pos"] for s in strips]) if strips else np.zeros((0, len(x), 0))
     for pi, pair in enumerate(pairs):
-        fig.add_trace(go.Scattergl(**uniform_xy(x, _f32(close[:, pi]), max_points),
+        fig.add_trace(go.Scattergl(**uniform_xy(x, f32(close[:, pi]), max_points),
                                    mode="lines", name=f"{pair} close", showlegend=False,
                                    line={"color": "#444", "width": 1}, visible=pi == 0),
                       row=1, col=1)
@@ -207,8 +191,8 @@ def positions_heat_figure(t, close: np.ndarray, pairs: Sequence[str], strips: li
         owner.append(pi)
     _pair_menu(fig, owner, pairs, "price and positions")
     left = max(60, 7 * max((len(lab) for lab in labels), default=0))
-    _layout(fig, 380 + 24 * n, hovermode="closest",
-            margin={"l": left, "r": 20, "t": 40, "b": 40})
+    apply_layout(fig, 380 + 24 * n, legend_y=LEGEND_Y, hovermode="closest",
+                 margin={"l": left, "r": 20, "t": 40, "b": 40})
     fig.update_xaxes(type="date")
     fig.update_yaxes(title_text=price_label or f"close ({price_unit(pairs)})", row=1, col=1)
     fig.update_yaxes(autorange="reversed", row=2, col=1)
@@ -298,7 +282,7 @@ def _trade_traces(fig: go.Figure, x: np.ndarray, step: float, tr, spec: dict, me
             mx = np.minimum(mx, hi)       # valued at the last close: drawn at the last bar
         keep = (mx >= lo) & (mx <= hi)
         fig.add_trace(go.Scatter(
-            x=mx[keep], y=_f32(sel[price].to_numpy()[keep]), mode="markers",
+            x=mx[keep], y=f32(sel[price].to_numpy()[keep]), mode="markers",
             name=f"{label}: {kind}", legendgroup=f"{method}/{kind}",
             showlegend=first, visible=visible,
             marker={"symbol": symbol, "size": 9 if "entry" in kind else 8,
@@ -324,13 +308,13 @@ def trades_window_figure(t, close: np.ndarray, pairs: Sequence[str], markers: di
     for pi, pair in enumerate(pairs):
         c = candles(close[:, pi], k)
         fig.add_trace(go.Candlestick(
-            x=x[c["start"]] + (k - 1) / 2 * step, open=_f32(c["open"]), high=_f32(c["high"]),
-            low=_f32(c["low"]), close=_f32(c["close"]), name=f"{k}h candles (of the closes)",
+            x=x[c["start"]] + (k - 1) / 2 * step, open=f32(c["open"]), high=f32(c["high"]),
+            low=f32(c["low"]), close=f32(c["close"]), name=f"{k}h candles (of the closes)",
             increasing={"line": {"color": "#26a69a"}}, decreasing={"line": {"color": "#ef5350"}},
             opacity=0.55, visible=pi == 0, legendgroup="candles", showlegend=pi == 0))
         owner.append(pi)
         fig.add_trace(go.Scatter(x0=float(x[0]) if len(x) else 0.0, dx=step,
-                                 y=_f32(close[:, pi]), mode="lines", name="close (hourly)",
+                                 y=f32(close[:, pi]), mode="lines", name="close (hourly)",
                                  line={"color": "#444", "width": 1}, visible=pi == 0,
                                  legendgroup="close", showlegend=pi == 0))
         owner.append(pi)
@@ -340,11 +324,11 @@ def trades_window_figure(t, close: np.ndarray, pairs: Sequence[str], markers: di
                                   pi == 0, pi == 0)
             owner += [pi] * added
     _pair_menu(fig, owner, pairs, "trades in the window")
-    _layout(fig, 540, hovermode="closest", xaxis={"type": "date", "rangeslider":
-                                                  {"visible": False},
-                                                  "title": "bar open time (UTC)"},
-            yaxis={"title": f"price ({price_unit(pairs)})"},
-            yaxis2={"overlaying": "y", "range": [0, 1], "visible": False, "fixedrange": True},
-            bargap=0, legend={"orientation": "h", "y": -0.2, "yanchor": "top"},
-            margin={"l": 60, "r": 20, "t": 40, "b": 80})
+    apply_layout(fig, 540, legend_y=-0.2, hovermode="closest",
+                 xaxis={"type": "date", "rangeslider": {"visible": False},
+                        "title": "bar open time (UTC)"},
+                 yaxis={"title": f"price ({price_unit(pairs)})"},
+                 yaxis2={"overlaying": "y", "range": [0, 1], "visible": False,
+                         "fixedrange": True},
+                 bargap=0, margin={"l": 60, "r": 20, "t": 40, "b": 80})
     return fig

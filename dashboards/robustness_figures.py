@@ -10,10 +10,12 @@ import numpy as np
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
-from dashboards.figures import _layout, _rgba, band, method_color, summary_unit
+from dashboards.comparisons import ComparisonCells
+from dashboards.figures import band, method_color, summary_unit
 from dashboards.html_table import sortable_table
 from dashboards.page import Section
 from dashboards.result_files import read_robustness
+from dashboards.style import apply_layout, rgba
 
 # Kinds drawn as curves over strength (x axis title); the unperturbed run is their
 # strength 0 (factor 1 for the commission).
@@ -57,7 +59,7 @@ def robustness_figure(frame, colors: dict[str, str], split: str = "test",
             band(x, 100 * stats["ch_m"].to_numpy(), 100 * stats["ch_s"].to_numpy(), color,
                  method, method, row=2, col=col, fig=fig, showlegend=False)
         fig.update_xaxes(title_text=CURVES[kind], row=2, col=col)
-    _layout(fig, 560, hovermode="closest")
+    apply_layout(fig, 560, hovermode="closest")
     fig.update_yaxes(title_text=f"{split} PnL, all pairs ({unit})", row=1, col=1)
     fig.update_yaxes(title_text="position changed (% of bars)", row=2, col=1)
     return fig
@@ -75,17 +77,10 @@ def presets_figure(frame, colors: dict[str, str], split: str = "test",
         fig.add_trace(go.Bar(x=list(stats.index), y=stats["mean"].to_numpy(np.float32),
                              error_y={"type": "data",
                                       "array": np.nan_to_num(stats["std"].to_numpy())},
-                             name=method, marker_color=_rgba(color, 0.75)))
-    _layout(fig, 360, barmode="group", hovermode="closest")
+                             name=method, marker_color=rgba(color, 0.75)))
+    apply_layout(fig, 360, barmode="group", hovermode="closest")
     fig.update_yaxes(title_text=f"{split} PnL, all pairs ({unit})")
     return fig
-
-
-def _ci(c: dict) -> str:
-    if c.get("diff_of_means") is None:
-        return "n/a"
-    bs = c["bootstrap"]
-    return f"{c['diff_of_means']:+.3f} [{bs['low']:+.3f}, {bs['high']:+.3f}]"
 
 
 def comparison_rows(summary: dict) -> list[dict]:
@@ -93,14 +88,12 @@ def comparison_rows(summary: dict) -> list[dict]:
     interval, P(better), Welch p; and the same difference for the change vs none."""
     rows = []
     for c in summary.get("comparisons", []):
-        pnl, deg = c["pnl"], c["degradation"]
-        p = pnl.get("prob_improvement")
-        w = pnl.get("welch", {}).get("p_value")
+        pnl = ComparisonCells.of(c["pnl"])
         rows.append({"perturbation": c["label"], "method": c["method"],
-                     "test PnL diff [95% CI]": _ci(pnl),
-                     "P(better)": "n/a" if p is None else f"{p:.2f}",
-                     "Welch p": "n/a" if w is None else f"{w:.3g}",
-                     "change vs none diff [95% CI]": _ci(deg)})
+                     "test PnL diff [95% CI]": pnl.diff_with_interval(),
+                     "P(better)": pnl.p_better, "Welch p": pnl.welch_p,
+                     "change vs none diff [95% CI]":
+                         ComparisonCells.of(c["degradation"]).diff_with_interval()})
     return rows
 
 

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dashboards.comparisons import NA, ComparisonCells
 from dashboards.evaluations import MethodRuns
 from dashboards.figures import (
     MAX_POINTS,
@@ -165,14 +166,10 @@ def _table_rows(table: dict) -> list[dict]:
 def _comparison_note(table: dict) -> str:
     notes = []
     for c in table.get("comparisons", []):
-        w, bs = c["welch"], c["bootstrap"]
-        diff = "n/a" if c["diff_of_means"] is None else f"{c['diff_of_means']:+.3f}"
-        p = "n/a" if w.get("p_value") is None else f"{w['p_value']:.3g}"
-        ci = "n/a" if bs.get("low") is None else f"[{bs['low']:+.3f}, {bs['high']:+.3f}]"
-        pb = c.get("prob_improvement")
-        better = "" if pb is None else f"; P(better) {pb:.2f}"
-        notes.append(f"Test PnL {c['method']} minus {c['baseline']}: {diff} (Welch p = {p}; "
-                     f"95% bootstrap interval {ci}{better}).")
+        cells = ComparisonCells.of(c)
+        better = "" if cells.p_better == NA else f"; P(better) {cells.p_better}"
+        notes.append(f"Test PnL {c['method']} minus {c['baseline']}: {cells.diff} (Welch p = "
+                     f"{cells.welch_p}; 95% bootstrap interval {cells.interval}{better}).")
     return " ".join(notes)
 
 

@@ -11,10 +11,12 @@ from pathlib import Path
 import numpy as np
 import plotly.graph_objects as go
 
-from dashboards.figures import MAX_POINTS, _layout, _rgba, band, method_color, summary_unit
+from dashboards.comparisons import ComparisonCells
+from dashboards.figures import MAX_POINTS, band, method_color, summary_unit
 from dashboards.html_table import sortable_table
 from dashboards.page import Section
 from dashboards.result_files import read_walkforward
+from dashboards.style import apply_layout, rgba
 
 
 def _method(lam: float) -> str:
@@ -38,7 +40,7 @@ def stitched_figure(summary: dict, oos, colors: dict[str, str],
     for f in summary["folds"]:
         ms = np.datetime64(f["test_start"], "ms").astype(np.int64)
         fig.add_vline(x=float(ms), line={"color": "#999", "dash": "dot", "width": 1})
-    _layout(fig, 420)
+    apply_layout(fig, 420)
     fig.update_xaxes(type="date")
     fig.update_yaxes(title_text="cumulative out-of-sample PnL, all pairs "
                      f"({summary_unit(summary)})")
@@ -58,12 +60,12 @@ def fold_bars_figure(summary: dict, colors: dict[str, str]) -> go.Figure:
         color = colors.setdefault(m["method"], method_color(len(colors)))
         fig.add_trace(go.Bar(x=folds, y=np.asarray(mean, np.float32), name=m["method"],
                              error_y={"type": "data", "array": std},
-                             marker_color=_rgba(color, 0.75)))
+                             marker_color=rgba(color, 0.75)))
     for name, r in summary.get("references", {}).items():
         vals = [np.nan if v is None else v for v in r["per_fold"]]
         fig.add_trace(go.Bar(x=folds, y=np.asarray(vals, np.float32), name=name,
                              marker_color="rgba(120,120,120,0.5)"))
-    _layout(fig, 380, barmode="group", hovermode="closest")
+    apply_layout(fig, 380, barmode="group", hovermode="closest")
     fig.update_yaxes(title_text=f"test PnL of the fold, all pairs ({summary_unit(summary)})")
     return fig
 
@@ -101,14 +103,10 @@ def comparison_rows(summary: dict) -> list[dict]:
     for c in summary.get("comparisons", []):
         for label, x in [*((f"fold{pf['fold']:02d}", pf) for pf in c["per_fold"]),
                          ("stitched", c["stitched"])]:
-            bs, p, w = x["bootstrap"], x["prob_improvement"], x["welch"]["p_value"]
-            rows.append({"fold": label, "method": c["method"],
-                         "test PnL diff": "n/a" if x["diff_of_means"] is None
-                         else f"{x['diff_of_means']:+.3f}",
-                         "95% bootstrap": "n/a" if bs["low"] is None
-                         else f"[{bs['low']:+.3f}, {bs['high']:+.3f}]",
-                         "P(better)": "n/a" if p is None else f"{p:.2f}",
-                         "Welch p": "n/a" if w is None else f"{w:.3g}"})
+            cells = ComparisonCells.of(x)
+            rows.append({"fold": label, "method": c["method"], "test PnL diff": cells.diff,
+                         "95% bootstrap": cells.interval, "P(better)": cells.p_better,
+                         "Welch p": cells.welch_p})
     return rows
 
 
