@@ -288,12 +288,14 @@ def experiment_command(
 
     with removed_on_failure(out):  # a failure before any run trained leaves no folder
         table = _run_grid(spec, out, engine, workers, address)
-    from tradelab.experiments.trading.grid import is_synthetic, retabulate
+    from dashboards.result_files import experiment_is_synthetic
+    from tradelab.experiments.trading.grid import retabulate
 
-    _print_table(table, out, is_synthetic(out))
+    _print_table(table, out, experiment_is_synthetic(out))
     for other in dict.fromkeys(str(r) for r in report_returns or ()):
         if other != table.get("returns"):
-            _print_table(retabulate(out, other), out, is_synthetic(out), f"table1-{other}")
+            _print_table(retabulate(out, other), out, experiment_is_synthetic(out),
+                         f"table1-{other}")
     print_next(_console(), next_command("shift", run=out), next_command("dashboard", str(out)))
 
 

@@ -38,6 +38,7 @@ from pathlib import Path
 
 from backtests.json_safe import json_safe, write_json
 from backtests.table_one import table_one, write_table
+from dashboards.result_files import experiment_is_synthetic
 from data_pipeline.atomic import atomic_path
 from tradelab.experiments.trading.data import (
     DataSpec,
@@ -195,17 +196,6 @@ def read_spec(root: str | Path) -> ExperimentSpec:
     return ExperimentSpec(**doc["spec"])
 
 
-def is_synthetic(root: str | Path) -> bool:
-    """Whether an experiment ran on synthetic data (generated, or panels built from the
-    synthetic market's store: the panel's own flag, recorded in experiment.json)."""
-    path = Path(root) / SPEC_FILE
-    if not path.exists():
-        return False
-    doc = json.loads(path.read_text())
-    return (doc["spec"]["data"].get("kind") == "synthetic"
-            or bool(doc.get("provenance", {}).get("data", {}).get("synthetic")))
-
-
 def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local",
                    workers: int | None = None, address: str | None = None,
                    on_done: Callable | None = None) -> dict:
@@ -252,7 +242,7 @@ def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local"
     costs = env_cost_model(spec.config["env"])
     refs = reference_metrics(panel if panel is not None else load_panel(spec.data), costs)
     table = table_one(summaries, refs, costs.returns)
-    write_table(table, root, is_synthetic(root))
+    write_table(table, root, experiment_is_synthetic(root))
     return table
 
 
@@ -299,7 +289,8 @@ def retabulate(root: str | Path, returns: str) -> dict:
         summaries.append(json_safe(summary))
     table = table_one(summaries, reference_metrics(panel, costs), returns)
     write_json(root / f"table1-{returns}.json", table)
-    write_text_atomic(root / f"table1-{returns}.md", table_markdown(table, is_synthetic(root)))
+    write_text_atomic(root / f"table1-{returns}.md",
+                      table_markdown(table, experiment_is_synthetic(root)))
     return table
 
 
