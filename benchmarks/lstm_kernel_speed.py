@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from _cpu import print_cpu_line  # noqa: E402
+from _cpu import start_kernel_bench  # noqa: E402
 
 
 def _flat_grads(lstm: nn.LSTM) -> torch.Tensor:
@@ -216,19 +216,10 @@ def main() -> None:
     ap.add_argument("--direct", action="store_true",
                     help="also one CartPole gradient step of strategies.accel.direct")
     args = ap.parse_args()
-    torch.set_num_threads(1)
-    # glibc serves allocations above its mmap threshold (128 KB at start) with fresh pages,
-    # page faults on first touch in every call. Freeing one large block raises the
-    # threshold to its size, the state a trainer process reaches by itself.
-    torch.empty(1 << 22).fill_(0)
-    from strategies.accel import _loader
+    variants = start_kernel_bench(args.variants)
     from strategies.accel import lstm as fused
     from strategies.networks import lstm_sequence
 
-    print_cpu_line()
-    variants = _loader.runnable()
-    if args.variants:
-        variants = [v for v in args.variants.split(",") if v in variants]
     impls = {"nn.LSTM": (lstm_sequence, _nn_step)}
     for v in variants:
         impls[v] = (fused.lstm_run, fused.lstm_step)

@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import torch  # noqa: E402
-from _cpu import print_cpu_line  # noqa: E402
+from _cpu import start_kernel_bench  # noqa: E402
 from torch import nn  # noqa: E402
 
 
@@ -85,16 +85,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=40)
     ap.add_argument("--variants", help="comma-separated subset of the runnable variants")
     args = ap.parse_args()
-    torch.set_num_threads(1)
-    # Lift glibc's mmap threshold (a trainer process's steady state): no fresh pages and
-    # page faults for the outputs in every call.
-    torch.empty(1 << 22).fill_(0)
-    from strategies.accel import _loader
-
-    print_cpu_line()
-    variants = _loader.runnable()
-    if args.variants:
-        variants = [v for v in args.variants.split(",") if v in variants]
+    variants = start_kernel_bench(args.variants)
     best = head_bench(args.rounds, variants)
     for name in ("actor", "critic"):
         for case in ("fwd+bwd", "no-grad"):
