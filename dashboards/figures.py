@@ -25,7 +25,8 @@ def method_color(i: int) -> str:
     return PALETTE[i % len(PALETTE)]
 
 
-def _strided(x: np.ndarray, arrays: list[np.ndarray], max_points: int) -> dict:
+def _strided(x: np.ndarray, arrays: list[np.ndarray], max_points: int
+             ) -> tuple[dict, list[np.ndarray]]:
     """Every k-th point (k so that at most ``max_points`` remain) as x0/dx trace arguments
     when x is evenly spaced, else as x arrays."""
     n = len(x)
