@@ -17,15 +17,19 @@ its metrics."""
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from backtests.costs import PRESETS, CostModel
 from backtests.engine import backtest
 from backtests.gaps import gap_returns, split_close_path
-from backtests.stacking import stack_splits
+from backtests.stacking import Stacked, stack_splits
+
+if TYPE_CHECKING:
+    from data_pipeline.panel import MarketPanel
 
 SPLITS = ("train", "test")
 KINDS: tuple[str, ...] = ("none", "noise", "dropout", "delay", "commission", "preset",
@@ -135,7 +139,7 @@ def _rng(seed: int, kind: str, index: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), KINDS.index(kind), int(index)])
 
 
-def noisy(panel, sigma: float, rng: np.random.Generator):
+def noisy(panel: MarketPanel, sigma: float, rng: np.random.Generator) -> MarketPanel:
     """``panel`` with N(0, sigma^2) added to every feature of every available bar (z-score
     units, not clipped); unavailable bars keep their 0. sigma 0 returns an equal panel."""
     from dataclasses import replace
@@ -146,7 +150,8 @@ def noisy(panel, sigma: float, rng: np.random.Generator):
     return replace(panel, features=feats.astype(np.float32))
 
 
-def dropped(panel, rate: float, rng: np.random.Generator):
+def dropped(panel: MarketPanel, rate: float, rng: np.random.Generator
+            ) -> tuple[MarketPanel, np.ndarray]:
     """``panel`` with each existing bar of each pair missing with probability ``rate``:
     bars t - 1, t and t + 1 of a missing bar t become unavailable (features and returns 0:
     the pipeline's treatment of a missing bar). Returns (panel, (T, P) bool of the bars
@@ -181,29 +186,19 @@ def delayed(positions: np.ndarray, available: np.ndarray, k: int) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class VariantBatch:
-    """Observation variants of one panel as the columns of one stacked panel.
+class VariantBatch(Stacked):
+    """Observation variants of one panel as the columns of one stacked panel: a
+    :class:`backtests.stacking.Stacked` whose members are the variants (``bars`` is (S, V)),
+    column ``(s * V + v) * P + p`` is split s, variant v, pair p; row r of a split is its
+    r-th nominal bar (open time minus the variant's shift), rows past a split's end
+    unavailable.
 
-    Attributes:
-        panel: the stacked MarketPanel; column ``(s * V + v) * P + p`` is split s, variant
-            v, pair p; row r of a split is its r-th nominal bar (open time minus the
-            variant's shift), rows past a split's end unavailable.
-        variants: the V variant names; splits, pairs: the other axes.
-        bars: (S, V) bars of each split and variant inside the period.
-        row_end: (C,) one past the last row of each column's own bars.
-        n_rows: (S,) rows of each split (its nominal bars).
-        start, end: (S,) first and last nominal bar of each split (None if empty).
+    Attributes (besides :class:`~backtests.stacking.Stacked`'s):
+        variants: the V variant names; splits: the S split names.
     """
 
-    panel: object
     variants: tuple[str, ...]
     splits: tuple[str, ...]
-    pairs: tuple[str, ...]
-    bars: np.ndarray
-    row_end: np.ndarray
-    n_rows: np.ndarray
-    start: tuple
-    end: tuple
 
     def columns(self, split: str, variant: str) -> slice:
         """The columns of one split and variant (its P pairs)."""
@@ -211,12 +206,9 @@ class VariantBatch:
         n_v, n_p = len(self.variants), len(self.pairs)
         return slice((s * n_v + v) * n_p, (s * n_v + v + 1) * n_p)
 
-    def own(self) -> np.ndarray:
-        """(T, C) bool: the rows that are each column's own bars."""
-        return np.arange(self.panel.n_bars)[:, None] < self.row_end[None, :]
 
-
-def stack_variants(variants: dict[str, object], shift_minutes: dict[str, int] | None = None,
+def stack_variants(variants: Mapping[str, MarketPanel],
+                   shift_minutes: Mapping[str, int] | None = None,
                    splits: Iterable[str] = SPLITS,
                    period: tuple[np.datetime64, np.datetime64] | None = None
                    ) -> VariantBatch:
@@ -229,8 +221,7 @@ def stack_variants(variants: dict[str, object], shift_minutes: dict[str, int] | 
     st = stack_splits(variants, splits, lambda split, name, pair: f"{split}/{name}/{pair}",
                       {"stacked_variants": list(names)}, shift_minutes, period,
                       what="variant")
-    return VariantBatch(st.panel, names, splits, st.pairs, st.bars, st.row_end, st.n_rows,
-                        st.start, st.end)
+    return VariantBatch(**vars(st), variants=names, splits=splits)
 
 
 def variant_name(p: Perturbation) -> str:
@@ -239,9 +230,9 @@ def variant_name(p: Perturbation) -> str:
     return p.label if p.kind in ("noise", "dropout", "shift") else "none"
 
 
-def observation_variants(panel, spec: SuiteSpec,
-                         shifted: dict[int, object] | None = None
-                         ) -> tuple[dict[str, object], dict[str, int]]:
+def observation_variants(panel: MarketPanel, spec: SuiteSpec,
+                         shifted: Mapping[int, MarketPanel] | None = None
+                         ) -> tuple[dict[str, MarketPanel], dict[str, int]]:
     """The panels a suite's agents are run on, by variant name (:func:`variant_name`), and
     each variant's shift in minutes: the unperturbed ``panel``, one noisy panel per sigma,
     one with dropped bars per rate (seeded by ``spec.seed``, the same for every agent) and

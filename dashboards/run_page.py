@@ -28,9 +28,11 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from dashboards.comparisons import NA, ComparisonCells
 from dashboards.evaluations import MethodRuns
 from dashboards.figures import (
     MAX_POINTS,
@@ -124,8 +126,8 @@ def _fmt(ms: dict | None, digits: int = 3) -> str:
 
 def _shares(t: dict) -> str:
     """Test bars long / short / flat in percent (means across seeds), '-' if unknown."""
-    vals = [t.get(k) for k in ("long_exposure", "short_exposure", "exposure")]
-    vals = [v.get("mean") if isinstance(v, dict) else v for v in vals]
+    raw = [t.get(k) for k in ("long_exposure", "short_exposure", "exposure")]
+    vals: list[Any] = [v.get("mean") if isinstance(v, dict) else v for v in raw]
     if any(_missing(v) for v in vals):
         return "-"
     return f"{100 * vals[0]:.0f} / {100 * vals[1]:.0f} / {100 * (1 - vals[2]):.0f}"
@@ -165,14 +167,10 @@ def _table_rows(table: dict) -> list[dict]:
 def _comparison_note(table: dict) -> str:
     notes = []
     for c in table.get("comparisons", []):
-        w, bs = c["welch"], c["bootstrap"]
-        diff = "n/a" if c["diff_of_means"] is None else f"{c['diff_of_means']:+.3f}"
-        p = "n/a" if w.get("p_value") is None else f"{w['p_value']:.3g}"
-        ci = "n/a" if bs.get("low") is None else f"[{bs['low']:+.3f}, {bs['high']:+.3f}]"
-        pb = c.get("prob_improvement")
-        better = "" if pb is None else f"; P(better) {pb:.2f}"
-        notes.append(f"Test PnL {c['method']} minus {c['baseline']}: {diff} (Welch p = {p}; "
-                     f"95% bootstrap interval {ci}{better}).")
+        cells = ComparisonCells.of(c)
+        better = "" if cells.p_better == NA else f"; P(better) {cells.p_better}"
+        notes.append(f"Test PnL {c['method']} minus {c['baseline']}: {cells.diff} (Welch p = "
+                     f"{cells.welch_p}; 95% bootstrap interval {cells.interval}{better}).")
     return " ".join(notes)
 
 

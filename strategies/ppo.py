@@ -36,6 +36,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import gymnasium
 import numpy as np
@@ -52,6 +53,9 @@ from strategies.sizes import check_ppo
 from strategies.update import Minibatch, NonFiniteLossError, Terms
 
 log = logging.getLogger(__name__)
+
+if TYPE_CHECKING:
+    from strategies.agent import RecurrentAgent
 
 __all__ = ["EpochMetrics", "NonFiniteLossError", "RecurrentPPO"]
 
@@ -143,7 +147,7 @@ class RecurrentPPO:
                        if self.env is not None else None)
         self.epoch = 0  # epochs completed
         self.env_steps = 0
-        self._agent = None
+        self._agent: RecurrentAgent | None = None
         log.debug("RecurrentPPO: backend %s, networks %s", self.backend.label,
                   self.net_config)
 
@@ -343,9 +347,9 @@ class RecurrentPPO:
         from strategies.checkpoint import checkpoint_payload, save_checkpoint
 
         config = {"ppo": asdict(self.config)}
-        env_config = getattr(self.env, "config", None)
-        if callable(getattr(env_config, "to_table", None)):
-            config["env"] = env_config.to_table()
+        to_table = getattr(getattr(self.env, "config", None), "to_table", None)
+        if callable(to_table):
+            config["env"] = to_table()
         return save_checkpoint(path, checkpoint_payload(
             config=config, network=self.net_config.to_dict(), n_actions=self.n_actions,
             adapter=[self.adapter.features_key, self.adapter.position_key],
@@ -394,11 +398,12 @@ def _spaces_for(adapter: ObsAdapter, net: NetConfig, n_act: int) -> tuple:
     """Observation and action spaces matching a saved model (when loaded without env)."""
     from gymnasium import spaces
 
-    box = spaces.Box(-np.inf, np.inf, (net.obs_dim,), np.float32)
+    box = spaces.Box(-np.inf, np.inf, (net.obs_dim,), np.float32)  # type: ignore[arg-type]  # a saved net's obs_dim is set
+    obs: spaces.Space
     if adapter.features_key is None:
         obs = box
     else:
-        parts = {adapter.features_key: box}
+        parts: dict[str, spaces.Space] = {adapter.features_key: box}
         if adapter.position_key is not None:
             parts[adapter.position_key] = spaces.Box(0.0, 1.0, (net.pos_dim,), np.float32)
         obs = spaces.Dict(parts)

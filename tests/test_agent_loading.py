@@ -49,7 +49,7 @@ def test_env_table_round_trip_and_errors():
         EnvConfig.from_table({"short_rate": -1.0})
     with pytest.raises(ConfigError, match="env.hold_keeps_position must be true or false"):
         EnvConfig.from_table({"hold_keeps_position": 1})
-    assert cfg.with_table(returns="log").cost_model.returns == "log"
+    assert cfg.with_table({"returns": "log"}).cost_model.returns == "log"
 
 
 def test_shift_sweep_robustness_and_backtest_load_the_same_env(tmp_path, monkeypatch):

@@ -12,6 +12,7 @@ import dataclasses
 import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 from backtests.costs import DEFAULT_RETURNS as DEFAULT_RETURNS  # re-exported
 from backtests.costs import CostModel
@@ -99,7 +100,7 @@ class TrainConfig:
         if unknown:
             raise ConfigError(f"{source}: unknown table(s) {sorted(unknown)}; expected "
                               f"{sorted(sections)}")
-        parts = {}
+        parts: dict[str, Any] = {}
         for name, klass in sections.items():
             table = data.get(name, {})
             if not isinstance(table, dict):

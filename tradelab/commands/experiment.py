@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -126,11 +127,11 @@ def _train_config(config: Path | None, demo: bool = False,
 
     cfg = load_train_config(config)
     if returns is not None:  # --returns overrides the config's [env] returns
-        cfg = dataclasses.replace(cfg, env=cfg.env.with_table(returns=str(returns)))
+        cfg = dataclasses.replace(cfg, env=cfg.env.with_table({"returns": str(returns)}))
     if demo:
         cfg = dataclasses.replace(
-            cfg, ppo=dataclasses.replace(cfg.ppo, **DEMO_PPO),
-            env=cfg.env.with_table(**DEMO_ENV),
+            cfg, ppo=dataclasses.replace(cfg.ppo, **DEMO_PPO),  # type: ignore[arg-type]  # DEMO_PPO names numeric fields
+            env=cfg.env.with_table(DEMO_ENV),
             run=dataclasses.replace(cfg.run, eval_every=0, checkpoint_every=10))
     return cfg.to_dict()
 
@@ -155,7 +156,7 @@ def _run_grid(spec, out: Path, engine: str, workers: int | None, address: str | 
     counter = EpochCounter(out / "runs", [j.name for j in jobs], int(epochs))
     with _progress(eta=True) as bar:
         # Epochs done across all workers (their metrics.csv rows), polled while they train.
-        finished = {"n": sum(is_done(out / "runs", j) for j in jobs), "last": ""}
+        finished: dict[str, Any] = {"n": sum(is_done(out / "runs", j) for j in jobs), "last": ""}
         task = bar.add_task("epochs", total=counter.total, completed=counter.done(), info="")
         stop, lock = threading.Event(), threading.Lock()
 
@@ -266,7 +267,7 @@ def experiment_command(
     from tradelab.errors import ConfigError
     from tradelab.experiments.trading.grid import ExperimentSpec
 
-    engine, synthetic = str(engine), None if synthetic is None else str(synthetic)
+    engine, synthetic = str(engine), None if synthetic is None else str(synthetic)  # type: ignore[assignment]  # the enums' values from here on
     if engine == "ray":
         import importlib.util
 
@@ -288,12 +289,14 @@ def experiment_command(
 
     with removed_on_failure(out):  # a failure before any run trained leaves no folder
         table = _run_grid(spec, out, engine, workers, address)
-    from tradelab.experiments.trading.grid import is_synthetic, retabulate
+    from dashboards.result_files import experiment_is_synthetic
+    from tradelab.experiments.trading.grid import retabulate
 
-    _print_table(table, out, is_synthetic(out))
+    _print_table(table, out, experiment_is_synthetic(out))
     for other in dict.fromkeys(str(r) for r in report_returns or ()):
         if other != table.get("returns"):
-            _print_table(retabulate(out, other), out, is_synthetic(out), f"table1-{other}")
+            _print_table(retabulate(out, other), out, experiment_is_synthetic(out),
+                         f"table1-{other}")
     print_next(_console(), next_command("shift", run=out), next_command("dashboard", str(out)))
 
 
@@ -468,7 +471,7 @@ def demo_command(
     from tradelab.experiments.trading.shift_sweep import parse_range
     from tradelab.sizes import check_grid, count_range
 
-    preset = str(preset)
+    preset = str(preset)  # type: ignore[assignment]  # the enum's value from here on
     t0 = time.perf_counter()
     con = _console()
     seed_list = _grid_seeds(seeds, [0.0, 0.3], "0,0.3", yes)  # before the features

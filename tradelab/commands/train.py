@@ -90,7 +90,7 @@ def train_command(
         if returns is not None:
             import dataclasses
 
-            cfg = dataclasses.replace(cfg, env=cfg.env.with_table(returns=str(returns)))
+            cfg = dataclasses.replace(cfg, env=cfg.env.with_table({"returns": str(returns)}))
         out_dir = out if out is not None else (
             default_runs() / "train" / f"lambda{cfg.ppo.lam:g}_seed{cfg.ppo.seed}")
         saved_total = None

@@ -38,6 +38,7 @@ from pathlib import Path
 
 from backtests.json_safe import json_safe, write_json
 from backtests.table_one import table_one, write_table
+from dashboards.result_files import experiment_is_synthetic
 from data_pipeline.atomic import atomic_path
 from tradelab.experiments.trading.data import (
     DataSpec,
@@ -95,7 +96,7 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / "provenance.json", {**provenance(panel), "data_spec": data})
     resume = (out_dir / LAST).exists()
-    info = {"data_spec": data}
+    info: dict[str, object] = {"data_spec": data}
     stats = data_stats(data)  # in every checkpoint: what the shift sweep normalises with
     if stats is not None:
         info["feature_stats_json"] = json.dumps(stats.to_dict())
@@ -192,17 +193,6 @@ def read_spec(root: str | Path) -> ExperimentSpec:
     return ExperimentSpec(**doc["spec"])
 
 
-def is_synthetic(root: str | Path) -> bool:
-    """Whether an experiment ran on synthetic data (generated, or panels built from the
-    synthetic market's store: the panel's own flag, recorded in experiment.json)."""
-    path = Path(root) / SPEC_FILE
-    if not path.exists():
-        return False
-    doc = json.loads(path.read_text())
-    return (doc["spec"]["data"].get("kind") == "synthetic"
-            or bool(doc.get("provenance", {}).get("data", {}).get("synthetic")))
-
-
 def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local",
                    workers: int | None = None, address: str | None = None,
                    on_done: Callable | None = None) -> dict:
@@ -227,7 +217,7 @@ def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local"
         panel = experiment_panel(spec.data)  # a bad panel fails before the folder is made
         data = DataSpec.from_dict(spec.data)
         source = (data.describe() if data.kind == "synthetic" else
-                  Path(data.features) / "1h_shift+0.npz")
+                  Path(data.features) / "1h_shift+0.npz")  # type: ignore[arg-type]  # kind 'features' has its folder (DataSpec)
         for split in ("train", "test"):  # Table I backtests both: a test of zeros is no row
             require_available(panel, split, source, fix="rebuild it")
         check_episode_fits(spec.config["env"]["episode_length"], panel)
@@ -249,7 +239,7 @@ def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local"
     costs = env_cost_model(spec.config["env"])
     refs = reference_metrics(panel if panel is not None else experiment_panel(spec.data), costs)
     table = table_one(summaries, refs, costs.returns)
-    write_table(table, root, is_synthetic(root))
+    write_table(table, root, experiment_is_synthetic(root))
     return table
 
 
@@ -296,7 +286,8 @@ def retabulate(root: str | Path, returns: str) -> dict:
         summaries.append(json_safe(summary))
     table = table_one(summaries, reference_metrics(panel, costs), returns)
     write_json(root / f"table1-{returns}.json", table)
-    write_text_atomic(root / f"table1-{returns}.md", table_markdown(table, is_synthetic(root)))
+    write_text_atomic(root / f"table1-{returns}.md",
+                      table_markdown(table, experiment_is_synthetic(root)))
     return table
 
 
