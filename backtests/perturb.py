@@ -17,7 +17,7 @@ its metrics."""
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
@@ -329,10 +329,3 @@ def suite_metrics(batch: VariantBatch, positions: np.ndarray, spec: SuiteSpec,
             })
     return out
 
-
-def evaluate_suite(batch: VariantBatch, positions_fn: Callable, spec: SuiteSpec,
-                   cost_model: CostModel, periods_per_year: float) -> list[dict]:
-    """:func:`suite_metrics` of ``positions_fn(stacked_panel) -> (T, C)``: one evaluation
-    pass of a strategy over every observation variant, split and pair."""
-    return suite_metrics(batch, positions_fn(batch.panel), spec, cost_model,
-                         periods_per_year)

@@ -26,11 +26,12 @@ DATA = asdict(DataSpec(kind="synthetic", preset="tiny"))
 def tiny_config(returns: str) -> dict:
     """A TrainConfig dict of a run of ~1 s on one core, on ``returns``."""
     from strategies.config import PPOConfig
-    from tradelab.config import EnvSettings, RunSettings, TrainConfig
+    from tradelab.config import RunSettings, TrainConfig
+    from tradelab.envs.trading import EnvConfig
 
     return TrainConfig(ppo=PPOConfig(n_envs=4, rollout_len=16, epochs=2, ppo_passes=1,
                                      minibatch_envs=4, lr=1e-3, backend="reference"),
-                       env=EnvSettings(episode_length=16, returns=returns),
+                       env=EnvConfig.from_table({"episode_length": 16, "returns": returns}),
                        run=RunSettings(checkpoint_every=1, eval_every=0)).to_dict()
 
 
@@ -68,11 +69,11 @@ def test_done_json_and_metrics_csv_state_the_reading(tmp_path, returns):
 
 def test_resuming_a_run_of_an_older_metrics_file_adds_the_reading_to_its_rows(tmp_path):
     from tradelab.config import TrainConfig
-    from tradelab.experiments.trading.data import load_panel
+    from tradelab.experiments.trading.data import experiment_panel
     from tradelab.training import TrainingRun
 
     cfg = TrainConfig.from_dict(tiny_config("log"))
-    panel = load_panel(DATA)
+    panel = experiment_panel(DATA)
     out = tmp_path / "run"
     TrainingRun(out, cfg, panel).run(1, hparams=False)
     # the file as an older version wrote it: no reading columns

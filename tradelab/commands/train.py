@@ -51,7 +51,7 @@ def train_command(
 
     import torch
 
-    from data_pipeline.panel import load_built_panel, panel_path
+    from data_pipeline.panel import load_panel, panel_path
     from tradelab.config import TrainConfig, load_train_config, with_legacy_returns
     from tradelab.errors import ConfigError
     from tradelab.paths import default_features, default_runs
@@ -75,9 +75,9 @@ def train_command(
             if value is not None and value != getattr(cfg.ppo, key):
                 raise ConfigError(f"{option} cannot change on --resume (the run was trained "
                                   f"with {key} = {getattr(cfg.ppo, key)!r})")
-        if returns is not None and str(returns) != cfg.env.returns:
+        if returns is not None and str(returns) != cfg.env.cost_model.returns:
             raise ConfigError(f"--returns cannot change on --resume (the run was trained "
-                              f"with env.returns = {cfg.env.returns!r})")
+                              f"with env.returns = {cfg.env.cost_model.returns!r})")
         out_dir = resume
         saved_total = cfg.ppo.epochs
     else:
@@ -90,8 +90,7 @@ def train_command(
         if returns is not None:
             import dataclasses
 
-            cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env,
-                                                                   returns=str(returns)))
+            cfg = dataclasses.replace(cfg, env=cfg.env.with_table({"returns": str(returns)}))
         out_dir = out if out is not None else (
             default_runs() / "train" / f"lambda{cfg.ppo.lam:g}_seed{cfg.ppo.seed}")
         saved_total = None
@@ -102,7 +101,7 @@ def train_command(
 
     feat_dir = features if features is not None else default_features()
     ppath = panel_path(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
-    panel = load_built_panel(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
+    panel = load_panel(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
     from tradelab.experiments.trading.data import check_episode_fits, require_available
     from tradelab.sizes import check_train_memory
 

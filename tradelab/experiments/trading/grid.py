@@ -43,7 +43,7 @@ from data_pipeline.atomic import atomic_path
 from tradelab.experiments.trading.data import (
     DataSpec,
     check_episode_fits,
-    load_panel,
+    experiment_panel,
     require_available,
 )
 
@@ -79,12 +79,11 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
         (:func:`tradelab.experiments.trading.diagnostics.training_diagnostics`).
     """
     from backtests.evaluation import evaluate_positions
-    from strategies.agent import RecurrentAgent
     from strategies.checkpoint import FINAL, LAST
     from tradelab.config import TrainConfig
     from tradelab.experiments.trading.data import data_stats
     from tradelab.experiments.trading.diagnostics import training_diagnostics
-    from tradelab.policies import agent_positions
+    from tradelab.policies import agent_positions, load_agent
     from tradelab.provenance import provenance
     from tradelab.training import TrainingRun, reading_fields
 
@@ -93,7 +92,7 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
         lam=float(lam), seed=int(seed))
     if epochs is not None:
         cfg = cfg.replace(epochs=int(epochs))
-    panel = load_panel(data)
+    panel = experiment_panel(data)
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / "provenance.json", {**provenance(panel), "data_spec": data})
     resume = (out_dir / LAST).exists()
@@ -103,18 +102,16 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
         info["feature_stats_json"] = json.dumps(stats.to_dict())
     run = TrainingRun(out_dir, cfg, panel, panel_info=info, resume=resume)
     result = run.run(cfg.ppo.epochs, hparams=False)  # written below, from the backtests
-    agent = RecurrentAgent.load(out_dir / FINAL)
-    env = {"commission": cfg.env.commission, "gaps": cfg.env.gaps}
+    agent, env = load_agent(out_dir / FINAL)
     meta = {"strategy": f"ppo lambda={cfg.ppo.lam:g}", "lam": cfg.ppo.lam,
             "seed": cfg.ppo.seed, "epochs": result.epochs}
     overall = evaluate_positions(panel, lambda part: agent_positions(agent, part, env),
-                                 out_dir / EVAL_DIR, cfg.env.cost_model(),
-                                 meta)
+                                 out_dir / EVAL_DIR, env.cost_model, meta)
     pnl = {split: overall.get(split, {}).get("total_pnl", math.nan)
            for split in ("train", "test")}
     run.write_hparams({"train_pnl": pnl["train"], "test_pnl": pnl["test"]})
     return json_safe({"lam": cfg.ppo.lam, "seed": cfg.ppo.seed, "epochs": result.epochs,
-                      "returns": cfg.env.returns, **reading_fields(cfg.env.cost_model()),
+                      "returns": cfg.env.cost_model.returns, **reading_fields(cfg.env.cost_model),
                       "train_pnl": pnl["train"], "test_pnl": pnl["test"],
                       "train": overall.get("train", {}), "test": overall.get("test", {}),
                       "diagnostics": training_diagnostics(out_dir / "metrics.csv")})
@@ -217,7 +214,7 @@ def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local"
                              f"{diff}); resume it with the same options or use another --out")
     panel = None
     if not spec_path.exists():
-        panel = load_panel(spec.data)  # a bad panel fails before the folder is made
+        panel = experiment_panel(spec.data)  # a bad panel fails before the folder is made
         data = DataSpec.from_dict(spec.data)
         source = (data.describe() if data.kind == "synthetic" else
                   Path(data.features) / "1h_shift+0.npz")  # type: ignore[arg-type]  # kind 'features' has its folder (DataSpec)
@@ -232,7 +229,7 @@ def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local"
         from tradelab.config import env_cost_model
         from tradelab.experiments.trading.references import write_references
 
-        write_references(panel if panel is not None else load_panel(spec.data), root,
+        write_references(panel if panel is not None else experiment_panel(spec.data), root,
                          cost_model=env_cost_model(spec.config["env"]))
     results = run_grid(spec.jobs(), root / RUNS_DIR, engine=engine, workers=workers,
                        address=address, on_done=on_done)
@@ -240,7 +237,7 @@ def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local"
     from tradelab.config import env_cost_model
 
     costs = env_cost_model(spec.config["env"])
-    refs = reference_metrics(panel if panel is not None else load_panel(spec.data), costs)
+    refs = reference_metrics(panel if panel is not None else experiment_panel(spec.data), costs)
     table = table_one(summaries, refs, costs.returns)
     write_table(table, root, experiment_is_synthetic(root))
     return table
@@ -267,7 +264,7 @@ def retabulate(root: str | Path, returns: str) -> dict:
 
     root = Path(root)
     spec = read_spec(root)
-    panel = load_panel(spec.data)
+    panel = experiment_panel(spec.data)
     costs = dataclasses.replace(env_cost_model(spec.config["env"]), returns=returns)
     runs = root / RUNS_DIR
     summaries = []
@@ -300,12 +297,3 @@ def _references_written(root: Path) -> bool:
 
     return all((reference_dir(root, name, "train") / METRICS_FILE).exists()
                for name in REFERENCES)
-
-
-def run_summaries(root: str | Path) -> list[dict]:
-    """Summaries of the finished runs of an experiment folder."""
-    from tradelab.runner import is_done, read_result
-
-    spec = read_spec(root)
-    runs = Path(root) / RUNS_DIR
-    return [read_result(runs, j)["result"] for j in spec.jobs() if is_done(runs, j)]

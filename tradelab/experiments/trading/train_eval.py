@@ -37,13 +37,11 @@ def evaluate_train_run(run_dir: str | Path, features: str | Path | None = None) 
     ``run_dir``. Raises FileNotFoundError (no panel found) or ConfigError (another panel)."""
     from backtests.evaluation import evaluate_positions
     from backtests.results import METRICS_FILE
-    from data_pipeline.panel import MarketPanel, load_built_panel
-    from strategies.agent import RecurrentAgent
+    from data_pipeline.panel import MarketPanel, load_panel
     from strategies.checkpoint import load_checkpoint, resolve_checkpoint
-    from tradelab.config import env_cost_model
     from tradelab.errors import ConfigError
     from tradelab.experiments.trading.references import write_references
-    from tradelab.policies import agent_positions, payload_env_config
+    from tradelab.policies import agent_positions, load_agent
 
     run_dir = Path(run_dir)
     ckpt = resolve_checkpoint(run_dir)
@@ -56,7 +54,7 @@ def evaluate_train_run(run_dir: str | Path, features: str | Path | None = None) 
     info = payload.get("panel", {})
     if features is not None:
         run = cfg.get("run", {})
-        panel = load_built_panel(features, run.get("timeframe", "1h"),
+        panel = load_panel(features, run.get("timeframe", "1h"),
                                  int(run.get("shift_minutes", 0)))
     elif info.get("path") and Path(info["path"]).exists():
         panel = MarketPanel.load(info["path"])
@@ -69,9 +67,8 @@ def evaluate_train_run(run_dir: str | Path, features: str | Path | None = None) 
                           f"{info['fingerprint']}, this one {panel.fingerprint()}): pass the "
                           "--features folder it trained on")
     log.info("backtesting %s (epoch %d) on the train and test split", ckpt, epoch)
-    agent = RecurrentAgent.from_payload(payload)
-    env = payload_env_config(payload)
-    costs = env_cost_model(env)
+    agent, env = load_agent(payload)
+    costs = env.cost_model
     meta = {"strategy": f"ppo lambda={cfg['ppo']['lam']:g}", "lam": cfg["ppo"]["lam"],
             "seed": cfg["ppo"]["seed"], "epochs": epoch, "checkpoint": str(ckpt)}
     evaluate_positions(panel, lambda part: agent_positions(agent, part, env),
