@@ -24,7 +24,7 @@ def method_color(i: int) -> str:
     return PALETTE[i % len(PALETTE)]
 
 
-def _rgba(hex_color: str, alpha: float) -> str:
+def rgba(hex_color: str, alpha: float) -> str:
     h = hex_color.lstrip("#")
     r, g, b = (int(h[i:i + 2], 16) for i in (0, 2, 4))
     return f"rgba({r},{g},{b},{alpha})"
@@ -34,7 +34,7 @@ def _f32(a) -> np.ndarray:
     return np.asarray(a, dtype=np.float32)
 
 
-def _layout(fig: go.Figure, height: int, **kw) -> go.Figure:
+def figure_layout(fig: go.Figure, height: int, **kw) -> go.Figure:
     layout = {"template": "plotly_white", "height": height, "hovermode": "x unified",
               "margin": {"l": 60, "r": 20, "t": 40, "b": 40},
               "legend": {"orientation": "h", "y": -0.22, "yanchor": "top"}}
@@ -69,7 +69,7 @@ def band(x, mean, std, color: str, name: str, legendgroup: str, row=None, col=No
         traces.append(go.Scatter(**xb, y=_f32(hi), mode="lines", line={"width": 0},
                                  hoverinfo="skip", showlegend=False, legendgroup=legendgroup))
         traces.append(go.Scatter(**xb, y=_f32(lo), mode="lines", line={"width": 0},
-                                 fill="tonexty", fillcolor=_rgba(color, 0.18),
+                                 fill="tonexty", fillcolor=rgba(color, 0.18),
                                  hoverinfo="skip", showlegend=False, legendgroup=legendgroup))
     xy = uniform_xy(x, _f32(mean), max_points)
     traces.append(go.Scatter(**xy, mode="lines+markers" if len(x) < 60 else "lines",
@@ -107,7 +107,7 @@ def shift_figure(summary: dict, colors: dict[str, str]) -> go.Figure:
                                      name=name.replace("_", "-"), legendgroup=name,
                                      showlegend=col == 1,
                                      line={"color": "#888", "dash": "dash"}), row=1, col=col)
-    _layout(fig, 420, hovermode="x")
+    figure_layout(fig, 420, hovermode="x")
     fig.update_xaxes(title_text="shift of the hourly bars (minutes)", dtick=5)
     fig.update_yaxes(title_text=f"PnL, all pairs ({summary_unit(summary)})", row=1, col=1)
     return fig
@@ -128,10 +128,10 @@ def stability_figure(summary: dict, colors: dict[str, str]) -> go.Figure:
                 ys.append(float(np.nanmean(v)) if np.isfinite(v).any() else np.nan)
                 err.append(float(np.nanstd(v, ddof=1)) if np.isfinite(v).sum() > 1 else 0.0)
             c = colors[m["method"]]
-            fig.add_trace(go.Bar(x=xs, y=ys, name=m["method"], marker_color=_rgba(c, 0.7),
+            fig.add_trace(go.Bar(x=xs, y=ys, name=m["method"], marker_color=rgba(c, 0.7),
                                  error_y={"type": "data", "array": err}, legendgroup=m["method"],
                                  showlegend=col == 1), row=1, col=col)
-    _layout(fig, 380, barmode="group", hovermode="closest")
+    figure_layout(fig, 380, barmode="group", hovermode="closest")
     fig.update_yaxes(title_text=f"PnL spread ({summary_unit(summary)})", row=1, col=1)
     return fig
 
@@ -181,7 +181,7 @@ def training_figure(curves: dict, colors: dict[str, str],
                            else None)
             band(epochs[ok], mean, std, colors[method], method, method, row=r, col=c,
                  fig=fig, showlegend=i == 0)
-    _layout(fig, 300 * rows, hovermode="x")
+    figure_layout(fig, 300 * rows, hovermode="x")
     fig.update_xaxes(title_text="epoch")
     return fig
 
@@ -220,7 +220,7 @@ def cartpole_figure(rows: list[dict]) -> go.Figure:
                 std = np.nanstd(vals, axis=0) if len(vals) > 1 else None
             band(g.index.to_numpy(np.float64), mean, std, method_color(mi), method, method,
                  row=1, col=col, fig=fig, showlegend=col == 1)
-    _layout(fig, 420, hovermode="x")
+    figure_layout(fig, 420, hovermode="x")
     fig.update_xaxes(title_text="env steps")
     fig.update_yaxes(title_text="episode reward (eval)", row=1, col=1)
     return fig

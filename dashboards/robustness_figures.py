@@ -10,7 +10,7 @@ import numpy as np
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
-from dashboards.figures import _layout, _rgba, band, method_color, summary_unit
+from dashboards.figures import band, figure_layout, method_color, rgba, summary_unit
 from dashboards.html_table import sortable_table
 from dashboards.page import Section
 from dashboards.result_files import read_robustness
@@ -57,7 +57,7 @@ def robustness_figure(frame, colors: dict[str, str], split: str = "test",
             band(x, 100 * stats["ch_m"].to_numpy(), 100 * stats["ch_s"].to_numpy(), color,
                  method, method, row=2, col=col, fig=fig, showlegend=False)
         fig.update_xaxes(title_text=CURVES[kind], row=2, col=col)
-    _layout(fig, 560, hovermode="closest")
+    figure_layout(fig, 560, hovermode="closest")
     fig.update_yaxes(title_text=f"{split} PnL, all pairs ({unit})", row=1, col=1)
     fig.update_yaxes(title_text="position changed (% of bars)", row=2, col=1)
     return fig
@@ -75,8 +75,8 @@ def presets_figure(frame, colors: dict[str, str], split: str = "test",
         fig.add_trace(go.Bar(x=list(stats.index), y=stats["mean"].to_numpy(np.float32),
                              error_y={"type": "data",
                                       "array": np.nan_to_num(stats["std"].to_numpy())},
-                             name=method, marker_color=_rgba(color, 0.75)))
-    _layout(fig, 360, barmode="group", hovermode="closest")
+                             name=method, marker_color=rgba(color, 0.75)))
+    figure_layout(fig, 360, barmode="group", hovermode="closest")
     fig.update_yaxes(title_text=f"{split} PnL, all pairs ({unit})")
     return fig
 

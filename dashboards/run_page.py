@@ -131,7 +131,7 @@ def _shares(t: dict) -> str:
     return f"{100 * vals[0]:.0f} / {100 * vals[1]:.0f} / {100 * (1 - vals[2]):.0f}"
 
 
-def _table_rows(table: dict) -> list[dict]:
+def table_one_rows(table: dict) -> list[dict]:
     """Table I's rows: each method with its collapse diagnostics (actor |z|, policy
     entropy, penalty / loss, share of test bars long / short / flat), then the
     references (no seeds)."""
@@ -176,7 +176,7 @@ def _comparison_note(table: dict) -> str:
     return " ".join(notes)
 
 
-def _stability_rows(summary: dict) -> list[dict]:
+def shift_stability_rows(summary: dict) -> list[dict]:
     u = summary_unit(summary)
     rows = []
     for m in summary["methods"].values():
@@ -236,7 +236,7 @@ def experiment_sections(root: Path, max_points: int = MAX_POINTS, window: tuple 
             "Stability across shifts", stability_figure(summary, colors),
             "How much each seed's PnL varies over the shifts (lower is more robust)."))
         sections.append(Section("Shift stability table",
-                                html=sortable_table(_stability_rows(summary),
+                                html=sortable_table(shift_stability_rows(summary),
                                                     table_id="shift-stability")))
     sections += robustness_sections(root, colors)  # robustness/, if the suite ran
     training = _training(runs)
@@ -253,7 +253,7 @@ def experiment_sections(root: Path, max_points: int = MAX_POINTS, window: tuple 
                                 note=_comparison_note(table) + " " + table.get("units", "")
                                 + " PnL columns: mean ± std across seeds in those units; "
                                 "trades: round trips.",
-                                html=sortable_table(_table_rows(table), table_id="table-one")))
+                                html=sortable_table(table_one_rows(table), table_id="table-one")))
     return sections, f"tradelab experiment: {root.name}", synthetic
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import plotly.graph_objects as go
 
-from dashboards.figures import MAX_POINTS, _layout, _rgba, band, method_color, summary_unit
+from dashboards.figures import MAX_POINTS, band, figure_layout, method_color, rgba, summary_unit
 from dashboards.html_table import sortable_table
 from dashboards.page import Section
 from dashboards.result_files import read_walkforward
@@ -38,7 +38,7 @@ def stitched_figure(summary: dict, oos, colors: dict[str, str],
     for f in summary["folds"]:
         ms = np.datetime64(f["test_start"], "ms").astype(np.int64)
         fig.add_vline(x=float(ms), line={"color": "#999", "dash": "dot", "width": 1})
-    _layout(fig, 420)
+    figure_layout(fig, 420)
     fig.update_xaxes(type="date")
     fig.update_yaxes(title_text="cumulative out-of-sample PnL, all pairs "
                      f"({summary_unit(summary)})")
@@ -58,12 +58,12 @@ def fold_bars_figure(summary: dict, colors: dict[str, str]) -> go.Figure:
         color = colors.setdefault(m["method"], method_color(len(colors)))
         fig.add_trace(go.Bar(x=folds, y=np.asarray(mean, np.float32), name=m["method"],
                              error_y={"type": "data", "array": std},
-                             marker_color=_rgba(color, 0.75)))
+                             marker_color=rgba(color, 0.75)))
     for name, r in summary.get("references", {}).items():
         vals = [np.nan if v is None else v for v in r["per_fold"]]
         fig.add_trace(go.Bar(x=folds, y=np.asarray(vals, np.float32), name=name,
                              marker_color="rgba(120,120,120,0.5)"))
-    _layout(fig, 380, barmode="group", hovermode="closest")
+    figure_layout(fig, 380, barmode="group", hovermode="closest")
     fig.update_yaxes(title_text=f"test PnL of the fold, all pairs ({summary_unit(summary)})")
     return fig
 

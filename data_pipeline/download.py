@@ -208,7 +208,10 @@ class PairReport:
 
 
 @dataclass
-class _Ctx:
+class PairContext:
+    """What the fetch of one pair carries: the exchange client, the config, the pair's
+    report (filled in as it goes) and a stop flag (set on a fatal error)."""
+
     exchange: Any
     cfg: DownloadConfig
     report: PairReport
@@ -233,7 +236,7 @@ async def _pause_for_retry_after(exchange: Any) -> None:
         await asyncio.sleep(wait)
 
 
-async def fetch_window(ctx: _Ctx, pair: str, since_ms: int, end_ms: int | None,
+async def fetch_window(ctx: PairContext, pair: str, since_ms: int, end_ms: int | None,
                        limit: int) -> np.ndarray:
     """Candles of ``pair`` with ``since_ms <= open < end_ms`` (at most ``limit``), retried.
 
@@ -260,7 +263,7 @@ async def fetch_window(ctx: _Ctx, pair: str, since_ms: int, end_ms: int | None,
                 raise DownloadError(
                     f"the request for candles from {utc_timestamp(since_ms)} failed after "
                     f"{cfg.max_retries + 1} attempt(s), last error {type(exc).__name__}: "
-                    f"{_one_line(exc)[:200]}. What was stored is kept; rerun to resume."
+                    f"{one_line(exc)[:200]}. What was stored is kept; rerun to resume."
                 ) from exc
             ctx.report.retries += 1
             delay = min(cfg.backoff_max_s, cfg.backoff_base_s * 2**attempt)
@@ -272,7 +275,7 @@ async def fetch_window(ctx: _Ctx, pair: str, since_ms: int, end_ms: int | None,
     raise AssertionError("unreachable")  # pragma: no cover
 
 
-async def fetch_full_window(ctx: _Ctx, pair: str, w_start: int, w_end: int) -> np.ndarray:
+async def fetch_full_window(ctx: PairContext, pair: str, w_start: int, w_end: int) -> np.ndarray:
     """All candles in ``[w_start, w_end)``, even from an exchange that returns fewer per
     request than asked for (many cap below Binance's 1000): while the answer stops short of
     the window's end, ask again from after its last candle. An empty follow-up means a real
@@ -286,7 +289,8 @@ async def fetch_full_window(ctx: _Ctx, pair: str, w_start: int, w_end: int) -> n
     return np.concatenate(parts) if len(parts) > 1 else parts[0]
 
 
-def _one_line(exc: BaseException) -> str:
+def one_line(exc: BaseException) -> str:
+    """An exception's message on one line (whitespace runs collapsed)."""
     return " ".join(str(exc).split())
 
 
@@ -309,7 +313,7 @@ def _root_cause(exc: BaseException) -> str:
     for e in chain:
         if isinstance(e, OSError) and e.strerror:
             return e.strerror.lower()
-    return _one_line(exc)[:160] or type(exc).__name__
+    return one_line(exc)[:160] or type(exc).__name__
 
 
 def _check_rows(raw: Any, pair: str, since_ms: int, end_ms: int | None,
@@ -364,7 +368,7 @@ async def download_pair_api(exchange: Any, store: Any, pair: str, cfg: DownloadC
     bar = timeframe_ms(cfg.timeframe)
     end = min(-(-cfg.until_ms(now_ms) // bar) * bar, (now_ms // bar) * bar)  # closed bars
     start = -(-cfg.since_ms // bar) * bar
-    ctx = _Ctx(exchange, cfg, report)
+    ctx = PairContext(exchange, cfg, report)
     last = store.last_timestamp(pair, cfg.timeframe)
     if last is None:
         await _fetch_segment(ctx, store, pair, start, end, None, False, progress)
@@ -384,7 +388,7 @@ async def download_pair_api(exchange: Any, store: Any, pair: str, cfg: DownloadC
     return _finish(report, store, pair, cfg)
 
 
-async def _check_holes(ctx: _Ctx, store: Any, pair: str, start: int, end: int) -> None:
+async def _check_holes(ctx: PairContext, store: Any, pair: str, start: int, end: int) -> None:
     """Ask the exchange about the unchecked holes of the stored series that overlap
     ``[start, end)`` and the unverified old records (:mod:`data_pipeline.holes`)."""
     from data_pipeline.holes import check_holes, holes_to_check
@@ -406,10 +410,10 @@ async def _check_holes(ctx: _Ctx, store: Any, pair: str, start: int, end: int) -
         exc = check.error
         report.status = "failed"
         report.message = str(exc) if isinstance(exc, DownloadError) else \
-            f"{type(exc).__name__}: {_one_line(exc)[:300]}"
+            f"{type(exc).__name__}: {one_line(exc)[:300]}"
 
 
-async def _fetch_segment(ctx: _Ctx, store: Any, pair: str, start: int, end: int,
+async def _fetch_segment(ctx: PairContext, store: Any, pair: str, start: int, end: int,
                          boundary_ms: int | None, reverse: bool,
                          progress: ProgressFactory | None) -> None:
     """Fetch and store ``[start, end)``; ``boundary_ms`` is the stored candle next to it
@@ -468,7 +472,7 @@ async def _fetch_segment(ctx: _Ctx, store: Any, pair: str, start: int, end: int,
         exc = failure[0]
         report.status = "failed"
         report.message = str(exc) if isinstance(exc, DownloadError) else \
-            f"{type(exc).__name__}: {_one_line(exc)[:300]}"
+            f"{type(exc).__name__}: {one_line(exc)[:300]}"
 
 
 def _finish(report: PairReport, store: Any, pair: str, cfg: DownloadConfig) -> PairReport:
@@ -511,7 +515,7 @@ async def download_async(cfg: DownloadConfig, exchange_cfg: ExchangeConfig, stor
                 ) from None
             raise DownloadError(
                 f"cannot load the market list of {exchange.id} from {url}: "
-                f"{type(exc).__name__}: {_one_line(exc)[:200]}"
+                f"{type(exc).__name__}: {one_line(exc)[:200]}"
             ) from None
         if exchange.timeframes and cfg.timeframe not in exchange.timeframes:
             raise ConfigError(f"{exchange.id} has no {cfg.timeframe!r} candles; it offers "
@@ -544,8 +548,8 @@ async def download_async(cfg: DownloadConfig, exchange_cfg: ExchangeConfig, stor
             except (DownloadError, ValueError, ccxt_async.BaseError) as exc:
                 # ValueError covers CandleError from the store: nothing was written then.
                 report.status = "failed"
-                report.message = (_one_line(exc) if isinstance(exc, (DownloadError, ValueError))
-                                  else f"{type(exc).__name__}: {_one_line(exc)}")
+                report.message = (one_line(exc) if isinstance(exc, (DownloadError, ValueError))
+                                  else f"{type(exc).__name__}: {one_line(exc)}")
                 _finish(report, store, pair, cfg)
             if report.status == "failed":
                 log.error("%s: %s", pair, report.message)

@@ -52,7 +52,7 @@ from data_pipeline.validate import (
     TIMESTAMP_DTYPE,
     VALUE_COLUMNS,
     CandleError,
-    _span,
+    duration_text,
     epoch_to_ns,
     validate_candles,
 )
@@ -354,23 +354,24 @@ def _check_interval(df: pd.DataFrame, timeframe: str, source: str, row_label: st
         a, b = sorted((first, other))
         raise CandleError(
             f"{source}: candles of two bar sizes: from {row_label} {labels[a[0]]} they are "
-            f"{_span(a[2])} apart, from {row_label} {labels[b[0] + 1]} {_span(b[2])} apart "
+            f"{duration_text(a[2])} apart, from {row_label} {labels[b[0] + 1]} "
+            f"{duration_text(b[2])} apart "
             f"({b[1]} in a row); {fix}")
     closer = np.flatnonzero(d < interval)
     if closer.size:
         i = int(closer[0])
         raise CandleError(
-            f"{source}: candles of two bar sizes: mostly {_span(interval)} apart, but "
-            f"{row_label} {labels[i + 1]} is {_span(d[i])} after the previous one "
+            f"{source}: candles of two bar sizes: mostly {duration_text(interval)} apart, but "
+            f"{row_label} {labels[i + 1]} is {duration_text(d[i])} after the previous one "
             f"({closer.size} such spacing(s)); {fix}")
     bar = timeframe_ms(timeframe) * 1_000_000
     if interval < bar:
         raise CandleError(
-            f"{source}: the candles are {_span(interval)} apart, but the timeframe is "
+            f"{source}: the candles are {duration_text(interval)} apart, but the timeframe is "
             f"{timeframe} ({timeframe_from}); give the file's real bar size (e.g. "
             f"--timeframe {_timeframe_name(interval)})")
     if interval > bar:
-        step = _span(interval)
+        step = duration_text(interval)
         raise CandleError(
             f"{source}: consecutive bars are never less than {step} apart, but the timeframe "
             f"is {timeframe} ({timeframe_from}); give the file's real bar size (e.g. "

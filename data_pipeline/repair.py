@@ -21,11 +21,11 @@ from typing import Any
 from data_pipeline.download import (
     DownloadConfig,
     DownloadError,
+    PairContext,
     PairReport,
-    _Ctx,
-    _one_line,
     fetch_full_window,
     fetch_window,
+    one_line,
 )
 from data_pipeline.exchange import ExchangeConfig, make_exchange
 from data_pipeline.timeframes import timeframe_ms
@@ -81,7 +81,7 @@ async def repair_async(exchange_cfg: ExchangeConfig, store: Any,
             await exchange.load_markets()
         except ccxt_async.BaseError as exc:
             raise DownloadError(f"cannot load the market list of {exchange.id}: "
-                                f"{type(exc).__name__}: {_one_line(exc)[:200]}; check "
+                                f"{type(exc).__name__}: {one_line(exc)[:200]}; check "
                                 "--api-url, --proxy and that this machine can reach the "
                                 "exchange") from None
         for info in infos:
@@ -101,7 +101,7 @@ async def repair_async(exchange_cfg: ExchangeConfig, store: Any,
                 continue
             cfg = DownloadConfig(pairs=(info.pair,), timeframe=info.timeframe, limit=limit,
                                  concurrency=concurrency, max_retries=max_retries)
-            ctx = _Ctx(exchange, cfg, PairReport(info.pair))
+            ctx = PairContext(exchange, cfg, PairReport(info.pair))
             bar = timeframe_ms(info.timeframe)
             try:
                 async with store.download_lock(info.pair, info.timeframe):
@@ -113,13 +113,13 @@ async def repair_async(exchange_cfg: ExchangeConfig, store: Any,
                         lambda a, b, c=ctx, p=info.pair: fetch_full_window(c, p, a, b),
                         concurrency, limit, exchange.id)
             except (DownloadError, ValueError, ccxt_async.BaseError) as exc:
-                rep.error = _one_line(exc)[:300]
+                rep.error = one_line(exc)[:300]
                 continue
             rep.holes, rep.outages = check.holes, len(check.outages)
             rep.rows_added, rep.unanswered = check.rows_added, check.unanswered
             rep.requests = ctx.report.requests
             if check.error is not None:
-                rep.error = _one_line(check.error)[:300]
+                rep.error = one_line(check.error)[:300]
     finally:
         await exchange.close()
     return out

@@ -112,7 +112,7 @@ def normalize_candles(df: pd.DataFrame, source: str = "data") -> pd.DataFrame:
     return out
 
 
-def _span(ns: int) -> str:
+def duration_text(ns: int) -> str:
     """Nanoseconds -> a short duration such as '30s' or '1h5m'."""
     c = pd.Timedelta(int(ns), "ns").components
     parts = [f"{v}{u}" for v, u in ((c.days, "d"), (c.hours, "h"), (c.minutes, "m"),
@@ -244,9 +244,9 @@ def validate_candles(
     def describe_grid(i: int) -> str:
         spacing = ""
         if i > 0 and ok_ts[i - 1] and ts[i] > ts[i - 1]:
-            spacing = f"; {_span(ts[i] - ts[i - 1])} after the previous row"
+            spacing = f"; {duration_text(ts[i] - ts[i - 1])} after the previous row"
         return (f"timestamp is not on the {timeframe} grid (off by "
-                f"{_span(phase[i])}{spacing}); bars must be whole "
+                f"{duration_text(phase[i])}{spacing}); bars must be whole "
                 f"{timeframe} bars apart, opening at multiples of {timeframe}")
 
     rules.append((off, describe_grid))

@@ -115,7 +115,7 @@ def test_experiment_table_has_diagnostics_references_and_both_readings(cli, tmp_
 
 
 def test_dashboard_table_rows_show_the_diagnostics_and_references():
-    from dashboards.run_page import _table_rows
+    from dashboards.run_page import table_one_rows
 
     ms = {"mean": 0.5, "std": 0.1}
     test = {"sharpe": ms, "max_drawdown": ms, "n_trades": ms, "flip_rate": ms,
@@ -130,7 +130,7 @@ def test_dashboard_table_rows_show_the_diagnostics_and_references():
                              "train": {"total_pnl": 1.0},
                              "test": {"total_pnl": -2.0, "long_exposure": 0.5,
                                       "short_exposure": 0.5, "exposure": 1.0}}]}
-    agent, ref = _table_rows(table)
+    agent, ref = table_one_rows(table)
     assert agent["actor |z|"] == "0.030 ± 0.010" and agent["entropy"] == "1.097"
     assert agent["penalty/loss"] == "0.2000 ± 0.0500"
     assert agent["test long/short/flat %"] == "90 / 0 / 10"

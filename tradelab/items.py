@@ -1,4 +1,6 @@
-"""Comma lists and integers of the CLI's options, checked the same way everywhere.
+"""Comma lists, integers and periods of the CLI's options, checked the same way everywhere
+(the parsers the Python API reads too; the command-line-only list parsers are in
+:mod:`tradelab.commands._common`).
 
 ``--lambdas 0,,0.3``, ``--seeds 0,``, ``--noise ,0.1``: an empty item is a typo (a value
 left out), never "skip this one", so :func:`split_items` refuses it naming the option and
@@ -43,3 +45,23 @@ def check_int(value: int, option: str, lo: int, hi: int) -> int:
 def check_seed(value: int, option: str = "--seed") -> int:
     """A seed in 0..2**32-1 (see the module docstring), else :class:`ConfigError`."""
     return check_int(value, option, 0, SEED_MAX)
+
+
+def parse_period(text: str | None, what: str = "--period"):
+    """'2021-01-01..2021-06-01' -> (start, end) as ``datetime64[ns]``, end exclusive; None
+    passes; a ``ValueError`` naming ``what`` (the option) otherwise."""
+    if text is None:
+        return None
+    from data_pipeline.features import to_datetime64
+
+    start, sep, end = text.partition("..")
+    try:
+        if not sep:
+            raise ValueError
+        period = to_datetime64(start), to_datetime64(end)
+    except ValueError:
+        raise ValueError(f"{what} {text!r}: use START..END with dates, e.g. "
+                         "2021-03-15..2021-06-01") from None
+    if period[1] <= period[0]:
+        raise ValueError(f"{what} {text!r}: END must be after START")
+    return period

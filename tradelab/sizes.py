@@ -158,3 +158,16 @@ def check_grid(n_runs: int, option: str, yes: bool, what: str = "runs",
     if n_runs > GRID_CONFIRM and not yes:
         raise ConfigError(f"{option} is {n_runs:,} {what} (more than {GRID_CONFIRM:,}): "
                           f"pass --yes to run them all, or lower {lower}")
+
+
+def check_grid_memory(cfg, n_runs: int, engine: str = "local",
+                      workers: int | None = None) -> None:
+    """Refuse a grid whose runs at once (the local pool's processes, ``workers`` or every
+    core; one on Ray, whose nodes check their own) need more memory than this machine
+    has, before any file: :func:`check_train_memory` of ``cfg`` (a
+    :class:`~tradelab.config.TrainConfig`)."""
+    import os
+
+    at_once = 1 if engine == "ray" else max(1, min(workers or os.cpu_count() or 1, n_runs))
+    how = f"--workers {workers}" if workers else f"--workers default: all {at_once} cores"
+    check_train_memory(cfg, runs_at_once=at_once, how=how)

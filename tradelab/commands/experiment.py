@@ -8,213 +8,64 @@ from pathlib import Path
 
 import typer
 
+from tradelab.commands._common import (
+    GRID_KEYS,
+    checked_shifts,
+    console,
+    grid_progress,
+    grid_seeds,
+    parse_lambdas,
+    progress,
+    result_console,
+    set_option,
+    train_config,
+)
 from tradelab.commands.checks import MAX_EPOCHS, MAX_WORKERS, int_range
 from tradelab.commands.checks import seed as seed_option
 from tradelab.commands.choices import DemoPreset, Engine, Preset, Returns
 from tradelab.commands.hints import next_command, print_next
-
-# The demo's training budget (everything else: the shipped paper config). The paper's
-# lr 5e-5 over 2000 epochs is hours of CPU; lr 2e-3 with 16 envs x 128 bars learns the
-# synthetic market's planted momentum in a few dozen epochs (tests/test_ppo.py measures it).
-DEMO_PPO = {"n_envs": 16, "minibatch_envs": 8, "rollout_len": 128, "ppo_passes": 4,
-            "lr": 2e-3}
-DEMO_ENV = {"episode_length": 128}
-DEMO_EPOCHS = 30
-
-
-def _console():
-    from rich.console import Console
-
-    out = Console()
-    return out if out.is_terminal else Console(width=200)
-
-
-def _progress(eta: bool = False):
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    from tradelab.logs import console
-
-    columns = [TextColumn("{task.description}"), BarColumn(bar_width=24 if eta else 40),
-               MofNCompleteColumn(), TextColumn("{task.fields[info]}"), TimeElapsedColumn()]
-    if eta:
-        columns += [TextColumn("ETA"), TimeRemainingColumn(elapsed_when_finished=False)]
-    return Progress(*columns, console=console, transient=False)
-
-
-def _seeds(text: str) -> list[int]:
-    from tradelab.commands.cartpole import parse_seeds
-
-    return parse_seeds(text)
-
-
-def _lambdas(text: str) -> list[float]:
-    from tradelab.commands.cartpole import parse_lambdas
-
-    return parse_lambdas(text)
-
+from tradelab.experiments.trading.inputs import DEMO_EPOCHS, DEMO_LAMBDAS
 
 YES_HELP = "Run a grid of more than 1,000 runs (a guard against a typo such as 0-100000)."
+# Table I's columns in the terminal: the dashboard's (dashboards.run_page.table_one_rows),
+# some headers shortened so that the table fits a terminal.
+_SHORT = {"test max drawdown (PnL)": "test max DD (PnL)",
+          "test long/short/flat %": "test L/S/F %", "actor |z|": "|z|",
+          "penalty/loss": "pen/loss", "penalty/actor loss": "pen/actor"}
 
 
-def _grid_seeds(seeds: str, lams: list[float], lambdas: str, yes: bool,
-                per_seed: int = 1, per_seed_name: str = "") -> list[int]:
-    """The seeds of ``--seeds``, after the grid's size (``per_seed`` runs per seed and
-    lambda, e.g. folds) is checked from the range bounds: a typo such as 0-100000000 is
-    refused before a list of its seeds exists (:func:`tradelab.sizes.check_grid`)."""
-    from tradelab.sizes import check_grid, count_seeds
-
-    n = count_seeds(seeds)
-    if n is not None:
-        check_grid(n * len(lams) * per_seed, f"--seeds {seeds!r} x --lambdas {lambdas!r}"
-                   + (f" x {per_seed_name}" if per_seed_name else ""), yes,
-                   lower="--seeds or the folds (--folds N, a longer --step)"
-                   if per_seed_name else None)
-    return _seeds(seeds)
-
-
-def _check_run_memory(config: dict, n_runs: int, engine: str, workers: int | None) -> None:
-    """Refuse a grid whose runs at once (the local pool's processes) need more memory
-    than this machine has (:func:`tradelab.sizes.check_train_memory`), before any file."""
-    import os
-
-    from tradelab.config import TrainConfig
-    from tradelab.sizes import check_train_memory
-
-    at_once = 1 if engine == "ray" else max(1, min(workers or os.cpu_count() or 1, n_runs))
-    how = f"--workers {workers}" if workers else f"--workers default: all {at_once} cores"
-    check_train_memory(TrainConfig.from_dict(config), runs_at_once=at_once, how=how)
-
-
-def _data_spec(features: Path | None, synthetic: str | None, synth_seed: int) -> dict:
-    from dataclasses import asdict
-
-    from data_pipeline.panel import panel_path
-    from tradelab.errors import ConfigError
-    from tradelab.experiments.trading.data import DataSpec
-    from tradelab.paths import default_features
-
-    if features is not None and synthetic is not None:
-        raise ConfigError("give either --features DIR or --synthetic PRESET, not both")
-    if synthetic is not None:
-        from data_pipeline.synthetic import PRESETS
-
-        if synthetic not in PRESETS:
-            raise ConfigError(f"--synthetic {synthetic!r}: use one of {', '.join(PRESETS)}")
-        return asdict(DataSpec(kind="synthetic", preset=synthetic, seed=synth_seed))
-    feat = features if features is not None else default_features()
-    if not panel_path(feat).exists():
-        build = next_command("data", "build", "--all-shifts", out=features)
-        raise FileNotFoundError(
-            f"no market panel at {panel_path(feat)}: build one (`tradelab data synth` then "
-            f"`{build}`), point --features at it, or run on the synthetic market with "
-            "--synthetic demo")
-    return asdict(DataSpec(kind="features", features=str(feat.resolve())))
-
-
-def _train_config(config: Path | None, demo: bool = False,
-                  returns: str | None = None) -> dict:
-    import dataclasses
-
-    from tradelab.config import load_train_config
-
-    cfg = load_train_config(config)
-    if returns is not None:  # --returns overrides the config's [env] returns
-        cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, returns=str(returns)))
-    if demo:
-        cfg = dataclasses.replace(
-            cfg, ppo=dataclasses.replace(cfg.ppo, **DEMO_PPO),
-            env=dataclasses.replace(cfg.env, **DEMO_ENV),
-            run=dataclasses.replace(cfg.run, eval_every=0, checkpoint_every=10))
-    return cfg.to_dict()
-
-
-def _run_grid(spec, out: Path, engine: str, workers: int | None, address: str | None):
+def _run_grid(spec, root: Path, engine: str, workers: int | None, address: str | None):
+    """Run the grid of ``spec`` into ``root`` with the epochs bar; Table I."""
     import torch
 
     from tradelab.experiments.trading.grid import run_experiment
-    from tradelab.logs import console
-
-    torch.set_num_threads(1)
-    n = len(spec.lambdas) * len(spec.seeds)
-    epochs = spec.epochs or spec.config["ppo"]["epochs"]
-    console.print(f"experiment: {n} runs (lambdas {spec.lambdas} x seeds {spec.seeds}), "
-                  f"{epochs} epochs each, engine {engine} -> {out}")
-    import threading
-
-    from tradelab.commands._common import EpochCounter
     from tradelab.runner import is_done
 
+    torch.set_num_threads(1)
     jobs = spec.jobs()
-    counter = EpochCounter(out / "runs", [j.name for j in jobs], int(epochs))
-    with _progress(eta=True) as bar:
-        # Epochs done across all workers (their metrics.csv rows), polled while they train.
-        finished = {"n": sum(is_done(out / "runs", j) for j in jobs), "last": ""}
-        task = bar.add_task("epochs", total=counter.total, completed=counter.done(), info="")
-        stop, lock = threading.Event(), threading.Lock()
-
-        def refresh():
-            with lock:  # the poller and on_done (the runner's thread) both refresh
-                bar.update(task, completed=counter.done(),
-                           info=f"{finished['n']}/{n} runs {finished['last']}".rstrip())
-
-        def poll():
-            while not stop.wait(1.0):
-                refresh()
-
-        def on_done(job, result):
-            r = result["result"]
-            finished["n"] += 1
-            finished["last"] = (f"· {job.name} test {r['test_pnl']:+.3f}"
-                                if r.get("test_pnl") is not None else f"· {job.name}")
-            refresh()
-
-        refresh()
-        poller = threading.Thread(target=poll, name="epoch-progress", daemon=True)
-        poller.start()
-        try:
-            return run_experiment(spec, out, engine=engine, workers=workers,
-                                  address=address, on_done=on_done)
-        finally:
-            stop.set()
-            poller.join()
-            refresh()
+    epochs = int(spec.epochs or spec.config["ppo"]["epochs"])
+    console.print(f"experiment: {len(jobs)} runs (lambdas {spec.lambdas} x seeds "
+                  f"{spec.seeds}), {epochs} epochs each, engine {engine} -> {root}")
+    with grid_progress(root / "runs", epochs) as grid:
+        grid.start([j.name for j in jobs], sum(is_done(root / "runs", j) for j in jobs))
+        return run_experiment(spec, root, engine=engine, workers=workers, address=address,
+                              on_done=grid.on_done)
 
 
-def _print_table(table: dict, out: Path, synthetic: bool, name: str = "table1") -> None:
+def _print_table(table: dict, root: Path, synthetic: bool, name: str = "table1") -> None:
     from rich.table import Table
 
-    from backtests.table_one import _shares
-    from dashboards.run_page import _fmt
+    from dashboards.run_page import table_one_rows
 
     on = f" on {table['returns']} returns" if table.get("returns") else ""
     t = Table(title=("SYNTHETIC data - " if synthetic else "")
               + f"Table I: Eq. 6 PnL{on} across seeds")
-    for col in ("method", "seeds", "train PnL", "test PnL", "test Sharpe", "test max DD (PnL)",
-                "test trades (round trips)", "test flip rate", "test L/S/F %", "|z|", "entropy",
-                "pen/loss", "pen/actor"):
-        t.add_column(col, justify="left" if col == "method" else "right")
-    for m in table["methods"]:
-        s, d = m["test"], m.get("diagnostics", {})
-        t.add_row(m["method"], str(len(m["seeds"])), _fmt(m["train_pnl"]), _fmt(m["test_pnl"]),
-                  _fmt(s["sharpe"], 2), _fmt(s["max_drawdown"]), _fmt(s["n_trades"], 0),
-                  _fmt(s["flip_rate"], 4), _shares(s), _fmt(d.get("z_abs")),
-                  _fmt(d.get("entropy")), _fmt(d.get("penalty_ratio"), 4),
-                  _fmt(d.get("penalty_actor_ratio"), 3))
-    for r in table.get("references", []):
-        s = r["test"]
-        t.add_row(r["method"], "-", _fmt({"mean": r["train"].get("total_pnl")}),
-                  _fmt({"mean": s.get("total_pnl")}), _fmt({"mean": s.get("sharpe")}, 2),
-                  _fmt({"mean": s.get("max_drawdown")}), _fmt({"mean": s.get("n_trades")}, 0),
-                  _fmt({"mean": s.get("flip_rate")}, 4), _shares(s), "-", "-", "-", "-",
-                  style="dim")
-    con = _console()
+    rows = table_one_rows(table)
+    for col in rows[0] if rows else ():
+        t.add_column(_SHORT.get(col, col), justify="left" if col == "method" else "right")
+    for row in rows:  # references (no seeds) dimmed
+        t.add_row(*row.values(), style="dim" if row["seeds"] == "-" else None)
+    con = result_console()
     con.print(t)
     for c in table["comparisons"]:
         w, bs = c["welch"], c["bootstrap"]
@@ -225,7 +76,7 @@ def _print_table(table: dict, out: Path, synthetic: bool, name: str = "table1") 
         better = "" if pb is None else f"; P(better) {pb:.2f}"
         con.print(f"test PnL {c['method']} - {c['baseline']}: {diff}; Welch p = {p}; 95% "
                   f"bootstrap {ci}{better}")
-    con.print(f"table: {out / (name + '.md')} and {out / (name + '.json')}")
+    con.print(f"table: {root / (name + '.md')} and {root / (name + '.json')}")
 
 
 def experiment_command(
@@ -254,9 +105,7 @@ def experiment_command(
                                        "(default: all cores)."),
     out: Path = typer.Option(Path("runs/experiment"), "--out", help="Experiment folder; "
                              "rerun with the same options to resume."),
-    returns: Returns | None = typer.Option(None, "--returns", help="Eq. 6's return in the "
-                                           "reward and every backtest: log or simple "
-                                           "(default: the config's env.returns, log)."),
+    sets: list[str] | None = set_option(),
     report_returns: list[Returns] | None = typer.Option(
         None, "--report-returns", help="Also tabulate the same agents' positions under this "
         "reading of Eq. 6's return (repeatable): table1-<reading>.md, nothing retrained."),
@@ -273,18 +122,19 @@ def experiment_command(
         if importlib.util.find_spec("ray") is None:
             raise ConfigError("--engine ray needs Ray: pip install 'tradelab[ray]' (or use "
                               "--engine local)")
-    lams = _lambdas(lambdas)  # bad lists and absurd grids fail before any file
-    seed_list = _grid_seeds(seeds, lams, lambdas, yes)
+    lams = parse_lambdas(lambdas)  # bad lists and absurd grids fail before any file
+    seed_list = grid_seeds(seeds, lams, lambdas, yes)
+    cfg = train_config(config, sets, fixed=GRID_KEYS)
+    from tradelab.commands.cleanup import removed_on_failure
+    from tradelab.experiments.trading.inputs import experiment_data
     from tradelab.paths import check_writable_folder
+    from tradelab.sizes import check_grid_memory
 
     check_writable_folder(out, "--out")  # a file or read-only folder: before any training
-    data = _data_spec(features, synthetic, synth_seed)
-    train_config = _train_config(config, returns=returns)
-    _check_run_memory(train_config, len(lams) * len(seed_list), engine, workers)
-    spec = ExperimentSpec(config=train_config, lambdas=lams,
-                          seeds=seed_list,
+    data = experiment_data(features, synthetic, synth_seed)
+    check_grid_memory(cfg, len(lams) * len(seed_list), engine, workers)
+    spec = ExperimentSpec(config=cfg.to_dict(), lambdas=lams, seeds=seed_list,
                           epochs=epochs, data=data)
-    from tradelab.commands.cleanup import removed_on_failure
 
     with removed_on_failure(out):  # a failure before any run trained leaves no folder
         table = _run_grid(spec, out, engine, workers, address)
@@ -294,7 +144,8 @@ def experiment_command(
     for other in dict.fromkeys(str(r) for r in report_returns or ()):
         if other != table.get("returns"):
             _print_table(retabulate(out, other), out, is_synthetic(out), f"table1-{other}")
-    print_next(_console(), next_command("shift", run=out), next_command("dashboard", str(out)))
+    print_next(result_console(), next_command("shift", run=out),
+               next_command("dashboard", str(out)))
 
 
 def _print_shift(summary: dict, out: Path) -> None:
@@ -305,15 +156,15 @@ def _print_shift(summary: dict, out: Path) -> None:
     for col in ("method", "split", "mean PnL over shifts", "std across shifts",
                 "range across shifts", "position changes"):
         t.add_column(col, justify="left" if col in ("method", "split") else "right")
-    from dashboards.run_page import _stability_rows
+    from dashboards.run_page import shift_stability_rows
 
     changes = {(m["method"], split): m[split].get("position_change", {}).get(
         "mean_over_shifts") for m in summary["methods"].values() for split in ("train", "test")}
-    for row in _stability_rows(summary):
+    for row in shift_stability_rows(summary):
         cells = list(row.values())
         share = changes.get((cells[0], cells[1]))
         t.add_row(*cells, "-" if share is None else f"{100 * share:.1f}%")
-    con = _console()
+    con = result_console()
     con.print(t)
     for name, per_split in (summary.get("baselines") or {}).items():
         for split, vals in per_split.items():
@@ -331,26 +182,21 @@ def _print_shift(summary: dict, out: Path) -> None:
 def _sweep(run: Path, shifts: str, period: str | None, workers: int = 1,
            candles: Path | None = None, out: Path | None = None,
            allow_other_panel: bool = False, yes: bool = False) -> dict:
-    from tradelab.experiments.trading.shift_sweep import SHIFT_DIR, parse_range, run_shift_sweep
-    from tradelab.logs import console
-    from tradelab.sizes import check_grid, count_range
+    from tradelab.experiments.trading.shift_sweep import SHIFT_DIR, run_shift_sweep
 
-    n_shifts = count_range(shifts)  # from the bounds: no list of a typo's 10**8 shifts
-    if n_shifts is not None:
-        check_grid(n_shifts, f"--shifts {shifts!r}", yes, what="shifts")
-    ks = parse_range(shifts)
+    ks = checked_shifts(shifts, yes)
     if out is not None:
         from tradelab.paths import check_writable_folder
 
         check_writable_folder(out, "--out")
     t0 = time.perf_counter()
-    with _progress() as bar:
+    with progress() as bar:
         task = bar.add_task(f"shift sweep ({len(ks)} shifts, batched)", total=None, info="")
 
-        def progress(i, n, name):
+        def step(i, n, name):
             bar.update(task, total=n, completed=i, info=name)
 
-        summary = run_shift_sweep(run, ks, period, progress=progress, workers=workers,
+        summary = run_shift_sweep(run, ks, period, progress=step, workers=workers,
                                   candles=candles, out=out,
                                   allow_other_panel=allow_other_panel)
     console.print(f"shift sweep done in {time.perf_counter() - t0:.1f} s")
@@ -384,16 +230,16 @@ def shift_command(
 ) -> None:
     """Evaluate the trained agents on bars shifted by k minutes (no retraining): Fig. 1."""
     _sweep(run, shifts, period, workers, candles, out, allow_other_panel, yes)
-    print_next(_console(), next_command("dashboard", str(run)))
+    print_next(result_console(), next_command("dashboard", str(run)))
 
 
 def _dashboard(run_dir: Path, out: Path | None, check: bool, window: str | None = None,
                features: Path | None = None) -> Path:
     from dashboards.run_page import SCREENSHOT_NAME, build_dashboard
-    from tradelab.experiments.trading.shift_sweep import parse_period
     from tradelab.experiments.trading.train_eval import evaluate_train_run, is_train_run
+    from tradelab.items import parse_period
 
-    con = _console()
+    con = result_console()
     span = parse_period(window, "--window")
     if is_train_run(run_dir):  # the checkpoint's backtests first, so the page has them
         con.print(f"backtesting the checkpoint of {run_dir} on its train and test split")
@@ -434,16 +280,6 @@ def dashboard_command(
     _dashboard(run_dir, out, check, window, features)
 
 
-def _demo_features(out: Path, data: dict, shifts: list[int]) -> Path:
-    """All shifted panels of the synthetic market into ``out`` (the `data build` layout)."""
-    from data_pipeline.panel import panel_path
-    from tradelab.experiments.trading.data import shifted_panels
-
-    for k, panel in shifted_panels(data, shifts).items():
-        panel.save(panel_path(out, panel.timeframe, k))
-    return out
-
-
 def demo_command(
     out: Path = typer.Option(Path("runs/demo"), "--out", help="Demo folder."),
     preset: DemoPreset = typer.Option(DemoPreset.DEMO, "--preset", help="Synthetic market: "
@@ -465,60 +301,45 @@ def demo_command(
     Features, training of PPO-LSTM (lambda 0) and PPO-LSTM contractive (lambda 0.3),
     backtests, the shift sweep and the dashboard."""
     from tradelab.commands.cleanup import removed_on_failure
-    from tradelab.experiments.trading.shift_sweep import parse_range
-    from tradelab.sizes import check_grid, count_range
-
-    preset = str(preset)
-    t0 = time.perf_counter()
-    con = _console()
-    seed_list = _grid_seeds(seeds, [0.0, 0.3], "0,0.3", yes)  # before the features
-    n_shifts = count_range(shifts)
-    if n_shifts is not None:
-        check_grid(n_shifts, f"--shifts {shifts!r}", yes, what="shifts")
-    ks = parse_range(shifts)
-    demo_config = _train_config(None, demo=True)
+    from tradelab.experiments.trading.inputs import demo_config
     from tradelab.paths import check_writable_folder
+    from tradelab.sizes import check_grid_memory
 
+    t0 = time.perf_counter()
+    seed_list = grid_seeds(seeds, list(DEMO_LAMBDAS), "0,0.3", yes)  # before the features
+    ks = checked_shifts(shifts, yes)
+    cfg = demo_config()
     check_writable_folder(out, "--out")
-    _check_run_memory(demo_config, 2 * len(seed_list), "local", workers)
+    check_grid_memory(cfg, len(DEMO_LAMBDAS) * len(seed_list), "local", workers)
     with removed_on_failure(out):  # every option was checked before the features are written
-        _demo(out, preset, shifts, ks, seed_list, epochs, workers, check, con, t0,
-              demo_config, yes)
+        _demo(out, str(preset), shifts, ks, seed_list, epochs, workers, check, cfg, yes)
+    con = result_console()
+    con.print(f"[bold green]demo done in {time.perf_counter() - t0:.0f} s.[/] Open "
+              f"{(out / 'dashboard.html').resolve()}")
 
 
 def _demo(out: Path, preset: str, shifts: str, ks: list[int], seed_list: list[int],
-          epochs: int, workers: int | None, check: bool, con, t0: float, demo_config,
-          yes: bool) -> None:
+          epochs: int, workers: int | None, check: bool, cfg, yes: bool) -> None:
     """The demo's four steps (:func:`demo_command`), into ``out``."""
-    from dataclasses import asdict
-
-    from tradelab.experiments.trading.data import DataSpec
     from tradelab.experiments.trading.grid import ExperimentSpec
+    from tradelab.experiments.trading.inputs import demo_features
 
+    con = result_console()
     con.print(f"[bold yellow]SYNTHETIC[/] demo on preset '{preset}': nothing is downloaded")
-    feat = out / "features"
-    synth = asdict(DataSpec(kind="synthetic", preset=preset))
-    from data_pipeline.panel import panel_path
-
-    if not all(panel_path(feat, "1h", k).exists() for k in sorted({0, *ks})):
-        t1 = time.perf_counter()
-        _demo_features(feat, synth, sorted({0, *ks}))
-        con.print(f"1. features: {len(set(ks) | {0})} shifted hourly panels from 1-minute "
-                  f"candles in {time.perf_counter() - t1:.1f} s -> {feat}")
-    else:
-        con.print(f"1. features: reusing {feat}")
-    data = asdict(DataSpec(kind="features", features=str(feat.resolve())))
-    spec = ExperimentSpec(config=demo_config, lambdas=[0.0, 0.3],
-                          seeds=seed_list, epochs=epochs, data=data)
+    t1 = time.perf_counter()
+    data, built = demo_features(out / "features", preset, ks)
+    con.print(f"1. features: {len(set(ks) | {0})} shifted hourly panels from 1-minute "
+              f"candles in {time.perf_counter() - t1:.1f} s -> {out / 'features'}" if built
+              else f"1. features: reusing {out / 'features'}")
+    spec = ExperimentSpec(config=cfg.to_dict(), lambdas=list(DEMO_LAMBDAS), seeds=seed_list,
+                          epochs=epochs, data=data)
     con.print("2. training + backtests")
     table = _run_grid(spec, out, "local", workers, None)
     _print_table(table, out, True)
     con.print("3. shift sweep")
     _sweep(out, shifts, None, yes=yes)
     con.print("4. dashboard")
-    page = _dashboard(out, None, check)
-    wall = time.perf_counter() - t0
-    con.print(f"[bold green]demo done in {wall:.0f} s.[/] Open {page.resolve()}")
+    _dashboard(out, None, check)
 
 
 def register(app: typer.Typer) -> None:

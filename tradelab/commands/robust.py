@@ -8,17 +8,23 @@ from pathlib import Path
 
 import typer
 
+from tradelab.commands._common import (
+    GRID_KEYS,
+    console,
+    grid_progress,
+    grid_seeds,
+    parse_floats,
+    parse_lambdas,
+    parse_range,
+    progress,
+    result_console,
+    set_option,
+    train_config,
+)
 from tradelab.commands.checks import MAX_EPOCHS, MAX_WORKERS, int_range
 from tradelab.commands.checks import seed as seed_option
+from tradelab.commands.choices import Engine
 from tradelab.commands.hints import next_command, print_next
-
-
-def _console():
-    from rich.console import Console
-
-    out = Console()
-    return out if out.is_terminal else Console(width=200)
-
 
 _SUITE_RULES = {  # option -> (rule, what a value must be)
     "--noise": (lambda v: v >= 0, "a sigma >= 0 (z-score units)"),
@@ -34,16 +40,12 @@ def _suite_lists(noise: str, dropout: str, delay: str, commission: str, presets:
     rule (the error names the option: --noise, not the SuiteSpec field)."""
     from backtests.costs import PRESETS
     from tradelab.errors import ConfigError
-    from tradelab.experiments.trading.robustness import parse_floats
     from tradelab.items import split_items
 
     out = {}
     for option, text in (("--noise", noise), ("--dropout", dropout), ("--delay", delay),
                          ("--commission", commission)):
-        try:
-            values = parse_floats(text, option)
-        except ValueError as exc:
-            raise ConfigError(str(exc)) from None
+        values = parse_floats(text, option)
         ok, what = _SUITE_RULES[option]
         for v in values:
             if not ok(v):
@@ -64,17 +66,13 @@ def _suite_shifts(shifts: str) -> tuple[int, ...] | None:
     """The --shifts option: None for 'auto' (decided by the data), () for none, else the
     shifts without 0, each in -59..59 minutes."""
     from tradelab.errors import ConfigError
-    from tradelab.experiments.trading.shift_sweep import parse_range
 
     text = shifts.strip().lower()
     if text == "auto":
         return None
     if text in ("", "none"):
         return ()
-    try:
-        ks = tuple(k for k in parse_range(shifts) if k != 0)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
+    ks = tuple(k for k in parse_range(shifts) if k != 0)
     bad = [k for k in ks if not -59 <= k <= 59]
     if bad:
         raise ConfigError(f"--shifts {shifts!r}: {bad[0]} is not a shift in minutes "
@@ -98,9 +96,9 @@ def print_suite(summary: dict, out: Path) -> None:
     from rich.table import Table
 
     from backtests.stats import comparison_text
-    from tradelab.experiments.trading.robustness import _pm
+    from backtests.stats import format_mean_std as _pm
 
-    con = _console()
+    con = result_console()
     title = ("SYNTHETIC data - " if summary.get("synthetic") else "") + \
         "perturbation suite, test split"
     t = Table(title=title)
@@ -161,7 +159,6 @@ def robustness_command(
     at several strengths, with no retraining: PnL, Sharpe and decision stability."""
     from tradelab.experiments.trading.grid import read_spec
     from tradelab.experiments.trading.robustness import ROBUST_DIR, run_robustness
-    from tradelab.logs import console
     from tradelab.sizes import check_grid, count_range
 
     n_lists = sum(len([p for p in text.split(",") if p.strip()])
@@ -176,7 +173,7 @@ def robustness_command(
     lists = _suite_lists(noise, dropout, delay, commission, presets)  # options first
     ks = _suite_shifts(shifts)
     if period is not None:
-        from tradelab.experiments.trading.shift_sweep import parse_period
+        from tradelab.items import parse_period
 
         parse_period(period)
     if candles is not None and not Path(candles).is_dir():
@@ -188,9 +185,7 @@ def robustness_command(
         check_writable_folder(out, "--out")
     spec = _suite_spec(lists, ks, seed, read_spec(run).data, from_candles=candles is not None)
     t0 = time.perf_counter()
-    from tradelab.commands.experiment import _progress
-
-    with _progress() as bar:
+    with progress() as bar:
         task = bar.add_task(f"robustness ({len(spec.perturbations())} perturbations, "
                             "batched)", total=None, info="")
         summary = run_robustness(run, spec, period, features, out, progress=lambda i, n, name:
@@ -198,70 +193,32 @@ def robustness_command(
                                  candles=candles, allow_other_panel=allow_other_panel)
     console.print(f"robustness suite done in {time.perf_counter() - t0:.1f} s")
     print_suite(summary, out if out is not None else run / ROBUST_DIR)
-    print_next(_console(), next_command("dashboard", str(run)))
+    print_next(result_console(), next_command("dashboard", str(run)))
 
 
-def _walk_grid(spec, out: Path, engine: str, workers: int | None, address: str | None,
+def _walk_grid(spec, root: Path, engine: str, workers: int | None, address: str | None,
                yes: bool = False, built: tuple | None = None):
-    """Run the walk-forward with a progress bar over the epochs of every fold's runs."""
-    import threading
-
+    """Run the walk-forward with the epochs bar over every fold's runs."""
     import torch
 
-    from tradelab.commands._common import EpochCounter
-    from tradelab.commands.experiment import _progress
     from tradelab.experiments.trading.walkforward import RUNS_DIR, run_walkforward
-    from tradelab.logs import console
+    from tradelab.runner import is_done
+    from tradelab.sizes import check_grid
 
     torch.set_num_threads(1)
     epochs = int(spec.epochs or spec.config["ppo"]["epochs"])
-    state = {"counter": None, "n": 0, "total": 0, "last": ""}
-    stop, lock = threading.Event(), threading.Lock()
-    with _progress(eta=True) as bar:
-        task = bar.add_task("epochs", total=None, info="folds")
+    with grid_progress(root / RUNS_DIR, epochs) as grid:
 
-        def refresh():
-            c = state["counter"]
-            if c is None:
-                return
-            with lock:
-                bar.update(task, total=c.total, completed=c.done(),
-                           info=f"{state['n']}/{state['total']} runs {state['last']}".rstrip())
-
-        def on_start(jobs):
-            from tradelab.runner import is_done
-            from tradelab.sizes import check_grid
-
+        def on_start(jobs):  # the folds are known once the bars are loaded
             check_grid(len(jobs), "--train/--test/--step x --lambdas x --seeds", yes)
-            state["counter"] = EpochCounter(out / RUNS_DIR, [j.name for j in jobs], epochs)
-            state["total"] = len(jobs)
-            state["n"] = sum(is_done(out / RUNS_DIR, j) for j in jobs)
             n_folds = len(jobs) // (len(spec.lambdas) * len(spec.seeds))
             console.print(f"walk-forward: {len(jobs)} runs ({n_folds} folds x lambdas "
                           f"{spec.lambdas} x seeds {spec.seeds}), {epochs} epochs each, "
-                          f"engine {engine} -> {out}")
-            refresh()
+                          f"engine {engine} -> {root}")
+            grid.start([j.name for j in jobs], sum(is_done(root / RUNS_DIR, j) for j in jobs))
 
-        def on_done(job, result):
-            r = result["result"]
-            state["n"] += 1
-            state["last"] = (f"· {job.name} test {r['test_pnl']:+.3f}"
-                             if r.get("test_pnl") is not None else f"· {job.name}")
-            refresh()
-
-        def poll():
-            while not stop.wait(1.0):
-                refresh()
-
-        poller = threading.Thread(target=poll, name="walkforward-progress", daemon=True)
-        poller.start()
-        try:
-            return run_walkforward(spec, out, engine, workers, address, on_done, on_start,
-                                   built)
-        finally:
-            stop.set()
-            poller.join()
-            refresh()
+        return run_walkforward(spec, root, engine, workers, address, grid.on_done, on_start,
+                               built)
 
 
 def print_walkforward(summary: dict, out: Path) -> None:
@@ -270,9 +227,9 @@ def print_walkforward(summary: dict, out: Path) -> None:
     from rich.table import Table
 
     from backtests.stats import comparison_text
-    from backtests.walkforward import _pm
+    from backtests.stats import format_mean_std as _pm
 
-    con = _console()
+    con = result_console()
     t = Table(title=("SYNTHETIC data - " if summary.get("synthetic") else "")
               + "walk-forward: out-of-sample PnL per fold")
     for col in ("fold", "test window", "method", "test PnL", "test Sharpe", "train PnL"):
@@ -298,34 +255,6 @@ def print_walkforward(summary: dict, out: Path) -> None:
                   f"{comparison_text(c['stitched'])}")
     con.print(f"{summary['units']}. Files: {out}/walkforward.md, walkforward_summary.json, "
               "walkforward_folds.parquet, walkforward_oos.parquet")
-
-
-def _fold_count(data: dict, fold_spec) -> int | None:
-    """How many folds ``fold_spec`` lays out over the data's span, read from the synthetic
-    preset's period or the store's series ranges (timestamps only) before anything is
-    built; None where it cannot be told (no fold fits, an unreadable store: the
-    walk-forward then says why, and the count is checked again once the bars are loaded)."""
-    import pandas as pd
-
-    from backtests.walkforward import make_folds
-
-    try:
-        if data["kind"] == "synthetic":
-            from data_pipeline.synthetic import preset_config
-
-            cfg = preset_config(data["preset"])
-            start, end = pd.Timestamp(cfg.start), pd.Timestamp(cfg.end)
-        else:
-            from data_pipeline.store import CandleStore
-
-            infos = [i for i in CandleStore(data["store"]).info() if i.rows]
-            if not infos:
-                return None
-            start = min(i.first for i in infos)
-            end = max(i.last for i in infos) + pd.Timedelta(minutes=1)
-        return len(make_folds(fold_spec, start, end))
-    except (ValueError, KeyError, OSError):
-        return None
 
 
 def walkforward_command(
@@ -355,13 +284,15 @@ def walkforward_command(
     min_train_bars: int = typer.Option(720, "--min-train-bars", callback=int_range(2, 10**9),
                                        help="Available "
                                        "training bars a pair needs in a fold."),
-    engine: str = typer.Option("local", "--engine", help="local (process pool) or ray."),
+    engine: Engine = typer.Option(Engine.LOCAL, "--engine", help="local (process pool) or "
+                                  "ray."),
     address: str | None = typer.Option(None, "--address", help="Ray cluster address."),
     workers: int | None = typer.Option(None, "--workers", callback=int_range(1, MAX_WORKERS),
                                        help="Local processes "
                                        "(default: all cores)."),
     out: Path = typer.Option(Path("runs/walkforward"), "--out", help="Walk-forward folder; "
                              "rerun with the same options to resume."),
+    sets: list[str] | None = set_option(),
     yes: bool = typer.Option(False, "--yes", help="Run more than 1,000 runs (folds x "
                              "lambdas x seeds)."),
 ) -> None:
@@ -370,62 +301,38 @@ def walkforward_command(
     from dataclasses import asdict
 
     from backtests.walkforward import FoldSpec
-    from tradelab.commands.experiment import (
-        _check_run_memory,
-        _grid_seeds,
-        _lambdas,
-        _train_config,
-    )
+    from tradelab.commands.cleanup import removed_on_failure
     from tradelab.errors import ConfigError
-    from tradelab.experiments.trading.walkforward import WalkForwardSpec
-    from tradelab.paths import default_store
+    from tradelab.experiments.trading.inputs import fold_count, walkforward_data
+    from tradelab.experiments.trading.walkforward import WalkForwardSpec, build_fold_panels
+    from tradelab.paths import check_writable_folder
+    from tradelab.sizes import check_grid_memory
 
-    if engine not in ("local", "ray"):
-        raise ConfigError(f"--engine {engine!r}: use local or ray")
-    lams = _lambdas(lambdas)  # bad lists fail before any file (--seeds in _grid_seeds)
-    if candles is not None and synthetic is not None:
-        raise ConfigError("give either --candles STORE or --synthetic PRESET, not both")
-    if synthetic is not None:
-        from data_pipeline.synthetic import PRESETS
-
-        if synthetic not in PRESETS:
-            raise ConfigError(f"--synthetic {synthetic!r}: use one of {', '.join(PRESETS)}")
-        data = {"kind": "synthetic", "preset": synthetic, "seed": 0, "signal": None}
-    else:
-        store = candles if candles is not None else default_store()
-        if not Path(store).is_dir():
-            raise FileNotFoundError(f"no candle store at {store}: import candles (tradelab "
-                                    "data import) or pass --candles STORE / --synthetic")
-        data = {"kind": "candles", "store": str(Path(store).resolve()), "timeframe": "1h"}
+    engine = str(engine)
+    lams = parse_lambdas(lambdas)  # bad lists fail before any file (--seeds in grid_seeds)
+    data = walkforward_data(candles, synthetic)
     try:
         fold_spec = FoldSpec(train, test, step, anchored, folds, start, end)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     # folds x lambdas x seeds, the folds laid out over the data's span before a fold panel
     # is built (checked again on the loaded bars in _walk_grid)
-    n_folds = _fold_count(data, fold_spec) or folds or 1
-    seed_list = _grid_seeds(seeds, lams, lambdas, yes, per_seed=n_folds,
-                            per_seed_name=f"{n_folds} folds (--train/--test/--step)")
-    train_config = _train_config(config)
-    from tradelab.paths import check_writable_folder
-
+    n_folds = fold_count(data, fold_spec) or folds or 1
+    seed_list = grid_seeds(seeds, lams, lambdas, yes, per_seed=n_folds,
+                           per_seed_name=f"{n_folds} folds (--train/--test/--step)")
+    cfg = train_config(config, sets, fixed=GRID_KEYS)
     check_writable_folder(out, "--out")
-    _check_run_memory(train_config, len(lams) * len(seed_list) * n_folds, engine, workers)
-    spec = WalkForwardSpec(config=train_config, folds=asdict(fold_spec),
-                           lambdas=lams, seeds=seed_list, epochs=epochs,
-                           data=data, min_train_bars=min_train_bars)
+    check_grid_memory(cfg, len(lams) * len(seed_list) * n_folds, engine, workers)
+    spec = WalkForwardSpec(config=cfg.to_dict(), folds=asdict(fold_spec), lambdas=lams,
+                           seeds=seed_list, epochs=epochs, data=data,
+                           min_train_bars=min_train_bars)
     t0 = time.perf_counter()
-    from tradelab.commands.cleanup import removed_on_failure
-    from tradelab.experiments.trading.walkforward import build_fold_panels
-
     built = build_fold_panels(spec)  # the folds fit the data before anything is shown
     with removed_on_failure(out):
         summary = _walk_grid(spec, out, engine, workers, address, yes, built)
-    from tradelab.logs import console
-
     console.print(f"walk-forward done in {time.perf_counter() - t0:.1f} s")
     print_walkforward(summary, out)
-    print_next(_console(), next_command("dashboard", str(out)))
+    print_next(result_console(), next_command("dashboard", str(out)))
 
 
 def register(app: typer.Typer) -> None:

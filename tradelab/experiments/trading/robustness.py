@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 from collections.abc import Callable
 from pathlib import Path
 
@@ -131,7 +130,7 @@ def run_robustness(root: str | Path, spec: SuiteSpec = SuiteSpec(), period: str 
 
     from data_pipeline.timeframes import periods_per_year
     from tradelab.experiments.trading.data import shifted_panels
-    from tradelab.experiments.trading.shift_sweep import parse_period
+    from tradelab.items import parse_period
     from tradelab.runner import is_done
 
     root = Path(root)
@@ -296,24 +295,6 @@ def robustness_markdown(summary: dict) -> str:
                          f"{comparison_text(c['degradation'])} | "
                          f"{comparison_text(c['position_change'])} |")
     return "\n".join(lines) + "\n"
-
-
-def parse_floats(text: str, what: str) -> tuple[float, ...]:
-    """'0.1,0.5' -> (0.1, 0.5); '' or 'none' -> (); finite numbers only, no empty item
-    (ValueError naming ``what``)."""
-    from tradelab.items import split_items
-
-    text = text.strip()
-    if text.lower() in ("", "none"):
-        return ()
-    items = split_items(text, what, "0.1,0.5 (or none)")
-    try:
-        vals = tuple(float(x) for x in items)
-    except ValueError:
-        raise ValueError(f"{what} {text!r}: give a comma list of numbers") from None
-    if not all(math.isfinite(v) for v in vals):
-        raise ValueError(f"{what} {text!r}: every value must be a finite number")
-    return vals
 
 
 def default_shifts(data: dict, from_candles: bool = False) -> tuple[int, ...]:

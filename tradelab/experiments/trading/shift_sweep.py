@@ -53,6 +53,7 @@ from tradelab.experiments.trading.data import (
     shifted_panels,
 )
 from tradelab.experiments.trading.grid import RUNS_DIR, read_spec
+from tradelab.items import parse_period
 
 log = logging.getLogger(__name__)
 
@@ -60,48 +61,6 @@ SHIFT_DIR = "shift"
 SHIFT_JSON = "shift.json"
 SHIFT_PNL = "shift_pnl.parquet"
 SHIFT_MD = "shift.md"
-
-
-def parse_range(text: str, what: str = "--shifts") -> list[int]:
-    """'-15..15' -> [-15, ..., 15]; '-15..15:5' steps by 5; '0,5,-5' lists (no empty
-    item)."""
-    from tradelab.items import split_items
-
-    text = text.strip()
-    items = None if ".." in text else split_items(text, what, "-15..15 or 0,5,-5")
-    try:
-        if items is None:
-            lo, _, rest = text.partition("..")
-            hi, _, step = rest.partition(":")
-            lo_i, hi_i, st = int(lo), int(hi), int(step or 1)
-            if st < 1 or hi_i < lo_i:
-                raise ValueError
-            return list(range(lo_i, hi_i + 1, st))
-        return sorted({int(x) for x in items})
-    except ValueError:
-        raise ValueError(f"{what} {text!r}: use LOW..HIGH (e.g. -15..15), LOW..HIGH:STEP or "
-                         "a comma list of integers") from None
-
-
-def parse_period(text: str | None, what: str = "--period"
-                 ) -> tuple[np.datetime64, np.datetime64] | None:
-    """'2021-01-01..2021-06-01' -> (start, end) datetime64[ns], end exclusive; ``what``
-    names the option in errors."""
-    if text is None:
-        return None
-    from data_pipeline.features import to_datetime64
-
-    start, sep, end = text.partition("..")
-    try:
-        if not sep:
-            raise ValueError
-        period = to_datetime64(start), to_datetime64(end)
-    except ValueError:
-        raise ValueError(f"{what} {text!r}: use START..END with dates, e.g. "
-                         "2021-03-15..2021-06-01") from None
-    if period[1] <= period[0]:
-        raise ValueError(f"{what} {text!r}: END must be after START")
-    return period
 
 
 def _agent_fn(run_dir: Path) -> tuple[Callable, CostModel]:
