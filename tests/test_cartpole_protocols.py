@@ -93,10 +93,14 @@ def test_paper_protocol_is_the_paper_read_literally():
 
 def test_overrides_rename_and_a_file_with_one_key_is_the_paper_plus_that_key(tmp_path):
     paper = load_protocol("paper")
-    lin = paper.with_overrides(lr_schedule="linear", timesteps=2048)
+    lin = paper.with_settings({"ppo": {"lr_schedule": "linear"}, "run": {"timesteps": 2048}})
     assert lin.name == "paper-lrlinear" and lin.ppo.lr_schedule == "linear"
     assert lin.run.timesteps == 2048 and lin.epochs() == 8
-    assert paper.with_overrides(lr_schedule="constant").name == "paper"  # no change
+    assert paper.with_settings({"ppo": {"lr_schedule": "constant"}}).name == "paper"
+    with pytest.raises(ConfigError, match=r"ppo.lam is set per run"):
+        paper.with_settings({"ppo": {"lam": 0.3}})
+    with pytest.raises(ConfigError, match=r"run.timesteps=-1: run.timesteps must be >= 1"):
+        paper.with_settings({"run": {"timesteps": -1}})
     f = tmp_path / "cartpole_mine.toml"
     f.write_text('[ppo]\nclip_schedule = "linear"\n')
     mine = load_protocol(f)

@@ -9,7 +9,12 @@ every ``import`` statement: in functions, methods, ``if TYPE_CHECKING:`` blocks 
 - no package has an import cycle between its own modules (``from pkg import mod`` is an
   edge to ``pkg.mod`` when ``mod`` is a module; a package's ``__init__`` is an edge target
   only when imported itself, not for every import of one of its modules);
-- ``data_pipeline`` and ``backtests`` never import torch.
+- ``data_pipeline`` and ``backtests`` never import torch;
+- no module imports a private (underscore) name from another module: what another module
+  needs is public there (a package may import its own private submodules);
+- a command module (``tradelab/commands/*.py``) imports no other command module (what they
+  share is ``tradelab.commands._common``), and ``tradelab.experiments`` imports nothing of
+  ``tradelab.commands``.
 
 Not seen: imports by string (``importlib.import_module``, the runner's job targets), which
 only ``tradelab`` uses.
@@ -166,3 +171,85 @@ def test_data_pipeline_and_backtests_never_import_torch():
 def test_the_cycle_finder_finds_cycles():
     assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert _cycle({"a": {"b", "c"}, "b": {"c"}, "c": set()}) is None
+
+
+# ------------------------------------------------------------------ private names
+def _private(name: str) -> bool:
+    return name.startswith("_") and not name.startswith("__")
+
+
+def _private_imports(name: str, path: Path) -> Iterator[str]:
+    """``module (line N) imports X from Y`` for every underscore name ``X`` that ``name``
+    imports from another module ``Y`` (``from Y import _x``, ``import Y._x``). Allowed: a
+    package importing its own private submodule (``strategies.accel`` imports
+    ``strategies.accel._loader``), and the private module ``tradelab.commands._common``,
+    the commands' shared room (the name says "not an API" to users, not to the commands)."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    known = modules()
+
+    def allowed(target: str) -> bool:
+        return target == "tradelab.commands._common" or (
+            target in known and target.rpartition(".")[0] == package)
+
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.ImportFrom) and node.module != "__future__":
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".")
+                base = ".".join(parts[:len(parts) - node.level + 1] + ([base] if base else []))
+            if any(_private(p) for p in base.split(".")) and not allowed(base):
+                yield f"{name} (line {node.lineno}) imports from the private module {base}"
+            for alias in node.names:
+                if _private(alias.name) and not allowed(f"{base}.{alias.name}"):
+                    yield f"{name} (line {node.lineno}) imports {alias.name} from {base}"
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                parts = alias.name.split(".")
+                if any(_private(p) for p in parts) and not allowed(alias.name):
+                    yield f"{name} (line {node.lineno}) imports {alias.name}"
+
+
+def test_no_module_imports_a_private_name_from_another_module():
+    bad = [line for name, path in modules().items() for line in _private_imports(name, path)]
+    assert not bad, "\n".join(bad)
+
+
+def test_the_private_name_checker_sees_private_imports(tmp_path):
+    path = tmp_path / "probe.py"
+    path.write_text("def f():\n    from dashboards.run_page import _fmt\n"
+                    "from strategies.accel import _loader\nimport backtests._fused\n")
+    found = list(_private_imports("tradelab.commands.probe", path))
+    assert len(found) == 3
+    assert any(line.endswith("(line 2) imports _fmt from dashboards.run_page") for line in found)
+    assert not list(_private_imports("strategies.accel", ROOT / "strategies/accel/__init__.py"))
+
+
+# ------------------------------------------------------------------ commands and experiments
+def _command_modules() -> list[str]:
+    return [m for m in modules() if m.startswith("tradelab.commands.")
+            and m != "tradelab.commands._common"]
+
+
+def test_command_modules_import_no_other_command_module():
+    """A command module parses options and calls the library; what commands share is in
+    ``tradelab.commands._common`` (or a small helper module such as ``checks``,
+    ``choices``, ``hints``, ``cleanup``, which import no command either)."""
+    commands = set(_command_modules())
+    helpers = {"tradelab.commands.checks", "tradelab.commands.choices",
+               "tradelab.commands.hints", "tradelab.commands.cleanup"}
+    bad = [str(i) for i in all_imports()
+           if i.module in commands and i.target in commands - helpers
+           and i.target != i.module]
+    assert not bad, "\n".join(bad)
+
+
+def test_experiments_import_nothing_from_commands():
+    bad = [str(i) for i in all_imports() if i.module.startswith("tradelab.experiments")
+           and (i.target == "tradelab.commands" or i.target.startswith("tradelab.commands."))]
+    assert not bad, "\n".join(bad)
+
+
+def test_the_command_rule_sees_the_command_modules():
+    found = _command_modules()
+    assert "tradelab.commands.train" in found and "tradelab.commands.cartpole" in found
+    assert "tradelab.commands._common" not in found

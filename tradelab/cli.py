@@ -13,6 +13,7 @@ from tradelab.commands import (
     download,
     experiment,
     market,
+    repair,
     robust,
     train,
 )
@@ -58,6 +59,7 @@ def _root(verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug log
 download.register(data_app)
 data.register(data_app)
 market.register(data_app)
+repair.register(data_app)
 backtest.register(app)
 train.register(app)
 cartpole.register(app)
@@ -75,6 +77,23 @@ def _fail(message: str) -> None:
     sys.exit(2)
 
 
+def _removed_flag_hint(args: list[str]) -> None:
+    """After a usage error: a flag of ``args`` that the command does not have but had
+    before it became a ``--set`` key gets one line saying what to write instead."""
+    from tradelab.commands._common import REMOVED_FLAGS
+
+    cmd = typer.main.get_command(app)
+    words = [a for a in args if not a.startswith("-")]
+    while words and hasattr(cmd, "commands") and words[0] in cmd.commands:
+        cmd = cmd.commands[words.pop(0)]
+    known = {o for p in cmd.params for o in (*p.opts, *p.secondary_opts)}
+    for arg in args:
+        flag = arg.split("=", 1)[0]
+        if flag in REMOVED_FLAGS and flag not in known:
+            typer.echo(f"{flag} was removed: use {REMOVED_FLAGS[flag]}", err=True)
+            return
+
+
 def main() -> None:
     """Entry point: known error types become one red line and a non-zero exit.
 
@@ -86,6 +105,10 @@ def main() -> None:
 
     try:
         app()
+    except SystemExit as exc:
+        if exc.code == 2:
+            _removed_flag_hint(sys.argv[1:])
+        raise
     except ERROR_TYPES as exc:
         _fail(str(exc))
     except OSError as exc:

@@ -136,6 +136,29 @@ class TrainingRun:
             if (self.out / "metrics.csv").exists():
                 (self.out / "metrics.csv").unlink()
 
+    @staticmethod
+    def resume_config(out_dir: str | Path, asked: dict[str, tuple[str, object]] | None = None,
+                      epochs: int | None = None) -> TrainConfig:
+        """The config to resume the run in ``out_dir`` with: its saved ``config.json``,
+        with ``epochs`` (the new total, to extend the run) when given. ``asked`` maps a
+        key (``'ppo.lam'``) to the option that asked for a value and the value
+        (``('--lambda', 0.3)``): a run cannot change on the way, so a value other than the
+        saved one is refused naming the option."""
+        out = Path(out_dir)
+        saved = out / "config.json"
+        if not saved.exists():
+            raise FileNotFoundError(f"cannot resume: {saved} not found (is {out} a "
+                                    "`tradelab train` run folder?)")
+        cfg = TrainConfig.from_dict(with_legacy_returns(json.loads(saved.read_text())),
+                                    source=str(saved))
+        for key, (option, value) in (asked or {}).items():
+            table, _, name = key.partition(".")
+            was = getattr(getattr(cfg, table), name)
+            if value != was:
+                raise ConfigError(f"{option} cannot change on --resume (the run was trained "
+                                  f"with {key} = {was!r})")
+        return cfg if epochs is None else cfg.replace(epochs=epochs)
+
     def _resume(self) -> None:
         path = self.out / LAST
         if not path.exists():

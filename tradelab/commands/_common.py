@@ -99,11 +99,11 @@ def result_console():
     200 columns when piped or captured (a table never wraps into a file)."""
     from rich.console import Console
 
-    term = Console(soft_wrap=True)
-    return term if term.is_terminal else Console(soft_wrap=True, width=200)
+    term = Console()
+    return term if term.is_terminal else Console(width=200)
 
 
-def progress(eta: bool = False, transient: bool = False):
+def progress(eta: bool = False, transient: bool = False, disable: bool = False):
     """The progress bar of every command (on :data:`console`): description, bar, done/total,
     an ``info`` field, elapsed time and, with ``eta``, the time remaining. A task is added
     with ``bar.add_task(text, total=..., info="")``."""
@@ -120,7 +120,7 @@ def progress(eta: bool = False, transient: bool = False):
                MofNCompleteColumn(), TextColumn("{task.fields[info]}"), TimeElapsedColumn()]
     if eta:
         columns += [TextColumn("ETA"), TimeRemainingColumn(elapsed_when_finished=False)]
-    return Progress(*columns, console=console, transient=transient)
+    return Progress(*columns, console=console, transient=transient, disable=disable)
 
 
 class GridProgress:
@@ -269,19 +269,30 @@ SET_HELP = ("Set a key of the TOML config, SECTION.KEY=VALUE (repeatable), e.g. 
             "--set ppo.lr=1e-4 --set env.returns=simple; VALUE is a TOML literal (a bare "
             "word is a string).")
 
-# Flags that became --set keys: typer's "No such option" error gets a line naming the key
-# (tradelab.cli.main prints it).
-REMOVED_FLAGS = {"--lr-schedule": "ppo.lr_schedule", "--clip-schedule": "ppo.clip_schedule",
-                 "--returns": "env.returns", "--timesteps": "run.timesteps",
-                 "--eval-every": "run.eval_every", "--eval-episodes": "run.eval_episodes"}
+# Flags that became --set keys (or another option): typer's "No such option" error gets
+# one more line saying what to write instead (tradelab.cli.main prints it).
+REMOVED_FLAGS = {
+    "--lr-schedule": "--set ppo.lr_schedule=linear", "--clip-schedule":
+    "--set ppo.clip_schedule=linear", "--returns": "--set env.returns=simple",
+    "--timesteps": "--set run.timesteps=N", "--eval-every": "--set run.eval_every=N",
+    "--eval-episodes": "--set run.eval_episodes=N", "--lambda": "--lambdas 0.3",
+    "--both": "no option (both is the default; --noise/--no-noise picks one)",
+    "--api-url": "--set exchange.api_url=URL", "--sandbox": "--set exchange.sandbox=true",
+    "--no-sandbox": "--set exchange.sandbox=false",
+    "--timeout-ms": "--set exchange.timeout_ms=N", "--proxy": "--set exchange.proxy=URL",
+    "--rate-limit-ms": "--set exchange.rate_limit_ms=N",
+    "--concurrency": "--set download.concurrency=N",
+    "--max-retries": "--set download.max_retries=N",
+    "--archive-url": "--set download.archive_url=URL",
+    "--write-every-rows": "--set download.write_every_rows=N"}
 
 
-def set_option():
+def set_option(help: str = SET_HELP):
     """The ``--set SECTION.KEY=VALUE`` option (repeatable) of every command that reads a
     TOML config."""
     import typer
 
-    return typer.Option(None, "--set", metavar="SECTION.KEY=VALUE", help=SET_HELP)
+    return typer.Option(None, "--set", metavar="SECTION.KEY=VALUE", help=help)
 
 
 def _literal(text: str):
@@ -298,14 +309,16 @@ def _literal(text: str):
 def parse_sets(items: list[str] | None, config, fixed: dict[str, str] | None = None,
                option: str = "--set") -> dict[str, dict]:
     """``['ppo.lr=1e-4', 'env.returns=simple']`` -> ``{'ppo': {'lr': 1e-4}, 'env':
-    {'returns': 'simple'}}``, checked against the typed config ``config`` (a dataclass
-    whose dataclass fields are its TOML tables): an unknown table or key is one line
-    naming it and listing the valid ones. ``fixed`` maps keys the command sets itself
-    (``'ppo.lam'``) to the option that sets them (``'--lambdas'``)."""
+    {'returns': 'simple'}}``, checked against the typed config ``config``: a dataclass
+    whose dataclass fields are its TOML tables, or a dict of table name -> dataclass. An
+    unknown table or key is one line naming it and listing the valid ones. ``fixed`` maps
+    keys the command sets itself (``'ppo.lam'``) to the option that sets them
+    (``'--lambdas'``)."""
     from dataclasses import fields, is_dataclass
 
-    sections = {f.name: getattr(config, f.name) for f in fields(config)
-                if is_dataclass(getattr(config, f.name))}
+    sections = dict(config) if isinstance(config, dict) else {
+        f.name: getattr(config, f.name) for f in fields(config)
+        if is_dataclass(getattr(config, f.name))}
     found: dict[str, dict] = {}
     for item in items or ():
         name, eq, text = str(item).partition("=")
@@ -380,3 +393,45 @@ def checked_shifts(shifts: str, yes: bool) -> list[int]:
     if n_shifts is not None:
         check_grid(n_shifts, f"--shifts {shifts!r}", yes, what="shifts")
     return parse_range(shifts)
+
+
+def split_pairs(values: list[str] | None, option: str = "--pairs"
+                 ) -> tuple[str, ...] | None:
+    """``--pairs BTC/USDT,ETH/USDT`` (or repeated) -> the checked names; an empty item
+    (``BTC/USDT,,ETH/USDT``) or a name that is not BASE/QUOTE is refused."""
+    import re
+
+    from data_pipeline.pairs import check_pairs
+
+    if not values:
+        return None
+    return check_pairs([p for v in values for p in re.split(r"\s*,\s*|\s+", v.strip())],
+                       option)
+
+
+def exchange_tables() -> dict:
+    """The tables of a download/repair config that ``--set`` may change."""
+    from data_pipeline.download import DownloadConfig
+    from data_pipeline.exchange import ExchangeConfig
+
+    return {"exchange": ExchangeConfig, "download": DownloadConfig}
+
+
+def with_sets(table: dict, sets: list[str] | None) -> dict:
+    """A parsed TOML file ``table`` with the checked ``--set`` items of its [exchange] and
+    [download] tables written over it."""
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in table.items()}
+    for name, values in parse_sets(sets, exchange_tables()).items():
+        out.setdefault(name, {}).update(values)
+    return out
+
+
+def exchange_config(table: dict, config: Path | None, **options):
+    """The ``[exchange]`` table of a TOML file's TABLE with the options given on the command
+    line (those not None) over it, checked (:class:`data_pipeline.exchange.ExchangeConfig`)."""
+    from data_pipeline.exchange import ExchangeConfig
+
+    ex_table = dict(table.get("exchange", {}))
+    ex_table.update({key: value for key, value in options.items() if value is not None})
+    return ExchangeConfig.from_mapping(ex_table, f"{config} [exchange]" if config
+                                       else "[exchange]")

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import typer
 
+from tradelab.commands._common import result_console
 from tradelab.commands.checks import finite_non_negative, int_range
 from tradelab.commands.checks import seed as seed_option
 from tradelab.commands.choices import Costs, Returns, Split
@@ -27,13 +28,6 @@ _TABLE = (("total_pnl", "PnL (sum {r} ret.)", "{:+.4f}"),
 def table_headers(returns: str) -> list[str]:
     """The printed table's column headers for the return reading ``returns``."""
     return [head.format(r=returns) for _, head, _ in _TABLE]
-
-def _console():
-    from rich.console import Console
-
-    out = Console()
-    return out if out.is_terminal else Console(width=200)
-
 
 def _fmt(value, spec: str) -> str:
     return "-" if value is None else spec.format(value)
@@ -164,7 +158,7 @@ def backtest_command(
         vals = [None if v != v else v for v in (row[k] for k, _, _ in _TABLE)]  # NaN -> -
         cells = [_fmt(v, spec) for v, (_, _, spec) in zip(vals, _TABLE, strict=True)]
         table.add_row(str(row_name), *cells, style="bold" if row_name == "ALL" else None)
-    con = _console()
+    con = result_console()
     con.print(table)
     con.print(f"PnL, MaxDD and Cost: Eq. 6 PnL, {cost_model.pnl_unit} (additive; "
               f"return reading: {cost_model.returns}); MaxDD (%) and Compounded: % of the "

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import typer
 
+from tradelab.commands._common import console, progress, result_console
 from tradelab.commands.checks import int_range
 from tradelab.commands.checks import timeframe as timeframe_option
 
@@ -20,14 +21,6 @@ def _store_dir(store: Path | None) -> Path:
 
 def _fmt_ts(ts) -> str:
     return "-" if ts is None or ts != ts else ts.strftime("%Y-%m-%d %H:%M")  # NaT -> -
-
-
-def _console():
-    """Stdout console; wide when piped so the table is not squeezed to 80 columns."""
-    from rich.console import Console
-
-    out = Console()
-    return out if out.is_terminal else Console(width=200)
 
 
 def _gap_text(info, top: int) -> str:
@@ -67,23 +60,19 @@ def import_command(
     import time
 
     from rich.markup import escape
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
     from rich.table import Table
 
     from data_pipeline.importer import import_paths, plan_import
     from data_pipeline.store import CandleStore
-    from tradelab.logs import console
 
     t0 = time.perf_counter()
     candles = CandleStore(_store_dir(store))
     plan = plan_import(paths, pair, timeframe)
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("{task.fields[file]}"), console=console, transient=True,
-                  disable=plan.n_files < 2) as progress:
-        task = progress.add_task("reading files", total=plan.n_files, file="")
+    with progress(transient=True, disable=plan.n_files < 2) as bar:
+        task = bar.add_task("reading files", total=plan.n_files, info="")
         series = import_paths(candles, plan, overwrite=overwrite,
-                              on_file=lambda path: progress.update(task, advance=1,
-                                                                   file=escape(path.name)))
+                              on_file=lambda path: bar.update(task, advance=1,
+                                                              info=escape(path.name)))
     table = Table(title=f"imported into {escape(str(candles.root))}")
     for name, justify in (("pair", "left"), ("tf", "left"), ("files", "right"),
                           ("named as", "left"), ("candles read", "right"),
@@ -95,7 +84,7 @@ def import_command(
         table.add_row(s.pair, s.timeframe, str(len(s.files)), s.layout, f"{s.rows:,}",
                       f"{s.added:,}", f"{info.rows:,}",
                       f"{_fmt_ts(info.first)} .. {_fmt_ts(info.last)}", f"{len(info.gaps):,}")
-    out = _console()
+    out = result_console()
     out.print(table)
     if plan.skipped:
         names = ", ".join(escape(p.name) for p, _ in plan.skipped[:8])
@@ -128,7 +117,7 @@ def info_command(
 
     candles = CandleStore(_store_dir(store))
     infos = candles.info()
-    out = _console()
+    out = result_console()
     if not infos:
         out.print(f"the store at {candles.root} is empty (tradelab data download / import)")
         return
@@ -157,7 +146,6 @@ def info_command(
     if errors:
         from rich.markup import escape
 
-        from tradelab.logs import console
 
         for e in errors:
             console.print(f"[bold red]error:[/] {escape(e)}")

@@ -12,57 +12,18 @@ from pathlib import Path
 
 import typer
 
-from tradelab.commands.checks import finite, int_range
+from tradelab.commands._common import (
+    console,
+    exchange_config,
+    result_console,
+    set_option,
+    split_pairs,
+    with_sets,
+)
 from tradelab.commands.checks import timeframe as timeframe_option
 from tradelab.commands.choices import Source
 
 _STORE_HELP = "Candle store folder (default: $TRADELAB_DATA/store, i.e. ./data/store)."
-
-
-def _split_pairs(values: list[str] | None, option: str = "--pairs"
-                 ) -> tuple[str, ...] | None:
-    """``--pairs BTC/USDT,ETH/USDT`` (or repeated) -> the checked names; an empty item
-    (``BTC/USDT,,ETH/USDT``) or a name that is not BASE/QUOTE is refused."""
-    import re
-
-    from data_pipeline.pairs import check_pairs
-
-    if not values:
-        return None
-    return check_pairs([p for v in values for p in re.split(r"\s*,\s*|\s+", v.strip())],
-                       option)
-
-
-def api_url_option():
-    """--api-url, --timeout-ms, --proxy and --rate-limit-ms: the exchange options that
-    `data download` and `data repair` share (one typer default per command)."""
-    return typer.Option(None, "--api-url", help="Replace the exchange's API origin (mirror, "
-                        "proxy, test server), e.g. https://data-api.binance.vision.")
-
-
-def timeout_ms_option():
-    return typer.Option(None, "--timeout-ms", callback=int_range(1, 10**7),
-                        help="Per-request timeout in ms (default 30000).")
-
-
-def proxy_option():
-    return typer.Option(None, "--proxy", help="HTTP(S) or socks5 proxy URL for all requests.")
-
-
-def rate_limit_option():
-    return typer.Option(None, "--rate-limit-ms", callback=finite,
-                        help="Override ccxt's ms per request-cost unit.")
-
-
-def exchange_config(table: dict, config: Path | None, **options):
-    """The ``[exchange]`` table of a TOML file's TABLE with the options given on the command
-    line (those not None) over it, checked (:class:`data_pipeline.exchange.ExchangeConfig`)."""
-    from data_pipeline.exchange import ExchangeConfig
-
-    ex_table = dict(table.get("exchange", {}))
-    ex_table.update({key: value for key, value in options.items() if value is not None})
-    return ExchangeConfig.from_mapping(ex_table, f"{config} [exchange]" if config
-                                       else "[exchange]")
 
 
 def download_command(
@@ -80,24 +41,13 @@ def download_command(
     store: Path | None = typer.Option(None, "--store", help=_STORE_HELP),
     config: Path | None = typer.Option(
         None, "--config", help="TOML file with 'exchange' and 'download' tables; options "
-        "given here override it."),
-    api_url: str | None = api_url_option(),
-    sandbox: bool | None = typer.Option(None, "--sandbox/--no-sandbox",
-                                        help="Use the exchange's testnet."),
-    timeout_ms: int | None = timeout_ms_option(),
-    proxy: str | None = proxy_option(),
-    rate_limit_ms: float | None = rate_limit_option(),
-    concurrency: int | None = typer.Option(None, "--concurrency", callback=int_range(1, 1024),
-                                           help="Requests of one pair in flight (default 16)."),
-    max_retries: int | None = typer.Option(None, "--max-retries", callback=int_range(0, 1000),
-                                           help="Retries per request (default 6)."),
+        "and --set given here override it."),
     source: Source | None = typer.Option(
         None, "--source", help="api (ccxt) or archive (Binance bulk archive + ccxt top-up)."),
-    archive_url: str | None = typer.Option(
-        None, "--archive-url", help="Archive base URL (default https://data.binance.vision)."),
-    write_every_rows: int | None = typer.Option(
-        None, "--write-every-rows", callback=int_range(1, 10**9),
-            help="Rows buffered per store write (default 50000)."),
+    sets: list[str] | None = set_option(
+        "Set a key of the config's [exchange] or [download] table, TABLE.KEY=VALUE "
+        "(repeatable), e.g. --set exchange.timeout_ms=60000 --set download.concurrency=4; "
+        "over --config."),
     progress: bool = typer.Option(True, "--progress/--no-progress",
                                   help="Progress bar per pair."),
 ) -> None:
@@ -108,23 +58,20 @@ def download_command(
     from tradelab.paths import default_store
 
     # Other tables ([train], [env], ...) may share the file: only these two are read here.
-    table = load_toml(config) if config is not None else {}
+    table = with_sets(load_toml(config) if config is not None else {}, sets)
     dl_table = dict(table.get("download", {}))
     store_dir = store or (Path(dl_table.pop("store")) if "store" in dl_table else None)
     dl_table.pop("store", None)
-    for key, value in (("pairs", _split_pairs(pairs)), ("since", since), ("until", until),
+    for key, value in (("pairs", split_pairs(pairs)), ("since", since), ("until", until),
                        ("timeframe", timeframe),
-                       ("source", None if source is None else str(source)),
-                       ("concurrency", concurrency), ("max_retries", max_retries),
-                       ("archive_url", archive_url), ("write_every_rows", write_every_rows)):
+                       ("source", None if source is None else str(source))):
         if value is not None:
             dl_table[key] = value
     if isinstance(dl_table.get("pairs"), str):
-        dl_table["pairs"] = _split_pairs([dl_table["pairs"]],
+        dl_table["pairs"] = split_pairs([dl_table["pairs"]],
                                          f"{config} [download] pairs")
     where = f"{config} " if config else ""
-    ex_cfg = exchange_config(table, config, name=exchange, api_url=api_url, sandbox=sandbox,
-                             timeout_ms=timeout_ms, proxy=proxy, rate_limit_ms=rate_limit_ms)
+    ex_cfg = exchange_config(table, config, name=exchange)
     dl_cfg = DownloadConfig.from_mapping(dl_table, f"{where}[download]")
     candles = CandleStore(store_dir or default_store())
 
@@ -139,8 +86,6 @@ def download_command(
     try:
         reports = asyncio.run(_interruptible(download_async(dl_cfg, ex_cfg, candles, bar)))
     except KeyboardInterrupt:
-        from tradelab.logs import console
-
         console.print("[yellow]interrupted:[/] the store holds a gap-free prefix of what was "
                       "fetched; run the same command again to resume.")
         raise typer.Exit(130) from None
@@ -151,11 +96,9 @@ def download_command(
 
 
 def _print_summary(reports, cfg, root: Path) -> None:
-    from rich.console import Console
     from rich.table import Table
 
-    out = Console()
-    out = out if out.is_terminal else Console(width=200)
+    out = result_console()
     table = Table(title=f"download {cfg.timeframe} ({cfg.source}) into {root}")
     for col in ("pair", "status", "rows added", "from archive", "requests", "retries",
                 "gaps", "missing bars", "last candle", "note"):

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import typer
 
+from tradelab.commands._common import progress, result_console
 from tradelab.commands.checks import finite, int_range
 from tradelab.commands.checks import seed as seed_option
 from tradelab.commands.checks import timeframe as timeframe_option
@@ -14,22 +15,6 @@ from tradelab.commands.choices import Preset
 from tradelab.commands.hints import next_command, print_next
 
 _STORE_HELP = "Candle store folder (default: $TRADELAB_DATA/store, i.e. ./data/store)."
-
-
-def _console():
-    from rich.console import Console
-
-    out = Console()
-    return out if out.is_terminal else Console(width=200)
-
-
-def _progress():
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from tradelab.logs import console
-
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TimeElapsedColumn(), console=console, transient=True)
 
 
 def _store(store: Path | None):
@@ -94,13 +79,13 @@ def synth_command(
                                 "or use another --store")
             if old != recipe:
                 replace.add(pair)
-    out = _console()
+    out = result_console()
     out.print(f"[bold yellow]SYNTHETIC[/] market '{cfg.name}' (seed {seed}, signal "
               f"{cfg.signal:g}): {len(cfg.pairs)} pairs, {cfg.start} .. {cfg.end} UTC")
     t0 = time.perf_counter()
     rows = {}
-    with _progress() as bar:
-        task = bar.add_task("synthesising", total=len(cfg.pairs))
+    with progress(transient=True) as bar:
+        task = bar.add_task("synthesising", total=len(cfg.pairs), info="")
         for pair, df in iter_minutes(cfg, seed):
             bar.update(task, description=f"synthesising {pair}")
             first, last = df["timestamp"].iloc[0], df["timestamp"].iloc[-1]
@@ -275,8 +260,8 @@ def build_command(
     # A download still writing one of these series would give a panel of a half-written
     # series: refused, naming it (exit 2). While the series are read their download locks
     # are held shared, so a download that starts now waits until the reading is done.
-    with candles.reading([(p, sources[p]) for p in names]), _progress() as bar:
-        task = bar.add_task("resampling", total=len(names))
+    with candles.reading([(p, sources[p]) for p in names]), progress(transient=True) as bar:
+        task = bar.add_task("resampling", total=len(names), info="")
 
         def stored_candles():
             for pair in names:
@@ -297,7 +282,7 @@ def build_command(
     with removed_on_failure(out_dir):
         for k in outputs:
             _save_panel(built, k, out_dir, timeframe, table)
-    console = _console()
+    console = result_console()
     if synthetic:
         console.print(f"[bold yellow]SYNTHETIC[/] data: {', '.join(synthetic)} come from the "
                       "synthetic market, not an exchange")
@@ -400,9 +385,6 @@ def _check_split(bars: dict, split, timeframe: str, why: str, need_train: bool =
 
 
 def register(app: typer.Typer) -> None:
-    """Add ``synth``, ``build`` and ``repair`` to the ``data`` sub-app."""
-    from tradelab.commands import repair
-
+    """Add ``synth`` and ``build`` to the ``data`` sub-app."""
     app.command("synth")(synth_command)
     app.command("build")(build_command)
-    repair.register(app)

@@ -15,15 +15,14 @@ from pathlib import Path
 
 import typer
 
-from tradelab.commands.checks import int_range
-from tradelab.commands.checks import timeframe as timeframe_option
-from tradelab.commands.download import (
-    api_url_option,
+from tradelab.commands._common import (
+    console,
     exchange_config,
-    proxy_option,
-    rate_limit_option,
-    timeout_ms_option,
+    set_option,
+    split_pairs,
+    with_sets,
 )
+from tradelab.commands.checks import timeframe as timeframe_option
 
 _STORE_HELP = "Candle store folder (default: $TRADELAB_DATA/store, i.e. ./data/store)."
 
@@ -38,38 +37,36 @@ def repair_command(
     exchange: str | None = typer.Option(None, "--exchange",
                                         help="ccxt exchange id (default binance)."),
     config: Path | None = typer.Option(
-        None, "--config", help="TOML file with an 'exchange' table; options given here "
-        "override it."),
-    api_url: str | None = api_url_option(),
-    timeout_ms: int | None = timeout_ms_option(),
-    proxy: str | None = proxy_option(),
-    rate_limit_ms: float | None = rate_limit_option(),
-    concurrency: int = typer.Option(16, "--concurrency", callback=int_range(1, 1024),
-                                    help="Requests in flight at once."),
-    max_retries: int = typer.Option(6, "--max-retries", callback=int_range(0, 1000),
-                                    help="Retries per request."),
+        None, "--config", help="TOML file with an 'exchange' table (and 'download' "
+        "concurrency, max_retries); options and --set given here override it."),
+    sets: list[str] | None = set_option(
+        "Set a key of the config's [exchange] table, or download.concurrency / "
+        "download.max_retries (requests in flight, retries per request), TABLE.KEY=VALUE "
+        "(repeatable), e.g. --set exchange.timeout_ms=60000; over --config."),
 ) -> None:
     """Re-check every hole and outage record of the store against the exchange."""
     import asyncio
 
+    from data_pipeline.download import DownloadConfig
     from data_pipeline.exchange import load_toml
     from data_pipeline.repair import repair_async, summary
     from data_pipeline.store import CandleStore
     from data_pipeline.timeframes import timeframe_ms
-    from tradelab.commands.download import _split_pairs
-    from tradelab.logs import console
     from tradelab.paths import default_store
 
-    table = load_toml(config) if config is not None else {}
-    ex_cfg = exchange_config(table, config, name=exchange, api_url=api_url,
-                             timeout_ms=timeout_ms, proxy=proxy, rate_limit_ms=rate_limit_ms)
+    table = with_sets(load_toml(config) if config is not None else {}, sets)
+    ex_cfg = exchange_config(table, config, name=exchange)
+    dl = {k: v for k, v in table.get("download", {}).items()
+          if k in ("concurrency", "max_retries")}  # the two keys a repair reads
+    dl_cfg = DownloadConfig.from_mapping(dl, f"{config} [download]" if config
+                                         else "[download]")
     if timeframe is not None:
         timeframe_ms(timeframe)
     candles = CandleStore(store if store is not None else default_store())
     if not candles.info():
         console.print(f"the store at {candles.root} is empty: nothing to repair")
         return
-    wanted = _split_pairs(pairs)
+    wanted = split_pairs(pairs)
     missing = [p for p in wanted or () if p not in candles.pairs(timeframe)]
     if missing:
         from tradelab.errors import DataError
@@ -78,8 +75,8 @@ def repair_command(
         raise DataError(f"--pairs {','.join(missing)}: not in the store at {candles.root}"
                         f"{f' at --timeframe {timeframe}' if timeframe else ''} (it has: "
                         f"{have}); nothing was asked")
-    reports = asyncio.run(repair_async(ex_cfg, candles, wanted, timeframe, concurrency,
-                                       max_retries))
+    reports = asyncio.run(repair_async(ex_cfg, candles, wanted, timeframe,
+                                       dl_cfg.concurrency, dl_cfg.max_retries))
     for r in reports:
         if r.error:
             console.print(f"[red]{r.pair} {r.timeframe}:[/] {r.error}")

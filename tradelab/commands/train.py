@@ -6,15 +6,19 @@ from pathlib import Path
 
 import typer
 
-from tradelab.commands.checks import (
-    MAX_EPOCHS,
-    finite,
-    int_range,
-    schedule,
+from tradelab.commands._common import (
+    console,
+    parse_sets,
+    progress,
+    set_option,
+    train_config,
 )
+from tradelab.commands.checks import MAX_EPOCHS, finite, int_range
 from tradelab.commands.checks import seed as seed_option
-from tradelab.commands.choices import Returns
 from tradelab.commands.hints import print_next
+
+# Keys that have their own option: --set may not change them.
+OWN_OPTIONS = {"ppo.lam": "--lambda", "ppo.seed": "--seed", "ppo.epochs": "--epochs"}
 
 
 def train_command(
@@ -25,13 +29,6 @@ def train_command(
                                      "PPO). Overrides the config."),
     seed: int | None = typer.Option(None, "--seed", callback=seed_option,
                                     help="Seed of torch, numpy and the envs."),
-    lr_schedule: str | None = typer.Option(None, "--lr-schedule", callback=schedule,
-                                           help="constant or linear (lr x progress "
-                                           "remaining, sb3's; RL Zoo's lin_X). Overrides "
-                                           "the config's ppo.lr_schedule."),
-    clip_schedule: str | None = typer.Option(None, "--clip-schedule", callback=schedule,
-                                             help="constant or linear clip epsilon. Overrides "
-                                             "the config's ppo.clip_schedule."),
     epochs: int | None = typer.Option(None, "--epochs", callback=int_range(1, MAX_EPOCHS),
                                       help="Total epochs (default: the "
                                       "config's, 150; the paper: 2000). With --resume: the "
@@ -42,63 +39,35 @@ def train_command(
                                        "folder from its last checkpoint."),
     features: Path | None = typer.Option(None, "--features", help="Folder of built panels "
                                          "(default: $TRADELAB_DATA/features)."),
-    returns: Returns | None = typer.Option(None, "--returns", help="Eq. 6's return in the "
-                                           "reward and the evaluations: log or simple. "
-                                           "Overrides the config's env.returns (log)."),
+    sets: list[str] | None = set_option(),
 ) -> None:
     """Train the paper's agent; metrics to CSV + TensorBoard, checkpoints in the run folder."""
-    import json
-
     import torch
 
     from data_pipeline.panel import load_built_panel, panel_path
-    from tradelab.config import TrainConfig, load_train_config, with_legacy_returns
     from tradelab.errors import ConfigError
     from tradelab.paths import default_features, default_runs
+    from tradelab.training import TrainingRun
 
     torch.set_num_threads(1)  # tiny LSTMs: one thread is fastest and deterministic
     if resume is not None:
         if config is not None:
             raise ConfigError("--resume continues a run with its saved config; drop --config")
-        saved = resume / "config.json"
-        if not saved.exists():
-            raise FileNotFoundError(f"cannot resume: {saved} not found (is {resume} a "
-                                    "`tradelab train` run folder?)")
-        cfg = TrainConfig.from_dict(with_legacy_returns(json.loads(saved.read_text())),
-                                    source=str(saved))
-        if (lam is not None and lam != cfg.ppo.lam) or (seed is not None
-                                                         and seed != cfg.ppo.seed):
-            raise ConfigError("--lambda/--seed cannot change on --resume (the run was "
-                              f"trained with lambda={cfg.ppo.lam}, seed={cfg.ppo.seed})")
-        for option, key, value in (("--lr-schedule", "lr_schedule", lr_schedule),
-                                   ("--clip-schedule", "clip_schedule", clip_schedule)):
-            if value is not None and value != getattr(cfg.ppo, key):
-                raise ConfigError(f"{option} cannot change on --resume (the run was trained "
-                                  f"with {key} = {getattr(cfg.ppo, key)!r})")
-        if returns is not None and str(returns) != cfg.env.returns:
-            raise ConfigError(f"--returns cannot change on --resume (the run was trained "
-                              f"with env.returns = {cfg.env.returns!r})")
-        out_dir = resume
+        cfg = TrainingRun.resume_config(resume)
+        asked = {k: (f"--set {k}", v) for k, v in _flat(parse_sets(sets, cfg, OWN_OPTIONS))}
+        asked.update({k: (option, v) for k, option, v in (
+            ("ppo.lam", "--lambda", lam), ("ppo.seed", "--seed", seed)) if v is not None})
         saved_total = cfg.ppo.epochs
+        cfg = TrainingRun.resume_config(resume, asked, epochs)
+        out_dir = resume
     else:
-        cfg = load_train_config(config)
-        changes = {k: v for k, v in (("lam", lam), ("seed", seed),
-                                     ("lr_schedule", lr_schedule),
-                                     ("clip_schedule", clip_schedule)) if v is not None}
-        if changes:
-            cfg = cfg.replace(**changes)
-        if returns is not None:
-            import dataclasses
-
-            cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env,
-                                                                   returns=str(returns)))
+        cfg = train_config(config, sets, OWN_OPTIONS)
+        changes = {k: v for k, v in (("lam", lam), ("seed", seed), ("epochs", epochs))
+                   if v is not None}
+        cfg = cfg.replace(**changes) if changes else cfg
         out_dir = out if out is not None else (
             default_runs() / "train" / f"lambda{cfg.ppo.lam:g}_seed{cfg.ppo.seed}")
         saved_total = None
-    if epochs is not None:
-        if epochs < 1:
-            raise ConfigError(f"--epochs must be >= 1, got {epochs}")
-        cfg = cfg.replace(epochs=epochs)
 
     feat_dir = features if features is not None else default_features()
     ppath = panel_path(feat_dir, cfg.run.timeframe, cfg.run.shift_minutes)
@@ -135,16 +104,6 @@ def train_command(
 def _train(out_dir: Path, cfg, panel, ppath: Path, info: dict, resume: Path | None,
            features: Path | None, saved_total: int | None) -> None:
     """Run (or resume) the training run and print its progress and next step."""
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    from tradelab.logs import console
     from tradelab.training import TrainingRun
 
     run = TrainingRun(out_dir, cfg, panel, panel_info=info, resume=resume is not None)
@@ -163,23 +122,27 @@ def _train(out_dir: Path, cfg, panel, ppath: Path, info: dict, resume: Path | No
     tag = " [yellow]SYNTHETIC data[/]" if panel.synthetic else ""
     console.print(f"training lambda={cfg.ppo.lam:g} seed={cfg.ppo.seed} on {ppath} "
                   f"({panel.n_pairs} pairs, {panel.n_bars:,} bars){tag} -> {out_dir}")
-    with Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("{task.fields[stats]}"), TimeElapsedColumn(),
-                  TimeRemainingColumn(), console=console, transient=False) as bar:
-        task = bar.add_task("train", total=total, completed=run.ppo.epoch, stats="")
+    with progress(eta=True) as bar:
+        task = bar.add_task("train", total=total, completed=run.ppo.epoch, info="")
 
         def on_epoch(row: dict) -> None:
             stats = (f"pnl/ep {row['rollout_pnl']:+.4f} ent {row['entropy']:.3f} "
                      f"|z| {row['z_abs_mean']:.3f}")
             if row.get("test_pnl") == row.get("test_pnl"):  # not NaN
                 stats += f" train {row['train_pnl']:+.3f} test {row['test_pnl']:+.3f}"
-            bar.update(task, completed=row["epoch"], stats=stats)
+            bar.update(task, completed=row["epoch"], info=stats)
 
         result = run.run(total, on_epoch)
     last = result.last_metrics
     console.print(f"done: {result.epochs} epochs, final checkpoint {result.final_checkpoint}"
                   + (f"; last rollout PnL per env {last['rollout_pnl']:+.4f}" if last else ""))
     print_next(console, hint, label="backtest it")
+
+
+def _flat(sets: dict[str, dict]):
+    """``{'ppo': {'lr': 1e-4}}`` -> ``('ppo.lr', 1e-4)``, ..."""
+    return ((f"{table}.{key}", value) for table, values in sets.items()
+            for key, value in values.items())
 
 
 def _backtest_hint(out_dir: Path, features: Path | None, shift: int, panel) -> str:

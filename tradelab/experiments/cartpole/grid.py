@@ -220,8 +220,9 @@ def run_cartpole(out_dir: str | Path | None, lam: float, seed: int, noise: bool 
     from tradelab.experiments.cartpole.env import BatchedCartPole, CartPoleConfig
     from tradelab.experiments.cartpole.vec_normalize import VecNormalize, frozen_obs_transform
 
-    proto = as_protocol(protocol).with_overrides(timesteps=timesteps, eval_every=eval_every,
-                                                 eval_episodes=eval_episodes)
+    proto = as_protocol(protocol).with_settings({"run": {k: v for k, v in (
+        ("timesteps", timesteps), ("eval_every", eval_every),
+        ("eval_episodes", eval_episodes)) if v is not None}})
     if ppo_passes is not None:
         proto = dataclasses.replace(proto, ppo=dataclasses.replace(proto.ppo,
                                                                    ppo_passes=ppo_passes))

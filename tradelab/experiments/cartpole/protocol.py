@@ -132,22 +132,29 @@ class CartPoleProtocol:
         epochs as ``timesteps`` (default ``run.timesteps``) needs."""
         return dataclasses.replace(self.ppo, lam=lam, seed=seed, epochs=self.epochs(timesteps))
 
-    def with_overrides(self, *, lr_schedule: str | None = None,
-                       clip_schedule: str | None = None, timesteps: int | None = None,
-                       eval_every: int | None = None, eval_episodes: int | None = None
-                       ) -> CartPoleProtocol:
-        """A copy with command-line overrides; a changed schedule renames the protocol
-        (``paper`` with ``lr_schedule = 'linear'`` becomes ``paper-lrlinear``) so that
-        its runs never mix with the unchanged protocol's."""
-        name, ppo = self.name, self.ppo
-        for key, value in (("lr_schedule", lr_schedule), ("clip_schedule", clip_schedule)):
-            if value is not None and value != getattr(ppo, key):
-                ppo = dataclasses.replace(ppo, **{key: value})
-                name += f"-{key.split('_')[0]}{value}"
-        run = dataclasses.replace(self.run, **{k: v for k, v in (
-            ("timesteps", timesteps), ("eval_every", eval_every),
-            ("eval_episodes", eval_episodes)) if v is not None})
-        return dataclasses.replace(self, name=name, ppo=ppo, run=run)
+    def with_settings(self, changes: dict[str, dict]) -> CartPoleProtocol:
+        """A copy with ``{table: {key: value}}`` changed (the command line's ``--set``),
+        each key checked by its table (a :class:`ConfigError` naming ``table.key``); a
+        changed schedule renames the protocol (``paper`` with ``ppo.lr_schedule =
+        'linear'`` becomes ``paper-lrlinear``) so that its runs never mix with the
+        unchanged protocol's. ``ppo.lam``, ``ppo.seed`` and ``ppo.epochs`` are set per
+        run and refused."""
+        name, proto = self.name, self
+        for table, values in changes.items():
+            part = getattr(proto, table)
+            for key, value in values.items():
+                if table == "ppo" and key in PER_RUN_KEYS:
+                    raise ConfigError(f"ppo.{key} is set per run by the grid (--lambdas, "
+                                      "--seeds, run.timesteps)")
+                if table == "ppo" and key in ("lr_schedule", "clip_schedule") \
+                        and value != getattr(part, key):
+                    name += f"-{key.split('_')[0]}{value}"
+                try:
+                    part = dataclasses.replace(part, **{key: value})
+                except (ConfigError, TypeError, ValueError) as exc:
+                    raise ConfigError(f"{table}.{key}={value!r}: {exc}") from None
+            proto = dataclasses.replace(proto, **{table: part})
+        return dataclasses.replace(proto, name=name)
 
     def to_dict(self) -> dict:
         """The protocol in the file's form (JSON-able; :meth:`from_dict` reads it back)."""

@@ -133,8 +133,9 @@ def run_sb3_cartpole(out_dir: str | Path | None, seed: int, noise: bool = False,
         summarize_evals,
     )
 
-    proto = as_protocol(protocol).with_overrides(timesteps=timesteps, eval_every=eval_every,
-                                                 eval_episodes=eval_episodes)
+    proto = as_protocol(protocol).with_settings({"run": {k: v for k, v in (
+        ("timesteps", timesteps), ("eval_every", eval_every),
+        ("eval_episodes", eval_episodes)) if v is not None}})
     run = proto.run
     kwargs = sb3_settings(proto)
     vec_kwargs = kwargs.pop("vec_normalize")

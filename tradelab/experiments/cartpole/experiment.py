@@ -1,0 +1,175 @@
+"""The CartPole grid of Table II (``tradelab cartpole``): the jobs of every protocol,
+train-noise setting, lambda and seed (and the sb3-contrib reference runs), the result
+folder's ``config.json`` and ``provenance.json``, the runs on a process pool (resumable:
+finished runs are skipped) and the summary tables.
+
+Runs of one protocol name with other settings never mix in one folder
+(:func:`merged_protocols`); the zoo protocol of the sb3 reference runs is recorded as
+``sb3-<name>``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tradelab.errors import ConfigError
+from tradelab.experiments.cartpole.protocol import CartPoleProtocol, load_protocol
+
+log = logging.getLogger(__name__)
+
+JOBS_DIR = "jobs"
+
+
+def job_name(env_id: str, noise: bool, lam: float, seed: int, protocol: str = "paper") -> str:
+    """The folder of one of our runs: ``CartPole-v1_paper_clean_lam0.3_seed2``."""
+    return f"{env_id}_{protocol}_{'noise' if noise else 'clean'}_lam{lam:g}_seed{seed}"
+
+
+def sb3_job_name(env_id: str, noise: bool, seed: int, protocol: str = "zoo") -> str:
+    """The folder of one sb3-contrib reference run: ``CartPole-v1_sb3-zoo_clean_seed0``."""
+    return f"{env_id}_sb3-{protocol}_{'noise' if noise else 'clean'}_seed{seed}"
+
+
+def load_protocols(specs: list[str], change: Callable[[CartPoleProtocol], CartPoleProtocol]
+                   | None = None) -> list[CartPoleProtocol]:
+    """The protocols named by ``specs`` ('paper', 'zoo' or TOML paths), each passed through
+    ``change`` (the command line's settings); names must be distinct."""
+    protos = [load_protocol(s) for s in specs]
+    if change is not None:
+        protos = [change(p) for p in protos]
+    names = [p.name for p in protos]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"--protocol {','.join(specs)!r}: protocol names must be "
+                          f"distinct, got {names}")
+    return protos
+
+
+def merged_protocols(root: Path, env_id: str, protocols: dict[str, dict]) -> dict:
+    """The protocols recorded in ``root/config.json`` merged with ``protocols``; a
+    protocol of the same name with other settings (or another env) is refused so that
+    runs of different settings never mix in one table."""
+    cfg_path = root / "config.json"
+    if not cfg_path.exists():
+        return dict(protocols)
+    saved = json.loads(cfg_path.read_text())
+    if saved.get("env", env_id) != env_id:
+        raise ConfigError(f"{root} holds {saved['env']} runs (asked: {env_id}); use another "
+                          "--out")
+    known = saved.get("protocols", {})
+    for name, proto in protocols.items():
+        if name in known and known[name] != proto:
+            diff = {f"{t}.{k}": (known[name].get(t, {}).get(k), v)
+                    for t, table in proto.items() for k, v in table.items()
+                    if known[name].get(t, {}).get(k) != v}
+            raise ConfigError(f"{root} holds {name!r} runs made with other settings "
+                              f"{ {k: v[0] for k, v in diff.items()} } (asked: "
+                              f"{ {k: v[1] for k, v in diff.items()} }); use another --out "
+                              "or the same settings to resume")
+    return {**known, **protocols}
+
+
+@dataclass
+class CartPoleGrid:
+    """One Table II grid.
+
+    Attributes:
+        root: the result folder. protocols: our runs' protocols. noises: train-noise
+        settings (False clean, True noisy observations). lambdas, seeds: of our runs.
+        sb3_seeds: seeds of the sb3-contrib reference runs (zoo protocol, :attr:`sb3`).
+        no_velocity: CartPoleNoVel (position and angle only). workers: processes (default
+        the CPU count).
+    """
+
+    root: Path
+    protocols: list[CartPoleProtocol]
+    noises: list[bool]
+    lambdas: list[float]
+    seeds: list[int]
+    sb3_seeds: list[int] = field(default_factory=list)
+    sb3: CartPoleProtocol | None = None
+    no_velocity: bool = False
+    workers: int | None = None
+
+    @property
+    def env_id(self) -> str:
+        return "CartPoleNoVel" if self.no_velocity else "CartPole-v1"
+
+    def asked(self) -> dict[str, dict]:
+        """Every protocol of the grid by the name its runs are recorded under."""
+        asked = {p.name: p.to_dict() for p in self.protocols}
+        if self.sb3 is not None and self.sb3_seeds:
+            asked[f"sb3-{self.sb3.name}"] = self.sb3.to_dict()
+        return asked
+
+    def jobs(self) -> list:
+        """The sb3-contrib runs (about 10x ours: first, so that they do not trail at the
+        end), then ours."""
+        from tradelab.experiments.cartpole import sb3_reference
+        from tradelab.experiments.cartpole.grid import JOB_TARGET
+        from tradelab.runner import Job
+
+        jobs = [Job(sb3_job_name(self.env_id, nz, s, self.sb3.name), sb3_reference.JOB_TARGET,
+                    {"seed": s, "noise": nz, "no_velocity": self.no_velocity,
+                     "protocol": self.sb3.to_dict()})
+                for nz in self.noises for s in self.sb3_seeds] if self.sb3 else []
+        jobs += [Job(job_name(self.env_id, nz, lm, s, p.name), JOB_TARGET,
+                     {"lam": lm, "seed": s, "noise": nz, "no_velocity": self.no_velocity,
+                      "protocol": p.to_dict()})
+                 for p in self.protocols for nz in self.noises for lm in self.lambdas
+                 for s in self.seeds]
+        return jobs
+
+    def runs_at_once(self) -> int:
+        return max(1, min(self.workers or os.cpu_count() or 1,
+                          len(self.protocols) * len(self.noises) * len(self.lambdas)
+                          * len(self.seeds)))
+
+
+def check_grid_memory(grid: CartPoleGrid) -> None:
+    """Refuse a grid whose runs at once need more memory than this machine has
+    (CartPole's 4 observations), before any folder or process."""
+    from tradelab.sizes import check_parts, train_parts
+
+    at_once = grid.runs_at_once()
+    how = (f"--workers {grid.workers}" if grid.workers
+           else f"--workers default: all {at_once} cores")
+    for p in grid.protocols:
+        check_parts(train_parts(p.ppo, p.network, n_features=4), at_once, how,
+                    source=f"--protocol {p.name}")
+
+
+def run_cartpole_grid(grid: CartPoleGrid, on_start: Callable[[int, int], None] | None = None,
+                      on_done: Callable | None = None):
+    """Run every job of ``grid`` not yet done into ``grid.root`` (``config.json``,
+    ``provenance.json``, ``jobs/<name>/``) and write the summary (summary.md/.json,
+    comparisons.json, evals.csv/.json).
+
+    ``on_start(n_jobs, n_done)`` is called once the folder is set up, ``on_done(job,
+    result)`` per finished run (the runner's callback). Returns the summary rows and the
+    contractive-minus-baseline comparisons (:func:`~tradelab.experiments.cartpole.
+    table_two.write_summary`)."""
+    from data_pipeline.atomic import write_text_atomic
+    from tradelab.experiments.cartpole.table_two import write_summary
+    from tradelab.provenance import provenance
+    from tradelab.runner import is_done, run_grid
+
+    root = Path(grid.root)
+    known = merged_protocols(root, grid.env_id, grid.asked())
+    jobs = grid.jobs()
+    root.mkdir(parents=True, exist_ok=True)
+    config = {"env": grid.env_id, "noises": grid.noises, "lambdas": grid.lambdas,
+              "seeds": grid.seeds, "sb3_seeds": grid.sb3_seeds,
+              "protocol_names": [p.name for p in grid.protocols], "protocols": known}
+    write_text_atomic(root / "config.json", json.dumps(config, indent=2))
+    write_text_atomic(root / "provenance.json", json.dumps(provenance(), indent=2))
+    done_before = sum(is_done(root / JOBS_DIR, j) for j in jobs)
+    if on_start is not None:
+        on_start(len(jobs), done_before)
+    results = run_grid(jobs, root / JOBS_DIR, workers=grid.workers or os.cpu_count() or 1,
+                       on_done=on_done)
+    return write_summary(root, [results[j.name]["result"] for j in jobs])
