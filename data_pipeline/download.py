@@ -510,8 +510,9 @@ async def download_async(cfg: DownloadConfig, exchange_cfg: ExchangeConfig, stor
             if isinstance(exc, ccxt_async.NetworkError):
                 raise DownloadError(
                     f"cannot load the market list of {exchange.id}: {url} gave "
-                    f"{_root_cause(exc)} ({type(exc).__name__}); check --api-url (api_url "
-                    "in [exchange]), --proxy and that this machine can reach the exchange"
+                    f"{_root_cause(exc)} ({type(exc).__name__}); check api_url and proxy "
+                    "in [exchange] (--set exchange.api_url=..., --set exchange.proxy=...) "
+                    "and that this machine can reach the exchange"
                 ) from None
             raise DownloadError(
                 f"cannot load the market list of {exchange.id} from {url}: "

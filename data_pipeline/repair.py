@@ -82,8 +82,9 @@ async def repair_async(exchange_cfg: ExchangeConfig, store: Any,
         except ccxt_async.BaseError as exc:
             raise DownloadError(f"cannot load the market list of {exchange.id}: "
                                 f"{type(exc).__name__}: {one_line(exc)[:200]}; check "
-                                "--api-url, --proxy and that this machine can reach the "
-                                "exchange") from None
+                                "api_url and proxy in [exchange] (--set exchange.api_url=..., "
+                                "--set exchange.proxy=...) and that this machine can reach "
+                                "the exchange") from None
         for info in infos:
             rep = SeriesRepair(info.pair, info.timeframe)
             out.append(rep)

@@ -112,8 +112,9 @@ def test_checksum_mismatch_is_rejected_and_nothing_stored(server, tmp_path, cli)
     assert store.pairs() == []
     assert server.kline_requests() == [], "no API top-up past an unverified month"
     res = cli("data", "download", "--pairs", "BTC/USDT", "--since", "2024-12-01",
-              "--until", "now", "--source", "archive", "--archive-url", server.url,
-              "--api-url", server.url, "--rate-limit-ms", "1", "--store", tmp_path / "s",
+              "--until", "now", "--source", "archive", "--set",
+              f"download.archive_url={server.url}", "--set", f"exchange.api_url={server.url}",
+              "--set", "exchange.rate_limit_ms=1", "--store", tmp_path / "s",
               "--no-progress")
     assert res.exit_code == 1
     assert "checksum" in " ".join(res.stdout.split()).lower()

@@ -178,8 +178,8 @@ def test_an_unreadable_checkpoint_is_one_line_without_torch_internals(cli, tmp_p
 # ----------------------------------------------------------------- --timeframe by name
 @pytest.mark.parametrize("args", [
     ["data", "build", "--store", "{tmp}/s", "--out", "{tmp}/f"],
-    ["data", "download", "--pairs", "BTC/USDT", "--store", "{tmp}/s", "--api-url",
-     "http://127.0.0.1:9", "--no-progress"],
+    ["data", "download", "--pairs", "BTC/USDT", "--store", "{tmp}/s", "--set",
+     "exchange.api_url=http://127.0.0.1:9", "--no-progress"],
     ["data", "import", "{tmp}/x.csv", "--pair", "BTC/USDT", "--store", "{tmp}/s"],
     ["data", "repair", "--store", "{tmp}/s"],
 ])

@@ -54,9 +54,8 @@ def float_options() -> list[tuple[list[str], str]]:
 
 def test_the_walker_finds_the_float_options():
     found = {(" ".join(c), o) for c, o in float_options()}
-    assert {("train", "--lambda"), ("cartpole", "--lambda"), ("backtest", "--commission"),
-            ("data synth", "--signal"), ("data build", "--clip"),
-            ("data download", "--rate-limit-ms")} <= found
+    assert {("train", "--lambda"), ("backtest", "--commission"),
+            ("data synth", "--signal"), ("data build", "--clip")} <= found
 
 
 @pytest.mark.parametrize("value", NON_FINITE)

@@ -181,7 +181,7 @@ def test_paper_config_batch_256_is_one_minibatch_of_the_whole_rollout():
 
 
 GRID = ("cartpole", "--protocol", "paper", "--no-noise", "--lambdas", "0,0.3", "--seeds",
-        "0-1", "--timesteps", "1024", "--eval-every", "512", "--workers", "2")
+        "0-1", "--set", "run.timesteps=1024", "--set", "run.eval_every=512", "--workers", "2")
 
 
 def _result(out, name):
@@ -236,14 +236,14 @@ def test_tiny_grid_through_the_cli_writes_everything_and_resumes(cli, tmp_path):
     assert again.exit_code == 0 and "4 already done" in again.stderr
     assert {j: (out / "jobs" / j / "done.json").stat().st_mtime_ns for j in jobs} == stamps
     # Other settings in the same folder are refused (finished runs would be mixed in).
-    bad = cli(*GRID[:-4], "--timesteps", "2048", "--out", out)
+    bad = cli(*GRID[:-4], "--set", "run.timesteps=2048", "--out", out)
     assert bad.exit_code == 2 and "use another --out" in bad.stderr
     assert "run.timesteps" in bad.stderr
 
     # Determinism: the same run in this process gives the worker's numbers.
-    one = cli("cartpole", "--protocol", "paper", "--no-noise", "--lambda", "0.3", "--seeds",
-              "1", "--timesteps", "1024", "--eval-every", "512", "--workers", "1", "--out",
-              tmp_path / "one")
+    one = cli("cartpole", "--protocol", "paper", "--no-noise", "--lambdas", "0.3", "--seeds",
+              "1", "--set", "run.timesteps=1024", "--set", "run.eval_every=512", "--workers",
+              "1", "--out", tmp_path / "one")
     assert one.exit_code == 0, one.stderr
     solo = _result(tmp_path / "one", "CartPole-v1_paper_clean_lam0.3_seed1")
     def scores(evals):  # everything but the wall time
@@ -263,10 +263,10 @@ def test_zoo_protocol_schedules_reach_the_trainer_and_evaluation_uses_frozen_sta
     """--protocol zoo: lr and clip decay as sb3's progress remaining (1 - steps done /
     total, after each rollout) in the metrics the trainer logs; the noisy runs are
     evaluated on the noisy and the clean env with the normalisation statistics frozen, and
-    saved with the run; --lr-schedule renames and changes only the lr schedule."""
+    saved with the run; --set ppo.lr_schedule renames and changes only the lr schedule."""
     out = tmp_path / "zoo"
     res = cli("cartpole", "--protocol", "zoo", "--noise", "--lambdas", "0,0.3", "--seeds",
-              "0-1", "--timesteps", "1024", "--eval-every", "512", "--workers", "1",
+              "0-1", "--set", "run.timesteps=1024", "--set", "run.eval_every=512", "--workers", "1",
               "--out", out)
     assert res.exit_code == 0, res.stderr
     name = "CartPole-v1_zoo_noise_lam0.3_seed1"
@@ -290,9 +290,9 @@ def test_zoo_protocol_schedules_reach_the_trainer_and_evaluation_uses_frozen_sta
         ("clean", "contractive")}
     assert len(json.loads((out / "comparisons.json").read_text())) == 2
 
-    lin = cli("cartpole", "--protocol", "paper", "--lr-schedule", "linear", "--no-noise",
-              "--lambda", "0", "--seeds", "0", "--timesteps", "512", "--eval-every", "512",
-              "--workers", "1", "--out", tmp_path / "lin")
+    lin = cli("cartpole", "--protocol", "paper", "--set", "ppo.lr_schedule=linear",
+              "--no-noise", "--lambdas", "0", "--seeds", "0", "--set", "run.timesteps=512",
+              "--set", "run.eval_every=512", "--workers", "1", "--out", tmp_path / "lin")
     assert lin.exit_code == 0, lin.stderr
     rows = _metrics(tmp_path / "lin" / "jobs" / "CartPole-v1_paper-lrlinear_clean_lam0_seed0"
                     / "metrics.csv")
@@ -330,9 +330,9 @@ def test_sb3_reference_row_through_the_cli(cli, tmp_path):
     assert sb3_settings(load_protocol("paper"))["vec_normalize"] is None
 
     out = tmp_path / "sb3"
-    res = cli("cartpole", "--protocol", "paper", "--noise", "--lambda", "0", "--seeds", "0",
-              "--sb3-seeds", "0", "--timesteps", "512", "--eval-every", "256", "--workers",
-              "1", "--out", out)
+    res = cli("cartpole", "--protocol", "paper", "--noise", "--lambdas", "0", "--seeds", "0",
+              "--sb3-seeds", "0", "--set", "run.timesteps=512", "--set", "run.eval_every=256",
+              "--workers", "1", "--out", out)
     assert res.exit_code == 0, res.stderr
     r = _result(out, "CartPole-v1_sb3-zoo_noise_seed0")
     assert r["method"] == "sb3-contrib" and r["env_steps"] == 512 and r["epochs"] == 2
@@ -348,12 +348,14 @@ def test_sb3_reference_row_through_the_cli(cli, tmp_path):
 
 @pytest.mark.parametrize("args,msg", [
     (("--seeds", "4-1"), "--seeds"), (("--seeds", "a"), "--seeds"),
-    (("--lambdas", "0,x"), "--lambdas"), (("--timesteps", "0"), "--timesteps"),
-    (("--both", "--noise"), "--both"), (("--workers", "0"), "--workers"),
+    (("--lambdas", "0,x"), "--lambdas"), (("--set", "run.timesteps=0"), "run.timesteps"),
+    (("--set", "ppo.lrr=1"), "[ppo] has no key 'lrr'; valid keys: n_envs"),
+    (("--workers", "0"), "--workers"),
     (("--protocol", "zoo2"), "use paper, zoo or the path"),
     (("--protocol", "paper,paper"), "must be distinct"),
-    (("--lr-schedule", "cosine"), "--lr-schedule 'cosine': use constant or linear"),
-    (("--clip-schedule", "x"), "--clip-schedule"), (("--sb3-seeds", "a"), "--sb3-seeds 'a'"),
+    (("--set", "ppo.lr_schedule=cosine"), "--set ppo.lr_schedule='cosine'"),
+    (("--set", "ppo.lam=0.3"), "ppo.lam is set by --lambdas"),
+    (("--sb3-seeds", "a"), "--sb3-seeds 'a'"),
 ])
 def test_bad_arguments_exit_2_with_a_clear_message(cli, tmp_path, args, msg):
     res = cli("cartpole", *args, "--out", tmp_path / "x")

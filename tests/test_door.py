@@ -64,7 +64,7 @@ def test_import_refuses_a_pair_that_is_not_base_slash_quote(cli, tmp_path, good_
 def test_download_and_build_refuse_the_same_pairs_before_any_request(cli, tmp_path, pair):
     store = tmp_path / "store"
     res = cli("data", "download", "--pairs", f"ETH/USDT,{pair}", "--store", store,
-              "--api-url", "http://127.0.0.1:9", "--no-progress")
+              "--set", "exchange.api_url=http://127.0.0.1:9", "--no-progress")
     assert res.exit_code == 2
     assert f"--pairs {pair!r} is not a pair name" in one_red_line(res)
     res = cli("data", "build", "--pair", pair, "--store", store, "--out", tmp_path / "f")
@@ -287,9 +287,9 @@ def test_the_walker_finds_the_integer_options():
     found = {(" ".join(c), o) for c, o, _ in int_options()}
     assert {("train", "--seed"), ("backtest", "--seed"), ("data synth", "--seed"),
             ("robustness", "--seed"), ("experiment", "--synthetic-seed"),
-            ("train", "--epochs"), ("data download", "--concurrency"),
+            ("train", "--epochs"), ("cartpole", "--workers"),
             ("walkforward", "--folds")} <= found
-    assert len(found) >= 26
+    assert len(found) >= 19  # the tuning knobs are --set keys, checked by their tables
 
 
 @pytest.mark.slow
@@ -498,7 +498,7 @@ def test_a_seed_range_is_counted_before_it_is_made(cli, tmp_path):
     assert res.exit_code == 2
     assert one_red_line(res).startswith("error: --seeds '0-4294967295' x --lambdas '0,0.3' "
                                         "is 8,589,934,592 runs")
-    from tradelab.commands.cartpole import parse_seeds
+    from tradelab.commands._common import parse_seeds
     from tradelab.errors import ConfigError
 
     with pytest.raises(ConfigError, match="4,294,967,296 seeds, at most 1,000,000"):

@@ -350,7 +350,7 @@ def test_cli_exit_codes(server, tmp_path, cli):
     res = cli("data", "download", "--source", "ftp", "--config", cfg, "--store", tmp_path / "c")
     assert res.exit_code == 2 and "source" in res.stderr
     # unreachable exchange: clear error naming the URL
-    res = cli("data", "download", "--pairs", "BTC/USDT", "--api-url", "http://127.0.0.1:9",
+    res = cli("data", "download", "--pairs", "BTC/USDT", "--set", "exchange.api_url=http://127.0.0.1:9",
               "--store", tmp_path / "d", *common)
     assert res.exit_code == 2 and "cannot load the market list" in res.stderr
 

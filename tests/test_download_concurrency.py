@@ -211,20 +211,20 @@ def test_failure_messages_name_the_pair_once_and_say_what_to_check(tmp_path, cli
                             match={"symbol": "ETHUSDT"}))
         cfg = config_file(tmp_path / "c.toml", srv)
         res = cli("data", "download", "--pairs", "ETH/USDT", "--since", SINCE, "--until",
-                  "2021-01-02", "--store", tmp_path / "s", "--config", cfg, "--max-retries",
-                  "1", "--no-progress")
+                  "2021-01-02", "--store", tmp_path / "s", "--config", cfg, "--set",
+                  "download.max_retries=1", "--no-progress")
     assert res.exit_code == 1
     text = " ".join(res.stderr.split())
     assert "ETH/USDT: the request for candles from 2020-12-30 00:00:00+00:00 failed after 2 " \
         "attempt(s)" in text
     assert "ETH/USDT: ETH/USDT" not in text + res.stdout
-    res = cli("data", "download", "--pairs", "BTC/USDT", "--api-url", "http://127.0.0.1:9",
-              "--store", tmp_path / "d", "--no-progress", "--timeout-ms", "2000")
+    res = cli("data", "download", "--pairs", "BTC/USDT", "--set", "exchange.api_url=http://127.0.0.1:9",
+              "--store", tmp_path / "d", "--no-progress", "--set", "exchange.timeout_ms=2000")
     assert res.exit_code == 2
     line = [ln for ln in res.stderr.splitlines() if ln.startswith("error:")]
     assert len(line) == 1 and "Traceback" not in res.stderr
-    assert "connection refused" in line[0] and "check --api-url" in line[0] \
-        and "--proxy" in line[0]
+    assert "connection refused" in line[0] and "--set exchange.api_url=" in line[0] \
+        and "--set exchange.proxy=" in line[0]
 
 
 @pytest.mark.slow
@@ -244,7 +244,7 @@ def test_build_refuses_a_series_a_download_is_writing(tmp_path, cli):
         cmd = command(store, cfg)
         cmd[6] = "BTC/USDT"
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
-        proc = subprocess.Popen([*cmd, "--concurrency", "1"], cwd=ROOT, env=env,
+        proc = subprocess.Popen([*cmd, "--set", "download.concurrency=1"], cwd=ROOT, env=env,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             folder = store / "1m" / "pair=BTC-USDT"

@@ -38,8 +38,8 @@ def server() -> FakeBinance:
 
 def dl(cli, srv, store, since, until):
     return cli("data", "download", "--pairs", "BTC/USDT", "--since", since, "--until", until,
-               "--store", store, "--api-url", srv.url, "--rate-limit-ms", "1",
-               "--no-progress")
+               "--store", store, "--set", f"exchange.api_url={srv.url}", "--set",
+               "exchange.rate_limit_ms=1", "--no-progress")
 
 
 @pytest.mark.slow
@@ -114,8 +114,8 @@ def test_data_repair_rechecks_every_old_record(cli, tmp_path):
             "record)" in shown
         assert "2021-01-02 03:00 .. 2021-01-02 05:30 (150 bars, unverified outage " \
             "record)" in shown
-        r = cli("data", "repair", "--store", tmp_path, "--api-url", srv.url,
-                "--rate-limit-ms", "1")
+        r = cli("data", "repair", "--store", tmp_path, "--set", f"exchange.api_url={srv.url}",
+                "--set", "exchange.rate_limit_ms=1")
         assert r.exit_code == 0, r.stdout + r.stderr
         assert r.stdout.strip() == (
             "repair: asked binance about 2 hole(s) in 1 series: 1 outage(s) confirmed, "
@@ -125,8 +125,8 @@ def test_data_repair_rechecks_every_old_record(cli, tmp_path):
         assert "(150 bars, outage)" in shown and "unverified" not in shown
         # a second repair asks again (one request per hole) and changes nothing
         n = len(srv.kline_requests())
-        r = cli("data", "repair", "--store", tmp_path, "--api-url", srv.url,
-                "--rate-limit-ms", "1")
+        r = cli("data", "repair", "--store", tmp_path, "--set", f"exchange.api_url={srv.url}",
+                "--set", "exchange.rate_limit_ms=1")
         assert r.exit_code == 0 and "1 outage(s) confirmed, 0 candles stored" in r.stdout
         assert len(srv.kline_requests()) == n + 1
         assert_repaired(store, srv)
@@ -181,8 +181,8 @@ def test_data_repair_refuses_a_pair_the_store_does_not_hold(cli, tmp_path):
     with make_server() as srv:
         download(fast_download(pairs=("ETH/USDT",)), fast_exchange(srv), CandleStore(tmp_path))
         n = len(srv.requests)
-        r = cli("data", "repair", "--store", tmp_path, "--pairs", "BTC/USDT", "--api-url",
-                srv.url)
+        r = cli("data", "repair", "--store", tmp_path, "--pairs", "BTC/USDT", "--set",
+                f"exchange.api_url={srv.url}")
         assert r.exit_code == 2 and len(srv.requests) == n
         assert "--pairs BTC/USDT: not in the store at" in " ".join(r.stderr.split())
         assert "(it has: ETH/USDT); nothing was asked" in " ".join(r.stderr.split())

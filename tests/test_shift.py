@@ -14,9 +14,11 @@ import pytest
 from backtests.costs import CostModel
 from backtests.shift import stack_shifts, sweep
 from strategies.baselines import buy_and_hold, flat
+from tradelab.commands._common import parse_range
 from tradelab.experiments.trading.data import DataSpec, load_panel, shifted_panels
 from tradelab.experiments.trading.grid import ExperimentSpec, run_experiment
-from tradelab.experiments.trading.shift_sweep import parse_period, parse_range, run_shift_sweep
+from tradelab.experiments.trading.shift_sweep import run_shift_sweep
+from tradelab.items import parse_period
 
 TINY = asdict(DataSpec(kind="synthetic", preset="tiny"))
 SHIFTS = [-15, -7, 0, 5, 15]

@@ -227,13 +227,13 @@ def test_checkpoint_backtests_of_two_runs_never_share_a_folder(cli, features, sm
 
 @pytest.mark.slow
 def test_schedule_options_reach_the_trainer(cli, features, small_config, tmp_path):
-    """--lr-schedule / --clip-schedule linear: the update after epoch k of 4 uses
+    """--set ppo.lr_schedule=linear / ppo.clip_schedule=linear: the update after epoch k of 4 uses
     value x (1 - k / 4) (sb3's progress remaining after the rollout), as metrics.csv logs;
     the same from the TOML; the default is constant; bad values and changes on resume
     are refused."""
     out = tmp_path / "lin"
     res = cli("train", "--config", small_config, "--features", features, "--out", out,
-              "--lr-schedule", "linear", "--clip-schedule", "linear")
+              "--set", "ppo.lr_schedule=linear", "--set", "ppo.clip_schedule=linear")
     assert res.exit_code == 0, res.stderr
     rows = _rows(out)
     remaining = [1 - k / 4 for k in (1, 2, 3, 4)]
@@ -249,7 +249,10 @@ def test_schedule_options_reach_the_trainer(cli, features, small_config, tmp_pat
         [1e-3 * p for p in remaining])
     assert {float(r["clip_eps"]) for r in _rows(tmp_path / "toml")} == {0.2}
     res = cli("train", "--config", small_config, "--features", features, "--out",
-              tmp_path / "x", "--lr-schedule", "cosine")
-    assert res.exit_code == 2 and "--lr-schedule 'cosine': use constant or linear" in res.stderr
-    res = cli("train", "--resume", out, "--features", features, "--clip-schedule", "constant")
-    assert res.exit_code == 2 and "--clip-schedule cannot change on --resume" in res.stderr
+              tmp_path / "x", "--set", "ppo.lr_schedule=cosine")
+    assert res.exit_code == 2 and "--set ppo.lr_schedule='cosine'" in res.stderr
+    res = cli("train", "--resume", out, "--features", features, "--set",
+              "ppo.clip_schedule=constant")
+    assert res.exit_code == 2 and ("--set ppo.clip_schedule cannot change on --resume (the "
+                                   "run was trained with ppo.clip_schedule = 'linear')"
+                                   in " ".join(res.stderr.split()))
