@@ -1,6 +1,7 @@
 """The paper's CartPole sanity check (section III-B, Table II): one training run and its
-evaluations. The grid of runs is ``tradelab cartpole`` (:mod:`tradelab.commands.cartpole`
-on :func:`tradelab.runner.run_grid`); the table across seeds is
+evaluations. The grid of runs is ``tradelab cartpole``
+(:func:`tradelab.experiments.cartpole.experiment.run_cartpole_grid` on
+:func:`tradelab.runner.run_grid`); the table across seeds is
 :mod:`tradelab.experiments.cartpole.table_two`;
 the sb3-contrib reference runs are :mod:`tradelab.experiments.cartpole.sb3_reference`.
 
