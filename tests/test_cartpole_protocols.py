@@ -133,3 +133,30 @@ def test_bad_protocol_files_name_the_problem(tmp_path, text, msg):
 def test_unknown_protocol_name():
     with pytest.raises(ConfigError, match="use paper, zoo or the path"):
         load_protocol("zoo2")
+
+
+def test_the_grid_lays_out_its_jobs_and_refuses_to_mix_settings(tmp_path):
+    """The Table II grid of the Python API (what ``tradelab cartpole`` runs): sb3 runs
+    first, then every (protocol, noise, lambda, seed); a folder that holds a protocol of
+    the same name with other settings is refused naming the key."""
+    import json
+
+    from tradelab.experiments.cartpole.experiment import CartPoleGrid, merged_protocols
+
+    paper, zoo = load_protocol("paper"), load_protocol("zoo")
+    grid = CartPoleGrid(tmp_path, [paper], [False, True], [0.0, 0.3], [1], sb3_seeds=[0],
+                        sb3=zoo)
+    names = [j.name for j in grid.jobs()]
+    assert names[:2] == ["CartPole-v1_sb3-zoo_clean_seed0", "CartPole-v1_sb3-zoo_noise_seed0"]
+    assert names[2:] == [f"CartPole-v1_paper_{n}_lam{lam}_seed1" for n in ("clean", "noise")
+                         for lam in ("0", "0.3")]
+    assert set(grid.asked()) == {"paper", "sb3-zoo"}
+    (tmp_path / "config.json").write_text(json.dumps({"env": "CartPole-v1",
+                                                      "protocols": grid.asked()}))
+    assert merged_protocols(tmp_path, "CartPole-v1", grid.asked()) == grid.asked()
+    longer = paper.with_settings({"run": {"timesteps": 2048}})
+    with pytest.raises(ConfigError, match=r"holds 'paper' runs made with other settings "
+                                          r"\{'run.timesteps': 100000\}"):
+        merged_protocols(tmp_path, "CartPole-v1", {"paper": longer.to_dict()})
+    with pytest.raises(ConfigError, match="holds CartPole-v1 runs"):
+        merged_protocols(tmp_path, "CartPoleNoVel", {})

@@ -96,3 +96,13 @@ def test_resume_refuses_a_change_naming_the_option(tmp_path):
         TrainingRun.resume_config(tmp_path, {"ppo.lr": ("--set ppo.lr", 1e-3)})
     with pytest.raises(FileNotFoundError, match="is .* a `tradelab train` run folder"):
         TrainingRun.resume_config(tmp_path / "nothing")
+
+
+def test_the_keys_of_one_table_are_checked_together():
+    """ppo.minibatch_envs must divide ppo.n_envs: setting both at once works whatever
+    their order, one of them alone is refused naming both keys."""
+    cfg = train_config(None, ["ppo.n_envs=8", "ppo.minibatch_envs=4"])
+    assert (cfg.ppo.n_envs, cfg.ppo.minibatch_envs) == (8, 4)
+    with pytest.raises(ConfigError, match=r"--set ppo.n_envs=8: ppo.minibatch_envs \(32\) "
+                                          r"must divide ppo.n_envs \(8\)"):
+        train_config(None, ["ppo.n_envs=8"])

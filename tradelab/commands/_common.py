@@ -25,6 +25,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tradelab.commands.checks import MAX_SEEDS
 from tradelab.errors import ConfigError
 from tradelab.items import SEED_MAX, bound_text, split_items
 from tradelab.logs import console
@@ -33,7 +34,6 @@ from tradelab.runner import DONE
 __all__ = ["EpochCounter", "GridProgress", "console", "grid_progress", "result_console",
            "parse_floats", "parse_lambdas", "parse_range", "parse_seeds", "progress"]
 
-MAX_SEEDS = 10**6  # a seed list's length: each seed is a training run
 
 METRICS = "metrics.csv"
 
@@ -341,18 +341,18 @@ def parse_sets(items: list[str] | None, config, fixed: dict[str, str] | None = N
 
 
 def apply_sets(config, sets: dict[str, dict], option: str = "--set"):
-    """``config`` (see :func:`parse_sets`) with the checked ``sets`` applied, one key at a
-    time, so that a wrong type or value is one line naming the ``--set`` item and the key
-    (the table's own checks: ``ppo.lr must be a number, got 'abc'``)."""
+    """``config`` (see :func:`parse_sets`) with the checked ``sets`` applied, a table at a
+    time (its keys together: ``ppo.n_envs`` and ``ppo.minibatch_envs`` are checked against
+    each other), so that a wrong type or value is one line naming the ``--set`` items and
+    the key (the table's own checks: ``ppo.lr must be a number, got 'abc'``)."""
     import dataclasses
 
     for section, table in sets.items():
-        part = getattr(config, section)
-        for key, value in table.items():
-            try:
-                part = dataclasses.replace(part, **{key: value})
-            except (ConfigError, TypeError, ValueError) as exc:
-                raise ConfigError(f"{option} {section}.{key}={value!r}: {exc}") from None
+        try:
+            part = dataclasses.replace(getattr(config, section), **table)
+        except (ConfigError, TypeError, ValueError) as exc:
+            given = " ".join(f"{section}.{k}={v!r}" for k, v in table.items())
+            raise ConfigError(f"{option} {given}: {exc}") from None
         config = dataclasses.replace(config, **{section: part})
     return config
 

@@ -34,15 +34,6 @@ def finite_non_negative(ctx: typer.Context, param: typer.CallbackParam,
     return value
 
 
-def finite_list(text: str, values: list[float], option: str) -> list[float]:
-    """Raise :class:`ConfigError` when a parsed list option holds NaN or +-inf."""
-    bad = [v for v in values if not math.isfinite(v)]
-    if bad:
-        raise ConfigError(f"{option} {text!r}: every value must be a finite number, got "
-                          f"{bad[0]}")
-    return values
-
-
 def timeframe(ctx: typer.Context, param: typer.CallbackParam, value: str | None):
     """Typer callback of every ``--timeframe``: a bar size such as 1m, 5m, 1h (None
     passes), refused in one line naming the option before any file is read."""
@@ -55,18 +46,6 @@ def timeframe(ctx: typer.Context, param: typer.CallbackParam, value: str | None)
             name = max(param.opts, key=len) if param.opts else param.name
             raise ConfigError(f"{name} {value!r} is not a bar size: use a number and a unit "
                               "m/h/d/w, e.g. 1m, 5m, 1h") from None
-    return value
-
-
-SCHEDULES = ("constant", "linear")
-
-
-def schedule(ctx: typer.Context, param: typer.CallbackParam, value: str | None):
-    """Typer callback of ``--lr-schedule`` / ``--clip-schedule``: 'constant' or 'linear'
-    (None passes: the config's)."""
-    if value is not None and value not in SCHEDULES:
-        name = max(param.opts, key=len) if param.opts else param.name
-        raise ConfigError(f"{name} {value!r}: use {' or '.join(SCHEDULES)}")
     return value
 
 
@@ -91,5 +70,4 @@ seed = int_range(0, SEED_MAX)
 # Upper bounds of the counts, far above any real use, below where C and numpy overflow.
 MAX_EPOCHS = 10**7
 MAX_WORKERS = 4096
-MAX_STEPS = 10**12
 MAX_SEEDS = 10**6  # a seed list's length: each seed is a training run

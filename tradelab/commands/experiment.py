@@ -312,15 +312,14 @@ def demo_command(
     check_writable_folder(out, "--out")
     check_grid_memory(cfg, len(DEMO_LAMBDAS) * len(seed_list), "local", workers)
     with removed_on_failure(out):  # every option was checked before the features are written
-        _demo(out, str(preset), shifts, ks, seed_list, epochs, workers, check, cfg, yes)
-    con = result_console()
-    con.print(f"[bold green]demo done in {time.perf_counter() - t0:.0f} s.[/] Open "
-              f"{(out / 'dashboard.html').resolve()}")
+        page = _demo(out, str(preset), shifts, ks, seed_list, epochs, workers, check, cfg, yes)
+    result_console().print(f"[bold green]demo done in {time.perf_counter() - t0:.0f} s.[/] "
+                           f"Open {page.resolve()}")
 
 
 def _demo(out: Path, preset: str, shifts: str, ks: list[int], seed_list: list[int],
-          epochs: int, workers: int | None, check: bool, cfg, yes: bool) -> None:
-    """The demo's four steps (:func:`demo_command`), into ``out``."""
+          epochs: int, workers: int | None, check: bool, cfg, yes: bool) -> Path:
+    """The demo's four steps (:func:`demo_command`), into ``out``; the dashboard page."""
     from tradelab.experiments.trading.grid import ExperimentSpec
     from tradelab.experiments.trading.inputs import demo_features
 
@@ -339,7 +338,7 @@ def _demo(out: Path, preset: str, shifts: str, ks: list[int], seed_list: list[in
     con.print("3. shift sweep")
     _sweep(out, shifts, None, yes=yes)
     con.print("4. dashboard")
-    _dashboard(out, None, check)
+    return _dashboard(out, None, check)
 
 
 def register(app: typer.Typer) -> None:

@@ -134,7 +134,7 @@ class CartPoleProtocol:
 
     def with_settings(self, changes: dict[str, dict]) -> CartPoleProtocol:
         """A copy with ``{table: {key: value}}`` changed (the command line's ``--set``),
-        each key checked by its table (a :class:`ConfigError` naming ``table.key``); a
+        checked by the table (a :class:`ConfigError` naming ``table.key``); a
         changed schedule renames the protocol (``paper`` with ``ppo.lr_schedule =
         'linear'`` becomes ``paper-lrlinear``) so that its runs never mix with the
         unchanged protocol's. ``ppo.lam``, ``ppo.seed`` and ``ppo.epochs`` are set per
@@ -149,10 +149,11 @@ class CartPoleProtocol:
                 if table == "ppo" and key in ("lr_schedule", "clip_schedule") \
                         and value != getattr(part, key):
                     name += f"-{key.split('_')[0]}{value}"
-                try:
-                    part = dataclasses.replace(part, **{key: value})
-                except (ConfigError, TypeError, ValueError) as exc:
-                    raise ConfigError(f"{table}.{key}={value!r}: {exc}") from None
+            try:  # a table's keys together (checked against each other)
+                part = dataclasses.replace(part, **values)
+            except (ConfigError, TypeError, ValueError) as exc:
+                given = " ".join(f"{table}.{k}={v!r}" for k, v in values.items())
+                raise ConfigError(f"{given}: {exc}") from None
             proto = dataclasses.replace(proto, **{table: part})
         return dataclasses.replace(proto, name=name)
 
