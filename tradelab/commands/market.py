@@ -44,15 +44,10 @@ def synth_command(
     import time
 
     import pandas as pd
+    from rich.table import Table
 
-    from data_pipeline.synthetic import (
-        iter_minutes,
-        marker_key,
-        preset_config,
-        read_marker,
-        write_marker,
-    )
-    from tradelab.errors import DataError
+    from data_pipeline.synthetic import preset_config
+    from data_pipeline.synthetic_store import pairs_to_replace, write_synthetic
 
     cfg = preset_config(str(preset), signal=signal)
     candles = _store(store)
@@ -60,117 +55,27 @@ def synth_command(
         from tradelab.paths import check_writable_folder
 
         check_writable_folder(store, "--store")
-    marker = read_marker(candles.root)["series"]
-    recipe = {"preset": cfg.name, "seed": int(seed), "signal": float(cfg.signal)}
-    split = str(pd.Timestamp(cfg.train_end))[:16]
-    # Refuse before writing anything: the store never ends up half old, half new.
-    replace = set()
-    for pair in cfg.pairs:
-        key = marker_key(pair, "1m")
-        if "1m" in candles.timeframes(pair):
-            if key not in marker:
-                raise DataError(f"the store at {candles.root} already holds 1m candles for "
-                                f"{pair} that are not synthetic; use another --store for the "
-                                "synthetic market")
-            old = {k: marker[key].get(k) for k in recipe}
-            if old != recipe and not overwrite:
-                raise DataError(f"the store at {candles.root} holds synthetic {pair} made "
-                                f"with {old}, not {recipe}; pass --overwrite to replace it "
-                                "or use another --store")
-            if old != recipe:
-                replace.add(pair)
+    replace = pairs_to_replace(candles, cfg, seed, overwrite)  # before anything is written
     out = result_console()
     out.print(f"[bold yellow]SYNTHETIC[/] market '{cfg.name}' (seed {seed}, signal "
               f"{cfg.signal:g}): {len(cfg.pairs)} pairs, {cfg.start} .. {cfg.end} UTC")
     t0 = time.perf_counter()
-    rows = {}
     with progress(transient=True) as bar:
         task = bar.add_task("synthesising", total=len(cfg.pairs), info="")
-        for pair, df in iter_minutes(cfg, seed):
-            bar.update(task, description=f"synthesising {pair}")
-            first, last = df["timestamp"].iloc[0], df["timestamp"].iloc[-1]
-            # Recorded before the candles: a killed run leaves them labelled synthetic.
-            write_marker(candles.root, {marker_key(pair, "1m"): {
-                **recipe, "train_end": split, "first": str(first), "last": str(last),
-                "rows": len(df)}})
-            if pair in replace:
-                added = _replace_series(candles, pair, "1m", df)
-            else:
-                added = candles.write(pair, "1m", df, synthetic=True)
-            # The generator's holes are its outages: `data info` shows them as such.
-            candles.record_outages(pair, "1m", candles.series_info(pair, "1m").gaps,
-                                   "synthetic")
-            rows[pair] = (len(df), added, first, last)
-            bar.advance(task)
-    from rich.table import Table
-
+        rows = write_synthetic(candles, cfg, seed, replace, on_pair=lambda pair: bar.update(
+            task, advance=1, info=pair))
     table = Table(title=f"SYNTHETIC 1m candles in {candles.root}")
     for name in ("pair", "first (UTC)", "last (UTC)", "rows", "new rows"):
         table.add_column(name, justify="right" if "rows" in name else "left")
-    for pair, (n, added, first, last) in rows.items():
-        table.add_row(pair, first.strftime("%Y-%m-%d %H:%M"), last.strftime("%Y-%m-%d %H:%M"),
-                      f"{n:,}", f"{added:,}")
+    for pair, r in rows.items():
+        table.add_row(pair, r.first.strftime("%Y-%m-%d %H:%M"),
+                      r.last.strftime("%Y-%m-%d %H:%M"), f"{r.rows:,}", f"{r.added:,}")
     out.print(table)
-    out.print(f"wrote {sum(r[1] for r in rows.values()):,} new candles in "
+    out.print(f"wrote {sum(r.added for r in rows.values()):,} new candles in "
               f"{time.perf_counter() - t0:.1f} s (synthetic: labelled in "
-              f"{candles.root / 'SYNTHETIC.json'}, split date {split} UTC)")
+              f"{candles.root / 'SYNTHETIC.json'}, split date "
+              f"{str(pd.Timestamp(cfg.train_end))[:16]} UTC)")
     print_next(out, next_command("data", "build", store=store))
-
-
-def _replace_series(candles, pair: str, timeframe: str, df) -> int:
-    """Swap a synthetic series for ``df`` whole: merging would keep old rows wherever the new
-    data has a hole. The new series is written and validated in a scratch store inside the
-    root first, then moved in with renames; the old one is deleted last."""
-    import shutil
-    import uuid
-
-    from data_pipeline.store import CandleStore
-
-    tag = uuid.uuid4().hex[:8]
-    scratch = CandleStore(candles.root / f".synth-new-{tag}")  # not a timeframe: never listed
-    trash = candles.root / f".synth-old-{tag}"
-    try:
-        added = scratch.write(pair, timeframe, df, synthetic=True)
-        dst = candles.series_dir(pair, timeframe)
-        with candles.lock(pair, timeframe):  # no writer of the series mid-swap
-            if dst.exists():
-                trash.mkdir(parents=True)
-                dst.rename(trash / dst.name)
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            scratch.series_dir(pair, timeframe).rename(dst)
-    finally:
-        shutil.rmtree(scratch.root, ignore_errors=True)
-        shutil.rmtree(trash, ignore_errors=True)
-    return added
-
-
-def _source_timeframe(candles, pair: str, timeframe: str, shifts: list[int]) -> str:
-    """The coarsest stored timeframe of ``pair`` that tiles ``timeframe`` bars at every shift
-    (1m always works; 5m for multiples of 5; the timeframe itself for shift 0 only)."""
-    from data_pipeline.resample import check_shift
-    from data_pipeline.timeframes import timeframe_minutes
-    from tradelab.errors import DataError
-
-    stored = candles.timeframes(pair)
-    if not stored:
-        have = ", ".join(candles.pairs()) or "nothing"
-        raise DataError(f"the store at {candles.root} has no candles for {pair} (it has: "
-                        f"{have}); download, import or synthesise them first")
-    usable = []
-    for tf in stored:
-        try:
-            for k in shifts:
-                check_shift(timeframe_minutes(tf), timeframe, k)
-        except ValueError:
-            continue
-        usable.append(tf)
-    if not usable:
-        need = [k for k in shifts if k]
-        raise DataError(
-            f"{pair}: no stored timeframe can build {timeframe} bars with shift(s) "
-            f"{need or [0]} (stored: {', '.join(stored) or 'none'}); a shift of k minutes "
-            "needs candles whose size divides k: download or import 1m candles")
-    return max(usable, key=timeframe_minutes)
 
 
 def build_command(
@@ -204,6 +109,12 @@ def build_command(
 
     from rich.table import Table
 
+    from data_pipeline.build import (
+        check_split,
+        default_split,
+        parse_split_date,
+        source_timeframe,
+    )
     from data_pipeline.pairs import check_pairs
     from data_pipeline.panel import panel_path
     from data_pipeline.panels import PanelRecipe, ShiftedPanels, resample_pairs
@@ -218,14 +129,14 @@ def build_command(
         check_pairs(pairs, "--pair")  # before any store is read
     if clip < 0.1:
         raise DataError(f"--clip must be >= 0.1 (standard deviations), got {clip:g}")
-    split = None if split_date is None else _parse_split(split_date)
+    split = None if split_date is None else parse_split_date(split_date)
     given = None
     if stats_file is not None:
         from data_pipeline.features import FeatureStats
 
         given = FeatureStats.load(stats_file)
         if split is None:
-            split = _parse_split(given.train_end)
+            split = parse_split_date(given.train_end)
             split_date = given.train_end
     candles = _store(store)
     out_dir = out if out is not None else default_features()
@@ -244,11 +155,11 @@ def build_command(
                         "(offline) or `tradelab data download` first")
     outputs = list(range(-15, 16)) if all_shifts else [shift]
     shifts = sorted({0, *outputs})  # statistics always come from the unshifted bars
-    sources = {p: _source_timeframe(candles, p, timeframe, shifts) for p in names}
+    sources = {p: source_timeframe(candles, p, timeframe, shifts) for p in names}
     marker = read_marker(candles.root)["series"]
     synthetic = [p for p in names if marker_key(p, sources[p]) in marker]
     if split is None:
-        split, split_why = _default_split(marker, [marker_key(p, sources[p])
+        split, split_why = default_split(marker, [marker_key(p, sources[p])
                                                    for p in synthetic])
     else:
         split_why = "--split-date" if stats_file is None or split_date != given.train_end \
@@ -270,7 +181,7 @@ def build_command(
                 bar.advance(task)
 
         bars = resample_pairs(stored_candles(), timeframe, shifts)
-    _check_split(bars[0], split, timeframe, split_why,
+    check_split(bars[0], split, timeframe, split_why,
                  need_train=given is None)  # before any panel is replaced
     built = ShiftedPanels(bars, recipe, given)
     table = Table(title=f"{'SYNTHETIC ' if synthetic else ''}feature panels in {out_dir}")
@@ -314,74 +225,6 @@ def _save_panel(built, k: int, out_dir: Path, timeframe: str, table) -> None:
                   str(pd.Timestamp(panel.timestamps[0]))[:16], f"{n_train:,}",
                   f"{panel.n_bars - n_train:,}", f"{100 * panel.available.mean():.1f}%",
                   str(path))
-
-
-def _parse_split(text: str):
-    import pandas as pd
-
-    from tradelab.errors import ConfigError
-
-    try:
-        split = pd.Timestamp(text)
-    except ValueError as exc:
-        raise ConfigError(f"--split-date {text!r} is not a date such as 2021-03-15 "
-                          f"({exc})") from None
-    if split is pd.NaT:
-        raise ConfigError(f"--split-date {text!r} is not a date such as 2021-03-15")
-    return split.tz_convert("UTC").tz_localize(None) if split.tzinfo else split
-
-
-def _default_split(marker: dict, keys: list[str]):
-    """The split date when --split-date is not given, and where it comes from: the
-    synthetic market's (recorded by `data synth`; older records: its preset's), else the
-    paper's."""
-    import pandas as pd
-
-    from data_pipeline.features import DEFAULT_SPLIT
-    from data_pipeline.synthetic import PRESETS
-    from tradelab.errors import DataError
-
-    if not keys:
-        return pd.Timestamp(DEFAULT_SPLIT), "the default split date"
-    found = {}
-    for key in keys:
-        rec = marker[key]
-        end = rec.get("train_end") or getattr(PRESETS.get(rec.get("preset")), "train_end",
-                                              None)
-        if end is None:
-            raise DataError(f"the synthetic record of {key} names no split date; pass "
-                            "--split-date")
-        found.setdefault(str(pd.Timestamp(end))[:16], []).append(key.split()[0])
-    if len(found) > 1:
-        raise DataError(f"the synthetic pairs have different split dates {found}; pass "
-                        "--split-date")
-    (end, _), = found.items()
-    presets = sorted({str(marker[k].get("preset")) for k in keys})
-    return pd.Timestamp(end), f"the synthetic market {'/'.join(presets)}'s split date"
-
-
-def _check_split(bars: dict, split, timeframe: str, why: str, need_train: bool = True
-                 ) -> None:
-    """The split must leave training bars before it and at least two test bars after it;
-    else nothing is written (an existing panel is never replaced by a degenerate one).
-    ``need_train`` False (statistics given): a window entirely after the split is fine."""
-    import pandas as pd
-
-    from data_pipeline.timeframes import timeframe_ms
-    from tradelab.errors import DataError
-
-    first = min(pd.Timestamp(b["timestamp"].iloc[0]) for b in bars.values())
-    last = max(pd.Timestamp(b["timestamp"].iloc[-1]) for b in bars.values())
-    first, last = (t.tz_convert(None) if t.tzinfo else t for t in (first, last))
-    bar = pd.Timedelta(milliseconds=timeframe_ms(timeframe))
-    if first < split <= last - bar or (not need_train and split <= last - bar):
-        return
-    span = f"the {timeframe} bars open {first:%Y-%m-%d %H:%M} .. {last:%Y-%m-%d %H:%M} UTC"
-    side = "training" if split <= first else "test"
-    hint = (first + (last - first) * 0.75).floor("D")
-    raise DataError(f"split date {split:%Y-%m-%d %H:%M} ({why}) leaves no {side} period: "
-                    f"{span}; pass a --split-date inside it, e.g. --split-date "
-                    f"{hint:%Y-%m-%d}. Nothing was written")
 
 
 def register(app: typer.Typer) -> None:
