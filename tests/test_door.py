@@ -452,7 +452,7 @@ def test_a_run_that_diverges_before_its_first_checkpoint_leaves_no_folder(cli, t
 
 
 def test_removed_on_failure_keeps_what_it_did_not_make_and_what_can_resume(tmp_path):
-    from tradelab.commands.cleanup import removed_on_failure
+    from tradelab.cleanup import removed_on_failure
 
     made = tmp_path / "a" / "b"
     with pytest.raises(RuntimeError), removed_on_failure(made):

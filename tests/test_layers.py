@@ -113,7 +113,7 @@ def test_the_checker_sees_every_package_and_function_level_imports():
     for package in PACKAGES:
         assert package in found and found[package].name == "__init__.py"
     # A function-level import is seen (tradelab.commands import their stage lazily).
-    assert any(i.module == "tradelab.commands.backtest" and i.target == "backtests.engine"
+    assert any(i.module == "tradelab.commands.backtest" and i.target == "backtests.metrics"
                for i in all_imports())
 
 
@@ -232,11 +232,11 @@ def _command_modules() -> list[str]:
 
 def test_command_modules_import_no_other_command_module():
     """A command module parses options and calls the library; what commands share is in
-    ``tradelab.commands._common`` (or a small helper module such as ``checks``,
-    ``choices``, ``hints``, ``cleanup``, which import no command either)."""
+    ``tradelab.commands._common`` (or a small helper module: ``checks``, ``choices``,
+    ``hints``, which import no command either)."""
     commands = set(_command_modules())
     helpers = {"tradelab.commands.checks", "tradelab.commands.choices",
-               "tradelab.commands.hints", "tradelab.commands.cleanup"}
+               "tradelab.commands.hints"}
     bad = [str(i) for i in all_imports()
            if i.module in commands and i.target in commands - helpers
            and i.target != i.module]

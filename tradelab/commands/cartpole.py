@@ -109,7 +109,7 @@ def cartpole_command(
     Rerunning with the same --out skips finished runs."""
     import time
 
-    from tradelab.commands.cleanup import removed_on_failure
+    from tradelab.cleanup import removed_on_failure
     from tradelab.experiments.cartpole.experiment import (
         check_grid_memory,
         merged_protocols,

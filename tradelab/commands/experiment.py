@@ -125,7 +125,7 @@ def experiment_command(
     lams = parse_lambdas(lambdas)  # bad lists and absurd grids fail before any file
     seed_list = grid_seeds(seeds, lams, lambdas, yes)
     cfg = train_config(config, sets, fixed=GRID_KEYS)
-    from tradelab.commands.cleanup import removed_on_failure
+    from tradelab.cleanup import removed_on_failure
     from tradelab.experiments.trading.inputs import experiment_data
     from tradelab.paths import check_writable_folder
     from tradelab.sizes import check_grid_memory
@@ -300,7 +300,7 @@ def demo_command(
 
     Features, training of PPO-LSTM (lambda 0) and PPO-LSTM contractive (lambda 0.3),
     backtests, the shift sweep and the dashboard."""
-    from tradelab.commands.cleanup import removed_on_failure
+    from tradelab.cleanup import removed_on_failure
     from tradelab.experiments.trading.inputs import demo_config
     from tradelab.paths import check_writable_folder
     from tradelab.sizes import check_grid_memory

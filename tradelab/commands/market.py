@@ -188,7 +188,7 @@ def build_command(
     for name in ("shift", "bars", "pairs", "first (UTC)", "train bars", "test bars",
                  "available", "file"):
         table.add_column(name)
-    from tradelab.commands.cleanup import removed_on_failure
+    from tradelab.cleanup import removed_on_failure
 
     with removed_on_failure(out_dir):
         for k in outputs:

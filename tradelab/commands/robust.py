@@ -301,7 +301,7 @@ def walkforward_command(
     from dataclasses import asdict
 
     from backtests.walkforward import FoldSpec
-    from tradelab.commands.cleanup import removed_on_failure
+    from tradelab.cleanup import removed_on_failure
     from tradelab.errors import ConfigError
     from tradelab.experiments.trading.inputs import fold_count, walkforward_data
     from tradelab.experiments.trading.walkforward import WalkForwardSpec, build_fold_panels

@@ -93,7 +93,7 @@ def train_command(
     except ImportError:
         pass
 
-    from tradelab.commands.cleanup import removed_on_failure
+    from tradelab.cleanup import removed_on_failure
 
     # A fresh run that fails before its first checkpoint (a config that diverges at the
     # first update, Ctrl-C) leaves no folder with a config.json of a run that never was.
