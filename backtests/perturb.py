@@ -1,41 +1,18 @@
 """Perturbations at evaluation, with no retraining: what they do to a panel or to positions,
 the batch that evaluates all of them in one pass of a policy, and their metrics.
 
-Kinds (:class:`Perturbation`; the strength's unit in brackets):
+Kinds (:class:`Perturbation`; the strength's unit in brackets): ``none`` (the reference),
+``noise`` [sigma, z-score units], ``dropout`` [probability per bar], ``delay`` [bars],
+``commission`` [factor], ``preset`` (a cost preset of :data:`backtests.costs.PRESETS`) and
+``shift`` [minutes] (:mod:`backtests.shift`). The noise and the dropped bars are drawn once
+per strength from ``SuiteSpec.seed``, the same for every agent. Every (split, observation
+variant, pair) is one column of one stacked panel (:func:`stack_variants`), so one
+evaluation pass of an agent covers all of them; delay and cost stress reuse the
+unperturbed positions. :func:`suite_metrics` gives per (perturbation, split) the PnL, the
+Sharpe ratio, the decision stability and the flip rate.
 
-- ``none``: the unperturbed run, the reference of every other kind but ``shift``;
-- ``noise`` [sigma, z-score units]: Gaussian noise N(0, sigma^2) added to every feature of
-  every available bar (the features are z-scores, so sigma 0.5 is half a training
-  standard deviation); not clipped afterwards;
-- ``dropout`` [probability per bar]: each bar of each pair goes missing with that
-  probability and is treated as the pipeline treats a missing bar: the bars whose feature
-  or return needs it (t - 1, t, t + 1) become unavailable, nobody can trade there (the
-  run's ``gaps`` rule: the position is carried through, or held flat with ``"flat"``)
-  and a recurrent policy starts afresh after them (``info["episode_start"]``);
-- ``delay`` [bars]: the position decided after bar t is executed k bars later (the agent is
-  unchanged and sees the position it decided); flat where the decision would come from
-  before a hole in the data;
-- ``commission`` [factor]: the run's cost model with the commission multiplied by it;
-- ``preset`` (strength 0, named): one of the cost presets (:data:`backtests.costs.PRESETS`)
-  on the run's reading of Eq. 6's return;
-- ``shift`` [minutes]: the temporal shift of the hourly bars (:mod:`backtests.shift`), its
-  reference the shift-0 bars.
-
-Common random numbers: the noise and the dropped bars are drawn once per strength from
-``SuiteSpec.seed`` and are the same for every agent, so methods are compared on the same
-perturbed data.
-
-Batching (as the shift sweep): every (split, observation variant, pair) is one column of a
-single stacked panel (:func:`stack_variants`); the observation variants are the unperturbed
-panel, each noise sigma, each dropout rate and each shift, so one evaluation pass of an
-agent covers all of them on both splits. Delay and cost stress reuse the unperturbed
-positions (the policy's decisions do not depend on them) and cost only backtests.
-
-Metrics per (perturbation, split) (:func:`suite_metrics`): Eq. 6 PnL summed over pairs
-(and per pair), the annualised Sharpe ratio of the book's per-bar PnL, the decision
-stability (the share of bars whose position differs from the reference run's, over the bars
-available in both, pairs pooled) and the flip rate (position changes per available bar).
-"""
+docs/robustness.md ("Perturbations at evaluation") is the reference: what each kind does,
+its metrics."""
 
 from __future__ import annotations
 
@@ -48,7 +25,7 @@ import numpy as np
 from backtests.costs import PRESETS, CostModel
 from backtests.engine import backtest
 from backtests.gaps import gap_returns, split_close_path
-from backtests.stacking import stack_splits
+from backtests.stacking import Stacked, stack_splits
 
 SPLITS = ("train", "test")
 KINDS: tuple[str, ...] = ("none", "noise", "dropout", "delay", "commission", "preset",
@@ -204,39 +181,25 @@ def delayed(positions: np.ndarray, available: np.ndarray, k: int) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class VariantBatch:
-    """Observation variants of one panel as the columns of one stacked panel.
+class VariantBatch(Stacked):
+    """Observation variants of one panel as the columns of one stacked panel: a
+    :class:`backtests.stacking.Stacked` whose members are the variants (``bars`` is (S, V)),
+    column ``(s * V + v) * P + p`` is split s, variant v, pair p; row r of a split is its
+    r-th nominal bar (open time minus the variant's shift), rows past a split's end
+    unavailable.
 
-    Attributes:
-        panel: the stacked MarketPanel; column ``(s * V + v) * P + p`` is split s, variant
-            v, pair p; row r of a split is its r-th nominal bar (open time minus the
-            variant's shift), rows past a split's end unavailable.
-        variants: the V variant names; splits, pairs: the other axes.
-        bars: (S, V) bars of each split and variant inside the period.
-        row_end: (C,) one past the last row of each column's own bars.
-        n_rows: (S,) rows of each split (its nominal bars).
-        start, end: (S,) first and last nominal bar of each split (None if empty).
+    Attributes (besides :class:`~backtests.stacking.Stacked`'s):
+        variants: the V variant names; splits: the S split names.
     """
 
-    panel: object
     variants: tuple[str, ...]
     splits: tuple[str, ...]
-    pairs: tuple[str, ...]
-    bars: np.ndarray
-    row_end: np.ndarray
-    n_rows: np.ndarray
-    start: tuple
-    end: tuple
 
     def columns(self, split: str, variant: str) -> slice:
         """The columns of one split and variant (its P pairs)."""
         v, s = self.variants.index(variant), self.splits.index(split)
         n_v, n_p = len(self.variants), len(self.pairs)
         return slice((s * n_v + v) * n_p, (s * n_v + v + 1) * n_p)
-
-    def own(self) -> np.ndarray:
-        """(T, C) bool: the rows that are each column's own bars."""
-        return np.arange(self.panel.n_bars)[:, None] < self.row_end[None, :]
 
 
 def stack_variants(variants: dict[str, object], shift_minutes: dict[str, int] | None = None,
@@ -252,8 +215,7 @@ def stack_variants(variants: dict[str, object], shift_minutes: dict[str, int] | 
     st = stack_splits(variants, splits, lambda split, name, pair: f"{split}/{name}/{pair}",
                       {"stacked_variants": list(names)}, shift_minutes, period,
                       what="variant")
-    return VariantBatch(st.panel, names, splits, st.pairs, st.bars, st.row_end, st.n_rows,
-                        st.start, st.end)
+    return VariantBatch(**vars(st), variants=names, splits=splits)
 
 
 def variant_name(p: Perturbation) -> str:
