@@ -1,7 +1,7 @@
 """The steps of ``tradelab data build`` between the candle store and the panels, printing
 nothing: the stored timeframe each pair's bars are built from, the split date (given, the
 synthetic market's own, or the default) and its check against the bars before anything is
-written (docs/features.md)."""
+written. See docs/market-data.md (`tradelab data build`)."""
 
 from __future__ import annotations
 

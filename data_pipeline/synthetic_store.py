@@ -2,7 +2,8 @@
 1-minute candles labelled synthetic in the store's marker (recorded before the candles, so
 a killed run leaves them labelled), the generator's holes recorded as outages, and a
 series made with another recipe (preset, seed, signal) replaced whole, never merged.
-Exchange data in the store is never touched: a pair that holds it is refused."""
+Exchange data in the store is never touched: a pair that holds it is refused. See
+docs/market-data.md."""
 
 from __future__ import annotations
 
