@@ -45,6 +45,7 @@ def train_command(
     import torch
 
     from data_pipeline.panel import load_built_panel, panel_path
+    from tradelab.config import TrainConfig
     from tradelab.errors import ConfigError
     from tradelab.paths import default_features, default_runs
     from tradelab.training import TrainingRun
@@ -53,12 +54,14 @@ def train_command(
     if resume is not None:
         if config is not None:
             raise ConfigError("--resume continues a run with its saved config; drop --config")
-        cfg = TrainingRun.resume_config(resume)
-        asked = {k: (f"--set {k}", v) for k, v in _flat(parse_sets(sets, cfg, OWN_OPTIONS))}
+        # what the command line asks must be what the run was trained with
+        asked = {k: (f"--set {k}", v) for k, v in _flat(parse_sets(sets, TrainConfig(),
+                                                                   OWN_OPTIONS))}
         asked.update({k: (option, v) for k, option, v in (
             ("ppo.lam", "--lambda", lam), ("ppo.seed", "--seed", seed)) if v is not None})
+        cfg = TrainingRun.resume_config(resume, asked)
         saved_total = cfg.ppo.epochs
-        cfg = TrainingRun.resume_config(resume, asked, epochs)
+        cfg = cfg if epochs is None else cfg.replace(epochs=epochs)
         out_dir = resume
     else:
         cfg = train_config(config, sets, OWN_OPTIONS)
