@@ -211,7 +211,7 @@ def test_schedule_options_reach_the_trainer(cli, tiny_features, small_config, tm
     the same from the TOML; the default is constant; bad values and changes on resume
     are refused."""
     out = tmp_path / "lin"
-    res = cli("train", "--config", small_config, "--tiny_features", tiny_features, "--out", out,
+    res = cli("train", "--config", small_config, "--features", tiny_features, "--out", out,
               "--set", "ppo.lr_schedule=linear", "--set", "ppo.clip_schedule=linear")
     assert res.exit_code == 0, res.stderr
     rows = _rows(out)
@@ -227,10 +227,10 @@ def test_schedule_options_reach_the_trainer(cli, tiny_features, small_config, tm
     assert [float(r["lr"]) for r in _rows(tmp_path / "toml")] == pytest.approx(
         [1e-3 * p for p in remaining])
     assert {float(r["clip_eps"]) for r in _rows(tmp_path / "toml")} == {0.2}
-    res = cli("train", "--config", small_config, "--tiny_features", tiny_features, "--out",
+    res = cli("train", "--config", small_config, "--features", tiny_features, "--out",
               tmp_path / "x", "--set", "ppo.lr_schedule=cosine")
     assert res.exit_code == 2 and "--set ppo.lr_schedule='cosine'" in res.stderr
-    res = cli("train", "--resume", out, "--tiny_features", tiny_features, "--set",
+    res = cli("train", "--resume", out, "--features", tiny_features, "--set",
               "ppo.clip_schedule=constant")
     assert res.exit_code == 2 and ("--set ppo.clip_schedule cannot change on --resume (the "
                                    "run was trained with ppo.clip_schedule = 'linear')"
