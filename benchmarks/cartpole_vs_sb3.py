@@ -94,17 +94,6 @@ def profile_ours(path: str, timesteps: int, seed: int, lam: float, top: int) -> 
     return buf.getvalue()
 
 
-def parse_seeds(text: str) -> list[int]:
-    """'0-3' -> [0, 1, 2, 3]; '0,2' -> [0, 2]."""
-    seeds: list[int] = []
-    for part in text.split(","):
-        lo, _, hi = part.partition("-")
-        seeds.extend(range(int(lo), int(hi or lo) + 1))
-    if not seeds:
-        raise SystemExit(f"--seeds {text!r}: no seeds (use e.g. 0-3 or 0,2)")
-    return seeds
-
-
 def _mean_std(values: list[float]) -> str:
     sd = statistics.pstdev(values) if len(values) > 1 else 0.0
     return f"{statistics.fmean(values):.1f} +- {sd:.1f}"
@@ -128,6 +117,8 @@ def main() -> None:
     ap.add_argument("--profile-steps", type=int, default=10_240)
     ap.add_argument("--top", type=int, default=25)
     args = ap.parse_args()
+    from tradelab.commands._common import parse_seeds  # the CLI's parser: 0-3 or 0,2
+
     seeds = parse_seeds(args.seeds) if args.seeds else [args.seed]
     paths = _paths.announce(args.paths)
     env_args = (args.noise, args.no_velocity)
