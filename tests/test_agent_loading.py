@@ -58,7 +58,7 @@ def test_shift_sweep_robustness_and_backtest_load_the_same_env(tmp_path, monkeyp
     now get the checkpoint's whole [env] table."""
     from data_pipeline.synthetic import synthetic_panel
     from tradelab import policies
-    from tradelab.commands.backtest import _saved_costs
+    from tradelab.experiments.trading.backtest import saved_costs
     from tradelab.experiments.trading import robustness, shift_sweep
 
     run = tmp_path / "run"
@@ -82,6 +82,6 @@ def test_shift_sweep_robustness_and_backtest_load_the_same_env(tmp_path, monkeyp
         assert costs == SAVED_ENV.cost_model, name
     assert seen["shift"] == seen["robust"] == SAVED_ENV
     np.testing.assert_array_equal(out["shift"], out["robust"])
-    assert _saved_costs(str(run / "final.pt")) == SAVED_ENV.cost_model
+    assert saved_costs(str(run / "final.pt")) == SAVED_ENV.cost_model
     agent, env = policies.load_agent(run)
     assert env == SAVED_ENV and agent.actor.config.lstm_hidden == 8

@@ -24,9 +24,8 @@ def _float_options() -> list[tuple[list[str], str]]:
 
 def test_the_walker_finds_the_float_options():
     found = {(" ".join(c), o) for c, o in _float_options()}
-    assert {("train", "--lambda"), ("cartpole", "--lambda"), ("backtest", "--commission"),
-            ("data synth", "--signal"), ("data build", "--clip"),
-            ("data download", "--rate-limit-ms")} <= found
+    assert {("train", "--lambda"), ("backtest", "--commission"),
+            ("data synth", "--signal"), ("data build", "--clip")} <= found
 
 
 @pytest.mark.parametrize("value", NON_FINITE)

@@ -1,6 +1,7 @@
 """The paper's CartPole sanity check (section III-B, Table II): one training run and its
-evaluations. The grid of runs is ``tradelab cartpole`` (:mod:`tradelab.commands.cartpole`
-on :func:`tradelab.runner.run_grid`); the table across seeds is
+evaluations. The grid of runs is ``tradelab cartpole``
+(:func:`tradelab.experiments.cartpole.experiment.run_cartpole_grid` on
+:func:`tradelab.runner.run_grid`); the table across seeds is
 :mod:`tradelab.experiments.cartpole.table_two`;
 the sb3-contrib reference runs are :mod:`tradelab.experiments.cartpole.sb3_reference`.
 
@@ -193,8 +194,9 @@ def run_cartpole(out_dir: str | Path | None, lam: float, seed: int, noise: bool 
     from tradelab.experiments.cartpole.env import BatchedCartPole, CartPoleConfig
     from tradelab.experiments.cartpole.vec_normalize import VecNormalize, frozen_obs_transform
 
-    proto = as_protocol(protocol).with_overrides(timesteps=timesteps, eval_every=eval_every,
-                                                 eval_episodes=eval_episodes)
+    proto = as_protocol(protocol).with_settings({"run": {k: v for k, v in (
+        ("timesteps", timesteps), ("eval_every", eval_every),
+        ("eval_episodes", eval_episodes)) if v is not None}})
     if ppo_passes is not None:
         proto = dataclasses.replace(proto, ppo=dataclasses.replace(proto.ppo,
                                                                    ppo_passes=ppo_passes))
