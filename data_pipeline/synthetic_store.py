@@ -10,6 +10,7 @@ from __future__ import annotations
 import shutil
 import uuid
 from collections.abc import Callable
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
 
 import pandas as pd
@@ -60,7 +61,7 @@ def pairs_to_replace(candles, cfg, seed: int, overwrite: bool = False) -> set[st
     return replace
 
 
-def write_synthetic(candles, cfg, seed: int, replace: set[str] = frozenset(),
+def write_synthetic(candles, cfg, seed: int, replace: AbstractSet[str] = frozenset(),
                     on_pair: Callable[[str], None] | None = None) -> dict[str, WrittenPair]:
     """Generate and write every pair of the synthetic market ``cfg`` (seed ``seed``) into
     the store ``candles``; the pairs of ``replace`` (:func:`pairs_to_replace`) are swapped

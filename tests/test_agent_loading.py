@@ -58,8 +58,8 @@ def test_shift_sweep_robustness_and_backtest_load_the_same_env(tmp_path, monkeyp
     now get the checkpoint's whole [env] table."""
     from data_pipeline.synthetic import synthetic_panel
     from tradelab import policies
-    from tradelab.experiments.trading.backtest import saved_costs
     from tradelab.experiments.trading import robustness, shift_sweep
+    from tradelab.experiments.trading.backtest import saved_costs
 
     run = tmp_path / "run"
     run.mkdir()

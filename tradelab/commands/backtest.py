@@ -76,7 +76,7 @@ def backtest_command(
     from backtests.metrics import metrics_table
     from tradelab.experiments.trading.backtest import run_backtest
 
-    split = str(split)
+    split = str(split)  # type: ignore[assignment]  # the enum's value from here on
     run = run_backtest(strategy, split, shift, features, out, seed, commission,
                        None if returns is None else str(returns),
                        None if costs is None else str(costs), allow_other_panel)

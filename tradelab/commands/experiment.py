@@ -115,7 +115,7 @@ def experiment_command(
     from tradelab.errors import ConfigError
     from tradelab.experiments.trading.grid import ExperimentSpec
 
-    engine, synthetic = str(engine), None if synthetic is None else str(synthetic)
+    engine, synthetic = str(engine), None if synthetic is None else str(synthetic)  # type: ignore[assignment]  # the enums' values from here on
     if engine == "ray":
         import importlib.util
 

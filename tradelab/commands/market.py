@@ -162,7 +162,7 @@ def build_command(
         split, split_why = default_split(marker, [marker_key(p, sources[p])
                                                    for p in synthetic])
     else:
-        split_why = "--split-date" if stats_file is None or split_date != given.train_end \
+        split_why = "--split-date" if given is None or split_date != given.train_end \
             else f"the split of --stats {stats_file}"
 
     meta = {"source": "synthetic" if synthetic else "store", "store": str(candles.root),

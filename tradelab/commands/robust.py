@@ -42,7 +42,7 @@ def _suite_lists(noise: str, dropout: str, delay: str, commission: str, presets:
     from tradelab.errors import ConfigError
     from tradelab.items import split_items
 
-    out = {}
+    out: dict[str, tuple] = {}
     for option, text in (("--noise", noise), ("--dropout", dropout), ("--delay", delay),
                          ("--commission", commission)):
         values = parse_floats(text, option)
@@ -308,7 +308,7 @@ def walkforward_command(
     from tradelab.paths import check_writable_folder
     from tradelab.sizes import check_grid_memory
 
-    engine = str(engine)
+    engine = str(engine)  # type: ignore[assignment]  # the enum's value from here on
     lams = parse_lambdas(lambdas)  # bad lists fail before any file (--seeds in grid_seeds)
     data = walkforward_data(candles, synthetic)
     try:

@@ -9,6 +9,12 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from backtests.costs import CostModel
+    from backtests.engine import BacktestResult
+    from data_pipeline.panel import MarketPanel
 
 
 @dataclass
@@ -18,10 +24,10 @@ class BacktestRun:
     metrics, and the result folder."""
 
     label: str
-    panel: object
-    part: object
-    cost_model: object
-    result: object
+    panel: MarketPanel
+    part: MarketPanel
+    cost_model: CostModel
+    result: BacktestResult
     metrics: dict
     out_dir: Path
 

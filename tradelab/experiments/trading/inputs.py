@@ -93,8 +93,8 @@ def fold_count(data: dict, fold_spec) -> int | None:
             infos = [i for i in CandleStore(data["store"]).info() if i.rows]
             if not infos:
                 return None
-            start = min(i.first for i in infos)
-            end = max(i.last for i in infos) + pd.Timedelta(minutes=1)
+            start = min(i.first for i in infos)  # type: ignore[assignment]  # a series with rows has a first bar (not NaT)
+            end = max(i.last for i in infos) + pd.Timedelta(minutes=1)  # type: ignore[assignment]  # as above
         return len(make_folds(fold_spec, start, end))
     except (ValueError, KeyError, OSError):
         return None
