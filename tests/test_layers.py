@@ -183,12 +183,14 @@ def _private_imports(name: str, path: Path) -> Iterator[str]:
     imports from another module ``Y`` (``from Y import _x``, ``import Y._x``). Allowed: a
     package importing its own private submodule (``strategies.accel`` imports
     ``strategies.accel._loader``), and the private module ``tradelab.commands._common``,
-    the commands' shared room (the name says "not an API" to users, not to the commands)."""
+    the commands' shared room (the name says "not an API" to users, not to the commands),
+    and ``_typeshed``, the type checker's stub-only module (imported under
+    ``TYPE_CHECKING`` for its protocol types; it does not exist at run time)."""
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     known = modules()
 
     def allowed(target: str) -> bool:
-        return target == "tradelab.commands._common" or (
+        return target in ("tradelab.commands._common", "_typeshed") or (
             target in known and target.rpartition(".")[0] == package)
 
     for node in ast.walk(ast.parse(path.read_text(), str(path))):

@@ -20,7 +20,8 @@ def test_values_are_toml_literals_and_bare_words_are_strings():
     assert sets == {"ppo": {"lr": 1e-4, "normalize_advantages": False},
                     "env": {"returns": "simple", "gaps": "flat"}, "run": {"eval_every": 0}}
     cfg = apply_sets(TrainConfig(), sets)
-    assert (cfg.ppo.lr, cfg.ppo.normalize_advantages, cfg.env.returns, cfg.env.gaps,
+    costs = cfg.env.cost_model
+    assert (cfg.ppo.lr, cfg.ppo.normalize_advantages, costs.returns, costs.gaps,
             cfg.run.eval_every) == (1e-4, False, "simple", "flat", 0)
     assert cfg.ppo.lam == TrainConfig().ppo.lam  # the rest untouched
 
