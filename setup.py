@@ -22,11 +22,15 @@ and the code that would use it reports why it is unavailable.
   kernels are compiled with -U__FAST_MATH__ so that math.h declares no vector variants:
   the float64 exp/tanh loops then call scalar libm (slower, same numbers). On Linux they
   are linked with -z defs, so that a symbol nothing resolves fails the build (pip's
-  warning) instead of the import.
+  warning) instead of the import. Next to them the build writes
+  ``strategies/accel/_built_from.json``: the sha256 of each reference file the kernels
+  mirror (:mod:`strategies.accel.mirrors`), so that a later edit of one of those files
+  sends backend 'auto' to the reference (docs/accel.md).
 """
 
 import os
 import platform
+import runpy
 import shutil
 import sys
 import tempfile
@@ -47,6 +51,7 @@ _ACCEL_ISAS = {
     "avx2": ["-mavx2", "-mfma"],
     "baseline": [],
 }
+_ROOT = os.path.dirname(os.path.abspath(__file__))
 _X86_64 = platform.machine().lower() in ("x86_64", "amd64", "x64")
 
 
@@ -69,7 +74,24 @@ def _accel_extensions() -> list[Extension]:
 
 class _BuildExt(build_ext):
     """Adds the flags for gcc/clang-like compilers; the accel kernels need one (GCC vector
-    extensions), so with another compiler (MSVC) they are left out."""
+    extensions), so with another compiler (MSVC) they are left out. After the build, the
+    record of the reference files the kernels mirror goes next to them (in the build
+    folder, and in the source tree for an in-place or editable build)."""
+
+    def run(self) -> None:
+        super().run()
+        accel = [e for e in self.extensions if e.name.startswith("strategies.accel.")]
+        self.inplace, inplace = False, self.inplace
+        built = [self.get_ext_fullpath(e.name) for e in accel]
+        self.inplace = inplace
+        if not any(os.path.exists(p) for p in built):
+            return  # no kernel compiled: nothing to vouch for
+        mirrors = runpy.run_path(os.path.join(_ROOT, "strategies", "accel", "mirrors.py"))
+        mirrors["write_record"](_ROOT, os.path.dirname(built[0]))
+        if inplace:
+            package_dir = self.get_finalized_command("build_py").get_package_dir(
+                "strategies.accel")
+            mirrors["write_record"](_ROOT, os.path.join(_ROOT, package_dir))
 
     def build_extensions(self) -> None:
         if self.compiler.compiler_type != "unix":

@@ -47,7 +47,7 @@ from strategies.envs import as_vector_env, n_actions
 from strategies.networks import NetConfig, RecurrentNet, build_actor_critic
 from strategies.rollout import ObsAdapter, Rollout, RolloutWorker
 from strategies.sizes import check_ppo
-from strategies.update import Minibatch, NonFiniteLossError, Terms
+from strategies.update import Minibatch, NonFiniteLossError, Terms, minibatch_terms
 
 log = logging.getLogger(__name__)
 
@@ -237,21 +237,11 @@ class RecurrentPPO:
         return means
 
     def minibatch_terms(self, mb: Minibatch) -> Terms:
-        """J = PPO loss + lam * contractive loss of one minibatch, with diagnostics."""
-        cfg = self.config
-        logits, z = self.actor.forward_sequence(mb.x, mb.pos, mb.actor_state, mb.starts)
-        values, _ = self.critic.forward_sequence(mb.x, mb.pos, mb.critic_state, mb.starts)
-        loss, stats = self.backend.ppo_loss(logits, values[..., 0], mb.actions, mb.logp,
-                                            mb.advantages, mb.returns, mb.clip_eps, cfg.c1,
-                                            cfg.c2)
-        if cfg.lam == 0:  # the baseline PPO: the penalty is not computed at all
-            nan = torch.tensor(math.nan, dtype=loss.dtype)
-            return Terms(loss, stats, nan, torch.zeros((), dtype=loss.dtype))
-        contractive = self.backend.contractive_norms(self.actor.lstm, mb.x, z,
-                                                     mb.actor_state, mb.starts).mean()
-        with torch.no_grad():
-            ratio = cfg.lam * contractive / loss.abs().clamp_min(1e-12)
-        return Terms(loss + cfg.lam * contractive, stats, contractive.detach(), ratio)
+        """J = PPO loss + lam * contractive loss of one minibatch, with diagnostics
+        (:func:`strategies.update.minibatch_terms`). A subclass that overrides this runs
+        on the reference backend (:mod:`strategies.backend`)."""
+        return minibatch_terms(self.actor, self.critic, mb, self.config,
+                               self.backend.ppo_loss, self.backend.contractive_norms)
 
     # ------------------------------------------------------------------ inference
     def agent(self):

@@ -1,15 +1,20 @@
 """One gradient step of recurrent PPO: a minibatch of whole env sequences in, the clipped
 optimizer step of both networks out.
 
-:class:`AutogradStep` is the reference: the minibatch's loss J (a :class:`Terms`, from the
-trainer's loss function), ``J.backward()``, the global gradient-norm clip and the optimizer.
-A backend may supply another step with the same interface (the compiled one of
+:func:`minibatch_terms` is the loss of one minibatch (both networks replayed, the PPO loss,
+the contractive penalty) and :func:`total_loss` the ONE place where its terms are summed
+into the minimised J; every backend's loss goes through it. :class:`AutogradStep` is the
+reference step: J, ``J.backward()``, the global gradient-norm clip and the optimizer. A
+backend may supply another step with the same interface (the compiled one of
 :mod:`strategies.accel` keeps all parameters in one flat buffer and can write the whole
-gradient without autograd); it must apply the same update up to float rounding.
+gradient without autograd); it must apply the same update up to float rounding, and it
+mirrors this file: editing it sends backend 'auto' to this reference
+(:mod:`strategies.accel.mirrors`).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -64,6 +69,48 @@ class Terms:
     stats: torch.Tensor
     contractive: torch.Tensor  # L_contractive (nan when lam = 0)
     contractive_ratio: torch.Tensor
+
+
+def total_loss(ppo_loss: torch.Tensor, stats: torch.Tensor,
+               contractive: torch.Tensor | None, lam: float) -> Terms:
+    """The minimised loss of one minibatch, J = PPO loss + lam * L_contractive, with its
+    diagnostics.
+
+    Args:
+        ppo_loss: the PPO loss (0-d), :func:`strategies.ppo_loss.ppo_loss`'s J.
+        stats: its (5,) diagnostics. contractive: the mean contractive norm (0-d, Eq. 4),
+            None when ``lam == 0`` (the baseline PPO: the penalty is not computed).
+        lam: the contractive weight lambda.
+    Returns: :class:`Terms` (``contractive`` nan and ``contractive_ratio`` 0 without the
+        penalty; the ratio lam * L_contractive / |PPO loss| carries no gradient).
+    The native direct path (:mod:`strategies.accel.direct`) writes the gradient of this
+    sum by hand: d J / d ppo_loss = 1, d J / d contractive = lam (tests/test_accel_direct.py
+    checks it against autograd through this function).
+    """
+    if contractive is None:
+        nan = torch.tensor(math.nan, dtype=ppo_loss.dtype)
+        return Terms(ppo_loss, stats, nan, torch.zeros((), dtype=ppo_loss.dtype))
+    with torch.no_grad():
+        ratio = lam * contractive / ppo_loss.abs().clamp_min(1e-12)
+    return Terms(ppo_loss + lam * contractive, stats, contractive.detach(), ratio)
+
+
+def minibatch_terms(actor: RecurrentNet, critic: RecurrentNet, mb: Minibatch,
+                    config: PPOConfig, ppo_loss: Callable, contractive_norms: Callable
+                    ) -> Terms:
+    """J of one minibatch (:func:`total_loss`): both networks replayed over its sequences,
+    ``ppo_loss`` on their outputs, and, when ``config.lam > 0``, the mean of
+    ``contractive_norms`` on the actor LSTM (the functions of the running backend,
+    :class:`strategies.backend.Backend`)."""
+    logits, z = actor.forward_sequence(mb.x, mb.pos, mb.actor_state, mb.starts)
+    values, _ = critic.forward_sequence(mb.x, mb.pos, mb.critic_state, mb.starts)
+    loss, stats = ppo_loss(logits, values[..., 0], mb.actions, mb.logp, mb.advantages,
+                           mb.returns, mb.clip_eps, config.c1, config.c2)
+    contractive = None
+    if config.lam != 0:
+        contractive = contractive_norms(actor.lstm, mb.x, z, mb.actor_state,
+                                        mb.starts).mean()
+    return total_loss(loss, stats, contractive, config.lam)
 
 
 class AutogradStep:

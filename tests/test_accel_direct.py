@@ -1,6 +1,7 @@
 """strategies.accel.direct (one minibatch's gradient written by hand from the C kernels)
-against autograd through the plain PyTorch reference (nn.LSTM via lstm_sequence, the head
-in torch ops, the reference PPO loss and contractive norms), for every ISA variant this
+against autograd through the plain PyTorch reference (the networks' forward_sequence, the
+reference PPO loss and contractive norms, summed by strategies.update.total_loss, the one
+function that assembles J for every backend), for every ISA variant this
 CPU runs: loss, diagnostics, contractive term and every parameter's gradient, float64 to
 1e-10 and float32 to 2e-5; where the direct path does not apply."""
 
@@ -10,15 +11,16 @@ import dataclasses
 
 import pytest
 import torch
-import torch.nn.functional as F
 
-from strategies import accel, networks
-from strategies import contractive as contractive_ref
-from strategies.accel import _loader, direct, mlp_head
+from strategies import accel
+from strategies.accel import _loader, direct
+from strategies.config import PPOConfig
+from strategies.contractive import contractive_norms
 from strategies.networks import NetConfig, build_actor_critic
+from strategies.ppo_loss import ppo_loss
+from strategies.update import Minibatch, minibatch_terms, total_loss
 
 TOL = {torch.float64: 1e-10, torch.float32: 2e-5}
-_ACT = {"relu": torch.relu, "tanh": torch.tanh, "silu": F.silu}
 
 
 @pytest.fixture(params=[pytest.param(v, id=v, marks=pytest.mark.skipif(not ok, reason=str(why)))
@@ -63,46 +65,21 @@ def _setup(dtype, seed=0, t_len=12, b=5, **net_kw):
     return actor, critic, flat, mb
 
 
-def _ref_ppo_loss(logits, values, actions, logp_old, adv, returns, clip_eps, c1, c2):
-    import strategies.ppo_loss as mod
-
-    fn = getattr(mod, "ppo_loss", None)
-    if fn is not None:  # the lead's plain-torch reference
-        return fn(logits, values, actions, logp_old, adv, returns, clip_eps, c1, c2)
-    log_probs = torch.log_softmax(logits, dim=-1)
-    logp = log_probs.gather(-1, actions[..., None])[..., 0]
-    entropy = -(log_probs.exp() * log_probs).sum(-1).mean()
-    log_ratio = logp - logp_old
-    ratio = log_ratio.exp()
-    policy = -torch.minimum(ratio * adv, ratio.clamp(1 - clip_eps, 1 + clip_eps) * adv).mean()
-    value = (values - returns).square().mean()
-    r = ratio.detach()
-    stats = torch.stack([policy.detach(), value.detach(), entropy.detach(),
-                         ((r - 1) - log_ratio.detach()).mean(),
-                         ((r - 1).abs() > clip_eps).to(logits.dtype).mean()])
-    return policy + c1 * value - c2 * entropy, stats
-
-
 def _reference(actor, critic, flat, mb, lam, clip_eps, c1, c2):
-    """Loss + lam * penalty through the plain PyTorch reference, autograd into ``flat``."""
+    """J of the minibatch through the plain PyTorch reference: the networks' own
+    forward_sequence, ppo_loss and contractive_norms, summed by the one function every
+    backend uses (strategies.update.minibatch_terms -> total_loss); autograd into
+    ``flat``."""
     flat.zero_()
-    outs = []
-    for net, state in ((actor, mb["actor_state"]), (critic, mb["critic_state"])):
-        z = networks.lstm_sequence(net.lstm, mb["x"], state, mb["starts"])
-        w1, b1, w2, b2, act = mlp_head.fused_head_params(net)
-        outs.append((z, F.linear(_ACT[act](F.linear(z, w1, b1)), w2, b2)))
-    (z_a, logits), (_, values) = outs
-    loss, stats = _ref_ppo_loss(logits, values[..., 0], mb["actions"], mb["logp"],
-                                mb["advantages"], mb["returns"], clip_eps, c1, c2)
-    contr = None
-    total = loss
-    if lam > 0:
-        fn = (getattr(contractive_ref, "contractive_norms_autograd", None)
-              or contractive_ref.contractive_norms)
-        contr = fn(actor.lstm, mb["x"], z_a, mb["actor_state"], mb["starts"]).mean()
-        total = loss + lam * contr
-    total.backward()
-    return loss.detach(), stats.detach(), contr, flat.clone()
+    batch = Minibatch(x=mb["x"], pos=None, starts=mb["starts"],
+                      actor_state=mb["actor_state"], critic_state=mb["critic_state"],
+                      actions=mb["actions"], logp=mb["logp"], advantages=mb["advantages"],
+                      returns=mb["returns"], clip_eps=clip_eps)
+    terms = minibatch_terms(actor, critic, batch, PPOConfig(c1=c1, c2=c2, lam=lam),
+                            ppo_loss, contractive_norms)
+    terms.loss.backward()
+    contr = None if lam == 0 else terms.contractive
+    return terms, contr, flat.clone()
 
 
 @pytest.mark.parametrize("dtype,lam", [(torch.float64, 0.0), (torch.float64, 0.3),
@@ -118,11 +95,12 @@ def test_direct_gradient_equals_autograd_through_the_reference(variant, dtype, l
                               mb["actions"], mb["logp"], mb["advantages"], mb["returns"],
                               0.2, 0.5, 0.01)
     got = flat.clone()
-    ref_loss, ref_stats, ref_contr, want = _reference(actor, critic, flat, mb, lam, 0.2, 0.5,
-                                                      0.01)
+    ref, ref_contr, want = _reference(actor, critic, flat, mb, lam, 0.2, 0.5, 0.01)
     assert bool(torch.isfinite(got).all())
-    torch.testing.assert_close(loss, ref_loss, rtol=tol, atol=tol)
-    torch.testing.assert_close(stats, ref_stats, rtol=tol, atol=tol)
+    mine = total_loss(loss, stats, contr, lam)  # as FlatStep assembles the direct path's J
+    for a, b in ((mine.loss, ref.loss.detach()), (mine.stats, ref.stats),
+                 (mine.contractive_ratio, ref.contractive_ratio)):
+        torch.testing.assert_close(a, b, rtol=tol, atol=tol)
     if lam > 0:
         torch.testing.assert_close(contr, ref_contr.detach(), rtol=tol, atol=tol)
     else:

@@ -2,7 +2,8 @@
 written by hand where every part has a kernel, one fused optimizer kernel.
 
 It applies the same update as :class:`strategies.update.AutogradStep` (the reference) up to
-float rounding (tests/test_accel_update.py), with three differences in how:
+float rounding (tests/test_accel_direct.py, tests/test_checkpoint_compat.py), with three
+differences in how:
 
 * :class:`FlatParameters`: every parameter of both networks is a view of one flat buffer
   and its ``.grad`` a view of another, so the gradient norm, the clip, the zeroing and the
@@ -28,7 +29,7 @@ import torch
 from strategies.accel import direct
 from strategies.config import PPOConfig
 from strategies.networks import RecurrentNet
-from strategies.update import Minibatch, Terms, check_finite
+from strategies.update import Minibatch, Terms, check_finite, total_loss
 
 
 class FlatParameters:
@@ -172,7 +173,7 @@ class FlatStep:
             loss, stats, contractive = plan(
                 mb.x, mb.starts, mb.actor_state, mb.critic_state, mb.actions, mb.logp,
                 mb.advantages, mb.returns, mb.clip_eps, cfg.c1, cfg.c2)
-            terms = _terms(loss, stats, contractive, cfg.lam)
+            terms = total_loss(loss, stats, contractive, cfg.lam)
         else:
             terms = self.loss_fn(mb)
             self.flat.zero()
@@ -195,12 +196,3 @@ class FlatStep:
         for group in self.optimizer.param_groups:  # this kernel, whichever backend saved it
             group.update(self._opt_kw)
 
-
-def _terms(loss: torch.Tensor, stats: torch.Tensor, contractive: torch.Tensor | None,
-           lam: float) -> Terms:
-    """:class:`Terms` of the direct path (its ``loss`` is the PPO loss without penalty)."""
-    if contractive is None:
-        return Terms(loss, stats, torch.tensor(float("nan"), dtype=loss.dtype),
-                     torch.zeros((), dtype=loss.dtype))
-    ratio = lam * contractive / loss.abs().clamp_min(1e-12)
-    return Terms(loss + lam * contractive, stats, contractive, ratio)
