@@ -5,12 +5,29 @@ environment variable ``TRADELAB_BACKEND`` (CI forces the reference path with it)
 
 * ``reference``: this package's modules, plain PyTorch with autograd
   (:class:`strategies.networks.RecurrentNet`, :func:`strategies.ppo_loss.ppo_loss`,
-  :func:`strategies.contractive.contractive_norms`, ``torch.optim``). It defines the
-  behaviour and runs anywhere torch does.
+  :func:`strategies.contractive.contractive_norms`, :mod:`strategies.update`). It defines
+  the behaviour and runs anywhere torch does.
 * ``native``: :mod:`strategies.accel`, the C kernels built by ``pip install`` (one build
   per ISA class, picked at run time). Tested to equal the reference up to float rounding.
-  Requesting it where it is not built is an error that says why.
-* ``auto``: native where it is built and loads on this CPU, else the reference.
+* ``auto``: native where it computes exactly what the reference in this tree computes,
+  else the reference.
+
+The Python is the truth: the kernels are registered for the stock reference parts only
+(:mod:`strategies.accel.mirrors`). The native backend runs only where
+
+1. the kernels are built and load on this CPU;
+2. the parts the trainer would run are the stock ones (:class:`Parts`): the network class
+   is :class:`~strategies.networks.RecurrentNet` itself (not a subclass), the loss
+   :func:`~strategies.ppo_loss.ppo_loss`, the regularizer
+   :func:`~strategies.contractive.contractive_norms`, the minibatch loss
+   ``RecurrentPPO.minibatch_terms`` not overridden, and no function or method of the
+   mirrored modules replaced at run time;
+3. the mirrored reference files are byte for byte the ones the kernels were built with
+   (the build's record, :func:`strategies.accel.mirrors.stale`).
+
+Where one fails, ``auto`` runs the reference and logs why in one warning line; ``native``
+is then an error naming the reason and the fix. :attr:`Backend.reason` keeps the why for
+the run's records.
 """
 
 from __future__ import annotations
@@ -18,7 +35,8 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from pathlib import Path
 
 from data_pipeline.errors import ConfigError
 
@@ -50,32 +68,64 @@ class Backend:
     ppo_loss: Callable
     contractive_norms: Callable
     gradient_step: Callable
+    reason: str = ""  # why this backend runs, one line (for logs and the run's records)
 
     @property
     def label(self) -> str:
         return self.name if self.variant is None else f"{self.name} ({self.variant})"
+
+    def record(self) -> dict:
+        """What a run records of it: ``name``, ``variant`` (None for the reference) and
+        ``reason``."""
+        return {"name": self.name, "variant": self.variant, "reason": self.reason}
+
+
+@dataclass(frozen=True)
+class Parts:
+    """The reference parts a trainer runs; None is the stock one.
+
+    Attributes:
+        net_class: the network class (stock: :class:`strategies.networks.RecurrentNet`).
+        ppo_loss: as :func:`strategies.ppo_loss.ppo_loss` (stock: that function).
+        contractive_norms: as :func:`strategies.contractive.contractive_norms` (stock:
+            that function).
+        minibatch_terms: the trainer's minibatch loss, the function on its class (stock:
+            ``strategies.ppo.RecurrentPPO.minibatch_terms``, not overridden).
+    """
+
+    net_class: type | None = None
+    ppo_loss: Callable | None = None
+    contractive_norms: Callable | None = None
+    minibatch_terms: Callable | None = None
 
 
 def requested(config_value: str = "auto") -> str:
     """The backend asked for: ``$TRADELAB_BACKEND`` if set, else ``config_value``."""
     value = os.environ.get(ENV_VAR, "").strip().lower() or config_value
     if value not in CHOICES:
-        source = f"${ENV_VAR}" if os.environ.get(ENV_VAR) else "ppo.backend"
-        raise ConfigError(f"{source} = {value!r} unknown: use {', '.join(CHOICES)}")
+        raise ConfigError(f"{_source()} = {value!r} unknown: use {', '.join(CHOICES)}")
     return value
 
 
-def reference() -> Backend:
+def _source() -> str:
+    return f"${ENV_VAR}" if os.environ.get(ENV_VAR, "").strip() else "ppo.backend"
+
+
+def reference(parts: Parts | None = None, reason: str = "") -> Backend:
+    """The reference backend running ``parts`` (default: the stock ones)."""
     from strategies.contractive import contractive_norms
     from strategies.networks import RecurrentNet
     from strategies.ppo_loss import ppo_loss
     from strategies.update import AutogradStep
 
-    return Backend("reference", None, RecurrentNet, ppo_loss, contractive_norms, AutogradStep)
+    p = parts or Parts()
+    return Backend("reference", None, p.net_class or RecurrentNet, p.ppo_loss or ppo_loss,
+                   p.contractive_norms or contractive_norms, AutogradStep, reason)
 
 
 def native() -> Backend | None:
-    """The native backend, or None where :mod:`strategies.accel` is not usable."""
+    """The native backend (for the stock parts), or None where :mod:`strategies.accel` is
+    not usable."""
     try:
         from strategies import accel
     except ImportError as exc:  # a partial install
@@ -90,7 +140,8 @@ def native() -> Backend | None:
     from strategies.accel.native import NativeRecurrentNet, contractive_norms, ppo_loss
 
     return Backend("native", accel.variant(), NativeRecurrentNet, ppo_loss,
-                   contractive_norms, FlatStep)
+                   contractive_norms, FlatStep,
+                   "the compiled kernels mirror this tree's reference code")
 
 
 def native_unavailable_reason() -> str:
@@ -102,18 +153,76 @@ def native_unavailable_reason() -> str:
     return (reason() if reason is not None else "strategies.accel is incomplete") or "unknown"
 
 
-def select(config_value: str = "auto") -> Backend:
-    """The backend to run (see the module docstring)."""
+def _name(obj) -> str:
+    return f"{getattr(obj, '__module__', '?')}.{getattr(obj, '__qualname__', repr(obj))}"
+
+
+def not_stock(parts: Parts | None = None) -> str | None:
+    """Why the parts are not the stock ones the kernels mirror (one clause), or None."""
+    import strategies
+    from strategies import contractive, networks
+    from strategies import ppo_loss as loss_module
+    from strategies.accel import mirrors
+
+    p = parts or Parts()
+    if p.net_class is not None and p.net_class is not networks.RecurrentNet:
+        return f"the network {_name(p.net_class)} is not strategies.networks.RecurrentNet"
+    for given, module, what in ((p.ppo_loss, loss_module, "ppo_loss"),
+                                (p.contractive_norms, contractive, "contractive_norms")):
+        if given is not None and given is not getattr(module, what):
+            return f"the {what} {_name(given)} is not {module.__name__}.{what}"
+    if p.minibatch_terms is not None:
+        ppo_file = Path(strategies.__file__).parent / "ppo.py"
+        if not (mirrors.defined_in(p.minibatch_terms, ppo_file)
+                and p.minibatch_terms.__qualname__ == "RecurrentPPO.minibatch_terms"):
+            return (f"the minibatch loss {_name(p.minibatch_terms)} is not "
+                    "strategies.ppo.RecurrentPPO.minibatch_terms")
+    where = mirrors.replaced()
+    if where is not None:
+        return f"{where} is not the code in its file (replaced at run time)"
+    return None
+
+
+def stale() -> str | None:
+    """Why the built kernels may not mirror the reference files in this tree, or None
+    (:func:`strategies.accel.mirrors.stale`)."""
+    import strategies
+    from strategies.accel import mirrors
+
+    package = Path(strategies.__file__).resolve().parent
+    return mirrors.stale(package.parent, package / "accel")
+
+
+_warned: set[str] = set()
+
+
+def select(config_value: str = "auto", parts: Parts | None = None) -> Backend:
+    """The backend to run ``parts`` (default: the stock ones; see the module docstring)."""
     want = requested(config_value)
     if want == "reference":
-        return reference()
+        return reference(parts, f"requested ({_source()} = 'reference')")
     found = native()
-    if found is not None:
-        return found
+    if found is None:
+        if want == "native":
+            raise ConfigError(f"backend 'native' requested but the compiled kernels are not "
+                              f"usable: {native_unavailable_reason()}. Reinstall with a C "
+                              f"compiler (pip install -e .) or use backend 'reference'/'auto'")
+        why = f"the compiled kernels are unavailable ({native_unavailable_reason()})"
+        log.info("%s; running the PyTorch reference path", why)
+        return reference(parts, why)
+    custom = not_stock(parts)
+    why = custom or stale()
+    if why is None:
+        return found if want == "auto" else replace(
+            found, reason=f"requested ({_source()} = 'native')")
+    fix = ("the kernels mirror only the stock reference code: use backend 'auto' or "
+           "'reference'" if custom else
+           "rebuild the kernels with `pip install -e . --no-deps` or use backend 'auto' or "
+           "'reference'")
     if want == "native":
-        raise ConfigError(f"backend 'native' requested but the compiled kernels are not "
-                          f"usable: {native_unavailable_reason()}. Reinstall with a C "
-                          f"compiler (pip install -e .) or use backend 'reference'/'auto'")
-    log.info("compiled kernels unavailable (%s); running the PyTorch reference path",
-             native_unavailable_reason())
-    return reference()
+        raise ConfigError(f"backend 'native' requested but {why}: {fix}")
+    if why not in _warned:  # once per process, not once per model
+        _warned.add(why)
+        log.warning("%s: running the PyTorch reference (backend 'auto')%s", why,
+                    "" if custom else "; `pip install -e . --no-deps` rebuilds the kernels")
+    return reference(parts, why)

@@ -107,6 +107,11 @@ class RecurrentPPO:
         config: PPO hyperparameters (``config.backend`` picks the implementation).
         net: the network architecture; ``obs_dim`` and the position input are taken from
             the env (default: the paper's trading network, :meth:`NetConfig.trading`).
+        net_class, ppo_loss, contractive_norms: your own network class (e.g. a subclass of
+            :class:`RecurrentNet`), PPO loss or regularizer, with the signatures of the
+            stock ones (None: the stock one). Anything but the stock parts runs on the
+            reference backend (:mod:`strategies.backend`), as does a subclass that
+            overrides :meth:`minibatch_terms`.
 
     Sizes whose memory estimate (:func:`strategies.sizes.train_parts`: the rollout
     buffer, both networks with gradients and optimiser state, a minibatch's activations,
@@ -116,7 +121,9 @@ class RecurrentPPO:
     """
 
     def __init__(self, env, config: PPOConfig | None = None, net: NetConfig | None = None,
-                 *, _spaces: tuple | None = None):
+                 *, net_class: type[RecurrentNet] | None = None,
+                 ppo_loss: Callable | None = None, contractive_norms: Callable | None = None,
+                 _spaces: tuple | None = None):
         self.config = config = config or PPOConfig()
         obs_space, act_space = (_spaces if _spaces is not None else _single_spaces(env))
         self.adapter, obs_dim, pos_dim = ObsAdapter.for_space(obs_space)
@@ -126,7 +133,8 @@ class RecurrentPPO:
         # available memory is one line naming the PPOConfig / NetConfig field.
         check_ppo(config, self.net_config, obs_dim, with_env=env is not None)
         self.env = as_vector_env(env, config.n_envs) if env is not None else None
-        self.backend = backends.select(config.backend)
+        self.backend = backends.select(config.backend, backends.Parts(
+            net_class, ppo_loss, contractive_norms, type(self).minibatch_terms))
         torch.manual_seed(config.seed)  # weight initialisation
         self.actor, self.critic = build_actor_critic(self.net_config, self.n_actions,
                                                      self.backend.net_class)

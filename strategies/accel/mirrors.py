@@ -8,13 +8,19 @@ sha256 of each of those files into :data:`RECORD` next to the built libraries, a
 :func:`stale` compares them with the files in the tree at run time: an edited file means
 the kernels no longer mirror it, and :func:`strategies.backend.select` runs the reference.
 
+:func:`replaced` catches the other way the running reference can differ from its files:
+a function or method of a mirrored module replaced at run time (a monkeypatch).
+
 Standard library only: setup.py runs this file by path (``runpy``) before the package is
 importable.
 """
 
 from __future__ import annotations
 
+import ast
 import hashlib
+import importlib
+import inspect
 import json
 from pathlib import Path
 
@@ -86,3 +92,54 @@ def stale(root: str | Path, kernels_dir: str | Path) -> str | None:
     if not changed:
         return None
     return f"{'; '.join(changed)} changed since the kernels were built"
+
+
+def module_name(rel: str) -> str:
+    """``strategies/networks.py`` -> ``strategies.networks``."""
+    return rel.removesuffix(".py").replace("/", ".")
+
+
+def defined_in(fn, path: Path) -> bool:
+    """Whether ``fn`` (a function, or a wrapper around one) is code from the file ``path``."""
+    fn = inspect.unwrap(getattr(fn, "__func__", fn))
+    code = getattr(fn, "__code__", None)
+    return code is not None and Path(code.co_filename).resolve() == path.resolve()
+
+
+def _function(value):
+    """The function behind a class attribute (method, static/class method, property)."""
+    if isinstance(value, property):
+        value = value.fget
+    value = getattr(value, "__func__", value)
+    return value if inspect.isfunction(value) else None
+
+
+def replaced(modules: tuple[str, ...] | None = None) -> str | None:
+    """The first function, class or method of the mirrored modules (default: those of
+    :func:`reference_files`) that is not the code in its file, as a dotted name; None when
+    each is. The methods ``@dataclass`` generates are not checked."""
+    for name in modules or tuple(module_name(f) for f in reference_files()):
+        module = importlib.import_module(name)
+        path = Path(module.__file__)
+        for node in ast.parse(path.read_text()).body:
+            live = getattr(module, getattr(node, "name", ""), None)
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                if not defined_in(live, path):
+                    return f"{name}.{node.name}"
+            elif isinstance(node, ast.ClassDef):
+                if not (isinstance(live, type) and live.__module__ == name
+                        and live.__qualname__ == node.name):
+                    return f"{name}.{node.name}"
+                methods = {n.name for n in node.body
+                           if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
+                for attr in methods - set(vars(live)):
+                    return f"{name}.{node.name}.{attr}"  # deleted
+                dataclass = "__dataclass_fields__" in vars(live)
+                for attr, value in vars(live).items():
+                    fn = _function(value)
+                    if fn is None or (dataclass and attr not in methods
+                                      and attr.startswith("__")):
+                        continue  # not code, or a method @dataclass wrote
+                    if attr not in methods or not defined_in(fn, path):
+                        return f"{name}.{node.name}.{attr}"
+    return None
