@@ -20,7 +20,7 @@ from strategies.contractive import contractive_norms as stock_norms
 from strategies.networks import NetConfig, RecurrentNet, SeededDropout
 from strategies.ppo import RecurrentPPO
 from strategies.ppo_loss import ppo_loss as stock_loss
-from tradelab.cartpole import BatchedCartPole
+from tradelab.experiments.cartpole.env import BatchedCartPole
 
 _original_init = RecurrentNet.__init__
 CFG = dict(n_envs=4, rollout_len=16, epochs=2, ppo_passes=3, minibatch_envs=4, lr=3e-3,
