@@ -1,6 +1,7 @@
 """What a run folder records so any figure can be traced back and rerun: package versions,
-the git commit of the code, a fingerprint of the data; and whether a checkpoint may be
-evaluated on a panel (:func:`check_checkpoint_panel`)."""
+the git commit of the code, the backend that ran the algorithm (and its ISA variant), a
+fingerprint of the data; and whether a checkpoint may be evaluated on a panel
+(:func:`check_checkpoint_panel`)."""
 
 from __future__ import annotations
 
@@ -51,8 +52,28 @@ def data_fingerprint(panel) -> dict:
     }
 
 
-def provenance(panel=None) -> dict:
-    out = {"versions": package_versions(), "git_commit": git_commit()}
+def backend_record(backend="auto") -> dict:
+    """The backend that runs: ``name`` ('native' or 'reference'), ``variant`` (the ISA
+    build, e.g. 'avx2'; None for the reference) and ``reason`` (why, one line).
+    ``backend``: a :class:`strategies.backend.Backend` (the one a model runs) or the
+    requested ``ppo.backend`` value, resolved as training resolves it for the stock parts
+    (``$TRADELAB_BACKEND`` included)."""
+    from strategies.backend import Backend, select
+
+    return (backend if isinstance(backend, Backend) else select(str(backend))).record()
+
+
+def backend_line(record: dict) -> str:
+    """``backend native (avx2): <reason>`` for the start of a training run's output."""
+    name = record["name"] + (f" ({record['variant']})" if record.get("variant") else "")
+    return f"backend {name}: {record.get('reason') or 'no reason recorded'}"
+
+
+def provenance(panel=None, backend="auto") -> dict:
+    """Versions, commit, the backend (:func:`backend_record` of ``backend``) and, given a
+    panel, its fingerprint."""
+    out = {"versions": package_versions(), "git_commit": git_commit(),
+           "backend": backend_record(backend)}
     if panel is not None:
         out["data"] = data_fingerprint(panel)
     return out

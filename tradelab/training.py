@@ -2,7 +2,11 @@
 
 Run folder layout::
 
-    DIR/config.json        the TrainConfig of the run
+    DIR/config.json        the TrainConfig of the run, and under ``backend`` the backend
+                           that ran it (:func:`tradelab.provenance.backend_record`)
+    DIR/provenance.json    versions, git commit, data fingerprint and the backend
+                           (:func:`tradelab.provenance.provenance`); a resumed run adds
+                           ``resumed``: the epoch and backend of each resumption
     DIR/metrics.csv        one row per epoch (see strategies.ppo.EpochMetrics, + eval PnL),
                            its last two columns the reading of every PnL/reward figure
                            in it (:func:`reading_fields`: return_reading, pnl_unit)
@@ -46,6 +50,15 @@ from tradelab.errors import ConfigError, TradelabError
 log = logging.getLogger(__name__)
 
 FORMAT = "tradelab-ppo-train-v2"  # v1: before the reference/native backends (not resumable)
+BACKEND_KEY = "backend"  # config.json: the backend that ran, beside the TrainConfig tables
+PROVENANCE_FILE = "provenance.json"
+
+
+def read_run_config(path: str | Path) -> dict:
+    """A run's config.json as a TrainConfig dict (the record of the backend left out)."""
+    data = json.loads(Path(path).read_text())
+    data.pop(BACKEND_KEY, None)
+    return data
 
 
 class TrainingDivergedError(TradelabError):
@@ -110,10 +123,12 @@ class TrainingRun:
             one except ``ppo.epochs``). panel: the market panel (on resume, must have the
             saved fingerprint). panel_info: extra provenance (path, feature stats) to
             store in checkpoints. resume: continue from ``out_dir/last.pt``.
+            provenance: extra keys for provenance.json (e.g. the data spec).
     """
 
     def __init__(self, out_dir: str | Path, cfg: TrainConfig, panel, *,
-                 panel_info: dict | None = None, resume: bool = False):
+                 panel_info: dict | None = None, resume: bool = False,
+                 provenance: dict | None = None):
         self.out = Path(out_dir)
         self.cfg, self.panel = cfg, panel
         self.fingerprint = panel.fingerprint()
@@ -125,16 +140,43 @@ class TrainingRun:
         self.trained_on = trained_on(panel, returns=cfg.env.returns,
                                      feature_stats=json.loads(stats) if stats else None)
         self.ppo = build_trading_ppo(panel, cfg)
+        self.backend = self.ppo.backend.record()
         if resume:
             self._resume()
+            if self.ppo.epoch < cfg.ppo.epochs:  # not a finished run looked at again
+                self._record_resume(provenance)
         else:
             if (self.out / LAST).exists() or (self.out / FINAL).exists():
                 raise ConfigError(f"{self.out} already holds a run: pass --resume {self.out} "
                                   "to continue it or choose another --out")
             self.out.mkdir(parents=True, exist_ok=True)
-            write_text_atomic(self.out / "config.json", json.dumps(cfg.to_dict(), indent=2))
+            self._write_config(self.backend)
+            from tradelab.provenance import provenance as run_provenance
+
+            write_text_atomic(self.out / PROVENANCE_FILE, json.dumps(
+                {**run_provenance(panel, self.ppo.backend), **(provenance or {})}, indent=2))
             if (self.out / "metrics.csv").exists():
                 (self.out / "metrics.csv").unlink()
+
+    def _write_config(self, backend: dict | None) -> None:
+        doc = self.cfg.to_dict()
+        if backend is not None:
+            doc[BACKEND_KEY] = backend
+        write_text_atomic(self.out / "config.json", json.dumps(doc, indent=2))
+
+    def _record_resume(self, extra: dict | None) -> None:
+        """Add this resumption's epoch and backend to provenance.json (written fresh, with
+        this backend, for a run from before the file)."""
+        from tradelab.provenance import provenance as run_provenance
+
+        path = self.out / PROVENANCE_FILE
+        try:
+            doc = json.loads(path.read_text())
+        except (OSError, ValueError):
+            doc = {**run_provenance(self.panel, self.ppo.backend), **(extra or {})}
+        doc.setdefault("resumed", []).append({"epoch": self.ppo.epoch,
+                                              "backend": self.backend})
+        write_text_atomic(path, json.dumps(doc, indent=2))
 
     def _resume(self) -> None:
         path = self.out / LAST
@@ -175,8 +217,11 @@ class TrainingRun:
                       reading_fields(self.cfg.env.cost_model()))
         saved_total = json.loads(payload["config_json"])["ppo"].get("epochs")
         if saved_total != self.cfg.ppo.epochs:  # an explicit new total: the run is that now
-            write_text_atomic(self.out / "config.json", json.dumps(self.cfg.to_dict(),
-                                                                   indent=2))
+            try:
+                ran = json.loads((self.out / "config.json").read_text()).get(BACKEND_KEY)
+            except (OSError, ValueError):
+                ran = None
+            self._write_config(ran)
         log.info("resumed %s at epoch %d", self.out, self.ppo.epoch)
 
     @property

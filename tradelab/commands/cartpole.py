@@ -302,16 +302,22 @@ def _run_cartpole(root: Path, jobs: list, known: dict, env_id: str, noises, lams
 
     from data_pipeline.atomic import write_text_atomic
     from tradelab.logs import console
-    from tradelab.provenance import provenance
+    from tradelab.provenance import backend_line, backend_record, provenance
     from tradelab.runner import is_done, run_grid
 
+    wanted = {p.name: p.ppo.backend for p in protos}  # what each protocol's runs resolve
+    ran = {name: backend_record(value) for name, value in wanted.items()}
+    backend = next(iter(ran.values()), backend_record())
     root.mkdir(parents=True, exist_ok=True)
 
     config = {"env": env_id, "noises": noises, "lambdas": lams, "seeds": seed_list,
               "sb3_seeds": sb3_list, "protocol_names": [p.name for p in protos],
-              "protocols": known}
+              "protocols": known, "backend": backend}
+    prov = provenance(backend=next(iter(wanted.values()), "auto"))
+    if len({json.dumps(r, sort_keys=True) for r in ran.values()}) > 1:
+        config["backend_by_protocol"] = prov["backend_by_protocol"] = ran
     write_text_atomic(root / "config.json", json.dumps(config, indent=2))
-    write_text_atomic(root / "provenance.json", json.dumps(provenance(), indent=2))
+    write_text_atomic(root / "provenance.json", json.dumps(prov, indent=2))
 
     n_workers = workers or os.cpu_count() or 1
     done_before = sum(is_done(root / "jobs", j) for j in jobs)
@@ -321,6 +327,7 @@ def _run_cartpole(root: Path, jobs: list, known: dict, env_id: str, noises, lams
                   f"{f', sb3-contrib seeds {sb3_seeds}' if sb3_list else ''}) of "
                   f"{'/'.join(f'{s:,}' for s in steps)} steps on "
                   f"{min(n_workers, max(1, len(jobs) - done_before))} worker(s) -> {root}")
+    console.print(backend_line(backend), markup=False, highlight=False)
     with Progress(TextColumn("[bold]runs"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("{task.fields[last]}"), TimeElapsedColumn(), console=console,
                   transient=False) as bar:

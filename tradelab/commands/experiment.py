@@ -140,12 +140,15 @@ def _run_grid(spec, out: Path, engine: str, workers: int | None, address: str | 
 
     from tradelab.experiments.trading.grid import run_experiment
     from tradelab.logs import console
+    from tradelab.provenance import backend_line, backend_record
 
     torch.set_num_threads(1)
     n = len(spec.lambdas) * len(spec.seeds)
     epochs = spec.epochs or spec.config["ppo"]["epochs"]
     console.print(f"experiment: {n} runs (lambdas {spec.lambdas} x seeds {spec.seeds}), "
                   f"{epochs} epochs each, engine {engine} -> {out}")
+    console.print(backend_line(backend_record(spec.config["ppo"].get("backend", "auto"))),
+                  markup=False, highlight=False)
     import threading
 
     from tradelab.commands._common import EpochCounter

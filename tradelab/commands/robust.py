@@ -211,6 +211,7 @@ def _walk_grid(spec, out: Path, engine: str, workers: int | None, address: str |
     from tradelab.commands._common import EpochCounter
     from tradelab.commands.experiment import _progress
     from tradelab.experiments.trading.walkforward import RUNS_DIR, run_walkforward
+    from tradelab.provenance import backend_line, backend_record
     from tradelab.logs import console
 
     torch.set_num_threads(1)
@@ -240,6 +241,9 @@ def _walk_grid(spec, out: Path, engine: str, workers: int | None, address: str |
             console.print(f"walk-forward: {len(jobs)} runs ({n_folds} folds x lambdas "
                           f"{spec.lambdas} x seeds {spec.seeds}), {epochs} epochs each, "
                           f"engine {engine} -> {out}")
+            console.print(backend_line(backend_record(
+                spec.config.get("ppo", {}).get("backend", "auto"))), markup=False,
+                highlight=False)
             refresh()
 
         def on_done(job, result):

@@ -47,7 +47,6 @@ def train_command(
                                            "Overrides the config's env.returns (log)."),
 ) -> None:
     """Train the paper's agent; metrics to CSV + TensorBoard, checkpoints in the run folder."""
-    import json
 
     import torch
 
@@ -55,6 +54,7 @@ def train_command(
     from tradelab.config import TrainConfig, load_train_config, with_legacy_returns
     from tradelab.errors import ConfigError
     from tradelab.paths import default_features, default_runs
+    from tradelab.training import read_run_config
 
     torch.set_num_threads(1)  # tiny LSTMs: one thread is fastest and deterministic
     if resume is not None:
@@ -64,7 +64,7 @@ def train_command(
         if not saved.exists():
             raise FileNotFoundError(f"cannot resume: {saved} not found (is {resume} a "
                                     "`tradelab train` run folder?)")
-        cfg = TrainConfig.from_dict(with_legacy_returns(json.loads(saved.read_text())),
+        cfg = TrainConfig.from_dict(with_legacy_returns(read_run_config(saved)),
                                     source=str(saved))
         if (lam is not None and lam != cfg.ppo.lam) or (seed is not None
                                                          and seed != cfg.ppo.seed):
@@ -145,6 +145,7 @@ def _train(out_dir: Path, cfg, panel, ppath: Path, info: dict, resume: Path | No
     )
 
     from tradelab.logs import console
+    from tradelab.provenance import backend_line
     from tradelab.training import TrainingRun
 
     run = TrainingRun(out_dir, cfg, panel, panel_info=info, resume=resume is not None)
@@ -163,6 +164,7 @@ def _train(out_dir: Path, cfg, panel, ppath: Path, info: dict, resume: Path | No
     tag = " [yellow]SYNTHETIC data[/]" if panel.synthetic else ""
     console.print(f"training lambda={cfg.ppo.lam:g} seed={cfg.ppo.seed} on {ppath} "
                   f"({panel.n_pairs} pairs, {panel.n_bars:,} bars){tag} -> {out_dir}")
+    console.print(backend_line(run.backend), markup=False, highlight=False)
     with Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("{task.fields[stats]}"), TimeElapsedColumn(),
                   TimeRemainingColumn(), console=console, transient=False) as bar:

@@ -6,7 +6,7 @@ An experiment folder (formats: docs/result-files.md)::
     OUT/experiment.json            the spec: config, lambdas, seeds, epochs, data, provenance
     OUT/runs/lambda<L>_seed<S>/    one run per (lambda, seed):
         config.json, metrics.csv, tb/, last.pt, final.pt   (tradelab.training.TrainingRun)
-        provenance.json            package versions, git commit, data fingerprint
+        provenance.json            package versions, git commit, backend, data fingerprint
         eval/train/, eval/test/    backtest result folders (backtests.results.write_result)
         done.json                  the run's summary; its presence marks the run finished
     OUT/table1.json, OUT/table1.md the table across seeds (backtests.table_one), with the
@@ -84,7 +84,6 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
     from tradelab.experiments.trading.data import data_stats
     from tradelab.experiments.trading.diagnostics import training_diagnostics
     from tradelab.policies import agent_positions
-    from tradelab.provenance import provenance
     from tradelab.training import TrainingRun, reading_fields
 
     out_dir = Path(out_dir)
@@ -94,13 +93,13 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
         cfg = cfg.replace(epochs=int(epochs))
     panel = load_panel(data)
     out_dir.mkdir(parents=True, exist_ok=True)
-    write_json(out_dir / "provenance.json", {**provenance(panel), "data_spec": data})
     resume = (out_dir / LAST).exists()
     info = {"data_spec": data}
     stats = data_stats(data)  # in every checkpoint: what the shift sweep normalises with
     if stats is not None:
         info["feature_stats_json"] = json.dumps(stats.to_dict())
-    run = TrainingRun(out_dir, cfg, panel, panel_info=info, resume=resume)
+    run = TrainingRun(out_dir, cfg, panel, panel_info=info, resume=resume,
+                      provenance={"data_spec": data})
     result = run.run(cfg.ppo.epochs, hparams=False)  # written below, from the backtests
     agent = RecurrentAgent.load(out_dir / FINAL)
     env = {"commission": cfg.env.commission, "gaps": cfg.env.gaps}
@@ -237,7 +236,8 @@ def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local"
     root.mkdir(parents=True, exist_ok=True)
     if panel is not None:
         write_market(panel, root / MARKET_FILE)
-        write_json(spec_path, {"spec": spec.to_dict(), "provenance": provenance(panel)})
+        write_json(spec_path, {"spec": spec.to_dict(), "provenance": provenance(
+            panel, spec.config.get("ppo", {}).get("backend", "auto"))})
     if not _references_written(root):  # buy-and-hold / perfect foresight for the dashboard
         from tradelab.config import env_cost_model
         from tradelab.experiments.trading.references import write_references

@@ -285,7 +285,8 @@ def run_walkforward(spec: WalkForwardSpec, root: str | Path, engine: str = "loca
     folds, info = write_fold_panels(spec, root, built)
     if not (root / WF_FILE).exists():
         write_json(root / WF_FILE, {"spec": spec.to_dict(), "folds": info,
-                                    "provenance": provenance()})
+                                    "provenance": provenance(backend=spec.config.get(
+                                        "ppo", {}).get("backend", "auto"))})
     todo = jobs(spec, root, folds)
     if on_start:
         on_start(todo)
