@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from backtests.stats import bootstrap_diff
+from strategies.backend import select
 from tradelab.experiments.cartpole.env import BatchedCartPole, CartPoleConfig
 from tradelab.experiments.cartpole.grid import (
     actor_policy,
@@ -229,7 +230,13 @@ def test_tiny_grid_through_the_cli_writes_everything_and_resumes(cli, tmp_path):
     assert len(json.loads((out / "evals.json").read_text())) == 8
     assert "baseline" in res.stdout and "453 ± 42" in res.stdout
     assert "contractive − baseline" in res.stdout
-    assert json.loads((out / "provenance.json").read_text())["git_commit"]
+    prov = json.loads((out / "provenance.json").read_text())
+    assert prov["git_commit"]
+    ran = select("auto").record()  # the paper protocol's backend, as its runs resolve it
+    assert prov["backend"] == ran and json.loads((out / "config.json").read_text())[
+        "backend"] == ran
+    label = ran["name"] + (f" ({ran['variant']})" if ran["variant"] else "")
+    assert f"backend {label}: {ran['reason']}" in res.stderr
 
     stamps = {j: (out / "jobs" / j / "done.json").stat().st_mtime_ns for j in jobs}
     again = cli(*GRID, "--out", out)

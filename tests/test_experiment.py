@@ -12,6 +12,7 @@ import pytest
 
 from backtests.stats import bootstrap_diff, welch_t
 from backtests.table_one import table_markdown, table_one
+from strategies.backend import select
 from tradelab.experiments.trading.data import DataSpec
 from tradelab.experiments.trading.grid import ExperimentSpec, run_experiment
 
@@ -114,10 +115,15 @@ def test_experiment_runs_resumes_and_writes_table(tmp_path):
         prov = json.loads((run / "provenance.json").read_text())
         assert prov["data"]["synthetic"] and len(prov["data"]["hash"]) == 16
         assert "torch" in prov["versions"] and prov["git_commit"]
+        # the backend that ran this run, as the trainer resolved it, in both records
+        want = select(spec.config["ppo"]["backend"]).record()
+        assert prov["backend"] == want and prov["backend"]["reason"]
+        assert json.loads((run / "config.json").read_text())["backend"] == want
         for split in ("train", "test"):
             m = json.loads((run / "eval" / split / "metrics.json").read_text())
             assert m["meta"]["split"] == split and m["meta"]["seed"] == 0
         assert (run / "metrics.csv").read_text().count("\n") == 3  # header + 2 epochs
+    assert json.loads((root / "experiment.json").read_text())["provenance"]["backend"] == want
     saved = json.loads((root / "table1.json").read_text())
     assert [m["lam"] for m in saved["methods"]] == [0.0, 0.3]
     per_run = {name: json.loads((root / "runs" / name / "done.json").read_text())["result"]
