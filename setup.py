@@ -23,9 +23,9 @@ and the code that would use it reports why it is unavailable.
   the float64 exp/tanh loops then call scalar libm (slower, same numbers). On Linux they
   are linked with -z defs, so that a symbol nothing resolves fails the build (pip's
   warning) instead of the import. Next to them the build writes
-  ``strategies/accel/_built_from.json``: the sha256 of each reference file the kernels
-  mirror (:mod:`strategies.accel.mirrors`), so that a later edit of one of those files
-  sends backend 'auto' to the reference (docs/accel.md).
+  ``strategies/accel/_built_from.json``: the sha256 of each C source it compiled
+  (:mod:`strategies.accel.mirrors`), so that kernels older than their sources (an editable
+  install not rebuilt) send backend 'auto' to the reference (docs/accel.md).
 """
 
 import os
@@ -75,7 +75,7 @@ def _accel_extensions() -> list[Extension]:
 class _BuildExt(build_ext):
     """Adds the flags for gcc/clang-like compilers; the accel kernels need one (GCC vector
     extensions), so with another compiler (MSVC) they are left out. After the build, the
-    record of the reference files the kernels mirror goes next to them (in the build
+    record of the C sources the kernels were built from goes next to them (in the build
     folder, and in the source tree for an in-place or editable build)."""
 
     def run(self) -> None:

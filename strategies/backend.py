@@ -22,8 +22,11 @@ The Python is the truth: the kernels are registered for the stock reference part
    :func:`~strategies.contractive.contractive_norms`, the minibatch loss
    ``RecurrentPPO.minibatch_terms`` not overridden, and no function or method of the
    mirrored modules replaced at run time;
-3. the mirrored reference files are byte for byte the ones the kernels were built with
-   (the build's record, :func:`strategies.accel.mirrors.stale`).
+3. the code of the mirrored reference files is the code the kernels are verified to
+   mirror (:data:`strategies.accel.mirrors.VERIFIED`): an edit of
+   ``strategies/ppo_loss.py``, before or after a build, runs;
+4. the kernels were built from the C sources in the tree (the build's record,
+   :func:`strategies.accel.mirrors.stale_build`).
 
 Where one fails, ``auto`` runs the reference and logs why in one warning line; ``native``
 is then an error naming the reason and the fix. :attr:`Backend.reason` keeps the why for
@@ -183,14 +186,46 @@ def not_stock(parts: Parts | None = None) -> str | None:
     return None
 
 
-def stale() -> str | None:
-    """Why the built kernels may not mirror the reference files in this tree, or None
-    (:func:`strategies.accel.mirrors.stale`)."""
+def _roots() -> tuple[Path, Path]:
     import strategies
-    from strategies.accel import mirrors
 
     package = Path(strategies.__file__).resolve().parent
-    return mirrors.stale(package.parent, package / "accel")
+    return package.parent, package / "accel"
+
+
+def changed_reference() -> str | None:
+    """Which mirrored reference files in this tree hold other code than the kernels mirror,
+    or None (:func:`strategies.accel.mirrors.changed_reference`)."""
+    from strategies.accel import mirrors
+
+    return mirrors.changed_reference(_roots()[0])
+
+
+def stale_build() -> str | None:
+    """Why the built kernels may not be built from this tree's C sources, or None
+    (:func:`strategies.accel.mirrors.stale_build`)."""
+    from strategies.accel import mirrors
+
+    return mirrors.stale_build(*_roots())
+
+
+def why_not_native(parts: Parts | None = None) -> tuple[str, str] | None:
+    """Why the kernels would not compute what the reference running ``parts`` computes,
+    and the fix, as (why, fix); None where they would (given they load)."""
+    why = not_stock(parts)
+    if why is not None:
+        return why, ("the kernels mirror only the stock reference code: use backend 'auto' "
+                     "or 'reference'")
+    why = changed_reference()
+    if why is not None:
+        return why, ("the edit runs on backend 'auto' or 'reference'; to run it natively, "
+                     "port it to strategies/accel/src and record the new code in "
+                     "strategies/accel/mirrors.py (python -m strategies.accel.mirrors)")
+    why = stale_build()
+    if why is not None:
+        return why, ("rebuild the kernels with `pip install -e . --no-deps` or use backend "
+                     "'auto' or 'reference'")
+    return None
 
 
 _warned: set[str] = set()
@@ -210,19 +245,16 @@ def select(config_value: str = "auto", parts: Parts | None = None) -> Backend:
         why = f"the compiled kernels are unavailable ({native_unavailable_reason()})"
         log.info("%s; running the PyTorch reference path", why)
         return reference(parts, why)
-    custom = not_stock(parts)
-    why = custom or stale()
-    if why is None:
+    found_why = why_not_native(parts)
+    if found_why is None:
         return found if want == "auto" else replace(
             found, reason=f"requested ({_source()} = 'native')")
-    fix = ("the kernels mirror only the stock reference code: use backend 'auto' or "
-           "'reference'" if custom else
-           "rebuild the kernels with `pip install -e . --no-deps` or use backend 'auto' or "
-           "'reference'")
+    why, fix = found_why
     if want == "native":
         raise ConfigError(f"backend 'native' requested but {why}: {fix}")
     if why not in _warned:  # once per process, not once per model
         _warned.add(why)
+        rebuild = "pip install -e . --no-deps" in fix
         log.warning("%s: running the PyTorch reference (backend 'auto')%s", why,
-                    "" if custom else "; `pip install -e . --no-deps` rebuilds the kernels")
+                    "; `pip install -e . --no-deps` rebuilds the kernels" if rebuild else "")
     return reference(parts, why)

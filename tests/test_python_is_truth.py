@@ -1,8 +1,9 @@
 """The Python is the truth: an edit of a reference file the kernels mirror always runs.
 
-The build records the digest of every file the kernels mirror
-(:mod:`strategies.accel.mirrors`); where one changed since, backend 'auto' runs the
-reference and says why, and 'native' is an error naming the file and the fix. The edit test
+The code the kernels mirror is recorded in strategies/accel/mirrors.py, and the build
+records the C sources it compiled; where a mirrored file holds other code, or the kernels
+are older than their sources, backend 'auto' runs the reference and says why, and 'native'
+is an error naming the file and the fix. The edit test
 does what a newcomer does: a copy of the tree, one changed line in
 ``strategies/ppo_loss.py``, installed editable, then ``tradelab train``. Every run records
 the backend that ran. (Subclasses and other losses: tests/test_network_edit.py.)"""
@@ -51,24 +52,46 @@ def _edit_loss(root: Path) -> None:
     path.write_text(text.replace(STOCK_LINE, EDITED_LINE))
 
 
-def _reference_tree(dest: Path) -> Path:
-    """The mirrored reference files of this checkout, copied under ``dest``."""
-    for rel in mirrors.reference_files():
+def _copy(dest: Path, files) -> Path:
+    """``files`` (relative to this checkout) copied under ``dest``."""
+    for rel in files:
         (dest / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(ROOT / rel, dest / rel)
     return dest
 
 
-def test_the_build_records_each_mirrored_file_and_git_ignores_the_record(tmp_path):
-    files = mirrors.reference_files()
+def test_the_tree_holds_the_code_the_kernels_mirror(tmp_path):
+    """Fails after an edit of a mirrored reference file: then either port the edit to the
+    kernels (strategies/accel/src) or leave it to the reference, check tests/test_accel_*
+    still pass, and paste ``python -m strategies.accel.mirrors``'s table into
+    strategies/accel/mirrors.py."""
     assert {"strategies/networks.py", "strategies/ppo_loss.py", "strategies/contractive.py",
-            "strategies/update.py"} <= set(files)
-    assert all((ROOT / f).is_file() for f in files)
-    path = mirrors.write_record(ROOT, tmp_path)
-    doc = json.loads(path.read_text())
-    assert doc["files"]["strategies/ppo_loss.py"] == mirrors.digest(ROOT / "strategies/ppo_loss.py")
-    assert set(doc["files"]) == set(files) and doc["mirrors"]["ppo_loss"] == [
-        "strategies/ppo_loss.py"]
+            "strategies/update.py"} <= set(mirrors.reference_files())
+    assert mirrors.changed_reference(ROOT) is None, (
+        "a mirrored reference file changed: see this test's docstring")
+    # what counts is the code: a comment or a docstring is no edit, a changed term is
+    tree = _copy(tmp_path, mirrors.reference_files())
+    loss = tree / "strategies" / "ppo_loss.py"
+    loss.write_text(loss.read_text().replace('"""The loss J', '"""The PPO loss J') + "# x\n")
+    assert mirrors.changed_reference(tree) is None
+    _edit_loss(tree)
+    assert mirrors.changed_reference(tree) == (
+        "strategies/ppo_loss.py (mirrored by ppo_loss) not the code the kernels mirror")
+
+
+def test_the_build_records_its_c_sources_and_git_ignores_the_record(tmp_path):
+    sources = sorted(p.relative_to(ROOT).as_posix()
+                     for p in (ROOT / mirrors.C_SOURCES).glob("*.[ch]"))
+    tree, kernels = _copy(tmp_path / "tree", sources), tmp_path / "kernels"
+    assert "strategies/accel/src/ppo_loss_body.h" in sources
+    assert "no record" in mirrors.stale_build(tree, kernels)
+    doc = json.loads(mirrors.write_record(tree, kernels).read_text())
+    assert sorted(doc["sources"]) == sources and mirrors.stale_build(tree, kernels) is None
+    body = tree / "strategies/accel/src/ppo_loss_body.h"
+    body.write_text(body.read_text() + "\n")
+    assert mirrors.stale_build(tree, kernels) == (
+        "strategies/accel/src/ppo_loss_body.h changed since the kernels were built")
+    assert mirrors.stale_build(tmp_path / "wheel", kernels) is None  # no sources: nothing to do
     if not (ROOT / ".git").exists():
         pytest.skip("not a git checkout")
     ignored = subprocess.run(["git", "check-ignore", "-q", f"strategies/accel/{mirrors.RECORD}"],
@@ -76,35 +99,40 @@ def test_the_build_records_each_mirrored_file_and_git_ignores_the_record(tmp_pat
     assert ignored.returncode == 0, "the build record must be git-ignored"
 
 
-def test_stale_names_the_edited_file_and_a_missing_record(tmp_path):
-    tree, kernels = _reference_tree(tmp_path / "tree"), tmp_path / "kernels"
-    mirrors.write_record(tree, kernels)
-    assert mirrors.stale(tree, kernels) is None
-    _edit_loss(tree)
-    why = mirrors.stale(tree, kernels)
-    assert why == ("strategies/ppo_loss.py (mirrored by ppo_loss) changed since the kernels "
-                   "were built")
-    (kernels / mirrors.RECORD).unlink()
-    assert "no record" in mirrors.stale(tree, kernels)
+def _native_here() -> bool:
+    return backends.requested("auto") == "auto" and backends.native() is not None
 
 
 def test_auto_runs_the_reference_where_a_mirrored_file_changed(tmp_path, monkeypatch,
                                                                caplog):
-    if backends.requested("auto") != "auto" or backends.native() is None:
+    if not _native_here():
         pytest.skip(f"'auto' runs the {backends.select('auto').label} backend here")
-    tree, kernels = _reference_tree(tmp_path / "tree"), tmp_path / "kernels"
-    mirrors.write_record(tree, kernels)  # the build of this tree, then the edit
+    tree = _copy(tmp_path, mirrors.reference_files())
     _edit_loss(tree)
-    monkeypatch.setattr(backends, "stale", lambda: mirrors.stale(tree, kernels))
+    monkeypatch.setattr(backends, "changed_reference", lambda: mirrors.changed_reference(tree))
     monkeypatch.setattr(backends, "_warned", set())
     with caplog.at_level(logging.WARNING, logger="strategies.backend"):
         chosen = backends.select("auto")
         backends.select("auto")  # one line per process, not per model
     assert chosen.name == "reference" and "strategies/ppo_loss.py" in chosen.reason
     (line,) = [r.getMessage() for r in caplog.records]
-    assert "strategies/ppo_loss.py" in line and "pip install -e . --no-deps" in line
+    assert line.startswith("strategies/ppo_loss.py (mirrored by ppo_loss) not the code")
     with pytest.raises(ConfigError, match=r"'native' requested but strategies/ppo_loss\.py .*"
-                                          r"pip install -e \. --no-deps"):
+                                          r"port it to strategies/accel/src"):
+        backends.select("native")
+
+
+def test_auto_runs_the_reference_where_the_kernels_are_older_than_their_sources(
+        tmp_path, monkeypatch, caplog):
+    if not _native_here():
+        pytest.skip(f"'auto' runs the {backends.select('auto').label} backend here")
+    monkeypatch.setattr(backends, "stale_build",
+                        lambda: mirrors.stale_build(ROOT, tmp_path))  # no record there
+    monkeypatch.setattr(backends, "_warned", set())
+    with caplog.at_level(logging.WARNING, logger="strategies.backend"):
+        assert backends.select("auto").name == "reference"
+    assert "pip install -e . --no-deps" in caplog.records[0].getMessage()
+    with pytest.raises(ConfigError, match=r"no record .*pip install -e \. --no-deps"):
         backends.select("native")
 
 

@@ -1,15 +1,24 @@
-"""Which reference code each part of the compiled backend mirrors, and the record of it that
-the build writes (docs/accel.md, "When the compiled path runs").
+"""Which reference code each part of the compiled backend mirrors, and the checks that the
+code in the tree is still that code (docs/accel.md, "When the compiled path runs").
 
 The kernels compute what the Python reference in :mod:`strategies` computes only while
-that Python is the code they were written against. :data:`MIRRORS` names, for each part of
-the native backend, the reference files it mirrors; ``pip install`` (setup.py) writes the
-sha256 of each of those files into :data:`RECORD` next to the built libraries, and
-:func:`stale` compares them with the files in the tree at run time: an edited file means
-the kernels no longer mirror it, and :func:`strategies.backend.select` runs the reference.
+that Python is the code they were written and tested against. Two records say what that is:
 
-:func:`replaced` catches the other way the running reference can differ from its files:
+* :data:`VERIFIED` (in this file, committed): for each reference file some part mirrors
+  (:data:`MIRRORS`), the digest of its code (:func:`code_digest`: comments, docstrings and
+  layout do not count) when the kernels were last checked equal to it
+  (tests/test_accel_*.py). An edit of that code, before or after any build, makes
+  :func:`changed_reference` name the file, and backend 'auto' runs the reference.
+* :data:`RECORD` (written by ``pip install``, setup.py, next to the built libraries; not in
+  git): the sha256 of the C sources they were compiled from. C sources changed since the
+  build (an editable install not rebuilt) make :func:`stale_build` say so.
+
+:func:`replaced` catches the third way the running reference can differ from its files:
 a function or method of a mirrored module replaced at run time (a monkeypatch).
+
+After changing a mirrored file on purpose AND porting the change to the kernels (or
+checking it changes nothing they compute), ``python -m strategies.accel.mirrors`` prints
+the new :data:`VERIFIED` table to paste here.
 
 Standard library only: setup.py runs this file by path (``runpy``) before the package is
 importable.
@@ -39,8 +48,21 @@ MIRRORS: dict[str, tuple[str, ...]] = {
     "gradient_step": ("strategies/update.py",),
 }
 
+# reference file -> code_digest() of the code the kernels are verified to mirror
+VERIFIED: dict[str, str] = {
+    "strategies/contractive.py":
+        "code:455ed3648631c70bf36cf4ff89a9c5b5caeba8e7e6f1ca0125ac9c355e9b32ed",
+    "strategies/networks.py":
+        "code:e5fa26c8d3595b74b3a0d49b1738ce2d922d6deb7099a04867c2dbf6b7f7dbf3",
+    "strategies/ppo_loss.py":
+        "code:5025670426e7463695fdafc66605cacf0dcca2357cb4d4e7ec671b22997281b1",
+    "strategies/update.py":
+        "code:8573c2ba6c953e031d0e865c653927c194fa2f38b8d4a051fda11a8a57b59671",
+}
+
+C_SOURCES = "strategies/accel/src"  # what the build compiles (*.c, *.h)
 RECORD = "_built_from.json"  # written next to the kernels by setup.py; not in git
-FORMAT = "tradelab-accel-built-from-v1"
+FORMAT = "tradelab-accel-built-from-v2"
 
 
 def reference_files() -> tuple[str, ...]:
@@ -48,50 +70,94 @@ def reference_files() -> tuple[str, ...]:
     return tuple(sorted({f for files in MIRRORS.values() for f in files}))
 
 
-def digest(path: str | Path) -> str:
-    """``sha256:<hex>`` of a file's bytes."""
-    return "sha256:" + hashlib.sha256(Path(path).read_bytes()).hexdigest()
+def _canonical(node) -> object:
+    """An AST as nested tuples, without positions, contexts and empty fields (so that
+    the same code reads the same on every Python version this project supports)."""
+    if isinstance(node, ast.AST):
+        return (type(node).__name__, tuple(
+            (k, _canonical(v)) for k, v in ast.iter_fields(node)
+            if k != "ctx" and v is not None and v != []))
+    if isinstance(node, list):
+        return tuple(_canonical(v) for v in node)
+    return repr(node)
+
+
+def code_digest(path: str | Path) -> str:
+    """``code:<sha256>`` of a Python file's code: its syntax tree without docstrings, so
+    comments, docstrings, blank lines and line wrapping do not change it."""
+    tree = ast.parse(Path(path).read_text())
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef,
+                              ast.AsyncFunctionDef)) and body
+                and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant)
+                and isinstance(body[0].value.value, str)):
+            node.body = body[1:]
+    return "code:" + hashlib.sha256(repr(_canonical(tree)).encode()).hexdigest()
+
+
+def verified_table(root: str | Path) -> dict[str, str]:
+    """:data:`VERIFIED` as the files under ``root`` are now."""
+    return {rel: code_digest(Path(root) / rel) for rel in reference_files()}
+
+
+def changed_reference(root: str | Path, verified: dict[str, str] | None = None
+                      ) -> str | None:
+    """Which mirrored files under ``root`` hold other code than the kernels mirror
+    (``verified``, default :data:`VERIFIED`), in one line; None when none does."""
+    verified = VERIFIED if verified is None else verified
+    changed = []
+    for rel in reference_files():
+        try:
+            now = code_digest(Path(root) / rel)
+        except (OSError, SyntaxError):
+            now = None
+        if verified.get(rel) != now:
+            parts = ", ".join(k for k, files in MIRRORS.items() if rel in files)
+            changed.append(f"{rel} (mirrored by {parts})")
+    return f"{'; '.join(changed)} not the code the kernels mirror" if changed else None
+
+
+def _sources(root: Path) -> list[Path]:
+    src = root / C_SOURCES
+    return sorted([*src.glob("*.c"), *src.glob("*.h")])
 
 
 def record(root: str | Path) -> dict:
-    """What the build records: the digest of each mirrored file under ``root``."""
+    """What the build records: the sha256 of each C source under ``root``."""
     root = Path(root)
-    return {"format": FORMAT, "mirrors": {k: list(v) for k, v in MIRRORS.items()},
-            "files": {rel: digest(root / rel) for rel in reference_files()}}
+    return {"format": FORMAT, "sources": {
+        p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in _sources(root)}}
 
 
 def write_record(root: str | Path, out_dir: str | Path) -> Path:
-    """Write :data:`RECORD` for the sources under ``root`` into ``out_dir``."""
+    """Write :data:`RECORD` for the C sources under ``root`` into ``out_dir``."""
     path = Path(out_dir) / RECORD
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(record(root), indent=2) + "\n")
     return path
 
 
-def stale(root: str | Path, kernels_dir: str | Path) -> str | None:
-    """Why the kernels in ``kernels_dir`` may not mirror the reference under ``root``
-    (one line), or None when every mirrored file is the one they were built against."""
+def stale_build(root: str | Path, kernels_dir: str | Path) -> str | None:
+    """Why the kernels in ``kernels_dir`` may not be built from the C sources under
+    ``root`` (one line); None when they are, or where the tree has no C sources (an
+    installed wheel)."""
+    root = Path(root)
+    if not _sources(root):
+        return None
     path = Path(kernels_dir) / RECORD
     try:
-        built = json.loads(path.read_text())["files"]
+        built = json.loads(path.read_text())["sources"]
     except FileNotFoundError:
-        return (f"the compiled kernels carry no record of the reference code they mirror "
-                f"({path} is missing: built by an older setup.py)")
+        return (f"the compiled kernels carry no record of the sources they were built from "
+                f"({path.name} missing: built by an older setup.py)")
     except (OSError, ValueError, KeyError, TypeError) as exc:
         return f"{path} is unreadable ({exc})"
-    root = Path(root)
-    changed = []
-    for rel in reference_files():
-        try:
-            now = digest(root / rel)
-        except OSError:
-            now = None
-        if built.get(rel) != now:
-            parts = ", ".join(k for k, files in MIRRORS.items() if rel in files)
-            changed.append(f"{rel} (mirrored by {parts})")
-    if not changed:
-        return None
-    return f"{'; '.join(changed)} changed since the kernels were built"
+    now = record(root)["sources"]
+    changed = sorted(k for k in now.keys() | built.keys() if now.get(k) != built.get(k))
+    return (f"{', '.join(changed)} changed since the kernels were built" if changed
+            else None)
 
 
 def module_name(rel: str) -> str:
@@ -143,3 +209,11 @@ def replaced(modules: tuple[str, ...] | None = None) -> str | None:
                     if attr not in methods or not defined_in(fn, path):
                         return f"{name}.{node.name}.{attr}"
     return None
+
+
+if __name__ == "__main__":  # print VERIFIED for the files as they are now
+    _root = Path(__file__).resolve().parents[2]
+    print("VERIFIED: dict[str, str] = {")
+    for _rel, _digest in verified_table(_root).items():
+        print(f'    "{_rel}":\n        "{_digest}",')
+    print("}")
