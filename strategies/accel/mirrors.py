@@ -27,10 +27,12 @@ importable.
 from __future__ import annotations
 
 import ast
+import functools
 import hashlib
 import importlib
 import inspect
 import json
+import os
 from pathlib import Path
 
 # part of the native backend -> the reference files (relative to the source root) it mirrors
@@ -82,10 +84,21 @@ def _canonical(node) -> object:
     return repr(node)
 
 
+_DIGESTS: dict[tuple, str] = {}  # (path, mtime, size) -> digest: select() runs often
+
+
 def code_digest(path: str | Path) -> str:
     """``code:<sha256>`` of a Python file's code: its syntax tree without docstrings, so
     comments, docstrings, blank lines and line wrapping do not change it."""
-    tree = ast.parse(Path(path).read_text())
+    st = Path(path).stat()
+    key = (str(Path(path).resolve()), st.st_mtime_ns, st.st_size)
+    if key not in _DIGESTS:
+        _DIGESTS[key] = _code_digest(Path(path))
+    return _DIGESTS[key]
+
+
+def _code_digest(path: Path) -> str:
+    tree = ast.parse(path.read_text())
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
         if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef,
@@ -126,9 +139,16 @@ def _sources(root: Path) -> list[Path]:
 def record(root: str | Path) -> dict:
     """What the build records: the sha256 of each C source under ``root``."""
     root = Path(root)
-    return {"format": FORMAT, "sources": {
-        p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in _sources(root)}}
+    return {"format": FORMAT, "sources": {p.relative_to(root).as_posix(): _sha256(p)
+                                          for p in _sources(root)}}
+
+
+def _sha256(path: Path) -> str:
+    st = path.stat()
+    key = ("sha256", str(path), st.st_mtime_ns, st.st_size)
+    if key not in _DIGESTS:
+        _DIGESTS[key] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return _DIGESTS[key]
 
 
 def write_record(root: str | Path, out_dir: str | Path) -> Path:
@@ -165,11 +185,16 @@ def module_name(rel: str) -> str:
     return rel.removesuffix(".py").replace("/", ".")
 
 
+@functools.lru_cache(maxsize=256)
+def _real(path: str) -> str:
+    return os.path.realpath(path)
+
+
 def defined_in(fn, path: Path) -> bool:
     """Whether ``fn`` (a function, or a wrapper around one) is code from the file ``path``."""
     fn = inspect.unwrap(getattr(fn, "__func__", fn))
     code = getattr(fn, "__code__", None)
-    return code is not None and Path(code.co_filename).resolve() == path.resolve()
+    return code is not None and _real(code.co_filename) == _real(str(path))
 
 
 def _function(value):
@@ -180,6 +205,27 @@ def _function(value):
     return value if inspect.isfunction(value) else None
 
 
+_DEFINED: dict[tuple, tuple] = {}  # (path, mtime, size) -> _definitions
+
+
+def _definitions(path: Path) -> tuple:
+    """The top-level functions of a file as (name, None) and its classes as (name, the
+    names of the methods in the class body)."""
+    st = path.stat()
+    key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
+    if key not in _DEFINED:
+        defs = []
+        for node in ast.parse(path.read_text()).body:
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                defs.append((node.name, None))
+            elif isinstance(node, ast.ClassDef):
+                defs.append((node.name, frozenset(
+                    n.name for n in node.body
+                    if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)))))
+        _DEFINED[key] = tuple(defs)
+    return _DEFINED[key]
+
+
 def replaced(modules: tuple[str, ...] | None = None) -> str | None:
     """The first function, class or method of the mirrored modules (default: those of
     :func:`reference_files`) that is not the code in its file, as a dotted name; None when
@@ -187,27 +233,25 @@ def replaced(modules: tuple[str, ...] | None = None) -> str | None:
     for name in modules or tuple(module_name(f) for f in reference_files()):
         module = importlib.import_module(name)
         path = Path(module.__file__)
-        for node in ast.parse(path.read_text()).body:
-            live = getattr(module, getattr(node, "name", ""), None)
-            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+        for def_name, methods in _definitions(path):
+            live = getattr(module, def_name, None)
+            if methods is None:
                 if not defined_in(live, path):
-                    return f"{name}.{node.name}"
-            elif isinstance(node, ast.ClassDef):
-                if not (isinstance(live, type) and live.__module__ == name
-                        and live.__qualname__ == node.name):
-                    return f"{name}.{node.name}"
-                methods = {n.name for n in node.body
-                           if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
-                for attr in methods - set(vars(live)):
-                    return f"{name}.{node.name}.{attr}"  # deleted
-                dataclass = "__dataclass_fields__" in vars(live)
-                for attr, value in vars(live).items():
-                    fn = _function(value)
-                    if fn is None or (dataclass and attr not in methods
-                                      and attr.startswith("__")):
-                        continue  # not code, or a method @dataclass wrote
-                    if attr not in methods or not defined_in(fn, path):
-                        return f"{name}.{node.name}.{attr}"
+                    return f"{name}.{def_name}"
+                continue
+            if not (isinstance(live, type) and live.__module__ == name
+                    and live.__qualname__ == def_name):
+                return f"{name}.{def_name}"
+            for attr in methods - set(vars(live)):
+                return f"{name}.{def_name}.{attr}"  # deleted
+            dataclass = "__dataclass_fields__" in vars(live)
+            for attr, value in vars(live).items():
+                fn = _function(value)
+                if fn is None or (dataclass and attr not in methods
+                                  and attr.startswith("__")):
+                    continue  # not code, or a method @dataclass wrote
+                if attr not in methods or not defined_in(fn, path):
+                    return f"{name}.{def_name}.{attr}"
     return None
 
 

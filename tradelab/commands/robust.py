@@ -211,8 +211,8 @@ def _walk_grid(spec, out: Path, engine: str, workers: int | None, address: str |
     from tradelab.commands._common import EpochCounter
     from tradelab.commands.experiment import _progress
     from tradelab.experiments.trading.walkforward import RUNS_DIR, run_walkforward
-    from tradelab.provenance import backend_line, backend_record
     from tradelab.logs import console
+    from tradelab.provenance import backend_line, backend_record
 
     torch.set_num_threads(1)
     epochs = int(spec.epochs or spec.config["ppo"]["epochs"])
