@@ -76,7 +76,7 @@ def test_the_tree_holds_the_code_the_kernels_mirror(tmp_path):
     assert mirrors.changed_reference(tree) is None
     _edit_loss(tree)
     assert mirrors.changed_reference(tree) == (
-        "strategies/ppo_loss.py (mirrored by ppo_loss) not the code the kernels mirror")
+        "strategies/ppo_loss.py is not the code the compiled ppo_loss mirrors")
 
 
 def test_the_build_records_its_c_sources_and_git_ignores_the_record(tmp_path):
@@ -116,7 +116,7 @@ def test_auto_runs_the_reference_where_a_mirrored_file_changed(tmp_path, monkeyp
         backends.select("auto")  # one line per process, not per model
     assert chosen.name == "reference" and "strategies/ppo_loss.py" in chosen.reason
     (line,) = [r.getMessage() for r in caplog.records]
-    assert line.startswith("strategies/ppo_loss.py (mirrored by ppo_loss) not the code")
+    assert line.startswith("strategies/ppo_loss.py is not the code the compiled ppo_loss")
     with pytest.raises(ConfigError, match=r"'native' requested but strategies/ppo_loss\.py .*"
                                           r"port it to strategies/accel/src"):
         backends.select("native")

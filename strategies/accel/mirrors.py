@@ -126,9 +126,10 @@ def changed_reference(root: str | Path, verified: dict[str, str] | None = None
         except (OSError, SyntaxError):
             now = None
         if verified.get(rel) != now:
-            parts = ", ".join(k for k, files in MIRRORS.items() if rel in files)
-            changed.append(f"{rel} (mirrored by {parts})")
-    return f"{'; '.join(changed)} not the code the kernels mirror" if changed else None
+            parts = [k for k, files in MIRRORS.items() if rel in files]
+            changed.append(f"{rel} is not the code the compiled {', '.join(parts)} "
+                           f"{'mirrors' if len(parts) == 1 else 'mirror'}")
+    return "; ".join(changed) if changed else None
 
 
 def _sources(root: Path) -> list[Path]:
