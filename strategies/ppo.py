@@ -13,8 +13,9 @@ Loss per minibatch (minimised):
 
 with L_clip the clipped surrogate (Eq. 1), L_vf the mean squared error of the critic
 against the GAE returns, H the mean policy entropy (:func:`strategies.ppo_loss.ppo_loss`)
-and L_contractive Eq. 4 on the actor LSTM (:mod:`strategies.contractive`). The gradient of
-J over both networks is clipped to a global norm and applied by RAdam (the paper) or Adam.
+and L_contractive Eq. 4 on the actor LSTM (:mod:`strategies.contractive`), summed in one
+place for every backend (:func:`strategies.update.total_loss`). The gradient of J over both
+networks is clipped to a global norm and applied by RAdam (the paper) or Adam.
 
 Dropout: the networks are in ``train()`` mode (dropout on) during the update and in
 ``eval()`` mode (off) during rollouts and evaluation, so the behaviour policy that produced

@@ -77,6 +77,17 @@ def test_the_tree_holds_the_code_the_kernels_mirror(tmp_path):
     _edit_loss(tree)
     assert mirrors.changed_reference(tree) == (
         "strategies/ppo_loss.py is not the code the compiled ppo_loss mirrors")
+    # of strategies/ppo.py only the minibatch loss's hand-over counts
+    ppo = tree / "strategies" / "ppo.py"
+    text = ppo.read_text()
+    ppo.write_text(text.replace("progress_bar: bool = True", "progress_bar: bool = False"))
+    assert "ppo.py" not in mirrors.changed_reference(tree)
+    call = "return minibatch_terms(self.actor, self.critic, mb, self.config,"
+    assert text.count(call) == 1
+    ppo.write_text(text.replace(call, call.replace("self.config,",
+                                                   "replace(self.config, c2=0.0),")))
+    assert "strategies/ppo.py RecurrentPPO.minibatch_terms is not the code the compiled " \
+           "gradient_step mirrors" in mirrors.changed_reference(tree)
 
 
 def test_the_build_records_its_c_sources_and_git_ignores_the_record(tmp_path):

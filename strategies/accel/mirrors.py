@@ -35,7 +35,8 @@ import json
 import os
 from pathlib import Path
 
-# part of the native backend -> the reference files (relative to the source root) it mirrors
+# part of the native backend -> the reference code it mirrors: files relative to the source
+# root, or one definition of a file as "file::Qualified.name"
 MIRRORS: dict[str, tuple[str, ...]] = {
     # lstm.c: RecurrentNet.lstm_step / lstm_sequence (nn.LSTM with episode-start resets)
     "lstm": ("strategies/networks.py",),
@@ -46,16 +47,21 @@ MIRRORS: dict[str, tuple[str, ...]] = {
     # ppo_loss.c: ppo_loss (clipped surrogate, value loss, entropy, diagnostics)
     "ppo_loss": ("strategies/ppo_loss.py",),
     # accel/flat.py FlatStep: AutogradStep (norm clip, optimizer); accel/direct.py: the
-    # minibatch loss (minibatch_terms) and the total loss J (total_loss) by hand
-    "gradient_step": ("strategies/update.py",),
+    # minibatch loss (minibatch_terms, which RecurrentPPO's method hands its terms) and the
+    # total loss J (total_loss) by hand
+    "gradient_step": ("strategies/update.py",
+                      "strategies/ppo.py::RecurrentPPO.minibatch_terms"),
 }
 
-# reference file -> code_digest() of the code the kernels are verified to mirror
+# reference code (as in MIRRORS) -> code_digest() of the code the kernels are verified to
+# mirror
 VERIFIED: dict[str, str] = {
     "strategies/contractive.py":
         "code:455ed3648631c70bf36cf4ff89a9c5b5caeba8e7e6f1ca0125ac9c355e9b32ed",
     "strategies/networks.py":
         "code:e5fa26c8d3595b74b3a0d49b1738ce2d922d6deb7099a04867c2dbf6b7f7dbf3",
+    "strategies/ppo.py::RecurrentPPO.minibatch_terms":
+        "code:c4d7275c083cf411d8278d38a21c0519e23f5d0226ff9c4f34631c9f6a976826",
     "strategies/ppo_loss.py":
         "code:5025670426e7463695fdafc66605cacf0dcca2357cb4d4e7ec671b22997281b1",
     "strategies/update.py":
@@ -67,9 +73,14 @@ RECORD = "_built_from.json"  # written next to the kernels by setup.py; not in g
 FORMAT = "tradelab-accel-built-from-v2"
 
 
-def reference_files() -> tuple[str, ...]:
-    """Every file some part mirrors, sorted."""
+def reference_code() -> tuple[str, ...]:
+    """Every file or definition some part mirrors (as in :data:`MIRRORS`), sorted."""
     return tuple(sorted({f for files in MIRRORS.values() for f in files}))
+
+
+def reference_files() -> tuple[str, ...]:
+    """The files of :func:`reference_code`, sorted."""
+    return tuple(sorted({entry.partition("::")[0] for entry in reference_code()}))
 
 
 def _canonical(node) -> object:
@@ -87,18 +98,25 @@ def _canonical(node) -> object:
 _DIGESTS: dict[tuple, str] = {}  # (path, mtime, size) -> digest: select() runs often
 
 
-def code_digest(path: str | Path) -> str:
-    """``code:<sha256>`` of a Python file's code: its syntax tree without docstrings, so
-    comments, docstrings, blank lines and line wrapping do not change it."""
+def code_digest(path: str | Path, name: str = "") -> str:
+    """``code:<sha256>`` of a Python file's code, or of its definition ``name`` (a
+    qualified name such as ``RecurrentPPO.minibatch_terms``): the syntax tree without
+    docstrings, so comments, docstrings, blank lines and line wrapping do not change it.
+    Raises KeyError where the file has no such definition."""
     st = Path(path).stat()
-    key = (str(Path(path).resolve()), st.st_mtime_ns, st.st_size)
+    key = (str(Path(path).resolve()), name, st.st_mtime_ns, st.st_size)
     if key not in _DIGESTS:
-        _DIGESTS[key] = _code_digest(Path(path))
+        _DIGESTS[key] = _code_digest(Path(path), name)
     return _DIGESTS[key]
 
 
-def _code_digest(path: Path) -> str:
+def _code_digest(path: Path, name: str) -> str:
     tree = ast.parse(path.read_text())
+    for part in filter(None, name.split(".")):
+        tree = next((n for n in getattr(tree, "body", ()) if getattr(n, "name", None) == part),
+                    None)
+        if tree is None:
+            raise KeyError(f"{path} has no definition {name}")
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
         if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef,
@@ -111,7 +129,12 @@ def _code_digest(path: Path) -> str:
 
 def verified_table(root: str | Path) -> dict[str, str]:
     """:data:`VERIFIED` as the files under ``root`` are now."""
-    return {rel: code_digest(Path(root) / rel) for rel in reference_files()}
+    return {entry: _entry_digest(root, entry) for entry in reference_code()}
+
+
+def _entry_digest(root: str | Path, entry: str) -> str:
+    rel, _, name = entry.partition("::")
+    return code_digest(Path(root) / rel, name)
 
 
 def changed_reference(root: str | Path, verified: dict[str, str] | None = None
@@ -120,14 +143,15 @@ def changed_reference(root: str | Path, verified: dict[str, str] | None = None
     (``verified``, default :data:`VERIFIED`), in one line; None when none does."""
     verified = VERIFIED if verified is None else verified
     changed = []
-    for rel in reference_files():
+    for entry in reference_code():
         try:
-            now = code_digest(Path(root) / rel)
-        except (OSError, SyntaxError):
+            now = _entry_digest(root, entry)
+        except (OSError, SyntaxError, KeyError):
             now = None
-        if verified.get(rel) != now:
-            parts = [k for k, files in MIRRORS.items() if rel in files]
-            changed.append(f"{rel} is not the code the compiled {', '.join(parts)} "
+        if verified.get(entry) != now:
+            parts = [k for k, files in MIRRORS.items() if entry in files]
+            what = entry.replace("::", " ") if "::" in entry else entry
+            changed.append(f"{what} is not the code the compiled {', '.join(parts)} "
                            f"{'mirrors' if len(parts) == 1 else 'mirror'}")
     return "; ".join(changed) if changed else None
 
@@ -229,9 +253,12 @@ def _definitions(path: Path) -> tuple:
 
 def replaced(modules: tuple[str, ...] | None = None) -> str | None:
     """The first function, class or method of the mirrored modules (default: those of
-    :func:`reference_files`) that is not the code in its file, as a dotted name; None when
-    each is. The methods ``@dataclass`` generates are not checked."""
-    for name in modules or tuple(module_name(f) for f in reference_files()):
+    the whole files of :func:`reference_code`) that is not the code in its file, as a
+    dotted name; None when each is. The methods ``@dataclass`` generates are not checked.
+    (A single mirrored definition, such as ``RecurrentPPO.minibatch_terms``, is checked by
+    the caller: :func:`strategies.backend.not_stock`.)"""
+    whole = tuple(module_name(f) for f in reference_code() if "::" not in f)
+    for name in modules or whole:
         module = importlib.import_module(name)
         path = Path(module.__file__)
         for def_name, methods in _definitions(path):
