@@ -24,6 +24,8 @@ short's share y = -1 / (1 - u (1 + x)) depends on the share x left by the run be
 long or flat run whose share needs nothing earlier: two vectorised passes over the runs
 (long and flat runs first, then shorts and the shares they leave), no loop over bars.
 An account whose value reaches <= 0 stays at 0.
+
+See docs/env-and-backtest.md.
 """
 
 from __future__ import annotations
@@ -78,6 +80,7 @@ def price_path(ret_pm: np.ndarray | None, close_pm: np.ndarray | None) -> np.nda
     starting at 1 that compounds the simple returns."""
     if close_pm is not None:
         return close_pm
+    assert ret_pm is not None, "price_path needs the returns when there are no closes"
     p, t = ret_pm.shape
     out = np.ones((p, t + 1))
     np.cumprod(1.0 + ret_pm, axis=1, out=out[:, 1:])

@@ -20,6 +20,8 @@ Two kinds (``kind=``):
 its start: compounded for "equity", summed for "pnl". quantstats and empyrical assume
 daily returns in their plots and defaults (252 or 365 periods a year), so hourly bars
 are best handed over as daily ones (``periods_per_year=365`` for 24/7 markets).
+
+See docs/env-and-backtest.md.
 """
 
 from __future__ import annotations
@@ -90,6 +92,7 @@ def strategy_returns(res: BacktestLike, kind: str = "equity",
     else:
         values = res.pnl if per_pair else res.pnl.mean(axis=1) if res.n_pairs else \
             np.zeros(res.n_bars)
+    out: pd.DataFrame | pd.Series
     if per_pair:
         out = pd.DataFrame(values, index=labels, columns=pd.Index(res.pair_names, name="pair"))
     else:

@@ -17,6 +17,8 @@ bar's close, is not a training bar), and its test PnL only bars in [test_start, 
 
 PnL units: Eq. 6 PnL summed over the fold's pairs (additive, one unit of notional per
 pair).
+
+See docs/robustness.md.
 """
 
 from __future__ import annotations
@@ -44,7 +46,8 @@ def parse_length(text: str, what: str = "length") -> pd.DateOffset | pd.Timedelt
     n, unit = int(m.group(1)), m.group(2)
     if unit == "M":
         return pd.DateOffset(months=n)
-    return pd.Timedelta(**{{"W": "weeks", "D": "days", "h": "hours"}[unit]: n})
+    return {"W": pd.Timedelta(weeks=n), "D": pd.Timedelta(days=n),
+            "h": pd.Timedelta(hours=n)}[unit]
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,8 @@ number comes from the result files (:mod:`dashboards.result_files`).
 A :class:`MethodRuns` is one line of a chart: a method (PPO-LSTM, PPO-LSTM contractive,
 a baseline, ...) with the backtests of each of its seeds by split. Experiments, train run
 folders and single backtest folders all become a list of them.
+
+See docs/experiments.md.
 """
 
 from __future__ import annotations
@@ -74,7 +76,8 @@ def curves(methods: list[MethodRuns]) -> tuple[dict, tuple[str, ...]]:
     """``({method: {"color", "splits": {split: {"t", "mean" (T, P), "sum_std"}}}},
     pairs)``: seed-mean cumulative PnL per pair and the std across seeds of the summed
     curve (None for one seed)."""
-    out, pairs = {}, ()
+    out: dict = {}
+    pairs: tuple[str, ...] = ()
     for m in methods:
         splits = {}
         for split in m.splits():

@@ -18,6 +18,8 @@ CryptoDataDownload also writes ``Binance_BTCUSDT_d.csv`` and ``..._minute.csv``:
 ``day`` read as 1d, ``minute`` as 1m, ``hour`` as 1h. A Binance symbol without a
 separator (``BTCUSDT``) is split at the longest known quote asset it ends with
 (:data:`QUOTE_ASSETS`); one that ends with none is an error that says to pass ``--pair``.
+
+See docs/store.md.
 """
 
 from __future__ import annotations
@@ -128,11 +130,12 @@ def parse_candle_name(path: str | Path) -> CandleFileName:
         if groups.get("base"):
             pair = f"{groups['base'].upper()}/{groups['quote'].upper()}"
         else:
-            pair = split_symbol(groups["symbol"])
-            if pair is None:
+            split = split_symbol(groups["symbol"])
+            if split is None:
                 raise CandleError(f"{path}: cannot tell base and quote apart in the symbol "
                                   f"{groups['symbol']!r} (it ends with none of the known "
                                   f"quote assets {', '.join(sorted(QUOTE_ASSETS))}); "
                                   f"{hint}")
+            pair = split
         return CandleFileName(pair=pair, timeframe=tf, layout=layout)
     raise CandleError(f"{path}: cannot tell the pair and timeframe from the name; {hint}")

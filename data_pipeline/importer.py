@@ -1,33 +1,16 @@
 """Read candle files (CSV or Parquet, many layouts) and import them into the store.
 
-Accepted input:
+Accepted: Parquet and Feather with named columns, freqtrade's JSON, and CSV (plain or
+compressed, one CSV per zip as in Binance's archive) with a header (columns found by name,
+:data:`COLUMN_ALIASES`) or without (the first six columns are open time, OHLC, volume);
+bar open times as epoch seconds, milliseconds, microseconds or nanoseconds (by magnitude)
+or ISO 8601 text (naive means UTC). Errors name the file and the line (CSV, 1-based) or
+row (Parquet, Feather, JSON: 0-based) of the first bad candle.
 
-- **Parquet** (``.parquet``, ``.pq``) and **Feather** (``.feather``, freqtrade's default
-  format) with named columns (or a datetime index).
-- **JSON** in freqtrade's layout (``.json``, ``.json.gz``): a list of
-  ``[epoch_ms, open, high, low, close, volume]`` rows (or of objects with named keys).
-- **CSV**, comma-separated, plain or compressed (``.csv``, ``.txt``, ``.gz``, ``.zip`` with one
-  CSV inside, as in Binance's archive), **with a header** (columns found by name, see
-  :data:`COLUMN_ALIASES`; extra columns ignored) or **without** (the first six columns are
-  open time, open, high, low, close, volume: both plain OHLCV files and Binance's 12-column
-  kline layout ``open_time, open, high, low, close, volume, close_time, quote_volume,
-  trades, taker_base, taker_quote, ignore`` fit). A header is recognised by a non-number in
-  the first row's second column. A first line that is a web address (CryptoDataDownload
-  puts its URL above the header) is skipped.
-- **Timestamps**: bar open times as epoch seconds, milliseconds or microseconds (Binance
-  archives since 2025) or nanoseconds, detected per value by magnitude; or ISO 8601 text
-  (``2018-02-08 00:00:00``, ``2018-02-08T00:00:00Z``, with offsets); naive means UTC.
-- A file sorted newest-first (some vendors publish them so) is reversed; any other
-  disorder is an error.
-
-Errors name the file and the line (CSV, 1-based, header included) or row (Parquet,
-Feather, JSON: 0-based) of the first bad candle.
-
-Importing many files (:func:`import_paths`, ``tradelab data import DIR_OR_FILES...``):
-pair and timeframe come from each file's name (:mod:`data_pipeline.filenames`) unless
-given; every file of every series is read and validated, each series' files are combined
-and checked against what the store holds, and only then is anything written.
-"""
+:func:`import_paths` (``tradelab data import DIR_OR_FILES...``) reads pair and timeframe
+from each file's name (:mod:`data_pipeline.filenames`) unless given, and validates every
+file of every series before anything is written. docs/store.md ("Import") is the
+reference: every layout, the file names it reads, the summary it prints."""
 
 from __future__ import annotations
 
@@ -524,7 +507,7 @@ def plan_import(paths: Iterable[str | Path], pair: str | None = None,
         try:
             name = parse_candle_name(path)
         except CandleError:
-            if pair is None and (explicit or timeframe is None):
+            if pair is None:  # no pair from the name nor from --pair
                 if explicit:
                     raise
                 skipped.append((path, "name not recognised"))
@@ -539,8 +522,12 @@ def plan_import(paths: Iterable[str | Path], pair: str | None = None,
         if name is not None and timeframe is not None and name.timeframe != timeframe:
             raise CandleError(f"{path}: the name says {name.timeframe} candles but "
                               f"--timeframe is {timeframe}; give the file's real bar size")
-        key = (pair or name.pair, timeframe or (name.timeframe if name else "1m"))
-        layout = "--pair" if pair is not None else name.layout
+        if name is None:  # an unreadable name is kept (above) only under --pair
+            assert pair is not None
+            key, layout = (pair, timeframe or "1m"), "--pair"
+        else:
+            key = (pair or name.pair, timeframe or name.timeframe)
+            layout = "--pair" if pair is not None else name.layout
         where = ("--timeframe" if timeframe is not None else "from the file's name"
                  if name is not None else "the default with --pair; pass --timeframe")
         series = groups.setdefault(key, SeriesImport(*key, layout=layout,

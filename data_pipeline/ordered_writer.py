@@ -6,6 +6,8 @@ only ever hold a gap-free prefix of the history, so that an interrupted run resu
 the last stored candle. :class:`OrderedWriter` collects finished chunks and writes the
 contiguous prefix only. Candles are ``[open_ms, o, h, l, c, v]`` rows, epoch milliseconds
 (UTC).
+
+See docs/download.md.
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ class OrderedWriter:
         self.store, self.pair, self.timeframe = store, pair, timeframe
         self.bar = timeframe_ms(timeframe)
         self.every = write_every_rows
-        self.done: dict[int, np.ndarray] = {}
+        self.done: dict[int, np.ndarray | None] = {}  # None: no file for the slot (put)
         self.next_slot = 0
         self.pending: list[np.ndarray] = []
         self.pending_rows = 0

@@ -21,6 +21,8 @@ Model, per minute i of pair p (all vectorised; loops only over regime blocks):
   ``signal=0`` leaves a pure random walk with regime drifts (null tests).
 - pairs start trading at (approximately) their real Binance USDT listing dates, and minutes
   inside exchange outages (2018-02-08/09, 2019-05-15) and optional random holes are absent.
+
+See docs/market-data.md.
 """
 
 from __future__ import annotations
@@ -292,8 +294,8 @@ def _pair_minutes(cfg: SynthConfig, mk: _Market, pair: str, seed: int) -> pd.Dat
     minute = mk.m0 + first + np.arange(len(r), dtype=np.int64)
     keep = np.ones(len(r), bool)
     if cfg.outages:
-        for a, b in OUTAGES:
-            keep &= ~((minute >= _minutes(a)) & (minute < _minutes(b)))
+        for since, until in OUTAGES:
+            keep &= ~((minute >= _minutes(since)) & (minute < _minutes(until)))
     if cfg.random_gaps:
         starts = rng.integers(0, len(r), cfg.random_gaps)
         lengths = np.exp(rng.uniform(0, np.log(180), cfg.random_gaps)).astype(int)

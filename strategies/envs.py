@@ -5,6 +5,8 @@ its episode ends (gymnasium's SAME_STEP auto-reset, with the last observation in
 ``info["final_obs"]``). :func:`as_vector_env` accepts such a vector env as it is, and makes
 one from a single env (N copies through its registered spec, or the env itself when
 N = 1). :func:`n_actions` reads the number of discrete actions.
+
+See docs/ppo.md.
 """
 
 from __future__ import annotations
@@ -33,7 +35,8 @@ def as_vector_env(env, n_envs: int) -> VectorEnv:
         raise TypeError(f"expected a gymnasium Env or VectorEnv, got {type(env).__name__}")
     kwargs = {"autoreset_mode": AutoresetMode.SAME_STEP}
     if n_envs == 1:
-        return gymnasium.vector.SyncVectorEnv([lambda: env], **kwargs)
+        return gymnasium.vector.SyncVectorEnv([lambda: env],
+                                              autoreset_mode=kwargs["autoreset_mode"])
     if env.spec is None:
         raise ConfigError(f"cannot make {n_envs} copies of an unregistered env: pass a "
                           "vector env, register the env, or use n_envs = 1")

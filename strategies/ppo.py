@@ -24,6 +24,8 @@ Dropout: the networks are in ``train()`` mode (dropout on) during the update and
 The user-facing surface follows sb3: ``RecurrentPPO(env, config)``, :meth:`learn`,
 :meth:`predict`, :meth:`save`, :meth:`load`. ``config.backend`` picks the reference
 (PyTorch) or the compiled implementation of the same algorithm (:mod:`strategies.backend`).
+
+See docs/ppo.md.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import gymnasium
 import numpy as np
@@ -51,6 +54,9 @@ from strategies.sizes import check_ppo
 from strategies.update import Minibatch, NonFiniteLossError, Terms, minibatch_terms
 
 log = logging.getLogger(__name__)
+
+if TYPE_CHECKING:
+    from strategies.agent import RecurrentAgent
 
 FORMAT = "tradelab-ppo-model-v2"
 
@@ -152,7 +158,7 @@ class RecurrentPPO:
                        if self.env is not None else None)
         self.epoch = 0  # epochs completed
         self.env_steps = 0
-        self._agent = None
+        self._agent: RecurrentAgent | None = None
         log.debug("RecurrentPPO: backend %s, networks %s", self.backend.label,
                   self.net_config)
 
@@ -390,11 +396,12 @@ def _spaces_for(adapter: ObsAdapter, net: NetConfig, n_act: int) -> tuple:
     """Observation and action spaces matching a saved model (when loaded without env)."""
     from gymnasium import spaces
 
-    box = spaces.Box(-np.inf, np.inf, (net.obs_dim,), np.float32)
+    box = spaces.Box(-np.inf, np.inf, (net.obs_dim,), np.float32)  # type: ignore[arg-type]  # a saved net's obs_dim is set
+    obs: spaces.Space
     if adapter.features_key is None:
         obs = box
     else:
-        parts = {adapter.features_key: box}
+        parts: dict[str, spaces.Space] = {adapter.features_key: box}
         if adapter.position_key is not None:
             parts[adapter.position_key] = spaces.Box(0.0, 1.0, (net.pos_dim,), np.float32)
         obs = spaces.Dict(parts)

@@ -12,8 +12,7 @@ import dataclasses
 import pytest
 import torch
 
-from strategies import accel
-from strategies.accel import _loader, direct
+from strategies.accel import direct
 from strategies.config import PPOConfig
 from strategies.contractive import contractive_norms
 from strategies.networks import NetConfig, build_actor_critic
@@ -21,14 +20,6 @@ from strategies.ppo_loss import ppo_loss
 from strategies.update import Minibatch, minibatch_terms, total_loss
 
 TOL = {torch.float64: 1e-10, torch.float32: 2e-5}
-
-
-@pytest.fixture(params=[pytest.param(v, id=v, marks=pytest.mark.skipif(not ok, reason=str(why)))
-                        for v, ok, why in _loader.variant_table()])
-def variant(request):
-    """Runs the test on one ISA variant (skipped where the CPU cannot run it)."""
-    with accel.using(request.param) as kernels:
-        yield kernels
 
 
 def _flat_grads(nets) -> torch.Tensor:

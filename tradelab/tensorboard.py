@@ -16,6 +16,8 @@ Groups (:func:`tag`):
 Hyperparameters (:func:`hparams_of`): ``lambda`` and ``seed`` first, then every scalar of
 the config's [ppo], [network] and [env] tables as ``ppo.lr``, ``network.lstm_hidden``,
 ``env.commission``, ...
+
+See docs/experiments.md.
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ def write_hparams(tb_dir: str | Path, config: dict, final: dict[str, float], ste
     writer = SummaryWriter(str(tb_dir))
     try:
         for summary in (exp, ssi, sei):
-            writer.file_writer.add_summary(summary)
+            writer.file_writer.add_summary(summary)  # type: ignore[attr-defined]  # made by SummaryWriter(); torch types it None
         for key, value in metrics.items():
             writer.add_scalar(key, value, step)
     finally:

@@ -14,6 +14,8 @@ float32 tanh and silu use the inlined exp/tanh of float32 accuracy).
 
 Shapes: ``z`` (..., H) any leading shape and strides, ``w1`` (M, H), ``b1`` (M,), ``w2``
 (A, M), ``b2`` (A,); output (..., A). CPU float32 / float64 tensors of one dtype.
+
+See docs/accel.md.
 """
 
 from __future__ import annotations
@@ -130,7 +132,7 @@ def forward_kept(z: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.
     """The C forward without autograd, keeping what :func:`backward_into` needs: returns
     (y (..., A), kept (N, M)). For a caller that runs the backward itself; ``z`` and the
     weights contiguous CPU tensors of one dtype."""
-    return _c_forward(active().fns(z.dtype).head_fwd, z, w1, b1, w2, b2, _code(act), True)
+    return _c_forward(active().fns(z.dtype).head_fwd, z, w1, b1, w2, b2, _code(act), True)  # type: ignore[return-value]  # keep=True: kept is a tensor
 
 
 def backward_into(z: torch.Tensor, w1: torch.Tensor, w2: torch.Tensor, kept: torch.Tensor,

@@ -12,6 +12,8 @@ ratio and A the advantage: ``-mean(min(r A, clip(r, 1 - eps, 1 + eps) A)) + c1
 mean((values - returns)^2) - c2 mean(entropy)``; stats (5,) = (policy_loss, value_loss,
 entropy, approx_kl = mean((r - 1) - log r), clip_fraction = mean(|r - 1| > eps)), not
 differentiable. Any inf or NaN among the inputs makes the loss NaN.
+
+See docs/accel.md.
 """
 
 from __future__ import annotations
@@ -57,8 +59,8 @@ def loss_and_grad(logits: torch.Tensor, values: torch.Tensor, actions: torch.Ten
     res = out.numpy()
     if res[6] != 0:  # an inf or NaN in: the result is NaN, as the reference would give
         res[0] = math.nan
-    res = torch.from_numpy(res[:6]).to(dtype)
-    return res[0], res[1:], g_logits, g_values
+    terms = torch.from_numpy(res[:6]).to(dtype)
+    return terms[0], terms[1:], g_logits, g_values
 
 
 class _PPOLoss(torch.autograd.Function):

@@ -3,6 +3,8 @@ its recipe, no files needed) or panels built by ``tradelab data build``.
 
 :class:`DataSpec` is JSON-able: it is sent to every job of a grid and recorded in the
 experiment folder, so a later sweep (or a rerun) loads exactly the same data.
+
+See docs/experiments.md.
 """
 
 from __future__ import annotations
@@ -97,7 +99,7 @@ def load_panel(data: DataSpec | dict, shift_minutes: int = 0) -> MarketPanel:
 
         return synthetic_panel(spec.preset, spec.seed, spec.signal, timeframe=spec.timeframe,
                                shift_minutes=shift_minutes)
-    return load_built_panel(spec.features, spec.timeframe, shift_minutes)
+    return load_built_panel(spec.features, spec.timeframe, shift_minutes)  # type: ignore[arg-type]  # kind 'features' has its folder (DataSpec)
 
 
 def shifted_panels(data: DataSpec | dict, shifts: Iterable[int]) -> dict[int, MarketPanel]:
@@ -137,7 +139,7 @@ def data_stats(data: DataSpec | dict) -> FeatureStats | None:
 
     spec = _spec(data)
     if spec.kind == "features":
-        path = stats_path(panel_path(spec.features, spec.timeframe, 0))
+        path = stats_path(panel_path(spec.features, spec.timeframe, 0))  # type: ignore[arg-type]  # as in load_panel
         return FeatureStats.load(path) if path.exists() else None
     from data_pipeline.synthetic import preset_config, synthetic_shifted_panels
 
