@@ -111,12 +111,13 @@ def code_digest(path: str | Path, name: str = "") -> str:
 
 
 def _code_digest(path: Path, name: str) -> str:
-    tree = ast.parse(path.read_text())
+    tree: ast.AST = ast.parse(path.read_text())
     for part in filter(None, name.split(".")):
-        tree = next((n for n in getattr(tree, "body", ()) if getattr(n, "name", None) == part),
-                    None)
-        if tree is None:
+        found = next((n for n in getattr(tree, "body", ()) if getattr(n, "name", None) == part),
+                     None)
+        if found is None:
             raise KeyError(f"{path} has no definition {name}")
+        tree = found
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
         if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef,
@@ -239,7 +240,7 @@ def _definitions(path: Path) -> tuple:
     st = path.stat()
     key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
     if key not in _DEFINED:
-        defs = []
+        defs: list[tuple[str, frozenset[str] | None]] = []
         for node in ast.parse(path.read_text()).body:
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 defs.append((node.name, None))
@@ -260,7 +261,7 @@ def replaced(modules: tuple[str, ...] | None = None) -> str | None:
     whole = tuple(module_name(f) for f in reference_code() if "::" not in f)
     for name in modules or whole:
         module = importlib.import_module(name)
-        path = Path(module.__file__)
+        path = Path(str(module.__file__))
         for def_name, methods in _definitions(path):
             live = getattr(module, def_name, None)
             if methods is None:
