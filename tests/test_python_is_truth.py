@@ -72,8 +72,9 @@ def test_the_tree_holds_the_code_the_kernels_mirror(tmp_path):
     # what counts is the code: a comment or a docstring is no edit, a changed term is
     tree = _copy(tmp_path, mirrors.reference_files())
     loss = tree / "strategies" / "ppo_loss.py"
-    loss.write_text(loss.read_text().replace('"""The loss J', '"""The PPO loss J') + "# x\n")
-    assert mirrors.changed_reference(tree) is None
+    loss.write_text(loss.read_text().replace('"""The loss J', '"""The PPO loss J')
+                    .replace("    log_probs = ", "    log_probs: torch.Tensor = ") + "# x\n")
+    assert mirrors.changed_reference(tree) is None  # a docstring, an annotation, a comment
     _edit_loss(tree)
     assert mirrors.changed_reference(tree) == (
         "strategies/ppo_loss.py is not the code the compiled ppo_loss mirrors")

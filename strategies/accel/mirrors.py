@@ -5,8 +5,8 @@ The kernels compute what the Python reference in :mod:`strategies` computes only
 that Python is the code they were written and tested against. Two records say what that is:
 
 * :data:`VERIFIED` (in this file, committed): for each reference file some part mirrors
-  (:data:`MIRRORS`), the digest of its code (:func:`code_digest`: comments, docstrings and
-  layout do not count) when the kernels were last checked equal to it
+  (:data:`MIRRORS`), the digest of its code (:func:`code_digest`: comments, docstrings,
+  type annotations and layout do not count) when the kernels were last checked equal to it
   (tests/test_accel_*.py). An edit of that code, before or after any build, makes
   :func:`changed_reference` name the file, and backend 'auto' runs the reference.
 * :data:`RECORD` (written by ``pip install``, setup.py, next to the built libraries; not in
@@ -57,15 +57,15 @@ MIRRORS: dict[str, tuple[str, ...]] = {
 # mirror
 VERIFIED: dict[str, str] = {
     "strategies/contractive.py":
-        "code:455ed3648631c70bf36cf4ff89a9c5b5caeba8e7e6f1ca0125ac9c355e9b32ed",
+        "code:3f540216ed4f031d62e79665d4e7f2dad86ed65903147803981998ba254ab581",
     "strategies/networks.py":
-        "code:e5fa26c8d3595b74b3a0d49b1738ce2d922d6deb7099a04867c2dbf6b7f7dbf3",
+        "code:7acae484b2984c1d14ada04e8c043c3567e79470e55966ae5d23cad8d4b7dba1",
     "strategies/ppo.py::RecurrentPPO.minibatch_terms":
-        "code:c4d7275c083cf411d8278d38a21c0519e23f5d0226ff9c4f34631c9f6a976826",
+        "code:d8aaa9973e1ffaa45f45c4167ace9024aa3f964824a9fef1e2b0e68d9e748fe0",
     "strategies/ppo_loss.py":
-        "code:5025670426e7463695fdafc66605cacf0dcca2357cb4d4e7ec671b22997281b1",
+        "code:b064771fa62e08090c84fca36204bbe1fbc37e7be314d055f89bb5f23e24d8b0",
     "strategies/update.py":
-        "code:8573c2ba6c953e031d0e865c653927c194fa2f38b8d4a051fda11a8a57b59671",
+        "code:c64e794489994090bc44f953edfc49e49bf5231feb39ec874493556ceeefebe3",
 }
 
 C_SOURCES = "strategies/accel/src"  # what the build compiles (*.c, *.h)
@@ -101,7 +101,8 @@ _DIGESTS: dict[tuple, str] = {}  # (path, mtime, size) -> digest: select() runs 
 def code_digest(path: str | Path, name: str = "") -> str:
     """``code:<sha256>`` of a Python file's code, or of its definition ``name`` (a
     qualified name such as ``RecurrentPPO.minibatch_terms``): the syntax tree without
-    docstrings, so comments, docstrings, blank lines and line wrapping do not change it.
+    docstrings and type annotations, so comments, docstrings, annotations, blank lines and
+    line wrapping do not change it.
     Raises KeyError where the file has no such definition."""
     st = Path(path).stat()
     key = (str(Path(path).resolve()), name, st.st_mtime_ns, st.st_size)
@@ -118,6 +119,7 @@ def _code_digest(path: Path, name: str) -> str:
         if found is None:
             raise KeyError(f"{path} has no definition {name}")
         tree = found
+    tree = _Unannotated().visit(tree)
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
         if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef,
@@ -126,6 +128,25 @@ def _code_digest(path: Path, name: str) -> str:
                 and isinstance(body[0].value.value, str)):
             node.body = body[1:]
     return "code:" + hashlib.sha256(repr(_canonical(tree)).encode()).hexdigest()
+
+
+class _Unannotated(ast.NodeTransformer):
+    """Drops type annotations, which change no number: ``x: T = v`` reads as ``x = v``."""
+
+    def visit_AnnAssign(self, node: ast.AnnAssign) -> ast.AST | None:
+        if node.value is None:
+            return None
+        return ast.Assign(targets=[node.target], value=self.visit(node.value))
+
+    def visit_arg(self, node: ast.arg) -> ast.arg:
+        node.annotation = None
+        return node
+
+    def visit_FunctionDef(self, node: ast.FunctionDef) -> ast.AST:
+        node.returns = None
+        return self.generic_visit(node)
+
+    visit_AsyncFunctionDef = visit_FunctionDef  # type: ignore[assignment]  # same fields
 
 
 def verified_table(root: str | Path) -> dict[str, str]:
