@@ -235,6 +235,7 @@ def test_tiny_grid_through_the_cli_writes_everything_and_resumes(cli, tmp_path):
     ran = select("auto").record()  # the paper protocol's backend, as its runs resolve it
     assert prov["backend"] == ran and json.loads((out / "config.json").read_text())[
         "backend"] == ran
+    assert all(r["backend"] == ran for r in results.values())  # each run's own record
     label = ran["name"] + (f" ({ran['variant']})" if ran["variant"] else "")
     assert f"backend {label}: {ran['reason']}" in res.stderr
 

@@ -185,7 +185,8 @@ def run_cartpole(out_dir: str | Path | None, lam: float, seed: int, noise: bool 
     (mean reward of the last evaluation, always made at the end of training),
     ``final_std``, ``best_score``, ``time_to_475_s`` / ``steps_to_475`` (None if never
     reached); the same keys at the top level for the training env's observation config;
-    and the wall-time split (``rollout_seconds``, ``update_seconds``, ``eval_seconds``).
+    the wall-time split (``rollout_seconds``, ``update_seconds``, ``eval_seconds``); and
+    the ``backend`` that trained it (:meth:`strategies.backend.Backend.record`).
     """
     import torch
 
@@ -244,6 +245,7 @@ def run_cartpole(out_dir: str | Path | None, lam: float, seed: int, noise: bool 
         "by_eval_env": by_env, "train_seconds": train_s, "rollout_seconds": rollout_s,
         "update_seconds": update_s, "eval_seconds": eval_s,
         "steps_per_s": ppo.env_steps / train_s, "torch_threads": torch.get_num_threads(),
+        "backend": ppo.backend.record(),
         "protocol_config": proto.to_dict(), "evals": [asdict(e) for e in evals],
     }
     if out_dir is not None:
