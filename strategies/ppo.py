@@ -13,8 +13,9 @@ Loss per minibatch (minimised):
 
 with L_clip the clipped surrogate (Eq. 1), L_vf the mean squared error of the critic
 against the GAE returns, H the mean policy entropy (:func:`strategies.ppo_loss.ppo_loss`)
-and L_contractive Eq. 4 on the actor LSTM (:mod:`strategies.contractive`). The gradient of
-J over both networks is clipped to a global norm and applied by RAdam (the paper) or Adam.
+and L_contractive Eq. 4 on the actor LSTM (:mod:`strategies.contractive`), summed in one
+place for every backend (:func:`strategies.update.total_loss`). The gradient of J over both
+networks is clipped to a global norm and applied by RAdam (the paper) or Adam.
 
 Dropout: the networks are in ``train()`` mode (dropout on) during the update and in
 ``eval()`` mode (off) during rollouts and evaluation, so the behaviour policy that produced
@@ -50,7 +51,7 @@ from strategies.envs import as_vector_env, n_actions
 from strategies.networks import NetConfig, RecurrentNet, build_actor_critic
 from strategies.rollout import ObsAdapter, Rollout, RolloutWorker
 from strategies.sizes import check_ppo
-from strategies.update import Minibatch, NonFiniteLossError, Terms
+from strategies.update import Minibatch, NonFiniteLossError, Terms, minibatch_terms
 
 log = logging.getLogger(__name__)
 
@@ -111,6 +112,11 @@ class RecurrentPPO:
         config: PPO hyperparameters (``config.backend`` picks the implementation).
         net: the network architecture; ``obs_dim`` and the position input are taken from
             the env (default: the paper's trading network, :meth:`NetConfig.trading`).
+        net_class, ppo_loss, contractive_norms: your own network class (e.g. a subclass of
+            :class:`RecurrentNet`), PPO loss or regularizer, with the signatures of the
+            stock ones (None: the stock one). Anything but the stock parts runs on the
+            reference backend (:mod:`strategies.backend`), as does a subclass that
+            overrides :meth:`minibatch_terms`.
 
     Sizes whose memory estimate (:func:`strategies.sizes.train_parts`: the rollout
     buffer, both networks with gradients and optimiser state, a minibatch's activations,
@@ -120,7 +126,9 @@ class RecurrentPPO:
     """
 
     def __init__(self, env, config: PPOConfig | None = None, net: NetConfig | None = None,
-                 *, _spaces: tuple | None = None):
+                 *, net_class: type[RecurrentNet] | None = None,
+                 ppo_loss: Callable | None = None, contractive_norms: Callable | None = None,
+                 _spaces: tuple | None = None):
         self.config = config = config or PPOConfig()
         obs_space, act_space = (_spaces if _spaces is not None else _single_spaces(env))
         self.adapter, obs_dim, pos_dim = ObsAdapter.for_space(obs_space)
@@ -130,7 +138,8 @@ class RecurrentPPO:
         # available memory is one line naming the PPOConfig / NetConfig field.
         check_ppo(config, self.net_config, obs_dim, with_env=env is not None)
         self.env = as_vector_env(env, config.n_envs) if env is not None else None
-        self.backend = backends.select(config.backend)
+        self.backend = backends.select(config.backend, backends.Parts(
+            net_class, ppo_loss, contractive_norms, type(self).minibatch_terms))
         torch.manual_seed(config.seed)  # weight initialisation
         self.actor, self.critic = build_actor_critic(self.net_config, self.n_actions,
                                                      self.backend.net_class)
@@ -241,21 +250,11 @@ class RecurrentPPO:
         return means
 
     def minibatch_terms(self, mb: Minibatch) -> Terms:
-        """J = PPO loss + lam * contractive loss of one minibatch, with diagnostics."""
-        cfg = self.config
-        logits, z = self.actor.forward_sequence(mb.x, mb.pos, mb.actor_state, mb.starts)
-        values, _ = self.critic.forward_sequence(mb.x, mb.pos, mb.critic_state, mb.starts)
-        loss, stats = self.backend.ppo_loss(logits, values[..., 0], mb.actions, mb.logp,
-                                            mb.advantages, mb.returns, mb.clip_eps, cfg.c1,
-                                            cfg.c2)
-        if cfg.lam == 0:  # the baseline PPO: the penalty is not computed at all
-            nan = torch.tensor(math.nan, dtype=loss.dtype)
-            return Terms(loss, stats, nan, torch.zeros((), dtype=loss.dtype))
-        contractive = self.backend.contractive_norms(self.actor.lstm, mb.x, z,
-                                                     mb.actor_state, mb.starts).mean()
-        with torch.no_grad():
-            ratio = cfg.lam * contractive / loss.abs().clamp_min(1e-12)
-        return Terms(loss + cfg.lam * contractive, stats, contractive.detach(), ratio)
+        """J = PPO loss + lam * contractive loss of one minibatch, with diagnostics
+        (:func:`strategies.update.minibatch_terms`). A subclass that overrides this runs
+        on the reference backend (:mod:`strategies.backend`)."""
+        return minibatch_terms(self.actor, self.critic, mb, self.config,
+                               self.backend.ppo_loss, self.backend.contractive_norms)
 
     # ------------------------------------------------------------------ inference
     def agent(self):

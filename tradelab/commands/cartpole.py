@@ -116,6 +116,7 @@ def cartpole_command(
         run_cartpole_grid,
     )
     from tradelab.paths import check_writable_folder
+    from tradelab.provenance import backend_line
 
     grid = _grid(protocol, noise, lambdas, seeds, sb3_seeds, sets, no_velocity, workers,
                  out, yes)
@@ -126,7 +127,7 @@ def cartpole_command(
     with removed_on_failure(grid.root), progress() as bar:  # nothing trained: no folder
         task = bar.add_task("runs", total=None, info="")
 
-        def on_start(n_jobs: int, n_done: int) -> None:
+        def on_start(n_jobs: int, n_done: int, backend: dict) -> None:
             steps = sorted({p.run.timesteps for p in grid.protocols})
             console.print(f"cartpole {grid.env_id}: {n_jobs} runs ({n_done} already done; "
                           f"protocols {', '.join(p.name for p in grid.protocols)}"
@@ -134,6 +135,7 @@ def cartpole_command(
                           f"of {'/'.join(f'{s:,}' for s in steps)} steps on "
                           f"{min(grid.runs_at_once(), max(1, n_jobs - n_done))} worker(s) "
                           f"-> {grid.root}")
+            console.print(backend_line(backend), markup=False, highlight=False)
             bar.update(task, total=n_jobs, completed=n_done)
 
         def on_done(job, result) -> None:

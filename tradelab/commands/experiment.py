@@ -39,6 +39,7 @@ def _run_grid(spec, root: Path, engine: str, workers: int | None, address: str |
     import torch
 
     from tradelab.experiments.trading.grid import run_experiment
+    from tradelab.provenance import backend_line, backend_record
     from tradelab.runner import is_done
 
     torch.set_num_threads(1)
@@ -46,6 +47,8 @@ def _run_grid(spec, root: Path, engine: str, workers: int | None, address: str |
     epochs = int(spec.epochs or spec.config["ppo"]["epochs"])
     console.print(f"experiment: {len(jobs)} runs (lambdas {spec.lambdas} x seeds "
                   f"{spec.seeds}), {epochs} epochs each, engine {engine} -> {root}")
+    console.print(backend_line(backend_record(spec.config["ppo"].get("backend", "auto"))),
+                  markup=False, highlight=False)
     with grid_progress(root / "runs", epochs) as grid:
         grid.start([j.name for j in jobs], sum(is_done(root / "runs", j) for j in jobs))
         return run_experiment(spec, root, engine=engine, workers=workers, address=address,

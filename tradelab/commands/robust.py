@@ -202,6 +202,7 @@ def _walk_grid(spec, root: Path, engine: str, workers: int | None, address: str 
     import torch
 
     from tradelab.experiments.trading.walkforward import RUNS_DIR, run_walkforward
+    from tradelab.provenance import backend_line, backend_record
     from tradelab.runner import is_done
     from tradelab.sizes import check_grid
 
@@ -215,6 +216,9 @@ def _walk_grid(spec, root: Path, engine: str, workers: int | None, address: str 
             console.print(f"walk-forward: {len(jobs)} runs ({n_folds} folds x lambdas "
                           f"{spec.lambdas} x seeds {spec.seeds}), {epochs} epochs each, "
                           f"engine {engine} -> {root}")
+            console.print(backend_line(backend_record(
+                spec.config.get("ppo", {}).get("backend", "auto"))), markup=False,
+                highlight=False)
             grid.start([j.name for j in jobs], sum(is_done(root / RUNS_DIR, j) for j in jobs))
 
         return run_walkforward(spec, root, engine, workers, address, grid.on_done, on_start,

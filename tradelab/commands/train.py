@@ -125,6 +125,9 @@ def _train(out_dir: Path, cfg, panel, ppath: Path, info: dict, resume: Path | No
     tag = " [yellow]SYNTHETIC data[/]" if panel.synthetic else ""
     console.print(f"training lambda={cfg.ppo.lam:g} seed={cfg.ppo.seed} on {ppath} "
                   f"({panel.n_pairs} pairs, {panel.n_bars:,} bars){tag} -> {out_dir}")
+    from tradelab.provenance import backend_line
+
+    console.print(backend_line(run.backend), markup=False, highlight=False)
     with progress(eta=True) as bar:
         task = bar.add_task("train", total=total, completed=run.ppo.epoch, info="")
 

@@ -143,33 +143,42 @@ def check_grid_memory(grid: CartPoleGrid) -> None:
                     source=f"--protocol {p.name}")
 
 
-def run_cartpole_grid(grid: CartPoleGrid, on_start: Callable[[int, int], None] | None = None,
+def run_cartpole_grid(grid: CartPoleGrid,
+                      on_start: Callable[[int, int, dict], None] | None = None,
                       on_done: Callable | None = None):
     """Run every job of ``grid`` not yet done into ``grid.root`` (``config.json``,
     ``provenance.json``, ``jobs/<name>/``) and write the summary (summary.md/.json,
     comparisons.json, evals.csv/.json).
 
-    ``on_start(n_jobs, n_done)`` is called once the folder is set up, ``on_done(job,
-    result)`` per finished run (the runner's callback). Returns the summary rows and the
+    ``on_start(n_jobs, n_done, backend)`` is called once the folder is set up (``backend``:
+    the record of the backend the runs resolve, :func:`tradelab.provenance.backend_record`),
+    ``on_done(job, result)`` per finished run (the runner's callback). Returns the summary rows and the
     contractive-minus-baseline comparisons (:func:`~tradelab.experiments.cartpole.
     table_two.write_summary`)."""
     from data_pipeline.atomic import write_text_atomic
     from tradelab.experiments.cartpole.table_two import write_summary
-    from tradelab.provenance import provenance
+    from tradelab.provenance import backend_record, provenance
     from tradelab.runner import is_done, run_grid
 
     root = Path(grid.root)
     known = merged_protocols(root, grid.env_id, grid.asked())
     jobs = grid.jobs()
     root.mkdir(parents=True, exist_ok=True)
+    wanted = {p.name: p.ppo.backend for p in grid.protocols}  # what each protocol resolves
+    ran = {name: backend_record(value) for name, value in wanted.items()}
+    backend = next(iter(ran.values()), backend_record())
     config = {"env": grid.env_id, "noises": grid.noises, "lambdas": grid.lambdas,
               "seeds": grid.seeds, "sb3_seeds": grid.sb3_seeds,
-              "protocol_names": [p.name for p in grid.protocols], "protocols": known}
+              "protocol_names": [p.name for p in grid.protocols], "protocols": known,
+              "backend": backend}
+    prov = provenance(backend=next(iter(wanted.values()), "auto"))
+    if len({json.dumps(r, sort_keys=True) for r in ran.values()}) > 1:
+        config["backend_by_protocol"] = prov["backend_by_protocol"] = ran
     write_text_atomic(root / "config.json", json.dumps(config, indent=2))
-    write_text_atomic(root / "provenance.json", json.dumps(provenance(), indent=2))
+    write_text_atomic(root / "provenance.json", json.dumps(prov, indent=2))
     done_before = sum(is_done(root / JOBS_DIR, j) for j in jobs)
     if on_start is not None:
-        on_start(len(jobs), done_before)
+        on_start(len(jobs), done_before, backend)
     results = run_grid(jobs, root / JOBS_DIR, workers=grid.workers or os.cpu_count() or 1,
                        on_done=on_done)
     return write_summary(root, [results[j.name]["result"] for j in jobs])
