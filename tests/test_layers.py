@@ -235,10 +235,10 @@ def _command_modules() -> list[str]:
 def test_command_modules_import_no_other_command_module():
     """A command module parses options and calls the library; what commands share is in
     ``tradelab.commands._common`` (or a small helper module: ``checks``, ``choices``,
-    ``hints``, which import no command either)."""
+    ``hints``, ``options``, which import no command either)."""
     commands = set(_command_modules())
     helpers = {"tradelab.commands.checks", "tradelab.commands.choices",
-               "tradelab.commands.hints"}
+               "tradelab.commands.hints", "tradelab.commands.options"}
     bad = [str(i) for i in all_imports()
            if i.module in commands and i.target in commands - helpers
            and i.target != i.module]

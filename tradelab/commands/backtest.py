@@ -10,6 +10,7 @@ from tradelab.commands._common import result_console
 from tradelab.commands.checks import finite_non_negative, int_range
 from tradelab.commands.checks import seed as seed_option
 from tradelab.commands.choices import Costs, Returns, Split
+from tradelab.commands.options import features_option
 
 # Columns of the printed table (every metric goes to metrics.json, with its unit):
 # (metric, header, format); "{r}" in a header is the return reading ("log" or "simple").
@@ -42,8 +43,7 @@ def backtest_command(
     shift: int = typer.Option(0, "--shift", callback=int_range(-15, 15),
                               help="Bar offset k in minutes (-15..15) of the "
                               "panel to use."),
-    features: Path | None = typer.Option(None, "--features", help="Folder of built panels "
-                                         "(default: $TRADELAB_DATA/features)."),
+    features: Path | None = features_option(),
     out: Path | None = typer.Option(None, "--out", help="Result folder (default: "
                                     "runs/backtests/<strategy>_<split>_shift<k>, a checkpoint "
                                     "named after its run folder: <run>_<file>). A folder "

@@ -15,7 +15,7 @@ from tradelab.commands._common import (
     result_console,
     set_option,
 )
-from tradelab.commands.checks import MAX_WORKERS, int_range
+from tradelab.commands.options import workers_option
 
 # Keys the grid sets per run, and the options that set them.
 FIXED = {"ppo.lam": "--lambdas", "ppo.seed": "--seeds", "ppo.epochs": "run.timesteps"}
@@ -92,9 +92,7 @@ def cartpole_command(
                                   "(e.g. 0-4; default: none; needs sb3-contrib)."),
     no_velocity: bool = typer.Option(False, "--no-velocity", help="CartPoleNoVel: observe "
                                      "only cart position and pole angle."),
-    workers: int | None = typer.Option(None, "--workers", callback=int_range(1, MAX_WORKERS),
-                                       help="Parallel processes "
-                                       "(default: the CPU count)."),
+    workers: int | None = workers_option(),
     out: Path | None = typer.Option(None, "--out", help="Result folder (default: "
                                     "runs/cartpole or runs/cartpole_novel)."),
     yes: bool = typer.Option(False, "--yes", help="Run a grid of more than 1,000 runs (a "

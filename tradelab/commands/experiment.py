@@ -24,9 +24,16 @@ from tradelab.commands.checks import MAX_EPOCHS, MAX_WORKERS, int_range
 from tradelab.commands.checks import seed as seed_option
 from tradelab.commands.choices import DemoPreset, Engine, Preset, Returns
 from tradelab.commands.hints import next_command, print_next
+from tradelab.commands.options import (
+    address_option,
+    engine_option,
+    epochs_option,
+    features_option,
+    workers_option,
+    yes_option,
+)
 from tradelab.experiments.trading.inputs import DEMO_EPOCHS, DEMO_LAMBDAS
 
-YES_HELP = "Run a grid of more than 1,000 runs (a guard against a typo such as 0-100000)."
 # Table I's columns in the terminal: the dashboard's (dashboards.run_page.table_one_rows),
 # some headers shortened so that the table fits a terminal.
 _SHORT = {"test max drawdown (PnL)": "test max DD (PnL)",
@@ -85,31 +92,24 @@ def experiment_command(
     seeds: str = typer.Option("0-4", "--seeds", help="Seeds: a range 0-4 or a list 0,1,2."),
     lambdas: str = typer.Option("0,0.3", "--lambdas", help="Contractive weights; 0 = "
                                 "baseline PPO."),
-    epochs: int | None = typer.Option(None, "--epochs", callback=int_range(1, MAX_EPOCHS),
-                                      help="Epochs per run "
-                                      "(default: the config's: 150, chosen on validation; "
-                                      "the paper's 2000)."),
-    features: Path | None = typer.Option(None, "--features", help="Folder of built panels "
-                                         "(default: $TRADELAB_DATA/features)."),
+    epochs: int | None = epochs_option("Epochs per run (default: the config's: 150, chosen "
+                                       "on validation; the paper's 2000)."),
+    features: Path | None = features_option(),
     synthetic: Preset | None = typer.Option(None, "--synthetic", help="Run on the synthetic "
                                          "market instead: tiny, small, demo or full."),
     synth_seed: int = typer.Option(0, "--synthetic-seed", callback=seed_option,
                                    help="Seed of the synthetic "
                                    "market."),
-    engine: Engine = typer.Option(Engine.LOCAL, "--engine", help="local (process pool) or "
-                                  "ray."),
-    address: str | None = typer.Option(None, "--address", help="Ray cluster address "
-                                       "(default: a local Ray instance)."),
-    workers: int | None = typer.Option(None, "--workers", callback=int_range(1, MAX_WORKERS),
-                                       help="Local processes "
-                                       "(default: all cores)."),
+    engine: Engine = engine_option(),
+    address: str | None = address_option(),
+    workers: int | None = workers_option(),
     out: Path = typer.Option(Path("runs/experiment"), "--out", help="Experiment folder; "
                              "rerun with the same options to resume."),
     sets: list[str] | None = set_option(),
     report_returns: list[Returns] | None = typer.Option(
         None, "--report-returns", help="Also tabulate the same agents' positions under this "
         "reading of Eq. 6's return (repeatable): table1-<reading>.md, nothing retrained."),
-    yes: bool = typer.Option(False, "--yes", help=YES_HELP),
+    yes: bool = yes_option(),
 ) -> None:
     """Train every (lambda, seed), backtest train and test, write Table I (resumable)."""
     from tradelab.errors import ConfigError
@@ -291,12 +291,10 @@ def demo_command(
     epochs: int = typer.Option(DEMO_EPOCHS, "--epochs", callback=int_range(1, MAX_EPOCHS),
                                help="Epochs per run."),
     shifts: str = typer.Option("-15..15", "--shifts", help="Shifts of the sweep (minutes)."),
-    workers: int | None = typer.Option(None, "--workers", callback=int_range(1, MAX_WORKERS),
-                                       help="Processes (default: "
-                                       "all cores)."),
+    workers: int | None = workers_option(),
     check: bool = typer.Option(False, "--check", help="Check the page in headless Chromium "
                                "and save a screenshot."),
-    yes: bool = typer.Option(False, "--yes", help=YES_HELP),
+    yes: bool = yes_option(),
 ) -> None:
     """The whole pipeline on the SYNTHETIC market, offline, in a few minutes.
 

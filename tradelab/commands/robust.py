@@ -21,10 +21,16 @@ from tradelab.commands._common import (
     set_option,
     train_config,
 )
-from tradelab.commands.checks import MAX_EPOCHS, MAX_WORKERS, int_range
+from tradelab.commands.checks import int_range
 from tradelab.commands.checks import seed as seed_option
 from tradelab.commands.choices import Engine
 from tradelab.commands.hints import next_command, print_next
+from tradelab.commands.options import (
+    address_option,
+    engine_option,
+    epochs_option,
+    workers_option,
+)
 
 _SUITE_RULES = {  # option -> (rule, what a value must be)
     "--noise": (lambda v: v >= 0, "a sigma >= 0 (z-score units)"),
@@ -278,18 +284,13 @@ def walkforward_command(
                                        "(default: the shipped paper config)."),
     lambdas: str = typer.Option("0,0.3", "--lambdas", help="Contractive weights."),
     seeds: str = typer.Option("0-2", "--seeds", help="Seeds: 0-2 or 0,1,2."),
-    epochs: int | None = typer.Option(None, "--epochs", callback=int_range(1, MAX_EPOCHS),
-                                      help="Epochs per run "
-                                      "(default: the config's)."),
+    epochs: int | None = epochs_option("Epochs per run (default: the config's)."),
     min_train_bars: int = typer.Option(720, "--min-train-bars", callback=int_range(2, 10**9),
                                        help="Available "
                                        "training bars a pair needs in a fold."),
-    engine: Engine = typer.Option(Engine.LOCAL, "--engine", help="local (process pool) or "
-                                  "ray."),
-    address: str | None = typer.Option(None, "--address", help="Ray cluster address."),
-    workers: int | None = typer.Option(None, "--workers", callback=int_range(1, MAX_WORKERS),
-                                       help="Local processes "
-                                       "(default: all cores)."),
+    engine: Engine = engine_option(),
+    address: str | None = address_option(),
+    workers: int | None = workers_option(),
     out: Path = typer.Option(Path("runs/walkforward"), "--out", help="Walk-forward folder; "
                              "rerun with the same options to resume."),
     sets: list[str] | None = set_option(),

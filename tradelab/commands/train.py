@@ -13,9 +13,10 @@ from tradelab.commands._common import (
     set_option,
     train_config,
 )
-from tradelab.commands.checks import MAX_EPOCHS, finite, int_range
+from tradelab.commands.checks import finite
 from tradelab.commands.checks import seed as seed_option
 from tradelab.commands.hints import print_next
+from tradelab.commands.options import epochs_option, features_option
 
 # Keys that have their own option: --set may not change them.
 OWN_OPTIONS = {"ppo.lam": "--lambda", "ppo.seed": "--seed", "ppo.epochs": "--epochs"}
@@ -29,16 +30,14 @@ def train_command(
                                      "PPO). Overrides the config."),
     seed: int | None = typer.Option(None, "--seed", callback=seed_option,
                                     help="Seed of torch, numpy and the envs."),
-    epochs: int | None = typer.Option(None, "--epochs", callback=int_range(1, MAX_EPOCHS),
-                                      help="Total epochs (default: the "
-                                      "config's, 150; the paper: 2000). With --resume: the "
-                                      "run's new total, to extend it."),
+    epochs: int | None = epochs_option("Total epochs (default: the config's, 150; the paper: "
+                                       "2000). With --resume: the run's new total, to "
+                                       "extend it."),
     out: Path | None = typer.Option(None, "--out", help="Run folder (default: "
                                     "runs/train/lambda<L>_seed<S>)."),
     resume: Path | None = typer.Option(None, "--resume", help="Continue the run in this "
                                        "folder from its last checkpoint."),
-    features: Path | None = typer.Option(None, "--features", help="Folder of built panels "
-                                         "(default: $TRADELAB_DATA/features)."),
+    features: Path | None = features_option(),
     sets: list[str] | None = set_option(),
 ) -> None:
     """Train the paper's agent; metrics to CSV + TensorBoard, checkpoints in the run folder."""

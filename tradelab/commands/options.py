@@ -1,0 +1,47 @@
+"""Options that several commands take, declared once: the same flag has the same name,
+default, check and help text wherever it appears (``--features``, ``--epochs``,
+``--engine``, ``--address``, ``--workers``, ``--yes``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from tradelab.commands.checks import MAX_EPOCHS, MAX_WORKERS, int_range
+from tradelab.commands.choices import Engine
+
+FEATURES_HELP = "Folder of built panels (default: $TRADELAB_DATA/features)."
+YES_HELP = "Run a grid of more than 1,000 runs (a guard against a typo such as 0-100000)."
+
+
+def features_option(help: str = FEATURES_HELP) -> Path | None:
+    """``--features DIR``: the folder of panels ``tradelab data build`` wrote."""
+    return typer.Option(None, "--features", help=help)
+
+
+def epochs_option(help: str) -> int | None:
+    """``--epochs N``: epochs per run, 1..10**7; None keeps the config's."""
+    return typer.Option(None, "--epochs", callback=int_range(1, MAX_EPOCHS), help=help)
+
+
+def engine_option() -> Engine:
+    """``--engine local|ray``: where a grid's runs train."""
+    return typer.Option(Engine.LOCAL, "--engine", help="local (process pool) or ray.")
+
+
+def address_option() -> str | None:
+    """``--address``: the Ray cluster of ``--engine ray``."""
+    return typer.Option(None, "--address",
+                        help="Ray cluster address (default: a local Ray instance).")
+
+
+def workers_option(default: int | None = None,
+                   help: str = "Local processes (default: all cores).") -> int | None:
+    """``--workers N``: processes at once, 1..4096 (None: one per core)."""
+    return typer.Option(default, "--workers", callback=int_range(1, MAX_WORKERS), help=help)
+
+
+def yes_option(help: str = YES_HELP) -> bool:
+    """``--yes``: the guard against grids of more than 1,000 runs is lifted."""
+    return typer.Option(False, "--yes", help=help)
