@@ -152,9 +152,9 @@ def run_cartpole_grid(grid: CartPoleGrid,
 
     ``on_start(n_jobs, n_done, backend)`` is called once the folder is set up (``backend``:
     the record of the backend the runs resolve, :func:`tradelab.provenance.backend_record`),
-    ``on_done(job, result)`` per finished run (the runner's callback). Returns the summary rows and the
-    contractive-minus-baseline comparisons (:func:`~tradelab.experiments.cartpole.
-    table_two.write_summary`)."""
+    ``on_done(job, result)`` per finished run (the runner's callback). Returns the summary
+    rows and the contractive-minus-baseline comparisons
+    (:func:`~tradelab.experiments.cartpole.table_two.write_summary`)."""
     from data_pipeline.atomic import write_text_atomic
     from tradelab.experiments.cartpole.table_two import write_summary
     from tradelab.provenance import backend_record, provenance
