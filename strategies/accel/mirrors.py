@@ -57,7 +57,7 @@ MIRRORS: dict[str, tuple[str, ...]] = {
 # mirror
 VERIFIED: dict[str, str] = {
     "strategies/contractive.py":
-        "code:3f540216ed4f031d62e79665d4e7f2dad86ed65903147803981998ba254ab581",
+        "code:f272dfbd2a4a4aa542831ac717a042c78f31f813dc9c756cca15ed35a27f82e6",
     "strategies/networks.py":
         "code:7acae484b2984c1d14ada04e8c043c3567e79470e55966ae5d23cad8d4b7dba1",
     "strategies/ppo.py::RecurrentPPO.minibatch_terms":
