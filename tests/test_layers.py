@@ -255,3 +255,67 @@ def test_the_command_rule_sees_the_command_modules():
     found = _command_modules()
     assert "tradelab.commands.train" in found and "tradelab.commands.cartpole" in found
     assert "tradelab.commands._common" not in found
+
+
+# ------------------------------------------------------------------ the rooms of tradelab
+# docs/architecture.md: cli -> commands -> experiments/{trading,cartpole} -> run core ->
+# envs -> utilities. A room may import the rooms after it, never one before it; the two
+# experiment rooms do not import each other. Every module of tradelab has a room.
+ROOMS = ("cli", "commands", "experiments", "core", "envs", "utilities")
+CORE = {"training", "runner", "policies", "provenance", "config", "tensorboard"}
+UTILITIES = {"errors", "paths", "logs", "items", "sizes", "cleanup"}
+
+
+def _room(module: str) -> str | None:
+    """The room of a tradelab module (None for tradelab's ``__init__``, which anyone may
+    import for ``__version__``, and for modules of other packages)."""
+    parts = module.split(".")
+    if parts[0] != "tradelab" or len(parts) == 1:
+        return None
+    top = parts[1]
+    if top in ("cli", "commands", "envs", "experiments"):
+        return top
+    if top in CORE:
+        return "core"
+    if top in UTILITIES:
+        return "utilities"
+    raise AssertionError(f"{module} has no room in docs/architecture.md: add it to a room "
+                         "(tests/test_layers.py CORE / UTILITIES) and to the doc")
+
+
+def _experiment_side(module: str) -> str:
+    """'trading' or 'cartpole' for a module of tradelab.experiments ('' for its __init__)."""
+    parts = module.split(".")
+    return parts[2] if len(parts) > 2 else ""
+
+
+def _room_violations(imports) -> list[str]:
+    bad = []
+    for i in imports:
+        a, b = _room(i.module), _room(i.target)
+        if a is None or b is None or a == b and a != "experiments":
+            continue
+        if a == b == "experiments":
+            # experiments.trading and experiments.cartpole do not import each other
+            here, there = _experiment_side(i.module), _experiment_side(i.target)
+            if here and there and here != there:
+                bad.append(str(i))
+        elif ROOMS.index(b) < ROOMS.index(a):
+            bad.append(f"{i} (room {a} may not import room {b})")
+    return bad
+
+
+def test_tradelab_rooms_import_one_way():
+    modules_of = [m for m in modules() if m.startswith("tradelab.")]
+    assert {_room(m) for m in modules_of} == set(ROOMS)
+    bad = _room_violations(all_imports())
+    assert not bad, "\n".join(bad)
+
+
+def test_the_room_rule_sees_an_import_back_up():
+    fake = [Import("tradelab.training", "tradelab.experiments.trading.grid", 3),
+            Import("tradelab.envs.trading", "tradelab.policies", 4),
+            Import("tradelab.experiments.cartpole.grid", "tradelab.experiments.trading.data", 5),
+            Import("tradelab.commands.train", "tradelab.training", 6)]
+    found = _room_violations(fake)
+    assert len(found) == 3 and not any("commands.train" in f for f in found)
