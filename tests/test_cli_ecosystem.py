@@ -73,8 +73,11 @@ def test_shell_completion_completes_the_choices(tmp_path):
     out = subprocess.run([str(TRADELAB)], env=env, capture_output=True, text=True,
                          timeout=120, cwd=tmp_path)
     assert out.returncode == 0 and out.stdout.split() == ["local", "ray"]
+    # The shell named, not detected from the parent processes (which a CI runner or a
+    # detached job may not show): typer's switch for exactly that.
+    named = {**os.environ, "_TYPER_COMPLETE_TEST_DISABLE_SHELL_DETECTION": "1"}
     script = subprocess.run([str(TRADELAB), "--show-completion", "bash"], capture_output=True,
-                            text=True, timeout=120, cwd=tmp_path)
+                            text=True, timeout=120, cwd=tmp_path, env=named)
     assert "_TRADELAB_COMPLETE" in script.stdout
 
 

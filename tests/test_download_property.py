@@ -119,7 +119,10 @@ def run_step(ctx, runs: list[Run], store: Path, url: str) -> None:
         for i in sorted(pending):
             if time.monotonic() - t0 >= runs[i].kill_after_s:
                 if procs[i].is_alive():
-                    os.kill(procs[i].pid, signal.SIGKILL)
+                    try:
+                        os.kill(procs[i].pid, signal.SIGKILL)
+                    except ProcessLookupError:  # it ended between the check and the kill
+                        pass
                 pending.discard(i)
         if time.monotonic() - t0 > 60:
             for p in procs:
