@@ -26,6 +26,10 @@ and the code that would use it reports why it is unavailable.
   ``strategies/accel/_built_from.json``: the sha256 of each C source it compiled
   (:mod:`strategies.accel.mirrors`), so that kernels older than their sources (an editable
   install not rebuilt) send backend 'auto' to the reference (docs/accel.md).
+
+``TRADELAB_BUILD_ISAS=baseline`` (a comma list of avx512, avx2, baseline; default all that
+apply to this machine) builds only those kernel libraries: a quicker build for a throwaway
+copy of the tree; the loader then picks among what was built.
 """
 
 import os
@@ -55,10 +59,24 @@ _ROOT = os.path.dirname(os.path.abspath(__file__))
 _X86_64 = platform.machine().lower() in ("x86_64", "amd64", "x64")
 
 
+def _wanted_isas() -> set[str]:
+    """The ISA classes to build: ``$TRADELAB_BUILD_ISAS`` (comma list), default all."""
+    text = os.environ.get("TRADELAB_BUILD_ISAS", "").strip()
+    if not text:
+        return set(_ACCEL_ISAS)
+    wanted = {w.strip().lower() for w in text.split(",") if w.strip()}
+    unknown = wanted - set(_ACCEL_ISAS)
+    if unknown:
+        raise SystemExit(f"TRADELAB_BUILD_ISAS={text!r}: unknown {sorted(unknown)}; use some "
+                         f"of {', '.join(_ACCEL_ISAS)}")
+    return wanted
+
+
 def _accel_extensions() -> list[Extension]:
     exts = []
+    wanted = _wanted_isas()
     for isa, flags in _ACCEL_ISAS.items():
-        if isa != "baseline" and not _X86_64:
+        if isa not in wanted or (isa != "baseline" and not _X86_64):
             continue
         sources = _ACCEL_KERNELS + (["cpu.c"] if isa == "baseline" else [])
         exts.append(Extension(

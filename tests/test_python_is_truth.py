@@ -210,9 +210,12 @@ def test_an_edit_to_the_loss_runs_under_the_default_backend(tmp_path):
     import site as here
 
     Path(site, "parent-packages.pth").write_text("\n".join(here.getsitepackages()) + "\n")
+    # Only the portable kernels are built (a third of the build time): with the edit, no
+    # variant may run, and the stock tree's run below uses this checkout's own build.
     subprocess.run([sys.executable, "-m", "pip", "--python", python, "install", "-q",
                     "--no-deps", "--no-build-isolation", "-e", str(copy)], check=True,
-                   capture_output=True, timeout=900)
+                   capture_output=True, timeout=900,
+                   env={**os.environ, "TRADELAB_BUILD_ISAS": "baseline"})
     where = subprocess.run([python, "-c", "import strategies; print(strategies.__file__)"],
                            capture_output=True, text=True, check=True,
                            cwd=tmp_path, env={k: v for k, v in os.environ.items()
