@@ -237,3 +237,19 @@ def test_an_edit_to_the_loss_runs_under_the_default_backend(tmp_path):
     if (copy / "strategies" / "accel" / mirrors.RECORD).exists():  # the kernels built
         assert "strategies/ppo_loss.py" in edited_backend["reason"], edited_backend
     assert stock_backend == backends.select("auto").record()
+
+
+def test_a_subset_of_kernel_builds_is_named_or_refused():
+    """``TRADELAB_BUILD_ISAS`` picks the kernel libraries setup.py builds; a name it does
+    not know stops the build with a line naming it and the choices."""
+    def extensions(value: str) -> subprocess.CompletedProcess:
+        code = ("import sys, runpy, setuptools; setuptools.setup = lambda **kw: print("
+                "sorted(e.name for e in kw['ext_modules'])); runpy.run_path('setup.py')")
+        return subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                              text=True, env={**os.environ, "TRADELAB_BUILD_ISAS": value})
+    only = extensions("baseline")
+    assert only.returncode == 0
+    assert only.stdout.strip() == "['backtests._fused', 'strategies.accel._kernels_baseline']"
+    bad = extensions("avx2,sse9")
+    assert bad.returncode != 0 and "TRADELAB_BUILD_ISAS='avx2,sse9': unknown ['sse9']" in \
+        bad.stderr
