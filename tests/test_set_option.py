@@ -59,7 +59,8 @@ def test_the_cli_refuses_a_bad_set_before_any_file(cli, tmp_path):
     line = one_red_line(res)
     assert "[ppo] has no key 'lrr'; valid keys:" in line and "lr_schedule" in line
     res = cli("train", "--set", "env.returns=pct", "--out", tmp_path / "t")
-    assert res.exit_code == 2 and "env.returns must be one of log, simple" in one_red_line(res)
+    assert res.exit_code == 2 and one_red_line(res) == (
+        "error: --set env.returns='pct': env.returns must be one of log, simple, got 'pct'")
     res = cli("data", "download", "--set", "exchange.timeout=5", "--store", tmp_path / "s")
     assert res.exit_code == 2
     assert "[exchange] has no key 'timeout'; valid keys: name, " in one_red_line(res)

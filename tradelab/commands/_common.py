@@ -362,7 +362,7 @@ def apply_sets(config, sets: dict[str, dict], option: str = "--set"):
     for section, table in sets.items():
         current = getattr(config, section)
         try:
-            part = (current.with_table(table, option) if isinstance(current, EnvConfig)
+            part = (current.with_table(table, "") if isinstance(current, EnvConfig)
                     else dataclasses.replace(current, **table))
         except (ConfigError, TypeError, ValueError) as exc:
             given = " ".join(f"{section}.{k}={v!r}" for k, v in table.items())

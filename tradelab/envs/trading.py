@@ -87,8 +87,8 @@ class EnvConfig:
         :class:`~backtests.costs.CostModel` (``commission``, ``returns``, ``gaps``,
         ``half_spread_bp``, ``range_spread``, ``short_rate``, ``long_rate``); a key left out
         takes its default. An unknown key, a wrong type or a bad value raises
-        :class:`~data_pipeline.errors.ConfigError` naming ``source`` (the file) and the
-        key."""
+        :class:`~data_pipeline.errors.ConfigError` naming ``source`` (the file; '' for the
+        message alone, which ``--set`` prefixes with its items) and the key."""
         unknown = sorted(set(table) - set(TABLE_KEYS))
         if unknown:
             raise ConfigError(f"{source} [env]: unknown key(s) {unknown}; known keys: "
@@ -107,7 +107,7 @@ class EnvConfig:
                     raise ConfigError(f"env.{name} must be >= 0, got {value}")
             return cls(cost_model=CostModel(**costs), **own)
         except ConfigError as exc:  # the message names the key, e.g. env.commission
-            raise ConfigError(f"{source}: {exc}") from None
+            raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
 
     def to_table(self) -> dict:
         """The ``[env]`` table of this config (what :meth:`from_table` reads back):
