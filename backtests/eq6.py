@@ -1,9 +1,10 @@
-"""Eq. 6 of "Contractive Recurrent PPO ...", written to be read: the PnL of held positions,
-bar by bar, with plain loops (docs/env-and-backtest.md, its first section and "The cost
-model"). The fast paths compute the same numbers and are tested against it on random
-inputs (tests/test_eq6_reference.py): the backtester's numpy paths
-(``backtests.engine._eq6``, :func:`backtests.costed.eq6_pnl`), its C kernel
-(``backtests/_fused.c``) and the trading env's reward (:mod:`tradelab.envs.trading`).
+"""Eq. 6 of the paper (*Integrating Contractive Loss in Proximal Policy Optimization for
+Robust Decision-Making*), written to be read: the PnL of held positions, bar by bar, with
+plain loops (docs/env-and-backtest.md, its first section and "The cost model"). The fast
+paths compute the same numbers and are tested against it on random inputs
+(tests/test_eq6_reference.py): the backtester's numpy paths (``backtests.engine._eq6``,
+:func:`backtests.costed.eq6_pnl`), its C kernel (``backtests/_fused.c``) and the trading
+env's reward (:mod:`tradelab.envs.trading`).
 """
 
 from __future__ import annotations

@@ -103,6 +103,16 @@ def result_console():
     return term if term.is_terminal else Console(width=200)
 
 
+def print_backend(backend="auto") -> None:
+    """The ``backend native (avx2): <reason>`` line at the start of a training run, on
+    :data:`console`; ``backend``: a record (:func:`tradelab.provenance.backend_record`), a
+    :class:`strategies.backend.Backend` or a config value ('auto', 'reference', 'native')."""
+    from tradelab.provenance import backend_line, backend_record
+
+    record = backend if isinstance(backend, dict) else backend_record(backend)
+    console.print(backend_line(record), markup=False, highlight=False)
+
+
 def progress(eta: bool = False, transient: bool = False, disable: bool = False):
     """The progress bar of every command (on :data:`console`): description, bar, done/total,
     an ``info`` field, elapsed time and, with ``eta``, the time remaining. A task is added

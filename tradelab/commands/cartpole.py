@@ -11,6 +11,7 @@ from tradelab.commands._common import (
     parse_lambdas,
     parse_seeds,
     parse_sets,
+    print_backend,
     progress,
     result_console,
     set_option,
@@ -114,7 +115,6 @@ def cartpole_command(
         run_cartpole_grid,
     )
     from tradelab.paths import check_writable_folder
-    from tradelab.provenance import backend_line
 
     grid = _grid(protocol, noise, lambdas, seeds, sb3_seeds, sets, no_velocity, workers,
                  out, yes)
@@ -133,7 +133,7 @@ def cartpole_command(
                           f"of {'/'.join(f'{s:,}' for s in steps)} steps on "
                           f"{min(grid.runs_at_once(), max(1, n_jobs - n_done))} worker(s) "
                           f"-> {grid.root}")
-            console.print(backend_line(backend), markup=False, highlight=False)
+            print_backend(backend)
             bar.update(task, total=n_jobs, completed=n_done)
 
         def on_done(job, result) -> None:

@@ -15,6 +15,7 @@ from tradelab.commands._common import (
     grid_progress,
     grid_seeds,
     parse_lambdas,
+    print_backend,
     progress,
     result_console,
     set_option,
@@ -46,7 +47,6 @@ def _run_grid(spec, root: Path, engine: str, workers: int | None, address: str |
     import torch
 
     from tradelab.experiments.trading.grid import run_experiment
-    from tradelab.provenance import backend_line, backend_record
     from tradelab.runner import is_done
 
     torch.set_num_threads(1)
@@ -54,8 +54,7 @@ def _run_grid(spec, root: Path, engine: str, workers: int | None, address: str |
     epochs = int(spec.epochs or spec.config["ppo"]["epochs"])
     console.print(f"experiment: {len(jobs)} runs (lambdas {spec.lambdas} x seeds "
                   f"{spec.seeds}), {epochs} epochs each, engine {engine} -> {root}")
-    console.print(backend_line(backend_record(spec.config["ppo"].get("backend", "auto"))),
-                  markup=False, highlight=False)
+    print_backend(spec.config["ppo"].get("backend", "auto"))
     with grid_progress(root / "runs", epochs) as grid:
         grid.start([j.name for j in jobs], sum(is_done(root / "runs", j) for j in jobs))
         return run_experiment(spec, root, engine=engine, workers=workers, address=address,

@@ -16,6 +16,7 @@ from tradelab.commands._common import (
     parse_floats,
     parse_lambdas,
     parse_range,
+    print_backend,
     progress,
     result_console,
     set_option,
@@ -208,7 +209,6 @@ def _walk_grid(spec, root: Path, engine: str, workers: int | None, address: str 
     import torch
 
     from tradelab.experiments.trading.walkforward import RUNS_DIR, run_walkforward
-    from tradelab.provenance import backend_line, backend_record
     from tradelab.runner import is_done
     from tradelab.sizes import check_grid
 
@@ -222,9 +222,7 @@ def _walk_grid(spec, root: Path, engine: str, workers: int | None, address: str 
             console.print(f"walk-forward: {len(jobs)} runs ({n_folds} folds x lambdas "
                           f"{spec.lambdas} x seeds {spec.seeds}), {epochs} epochs each, "
                           f"engine {engine} -> {root}")
-            console.print(backend_line(backend_record(
-                spec.config.get("ppo", {}).get("backend", "auto"))), markup=False,
-                highlight=False)
+            print_backend(spec.config.get("ppo", {}).get("backend", "auto"))
             grid.start([j.name for j in jobs], sum(is_done(root / RUNS_DIR, j) for j in jobs))
 
         return run_walkforward(spec, root, engine, workers, address, grid.on_done, on_start,

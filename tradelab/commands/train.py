@@ -9,6 +9,7 @@ import typer
 from tradelab.commands._common import (
     console,
     parse_sets,
+    print_backend,
     progress,
     set_option,
     train_config,
@@ -124,9 +125,7 @@ def _train(out_dir: Path, cfg, panel, ppath: Path, info: dict, resume: Path | No
     tag = " [yellow]SYNTHETIC data[/]" if panel.synthetic else ""
     console.print(f"training lambda={cfg.ppo.lam:g} seed={cfg.ppo.seed} on {ppath} "
                   f"({panel.n_pairs} pairs, {panel.n_bars:,} bars){tag} -> {out_dir}")
-    from tradelab.provenance import backend_line
-
-    console.print(backend_line(run.backend), markup=False, highlight=False)
+    print_backend(run.backend)
     with progress(eta=True) as bar:
         task = bar.add_task("train", total=total, completed=run.ppo.epoch, info="")
 
