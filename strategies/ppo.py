@@ -91,7 +91,7 @@ class EpochMetrics:
         return dict(self.__dict__)
 
 
-def _single_spaces(env) -> tuple:
+def single_spaces(env) -> tuple:
     """One env's observation and action spaces of a vector env or a single env."""
     if isinstance(env, VectorEnv):
         return env.single_observation_space, env.single_action_space
@@ -130,7 +130,7 @@ class RecurrentPPO:
                  ppo_loss: Callable | None = None, contractive_norms: Callable | None = None,
                  _spaces: tuple | None = None):
         self.config = config = config or PPOConfig()
-        obs_space, act_space = (_spaces if _spaces is not None else _single_spaces(env))
+        obs_space, act_space = (_spaces if _spaces is not None else single_spaces(env))
         self.adapter, obs_dim, pos_dim = ObsAdapter.for_space(obs_space)
         self.n_actions = n_actions(act_space)
         self.net_config = (net or NetConfig.trading()).for_inputs(obs_dim, pos_dim)

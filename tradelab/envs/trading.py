@@ -316,7 +316,7 @@ class TradingVectorEnv(VectorEnv):
     def __init__(self, panel: MarketPanel | str | Path | None = None, num_envs: int = 128,
                  config: EnvConfig | None = None, seed: int | None = None,
                  *, autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
-                 synthetic: bool | str = False, _eval: bool = False,
+                 synthetic: bool | str = False, members: int = 1, _eval: bool = False,
                  **overrides: Any) -> None:
         mode = autoreset_mode_of(autoreset_mode)
         self.autoreset_mode = mode
@@ -359,10 +359,18 @@ class TradingVectorEnv(VectorEnv):
         self._length = m.n_bars if _eval else int(config.episode_length)
         if not _eval:
             self._starts = self._valid_starts(m, self._length)
-        self._np_random: np.random.Generator = np.random.default_rng(seed)  # never None here
+        # A population's members (strategies.population): member k's envs are the rows
+        # k*N .. k*N + N - 1, with a generator of their own, so member k's episode starts
+        # are those of an env of N alone seeded with member k's seed.
+        if int(members) < 1 or self.num_envs % int(members):
+            raise ValueError(f"members ({members}) must be >= 1 and divide num_envs "
+                             f"({self.num_envs})")
+        self.members = int(members)
+        self._member_rngs = [np.random.default_rng(seed) for _ in range(self.members)]
+        self._np_random: np.random.Generator = self._member_rngs[0]  # never None here
         self._np_random_seed = seed
         n = self.num_envs
-        self._pair = np.arange(n, dtype=np.int64) % m.n_pairs
+        self._pair = np.arange(n, dtype=np.int64) % (n // self.members) % m.n_pairs
         self._bar = np.zeros(n, np.int64)      # local bar of the next decision
         self._t = np.zeros(n, np.int64)        # steps taken in the episode
         self._pos = np.zeros(n, self._dtype)   # delta_{t-1}
@@ -395,10 +403,19 @@ class TradingVectorEnv(VectorEnv):
         return starts
 
     # -- gymnasium API ------------------------------------------------------------------
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
+        """Reset (all envs, or ``options["reset_mask"]``'s); ``seed``: one seed, or with
+        ``members`` > 1 a list of one seed per member (its block of envs)."""
         if seed is not None:
-            self._np_random = np.random.default_rng(seed)
-            self._np_random_seed = seed
+            seeds = list(seed) if isinstance(seed, (list, tuple, np.ndarray)) else [seed]
+            if len(seeds) == 1:
+                seeds = seeds * self.members
+            if len(seeds) != self.members:
+                raise ValueError(f"reset(seed=...) got {len(seeds)} seeds for "
+                                 f"{self.members} members")
+            self._member_rngs = [np.random.default_rng(s) for s in seeds]
+            self._np_random = self._member_rngs[0]
+            self._np_random_seed = seeds[0]  # gymnasium's record: the first member's
         which = np.ones(self.num_envs, bool)
         mask = (options or {}).get("reset_mask")
         if mask is not None:
@@ -504,12 +521,23 @@ class TradingVectorEnv(VectorEnv):
         k = int(which.sum())
         if self.eval_mode:
             self._bar = np.where(which, 0, self._bar)
-        else:
+        elif self.members == 1:
             flat = self._starts[self._np_random.integers(0, len(self._starts), size=k)]
             bar = self._bar.copy()
             pair = self._pair.copy()
             bar[which] = flat // self.market.n_pairs
             pair[which] = flat % self.market.n_pairs
+            self._bar, self._pair = bar, pair
+        else:  # each member's block draws from its own generator, as an env alone
+            bar, pair = self._bar.copy(), self._pair.copy()
+            size = self.num_envs // self.members
+            for rng, block in zip(self._member_rngs, range(0, self.num_envs, size),
+                                  strict=True):
+                part = which[block:block + size]
+                flat = self._starts[rng.integers(0, len(self._starts), size=int(part.sum()))]
+                rows = np.flatnonzero(part) + block
+                bar[rows] = flat // self.market.n_pairs
+                pair[rows] = flat % self.market.n_pairs
             self._bar, self._pair = bar, pair
         self._t = np.where(which, 0, self._t)
         self._pos = np.where(which, 0, self._pos).astype(self._dtype)

@@ -1,0 +1,627 @@
+"""Population training: P recurrent PPO agents trained in one process as one batched
+computation.
+
+The members differ in ``seed`` and ``lam`` (and, with constant schedules, ``epochs``);
+everything else (network shape, env, every other PPO hyperparameter) is one. Each member
+keeps what a run alone has: its weights, its optimizer state, its env's random episode
+starts, its action noise, its minibatch order and its dropout masks, each drawn from the
+member's own generators in the order a run alone draws them. So member p ends with the
+numbers of ``RecurrentPPO(env_p, config_p)`` trained alone, to float32 rounding
+(tests/test_population.py: weights after N updates, positions, PnL).
+
+What is shared is the work:
+
+* one env pass: the env holds all P x N envs (member p's are rows p*N .. p*N + N - 1) and
+  steps them in one call; ``env.reset(seed=[s_0, ..., s_{P-1}])`` seeds each member's
+  block (:class:`tradelab.envs.trading.TradingVectorEnv` with ``members=P``, or
+  :class:`strategies.population_env.ConcatVectorEnv` around any P vector envs);
+* one network call per step and per minibatch for all members
+  (:class:`strategies.stacked.StackedNet`: stacked weights, batched matmuls);
+* the tree's own PPO loss and contractive loss, run per member by ``torch.func.vmap``,
+  summed per member by :func:`strategies.update.total_loss` (the one place J is formed);
+* one optimizer step over the stacked weights (RAdam and Adam are elementwise, so member
+  p's slice moves as its own optimizer would move it), after each member's gradient was
+  clipped to its own global norm.
+
+A member's checkpoint is the state of a run alone (:meth:`member_state` returns
+:meth:`strategies.ppo.RecurrentPPO.state_dict`'s format), so a member can continue alone
+and a run alone can join a population (:meth:`load_member_state`).
+
+Shapes: the population axis comes first: rollout buffers (P, T, N, ...), minibatches
+(P, T, B, ...), one step (P, N, ...).
+
+See docs/population.md.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+import torch
+
+from data_pipeline.errors import ConfigError
+from strategies.config import PPOConfig
+from strategies.contractive import contractive_norms
+from strategies.networks import LSTMState, NetConfig
+from strategies.ppo import EpochMetrics, RecurrentPPO, single_spaces
+from strategies.ppo_loss import ppo_loss
+from strategies.rollout import Rollout, compute_gae
+from strategies.stacked import LSTM_KEYS, StackedNet
+from strategies.update import Minibatch, NonFiniteLossError, Terms, check_finite, total_loss
+
+log = logging.getLogger(__name__)
+
+__all__ = ["PopulationPPO", "batch_key", "population_groups", "unavailable_reason"]
+
+# PPOConfig fields that may differ between the members of one population.
+MEMBER_FIELDS = ("seed", "lam")
+UPDATES = ("auto", "batched", "members")
+
+
+def unavailable_reason(net_class: type | None = None) -> str | None:
+    """Why population training would not compute what a run alone computes, or None.
+
+    :class:`strategies.stacked.StackedNet` re-expresses
+    :class:`strategies.networks.RecurrentNet`'s forward pass with stacked weights: it runs
+    only while ``strategies/networks.py`` holds the code it was tested equal to (the
+    digest :data:`strategies.accel.mirrors.VERIFIED` records for it) and for the stock
+    network class. Elsewhere the callers train one run per process (``--no-population``).
+    """
+    from pathlib import Path
+
+    import strategies
+    from strategies.accel import mirrors
+    from strategies.networks import RecurrentNet
+
+    if net_class is not None and net_class is not RecurrentNet:
+        return f"the network {net_class.__qualname__} is not strategies.networks.RecurrentNet"
+    entry = "strategies/networks.py"
+    root = Path(strategies.__file__).resolve().parent.parent
+    try:
+        now = mirrors.code_digest(root / entry)
+    except (OSError, SyntaxError):
+        now = None
+    if mirrors.VERIFIED.get(entry) != now:
+        return (f"{entry} is not the code strategies/stacked.py was tested equal to (edit "
+                "strategies/stacked.py to match, then record it with python -m "
+                "strategies.accel.mirrors)")
+    return None
+
+
+def batch_key(config: PPOConfig) -> tuple:
+    """What members must share to train together: every PPO field but ``seed`` and
+    ``lam`` (and ``epochs`` where no schedule reads it)."""
+    free = set(MEMBER_FIELDS)
+    if config.lr_schedule == "constant" and config.clip_schedule == "constant":
+        free.add("epochs")
+    return tuple((f.name, getattr(config, f.name)) for f in fields(config)
+                 if f.name not in free)
+
+
+def population_groups(configs: Sequence[PPOConfig], max_size: int | None = None
+                      ) -> list[list[int]]:
+    """The indices of ``configs`` grouped into populations that can train together (same
+    :func:`batch_key`), in order of first appearance, each of at most ``max_size``
+    members (None: no limit), split as evenly as possible."""
+    groups: dict[tuple, list[int]] = {}
+    for i, cfg in enumerate(configs):
+        groups.setdefault(batch_key(cfg), []).append(i)
+    out = []
+    for members in groups.values():
+        parts = 1 if not max_size else math.ceil(len(members) / max_size)
+        out.extend([list(chunk) for chunk in np.array_split(members, parts)])
+    return [[int(i) for i in g] for g in out]
+
+
+@dataclass
+class PopulationRollout:
+    """One rollout of P members' N envs over T steps (population axis first).
+
+    Attributes:
+        x: (P, T, N, F); pos: (P, T, N, Q) or None; starts: (P, T, N) bool.
+        actions: (P, T, N) long; logp, values, rewards, advantages, returns: (P, T, N).
+        actor_state, critic_state: (h, c) each (P, N, H), before step 0.
+        raw_reward_sum: (P, N) unscaled reward sums; episode_returns: per member, the
+            unscaled returns of its episodes completed in the rollout.
+        z_abs_mean, entropy: (P,) per member.
+    """
+
+    x: torch.Tensor
+    pos: torch.Tensor | None
+    starts: torch.Tensor
+    actions: torch.Tensor
+    logp: torch.Tensor
+    values: torch.Tensor
+    rewards: torch.Tensor
+    advantages: torch.Tensor
+    returns: torch.Tensor
+    actor_state: LSTMState
+    critic_state: LSTMState
+    raw_reward_sum: np.ndarray
+    episode_returns: list[list[float]]
+    z_abs_mean: np.ndarray
+    entropy: np.ndarray
+
+
+def member_rollout(ro: PopulationRollout, p: int) -> Rollout:
+    """Member p's slice of a population rollout as the :class:`Rollout` of a run alone."""
+    return Rollout(
+        x=ro.x[p], pos=ro.pos[p] if ro.pos is not None else None, starts=ro.starts[p],
+        actions=ro.actions[p], logp=ro.logp[p], values=ro.values[p], rewards=ro.rewards[p],
+        advantages=ro.advantages[p], returns=ro.returns[p],
+        actor_state=(ro.actor_state[0][p], ro.actor_state[1][p]),
+        critic_state=(ro.critic_state[0][p], ro.critic_state[1][p]),
+        raw_reward_sum=ro.raw_reward_sum[p], episode_returns=ro.episode_returns[p],
+        z_abs_mean=float(ro.z_abs_mean[p]), entropy=float(ro.entropy[p]))
+
+
+class _Weights:
+    """An LSTM's four weight tensors under the attribute names of ``nn.LSTM``, so that
+    :func:`strategies.contractive.contractive_norms` reads one member's slice of the
+    stacked weights (under ``vmap``) as it reads a network's ``nn.LSTM``."""
+
+    num_layers, bidirectional, batch_first, proj_size, bias = 1, False, False, 0, True
+
+    def __init__(self, w_ih, w_hh, b_ih, b_hh):
+        self.weight_ih_l0, self.weight_hh_l0 = w_ih, w_hh
+        self.bias_ih_l0, self.bias_hh_l0 = b_ih, b_hh
+
+
+def _member_norms(w_ih, w_hh, b_ih, b_hh, x, z, h0, c0, starts):
+    return contractive_norms(_Weights(w_ih, w_hh, b_ih, b_hh), x, z, (h0, c0),  # type: ignore[arg-type]  # duck-typed nn.LSTM weights
+                             starts)
+
+
+_ppo_loss_per_member = torch.func.vmap(ppo_loss, in_dims=(0, 0, 0, 0, 0, 0, None, None, None))
+_norms_per_member = torch.func.vmap(_member_norms)
+
+
+class PopulationPPO:
+    """P recurrent PPO agents trained together (see the module docstring).
+
+    Args:
+        env: a vector env of P x N envs, member p's the rows p*N .. p*N + N - 1, whose
+            ``reset(seed=...)`` takes a list of P seeds (one per member's block).
+        configs: the members' PPO configs (P of them, one :func:`batch_key`).
+        net: the network architecture (as :class:`strategies.ppo.RecurrentPPO`'s).
+        device: where the networks and buffers live ('cpu' default; 'cuda' where torch
+            sees a GPU). The env and the generators stay on the CPU, so the numbers drawn
+            are the same on every device.
+        update: how the PPO passes run. 'batched': all members at once on the stacked
+            weights (:class:`strategies.stacked.StackedNet`, batched PyTorch). 'members':
+            each member's own update, by the backend a run alone would pick
+            (:mod:`strategies.backend`: the compiled kernels where they run), on its slice
+            of the shared rollout. 'auto' (default): 'members' where that backend is the
+            native one on the CPU (faster here: docs/population.md), else 'batched'.
+    """
+
+    def __init__(self, env, configs: Sequence[PPOConfig], net: NetConfig | None = None, *,
+                 device: str = "cpu", update: str = "auto"):
+        configs = list(configs)
+        if not configs:
+            raise ConfigError("a population needs at least one member config")
+        keys = {batch_key(c) for c in configs}
+        if len(keys) > 1:
+            raise ConfigError("population members may differ only in seed and lam: group "
+                              "them with strategies.population.population_groups")
+        self.configs, self.size = configs, len(configs)
+        self.config = configs[0]
+        self.device = torch.device(device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise ConfigError("--device cuda: torch sees no CUDA GPU here (use --device cpu)")
+        n = self.config.n_envs
+        if int(env.num_envs) != self.size * n:
+            raise ConfigError(f"the population env has {env.num_envs} envs; {self.size} "
+                              f"members x ppo.n_envs {n} = {self.size * n} expected")
+        self.env = env
+        obs_space, act_space = single_spaces(env)
+        # Each member is built by RecurrentPPO itself (seeded initialisation, generators,
+        # backend): an env-less shell whose networks, optimizer and generators are the
+        # member's.
+        self.members: list[RecurrentPPO] = []
+        self._torch_rng: list[torch.Tensor] = []
+        for cfg in configs:
+            shell = RecurrentPPO(None, cfg, net, _spaces=(obs_space, act_space))
+            self._torch_rng.append(torch.get_rng_state())  # as a run alone saves it
+            self.members.append(shell)
+        first = self.members[0]
+        if update not in UPDATES:
+            raise ConfigError(f"population update {update!r} unknown: use "
+                              f"{', '.join(UPDATES)}")
+        if update == "auto":
+            update = ("members" if first.backend.name == "native"
+                      and self.device.type == "cpu" else "batched")
+        if update == "members" and self.device.type != "cpu":
+            raise ConfigError("the members' own updates run on the CPU: use update "
+                              "'batched' with --device cuda")
+        self.update_path = update
+        self.adapter, self.n_actions, self.net_config = (first.adapter, first.n_actions,
+                                                         first.net_config)
+        self.actor = StackedNet([m.actor for m in self.members], self.device)
+        self.critic = StackedNet([m.critic for m in self.members], self.device)
+        self.actor.dropout_rngs = self.critic.dropout_rngs = [m.dropout_rng
+                                                              for m in self.members]
+        self.params = [*self.actor.parameters(), *self.critic.parameters()]
+        opt = torch.optim.RAdam if self.config.optimizer == "radam" else torch.optim.Adam
+        self.optimizer = opt(self.params, lr=self.config.lr)
+        self.lams = torch.tensor([c.lam for c in configs], device=self.device)
+        self.epoch = 0
+        self.env_steps = 0
+        self.obs = None
+        self.start = torch.ones(self.size, n, dtype=torch.bool)
+        self.actor_state = self.actor.initial_state(n)
+        self.critic_state = self.critic.initial_state(n)
+        self.episode_acc = np.zeros(self.size * n)
+
+    # ------------------------------------------------------------------ training
+    def env_seeds(self, epoch: int) -> list[int]:
+        """Each member's env seed at ``epoch`` (:meth:`RecurrentPPO.env_seed`)."""
+        return [m.env_seed(epoch) for m in self.members]
+
+    def reset(self, epoch: int) -> None:
+        """Reset every member's envs (seeded as a run alone at ``epoch``) and LSTM states."""
+        n = self.config.n_envs
+        self.obs, _ = self.env.reset(seed=self.env_seeds(epoch))
+        self.start = torch.ones(self.size, n, dtype=torch.bool)
+        self.actor_state = self.actor.initial_state(n)
+        self.critic_state = self.critic.initial_state(n)
+        self.episode_acc = np.zeros(self.size * n)
+
+    def train_epoch(self) -> list[EpochMetrics]:
+        """One rollout of every member's envs and the PPO passes; one row per member."""
+        cfg = self.config
+        if cfg.reset_each_epoch or self.obs is None:
+            self.reset(self.epoch if cfg.reset_each_epoch else 0)
+        t0 = time.perf_counter()
+        if self.update_path == "members":  # the members' updates moved their own weights
+            self.actor.copy_from([m.actor for m in self.members])
+            self.critic.copy_from([m.critic for m in self.members])
+        ro = self.collect()
+        t1 = time.perf_counter()
+        steps = cfg.rollout_len * cfg.n_envs
+        lr, clip_eps = cfg.scheduled(self.env_steps + steps)
+        stats = self.update(ro, lr, clip_eps)
+        t2 = time.perf_counter()
+        self.epoch += 1
+        self.env_steps += steps
+        rows = []
+        for p in range(self.size):
+            ep = ro.episode_returns[p]
+            rows.append(EpochMetrics(
+                epoch=self.epoch, env_steps=self.env_steps,
+                rollout_reward=float(ro.raw_reward_sum[p].mean()),
+                episode_return=float(np.mean(ep)) if ep else math.nan, episodes=len(ep),
+                rollout_entropy=float(ro.entropy[p]), z_abs_mean=float(ro.z_abs_mean[p]),
+                lr=lr, clip_eps=clip_eps, rollout_seconds=(t1 - t0) / self.size,
+                update_seconds=(t2 - t1) / self.size, **stats[p]))
+        return rows
+
+    def learn(self, epochs: int, callback: Callable[[list[EpochMetrics]], bool | None]
+              | None = None, progress_bar: bool = True) -> PopulationPPO:
+        """Train ``epochs`` more epochs; ``callback(rows)`` after each (False stops)."""
+        bar = None
+        if progress_bar:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=epochs, unit="epoch", desc=f"population of {self.size}")
+        try:
+            for _ in range(int(epochs)):
+                rows = self.train_epoch()
+                if bar is not None:
+                    bar.update(1)
+                if callback is not None and callback(rows) is False:
+                    break
+        finally:
+            if bar is not None:
+                bar.close()
+        return self
+
+    def _to(self, a) -> torch.Tensor:
+        t = torch.as_tensor(np.asarray(a))
+        return (t if t.dtype == torch.float32 else t.float()).to(self.device)
+
+    def _split(self, obs) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(P x N, ...) observations -> features (P, N, F) and position (P, N, Q) or None."""
+        k, n = self.size, self.config.n_envs
+        if self.adapter.features_key is None:
+            return self._to(obs).view(k, n, -1), None
+        x = self._to(obs[self.adapter.features_key]).view(k, n, -1)
+        key = self.adapter.position_key
+        return x, (self._to(obs[key]).view(k, n, -1) if key is not None else None)
+
+    @torch.no_grad()
+    def collect(self) -> PopulationRollout:
+        """One rollout of T steps of all members' envs (networks in eval mode), as
+        :meth:`strategies.rollout.RolloutWorker.collect` runs it for one member: Gumbel-max
+        action sampling from each member's generator, truncations bootstrapped from the
+        final observation, GAE per member."""
+        cfg, k, n, dev = self.config, self.size, self.config.n_envs, self.device
+        t_len = cfg.rollout_len
+        self.actor.eval()
+        self.critic.eval()
+        a_state0, c_state0 = self.actor_state, self.critic_state
+        a_state, c_state, start = a_state0, c_state0, self.start.to(dev)
+        u = torch.stack([torch.rand(t_len, n, self.n_actions, generator=m.generator)
+                         for m in self.members]).clamp_(1e-12, 1.0)   # (P, T, N, A)
+        gumbel = (-torch.log(-torch.log(u))).to(dev)
+        xs, poss, starts, actions, logits_all, values, zs = [], [], [], [], [], [], []
+        rewards = np.empty((t_len, k * n), dtype=np.float32)
+        cont = np.empty((t_len, k * n), dtype=np.float32)
+        next_values = torch.zeros(t_len, k, n, device=dev)
+        raw_sum = np.zeros(k * n)
+        episode_returns: list[list[float]] = [[] for _ in range(k)]
+        member_of = np.repeat(np.arange(k), n)
+        for t in range(t_len):
+            x, pos = self._split(self.obs)
+            logits, z, a_state = self.actor.forward_step(x, pos, a_state, start)
+            value, _, c_state = self.critic.forward_step(x, pos, c_state, start)
+            action = (logits + gumbel[:, t]).argmax(-1)                # (P, N)
+            self.obs, reward, term, trunc, info = self.env.step(action.reshape(-1).cpu()
+                                                                .numpy())
+            reward = np.asarray(reward, dtype=np.float64)
+            term = np.asarray(term, dtype=bool)
+            trunc = np.asarray(trunc, dtype=bool) & ~term
+            done = term | trunc
+            if trunc.any():
+                fx, fpos = self._split(self.adapter.final_obs(info, done))
+                final_value, _, _ = self.critic.forward_step(fx, fpos, c_state)
+                mask = torch.from_numpy(trunc).to(dev).view(k, n)
+                next_values[t] = torch.where(mask, final_value[..., 0], 0.0)
+            rewards[t] = reward * cfg.reward_scale
+            cont[t] = ~done
+            raw_sum += reward
+            self.episode_acc += reward
+            if done.any():
+                for p, value_ in zip(member_of[done], self.episode_acc[done], strict=True):
+                    episode_returns[p].append(float(value_))
+                self.episode_acc[done] = 0.0
+            xs.append(x)
+            poss.append(pos)
+            starts.append(start)
+            actions.append(action)
+            logits_all.append(logits)
+            values.append(value[..., 0])
+            zs.append(z)
+            env_start = info.get("episode_start")
+            start_np = done | np.asarray(env_start, dtype=bool) if env_start is not None \
+                else done
+            start = torch.from_numpy(start_np).to(dev).view(k, n)
+        x, pos = self._split(self.obs)
+        last_value, _, _ = self.critic.forward_step(x, pos, c_state, start)
+        self.actor_state, self.critic_state, self.start = a_state, c_state, start
+
+        def time_major(items: list) -> torch.Tensor:     # per-step (P, N, ...) -> (T, P, N, ...)
+            return torch.stack(items)
+
+        def member_major(t: torch.Tensor) -> torch.Tensor:  # (T, P, ...) -> (P, T, ...)
+            return t.transpose(0, 1).contiguous()
+
+        values_t, actions_t = time_major(values), time_major(actions)
+        log_probs = torch.log_softmax(time_major(logits_all), dim=-1)
+        logp = log_probs.gather(-1, actions_t[..., None])[..., 0]
+        entropy = -(log_probs.exp() * log_probs).sum(-1).mean(dim=(0, 2))
+        rewards_t = torch.from_numpy(rewards).to(dev).view(t_len, k, n)
+        cont_t = torch.from_numpy(cont).to(dev).view(t_len, k, n)
+        following = torch.cat([values_t[1:], last_value[None, ..., 0]])
+        next_values = next_values + following * cont_t
+        adv = compute_gae(rewards_t, values_t, next_values, cont_t, cfg.gamma,
+                          cfg.gae_lambda)
+        return PopulationRollout(
+            x=member_major(time_major(xs)),
+            pos=member_major(time_major(poss)) if poss[0] is not None else None,
+            starts=member_major(time_major(starts)), actions=member_major(actions_t),
+            logp=member_major(logp), values=member_major(values_t),
+            rewards=member_major(rewards_t), advantages=member_major(adv),
+            returns=member_major(adv + values_t), actor_state=a_state0,
+            critic_state=c_state0, raw_reward_sum=raw_sum.reshape(k, n),
+            episode_returns=episode_returns,
+            z_abs_mean=time_major(zs).abs().mean(dim=(0, 2, 3)).cpu().numpy(),
+            entropy=entropy.cpu().numpy())
+
+    def minibatch(self, ro: PopulationRollout, idx: torch.Tensor, clip_eps: float
+                  ) -> Minibatch:
+        """Member p's env columns ``idx[p]`` (``idx`` (P, B) long) of ``ro``, advantages
+        normalised per member as :meth:`strategies.update.Minibatch.of` does; the fields
+        have the population axis first ((P, T, B, ...), states (P, B, H))."""
+        idx = idx.to(self.device)
+
+        def columns(t: torch.Tensor) -> torch.Tensor:     # (P, T, N, ...) -> (P, T, B, ...)
+            index = idx[:, None, :].expand(t.shape[0], t.shape[1], idx.shape[1])
+            index = index.reshape(*index.shape, *([1] * (t.dim() - 3)))
+            return torch.take_along_dim(t, index, dim=2)
+
+        def rows(state: LSTMState) -> LSTMState:          # (P, N, H) -> (P, B, H)
+            return tuple(torch.take_along_dim(s, idx[..., None], dim=1)  # type: ignore[return-value]  # a pair
+                         for s in state)
+
+        adv = columns(ro.advantages)
+        if self.config.normalize_advantages:
+            adv = ((adv - adv.mean(dim=(1, 2), keepdim=True))
+                   / (adv.std(dim=(1, 2), keepdim=True) + 1e-8))
+        return Minibatch(x=columns(ro.x), pos=columns(ro.pos) if ro.pos is not None else None,
+                         starts=columns(ro.starts), actor_state=rows(ro.actor_state),
+                         critic_state=rows(ro.critic_state), actions=columns(ro.actions),
+                         logp=columns(ro.logp), advantages=adv, returns=columns(ro.returns),
+                         clip_eps=clip_eps)
+
+    def minibatch_terms(self, mb: Minibatch) -> list[Terms]:
+        """Each member's J and diagnostics on its minibatch, as
+        :func:`strategies.update.minibatch_terms` forms them for a run alone: both
+        networks replayed, the tree's ``ppo_loss`` and (for members with lam > 0) the mean
+        of its ``contractive_norms``, per member by ``vmap``, summed by ``total_loss``."""
+        cfg = self.config
+        logits, z = self.actor.forward_sequence(mb.x, mb.pos, mb.actor_state, mb.starts)
+        values, _ = self.critic.forward_sequence(mb.x, mb.pos, mb.critic_state, mb.starts)
+        loss, stats = _ppo_loss_per_member(logits, values[..., 0], mb.actions, mb.logp,
+                                           mb.advantages, mb.returns, mb.clip_eps, cfg.c1,
+                                           cfg.c2)
+        contractive = None
+        if any(c.lam != 0 for c in self.configs):
+            w = self.actor.params
+            norms = _norms_per_member(*(w[key] for key in LSTM_KEYS), mb.x, z,  # type: ignore[call-arg]  # vmap keeps the wrapped function's 9 arguments
+                                      *mb.actor_state, mb.starts)   # (P, T, B)
+            contractive = norms.mean(dim=(1, 2))
+        return [total_loss(loss[p], stats[p],
+                           contractive[p] if contractive is not None and c.lam != 0
+                           else None, c.lam)
+                for p, c in enumerate(self.configs)]
+
+    def step(self, mb: Minibatch, epoch: int) -> tuple[list[Terms], torch.Tensor]:
+        """One gradient step of every member: backward of the sum of the members' J (each
+        member's gradient is its own J's), each member's gradient clipped to its global
+        norm (the rule of ``clip_grad_norm_``), then one optimizer step. Nothing is applied
+        when any member's loss or gradient norm is not finite."""
+        terms = self.minibatch_terms(mb)
+        self.optimizer.zero_grad(set_to_none=False)
+        torch.stack([t.loss for t in terms]).sum().backward()
+        grads = [p.grad for p in self.params if p.grad is not None]  # backward made each
+        norms = torch.stack([g.reshape(self.size, -1).square().sum(1)
+                             for g in grads]).sum(0).sqrt()                   # (P,)
+        max_norm = self.config.max_grad_norm
+        for p, t in enumerate(terms):
+            try:
+                check_finite(t, norms[p], epoch)
+            except NonFiniteLossError as exc:
+                raise NonFiniteLossError(f"population member {p} (seed "
+                                         f"{self.configs[p].seed}, lam "
+                                         f"{self.configs[p].lam:g}): {exc}") from exc
+        if max_norm > 0:
+            scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
+            for g in grads:
+                g.mul_(scale.view(-1, *([1] * (g.dim() - 1))))
+        self.optimizer.step()
+        return terms, norms
+
+    def update(self, ro: PopulationRollout, lr: float, clip_eps: float) -> list[dict]:
+        """The PPO passes over one rollout; each member's mean losses and diagnostics."""
+        if self.update_path == "members":
+            out = []
+            for p, shell in enumerate(self.members):
+                try:
+                    out.append(shell.update(member_rollout(ro, p), lr, clip_eps))
+                except NonFiniteLossError as exc:
+                    raise NonFiniteLossError(f"population member {p} (seed "
+                                             f"{self.configs[p].seed}, lam "
+                                             f"{self.configs[p].lam:g}): {exc}") from exc
+            return out
+        cfg = self.config
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        self.actor.train()
+        self.critic.train()
+        n_mb = cfg.n_envs // cfg.minibatch_envs
+        rows: list[torch.Tensor] = []
+        for _ in range(cfg.ppo_passes):
+            order = torch.stack([torch.from_numpy(m.np_rng.permutation(cfg.n_envs))
+                                 if n_mb > 1 else torch.arange(cfg.n_envs)
+                                 for m in self.members])              # (P, N)
+            for idx in order.split(cfg.minibatch_envs, dim=1):
+                terms, norms = self.step(self.minibatch(ro, idx, clip_eps), self.epoch + 1)
+                rows.append(torch.stack([
+                    torch.cat([t.loss.detach()[None], t.stats, t.contractive[None],
+                               t.contractive_ratio[None], norms[p].detach()[None]])
+                    for p, t in enumerate(terms)]))
+        means = torch.stack(rows).mean(0).cpu().tolist()             # (P, 9)
+        names = ("loss", "policy_loss", "value_loss", "entropy", "approx_kl",
+                 "clip_fraction", "contractive", "contractive_ratio", "grad_norm")
+        out = []
+        for p in range(self.size):
+            row = dict(zip(names, means[p], strict=True))
+            returns, values = ro.returns[p], ro.values[p]
+            var = float(returns.var())
+            row["explained_variance"] = (float(1 - (returns - values).var() / var)
+                                         if var > 0 else math.nan)
+            out.append(row)
+        return out
+
+    # ------------------------------------------------------------------ members
+    def _member_optimizer_state(self, p: int) -> dict:
+        """Member p's slice of the optimizer state, in ``torch.optim``'s per-parameter
+        format for ``[*actor.parameters(), *critic.parameters()]`` (a run alone's)."""
+        full = self.optimizer.state_dict()
+        state = {}
+        for i, entry in full["state"].items():
+            state[i] = {k: (v[p].clone() if torch.is_tensor(v) and v.dim() > 0 else
+                            v.clone() if torch.is_tensor(v) else v)
+                        for k, v in entry.items()}
+        state = {i: {k: v.cpu() if torch.is_tensor(v) else v for k, v in s.items()}
+                 for i, s in state.items()}
+        return {"state": state, "param_groups": full["param_groups"]}
+
+    def member_state(self, p: int) -> dict:
+        """Member p's training state in the format of
+        :meth:`strategies.ppo.RecurrentPPO.state_dict` (a run alone continues from it)."""
+        shell = self.members[p]
+        if self.update_path == "batched":
+            shell.actor.load_state_dict(self.actor.member_state_dict(p))
+            shell.critic.load_state_dict(self.critic.member_state_dict(p))
+            shell.step.load_state_dict(self._member_optimizer_state(p))
+        shell.epoch, shell.env_steps = self.epoch, self.env_steps
+        state = shell.state_dict()
+        # copies: the shell's networks are reused for the next member_state call
+        state["actor"] = {k: v.clone() for k, v in state["actor"].items()}
+        state["critic"] = {k: v.clone() for k, v in state["critic"].items()}
+        state["torch_rng"] = self._torch_rng[p]
+        state["backend"] = self.label
+        return state
+
+    @property
+    def label(self) -> str:
+        """The path that runs, one line (for logs and the run's records)."""
+        if self.update_path == "members":
+            return f"population: update {self.members[0].backend.label} per member"
+        return f"population: update batched reference on {self.device.type}"
+
+    def load_member_state(self, p: int, state: dict) -> None:
+        """Continue member p from a training state (:meth:`member_state`, or a run alone's
+        :meth:`strategies.ppo.RecurrentPPO.state_dict`). Every member must be at the same
+        epoch: load them all before training."""
+        shell = self.members[p]
+        rng = torch.get_rng_state()
+        shell.load_state_dict(state)      # weights, optimizer, generators, counters
+        self._torch_rng[p] = state["torch_rng"]
+        torch.set_rng_state(rng)
+        if self.update_path == "batched":
+            self.actor.load_member_state_dict(p, shell.actor.state_dict())
+            self.critic.load_member_state_dict(p, shell.critic.state_dict())
+            self._load_optimizer_slice(p, shell.step.state_dict())
+        self.epoch, self.env_steps = shell.epoch, shell.env_steps
+
+    def _load_optimizer_slice(self, p: int, member: dict) -> None:
+        """Write member p's per-parameter optimizer state into its slice of the stacked
+        state (creating the stacked state, zeros, on the first member that has one)."""
+        if not member["state"]:
+            return
+        for i, param in enumerate(self.params):
+            entry = member["state"][i]
+            stacked = self.optimizer.state[param]
+            for key, value in entry.items():
+                if torch.is_tensor(value) and value.dim() > 0:
+                    if key not in stacked:
+                        stacked[key] = torch.zeros_like(param.detach())
+                    stacked[key][p].copy_(value)
+                else:
+                    stacked[key] = value.clone() if torch.is_tensor(value) else value
+
+    def member_model(self, p: int) -> RecurrentPPO:
+        """Member p as a run alone (an env-less :class:`RecurrentPPO` with its weights,
+        optimizer state and generators' states) for ``predict``, ``save`` or evaluation."""
+        rng = torch.get_rng_state()
+        model = RecurrentPPO(None, self.configs[p], self.net_config,
+                             _spaces=single_spaces(self.env))
+        state = self.member_state(p)
+        state["backend"] = model.backend.label  # a copy to evaluate, not a resumption
+        model.load_state_dict(state)
+        torch.set_rng_state(rng)
+        return model
+
+    def record(self) -> dict:
+        """What a run records of the population it trained in."""
+        return {"size": self.size, "update": self.update_path, "label": self.label,
+                "device": str(self.device),
+                "members": [asdict(c) for c in self.configs]}
