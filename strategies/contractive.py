@@ -102,7 +102,19 @@ def contractive_norms(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor, state: LS
     Arguments as :func:`lstm_gates`; ``z`` must be the LSTM's own output on ``x`` from
     ``state`` with ``starts`` resets (e.g. from :func:`strategies.networks.lstm_sequence`).
     """
-    p = lstm_gates(lstm, x, z, state, starts)
+    return cell_norms(lstm_gates(lstm, x, z, state, starts), z, lstm.weight_ih_l0)  # type: ignore[arg-type]  # torch types nn.LSTM's weights Tensor | Module
+
+
+def cell_norms(p: dict[str, torch.Tensor], z: torch.Tensor, weight_ih: torch.Tensor
+               ) -> torch.Tensor:
+    """Per-step norms ||d(z_t * z_t)/dx_t||_F, shape (T, B), from the cells of the run:
+    ``p`` as :func:`lstm_gates` returns it (i, f, g, o, c, c_prev, each (T, B, H)), ``z``
+    (T, B, H) its outputs and ``weight_ih`` (4H, F) the LSTM's input weights.
+
+    :func:`contractive_norms` is this on the recomputed cells; a caller that kept the
+    cells of its own LSTM run (:meth:`strategies.stacked.StackedNet.lstm_replay`) passes
+    them here instead of recomputing them.
+    """
     i, f, g, o, c_prev = p["i"], p["f"], p["g"], p["o"], p["c_prev"]
     tc = torch.tanh(p["c"])
     dz_dc = o * (1.0 - tc * tc)                          # dz_t / dc_t
@@ -112,7 +124,7 @@ def contractive_norms(lstm: nn.LSTM, x: torch.Tensor, z: torch.Tensor, state: LS
              tc * o * (1.0 - o))                         # W_o; each (T, B, H)
     hidden = z.shape[-1]
     # w[j, k] = W_k[:, j], each a contiguous (H,) vector (fast to broadcast).
-    w = lstm.weight_ih_l0.view(4, hidden, -1).permute(2, 0, 1).contiguous()  # type: ignore[operator]  # torch types nn.LSTM's weights Tensor | Module
+    w = weight_ih.view(4, hidden, -1).permute(2, 0, 1).contiguous()
     # Column j of dz_t/dx_t, one input feature at a time: F is small (3-5), and these
     # elementwise products beat a batched matmul of T*B*H (1 x 4) @ (4 x F) blocks.
     sq: torch.Tensor | float = 0.0

@@ -46,7 +46,7 @@ import torch
 
 from data_pipeline.errors import ConfigError
 from strategies.config import PPOConfig
-from strategies.contractive import contractive_norms
+from strategies.contractive import cell_norms
 from strategies.networks import LSTMState, NetConfig
 from strategies.ppo import EpochMetrics, RecurrentPPO, single_spaces
 from strategies.ppo_loss import ppo_loss
@@ -160,25 +160,8 @@ def member_rollout(ro: PopulationRollout, p: int) -> Rollout:
         z_abs_mean=float(ro.z_abs_mean[p]), entropy=float(ro.entropy[p]))
 
 
-class _Weights:
-    """An LSTM's four weight tensors under the attribute names of ``nn.LSTM``, so that
-    :func:`strategies.contractive.contractive_norms` reads one member's slice of the
-    stacked weights (under ``vmap``) as it reads a network's ``nn.LSTM``."""
-
-    num_layers, bidirectional, batch_first, proj_size, bias = 1, False, False, 0, True
-
-    def __init__(self, w_ih, w_hh, b_ih, b_hh):
-        self.weight_ih_l0, self.weight_hh_l0 = w_ih, w_hh
-        self.bias_ih_l0, self.bias_hh_l0 = b_ih, b_hh
-
-
-def _member_norms(w_ih, w_hh, b_ih, b_hh, x, z, h0, c0, starts):
-    return contractive_norms(_Weights(w_ih, w_hh, b_ih, b_hh), x, z, (h0, c0),  # type: ignore[arg-type]  # duck-typed nn.LSTM weights
-                             starts)
-
-
 _ppo_loss_per_member = torch.func.vmap(ppo_loss, in_dims=(0, 0, 0, 0, 0, 0, None, None, None))
-_norms_per_member = torch.func.vmap(_member_norms)
+_cell_norms_per_member = torch.func.vmap(cell_norms)
 
 
 class PopulationPPO:
@@ -455,20 +438,24 @@ class PopulationPPO:
         networks replayed, the tree's ``ppo_loss`` and (for members with lam > 0) the mean
         of its ``contractive_norms``, per member by ``vmap``, summed by ``total_loss``."""
         cfg = self.config
-        logits, z = self.actor.forward_sequence(mb.x, mb.pos, mb.actor_state, mb.starts)
+        penalised = [p for p, c in enumerate(self.configs) if c.lam != 0]
+        z, cells = self.actor.lstm_replay(mb.x, mb.actor_state, mb.starts, penalised)
+        logits = self.actor.head_out(z, mb.pos)
         values, _ = self.critic.forward_sequence(mb.x, mb.pos, mb.critic_state, mb.starts)
         loss, stats = _ppo_loss_per_member(logits, values[..., 0], mb.actions, mb.logp,
                                            mb.advantages, mb.returns, mb.clip_eps, cfg.c1,
                                            cfg.c2)
-        contractive = None
-        if any(c.lam != 0 for c in self.configs):
-            w = self.actor.params
-            norms = _norms_per_member(*(w[key] for key in LSTM_KEYS), mb.x, z,  # type: ignore[call-arg]  # vmap keeps the wrapped function's 9 arguments
-                                      *mb.actor_state, mb.starts)   # (P, T, B)
-            contractive = norms.mean(dim=(1, 2))
-        return [total_loss(loss[p], stats[p],
-                           contractive[p] if contractive is not None and c.lam != 0
-                           else None, c.lam)
+        contractive: dict[int, torch.Tensor] = {}
+        if penalised:
+            # the tree's contractive norms on the cells the replay ran through (the ones
+            # contractive_norms recomputes), for the members with lam != 0 only
+            w_ih = self.actor.params[LSTM_KEYS[0]]
+            if len(penalised) < self.size:
+                index = torch.as_tensor(penalised, device=z.device)
+                z, w_ih = z.index_select(0, index), w_ih.index_select(0, index)
+            norms = _cell_norms_per_member(cells, z, w_ih)               # (P', T, B)
+            contractive = dict(zip(penalised, norms.mean(dim=(1, 2)).unbind(), strict=True))
+        return [total_loss(loss[p], stats[p], contractive.get(p), c.lam)
                 for p, c in enumerate(self.configs)]
 
     def step(self, mb: Minibatch, epoch: int) -> tuple[list[Terms], torch.Tensor]:

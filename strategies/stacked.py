@@ -9,13 +9,19 @@ leading population axis, and computes what each of them computes, all P at once:
 
 Member p sees exactly the shapes a network alone sees (the slice ``[p]``), so the
 reference functions of the tree (:func:`strategies.ppo_loss.ppo_loss`,
-:func:`strategies.contractive.contractive_norms`) run per member under ``torch.func.vmap``.
+:func:`strategies.contractive.cell_norms`) run per member under ``torch.func.vmap``.
 
 Each linear layer is one ``torch.baddbmm`` over the population (member p's inputs times
 member p's weights); the LSTM's input projection is one baddbmm over all T steps and its
 recurrence one baddbmm per step, with PyTorch's gate order (i, f, g, o) and state reset
-where ``starts`` is True, as ``nn.LSTM`` does. Autograd derives the backward. The numbers
-equal the members' own networks' to float32 rounding (tests/test_population.py).
+where ``starts`` is True, as ``nn.LSTM`` does (:meth:`StackedNet.lstm_sequence`, the
+definition; autograd derives its backward). The update replays sequences through
+:meth:`StackedNet.lstm_replay` instead: the same recurrence as one autograd Function with
+its backward through time written out (:class:`LSTMRecurrence`), which also hands back
+the gates and cell states it ran through, so the contractive loss does not recompute
+them. The numbers equal the members' own networks' to float32 rounding
+(tests/test_population.py, and tests/test_stacked.py for the hand-written backward
+against autograd through the plain loop).
 
 Dropout masks are drawn per member from member p's numpy generator, in the order and shape
 a network alone draws them (:class:`strategies.networks.SeededDropout`), so a member's
@@ -165,6 +171,35 @@ class StackedNet:
             outs.append(h)
         return torch.stack(outs, dim=1)
 
+    def lstm_replay(self, x: torch.Tensor, state: LSTMState, starts: torch.Tensor,
+                    members: Sequence[int] | None = None
+                    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """What :meth:`lstm_sequence` computes, with a hand-written backward through time
+        (:class:`LSTMRecurrence`), and the cells it ran through.
+
+        Args: as :meth:`lstm_sequence`; ``members``: whose cells to return (indices into
+            the population; None: all, [] : none).
+        Returns: z (P, T, B, H) and the cells of those members, each (P', T, B, H) and
+            differentiable: ``i, f, g, o`` (gate activations), ``c`` (cell state c_t) and
+            ``c_prev`` (c_{t-1} after any reset), the dict that
+            :func:`strategies.contractive.lstm_gates` recomputes from z.
+        """
+        w = self.params
+        h0, c0 = state
+        keep = (~starts).transpose(0, 1).to(x.dtype)[..., None]      # (T, P, B, 1)
+        resets = tuple(starts.any(dim=2).any(dim=0).tolist())
+        z, *gates, c = LSTMRecurrence.apply(x, *(w[k] for k in LSTM_KEYS), h0, c0, keep,
+                                            resets)       # time-major (T, P, B, H)
+        if members is not None and len(members) == 0:
+            return z.transpose(0, 1), {}
+        if members is not None and len(members) < self.size:
+            index = torch.as_tensor(members, device=x.device)
+            gates, c = [a.index_select(1, index) for a in gates], c.index_select(1, index)
+            c0, keep = c0.index_select(0, index), keep.index_select(1, index)
+        c_prev = torch.cat([c0[None], c[:-1]]) * keep
+        cells = dict(zip("ifgo", gates, strict=True)) | {"c": c, "c_prev": c_prev}
+        return z.transpose(0, 1), {k: v.transpose(0, 1) for k, v in cells.items()}
+
     def head_out(self, z: torch.Tensor, pos: torch.Tensor | None) -> torch.Tensor:
         """Head output (P, ..., out) for LSTM outputs ``z`` (P, ..., H) and the position
         one-hot ``pos`` (P, ..., Q) (None when the network has no position input)."""
@@ -202,8 +237,120 @@ class StackedNet:
     def forward_sequence(self, x: torch.Tensor, pos: torch.Tensor | None, state: LSTMState,
                          starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Replay sequences: head output (P, T, B, out) and z (P, T, B, H)."""
-        z = self.lstm_sequence(x, state, starts)
+        z, _ = self.lstm_replay(x, state, starts, members=())
         return self.head_out(z, pos), z
+
+
+class LSTMRecurrence(torch.autograd.Function):
+    """The LSTM of :meth:`StackedNet.lstm_sequence` over T steps, with its backward
+    through time written out (autograd's, through the step loop, records ~10 nodes per
+    step and materialises a full-size gradient per node).
+
+    ``apply(x, w_ih, w_hh, b_ih, b_hh, h0, c0, keep, resets)``: ``x`` (P, T, B, F);
+    ``w_ih`` (P, 4H, F), ``w_hh`` (P, 4H, H), ``b_ih``, ``b_hh`` (P, 4H); ``h0``, ``c0``
+    (P, B, H); ``keep`` (T, P, B, 1) float, 0 where the state is zeroed before step t;
+    ``resets`` (T,) bools, whether step t has any zero in ``keep`` (the other steps skip
+    the masking). Returns z and the cells of every step, each (T, P, B, H) (time-major:
+    one step's slice is contiguous, which makes the per-step elementwise ops about 3x
+    cheaper than on a member-major slice) and differentiable: z, the gate activations
+    i, f, g, o (PyTorch's gate order) and the cell states c.
+
+    Forward, per step: the gates' pre-activations [x_t, h_{t-1}, 1] [W_ih, W_hh, b]^T in
+    one bmm (the rows [x_t, h_{t-1}, 1] of all steps are one buffer, which the backward
+    reads again), the activations, c_t = f c_{t-1} + i g, z_t = o tanh(c_t). Backward,
+    per step in reverse: the pre-activations' gradient dG_t from dz_t, dc_t, the gates'
+    own gradients and the carried dh, dc (elementwise); then [dx_t, dh_{t-1}, -] =
+    dG_t [W_ih, W_hh, b] (one bmm) and the weights' gradient += dG_t^T [x_t, h_{t-1}, 1]
+    (one baddbmm). No buffer is larger than (T, P, B, H + F + 1). tests/test_population.py
+    checks every gradient against autograd through :meth:`StackedNet.lstm_sequence`.
+    """
+
+    @staticmethod
+    def forward(ctx, x, w_ih, w_hh, b_ih, b_hh, h0, c0, keep, resets):
+        p, t_len, b, n_in = x.shape
+        hid = h0.shape[-1]
+        # [W_ih, W_hh, b] (P, 4H, F + H + 1) and the rows [x_t, h_{t-1}, 1] of every step
+        weight = torch.cat([w_ih, w_hh, (b_ih + b_hh)[..., None]], dim=-1)
+        rows = x.new_empty(t_len, p, b, n_in + hid + 1)
+        rows[..., :n_in] = x.transpose(0, 1)
+        rows[..., -1] = 1.0
+        rows[0, :, :, n_in:n_in + hid] = h0
+        cells = [x.new_empty(t_len, p, b, hid) for _ in range(7)]
+        steps = [a.unbind(0) for a in (rows, keep, *cells)]
+        w_t = weight.transpose(1, 2)
+        c = c0
+        for t, (row, k, i, f, g, o, c_new, tc, z) in enumerate(zip(*steps, strict=True)):
+            if resets[t]:
+                row[..., n_in:n_in + hid].mul_(k)
+                c = c * k
+            gi, gf, gg, go = torch.bmm(row, w_t).chunk(4, dim=-1)   # (P, B, H) each
+            torch.sigmoid(gi, out=i)
+            torch.sigmoid(gf, out=f)
+            torch.tanh(gg, out=g)
+            torch.sigmoid(go, out=o)
+            torch.mul(f, c, out=c_new)
+            c_new.addcmul_(i, g)
+            torch.tanh(c_new, out=tc)
+            torch.mul(o, tc, out=z)
+            if t + 1 < t_len:
+                steps[0][t + 1][..., n_in:n_in + hid] = z
+            c = c_new
+        ctx.save_for_backward(weight, c0, keep, rows, *cells[:6])
+        ctx.resets, ctx.n_in = resets, n_in
+        ctx.set_materialize_grads(False)  # an output nobody used has no gradient to add
+        z_all, i_all, f_all, g_all, o_all, c_all = cells[6], *cells[:5]
+        return z_all, i_all, f_all, g_all, o_all, c_all
+
+    @staticmethod
+    def backward(ctx, dz, di_in, df_in, dg_in, do_in, dc_in):
+        weight, c0, keep, rows, *cells = ctx.saved_tensors
+        resets, n_in = ctx.resets, ctx.n_in
+        t_len, p, b, hid = cells[0].shape
+        none = (None,) * t_len
+        steps = [a.unbind(0) if a is not None else none
+                 for a in (rows, keep, *cells, dz, di_in, df_in, dg_in, do_in, dc_in)]
+        c_prevs = (c0, *steps[6][:-1])                  # c_{t-1} before any reset
+        dweight = torch.zeros_like(weight)
+        dx = rows.new_empty(t_len, p, b, n_in)
+        dx_steps = dx.unbind(0)
+        dgates = rows.new_empty(p, b, 4 * hid)
+        d_i, d_f, d_g, d_o = dgates.chunk(4, dim=-1)
+        deriv = rows.new_empty(p, b, 4 * hid)            # the activations' derivatives
+        v_i, v_f, v_g, v_o = deriv.chunk(4, dim=-1)
+        one = rows.new_ones(p, b, hid)
+        dh_next = torch.zeros_like(c0)
+        dc_next = torch.zeros_like(c0)
+        for t in range(t_len - 1, -1, -1):
+            (row, k, i, f, g, o, _, tc, dz_t, di_t, df_t, dg_t, do_t, dc_t) = (
+                s[t] for s in steps)
+            dh = dh_next if dz_t is None else dz_t + dh_next
+            # dc_t: carried from c_{t+1}, its own gradient, and through z_t = o tanh(c_t)
+            dc = torch.addcmul(one, tc, tc, value=-1.0).mul_(o).mul_(dh).add_(dc_next)
+            if dc_t is not None:
+                dc.add_(dc_t)
+            c_prev = c_prevs[t] * k if resets[t] else c_prevs[t]
+            torch.mul(dc, g, out=d_i)
+            torch.mul(dc, c_prev, out=d_f)
+            torch.mul(dc, i, out=d_g)
+            torch.mul(dh, tc, out=d_o)
+            for d, dd in ((d_i, di_t), (d_f, df_t), (d_g, dg_t), (d_o, do_t)):
+                if dd is not None:
+                    d.add_(dd)
+            # sigmoid' = s (1 - s) for i, f, o; tanh' = 1 - g^2 for g
+            for s, v in ((i, v_i), (f, v_f), (o, v_o)):
+                torch.addcmul(s, s, s, value=-1.0, out=v)
+            torch.addcmul(one, g, g, value=-1.0, out=v_g)
+            dgates.mul_(deriv)
+            drows = torch.bmm(dgates, weight)                # (P, B, F + H + 1)
+            dweight.baddbmm_(dgates.transpose(1, 2), row)
+            dx_steps[t].copy_(drows[..., :n_in])
+            dh_next = drows[..., n_in:n_in + hid]
+            dc_next = dc.mul_(f)
+            if resets[t]:
+                dh_next, dc_next = dh_next * k, dc_next * k
+        dw_ih, dw_hh, db = dweight.split([n_in, hid, 1], dim=-1)
+        db = db[..., 0]
+        return dx.transpose(0, 1), dw_ih, dw_hh, db, db, dh_next, dc_next, None, None
 
 
 def _cell(gates: torch.Tensor, c: torch.Tensor) -> LSTMState:

@@ -57,7 +57,7 @@ MIRRORS: dict[str, tuple[str, ...]] = {
 # mirror
 VERIFIED: dict[str, str] = {
     "strategies/contractive.py":
-        "code:f272dfbd2a4a4aa542831ac717a042c78f31f813dc9c756cca15ed35a27f82e6",
+        "code:ce571f1dc77a8f80c26e12f65f8fa90a7604390c7eeb2862fe65207e56017153",
     "strategies/networks.py":
         "code:7acae484b2984c1d14ada04e8c043c3567e79470e55966ae5d23cad8d4b7dba1",
     "strategies/ppo.py::RecurrentPPO.minibatch_terms":
