@@ -162,6 +162,7 @@ def member_rollout(ro: PopulationRollout, p: int) -> Rollout:
 
 _ppo_loss_per_member = torch.func.vmap(ppo_loss, in_dims=(0, 0, 0, 0, 0, 0, None, None, None))
 _cell_norms_per_member = torch.func.vmap(cell_norms)
+CONTRACTIVE_CHUNK = 1 << 19  # elements per cell tensor in one call of cell_norms
 
 
 class PopulationPPO:
@@ -451,9 +452,17 @@ class PopulationPPO:
             # contractive_norms recomputes), for the members with lam != 0 only
             w_ih = self.actor.params[LSTM_KEYS[0]]
             if len(penalised) < self.size:
-                index = torch.as_tensor(penalised, device=z.device)
-                z, w_ih = z.index_select(0, index), w_ih.index_select(0, index)
-            norms = _cell_norms_per_member(cells, z, w_ih)               # (P', T, B)
+                w_ih = w_ih.index_select(0, torch.as_tensor(penalised, device=z.device))
+            # in time chunks of ~2 MB per tensor: the ~50 elementwise ops of cell_norms
+            # then run on cache-sized tensors (1.5x faster here than on whole tensors);
+            # the norms of each step are the same numbers either way
+            members, _, b, hidden = cells["z"].shape
+            steps = max(1, CONTRACTIVE_CHUNK // (members * b * hidden))
+            parts = {k: v.split(steps, dim=1) for k, v in cells.items()}
+            norms = torch.cat([_cell_norms_per_member(part, part["z"], w_ih)  # (P', T', B)
+                               for part in (dict(zip(parts, chunk, strict=True))
+                                            for chunk in zip(*parts.values(), strict=True))],
+                              dim=1)
             contractive = dict(zip(penalised, norms.mean(dim=(1, 2)).unbind(), strict=True))
         return [total_loss(loss[p], stats[p], contractive.get(p), c.lam)
                 for p, c in enumerate(self.configs)]

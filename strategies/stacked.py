@@ -47,11 +47,39 @@ HEAD_KEYS = ("head.1.weight", "head.1.bias")
 
 def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """Member p's ``x[p] @ weight[p].T + bias[p]`` for all p: x (P, ..., I), weight (P, O, I),
-    bias (P, O) -> (P, ..., O), one baddbmm."""
+    bias (P, O) -> (P, ..., O), one baddbmm (:class:`BatchedLinear`)."""
     lead = x.shape[:-1]
     flat = x.reshape(x.shape[0], -1, x.shape[-1])
-    out = torch.baddbmm(bias[:, None, :], flat, weight.transpose(1, 2))
+    out = BatchedLinear.apply(flat, weight, bias)
     return out.view(*lead, weight.shape[1])
+
+
+class BatchedLinear(torch.autograd.Function):
+    """``apply(x, weight, bias)``: x (P, N, I), weight (P, O, I), bias (P, O) -> (P, N, O),
+    ``baddbmm(bias, x, weight^T)``, with the backward's products chosen for these shapes.
+
+    Autograd's backward of that baddbmm computes the weight's gradient as x^T (P, I, N)
+    times dY (P, N, O), which for the head's O = 1 or 3 is ~10x slower on the CPU than the
+    same sums as dY^T x; and the input's gradient dY W for O = 1 (a rank-1 product, no
+    sums) is ~6x faster as a broadcast multiply than as a bmm. The numbers are the same
+    products and sums (tests/test_stacked.py checks the gradients against autograd)."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias):
+        ctx.save_for_backward(x, weight)
+        return torch.baddbmm(bias[:, None, :], x, weight.transpose(1, 2))
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight = ctx.saved_tensors
+        grad = grad.contiguous()
+        dx = None
+        if ctx.needs_input_grad[0]:
+            dx = grad * weight[:, 0][:, None, :] if weight.shape[1] == 1 else \
+                torch.bmm(grad, weight)
+        dw = torch.bmm(grad.transpose(1, 2), x) if ctx.needs_input_grad[1] else None
+        db = grad.sum(1) if ctx.needs_input_grad[2] else None
+        return dx, dw, db
 
 
 class StackedNet:
@@ -182,7 +210,8 @@ class StackedNet:
         Returns: z (P, T, B, H) and the cells of those members, each (P', T, B, H) and
             differentiable: ``i, f, g, o`` (gate activations), ``c`` (cell state c_t) and
             ``c_prev`` (c_{t-1} after any reset), the dict that
-            :func:`strategies.contractive.lstm_gates` recomputes from z.
+            :func:`strategies.contractive.lstm_gates` recomputes from z, and ``z`` (their
+            outputs, in the cells' memory layout).
         """
         w = self.params
         h0, c0 = state
@@ -192,12 +221,16 @@ class StackedNet:
                                             resets)       # time-major (T, P, B, H)
         if members is not None and len(members) == 0:
             return z.transpose(0, 1), {}
+        z_cells = z
         if members is not None and len(members) < self.size:
             index = torch.as_tensor(members, device=x.device)
-            gates, c = [a.index_select(1, index) for a in gates], c.index_select(1, index)
+            *gates, c, z_cells = [a.index_select(1, index) for a in (*gates, c, z)]
             c0, keep = c0.index_select(0, index), keep.index_select(1, index)
         c_prev = torch.cat([c0[None], c[:-1]]) * keep
-        cells = dict(zip("ifgo", gates, strict=True)) | {"c": c, "c_prev": c_prev}
+        cells = dict(zip("ifgo", gates, strict=True)) | {"c": c, "c_prev": c_prev,
+                                                         "z": z_cells}
+        # member-major views of time-major storage: elementwise ops between them keep
+        # one layout (mixing it with a member-major z is several times slower)
         return z.transpose(0, 1), {k: v.transpose(0, 1) for k, v in cells.items()}
 
     def head_out(self, z: torch.Tensor, pos: torch.Tensor | None) -> torch.Tensor:
@@ -221,10 +254,13 @@ class StackedNet:
         if self.dropout_rngs is None:
             return torch.nn.functional.dropout(x, p, training=True)
         shape = tuple(x.shape[1:])
-        keep = np.stack([rng.random(shape, dtype=np.float32) >= p
-                         for rng in self.dropout_rngs])
-        mask = torch.from_numpy(keep).to(device=x.device, dtype=x.dtype)
-        return x * mask * (1.0 / (1.0 - p))
+        uniform = np.empty((len(self.dropout_rngs), *shape), dtype=np.float32)
+        for rng, out in zip(self.dropout_rngs, uniform, strict=True):
+            rng.random(shape, dtype=np.float32, out=out)
+        # x * (keep * scale), one product per element as a network alone's
+        # x * keep * scale is (x * 1) * scale or 0: the same numbers, half the big ops
+        mask = (uniform >= p) * np.float32(1.0 / (1.0 - p))
+        return x * torch.from_numpy(mask).to(device=x.device, dtype=x.dtype)
 
     # ------------------------------------------------------------ the two paths
     def forward_step(self, x: torch.Tensor, pos: torch.Tensor | None, state: LSTMState,

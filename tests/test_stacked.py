@@ -80,7 +80,8 @@ def test_the_cells_are_those_the_contractive_loss_recomputes(case, members):
                               starts[p]))
     ref_cells = {k: torch.stack([r[k] for r in ref]) for k in names}
     z, cells = stacked.lstm_replay(x, state, starts, members=members)
-    assert sorted(cells) == sorted(names)
+    assert sorted(cells) == sorted((*names, "z"))
+    torch.testing.assert_close(cells["z"], z_ref[chosen], atol=1e-6, rtol=1e-5)
     for k in names:
         torch.testing.assert_close(cells[k], ref_cells[k], atol=1e-6, rtol=1e-5)
     weights = [torch.randn_like(z)] + [torch.randn_like(cells[k]) for k in names]
