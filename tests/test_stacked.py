@@ -103,3 +103,26 @@ def test_contractive_norms_of_the_cells_equal_the_trees_contractive_norms(case):
                                      (state[0][p].detach(), state[1][p].detach()),
                                      starts[p])
         torch.testing.assert_close(mine, expected, atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize("out", [1, 3, 32])
+def test_the_batched_linear_and_its_backward_equal_autograd_through_baddbmm(out):
+    from strategies.stacked import BatchedLinear
+
+    torch.manual_seed(1)
+    x = torch.randn(4, 50, 7, requires_grad=True)
+    weight = torch.randn(4, out, 7, requires_grad=True)
+    bias = torch.randn(4, out, requires_grad=True)
+    grad = torch.randn(4, 50, out)
+    mine = BatchedLinear.apply(x, weight, bias)
+    expected = torch.baddbmm(bias[:, None, :], x, weight.transpose(1, 2))
+    torch.testing.assert_close(mine, expected)
+    for a, b in zip(torch.autograd.grad(mine, (x, weight, bias), grad),
+                    torch.autograd.grad(expected, (x, weight, bias), grad,
+                                        retain_graph=True), strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    # an input that needs no gradient gets none (the position one-hot, the features)
+    (dw,) = torch.autograd.grad(BatchedLinear.apply(x.detach(), weight, bias), (weight,),
+                                grad)
+    torch.testing.assert_close(dw, torch.autograd.grad(expected, (weight,), grad)[0],
+                               atol=1e-5, rtol=1e-5)
