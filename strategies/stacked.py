@@ -293,7 +293,8 @@ class LSTMRecurrence(torch.autograd.Function):
 
     Forward, per step: the gates' pre-activations [x_t, h_{t-1}, 1] [W_ih, W_hh, b]^T in
     one bmm (the rows [x_t, h_{t-1}, 1] of all steps are one buffer, which the backward
-    reads again), the activations, c_t = f c_{t-1} + i g, z_t = o tanh(c_t). Backward,
+    reads again), the activations (tanh as 2 sigmoid(2 a) - 1, see the forward),
+    c_t = f c_{t-1} + i g, z_t = o tanh(c_t). Backward,
     per step in reverse: the pre-activations' gradient dG_t from dz_t, dc_t, the gates'
     own gradients and the carried dh, dc (elementwise); then [dx_t, dh_{t-1}, -] =
     dG_t [W_ih, W_hh, b] (one bmm) and the weights' gradient += dG_t^T [x_t, h_{t-1}, 1]
@@ -307,13 +308,18 @@ class LSTMRecurrence(torch.autograd.Function):
         hid = h0.shape[-1]
         # [W_ih, W_hh, b] (P, 4H, F + H + 1) and the rows [x_t, h_{t-1}, 1] of every step
         weight = torch.cat([w_ih, w_hh, (b_ih + b_hh)[..., None]], dim=-1)
+        # tanh(a) = 2 sigmoid(2 a) - 1: torch.tanh costs ~3x a sigmoid on this CPU; the g
+        # rows doubled (exact in float) give 2 a, and the result is tanh to ~2e-7
+        # (the sigmoid's rounding, doubled)
+        doubled = torch.ones(4 * hid, 1, dtype=x.dtype, device=x.device)
+        doubled[2 * hid:3 * hid] = 2.0
+        w_t = (weight * doubled).transpose(1, 2)
         rows = x.new_empty(t_len, p, b, n_in + hid + 1)
         rows[..., :n_in] = x.transpose(0, 1)
         rows[..., -1] = 1.0
         rows[0, :, :, n_in:n_in + hid] = h0
         cells = [x.new_empty(t_len, p, b, hid) for _ in range(7)]
         steps = [a.unbind(0) for a in (rows, keep, *cells)]
-        w_t = weight.transpose(1, 2)
         c = c0
         for t, (row, k, i, f, g, o, c_new, tc, z) in enumerate(zip(*steps, strict=True)):
             if resets[t]:
@@ -322,11 +328,13 @@ class LSTMRecurrence(torch.autograd.Function):
             gi, gf, gg, go = torch.bmm(row, w_t).chunk(4, dim=-1)   # (P, B, H) each
             torch.sigmoid(gi, out=i)
             torch.sigmoid(gf, out=f)
-            torch.tanh(gg, out=g)
+            torch.sigmoid(gg, out=g)
+            g.mul_(2.0).sub_(1.0)                                      # tanh
             torch.sigmoid(go, out=o)
             torch.mul(f, c, out=c_new)
             c_new.addcmul_(i, g)
-            torch.tanh(c_new, out=tc)
+            torch.sigmoid(torch.mul(c_new, 2.0, out=tc), out=tc)
+            tc.mul_(2.0).sub_(1.0)                                     # tanh(c_t)
             torch.mul(o, tc, out=z)
             if t + 1 < t_len:
                 steps[0][t + 1][..., n_in:n_in + hid] = z
