@@ -163,6 +163,19 @@ def member_rollout(ro: PopulationRollout, p: int) -> Rollout:
 _ppo_loss_per_member = torch.func.vmap(ppo_loss, in_dims=(0, 0, 0, 0, 0, 0, None, None, None))
 _cell_norms_per_member = torch.func.vmap(cell_norms)
 CONTRACTIVE_CHUNK = 1 << 19  # elements per cell tensor in one call of cell_norms
+MEMBER_GROUP = 16  # members whose update step runs as one batch (PopulationPPO.step)
+
+
+def _members_of(mb: Minibatch, members: slice) -> Minibatch:
+    """The fields of a population minibatch (population axis first) of ``members``."""
+    if members == slice(None):
+        return mb
+    state = lambda s: (s[0][members], s[1][members])  # noqa: E731
+    return Minibatch(x=mb.x[members], pos=mb.pos[members] if mb.pos is not None else None,
+                     starts=mb.starts[members], actor_state=state(mb.actor_state),
+                     critic_state=state(mb.critic_state), actions=mb.actions[members],
+                     logp=mb.logp[members], advantages=mb.advantages[members],
+                     returns=mb.returns[members], clip_eps=mb.clip_eps)
 
 
 class PopulationPPO:
@@ -433,16 +446,20 @@ class PopulationPPO:
                          logp=columns(ro.logp), advantages=adv, returns=columns(ro.returns),
                          clip_eps=clip_eps)
 
-    def minibatch_terms(self, mb: Minibatch) -> list[Terms]:
+    def minibatch_terms(self, mb: Minibatch, members: slice = slice(None)) -> list[Terms]:
         """Each member's J and diagnostics on its minibatch, as
         :func:`strategies.update.minibatch_terms` forms them for a run alone: both
         networks replayed, the tree's ``ppo_loss`` and (for members with lam > 0) the mean
-        of its ``contractive_norms``, per member by ``vmap``, summed by ``total_loss``."""
+        of its ``contractive_norms``, per member by ``vmap``, summed by ``total_loss``.
+        ``members``: of these members only (``mb`` is still the whole population's)."""
         cfg = self.config
-        penalised = [p for p, c in enumerate(self.configs) if c.lam != 0]
-        z, cells = self.actor.lstm_replay(mb.x, mb.actor_state, mb.starts, penalised)
-        logits = self.actor.head_out(z, mb.pos)
-        values, _ = self.critic.forward_sequence(mb.x, mb.pos, mb.critic_state, mb.starts)
+        configs = self.configs[members]
+        actor, critic = self.actor.part(members), self.critic.part(members)
+        mb = _members_of(mb, members)
+        penalised = [p for p, c in enumerate(configs) if c.lam != 0]
+        z, cells = actor.lstm_replay(mb.x, mb.actor_state, mb.starts, penalised)
+        logits = actor.head_out(z, mb.pos)
+        values, _ = critic.forward_sequence(mb.x, mb.pos, mb.critic_state, mb.starts)
         loss, stats = _ppo_loss_per_member(logits, values[..., 0], mb.actions, mb.logp,
                                            mb.advantages, mb.returns, mb.clip_eps, cfg.c1,
                                            cfg.c2)
@@ -450,14 +467,14 @@ class PopulationPPO:
         if penalised:
             # the tree's contractive norms on the cells the replay ran through (the ones
             # contractive_norms recomputes), for the members with lam != 0 only
-            w_ih = self.actor.params[LSTM_KEYS[0]]
-            if len(penalised) < self.size:
+            w_ih = actor.params[LSTM_KEYS[0]]
+            if len(penalised) < actor.size:
                 w_ih = w_ih.index_select(0, torch.as_tensor(penalised, device=z.device))
             # in time chunks of ~2 MB per tensor: the ~50 elementwise ops of cell_norms
             # then run on cache-sized tensors (1.5x faster here than on whole tensors);
             # the norms of each step are the same numbers either way
-            members, _, b, hidden = cells["z"].shape
-            steps = max(1, CONTRACTIVE_CHUNK // (members * b * hidden))
+            chosen, _, b, hidden = cells["z"].shape
+            steps = max(1, CONTRACTIVE_CHUNK // (chosen * b * hidden))
             parts = {k: v.split(steps, dim=1) for k, v in cells.items()}
             norms = torch.cat([_cell_norms_per_member(part, part["z"], w_ih)  # (P', T', B)
                                for part in (dict(zip(parts, chunk, strict=True))
@@ -465,16 +482,22 @@ class PopulationPPO:
                               dim=1)
             contractive = dict(zip(penalised, norms.mean(dim=(1, 2)).unbind(), strict=True))
         return [total_loss(loss[p], stats[p], contractive.get(p), c.lam)
-                for p, c in enumerate(self.configs)]
+                for p, c in enumerate(configs)]
 
     def step(self, mb: Minibatch, epoch: int) -> tuple[list[Terms], torch.Tensor]:
         """One gradient step of every member: backward of the sum of the members' J (each
         member's gradient is its own J's), each member's gradient clipped to its global
         norm (the rule of ``clip_grad_norm_``), then one optimizer step. Nothing is applied
         when any member's loss or gradient norm is not finite."""
-        terms = self.minibatch_terms(mb)
         self.optimizer.zero_grad(set_to_none=False)
-        torch.stack([t.loss for t in terms]).sum().backward()
+        terms: list[Terms] = []
+        # in groups of MEMBER_GROUP members: each group's tensors stay small enough for
+        # the cache (a group of 32 runs slower per member than two of 16 here); each
+        # member's gradient is its own J's either way
+        for start in range(0, self.size, MEMBER_GROUP):
+            group = self.minibatch_terms(mb, slice(start, start + MEMBER_GROUP))
+            torch.stack([t.loss for t in group]).sum().backward()
+            terms.extend(group)
         grads = [p.grad for p in self.params if p.grad is not None]  # backward made each
         norms = torch.stack([g.reshape(self.size, -1).square().sum(1)
                              for g in grads]).sum(0).sqrt()                   # (P,)

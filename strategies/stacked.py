@@ -146,6 +146,18 @@ class StackedNet:
             for k in self.keys:
                 self.params[k].copy_(torch.stack([net.state_dict()[k] for net in nets]))
 
+    def part(self, members: slice) -> StackedNet:
+        """The members ``members`` as a StackedNet of their own whose parameters are views
+        of this one's (autograd takes their gradients to this one's stacked parameters)
+        and whose dropout masks come from their generators."""
+        part = object.__new__(StackedNet)
+        part.__dict__.update(self.__dict__)
+        part.params = {k: v[members] for k, v in self.params.items()}
+        part.size = len(range(self.size)[members])
+        if self.dropout_rngs is not None:
+            part.dropout_rngs = self.dropout_rngs[members]
+        return part
+
     def load_member_state_dict(self, p: int, state: dict[str, torch.Tensor]) -> None:
         """Set member p's weights from a :class:`RecurrentNet` ``state_dict``."""
         with torch.no_grad():
