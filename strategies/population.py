@@ -35,8 +35,10 @@ See docs/population.md.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import math
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
@@ -91,6 +93,31 @@ def unavailable_reason(net_class: type | None = None) -> str | None:
                 "strategies/stacked.py to match, then record it with python -m "
                 "strategies.accel.mirrors)")
     return None
+
+
+def retain_freed_memory() -> bool:
+    """Have the C library's malloc keep freed memory for reuse instead of handing it back
+    to the system (glibc's trim and mmap thresholds raised to 1 GiB); False where it is
+    not glibc (nothing changes there).
+
+    Why: an update step of a population allocates and frees a few hundred MB of tensors
+    (its autograd graph). glibc returns a freed heap top above 64 MB to the system and
+    maps blocks above 32 MB anew, so every step faulted its pages in again: ~200,000 page
+    faults and 0.5-1 s of system time per epoch of 16 members here, ~10% of the epoch.
+    The peak memory is the same; the process keeps it between steps.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    mallopt = getattr(libc, "mallopt", None)
+    if mallopt is None:
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's malloc.h
+    return bool(mallopt(m_trim_threshold, 1 << 30)) and bool(mallopt(m_mmap_threshold,
+                                                                    1 << 30))
 
 
 def batch_key(config: PPOConfig) -> tuple:
@@ -237,6 +264,8 @@ class PopulationPPO:
             raise ConfigError("the members' own updates run on the CPU: use update "
                               "'batched' with --device cuda")
         self.update_path = update
+        if self.device.type == "cpu" and retain_freed_memory():
+            log.debug("population: malloc keeps freed memory for reuse")
         self.adapter, self.n_actions, self.net_config = (first.adapter, first.n_actions,
                                                          first.net_config)
         self.actor = StackedNet([m.actor for m in self.members], self.device)

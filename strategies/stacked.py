@@ -254,24 +254,30 @@ class StackedNet:
                 raise ValueError("this network needs the position one-hot input")
             z = torch.cat([z, _linear(pos, w[POS_KEYS[0]], w[POS_KEYS[1]])], dim=-1)
         hidden = self.activation(_linear(z, w[MLP_KEYS[0]], w[MLP_KEYS[1]]))
-        hidden = self._dropout(hidden, self.config.mlp_dropout)
-        hidden = self._dropout(hidden, self.config.head_dropout)
+        hidden = self._dropout(hidden, self.config.mlp_dropout, self.config.head_dropout)
         return _linear(hidden, w[HEAD_KEYS[0]], w[HEAD_KEYS[1]])
 
-    def _dropout(self, x: torch.Tensor, p: float) -> torch.Tensor:
-        """Dropout with member p's mask from member p's generator, of the shape a member
-        alone draws (``x[p]``'s); torch's RNG when no generators are attached."""
-        if not self.training or p == 0.0:
+    def _dropout(self, x: torch.Tensor, *rates: float) -> torch.Tensor:
+        """Dropout at each of ``rates`` in turn, with member p's masks from member p's
+        generator, of the shape a member alone draws (``x[p]``'s), in its order; torch's
+        RNG when no generators are attached."""
+        rates = tuple(p for p in rates if p != 0.0) if self.training else ()
+        if not rates:
             return x
         if self.dropout_rngs is None:
-            return torch.nn.functional.dropout(x, p, training=True)
+            for p in rates:
+                x = torch.nn.functional.dropout(x, p, training=True)
+            return x
         shape = tuple(x.shape[1:])
         uniform = np.empty((len(self.dropout_rngs), *shape), dtype=np.float32)
-        for rng, out in zip(self.dropout_rngs, uniform, strict=True):
-            rng.random(shape, dtype=np.float32, out=out)
-        # x * (keep * scale), one product per element as a network alone's
-        # x * keep * scale is (x * 1) * scale or 0: the same numbers, half the big ops
-        mask = (uniform >= p) * np.float32(1.0 / (1.0 - p))
+        mask = None
+        for p in rates:
+            for rng, out in zip(self.dropout_rngs, uniform, strict=True):
+                rng.random(shape, dtype=np.float32, out=out)
+            keep = (uniform >= p) * np.float32(1.0 / (1.0 - p))
+            mask = keep if mask is None else np.multiply(mask, keep, out=mask)
+        # one product with the masks' product (a member alone multiplies by each mask and
+        # scale in turn: the same numbers to float32 rounding, a quarter of the big ops)
         return x * torch.from_numpy(mask).to(device=x.device, dtype=x.dtype)
 
     # ------------------------------------------------------------ the two paths
@@ -399,14 +405,16 @@ class LSTMRecurrence(torch.autograd.Function):
             dgates.mul_(deriv)
             drows = torch.bmm(dgates, weight)                # (P, B, F + H + 1)
             dweight.baddbmm_(dgates.transpose(1, 2), row)
-            dx_steps[t].copy_(drows[..., :n_in])
+            if ctx.needs_input_grad[0]:
+                dx_steps[t].copy_(drows[..., :n_in])
             dh_next = drows[..., n_in:n_in + hid]
             dc_next = dc.mul_(f)
             if resets[t]:
                 dh_next, dc_next = dh_next * k, dc_next * k
         dw_ih, dw_hh, db = dweight.split([n_in, hid, 1], dim=-1)
         db = db[..., 0]
-        return dx.transpose(0, 1), dw_ih, dw_hh, db, db, dh_next, dc_next, None, None
+        dx_out = dx.transpose(0, 1) if ctx.needs_input_grad[0] else None
+        return dx_out, dw_ih, dw_hh, db, db, dh_next, dc_next, None, None
 
 
 def _cell(gates: torch.Tensor, c: torch.Tensor) -> LSTMState:
