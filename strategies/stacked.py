@@ -50,7 +50,10 @@ def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.
     bias (P, O) -> (P, ..., O), one baddbmm (:class:`BatchedLinear`)."""
     lead = x.shape[:-1]
     flat = x.reshape(x.shape[0], -1, x.shape[-1])
-    out = BatchedLinear.apply(flat, weight, bias)
+    if torch.is_grad_enabled():
+        out = BatchedLinear.apply(flat, weight, bias)
+    else:  # the rollout: the same baddbmm without the Function's per-call overhead
+        out = torch.baddbmm(bias[:, None, :], flat, weight.transpose(1, 2))
     return out.view(*lead, weight.shape[1])
 
 
@@ -182,7 +185,7 @@ class StackedNet:
         zeroes the state first where True (None: no starts)."""
         w = self.params
         h, c = state
-        if start is not None:
+        if start is not None and bool(start.any()):
             keep = (~start).to(h.dtype)[..., None]
             h, c = h * keep, c * keep
         gates = _linear(x, w[LSTM_KEYS[0]], w[LSTM_KEYS[2]] + w[LSTM_KEYS[3]])
