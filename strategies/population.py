@@ -16,9 +16,12 @@ What is shared is the work:
   block (:class:`tradelab.envs.trading.TradingVectorEnv` with ``members=P``, or
   :class:`strategies.population_env.ConcatVectorEnv` around any P vector envs);
 * one network call per step and per minibatch for all members
-  (:class:`strategies.stacked.StackedNet`: stacked weights, batched matmuls);
-* the tree's own PPO loss and contractive loss, run per member by ``torch.func.vmap``,
-  summed per member by :func:`strategies.update.total_loss` (the one place J is formed);
+  (:class:`strategies.stacked.StackedNet`: stacked weights, batched matmuls; an update
+  step runs in groups of :data:`MEMBER_GROUP` members, whose tensors stay cache-sized);
+* the tree's own PPO loss and contractive loss (:func:`strategies.contractive.cell_norms`
+  on the gates and cell states the actor's replay ran through), run per member by
+  ``torch.func.vmap``, summed per member by :func:`strategies.update.total_loss` (the
+  one place J is formed);
 * one optimizer step over the stacked weights (RAdam and Adam are elementwise, so member
   p's slice moves as its own optimizer would move it), after each member's gradient was
   clipped to its own global norm.
@@ -102,9 +105,9 @@ def retain_freed_memory() -> bool:
 
     Why: an update step of a population allocates and frees a few hundred MB of tensors
     (its autograd graph). glibc returns a freed heap top above 64 MB to the system and
-    maps blocks above 32 MB anew, so every step faulted its pages in again: ~200,000 page
-    faults and 0.5-1 s of system time per epoch of 16 members here, ~10% of the epoch.
-    The peak memory is the same; the process keeps it between steps.
+    maps blocks above 32 MB anew, so every step faulted its pages in again, which cost
+    about a tenth of an epoch in system time (docs/population.md, "Speed of the batched
+    update"). The peak memory is the same; the process keeps it between steps.
     """
     if not sys.platform.startswith("linux"):
         return False
@@ -197,7 +200,9 @@ def _members_of(mb: Minibatch, members: slice) -> Minibatch:
     """The fields of a population minibatch (population axis first) of ``members``."""
     if members == slice(None):
         return mb
-    state = lambda s: (s[0][members], s[1][members])  # noqa: E731
+    def state(s: LSTMState) -> LSTMState:
+        return s[0][members], s[1][members]
+
     return Minibatch(x=mb.x[members], pos=mb.pos[members] if mb.pos is not None else None,
                      starts=mb.starts[members], actor_state=state(mb.actor_state),
                      critic_state=state(mb.critic_state), actions=mb.actions[members],
@@ -478,9 +483,11 @@ class PopulationPPO:
     def minibatch_terms(self, mb: Minibatch, members: slice = slice(None)) -> list[Terms]:
         """Each member's J and diagnostics on its minibatch, as
         :func:`strategies.update.minibatch_terms` forms them for a run alone: both
-        networks replayed, the tree's ``ppo_loss`` and (for members with lam > 0) the mean
-        of its ``contractive_norms``, per member by ``vmap``, summed by ``total_loss``.
-        ``members``: of these members only (``mb`` is still the whole population's)."""
+        networks replayed, the tree's ``ppo_loss`` and (for members with lam != 0) the
+        mean of its contractive norms (``cell_norms`` on the cells of the actor's replay,
+        which ``contractive_norms`` would recompute), per member by ``vmap``, summed by
+        ``total_loss``. ``members``: of these members only (``mb`` is still the whole
+        population's)."""
         cfg = self.config
         configs = self.configs[members]
         actor, critic = self.actor.part(members), self.critic.part(members)
@@ -500,7 +507,7 @@ class PopulationPPO:
             if len(penalised) < actor.size:
                 w_ih = w_ih.index_select(0, torch.as_tensor(penalised, device=z.device))
             # in time chunks of ~2 MB per tensor: the ~50 elementwise ops of cell_norms
-            # then run on cache-sized tensors (1.5x faster here than on whole tensors);
+            # then run on tensors nearer the cache size (faster than on whole tensors);
             # the norms of each step are the same numbers either way
             chosen, _, b, hidden = cells["z"].shape
             steps = max(1, CONTRACTIVE_CHUNK // (chosen * b * hidden))
@@ -520,9 +527,9 @@ class PopulationPPO:
         when any member's loss or gradient norm is not finite."""
         self.optimizer.zero_grad(set_to_none=False)
         terms: list[Terms] = []
-        # in groups of MEMBER_GROUP members: each group's tensors stay small enough for
-        # the cache (a group of 32 runs slower per member than two of 16 here); each
-        # member's gradient is its own J's either way
+        # in groups of MEMBER_GROUP members: each group's per-step tensors stay small
+        # enough for the cache (a group of 32 runs slower per member than two groups of
+        # 16); each member's gradient is its own J's either way
         for start in range(0, self.size, MEMBER_GROUP):
             group = self.minibatch_terms(mb, slice(start, start + MEMBER_GROUP))
             torch.stack([t.loss for t in group]).sum().backward()

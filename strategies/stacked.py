@@ -62,10 +62,11 @@ class BatchedLinear(torch.autograd.Function):
     ``baddbmm(bias, x, weight^T)``, with the backward's products chosen for these shapes.
 
     Autograd's backward of that baddbmm computes the weight's gradient as x^T (P, I, N)
-    times dY (P, N, O), which for the head's O = 1 or 3 is ~10x slower on the CPU than the
-    same sums as dY^T x; and the input's gradient dY W for O = 1 (a rank-1 product, no
-    sums) is ~6x faster as a broadcast multiply than as a bmm. The numbers are the same
-    products and sums (tests/test_stacked.py checks the gradients against autograd)."""
+    times dY (P, N, O), which for the head's O = 1 or 3 is several times slower on the CPU
+    than the same sums as dY^T x; and the input's gradient dY W for O = 1 (a rank-1
+    product, no sums) is faster as a broadcast multiply than as a bmm (docs/population.md,
+    "Speed of the batched update"). The numbers are the same products and sums
+    (tests/test_stacked.py checks the gradients against autograd)."""
 
     @staticmethod
     def forward(ctx, x, weight, bias):
@@ -329,9 +330,9 @@ class LSTMRecurrence(torch.autograd.Function):
         hid = h0.shape[-1]
         # [W_ih, W_hh, b] (P, 4H, F + H + 1) and the rows [x_t, h_{t-1}, 1] of every step
         weight = torch.cat([w_ih, w_hh, (b_ih + b_hh)[..., None]], dim=-1)
-        # tanh(a) = 2 sigmoid(2 a) - 1: torch.tanh costs ~3x a sigmoid on this CPU; the g
-        # rows doubled (exact in float) give 2 a, and the result is tanh to ~2e-7
-        # (the sigmoid's rounding, doubled)
+        # tanh(a) = 2 sigmoid(2 a) - 1, because torch.tanh costs several sigmoids on the
+        # CPU (docs/population.md); the g rows doubled (exact in float) give 2 a, and the
+        # result is tanh to float32 rounding (the sigmoid's, doubled: ~2e-7)
         doubled = torch.ones(4 * hid, 1, dtype=x.dtype, device=x.device)
         doubled[2 * hid:3 * hid] = 2.0
         w_t = (weight * doubled).transpose(1, 2)

@@ -46,10 +46,17 @@ def test_freed_memory_is_reused_without_page_faults():
     if not retain_freed_memory():
         pytest.skip("the C library is not glibc: its malloc policy is left as it is")
     size = 64 << 20  # bytes: above glibc's default mmap and trim thresholds
-    block = torch.ones(size // 4)
-    del block
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    block = torch.ones(size // 4)        # the freed pages again, not new ones
-    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
-    assert float(block[-1]) == 1.0
-    assert faults < size // 4096 // 10, faults  # a fresh mapping faults 16,384 pages
+
+    def cycle() -> int:
+        """Page faults of allocating, touching and freeing one block of ``size``."""
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        block = torch.ones(size // 4)
+        assert float(block[-1]) == 1.0
+        del block
+        return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+    for _ in range(3):   # the heap grows to hold the block (and its alignment) once
+        cycle()
+    faults = [cycle() for _ in range(3)]
+    # each cycle maps fresh pages under glibc's default policy: 16,384 faults
+    assert max(faults) < size // 4096 // 10, faults
