@@ -238,8 +238,8 @@ class StackedNet:
         if members is not None and len(members) == 0:
             return z.transpose(0, 1), {}
         z_cells = z
-        if members is not None and len(members) < self.size:
-            index = torch.as_tensor(members, device=x.device)
+        if members is not None and list(members) != list(range(self.size)):
+            index = torch.as_tensor(list(members), dtype=torch.long, device=x.device)
             *gates, c, z_cells = [a.index_select(1, index) for a in (*gates, c, z)]
             c0, keep = c0.index_select(0, index), keep.index_select(1, index)
         c_prev = torch.cat([c0[None], c[:-1]]) * keep
@@ -309,9 +309,9 @@ class LSTMRecurrence(torch.autograd.Function):
     (P, B, H); ``keep`` (T, P, B, 1) float, 0 where the state is zeroed before step t;
     ``resets`` (T,) bools, whether step t has any zero in ``keep`` (the other steps skip
     the masking). Returns z and the cells of every step, each (T, P, B, H) (time-major:
-    one step's slice is contiguous, which makes the per-step elementwise ops about 3x
-    cheaper than on a member-major slice) and differentiable: z, the gate activations
-    i, f, g, o (PyTorch's gate order) and the cell states c.
+    one step's slice is contiguous, and the per-step elementwise ops are cheaper on it
+    than on a member-major slice) and differentiable: z, the gate activations i, f, g, o
+    (PyTorch's gate order) and the cell states c.
 
     Forward, per step: the gates' pre-activations [x_t, h_{t-1}, 1] [W_ih, W_hh, b]^T in
     one bmm (the rows [x_t, h_{t-1}, 1] of all steps are one buffer, which the backward
@@ -320,7 +320,7 @@ class LSTMRecurrence(torch.autograd.Function):
     per step in reverse: the pre-activations' gradient dG_t from dz_t, dc_t, the gates'
     own gradients and the carried dh, dc (elementwise); then [dx_t, dh_{t-1}, -] =
     dG_t [W_ih, W_hh, b] (one bmm) and the weights' gradient += dG_t^T [x_t, h_{t-1}, 1]
-    (one baddbmm). No buffer is larger than (T, P, B, H + F + 1). tests/test_population.py
+    (one baddbmm). No buffer is larger than (T, P, B, H + F + 1). tests/test_stacked.py
     checks every gradient against autograd through :meth:`StackedNet.lstm_sequence`.
     """
 
@@ -377,8 +377,9 @@ class LSTMRecurrence(torch.autograd.Function):
                  for a in (rows, keep, *cells, dz, di_in, df_in, dg_in, do_in, dc_in)]
         c_prevs = (c0, *steps[6][:-1])                  # c_{t-1} before any reset
         dweight = torch.zeros_like(weight)
-        dx = rows.new_empty(t_len, p, b, n_in)
-        dx_steps = dx.unbind(0)
+        need_dx = ctx.needs_input_grad[0]
+        dx = rows.new_empty(t_len, p, b, n_in) if need_dx else None
+        dx_steps = dx.unbind(0) if dx is not None else none
         dgates = rows.new_empty(p, b, 4 * hid)
         d_i, d_f, d_g, d_o = dgates.chunk(4, dim=-1)
         deriv = rows.new_empty(p, b, 4 * hid)            # the activations' derivatives
@@ -409,7 +410,7 @@ class LSTMRecurrence(torch.autograd.Function):
             dgates.mul_(deriv)
             drows = torch.bmm(dgates, weight)                # (P, B, F + H + 1)
             dweight.baddbmm_(dgates.transpose(1, 2), row)
-            if ctx.needs_input_grad[0]:
+            if need_dx:
                 dx_steps[t].copy_(drows[..., :n_in])
             dh_next = drows[..., n_in:n_in + hid]
             dc_next = dc.mul_(f)
@@ -417,7 +418,7 @@ class LSTMRecurrence(torch.autograd.Function):
                 dh_next, dc_next = dh_next * k, dc_next * k
         dw_ih, dw_hh, db = dweight.split([n_in, hid, 1], dim=-1)
         db = db[..., 0]
-        dx_out = dx.transpose(0, 1) if ctx.needs_input_grad[0] else None
+        dx_out = dx.transpose(0, 1) if dx is not None else None
         return dx_out, dw_ih, dw_hh, db, db, dh_next, dc_next, None, None
 
 

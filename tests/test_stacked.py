@@ -65,7 +65,7 @@ def test_the_replay_and_its_backward_equal_autograd_through_the_step_loop(case):
                   _grads(stacked, (x, *state), [z_ref], [weight]))
 
 
-@pytest.mark.parametrize("members", [None, [0, 2]])
+@pytest.mark.parametrize("members", [None, [0, 2], [2, 0, 1]])
 def test_the_cells_are_those_the_contractive_loss_recomputes(case, members):
     """lstm_gates recomputes i, f, g, o, c, c_prev from z: the replay's cells are the same
     numbers, and gradients through them (as the contractive loss takes them) are the
