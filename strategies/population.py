@@ -252,7 +252,7 @@ class PopulationPPO:
         self.lams = torch.tensor([c.lam for c in configs], device=self.device)
         self.epoch = 0
         self.env_steps = 0
-        self.obs = None
+        self.obs: np.ndarray | dict | None = None
         self.start = torch.ones(self.size, n, dtype=torch.bool)
         self.actor_state = self.actor.initial_state(n)
         self.critic_state = self.critic.initial_state(n)
@@ -555,7 +555,15 @@ class PopulationPPO:
 
     def member_state(self, p: int) -> dict:
         """Member p's training state in the format of
-        :meth:`strategies.ppo.RecurrentPPO.state_dict` (a run alone continues from it)."""
+        :meth:`strategies.ppo.RecurrentPPO.state_dict` (a run alone continues from it),
+        with the carried rollout state (``carry``) where the envs carry across rollouts."""
+        state = self._member_weights_state(p)
+        if not self.config.reset_each_epoch and self.obs is not None:
+            state["carry"] = self.member_carry(p)
+        return state
+
+    def _member_weights_state(self, p: int) -> dict:
+        """:meth:`member_state` without the carried rollout state."""
         shell = self.members[p]
         if self.update_path == "batched":
             shell.actor.load_state_dict(self.actor.member_state_dict(p))
@@ -591,6 +599,8 @@ class PopulationPPO:
             self.critic.load_member_state_dict(p, shell.critic.state_dict())
             self._load_optimizer_slice(p, shell.step.state_dict())
         self.epoch, self.env_steps = shell.epoch, shell.env_steps
+        if "carry" in state:
+            self.load_member_carry(p, state["carry"])
 
     def _load_optimizer_slice(self, p: int, member: dict) -> None:
         """Write member p's per-parameter optimizer state into its slice of the stacked
@@ -614,11 +624,63 @@ class PopulationPPO:
         rng = torch.get_rng_state()
         model = RecurrentPPO(None, self.configs[p], self.net_config,
                              _spaces=single_spaces(self.env))
-        state = self.member_state(p)
+        state = self._member_weights_state(p)
         state["backend"] = model.backend.label  # a copy to evaluate, not a resumption
         model.load_state_dict(state)
         torch.set_rng_state(rng)
         return model
+
+    # ------------------------------------------------------------------ carried rollouts
+    # With reset_each_epoch = false (the CartPole protocols, sb3's way) each member's envs,
+    # LSTM states, episode-start flags and running episode returns carry from one rollout
+    # to the next; a member's checkpoint holds its share as RecurrentPPO.state_dict()
+    # writes a run alone's ``carry``, so either continues from the other's.
+    def member_env(self, p: int):
+        """Member p's own vector env (:class:`strategies.population_env.ConcatVectorEnv`'s
+        ``envs[p]``), or None where the population env keeps no env per member."""
+        envs = getattr(self.env, "envs", None)
+        return envs[p] if envs is not None and len(envs) == self.size else None
+
+    def _carrying_env(self, p: int):
+        env = self.member_env(p)
+        if env is None or not hasattr(env, "get_state") or not hasattr(env, "current_obs"):
+            raise NotImplementedError(
+                "checkpointing a population mid-run with reset_each_epoch = false needs a "
+                "ConcatVectorEnv of envs with get_state()/set_state()/current_obs()")
+        return env
+
+    def member_carry(self, p: int) -> dict:
+        """Member p's carried rollout state, the ``carry`` entry of
+        :meth:`strategies.ppo.RecurrentPPO.state_dict`: LSTM states [h, c] each (N, H),
+        ``start`` (N,) bool, its env's ``get_state()``, ``episode_acc`` (N,) float64
+        (copies on the CPU)."""
+        n = self.config.n_envs
+        return {"actor_state": [s[p].detach().cpu().clone() for s in self.actor_state],
+                "critic_state": [s[p].detach().cpu().clone() for s in self.critic_state],
+                "start": self.start[p].cpu().clone(),
+                "env": self._carrying_env(p).get_state(),
+                "episode_acc": torch.from_numpy(self.episode_acc[p * n:(p + 1) * n].copy())}
+
+    def load_member_carry(self, p: int, carry: dict) -> None:
+        """Continue member p's rollouts from ``carry`` (:meth:`member_carry`'s format)."""
+        env, n, dev = self._carrying_env(p), self.config.n_envs, self.device
+        env.set_state(carry["env"])
+
+        def put(stacked: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
+            out = stacked.clone()
+            out[p] = row.to(out.device, out.dtype)
+            return out
+
+        self.actor_state = tuple(put(s, r) for s, r in zip(self.actor_state,  # type: ignore[assignment]  # a pair
+                                                           carry["actor_state"], strict=True))
+        self.critic_state = tuple(put(s, r) for s, r in zip(self.critic_state,  # type: ignore[assignment]  # a pair
+                                                            carry["critic_state"], strict=True))
+        self.start = put(self.start.to(dev), carry["start"])
+        self.episode_acc[p * n:(p + 1) * n] = carry["episode_acc"].numpy()
+        envs = [self._carrying_env(q) for q in range(self.size)]
+        obs = [e.current_obs() for e in envs]
+        self.obs = (np.concatenate(obs) if not isinstance(obs[0], dict) else
+                    {k: np.concatenate([o[k] for o in obs]) for k in obs[0]})
 
     def record(self) -> dict:
         """What a run records of the population it trained in."""

@@ -65,10 +65,16 @@ def execute(job: Job, root: str) -> dict:
         pass
     out = job_dir(Path(root), job)
     out.mkdir(parents=True, exist_ok=True)
-    result = _resolve(job.target)(out_dir=out, **job.kwargs)
-    result = {"job": job.name, "result": result}
-    write_text_atomic(out / DONE, json.dumps(result, indent=2, default=str))
-    return result
+    return write_done(out, job.name, _resolve(job.target)(out_dir=out, **job.kwargs))
+
+
+def write_done(out: Path, name: str, result) -> dict:
+    """Mark the job ``name`` in folder ``out`` finished with ``result`` (atomically, its
+    last act); also for a job that finishes other jobs' folders besides its own (a
+    population training several runs, each in its own folder)."""
+    record = {"job": name, "result": result}
+    write_text_atomic(Path(out) / DONE, json.dumps(record, indent=2, default=str))
+    return record
 
 
 def run_grid(jobs: Iterable[Job], root: str | Path, engine: str = "local",

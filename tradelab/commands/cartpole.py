@@ -16,7 +16,7 @@ from tradelab.commands._common import (
     result_console,
     set_option,
 )
-from tradelab.commands.options import workers_option
+from tradelab.commands.options import population_option, workers_option
 
 # Keys the grid sets per run, and the options that set them.
 FIXED = {"ppo.lam": "--lambdas", "ppo.seed": "--seeds", "ppo.epochs": "run.timesteps"}
@@ -37,7 +37,7 @@ def _check_size(protocol: str, noises: list, lams: list, seeds: str, sb3_seeds: 
 
 def _grid(protocol: str, noise: bool | None, lambdas: str, seeds: str, sb3_seeds: str,
           sets: list[str] | None, no_velocity: bool, workers: int | None, out: Path | None,
-          yes: bool):
+          yes: bool, population: bool = True):
     """The checked :class:`~tradelab.experiments.cartpole.experiment.CartPoleGrid` of
     the options."""
     from tradelab.errors import ConfigError
@@ -72,7 +72,7 @@ def _grid(protocol: str, noise: bool | None, lambdas: str, seeds: str, sb3_seeds
     root = out if out is not None else default_runs() / (
         "cartpole_novel" if no_velocity else "cartpole")
     return CartPoleGrid(root, load_protocols(specs, change), noises, lams, seed_list,
-                        sb3_list, sb3, no_velocity, workers)
+                        sb3_list, sb3, no_velocity, workers, population)
 
 
 def cartpole_command(
@@ -94,6 +94,11 @@ def cartpole_command(
     no_velocity: bool = typer.Option(False, "--no-velocity", help="CartPoleNoVel: observe "
                                      "only cart position and pole angle."),
     workers: int | None = workers_option(),
+    population: bool = population_option(
+        "Train our runs as populations (default): the runs of one protocol and train-noise "
+        "setting, differing in seed and lambda, several per process as one batched "
+        "computation, each run's folder and numbers those of the run alone; "
+        "--no-population: one process per run. sb3-contrib runs are one process each."),
     out: Path | None = typer.Option(None, "--out", help="Result folder (default: "
                                     "runs/cartpole or runs/cartpole_novel)."),
     yes: bool = typer.Option(False, "--yes", help="Run a grid of more than 1,000 runs (a "
@@ -105,7 +110,9 @@ def cartpole_command(
     contractive-minus-baseline difference, config and provenance in the result folder.
     --set changes every protocol (e.g. --set run.timesteps=20000 --set
     ppo.lr_schedule=linear; a changed schedule renames the protocol, paper-lrlinear).
-    Rerunning with the same --out skips finished runs."""
+    Our runs train as populations (several per process, each run's numbers those of the
+    run alone; --no-population: one process per run). Rerunning with the same --out
+    skips finished runs."""
     import time
 
     from tradelab.cleanup import removed_on_failure
@@ -117,7 +124,7 @@ def cartpole_command(
     from tradelab.paths import check_writable_folder
 
     grid = _grid(protocol, noise, lambdas, seeds, sb3_seeds, sets, no_velocity, workers,
-                 out, yes)
+                 out, yes, population)
     check_grid_memory(grid)
     check_writable_folder(grid.root, "--out")
     merged_protocols(grid.root, grid.env_id, grid.asked())  # before any folder
@@ -134,6 +141,7 @@ def cartpole_command(
                           f"{min(grid.runs_at_once(), max(1, n_jobs - n_done))} worker(s) "
                           f"-> {grid.root}")
             print_backend(backend)
+            _print_population(grid)
             bar.update(task, total=n_jobs, completed=n_done)
 
         def on_done(job, result) -> None:
@@ -146,6 +154,19 @@ def cartpole_command(
     console.print(f"grid wall time {time.perf_counter() - start:.0f} s; results in "
                   f"{grid.root} (summary.md, summary.json, comparisons.json, evals.csv, "
                   "evals.json, config.json, provenance.json)")
+
+
+def _print_population(grid) -> None:
+    """One line: how our runs train (populations, or one process per run and why)."""
+    why = grid.population_unavailable()
+    if grid.trains_populations():
+        console.print("population training: the runs of each protocol and train-noise "
+                      "setting in populations over the workers (--no-population: one "
+                      "process per run)")
+    elif why is not None:
+        console.print(f"population training off, one process per run: {why}")
+    else:
+        console.print("one process per run (--no-population)")
 
 
 def _print_tables(env_id: str, rows, comparisons) -> None:

@@ -1,6 +1,6 @@
 """Options that several commands take, declared once: the same flag has the same name,
 default, check and help text wherever it appears (``--features``, ``--epochs``,
-``--engine``, ``--address``, ``--workers``, ``--yes``)."""
+``--engine``, ``--address``, ``--workers``, ``--yes``, ``--no-population``)."""
 
 from __future__ import annotations
 
@@ -45,3 +45,10 @@ def workers_option(default: int | None = None,
 def yes_option(help: str = YES_HELP) -> bool:
     """``--yes``: the guard against grids of more than 1,000 runs is lifted."""
     return typer.Option(False, "--yes", help=help)
+
+
+def population_option(help: str = "Train the runs as populations, several runs per "
+                      "process as one batched computation, each run's numbers those of "
+                      "the run alone (default); --no-population: one process per run.") -> bool:
+    """``--population/--no-population``: population training (default on)."""
+    return typer.Option(True, "--population/--no-population", help=help)

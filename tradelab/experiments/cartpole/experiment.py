@@ -3,6 +3,12 @@ train-noise setting, lambda and seed (and the sb3-contrib reference runs), the r
 folder's ``config.json`` and ``provenance.json``, the runs on a process pool (resumable:
 finished runs are skipped) and the summary tables.
 
+By default our runs train as populations (:mod:`tradelab.experiments.cartpole.population`):
+the unfinished runs of one protocol and train-noise setting are split into populations,
+enough of them to give every worker one, each population one job of the process pool;
+``population=False`` (``--no-population``) keeps one process per run. The sb3-contrib
+reference runs are always one process each.
+
 Runs of one protocol name with other settings never mix in one folder
 (:func:`merged_protocols`); the zoo protocol of the sb3 reference runs is recorded as
 ``sb3-<name>``.
@@ -16,9 +22,13 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from tradelab.errors import ConfigError
 from tradelab.experiments.cartpole.protocol import CartPoleProtocol, load_protocol
+
+if TYPE_CHECKING:
+    from tradelab.runner import Job
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +92,8 @@ class CartPoleGrid:
         settings (False clean, True noisy observations). lambdas, seeds: of our runs.
         sb3_seeds: seeds of the sb3-contrib reference runs (zoo protocol, :attr:`sb3`).
         no_velocity: CartPoleNoVel (position and angle only). workers: processes (default
-        the CPU count).
+        the CPU count). population: train our runs as populations (False: one process
+        per run).
     """
 
     root: Path
@@ -94,6 +105,7 @@ class CartPoleGrid:
     sb3: CartPoleProtocol | None = None
     no_velocity: bool = False
     workers: int | None = None
+    population: bool = True
 
     @property
     def env_id(self) -> str:
@@ -124,10 +136,43 @@ class CartPoleGrid:
                  for s in self.seeds]
         return jobs
 
+    def n_runs(self) -> int:
+        """Our runs (the sb3-contrib reference runs not counted)."""
+        return len(self.protocols) * len(self.noises) * len(self.lambdas) * len(self.seeds)
+
+    def n_workers(self) -> int:
+        return self.workers or os.cpu_count() or 1
+
     def runs_at_once(self) -> int:
-        return max(1, min(self.workers or os.cpu_count() or 1,
-                          len(self.protocols) * len(self.noises) * len(self.lambdas)
-                          * len(self.seeds)))
+        """Processes at once (populations count as one each)."""
+        return max(1, min(self.n_workers(), self.n_runs()))
+
+    def trained_at_once(self) -> int:
+        """Our runs held in memory at once: every run where they train as populations
+        (the workers' populations together), else one per process."""
+        return max(1, self.n_runs()) if self.trains_populations() else self.runs_at_once()
+
+    def population_unavailable(self) -> str | None:
+        """Why our runs train one per process although populations were asked, or None."""
+        from strategies.population import unavailable_reason
+
+        return unavailable_reason() if self.population else None
+
+    def trains_populations(self) -> bool:
+        return self.population and self.population_unavailable() is None
+
+    def runner_jobs(self, done: Callable[[Job], bool]) -> list[Job]:
+        """What the process pool runs for the jobs not yet ``done``: the sb3-contrib runs
+        one job each (first, as :meth:`jobs`), then ours, one job each or (populations)
+        grouped by :func:`population_jobs`."""
+        from tradelab.experiments.cartpole.grid import JOB_TARGET
+
+        todo = [j for j in self.jobs() if not done(j)]
+        if not self.trains_populations():
+            return todo
+        ours = [j for j in todo if j.target == JOB_TARGET]
+        return ([j for j in todo if j.target != JOB_TARGET]
+                + population_jobs(ours, self.n_workers()))
 
 
 def check_grid_memory(grid: CartPoleGrid) -> None:
@@ -135,9 +180,11 @@ def check_grid_memory(grid: CartPoleGrid) -> None:
     (CartPole's 4 observations), before any folder or process."""
     from tradelab.sizes import check_parts, train_parts
 
-    at_once = grid.runs_at_once()
+    at_once = grid.trained_at_once()
     how = (f"--workers {grid.workers}" if grid.workers
-           else f"--workers default: all {at_once} cores")
+           else f"--workers default: all {grid.runs_at_once()} cores")
+    if grid.trains_populations():
+        how = "trained as populations (--no-population: one run per process)"
     for p in grid.protocols:
         check_parts(train_parts(p.ppo, p.network, n_features=4), at_once, how,
                     source=f"--protocol {p.name}")
@@ -158,7 +205,7 @@ def run_cartpole_grid(grid: CartPoleGrid,
     from data_pipeline.atomic import write_text_atomic
     from tradelab.experiments.cartpole.table_two import write_summary
     from tradelab.provenance import backend_record, provenance
-    from tradelab.runner import is_done, run_grid
+    from tradelab.runner import is_done, read_result, run_grid
 
     root = Path(grid.root)
     known = merged_protocols(root, grid.env_id, grid.asked())
@@ -176,9 +223,60 @@ def run_cartpole_grid(grid: CartPoleGrid,
         config["backend_by_protocol"] = prov["backend_by_protocol"] = ran
     write_text_atomic(root / "config.json", json.dumps(config, indent=2))
     write_text_atomic(root / "provenance.json", json.dumps(prov, indent=2))
-    done_before = sum(is_done(root / JOBS_DIR, j) for j in jobs)
+    jobs_dir = root / JOBS_DIR
+    done_before = sum(is_done(jobs_dir, j) for j in jobs)
     if on_start is not None:
         on_start(len(jobs), done_before, backend)
-    results = run_grid(jobs, root / JOBS_DIR, workers=grid.workers or os.cpu_count() or 1,
-                       on_done=on_done)
-    return write_summary(root, [results[j.name]["result"] for j in jobs])
+    by_name = {j.name: j for j in jobs}
+
+    def finished(job: Job, result: dict) -> None:  # a population finished all its members
+        if on_done is not None:
+            for name in member_names(job):
+                on_done(by_name[name], read_result(jobs_dir, by_name[name]))
+
+    run_grid(grid.runner_jobs(lambda j: is_done(jobs_dir, j)), jobs_dir,
+             workers=grid.n_workers(), on_done=finished)
+    return write_summary(root, [read_result(jobs_dir, j)["result"] for j in jobs])
+
+
+def population_jobs(runs: list[Job], workers: int) -> list[Job]:
+    """Our runs ``runs`` (one :data:`~tradelab.experiments.cartpole.grid.JOB_TARGET` job
+    each) as population jobs: grouped by protocol, train noise and CartPoleNoVel and, within
+    a group, by :func:`strategies.population.population_groups` (members differ only in
+    seed and lambda), each group split into populations of at most ``ceil(len(runs) /
+    workers)`` runs so that every worker gets one. A population job is named after its
+    first member and trains in that member's folder
+    (:func:`tradelab.experiments.cartpole.population.run_cartpole_population`)."""
+    import math
+
+    from strategies.population import population_groups
+    from tradelab.experiments.cartpole.population import POPULATION_TARGET
+    from tradelab.runner import Job
+
+    max_size = math.ceil(len(runs) / max(1, workers)) if runs else 1
+    groups: dict[str, list[Job]] = {}
+    for job in runs:
+        kw = job.kwargs
+        key = json.dumps([kw["protocol"], kw["noise"], kw["no_velocity"]], sort_keys=True)
+        groups.setdefault(key, []).append(job)
+    out = []
+    for group in groups.values():
+        first = group[0].kwargs
+        proto = CartPoleProtocol.from_dict(first["protocol"])
+        configs = [proto.ppo_config(j.kwargs["lam"], j.kwargs["seed"]) for j in group]
+        for part in population_groups(configs, max_size):
+            members = [group[i] for i in part]
+            out.append(Job(members[0].name, POPULATION_TARGET, {
+                "members": [{"name": j.name, "lam": j.kwargs["lam"], "seed": j.kwargs["seed"]}
+                            for j in members],
+                "noise": first["noise"], "no_velocity": first["no_velocity"],
+                "protocol": first["protocol"]}))
+    return out
+
+
+def member_names(job: Job) -> list[str]:
+    """The runs a runner job finishes: a population job's members, else the job itself."""
+    from tradelab.experiments.cartpole.population import POPULATION_TARGET
+
+    members = job.kwargs["members"] if job.target == POPULATION_TARGET else None
+    return [m["name"] for m in members] if members else [job.name]

@@ -168,6 +168,115 @@ def summarize_evals(evals: list[EvalRow], eval_env: str) -> dict:
             "best_score": max(e.mean for e in rows)}
 
 
+def cartpole_protocol(protocol=None, timesteps: int | None = None,
+                      eval_every: int | None = None, eval_episodes: int | None = None,
+                      ppo_passes: int | None = None):
+    """``protocol`` (:func:`as_protocol`) with the run's overrides of
+    ``run.timesteps``, ``run.eval_every``, ``run.eval_episodes`` and ``ppo.ppo_passes``
+    (None: the protocol's)."""
+    proto = as_protocol(protocol).with_settings({"run": {k: v for k, v in (
+        ("timesteps", timesteps), ("eval_every", eval_every),
+        ("eval_episodes", eval_episodes)) if v is not None}})
+    if ppo_passes is not None:
+        proto = dataclasses.replace(proto, ppo=dataclasses.replace(proto.ppo,
+                                                                   ppo_passes=ppo_passes))
+    return proto
+
+
+def training_env(proto, cfg, env_cfg):
+    """One run's training env: its own :class:`BatchedCartPole` of ``cfg.n_envs`` envs
+    seeded with ``cfg.seed``, wrapped in its own
+    :class:`~tradelab.experiments.cartpole.vec_normalize.VecNormalize` where ``proto``
+    normalises. Returns (the env to train on, the normaliser or None)."""
+    from tradelab.experiments.cartpole.env import BatchedCartPole
+    from tradelab.experiments.cartpole.vec_normalize import VecNormalize
+
+    env = BatchedCartPole(cfg.n_envs, env_cfg, seed=cfg.seed)
+    normalizer = VecNormalize(env, proto.normalize) if proto.normalize.active else None
+    return normalizer or env, normalizer
+
+
+class RunLog:
+    """One run's evaluations and per-epoch metrics while it trains (alone or as a member
+    of a population), and the result and files it ends with.
+
+    Args:
+        proto: the run's protocol (:func:`cartpole_protocol`); cfg: its PPO config
+            (``proto.ppo_config(lam, seed)``); env_cfg: its training observations;
+            normalizer: its training env's normaliser (None: none).
+    """
+
+    def __init__(self, proto, cfg, env_cfg, normalizer=None):
+        self.proto, self.cfg, self.env_cfg, self.normalizer = proto, cfg, env_cfg, normalizer
+        self.targets = eval_configs(env_cfg)
+        self.eval_seed = EVAL_SEED + cfg.seed
+        self.evals: list[EvalRow] = []
+        self.metrics: list[dict] = []
+        self.train_s = self.rollout_s = self.update_s = self.eval_s = 0.0
+        self.next_eval = proto.run.eval_every
+
+    def epoch_done(self, m, seconds: float, actor) -> None:
+        """Record epoch metrics ``m`` (:class:`strategies.ppo.EpochMetrics`) that took
+        ``seconds`` of training; evaluate ``actor`` when ``run.eval_every`` steps have
+        passed since the last evaluation, and after the last epoch."""
+        from tradelab.experiments.cartpole.vec_normalize import frozen_obs_transform
+
+        self.train_s += seconds
+        self.rollout_s += m.rollout_seconds
+        self.update_s += m.update_seconds
+        self.metrics.append(m.as_dict())
+        if m.env_steps >= self.next_eval or m.epoch == self.cfg.epochs:
+            t1 = time.perf_counter()
+            transform = (frozen_obs_transform(self.normalizer.stats_dict())
+                         if self.normalizer else None)
+            for name, target in self.targets.items():
+                scores = evaluate_actor(actor, target, self.proto.run.eval_episodes,
+                                        self.eval_seed, transform)
+                self.evals.append(EvalRow(m.epoch, m.env_steps, self.train_s, name,
+                                          float(scores.mean()), float(scores.std()),
+                                          float(scores.min()), float(scores.max())))
+            self.eval_s += time.perf_counter() - t1
+            while self.next_eval <= m.env_steps:
+                self.next_eval += self.proto.run.eval_every
+            log.debug("%s %s seed %d: %d steps, eval %s", self.proto.name,
+                      method_name(self.cfg.lam), self.cfg.seed, m.env_steps,
+                      [round(e.mean) for e in self.evals[-len(self.targets):]])
+
+    def result(self, env_steps: int, backend: dict) -> dict:
+        """The run's JSON-able result (:func:`run_cartpole`'s)."""
+        import torch
+
+        cfg, run, env_cfg = self.cfg, self.proto.run, self.env_cfg
+        by_env = {name: summarize_evals(self.evals, name) for name in self.targets}
+        own = by_env["noisy" if env_cfg.noise else "clean"]
+        return {
+            "env": env_cfg.env_id, "protocol": self.proto.name, "method": method_name(cfg.lam),
+            "lam": cfg.lam, "seed": cfg.seed, "noise": env_cfg.noise,
+            "no_velocity": env_cfg.no_velocity, "timesteps": run.timesteps,
+            "eval_every": run.eval_every, "eval_episodes": run.eval_episodes,
+            "ppo_passes": cfg.ppo_passes, "epochs": cfg.epochs, "env_steps": env_steps, **own,
+            "by_eval_env": by_env, "train_seconds": self.train_s,
+            "rollout_seconds": self.rollout_s, "update_seconds": self.update_s,
+            "eval_seconds": self.eval_s, "steps_per_s": env_steps / self.train_s,
+            "torch_threads": torch.get_num_threads(), "backend": backend,
+            "protocol_config": self.proto.to_dict(),
+            "evals": [asdict(e) for e in self.evals],
+        }
+
+    def write(self, out_dir: str | Path, save: Callable[[Path], object]) -> None:
+        """``evals.csv``, ``metrics.csv``, ``final.pt`` (``save(path)``:
+        :meth:`strategies.ppo.RecurrentPPO.save` of the run) and, for a normalised
+        protocol, ``normalizer.json`` into ``out_dir``."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(out / "evals.csv", csv_text([asdict(e) for e in self.evals]))
+        write_text_atomic(out / "metrics.csv", csv_text(self.metrics))
+        save(out / FINAL_CHECKPOINT)
+        if self.normalizer is not None:
+            write_text_atomic(out / NORMALIZER_JSON,
+                              json.dumps(self.normalizer.stats_dict(), indent=2))
+
+
 def run_cartpole(out_dir: str | Path | None, lam: float, seed: int, noise: bool = False,
                  no_velocity: bool = False, timesteps: int | None = None,
                  eval_every: int | None = None, eval_episodes: int | None = None,
@@ -189,77 +298,23 @@ def run_cartpole(out_dir: str | Path | None, lam: float, seed: int, noise: bool 
     the wall-time split (``rollout_seconds``, ``update_seconds``, ``eval_seconds``); and
     the ``backend`` that trained it (:meth:`strategies.backend.Backend.record`).
     """
-    import torch
-
     from strategies.ppo import RecurrentPPO
-    from tradelab.experiments.cartpole.env import BatchedCartPole, CartPoleConfig
-    from tradelab.experiments.cartpole.vec_normalize import VecNormalize, frozen_obs_transform
+    from tradelab.experiments.cartpole.env import CartPoleConfig
 
-    proto = as_protocol(protocol).with_settings({"run": {k: v for k, v in (
-        ("timesteps", timesteps), ("eval_every", eval_every),
-        ("eval_episodes", eval_episodes)) if v is not None}})
-    if ppo_passes is not None:
-        proto = dataclasses.replace(proto, ppo=dataclasses.replace(proto.ppo,
-                                                                   ppo_passes=ppo_passes))
-    run = proto.run
+    proto = cartpole_protocol(protocol, timesteps, eval_every, eval_episodes, ppo_passes)
     env_cfg = CartPoleConfig(noise=noise, no_velocity=no_velocity)
     cfg = proto.ppo_config(lam, seed)
-    env = BatchedCartPole(cfg.n_envs, env_cfg, seed=seed)
-    normalizer = VecNormalize(env, proto.normalize) if proto.normalize.active else None
-    ppo = RecurrentPPO(normalizer or env, cfg, proto.network)
+    env, normalizer = training_env(proto, cfg, env_cfg)
+    ppo = RecurrentPPO(env, cfg, proto.network)
     set_adam_eps(ppo, proto.optimizer.adam_eps)
-    targets = eval_configs(env_cfg)
-    eval_seed = EVAL_SEED + seed
-    evals: list[EvalRow] = []
-    metrics: list[dict] = []
-    train_s = rollout_s = update_s = eval_s = 0.0
-    next_eval = run.eval_every
-    for epoch in range(cfg.epochs):
+    run = RunLog(proto, cfg, env_cfg, normalizer)
+    for _ in range(cfg.epochs):
         t0 = time.perf_counter()
         m = ppo.train_epoch()
-        train_s += time.perf_counter() - t0
-        rollout_s += m.rollout_seconds
-        update_s += m.update_seconds
-        metrics.append(m.as_dict())
-        last = epoch == cfg.epochs - 1
-        if m.env_steps >= next_eval or last:
-            t1 = time.perf_counter()
-            transform = frozen_obs_transform(normalizer.stats_dict()) if normalizer else None
-            for name, target in targets.items():
-                scores = evaluate_actor(ppo.actor, target, run.eval_episodes, eval_seed,
-                                        transform)
-                evals.append(EvalRow(m.epoch, m.env_steps, train_s, name,
-                                     float(scores.mean()), float(scores.std()),
-                                     float(scores.min()), float(scores.max())))
-            eval_s += time.perf_counter() - t1
-            while next_eval <= m.env_steps:
-                next_eval += run.eval_every
-            log.debug("%s %s seed %d: %d steps, eval %s", proto.name, method_name(lam), seed,
-                      m.env_steps, [round(e.mean) for e in evals[-len(targets):]])
-    by_env = {name: summarize_evals(evals, name) for name in targets}
-    own = by_env["noisy" if noise else "clean"]
-    result = {
-        "env": env_cfg.env_id, "protocol": proto.name, "method": method_name(lam),
-        "lam": lam, "seed": seed, "noise": noise, "no_velocity": no_velocity,
-        "timesteps": run.timesteps, "eval_every": run.eval_every,
-        "eval_episodes": run.eval_episodes, "ppo_passes": cfg.ppo_passes,
-        "epochs": cfg.epochs, "env_steps": ppo.env_steps, **own,
-        "by_eval_env": by_env, "train_seconds": train_s, "rollout_seconds": rollout_s,
-        "update_seconds": update_s, "eval_seconds": eval_s,
-        "steps_per_s": ppo.env_steps / train_s, "torch_threads": torch.get_num_threads(),
-        "backend": ppo.backend.record(),
-        "protocol_config": proto.to_dict(), "evals": [asdict(e) for e in evals],
-    }
+        run.epoch_done(m, time.perf_counter() - t0, ppo.actor)
     if out_dir is not None:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(out / "evals.csv", csv_text([asdict(e) for e in evals]))
-        write_text_atomic(out / "metrics.csv", csv_text(metrics))
-        ppo.save(out / FINAL_CHECKPOINT)
-        if normalizer is not None:
-            write_text_atomic(out / NORMALIZER_JSON, json.dumps(normalizer.stats_dict(),
-                                                                indent=2))
-    return result
+        run.write(out_dir, ppo.save)
+    return run.result(ppo.env_steps, ppo.backend.record())
 
 
 def evaluate_saved(run_dir: str | Path, noise: bool, no_velocity: bool = False,
