@@ -61,6 +61,7 @@ __all__ = ["PopulationPPO", "batch_key", "population_groups", "unavailable_reaso
 # PPOConfig fields that may differ between the members of one population.
 MEMBER_FIELDS = ("seed", "lam")
 UPDATES = ("auto", "batched", "members")
+ROLLOUTS = ("batched", "members")
 
 
 def unavailable_reason(net_class: type | None = None) -> str | None:
@@ -181,6 +182,31 @@ _ppo_loss_per_member = torch.func.vmap(ppo_loss, in_dims=(0, 0, 0, 0, 0, 0, None
 _norms_per_member = torch.func.vmap(_member_norms)
 
 
+class _MemberNets:
+    """The members' own networks behind :class:`StackedNet`'s step interface (rollout
+    'members'): member p's rows through member p's network, the call its run alone's
+    rollout makes."""
+
+    def __init__(self, nets: Sequence):
+        self.nets = list(nets)
+
+    def eval(self) -> _MemberNets:
+        for net in self.nets:
+            net.eval()
+        return self
+
+    def forward_step(self, x: torch.Tensor, pos: torch.Tensor | None, state: LSTMState,
+                     start: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor, LSTMState]:
+        """(P, N, ...) in, (P, N, ...) out, as :meth:`StackedNet.forward_step`."""
+        outs = [net.forward_step(x[p], None if pos is None else pos[p],
+                                 (state[0][p], state[1][p]),
+                                 None if start is None else start[p])
+                for p, net in enumerate(self.nets)]
+        return (torch.stack([o[0] for o in outs]), torch.stack([o[1] for o in outs]),
+                (torch.stack([o[2][0] for o in outs]), torch.stack([o[2][1] for o in outs])))
+
+
 class PopulationPPO:
     """P recurrent PPO agents trained together (see the module docstring).
 
@@ -198,10 +224,17 @@ class PopulationPPO:
             (:mod:`strategies.backend`: the compiled kernels where they run), on its slice
             of the shared rollout. 'auto' (default): 'members' where that backend is the
             native one on the CPU (faster here: docs/population.md), else 'batched'.
+        rollout: how the rollout's network steps run. 'batched' (default): one call of
+            the stacked networks for all members. 'members' (with update 'members'): each
+            member's own networks step its envs, the calls its run alone makes, so that
+            the member's numbers are the run alone's bit for bit, in a population of any
+            size (the envs are still stepped together): where training amplifies float
+            rounding (CartPole's 20 Adam passes per rollout: docs/cartpole.md,
+            "Population training").
     """
 
     def __init__(self, env, configs: Sequence[PPOConfig], net: NetConfig | None = None, *,
-                 device: str = "cpu", update: str = "auto"):
+                 device: str = "cpu", update: str = "auto", rollout: str = "batched"):
         configs = list(configs)
         if not configs:
             raise ConfigError("a population needs at least one member config")
@@ -240,6 +273,13 @@ class PopulationPPO:
             raise ConfigError("the members' own updates run on the CPU: use update "
                               "'batched' with --device cuda")
         self.update_path = update
+        if rollout not in ROLLOUTS:
+            raise ConfigError(f"population rollout {rollout!r} unknown: use "
+                              f"{', '.join(ROLLOUTS)}")
+        if rollout == "members" and update != "members":
+            raise ConfigError("population rollout 'members' (each member's own networks) "
+                              "needs update 'members'")
+        self.rollout_path = rollout
         self.adapter, self.n_actions, self.net_config = (first.adapter, first.n_actions,
                                                          first.net_config)
         self.actor = StackedNet([m.actor for m in self.members], self.device)
@@ -342,8 +382,9 @@ class PopulationPPO:
         final observation, GAE per member."""
         cfg, k, n, dev = self.config, self.size, self.config.n_envs, self.device
         t_len = cfg.rollout_len
-        self.actor.eval()
-        self.critic.eval()
+        actor, critic = self._rollout_nets()
+        actor.eval()
+        critic.eval()
         a_state0, c_state0 = self.actor_state, self.critic_state
         a_state, c_state, start = a_state0, c_state0, self.start.to(dev)
         u = torch.stack([torch.rand(t_len, n, self.n_actions, generator=m.generator)
@@ -358,8 +399,8 @@ class PopulationPPO:
         member_of = np.repeat(np.arange(k), n)
         for t in range(t_len):
             x, pos = self._split(self.obs)
-            logits, z, a_state = self.actor.forward_step(x, pos, a_state, start)
-            value, _, c_state = self.critic.forward_step(x, pos, c_state, start)
+            logits, z, a_state = actor.forward_step(x, pos, a_state, start)
+            value, _, c_state = critic.forward_step(x, pos, c_state, start)
             action = (logits + gumbel[:, t]).argmax(-1)                # (P, N)
             self.obs, reward, term, trunc, info = self.env.step(action.reshape(-1).cpu()
                                                                 .numpy())
@@ -369,7 +410,7 @@ class PopulationPPO:
             done = term | trunc
             if trunc.any():
                 fx, fpos = self._split(self.adapter.final_obs(info, done))
-                final_value, _, _ = self.critic.forward_step(fx, fpos, c_state)
+                final_value, _, _ = critic.forward_step(fx, fpos, c_state)
                 mask = torch.from_numpy(trunc).to(dev).view(k, n)
                 next_values[t] = torch.where(mask, final_value[..., 0], 0.0)
             rewards[t] = reward * cfg.reward_scale
@@ -392,7 +433,7 @@ class PopulationPPO:
                 else done
             start = torch.from_numpy(start_np).to(dev).view(k, n)
         x, pos = self._split(self.obs)
-        last_value, _, _ = self.critic.forward_step(x, pos, c_state, start)
+        last_value, _, _ = critic.forward_step(x, pos, c_state, start)
         self.actor_state, self.critic_state, self.start = a_state, c_state, start
 
         def time_major(items: list) -> torch.Tensor:     # per-step (P, N, ...) -> (T, P, N, ...)
@@ -630,6 +671,14 @@ class PopulationPPO:
         torch.set_rng_state(rng)
         return model
 
+    def _rollout_nets(self) -> tuple:
+        """The networks the rollout steps (``rollout``): the stacked ones, or the
+        members' own behind the stacked step interface."""
+        if self.rollout_path == "batched":
+            return self.actor, self.critic
+        return (_MemberNets([m.actor for m in self.members]),
+                _MemberNets([m.critic for m in self.members]))
+
     # ------------------------------------------------------------------ carried rollouts
     # With reset_each_epoch = false (the CartPole protocols, sb3's way) each member's envs,
     # LSTM states, episode-start flags and running episode returns carry from one rollout
@@ -684,6 +733,7 @@ class PopulationPPO:
 
     def record(self) -> dict:
         """What a run records of the population it trained in."""
-        return {"size": self.size, "update": self.update_path, "label": self.label,
+        return {"size": self.size, "update": self.update_path,
+                "rollout": self.rollout_path, "label": self.label,
                 "device": str(self.device),
                 "members": [asdict(c) for c in self.configs]}

@@ -1,8 +1,9 @@
 """CartPole grids trained as populations (tradelab/experiments/cartpole/population.py): a
-member's folder equals the run alone's (evaluations, metrics, final.pt with its carried
-env state, VecNormalize statistics), on the reference and on every native variant, in
-both update modes; checkpoints move between a population and a run alone; the grid
-groups what batches and the CLI gives the same table with and without --no-population."""
+member's folder is the run alone's (evaluations, metrics, final.pt with its carried env
+state, VecNormalize statistics) bit for bit by default, and to float32 rounding on the
+faster paths (shared rollout, batched update), on the reference and on every native
+variant; checkpoints move between a population and a run alone; the grid groups what
+batches and the CLI gives the same table with and without --no-population."""
 
 from __future__ import annotations
 
@@ -71,10 +72,11 @@ def _flat(tree, prefix: str = "") -> dict:
     return {prefix: tree}
 
 
-def _assert_states_equal(mine: dict, theirs: dict, skip: tuple[str, ...] = ()) -> None:
-    """Two training states (RecurrentPPO.state_dict()'s format) equal: floats to
-    float32 rounding, everything else (generators, counters, flags, the env's physics
-    and statistics) exactly."""
+def _assert_states_equal(mine: dict, theirs: dict, skip: tuple[str, ...] = (),
+                         atol: float = ATOL) -> None:
+    """Two training states (RecurrentPPO.state_dict()'s format) equal: float32 tensors
+    within ``atol`` (0: bit for bit), everything else (generators, counters, flags, the
+    env's physics and statistics) exactly."""
     a, b = _flat(mine), _flat(theirs)
     assert a.keys() == b.keys()
     for key in a:
@@ -82,17 +84,24 @@ def _assert_states_equal(mine: dict, theirs: dict, skip: tuple[str, ...] = ()) -
             continue
         x, y = a[key], b[key]
         if torch.is_tensor(x) and x.is_floating_point() and x.dtype == torch.float32:
-            torch.testing.assert_close(x, y, rtol=0, atol=ATOL, msg=key)
+            if atol == 0:
+                assert torch.equal(x, y), key
+            else:
+                torch.testing.assert_close(x, y, rtol=0, atol=atol, msg=key)
         elif torch.is_tensor(x):
             assert torch.equal(x, y), key
         else:
             assert x == y, key
 
 
-def _check_folders_equal(tmp_path, backend: str, update: str) -> None:
+def _check_folders_equal(tmp_path, backend: str, update: str = "members",
+                         rollout: str = "members") -> None:
+    """The members' folders against the runs' alone: bit for bit on the default path
+    (the members' own networks and updates), to rounding on the faster ones."""
+    exact = (update, rollout) == ("members", "members")
     protocol = _protocol(backend)
     results = train_cartpole_population(tmp_path / "pop", _members(), noise=True,
-                                        protocol=protocol, update=update)
+                                        protocol=protocol, update=update, rollout=rollout)
     stats = []
     for member, mine in zip(_members(), results, strict=True):
         alone_dir = tmp_path / "alone" / member["name"]
@@ -108,11 +117,13 @@ def _check_folders_equal(tmp_path, backend: str, update: str) -> None:
         assert mine["final_score"] == theirs["final_score"]
         assert mine["backend"] == theirs["backend"]
         assert mine["population"]["size"] == 3 and mine["population"]["update"] == update
+        assert mine["population"]["rollout"] == rollout
         for row, other in zip(_metrics(pop_dir / "metrics.csv"),
                               _metrics(alone_dir / "metrics.csv"), strict=True):
             for key, value in row.items():
-                if key.endswith("_seconds") or value == "nan":
-                    assert key.endswith("_seconds") or other[key] == "nan", key
+                if key.endswith("_seconds") or value == "nan" or exact and key not in (
+                        "rollout_entropy", "z_abs_mean"):  # means over the whole buffer
+                    assert key.endswith("_seconds") or other[key] == value, key
                     continue
                 assert float(value) == pytest.approx(float(other[key]), rel=1e-4,
                                                      abs=1e-6), key
@@ -122,20 +133,57 @@ def _check_folders_equal(tmp_path, backend: str, update: str) -> None:
         stats.append(mine_stats["obs_rms"]["mean"])
         saved, alone_saved = (load_checkpoint(d / "final.pt") for d in (pop_dir, alone_dir))
         assert "carry" in saved["trainer"]
-        _assert_states_equal(saved["trainer"], alone_saved["trainer"])
+        _assert_states_equal(saved["trainer"], alone_saved["trainer"], atol=0 if exact
+                             else ATOL)
         assert saved["config_json"] == alone_saved["config_json"]
     assert stats[0] != stats[1] != stats[2]  # each member counted its own observations
 
 
-@pytest.mark.parametrize("update", ["batched", "members"])
-def test_a_member_folder_equals_the_run_alone_on_the_reference(tmp_path, update):
-    _check_folders_equal(tmp_path, "reference", update)
+PATHS = [("members", "members"), ("members", "batched"), ("batched", "batched")]
 
 
-@pytest.mark.parametrize("update", ["batched", "members"])
+@pytest.mark.parametrize("update,rollout", PATHS)
+def test_a_member_folder_equals_the_run_alone_on_the_reference(tmp_path, update, rollout):
+    _check_folders_equal(tmp_path, "reference", update, rollout)
+
+
+@pytest.mark.parametrize("update,rollout", PATHS)
 def test_a_member_folder_equals_the_run_alone_on_every_native_variant(tmp_path, variant,
-                                                                      update):
-    _check_folders_equal(tmp_path, "native", update)
+                                                                      update, rollout):
+    _check_folders_equal(tmp_path, "native", update, rollout)
+
+
+def test_the_default_path_is_the_run_alone_bit_for_bit_in_a_population_of_any_size():
+    """Twelve rollouts with episodes cut at 24 steps (truncations bootstrapped every few
+    steps): a member's weights, optimizer state and carry are those of its run alone and
+    of itself in a population of one, exactly (the shared rollout's are off by rounding
+    there, about 6e-8)."""
+    proto = cartpole_protocol(_protocol("auto"), ppo_passes=5)
+    env_cfg = CartPoleConfig(noise=True, max_episode_steps=24)
+    configs = [proto.ppo_config(lam, seed) for seed, lam in MEMBERS]
+
+    def population(cfgs):
+        envs = [training_env(proto, cfg, env_cfg)[0] for cfg in cfgs]
+        pop = PopulationPPO(ConcatVectorEnv(envs), cfgs, proto.network, update="members",
+                            rollout="members")
+        set_population_adam_eps(pop, proto.optimizer.adam_eps)
+        return pop
+
+    three, one = population(configs), population(configs[2:])
+    alone = RecurrentPPO(training_env(proto, configs[2], env_cfg)[0], configs[2],
+                         proto.network)
+    set_adam_eps(alone, proto.optimizer.adam_eps)
+    truncated = 0
+    for _ in range(12):
+        rows = three.train_epoch()
+        one.train_epoch()
+        m = alone.train_epoch()
+        assert rows[2].loss == m.loss and rows[2].episodes == m.episodes
+        truncated += m.episodes
+    assert truncated > 12 * 8 * 32 / 24 / 2  # most episodes end at the time limit
+    skip = ("/backend", "/torch_rng")
+    _assert_states_equal(three.member_state(2), alone.state_dict(), skip=skip, atol=0)
+    _assert_states_equal(one.member_state(0), alone.state_dict(), skip=skip, atol=0)
 
 
 def _population(protocol: dict, update: str) -> PopulationPPO:

@@ -8,16 +8,22 @@ in seed and lambda. Each member keeps what it has alone
 :class:`~tradelab.experiments.cartpole.vec_normalize.VecNormalize` (statistics of its own
 observations and returns) where the protocol normalises, its env state carried across
 rollouts, its evaluations every ``run.eval_every`` steps on its own evaluation seed. The
-members' envs are stepped side by side
-(:class:`strategies.population_env.ConcatVectorEnv`), their networks in one batched call
-per rollout step, and their updates per member (the compiled kernels) or batched
-(:class:`strategies.population.PopulationPPO`'s ``update``).
+members' envs are stepped together (:class:`strategies.population_env.ConcatVectorEnv`),
+and by default each member's own networks step its envs and its own update (the compiled
+kernels where they run) trains them (:class:`strategies.population.PopulationPPO` with
+``update='members'``, ``rollout='members'``): each member's numbers are then its run
+alone's bit for bit, in a population of any size. CartPole's training (20 Adam passes
+over each rollout) grows a float32 rounding difference about tenfold every two or three
+rollouts, so the faster paths
+(``rollout='batched'``: one stacked network call for all members; ``update='batched'``)
+match a run alone to rounding for a few rollouts only, as two ISA variants of the kernels
+do, and a whole run ends elsewhere (docs/cartpole.md, "Population training").
 
 Each member's folder is the folder of the run alone (``evals.csv``, ``metrics.csv``,
-``final.pt`` with the carried env state, ``normalizer.json``, ``done.json``), with the same
-numbers to float32 rounding; only the timings differ: a member's ``train_seconds`` (and
-``rollout_seconds``, ``update_seconds``) is its share, the population's training time over
-its size, and its result records the population (``population``).
+``final.pt`` with the carried env state, ``normalizer.json``, ``done.json``) with the same
+numbers; only the timings differ: a member's ``train_seconds`` (and ``rollout_seconds``,
+``update_seconds``) is its share, the population's training time over its size, and its
+result records the population (``population``).
 
 See docs/cartpole.md ("Population training").
 """
@@ -75,12 +81,15 @@ def train_cartpole_population(root: str | Path | None, members: list[dict],
                               timesteps: int | None = None, eval_every: int | None = None,
                               eval_episodes: int | None = None,
                               ppo_passes: int | None = None, protocol=None,
-                              update: str = "auto") -> list[dict]:
+                              update: str = "members", rollout: str = "members"
+                              ) -> list[dict]:
     """Train the runs ``members`` (``{"name", "lam", "seed"}`` each) as one population;
     write each into ``root/<name>`` as :func:`~tradelab.experiments.cartpole.grid
     .run_cartpole` writes a run alone (None: write nothing). The other arguments are
-    :func:`run_cartpole`'s, ``update`` is :class:`strategies.population.PopulationPPO`'s.
-    Returns the members' results, in order."""
+    :func:`run_cartpole`'s; ``update`` and ``rollout`` are
+    :class:`strategies.population.PopulationPPO`'s (default: the members' own networks
+    and updates, each member's numbers its run alone's bit for bit). Returns the
+    members' results, in order."""
     from strategies.population import PopulationPPO
     from strategies.population_env import ConcatVectorEnv
     from tradelab.experiments.cartpole.env import CartPoleConfig
@@ -90,7 +99,7 @@ def train_cartpole_population(root: str | Path | None, members: list[dict],
     configs = [proto.ppo_config(m["lam"], m["seed"]) for m in members]
     envs = [training_env(proto, cfg, env_cfg) for cfg in configs]
     pop = PopulationPPO(ConcatVectorEnv([env for env, _ in envs]), configs, proto.network,
-                        update=update)
+                        update=update, rollout=rollout)
     set_population_adam_eps(pop, proto.optimizer.adam_eps)
     runs = [RunLog(proto, cfg, env_cfg, normalizer)
             for cfg, (_, normalizer) in zip(configs, envs, strict=True)]
