@@ -244,8 +244,10 @@ def population_jobs(runs: list[Job], workers: int) -> list[Job]:
     each) as population jobs: grouped by protocol, train noise and CartPoleNoVel and, within
     a group, by :func:`strategies.population.population_groups` (members differ only in
     seed and lambda), each group split into populations of at most ``ceil(len(runs) /
-    workers)`` runs so that every worker gets one. A population job is named after its
-    first member and trains in that member's folder
+    workers)`` runs so that every worker gets one, dealt round-robin so that each
+    population gets its share of every lambda (a contractive update costs more than a
+    baseline one). A population job is named after its first member and trains in that
+    member's folder
     (:func:`tradelab.experiments.cartpole.population.run_cartpole_population`)."""
     import math
 
@@ -264,13 +266,15 @@ def population_jobs(runs: list[Job], workers: int) -> list[Job]:
         first = group[0].kwargs
         proto = CartPoleProtocol.from_dict(first["protocol"])
         configs = [proto.ppo_config(j.kwargs["lam"], j.kwargs["seed"]) for j in group]
-        for part in population_groups(configs, max_size):
-            members = [group[i] for i in part]
-            out.append(Job(members[0].name, POPULATION_TARGET, {
-                "members": [{"name": j.name, "lam": j.kwargs["lam"], "seed": j.kwargs["seed"]}
-                            for j in members],
-                "noise": first["noise"], "no_velocity": first["no_velocity"],
-                "protocol": first["protocol"]}))
+        for batch in population_groups(configs):
+            parts = math.ceil(len(batch) / max_size)
+            for part in (batch[k::parts] for k in range(parts)):
+                members = [group[i] for i in part]
+                out.append(Job(members[0].name, POPULATION_TARGET, {
+                    "members": [{"name": j.name, "lam": j.kwargs["lam"],
+                                 "seed": j.kwargs["seed"]} for j in members],
+                    "noise": first["noise"], "no_velocity": first["no_velocity"],
+                    "protocol": first["protocol"]}))
     return out
 
 
