@@ -24,10 +24,20 @@ def _config(tmp_path, eval_every: int):
 
 
 def _read(tb_dir):
-    ea = EventAccumulator(str(tb_dir), size_guidance={"scalars": 0, "tensors": 0})
-    ea.Reload()
-    scalars = {t: [e.value for e in ea.Scalars(t)] for t in ea.Tags()["scalars"]}
-    content = ea.PluginTagToContent("hparams")
+    # Each events file on its own: a folder's directory watcher reads the files in name
+    # order and never goes back, so a second writer's file whose name sorts first (two
+    # files created in the same second) would be skipped.
+    scalars: dict[str, list[float]] = {}
+    content: dict[str, bytes] = {}
+    for path in sorted(tb_dir.glob("events.out.tfevents.*")):
+        ea = EventAccumulator(str(path), size_guidance={"scalars": 0, "tensors": 0})
+        ea.Reload()
+        for t in ea.Tags()["scalars"]:
+            scalars.setdefault(t, []).extend(e.value for e in ea.Scalars(t))
+        try:
+            content.update(ea.PluginTagToContent("hparams"))
+        except KeyError:  # this file holds no hparams
+            pass
     start = plugin_data_pb2.HParamsPluginData.FromString(
         content["_hparams_/session_start_info"]).session_start_info
     exp = plugin_data_pb2.HParamsPluginData.FromString(
