@@ -13,3 +13,19 @@ def square(out_dir: Path, x: int, fail_on: int | None = None) -> dict:
         raise RuntimeError(f"job {x} interrupted")
     (out_dir / "value.txt").write_text(str(x * x))
     return {"square": x * x, "pid": os.getpid()}
+
+
+def parity(out_dir: Path, x: int, fail_on: int | None = None) -> int | None:
+    """A population key of :func:`square` jobs: even and odd x batch apart; x < 0 alone."""
+    return None if x < 0 else x % 2
+
+
+def square_population(out_dirs: list[Path], kwargs: list[dict], tag: str = "") -> list[dict]:
+    """:func:`square` of several jobs in one call (one process), logged as one line."""
+    log = Path(os.environ["GRID_LOG"])
+    xs = [kw["x"] for kw in kwargs]
+    with open(log, "a") as fh:
+        fh.write(json.dumps({"population": xs, "tag": tag, "pid": os.getpid()}) + "\n")
+    for out, x in zip(out_dirs, xs, strict=True):
+        (out / "value.txt").write_text(str(x * x))
+    return [{"square": x * x, "pid": os.getpid(), "members": len(xs)} for x in xs]

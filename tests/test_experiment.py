@@ -86,15 +86,18 @@ def test_experiment_runs_resumes_and_writes_table(tmp_path):
         finished.append(job.name)
         raise _Interrupt  # as if Ctrl-C arrived right after the first run finished
 
+    # one process per run: each run finishes on its own (tests/test_population_grid.py
+    # covers the populations)
     with pytest.raises(_Interrupt):
-        run_experiment(spec, root, workers=1, on_done=stop_after_first)
+        run_experiment(spec, root, workers=1, on_done=stop_after_first, population=False)
     first = root / "runs" / finished[0]
     done_before = (first / "done.json").stat().st_mtime_ns
     ckpt_before = (first / "final.pt").stat().st_mtime_ns
     assert not (root / "table1.json").exists()
 
     ran = []
-    table = run_experiment(spec, root, workers=1, on_done=lambda j, r: ran.append(j.name))
+    table = run_experiment(spec, root, workers=1, on_done=lambda j, r: ran.append(j.name),
+                           population=False)
     assert ran == ["lambda0.3_seed0"] and finished == ["lambda0_seed0"]  # resumed, skipped
     assert (first / "done.json").stat().st_mtime_ns == done_before
     assert (first / "final.pt").stat().st_mtime_ns == ckpt_before

@@ -262,8 +262,8 @@ def test_the_command_rule_sees_the_command_modules():
 # envs -> utilities. A room may import the rooms after it, never one before it; the two
 # experiment rooms do not import each other. Every module of tradelab has a room.
 ROOMS = ("cli", "commands", "experiments", "core", "envs", "utilities")
-CORE = {"training", "runner", "policies", "provenance", "config", "tensorboard",
-        "strategy_loading", "strategy_adapters"}
+CORE = {"training", "population_training", "runner", "policies", "population_policies",
+        "provenance", "config", "tensorboard", "strategy_loading", "strategy_adapters"}
 UTILITIES = {"errors", "paths", "logs", "items", "sizes", "cleanup"}
 
 

@@ -6,6 +6,14 @@ act), so an interrupted grid rerun skips finished jobs and redoes only the other
 in separate processes with one torch thread each: tiny LSTMs are fastest that way, and
 processes fill the cores.
 
+Populations (:class:`Batching`): jobs that can train together (the same key) run as one
+unit in one process, a population of members, each member still in its own folder with its
+own ``done.json``. A grid's batchable jobs are split evenly over the workers: ``n``
+batchable jobs on ``w`` workers make populations of at most ``ceil(n / w)`` members
+(:func:`tradelab.sizes.population_size`; 10 runs on 2 workers: 2 processes of 5; at most
+``Batching.max_size``), each one process of the pool or one Ray task (``num_cpus=1``).
+A job whose key is None runs alone, as without batching.
+
 See docs/experiments.md.
 """
 
@@ -14,14 +22,16 @@ from __future__ import annotations
 import importlib
 import json
 import logging
+import math
 import os
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Hashable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
 from data_pipeline.atomic import write_text_atomic
+from tradelab.sizes import MAX_POPULATION, population_size
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +46,35 @@ class Job:
     name: str
     target: str
     kwargs: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Batching:
+    """How jobs train together in one process (populations; module docstring).
+
+    Attributes:
+        key: 'module:function' called in the calling process as
+            ``function(out_dir=Path, **job.kwargs)`` for each unfinished job: jobs with
+            one key (hashable, not None) may run as one population; None runs the job alone.
+        target: 'module:function' called in the worker as
+            ``function(out_dirs=[Path, ...], kwargs=[dict, ...], **options)`` for one
+            population; returns one JSON-able result per member, in order (each member's
+            done.json).
+        options: the keyword arguments ``target`` takes beside (e.g. ``device``).
+        max_size: the most members of one population.
+    """
+
+    key: str
+    target: str
+    options: dict = field(default_factory=dict)
+    max_size: int = MAX_POPULATION
+
+
+@dataclass(frozen=True)
+class Population:
+    """Jobs run as one population (one unit of work of the pool)."""
+
+    jobs: tuple[Job, ...]
 
 
 def job_dir(root: Path, job: Job) -> Path:
@@ -55,14 +94,18 @@ def _resolve(target: str) -> Callable:
     return getattr(importlib.import_module(module), name)
 
 
-def execute(job: Job, root: str) -> dict:
-    """Run one job in this process and mark it done (atomically)."""
+def _one_thread() -> None:
     try:
         import torch
 
         torch.set_num_threads(1)
     except ImportError:
         pass
+
+
+def execute(job: Job, root: str) -> dict:
+    """Run one job in this process and mark it done (atomically)."""
+    _one_thread()
     out = job_dir(Path(root), job)
     out.mkdir(parents=True, exist_ok=True)
     result = _resolve(job.target)(out_dir=out, **job.kwargs)
@@ -71,15 +114,83 @@ def execute(job: Job, root: str) -> dict:
     return result
 
 
+def execute_population(batching: Batching, jobs: tuple[Job, ...], root: str
+                       ) -> list[dict]:
+    """Run a population of jobs in this process (``batching.target``) and mark each member
+    done (atomically); one result per job, as :func:`execute` returns it."""
+    _one_thread()
+    outs = [job_dir(Path(root), job) for job in jobs]
+    for out in outs:
+        out.mkdir(parents=True, exist_ok=True)
+    found = _resolve(batching.target)(out_dirs=outs, kwargs=[dict(j.kwargs) for j in jobs],
+                                      **batching.options)
+    if len(found) != len(jobs):
+        raise RuntimeError(f"{batching.target} returned {len(found)} results for "
+                           f"{len(jobs)} jobs")
+    results = []
+    for job, out, result in zip(jobs, outs, found, strict=True):
+        result = {"job": job.name, "result": result}
+        write_text_atomic(out / DONE, json.dumps(result, indent=2, default=str))
+        results.append(result)
+    return results
+
+
+def plan(todo: list[Job], root: Path, batching: Batching | None, workers: int
+         ) -> list[Job | Population]:
+    """The units of work of ``todo``: populations of the jobs that share a
+    ``batching.key`` (at most :func:`tradelab.sizes.population_size` members each, split
+    as evenly as possible, in order of first appearance), the other jobs alone. A
+    population of one member is a population still (its member trains the way the others
+    do)."""
+    if batching is None or not todo:
+        return list(todo)
+    key_of = _resolve(batching.key)
+    groups: dict[Hashable, list[Job]] = {}
+    slots: list[Job | _Key] = []  # a job alone, or the key of a group (where it began)
+    for job in todo:
+        key = key_of(out_dir=job_dir(root, job), **job.kwargs)
+        if key is None:
+            slots.append(job)
+            continue
+        if key not in groups:
+            slots.append(_Key(key))
+        groups.setdefault(key, []).append(job)
+    size = population_size(sum(len(g) for g in groups.values()), workers, batching.max_size)
+    units: list[Job | Population] = []
+    for slot in slots:
+        if isinstance(slot, Job):
+            units.append(slot)
+            continue
+        members = groups[slot.key]
+        parts = math.ceil(len(members) / size)
+        base, extra = divmod(len(members), parts)
+        start = 0
+        for i in range(parts):  # the first ``extra`` parts one member more
+            stop = start + base + (i < extra)
+            units.append(Population(tuple(members[start:stop])))
+            start = stop
+    return units
+
+
+@dataclass(frozen=True)
+class _Key:
+    key: Hashable
+
+
 def run_grid(jobs: Iterable[Job], root: str | Path, engine: str = "local",
              workers: int | None = None, address: str | None = None,
-             on_done: Callable[[Job, dict], None] | None = None) -> dict[str, dict]:
+             on_done: Callable[[Job, dict], None] | None = None,
+             batching: Batching | None = None) -> dict[str, dict]:
     """Run every unfinished job of ``jobs`` under ``root``; return all results by job name.
 
     Args:
         engine: 'local' (process pool of ``workers`` processes, default: the CPU count) or
             'ray' (a Ray cluster at ``address``, or a local Ray instance when None).
-        on_done: called in this process after each job finishes (progress reporting).
+        on_done: called in this process after each job finishes (progress reporting; the
+            members of a population one after another when it finishes).
+        batching: run the jobs that can train together as populations (module
+            docstring), split over ``workers`` (default: the CPU count, on Ray too); None:
+            one job per process.
     """
     root = Path(root)
     jobs = list(jobs)
@@ -90,38 +201,64 @@ def run_grid(jobs: Iterable[Job], root: str | Path, engine: str = "local",
     skipped = len(jobs) - len(todo)
     if skipped:
         log.info("resuming: %d of %d jobs already finished, skipped", skipped, len(jobs))
-    if engine == "local":
-        _run_local(todo, root, workers or os.cpu_count() or 1, on_done)
-    elif engine == "ray":
-        _run_ray(todo, root, address, on_done)
-    else:
+    if engine not in ("local", "ray"):
         raise ValueError(f"unknown engine {engine!r}: use local or ray")
+    n_workers = workers or os.cpu_count() or 1
+    units = plan(todo, root, batching, n_workers)
+    if any(isinstance(u, Population) for u in units):
+        sizes = [len(u.jobs) for u in units if isinstance(u, Population)]
+        log.info("%d jobs as %d populations of %s members%s", sum(sizes), len(sizes),
+                 "/".join(map(str, sorted(set(sizes), reverse=True))),
+                 f", {len(units) - len(sizes)} alone" if len(units) > len(sizes) else "")
+    if engine == "local":
+        _run_local(units, root, n_workers, on_done, batching)
+    else:
+        _run_ray(units, root, address, on_done, batching)
     return {j.name: read_result(root, j) for j in jobs}
 
 
-def _run_local(todo: list[Job], root: Path, workers: int, on_done) -> None:
-    if not todo:
+def _call(unit: Job | Population, root: str, batching: Batching | None):
+    """The function and arguments that run ``unit`` in a worker."""
+    if isinstance(unit, Population):
+        return execute_population, (batching, unit.jobs, root)
+    return execute, (unit, root)
+
+
+def _report(unit: Job | Population, found, on_done) -> None:
+    if on_done is None:
+        return
+    if isinstance(unit, Population):
+        for job, result in zip(unit.jobs, found, strict=True):
+            on_done(job, result)
+    else:
+        on_done(unit, found)
+
+
+def _run_local(units: list[Job | Population], root: Path, workers: int, on_done,
+               batching: Batching | None = None) -> None:
+    if not units:
         return
     if workers == 1:
-        for job in todo:
-            result = execute(job, str(root))
-            if on_done:
-                on_done(job, result)
+        for unit in units:
+            fn, args = _call(unit, str(root), batching)
+            _report(unit, fn(*args), on_done)
         return
     # spawn: a fresh interpreter per worker, no inherited torch threads or locks.
-    with ProcessPoolExecutor(max_workers=min(workers, len(todo)),
+    with ProcessPoolExecutor(max_workers=min(workers, len(units)),
                              mp_context=get_context("spawn")) as pool:
-        pending = {pool.submit(execute, job, str(root)): job for job in todo}
+        pending = {}
+        for unit in units:
+            fn, args = _call(unit, str(root), batching)
+            pending[pool.submit(fn, *args)] = unit
         while pending:
             finished, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in finished:
-                job = pending.pop(fut)
-                result = fut.result()
-                if on_done:
-                    on_done(job, result)
+                unit = pending.pop(fut)
+                _report(unit, fut.result(), on_done)
 
 
-def _run_ray(todo: list[Job], root: Path, address: str | None, on_done) -> None:
+def _run_ray(units: list[Job | Population], root: Path, address: str | None, on_done,
+             batching: Batching | None = None) -> None:
     try:
         import ray
     except ImportError as exc:
@@ -131,15 +268,16 @@ def _run_ray(todo: list[Job], root: Path, address: str | None, on_done) -> None:
         ray.init(address=address, include_dashboard=False, log_to_driver=False,
                  configure_logging=False)
     try:
-        remote = ray.remote(num_cpus=1)(execute)
-        refs = {remote.remote(job, str(root.resolve())): job for job in todo}
+        remotes = {fn: ray.remote(num_cpus=1)(fn) for fn in (execute, execute_population)}
+        refs = {}
+        for unit in units:
+            fn, args = _call(unit, str(root.resolve()), batching)
+            refs[remotes[fn].remote(*args)] = unit
         while refs:
             ready, _ = ray.wait(list(refs), num_returns=1)
             for ref in ready:
-                job = refs.pop(ref)
-                result = ray.get(ref)
-                if on_done:
-                    on_done(job, result)
+                unit = refs.pop(ref)
+                _report(unit, ray.get(ref), on_done)
     finally:
         if started:
             ray.shutdown()

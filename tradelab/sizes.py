@@ -162,14 +162,38 @@ def check_grid(n_runs: int, option: str, yes: bool, what: str = "runs",
                           f"pass --yes to run them all, or lower {lower}")
 
 
+# The most members of one population (tradelab.runner.Batching.max_size): a grid larger
+# than workers x this trains as more populations than workers, one after another, so that
+# its runs at once stay bounded.
+MAX_POPULATION = 64
+
+
+def population_size(n_runs: int, workers: int, max_size: int = MAX_POPULATION) -> int:
+    """The members of each population of ``n_runs`` runs that batch on ``workers``
+    workers: ``ceil(n_runs / workers)``, at most ``max_size`` (at least 1)."""
+    import math
+
+    return max(1, min(max_size, math.ceil(n_runs / max(1, workers))))
+
+
 def check_grid_memory(cfg, n_runs: int, engine: str = "local",
-                      workers: int | None = None) -> None:
+                      workers: int | None = None, population: bool = False) -> None:
     """Refuse a grid whose runs at once (the local pool's processes, ``workers`` or every
-    core; one on Ray, whose nodes check their own) need more memory than this machine
-    has, before any file: :func:`check_train_memory` of ``cfg`` (a
+    core; one on Ray, whose nodes check their own; with ``population`` every run of the
+    grid locally, a population's share of them on Ray) need more memory than this
+    machine has, before any file: :func:`check_train_memory` of ``cfg`` (a
     :class:`~tradelab.config.TrainConfig`)."""
+    import math
     import os
 
-    at_once = 1 if engine == "ray" else max(1, min(workers or os.cpu_count() or 1, n_runs))
+    cores = workers or os.cpu_count() or 1
+    if population:  # populations_of(n_runs) members, min(cores, populations) at once
+        size = population_size(n_runs, cores)
+        at_once = size if engine == "ray" else min(cores, math.ceil(n_runs / size)) * size
+        how = (f"--workers {workers}" if workers else f"--workers default: all {cores} "
+               "cores") + (f", populations of {size}" if size > 1 else "")
+        check_train_memory(cfg, runs_at_once=max(1, min(at_once, n_runs)), how=how)
+        return
+    at_once = 1 if engine == "ray" else max(1, min(cores, n_runs))
     how = f"--workers {workers}" if workers else f"--workers default: all {at_once} cores"
     check_train_memory(cfg, runs_at_once=at_once, how=how)

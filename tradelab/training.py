@@ -3,7 +3,9 @@
 Run folder layout::
 
     DIR/config.json        the TrainConfig of the run, and under ``backend`` the backend
-                           that ran it (:func:`tradelab.provenance.backend_record`)
+                           that ran it (:func:`tradelab.provenance.backend_record`; for a
+                           member of a population also ``backend.population``, the
+                           population it trained in: :mod:`tradelab.population_training`)
     DIR/provenance.json    versions, git commit, data fingerprint and the backend
                            (:func:`tradelab.provenance.provenance`); a resumed run adds
                            ``resumed``: the epoch and backend of each resumption
@@ -15,6 +17,12 @@ Run folder layout::
                            (:mod:`tradelab.tensorboard`)
     DIR/last.pt            latest checkpoint (every ``run.checkpoint_every`` epochs)
     DIR/final.pt           checkpoint at the end of the run
+
+The files and the bookkeeping of each epoch (metrics row, TensorBoard scalars, periodic
+evaluation, checkpoints, the final checkpoint, hyperparameters, divergence) are
+:class:`RunFolder`'s, shared by a run alone (:class:`TrainingRun`, one
+:class:`~strategies.ppo.RecurrentPPO`) and by each member of a population
+(:class:`tradelab.population_training.PopulationRun`), so both leave the same folder.
 
 ``resume`` reloads ``last.pt`` and continues; because the env of epoch e is reset with a
 seed derived from (seed, e) and every RNG state is in the checkpoint, a resumed run ends
@@ -31,6 +39,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -54,6 +63,8 @@ log = logging.getLogger(__name__)
 
 BACKEND_KEY = "backend"  # config.json: the backend that ran, beside the TrainConfig tables
 PROVENANCE_FILE = "provenance.json"
+METRICS_FILE = "metrics.csv"
+PNL_KEYS = ("train_pnl", "test_pnl")
 
 
 def read_run_config(path: str | Path) -> dict:
@@ -83,19 +94,27 @@ def evaluate_pnl(ppo: RecurrentPPO, panel, env) -> dict[str, float]:
     """Eq. 6 PnL (sum over pairs) of the deterministic policy on the train and test splits,
     run in the env of ``env`` (the run's :class:`~tradelab.envs.trading.EnvConfig`) and
     backtested with its cost model."""
-    from backtests.engine import backtest_panel
     from strategies.agent import RecurrentAgent
     from tradelab.policies import agent_positions
 
     agent = RecurrentAgent(ppo.actor, None, ppo.adapter)
+    return split_pnl(panel, env, lambda part: agent_positions(agent, part, env))
+
+
+def split_pnl(panel, env, positions_fn: Callable) -> dict[str, float]:
+    """``{"train_pnl", "test_pnl"}``: Eq. 6 PnL (sum over pairs) of
+    ``positions_fn(split_panel) -> (T_split, P)`` on each split of ``panel``, backtested
+    with ``env``'s cost model (NaN for a split of fewer than 2 bars)."""
+    from backtests.engine import backtest_panel
+
     out = {}
     for split in ("train", "test"):
         part = panel.split(split)
         if part.n_bars < 2:
             out[f"{split}_pnl"] = math.nan
             continue
-        pos = agent_positions(agent, part, env)
-        out[f"{split}_pnl"] = backtest_panel(panel, pos, split, env.cost_model).total
+        out[f"{split}_pnl"] = backtest_panel(panel, positions_fn(part), split,
+                                             env.cost_model).total
     return out
 
 
@@ -115,20 +134,23 @@ class TrainResult:
     last_metrics: dict
 
 
-class TrainingRun:
-    """One run folder: fresh or resumed.
+class RunFolder:
+    """One run folder (module docstring) and the bookkeeping of each epoch, whoever trains
+    the agent: :class:`TrainingRun` (a run alone) or
+    :class:`tradelab.population_training.PopulationRun` (a member of a population).
 
     Args:
-        out_dir: the run folder. cfg: the run's config (on resume, must equal the saved
-            one except ``ppo.epochs``). panel: the market panel (on resume, must have the
-            saved fingerprint). panel_info: extra provenance (path, feature stats) to
-            store in checkpoints. resume: continue from ``out_dir/last.pt``.
-            provenance: extra keys for provenance.json (e.g. the data spec).
+        out_dir: the run folder. cfg: the run's config. panel: the market panel.
+        panel_info: extra provenance (path, feature stats) to store in checkpoints.
+        backend: the record of the path that trains it (config.json's and
+            provenance.json's ``backend``). backend_obj: the
+            :class:`strategies.backend.Backend` whose provenance is written.
+        provenance: extra keys for provenance.json (e.g. the data spec).
     """
 
     def __init__(self, out_dir: str | Path, cfg: TrainConfig, panel, *,
-                 panel_info: dict | None = None, resume: bool = False,
-                 provenance: dict | None = None):
+                 panel_info: dict | None = None, backend: dict | None = None,
+                 backend_obj=None, provenance: dict | None = None):
         from data_pipeline.features import check_panel_features
 
         # the config's [features] must be what the panel carries (config.json records it)
@@ -144,68 +166,47 @@ class TrainingRun:
         stats = self.panel_info.get("feature_stats_json")
         self.trained_on = trained_on(panel, returns=cfg.env.cost_model.returns,
                                      feature_stats=json.loads(stats) if stats else None)
-        self.ppo = build_trading_ppo(panel, cfg)
-        self.backend = self.ppo.backend.record()
-        if resume:
-            self._resume()
-            if self.ppo.epoch < cfg.ppo.epochs:  # not a finished run looked at again
-                self._record_resume(provenance)
-        else:
-            if (self.out / LAST).exists() or (self.out / FINAL).exists():
-                raise ConfigError(f"{self.out} already holds a run: pass --resume {self.out} "
-                                  "to continue it or choose another --out")
-            self.out.mkdir(parents=True, exist_ok=True)
-            self._write_config(self.backend)
-            from tradelab.provenance import provenance as run_provenance
+        self.backend, self.backend_obj = backend, backend_obj
+        self.extra = provenance or {}
+        self.reading = reading_fields(cfg.env.cost_model)  # constant columns of each row
+        self.writer: Any = None  # a SummaryWriter while open
+        self.row: dict = {}
 
-            write_text_atomic(self.out / PROVENANCE_FILE, json.dumps(
-                {**run_provenance(panel, self.ppo.backend), **(provenance or {})}, indent=2))
-            if (self.out / "metrics.csv").exists():
-                (self.out / "metrics.csv").unlink()
+    # ------------------------------------------------------------------ fresh or resumed
+    def refuse_existing(self) -> None:
+        """A fresh run cannot start in a folder that holds a run's checkpoint."""
+        if (self.out / LAST).exists() or (self.out / FINAL).exists():
+            raise ConfigError(f"{self.out} already holds a run: pass --resume {self.out} "
+                              "to continue it or choose another --out")
 
-    @staticmethod
-    def resume_config(out_dir: str | Path, asked: dict[str, tuple[str, object]] | None = None,
-                      epochs: int | None = None) -> TrainConfig:
-        """The config to resume the run in ``out_dir`` with: its saved ``config.json``,
-        with ``epochs`` (the new total, to extend the run) when given. ``asked`` maps a
-        key (``'ppo.lam'``) to the option that asked for a value and the value
-        (``('--lambda', 0.3)``): a run cannot change on the way, so a value other than the
-        saved one is refused naming the option."""
-        out = Path(out_dir)
-        saved = out / "config.json"
-        if not saved.exists():
-            raise FileNotFoundError(f"cannot resume: {saved} not found (is {out} a "
-                                    "`tradelab train` run folder?)")
-        cfg = TrainConfig.from_dict(with_legacy_returns(read_run_config(saved)),
-                                    source=str(saved))
-        for key, (option, value) in (asked or {}).items():
-            table, _, name = key.partition(".")
-            was = getattr(getattr(cfg, table), name)
-            if value != was:
-                raise ConfigError(f"{option} cannot change on --resume (the run was trained "
-                                  f"with {key} = {was!r})")
-        return cfg if epochs is None else cfg.replace(epochs=epochs)
-    def _write_config(self, backend: dict | None) -> None:
+    def create(self) -> None:
+        """A fresh run: refuse a folder that holds one, write config.json and
+        provenance.json, drop a metrics.csv left by a run that never checkpointed."""
+        self.refuse_existing()
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.write_config(self.backend)
+        write_text_atomic(self.out / PROVENANCE_FILE,
+                          json.dumps(self._provenance_doc(), indent=2))
+        if (self.out / METRICS_FILE).exists():
+            (self.out / METRICS_FILE).unlink()
+
+    def _provenance_doc(self) -> dict:
+        from tradelab.provenance import provenance as run_provenance
+
+        doc = run_provenance(self.panel, self.backend_obj)
+        if self.backend is not None:
+            doc["backend"] = self.backend
+        return {**doc, **self.extra}
+
+    def write_config(self, backend: dict | None) -> None:
         doc = self.cfg.to_dict()
         if backend is not None:
             doc[BACKEND_KEY] = backend
         write_text_atomic(self.out / "config.json", json.dumps(doc, indent=2))
 
-    def _record_resume(self, extra: dict | None) -> None:
-        """Add this resumption's epoch and backend to provenance.json (written fresh, with
-        this backend, for a run from before the file)."""
-        from tradelab.provenance import provenance as run_provenance
-
-        path = self.out / PROVENANCE_FILE
-        try:
-            doc = json.loads(path.read_text())
-        except (OSError, ValueError):
-            doc = {**run_provenance(self.panel, self.ppo.backend), **(extra or {})}
-        doc.setdefault("resumed", []).append({"epoch": self.ppo.epoch,
-                                              "backend": self.backend})
-        write_text_atomic(path, json.dumps(doc, indent=2))
-
-    def _resume(self) -> None:
+    def saved(self) -> dict:
+        """The checkpoint ``last.pt`` to resume from, checked against this run's config
+        (all but ``ppo.epochs``) and panel; its ``trainer`` is the training state."""
         path = self.out / LAST
         if not path.exists():
             raise FileNotFoundError(f"cannot resume: no {LAST} in {self.out}")
@@ -239,17 +240,168 @@ class TrainingRun:
                               f"one it was trained on (fingerprint "
                               f"{payload['panel']['fingerprint']} vs {self.fingerprint})"
                               f"{hint}")
-        self.ppo.load_state_dict(payload["trainer"])
-        _truncate_csv(self.out / "metrics.csv", self.ppo.epoch,
-                      reading_fields(self.cfg.env.cost_model))
+        return payload
+
+    def resumed(self, payload: dict, epoch: int) -> None:
+        """After the trainer loaded ``payload``'s state (now at ``epoch``): drop metrics
+        rows past it, rewrite config.json for a new total of epochs, and record the
+        resumption in provenance.json (not for a finished run looked at again)."""
+        _truncate_csv(self.out / METRICS_FILE, epoch, self.reading)
         saved_total = json.loads(payload["config_json"])["ppo"].get("epochs")
         if saved_total != self.cfg.ppo.epochs:  # an explicit new total: the run is that now
             try:
                 ran = json.loads((self.out / "config.json").read_text()).get(BACKEND_KEY)
             except (OSError, ValueError):
                 ran = None
-            self._write_config(ran)
-        log.info("resumed %s at epoch %d", self.out, self.ppo.epoch)
+            self.write_config(ran)
+        log.info("resumed %s at epoch %d", self.out, epoch)
+        if epoch < self.cfg.ppo.epochs:
+            self._record_resume(epoch)
+
+    def _record_resume(self, epoch: int) -> None:
+        """Add this resumption's epoch and backend to provenance.json (written fresh, with
+        this backend, for a run from before the file)."""
+        path = self.out / PROVENANCE_FILE
+        try:
+            doc = json.loads(path.read_text())
+        except (OSError, ValueError):
+            doc = self._provenance_doc()
+        doc.setdefault("resumed", []).append({"epoch": epoch, "backend": self.backend})
+        write_text_atomic(path, json.dumps(doc, indent=2))
+
+    # ------------------------------------------------------------------ each epoch
+    def open(self, epoch: int) -> None:
+        """Open the TensorBoard writer before training on from ``epoch`` (events logged
+        past it by a killed run are purged)."""
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.writer = SummaryWriter(str(self.out / "tb"), purge_step=epoch + 1)
+        self.row = {}
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+
+    def eval_due(self, epoch: int, total: int) -> bool:
+        """Whether the deterministic train/test PnL is evaluated after ``epoch``."""
+        every = self.cfg.run.eval_every
+        return bool(every) and (epoch % every == 0 or epoch == total)
+
+    def checkpoint_due(self, epoch: int, total: int) -> bool:
+        """Whether ``last.pt`` is written after ``epoch`` (the end writes its own)."""
+        return epoch % self.cfg.run.checkpoint_every == 0 and epoch < total
+
+    def record(self, m: EpochMetrics, pnl: dict[str, float] | None) -> dict:
+        """The epoch's metrics row (``pnl``: the evaluation's train/test PnL, None when
+        none was due) appended to metrics.csv and written to TensorBoard; returns it."""
+        from tradelab.tensorboard import tag
+
+        row = m.as_dict()
+        row["rollout_pnl"] = row["rollout_reward"]
+        row.update(pnl if pnl is not None else dict.fromkeys(PNL_KEYS, math.nan))
+        row.update(self.reading)
+        _append_csv(self.out / METRICS_FILE, row)
+        assert self.writer is not None, "open() the run folder first"
+        for key, val in row.items():
+            if key != "epoch" and isinstance(val, float) and math.isfinite(val):
+                self.writer.add_scalar(tag(key), val, m.epoch)
+        self.row = row
+        return row
+
+    def flush(self) -> None:
+        if self.writer is not None:
+            self.writer.flush()
+
+    def payload(self, trainer: dict, epoch: int, net_config, n_actions: int) -> dict:
+        return checkpoint_payload(
+            config=self.cfg.to_dict(), network=net_config.to_dict(), n_actions=n_actions,
+            adapter=["features", "position"], trainer=trainer, epoch=epoch,
+            panel=self.panel_info, trained_on=self.trained_on)
+
+    def checkpoint(self, payload: dict, final: bool = False) -> Path:
+        """``last.pt`` (and ``final.pt`` when ``final``), each written atomically."""
+        path = save_checkpoint(self.out / LAST, payload)
+        if final:
+            path = save_checkpoint(self.out / FINAL, payload)
+        return path
+
+    def diverged(self, exc: NonFiniteLossError) -> TrainingDivergedError:
+        """The error that stops the run, naming its last good checkpoint."""
+        kept = (f"The last good checkpoint is {self.out / LAST} (epoch "
+                f"{saved_epoch(self.out / LAST)})" if (self.out / LAST).exists()
+                else "No checkpoint was written yet")
+        return TrainingDivergedError(f"training stopped: {exc}. {kept}")
+
+    def final_pnl(self, evaluate: Callable[[], dict[str, float]]) -> dict[str, float]:
+        """The last row's train/test PnL, or ``evaluate()`` when it has none."""
+        pnl = {k: self.row.get(k, math.nan) for k in PNL_KEYS}
+        if not all(isinstance(v, float) and math.isfinite(v) for v in pnl.values()):
+            pnl = evaluate()
+        return pnl
+
+    def write_hparams(self, final: dict[str, float], epoch: int) -> None:
+        """The run's hyperparameters (lambda, seed, the config's values) with ``final``
+        train/test PnL as the metrics of TensorBoard's HPARAMS tab."""
+        from tradelab.tensorboard import write_hparams
+
+        write_hparams(self.out / "tb", self.cfg.to_dict(), final, epoch)
+
+
+class TrainingRun:
+    """One run folder: fresh or resumed.
+
+    Args:
+        out_dir: the run folder. cfg: the run's config (on resume, must equal the saved
+            one except ``ppo.epochs``). panel: the market panel (on resume, must have the
+            saved fingerprint). panel_info: extra provenance (path, feature stats) to
+            store in checkpoints. resume: continue from ``out_dir/last.pt``.
+            provenance: extra keys for provenance.json (e.g. the data spec).
+    """
+
+    def __init__(self, out_dir: str | Path, cfg: TrainConfig, panel, *,
+                 panel_info: dict | None = None, resume: bool = False,
+                 provenance: dict | None = None):
+        # the folder's checks (features, an existing run) before the networks are built
+        self.folder = RunFolder(out_dir, cfg, panel, panel_info=panel_info,
+                                provenance=provenance)
+        self.out, self.cfg, self.panel = self.folder.out, cfg, panel
+        self.fingerprint, self.panel_info = self.folder.fingerprint, self.folder.panel_info
+        self.trained_on = self.folder.trained_on
+        if not resume:
+            self.folder.refuse_existing()
+        self.ppo = build_trading_ppo(panel, cfg)
+        self.backend = self.ppo.backend.record()
+        self.folder.backend, self.folder.backend_obj = self.backend, self.ppo.backend
+        if resume:
+            payload = self.folder.saved()
+            self.ppo.load_state_dict(payload["trainer"])
+            self.folder.resumed(payload, self.ppo.epoch)
+        else:
+            self.folder.create()
+
+    @staticmethod
+    def resume_config(out_dir: str | Path, asked: dict[str, tuple[str, object]] | None = None,
+                      epochs: int | None = None) -> TrainConfig:
+        """The config to resume the run in ``out_dir`` with: its saved ``config.json``,
+        with ``epochs`` (the new total, to extend the run) when given. ``asked`` maps a
+        key (``'ppo.lam'``) to the option that asked for a value and the value
+        (``('--lambda', 0.3)``): a run cannot change on the way, so a value other than the
+        saved one is refused naming the option."""
+        out = Path(out_dir)
+        saved = out / "config.json"
+        if not saved.exists():
+            raise FileNotFoundError(f"cannot resume: {saved} not found (is {out} a "
+                                    "`tradelab train` run folder?)")
+        cfg = TrainConfig.from_dict(with_legacy_returns(read_run_config(saved)),
+                                    source=str(saved))
+        for key, (option, value) in (asked or {}).items():
+            table, _, name = key.partition(".")
+            was = getattr(getattr(cfg, table), name)
+            if value != was:
+                raise ConfigError(f"{option} cannot change on --resume (the run was trained "
+                                  f"with {key} = {was!r})")
+        return cfg if epochs is None else cfg.replace(epochs=epochs)
 
     @property
     def finished(self) -> bool:
@@ -257,17 +409,11 @@ class TrainingRun:
         return self.ppo.epoch >= self.cfg.ppo.epochs and (self.out / FINAL).exists()
 
     def payload(self) -> dict:
-        return checkpoint_payload(
-            config=self.cfg.to_dict(), network=self.ppo.net_config.to_dict(),
-            n_actions=self.ppo.n_actions, adapter=["features", "position"],
-            trainer=self.ppo.state_dict(), epoch=self.ppo.epoch, panel=self.panel_info,
-            trained_on=self.trained_on)
+        return self.folder.payload(self.ppo.state_dict(), self.ppo.epoch,
+                                   self.ppo.net_config, self.ppo.n_actions)
 
     def checkpoint(self, final: bool = False) -> Path:
-        path = save_checkpoint(self.out / LAST, self.payload())
-        if final:
-            path = save_checkpoint(self.out / FINAL, self.payload())
-        return path
+        return self.folder.checkpoint(self.payload(), final)
 
     def run(self, epochs: int | None = None,
             on_epoch: Callable[[dict], None] | None = None,
@@ -281,59 +427,39 @@ class TrainingRun:
         total = int(epochs if epochs is not None else self.cfg.ppo.epochs)
         if self.ppo.epoch >= total and (self.out / FINAL).exists():
             return TrainResult(self.ppo.epoch, self.out / FINAL, {})
-        from torch.utils.tensorboard import SummaryWriter
-
-        from tradelab.tensorboard import tag
-
-        writer = SummaryWriter(str(self.out / "tb"), purge_step=self.ppo.epoch + 1)
-        row: dict = {}
-        every = self.cfg.run.checkpoint_every
-        reading = reading_fields(self.cfg.env.cost_model)  # constant columns of each row
-        eval_every = self.cfg.run.eval_every
+        folder = self.folder
+        folder.open(self.ppo.epoch)
         try:
             while self.ppo.epoch < total:
                 try:
                     m: EpochMetrics = self.ppo.train_epoch()
                 except NonFiniteLossError as exc:
-                    kept = (f"The last good checkpoint is {self.out / LAST} (epoch "
-                            f"{_saved_epoch(self.out / LAST)})" if (self.out / LAST).exists()
-                            else "No checkpoint was written yet")
-                    raise TrainingDivergedError(f"training stopped: {exc}. {kept}") from exc
-                row = m.as_dict()
-                row["rollout_pnl"] = row["rollout_reward"]
-                if eval_every and (m.epoch % eval_every == 0 or m.epoch == total):
-                    row.update(evaluate_pnl(self.ppo, self.panel, self.cfg.env))
-                else:
-                    row.update(train_pnl=math.nan, test_pnl=math.nan)
-                row.update(reading)
-                _append_csv(self.out / "metrics.csv", row)
-                for key, val in row.items():
-                    if key != "epoch" and isinstance(val, float) and math.isfinite(val):
-                        writer.add_scalar(tag(key), val, m.epoch)
-                if m.epoch % every == 0 and m.epoch < total:
-                    writer.flush()
+                    raise folder.diverged(exc) from exc
+                pnl = (evaluate_pnl(self.ppo, self.panel, self.cfg.env)
+                       if folder.eval_due(m.epoch, total) else None)
+                row = folder.record(m, pnl)
+                if folder.checkpoint_due(m.epoch, total):
+                    folder.flush()
                     self.checkpoint()
                 if on_epoch is not None:
                     on_epoch(row)
         finally:
-            writer.close()
+            folder.close()
         final = self.checkpoint(final=True)
         if hparams:
-            pnl = {k: row.get(k, math.nan) for k in ("train_pnl", "test_pnl")}
-            if not all(isinstance(v, float) and math.isfinite(v) for v in pnl.values()):
-                pnl = evaluate_pnl(self.ppo, self.panel, self.cfg.env)
-            self.write_hparams(pnl)
-        return TrainResult(self.ppo.epoch, final, row)
+            self.write_hparams(folder.final_pnl(
+                lambda: evaluate_pnl(self.ppo, self.panel, self.cfg.env)))
+        return TrainResult(self.ppo.epoch, final, folder.row)
 
     def write_hparams(self, final: dict[str, float]) -> None:
         """The run's hyperparameters (lambda, seed, the config's values) with ``final``
         train/test PnL as the metrics of TensorBoard's HPARAMS tab."""
-        from tradelab.tensorboard import write_hparams
-
-        write_hparams(self.out / "tb", self.cfg.to_dict(), final, self.ppo.epoch)
+        self.folder.write_hparams(final, self.ppo.epoch)
 
 
-def _saved_epoch(path: Path) -> str:
+def saved_epoch(path: Path) -> str:
+    """The epoch of the checkpoint at ``path``, in words where there is none or it is
+    unreadable (for error messages)."""
     if not path.exists():
         return "none written yet"
     try:
@@ -391,5 +517,5 @@ def weights_digest(ppo: RecurrentPPO) -> str:
     return h.hexdigest()[:16]
 
 
-__all__ = ["TrainingRun", "TrainingDivergedError", "build_trading_ppo", "evaluate_pnl",
-           "weights_digest"]
+__all__ = ["RunFolder", "TrainingRun", "TrainingDivergedError", "build_trading_ppo",
+           "evaluate_pnl", "split_pnl", "weights_digest"]

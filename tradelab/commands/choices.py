@@ -15,6 +15,13 @@ class Engine(StrEnum):
     RAY = "ray"
 
 
+class Device(StrEnum):
+    """Where a grid's populations train (``tradelab.experiments.trading.grid.DEVICES``)."""
+
+    CPU = "cpu"
+    CUDA = "cuda"
+
+
 class Returns(StrEnum):
     """The reading of Eq. 6's return p_{t+1} (``backtests.costs.RETURN_KINDS``)."""
 

@@ -27,13 +27,15 @@ from tradelab.commands._common import (
 )
 from tradelab.commands.checks import MAX_EPOCHS, MAX_WORKERS, int_range
 from tradelab.commands.checks import seed as seed_option
-from tradelab.commands.choices import DemoPreset, Engine, Preset, Returns
+from tradelab.commands.choices import DemoPreset, Device, Engine, Preset, Returns
 from tradelab.commands.hints import next_command, print_next
 from tradelab.commands.options import (
     address_option,
+    device_option,
     engine_option,
     epochs_option,
     features_option,
+    population_option,
     workers_option,
     yes_option,
 )
@@ -46,7 +48,8 @@ _SHORT = {"test max drawdown (PnL)": "test max DD (PnL)",
           "penalty/loss": "pen/loss", "penalty/actor loss": "pen/actor"}
 
 
-def _run_grid(spec, root: Path, engine: str, workers: int | None, address: str | None):
+def _run_grid(spec, root: Path, engine: str, workers: int | None, address: str | None,
+              population: bool = True, device: str = "cpu"):
     """Run the grid of ``spec`` into ``root`` with the epochs bar; Table I."""
     import torch
 
@@ -56,13 +59,14 @@ def _run_grid(spec, root: Path, engine: str, workers: int | None, address: str |
     torch.set_num_threads(1)
     jobs = spec.jobs()
     epochs = int(spec.epochs or spec.config["ppo"]["epochs"])
+    how = (f"as populations on {device}" if population else "one process per run")
     console.print(f"experiment: {len(jobs)} runs (lambdas {spec.lambdas} x seeds "
-                  f"{spec.seeds}), {epochs} epochs each, engine {engine} -> {root}")
+                  f"{spec.seeds}), {epochs} epochs each, engine {engine}, {how} -> {root}")
     print_backend(spec.config["ppo"].get("backend", "auto"))
     with grid_progress(root / "runs", epochs) as grid:
         grid.start([j.name for j in jobs], sum(is_done(root / "runs", j) for j in jobs))
         return run_experiment(spec, root, engine=engine, workers=workers, address=address,
-                              on_done=grid.on_done)
+                              on_done=grid.on_done, population=population, device=device)
 
 
 def _print_table(table: dict, root: Path, synthetic: bool, name: str = "table1") -> None:
@@ -109,6 +113,8 @@ def experiment_command(
     engine: Engine = engine_option(),
     address: str | None = address_option(),
     workers: int | None = workers_option(),
+    population: bool = population_option(),
+    device: Device = device_option(),
     out: Path = typer.Option(Path("runs/experiment"), "--out", help="Experiment folder; "
                              "rerun with the same options to resume."),
     sets: list[str] | None = set_option(),
@@ -119,9 +125,10 @@ def experiment_command(
 ) -> None:
     """Train every (lambda, seed), backtest train and test, write Table I (resumable)."""
     from tradelab.errors import ConfigError
-    from tradelab.experiments.trading.grid import ExperimentSpec
+    from tradelab.experiments.trading.grid import ExperimentSpec, check_device
 
     engine, synthetic = str(engine), None if synthetic is None else str(synthetic)  # type: ignore[assignment]  # the enums' values from here on
+    check_device(str(device), population)  # --device cuda without a GPU: before any file
     if engine == "ray":
         import importlib.util
 
@@ -138,12 +145,12 @@ def experiment_command(
 
     check_writable_folder(out, "--out")  # a file or read-only folder: before any training
     data = experiment_data(features, synthetic, synth_seed, cfg.features)
-    check_grid_memory(cfg, len(lams) * len(seed_list), engine, workers)
+    check_grid_memory(cfg, len(lams) * len(seed_list), engine, workers, population)
     spec = ExperimentSpec(config=cfg.to_dict(), lambdas=lams, seeds=seed_list,
                           epochs=epochs, data=data)
 
     with removed_on_failure(out):  # a failure before any run trained leaves no folder
-        table = _run_grid(spec, out, engine, workers, address)
+        table = _run_grid(spec, out, engine, workers, address, population, str(device))
     from dashboards.result_files import experiment_is_synthetic
     from tradelab.experiments.trading.grid import retabulate
 

@@ -1,6 +1,6 @@
 """Options that several commands take, declared once: the same flag has the same name,
 default, check and help text wherever it appears (``--features``, ``--epochs``,
-``--engine``, ``--address``, ``--workers``, ``--yes``)."""
+``--engine``, ``--address``, ``--workers``, ``--yes``, ``--no-population``, ``--device``)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import typer
 
 from tradelab.commands.checks import MAX_EPOCHS, MAX_WORKERS, int_range
-from tradelab.commands.choices import Engine
+from tradelab.commands.choices import Device, Engine
 
 FEATURES_HELP = "Folder of built panels (default: $TRADELAB_DATA/features)."
 YES_HELP = "Run a grid of more than 1,000 runs (a guard against a typo such as 0-100000)."
@@ -45,3 +45,21 @@ def workers_option(default: int | None = None,
 def yes_option(help: str = YES_HELP) -> bool:
     """``--yes``: the guard against grids of more than 1,000 runs is lifted."""
     return typer.Option(False, "--yes", help=help)
+
+
+def population_option() -> bool:
+    """``--population/--no-population``: a grid's runs train as populations (default) or
+    one process per run."""
+    return typer.Option(True, "--population/--no-population",
+                        help="Train the runs that can batch (same network shape and panel) "
+                        "as populations, one process per population, split evenly over "
+                        "--workers (default); --no-population: one process per run, as "
+                        "before (docs/population.md).")
+
+
+def device_option() -> Device:
+    """``--device cpu|cuda``: where a grid's populations train."""
+    return typer.Option(Device.CPU, "--device",
+                        help="Where the populations train: cpu (default) or cuda (the "
+                        "batched reference update on the GPU; refused where torch sees no "
+                        "GPU).")

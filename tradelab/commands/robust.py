@@ -28,12 +28,14 @@ from tradelab.commands._common import (
 )
 from tradelab.commands.checks import int_range
 from tradelab.commands.checks import seed as seed_option
-from tradelab.commands.choices import Engine, Preset
+from tradelab.commands.choices import Device, Engine, Preset
 from tradelab.commands.hints import next_command, print_next
 from tradelab.commands.options import (
     address_option,
+    device_option,
     engine_option,
     epochs_option,
+    population_option,
     workers_option,
 )
 
@@ -306,7 +308,8 @@ def _strategy_suite(specs: list[str], param: list[str] | None, lists: dict,
 
 
 def _walk_grid(spec, root: Path, engine: str, workers: int | None, address: str | None,
-               yes: bool = False, built: tuple | None = None):
+               yes: bool = False, built: tuple | None = None, population: bool = True,
+               device: str = "cpu"):
     """Run the walk-forward with the epochs bar over every fold's runs."""
     import torch
 
@@ -321,14 +324,16 @@ def _walk_grid(spec, root: Path, engine: str, workers: int | None, address: str 
         def on_start(jobs):  # the folds are known once the bars are loaded
             check_grid(len(jobs), "--train/--test/--step x --lambdas x --seeds", yes)
             n_folds = len(jobs) // (len(spec.lambdas) * len(spec.seeds))
+            how = (f"as populations per fold on {device}" if population
+                   else "one process per run")
             console.print(f"walk-forward: {len(jobs)} runs ({n_folds} folds x lambdas "
                           f"{spec.lambdas} x seeds {spec.seeds}), {epochs} epochs each, "
-                          f"engine {engine} -> {root}")
+                          f"engine {engine}, {how} -> {root}")
             print_backend(spec.config.get("ppo", {}).get("backend", "auto"))
             grid.start([j.name for j in jobs], sum(is_done(root / RUNS_DIR, j) for j in jobs))
 
         return run_walkforward(spec, root, engine, workers, address, grid.on_done, on_start,
-                               built)
+                               built, population=population, device=device)
 
 
 def print_walkforward(summary: dict, out: Path) -> None:
@@ -403,6 +408,8 @@ def walkforward_command(
     engine: Engine = engine_option(),
     address: str | None = address_option(),
     workers: int | None = workers_option(),
+    population: bool = population_option(),
+    device: Device = device_option(),
     out: Path = typer.Option(Path("runs/walkforward"), "--out", help="Walk-forward folder; "
                              "rerun with the same options to resume."),
     sets: list[str] | None = set_option(),
@@ -417,6 +424,7 @@ def walkforward_command(
     from backtests.walkforward import FoldSpec
     from tradelab.cleanup import removed_on_failure
     from tradelab.errors import ConfigError
+    from tradelab.experiments.trading.grid import check_device
     from tradelab.experiments.trading.inputs import fold_count, walkforward_data
     from tradelab.experiments.trading.walkforward import WalkForwardSpec, build_fold_panels
     from tradelab.paths import check_writable_folder
@@ -444,15 +452,17 @@ def walkforward_command(
     seed_list = grid_seeds(seeds, lams, lambdas, yes, per_seed=n_folds,
                            per_seed_name=f"{n_folds} folds (--train/--test/--step)")
     cfg = train_config(config, sets, fixed=GRID_KEYS)
+    check_device(str(device), population)  # --device cuda without a GPU: before any file
     check_writable_folder(out, "--out")
-    check_grid_memory(cfg, len(lams) * len(seed_list) * n_folds, engine, workers)
+    check_grid_memory(cfg, len(lams) * len(seed_list) * n_folds, engine, workers, population)
     spec = WalkForwardSpec(config=cfg.to_dict(), folds=asdict(fold_spec), lambdas=lams,
                            seeds=seed_list, epochs=epochs, data=data,
                            min_train_bars=min_train_bars)
     t0 = time.perf_counter()
     built = build_fold_panels(spec)  # the folds fit the data before anything is shown
     with removed_on_failure(out):
-        summary = _walk_grid(spec, out, engine, workers, address, yes, built)
+        summary = _walk_grid(spec, out, engine, workers, address, yes, built, population,
+                             str(device))
     console.print(f"walk-forward done in {time.perf_counter() - t0:.1f} s")
     print_walkforward(summary, out)
     print_next(result_console(), next_command("dashboard", str(out)))
@@ -461,7 +471,8 @@ def walkforward_command(
 # The PPO walk-forward's own options, refused beside --strategy (they would do nothing).
 _PPO_OPTIONS = {"config": "--config", "lambdas": "--lambdas", "seeds": "--seeds",
                 "epochs": "--epochs", "engine": "--engine", "address": "--address",
-                "workers": "--workers", "sets": "--set", "yes": "--yes"}
+                "workers": "--workers", "population": "--no-population",
+                "device": "--device", "sets": "--set", "yes": "--yes"}
 
 
 def _refuse_ppo_options(ctx: typer.Context) -> None:

@@ -19,7 +19,10 @@ An experiment folder (formats: docs/result-files.md)::
 
 Runs go through :func:`tradelab.runner.run_grid` (local process pool or Ray), so an
 interrupted grid resumes: finished runs are skipped and an unfinished run continues from
-its last checkpoint.
+its last checkpoint. By default the runs that can train together do, as populations
+(:func:`population_batching`: one process per population, the runs split evenly over the
+workers, each run's folder as a run alone leaves it); ``population=False`` trains one
+run per process.
 
 PnL units everywhere: Eq. 6 PnL (additive sum of per-bar returns on one unit of notional
 per pair), summed over the pairs of the panel; 0.10 = 10 % of one unit.
@@ -40,6 +43,7 @@ from backtests.json_safe import json_safe, write_json
 from backtests.table_one import table_one, write_table
 from dashboards.result_files import experiment_is_synthetic
 from data_pipeline.atomic import atomic_path
+from tradelab.errors import ConfigError
 from tradelab.experiments.trading.data import (
     DataSpec,
     check_episode_fits,
@@ -50,6 +54,9 @@ from tradelab.experiments.trading.data import (
 log = logging.getLogger(__name__)
 
 JOB_TARGET = "tradelab.experiments.trading.grid:train_and_evaluate"
+POPULATION_KEY = "tradelab.experiments.trading.grid:population_key"
+POPULATION_TARGET = "tradelab.experiments.trading.grid:train_population"
+DEVICES = ("cpu", "cuda")
 SPEC_FILE = "experiment.json"
 MARKET_FILE = "market.parquet"
 RUNS_DIR = "runs"
@@ -59,6 +66,52 @@ EVAL_DIR = "eval"  # a run's backtest result folders: eval/train/, eval/test/
 def run_name(lam: float, seed: int) -> str:
     """The run folder's name of one (lambda, seed), e.g. ``lambda0.3_seed2``."""
     return f"lambda{lam:g}_seed{seed}"
+
+
+def _run_config(out_dir: Path, config: dict, lam: float, seed: int,
+                epochs: int | None = None):
+    """The TrainConfig of one (lambda, seed) run."""
+    from tradelab.config import TrainConfig
+
+    cfg = TrainConfig.from_dict(config, source=f"{out_dir}/config").replace(
+        lam=float(lam), seed=int(seed))
+    return cfg if epochs is None else cfg.replace(epochs=int(epochs))
+
+
+def _panel_info(data: dict) -> dict:
+    """What every checkpoint of a run on ``data`` records of its panel: the data spec and
+    the feature statistics (what the shift sweep normalises with)."""
+    from tradelab.experiments.trading.data import data_stats
+
+    info: dict[str, object] = {"data_spec": data}
+    stats = data_stats(data)
+    if stats is not None:
+        info["feature_stats_json"] = json.dumps(stats.to_dict())
+    return info
+
+
+def _summary(cfg, epochs: int, overall: dict, out_dir: Path) -> dict:
+    """A run's done.json result (:func:`train_and_evaluate`)."""
+    from tradelab.experiments.trading.diagnostics import training_diagnostics
+    from tradelab.training import reading_fields
+
+    pnl = {split: overall.get(split, {}).get("total_pnl", math.nan)
+           for split in ("train", "test")}
+    return json_safe({"lam": cfg.ppo.lam, "seed": cfg.ppo.seed, "epochs": epochs,
+                      "returns": cfg.env.cost_model.returns, **reading_fields(cfg.env.cost_model),
+                      "train_pnl": pnl["train"], "test_pnl": pnl["test"],
+                      "train": overall.get("train", {}), "test": overall.get("test", {}),
+                      "diagnostics": training_diagnostics(out_dir / "metrics.csv")})
+
+
+def _eval_meta(cfg, epochs: int) -> dict:
+    return {"strategy": f"ppo lambda={cfg.ppo.lam:g}", "lam": cfg.ppo.lam,
+            "seed": cfg.ppo.seed, "epochs": epochs}
+
+
+def _final_pnl(overall: dict) -> dict[str, float]:
+    return {f"{split}_pnl": overall.get(split, {}).get("total_pnl", math.nan)
+            for split in ("train", "test")}
 
 
 def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed: int,
@@ -80,40 +133,126 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
     """
     from backtests.evaluation import evaluate_positions
     from strategies.checkpoint import FINAL, LAST
-    from tradelab.config import TrainConfig
-    from tradelab.experiments.trading.data import data_stats
-    from tradelab.experiments.trading.diagnostics import training_diagnostics
     from tradelab.policies import agent_positions, load_agent
-    from tradelab.training import TrainingRun, reading_fields
+    from tradelab.training import TrainingRun
 
     out_dir = Path(out_dir)
-    cfg = TrainConfig.from_dict(config, source=f"{out_dir}/config").replace(
-        lam=float(lam), seed=int(seed))
-    if epochs is not None:
-        cfg = cfg.replace(epochs=int(epochs))
+    cfg = _run_config(out_dir, config, lam, seed, epochs)
     panel = experiment_panel(data)
     out_dir.mkdir(parents=True, exist_ok=True)
     resume = (out_dir / LAST).exists()
-    info: dict[str, object] = {"data_spec": data}
-    stats = data_stats(data)  # in every checkpoint: what the shift sweep normalises with
-    if stats is not None:
-        info["feature_stats_json"] = json.dumps(stats.to_dict())
-    run = TrainingRun(out_dir, cfg, panel, panel_info=info, resume=resume,
+    run = TrainingRun(out_dir, cfg, panel, panel_info=_panel_info(data), resume=resume,
                       provenance={"data_spec": data})
     result = run.run(cfg.ppo.epochs, hparams=False)  # written below, from the backtests
     agent, env = load_agent(out_dir / FINAL)
-    meta = {"strategy": f"ppo lambda={cfg.ppo.lam:g}", "lam": cfg.ppo.lam,
-            "seed": cfg.ppo.seed, "epochs": result.epochs}
     overall = evaluate_positions(panel, lambda part: agent_positions(agent, part, env),
-                                 out_dir / EVAL_DIR, env.cost_model, meta)
-    pnl = {split: overall.get(split, {}).get("total_pnl", math.nan)
-           for split in ("train", "test")}
-    run.write_hparams({"train_pnl": pnl["train"], "test_pnl": pnl["test"]})
-    return json_safe({"lam": cfg.ppo.lam, "seed": cfg.ppo.seed, "epochs": result.epochs,
-                      "returns": cfg.env.cost_model.returns, **reading_fields(cfg.env.cost_model),
-                      "train_pnl": pnl["train"], "test_pnl": pnl["test"],
-                      "train": overall.get("train", {}), "test": overall.get("test", {}),
-                      "diagnostics": training_diagnostics(out_dir / "metrics.csv")})
+                                 out_dir / EVAL_DIR, env.cost_model,
+                                 _eval_meta(cfg, result.epochs))
+    run.write_hparams(_final_pnl(overall))
+    return _summary(cfg, result.epochs, overall, out_dir)
+
+
+def population_key(out_dir: Path, config: dict, data: dict, lam: float, seed: int,
+                   epochs: int | None = None) -> tuple | None:
+    """The runner's population key of one :func:`train_and_evaluate` job
+    (:class:`tradelab.runner.Batching`): runs with one key train as one population
+    (:func:`train_population`). The key is the config but for ``ppo.seed`` and
+    ``ppo.lam`` (:func:`strategies.population.batch_key` of its [ppo], every other table,
+    and the total of epochs: a population trains to one), the data spec (one panel) and
+    the epoch the run resumes from (its ``last.pt``'s; 0 for a fresh run). None (the run
+    trains alone): envs carried across epochs (``ppo.reset_each_epoch = false``, whose
+    env state a member's checkpoint does not hold) or a checkpoint that cannot be read
+    here (the run alone reports why)."""
+    from strategies.checkpoint import LAST, load_checkpoint
+    from strategies.population import batch_key
+    from tradelab.population_training import member_key
+
+    out_dir = Path(out_dir)
+    cfg = _run_config(out_dir, config, lam, seed, epochs)
+    if not cfg.ppo.reset_each_epoch:
+        return None
+    start = 0
+    if (out_dir / LAST).exists():
+        try:
+            start = int(load_checkpoint(out_dir / LAST).get("epoch", 0))
+        except (ValueError, OSError):
+            return None
+    rest = {k: v for k, v in member_key(cfg).items() if k != "ppo"}
+    return (batch_key(cfg.ppo), cfg.ppo.epochs, json.dumps(rest, sort_keys=True),
+            json.dumps(data, sort_keys=True, default=str), start)
+
+
+def train_population(out_dirs: list[Path], kwargs: list[dict], device: str = "cpu",
+                     update: str = "auto") -> list[dict]:
+    """:func:`train_and_evaluate` for several runs of one :func:`population_key` at once:
+    trained as one population (:class:`tradelab.population_training.PopulationRun`, on
+    ``device``), each run's folder and summary those of the run alone, the members'
+    backtests run all at once. ``kwargs``: each run's keyword arguments of
+    :func:`train_and_evaluate`."""
+    from backtests.evaluation import evaluate_positions
+    from strategies.checkpoint import LAST
+    from tradelab.population_training import PopulationRun
+
+    out_dirs = [Path(d) for d in out_dirs]
+    data = kwargs[0]["data"]
+    cfgs = [_run_config(d, kw["config"], kw["lam"], kw["seed"], kw.get("epochs"))
+            for d, kw in zip(out_dirs, kwargs, strict=True)]
+    panel = experiment_panel(data)
+    resumed = [(d / LAST).exists() for d in out_dirs]
+    if len(set(resumed)) > 1:
+        raise ValueError("a population resumes all its members or none: "
+                         f"{[str(d) for d, r in zip(out_dirs, resumed, strict=True) if r]} "
+                         "hold a last.pt, the others not")
+    run = PopulationRun(out_dirs, cfgs, panel, panel_info=_panel_info(data),
+                        provenance={"data_spec": data}, resume=resumed[0], device=device,
+                        update=update)
+    results = run.run(hparams=False)  # written below, from the backtests
+    summaries = []
+    for p, (d, cfg, res) in enumerate(zip(out_dirs, cfgs, results, strict=True)):
+        overall = evaluate_positions(panel, lambda part, p=p: run.positions(part)[p],
+                                     d / EVAL_DIR, cfg.env.cost_model,
+                                     _eval_meta(cfg, res.epochs))
+        run.folders[p].write_hparams(_final_pnl(overall), res.epochs)
+        summaries.append(_summary(cfg, res.epochs, overall, d))
+    return summaries
+
+
+def check_device(device: str, population: bool = True) -> None:
+    """Refuse a ``--device`` this grid cannot use, in one line: 'cuda' where torch sees no
+    GPU, or beside ``--no-population`` (a run alone trains on the CPU)."""
+    if device not in DEVICES:
+        raise ConfigError(f"--device {device!r} unknown: use cpu or cuda")
+    if device == "cpu":
+        return
+    if not population:
+        raise ConfigError("--device cuda trains populations on the GPU; runs alone "
+                          "(--no-population) train on the CPU: leave out one of the two")
+    import torch
+
+    if not torch.cuda.is_available():
+        raise ConfigError("--device cuda: torch sees no CUDA GPU here (use --device cpu, "
+                          "the default)")
+
+
+def population_batching(population: bool = True, device: str = "cpu"):
+    """The runner's :class:`tradelab.runner.Batching` of the trading grids' runs (keys
+    :func:`population_key`, populations :func:`train_population` on ``device``), or None:
+    ``population`` False (``--no-population``), or population training unavailable here
+    (:func:`strategies.population.unavailable_reason`; one warning, and every run trains
+    in a process of its own)."""
+    from strategies.population import unavailable_reason
+    from tradelab.runner import Batching
+
+    check_device(device, population)
+    if not population:
+        return None
+    why = unavailable_reason()
+    if why is not None:
+        log.warning("population training is unavailable here (%s): one process per run"
+                    "%s", why, " on the CPU" if device != "cpu" else "")
+        return None
+    return Batching(key=POPULATION_KEY, target=POPULATION_TARGET,
+                    options={"device": device})
 
 
 def reference_metrics(panel, cost_model) -> dict:
@@ -194,14 +333,18 @@ def read_spec(root: str | Path) -> ExperimentSpec:
 
 def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local",
                    workers: int | None = None, address: str | None = None,
-                   on_done: Callable | None = None) -> dict:
+                   on_done: Callable | None = None, population: bool = True,
+                   device: str = "cpu") -> dict:
     """Run (or resume) the grid of ``spec`` under ``root`` and write Table I.
 
-    A folder that already holds a different spec is refused (its runs would mix with this
-    one's). Returns the table (see :func:`backtests.table_one.table_one`)."""
+    ``population``: train the runs that can as populations (:func:`population_batching`,
+    on ``device``); False: one process per run. A folder that already holds a different
+    spec is refused (its runs would mix with this one's). Returns the table (see
+    :func:`backtests.table_one.table_one`)."""
     from tradelab.provenance import provenance
     from tradelab.runner import run_grid
 
+    batching = population_batching(population, device)  # a bad --device before any file
     root = Path(root)
     spec_path = root / SPEC_FILE
     if spec_path.exists():
@@ -232,7 +375,7 @@ def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local"
         write_references(panel if panel is not None else experiment_panel(spec.data), root,
                          cost_model=env_cost_model(spec.config["env"]))
     results = run_grid(spec.jobs(), root / RUNS_DIR, engine=engine, workers=workers,
-                       address=address, on_done=on_done)
+                       address=address, on_done=on_done, batching=batching)
     summaries = [r["result"] for r in results.values()]
     from tradelab.config import env_cost_model
 

@@ -24,7 +24,9 @@ A walk-forward folder::
     WF/walkforward_summary.json, WF/walkforward.md   the table and the comparisons
 
 Rerunning the same command resumes (finished runs are skipped, an interrupted one continues
-from its last checkpoint); a folder holding another spec is refused.
+from its last checkpoint); a folder holding another spec is refused. By default each fold's
+runs train as populations (one panel per fold, so one population per fold or more);
+``population=False`` trains one run per process.
 """
 
 from __future__ import annotations
@@ -283,14 +285,21 @@ def _check_spec(root: Path, spec: WalkForwardSpec) -> None:
 def run_walkforward(spec: WalkForwardSpec, root: str | Path, engine: str = "local",
                     workers: int | None = None, address: str | None = None,
                     on_done: Callable | None = None, on_start: Callable | None = None,
-                    built: tuple | None = None) -> dict:
+                    built: tuple | None = None, population: bool = True,
+                    device: str = "cpu") -> dict:
     """Run (or resume) the walk-forward of ``spec`` under ``root`` and write its tables
     (module docstring); returns the summary. ``on_start(jobs)`` is called with the jobs
     before they run (progress reporting), ``on_done(job, result)`` after each. ``built``:
-    the folds' panels of :func:`build_fold_panels` when the caller built them already."""
+    the folds' panels of :func:`build_fold_panels` when the caller built them already.
+    ``population``: train the runs of each fold that can as populations
+    (:func:`tradelab.experiments.trading.grid.population_batching`, on ``device``; the
+    folds' panels differ, so a population never spans two folds); False: one process per
+    run."""
+    from tradelab.experiments.trading.grid import population_batching
     from tradelab.provenance import provenance
     from tradelab.runner import run_grid
 
+    batching = population_batching(population, device)  # a bad --device before any file
     root = Path(root)
     _check_spec(root, spec)
     if built is None:
@@ -305,7 +314,7 @@ def run_walkforward(spec: WalkForwardSpec, root: str | Path, engine: str = "loca
     if on_start:
         on_start(todo)
     run_grid(todo, root / RUNS_DIR, engine=engine, workers=workers, address=address,
-             on_done=on_done)
+             on_done=on_done, batching=batching)
     return tabulate(root)
 
 
