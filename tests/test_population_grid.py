@@ -366,3 +366,26 @@ def test_device_cuda_without_a_gpu_or_without_populations_is_one_clear_line(cli,
     line = one_red_line(res)
     assert "--device cuda" in line and "no CUDA GPU" in line and "--device cpu" in line
     assert not out.exists()
+
+
+def test_a_diverging_population_stops_naming_the_member_and_the_checkpoints(tmp_path):
+    from data_pipeline.synthetic import synthetic_panel
+    from tradelab.config import TrainConfig
+    from tradelab.population_training import PopulationRun
+    from tradelab.training import TrainingDivergedError
+
+    cfg = TrainConfig.from_dict(tiny_config())
+    bad = cfg.replace(c1=1e308)  # a value-loss weight that overflows the first update
+    dirs = [tmp_path / "a", tmp_path / "b"]
+    run = PopulationRun(dirs, [bad.replace(seed=0, lam=0.0), bad.replace(seed=1, lam=0.3)],
+                        synthetic_panel("tiny", seed=0))
+    with pytest.raises(TrainingDivergedError) as err:
+        run.run()
+    text = str(err.value)
+    assert "training stopped: population member 0 (seed 0, lam 0)" in text
+    assert "non-finite loss at epoch 1" in text and text.endswith("No checkpoint was written "
+                                                                  "yet")
+    assert not any((d / "last.pt").exists() for d in dirs)
+    with pytest.raises(Exception, match="differs from .* in more than ppo.seed and ppo.lam"):
+        PopulationRun([tmp_path / "c", tmp_path / "d"], [cfg, cfg.replace(lr=1e-2)],
+                      synthetic_panel("tiny", seed=0))

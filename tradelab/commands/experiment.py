@@ -417,7 +417,8 @@ def demo_command(
     ks = checked_shifts(shifts, yes)
     cfg = demo_config()
     check_writable_folder(out, "--out")
-    check_grid_memory(cfg, len(DEMO_LAMBDAS) * len(seed_list), "local", workers)
+    check_grid_memory(cfg, len(DEMO_LAMBDAS) * len(seed_list), "local", workers,
+                      population=True)  # the demo trains populations (the default)
     with removed_on_failure(out):  # every option was checked before the features are written
         page = _demo(out, str(preset), shifts, ks, seed_list, epochs, workers, check, cfg, yes)
     result_console().print(f"[bold green]demo done in {time.perf_counter() - t0:.0f} s.[/] "
