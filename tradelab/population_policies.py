@@ -30,7 +30,8 @@ def members_positions(actors: Sequence, adapter, panel, env: EnvConfig | None = 
     Args:
         actors: the members' actor networks (:class:`strategies.networks.RecurrentNet`,
             one config), or one :class:`strategies.stacked.StackedNet` of them.
-        adapter: the members' :class:`strategies.rollout.ObsAdapter` (obs -> tensors).
+        adapter: the members' :class:`strategies.rollout.ObsAdapter` (its keys of the
+            trading env's observation).
         panel: a :class:`~data_pipeline.panel.MarketPanel` (a split of one, for a split).
     """
     from strategies.stacked import StackedNet
@@ -49,10 +50,10 @@ def members_positions(actors: Sequence, adapter, panel, env: EnvConfig | None = 
     steps = [env.reset() for env in envs]
     state = stacked.initial_state(m.n_pairs)
     dev = stacked.device
+    fkey, pkey = adapter.features_key, adapter.position_key  # the trading env's dict obs
     for _ in range(m.n_bars):
-        xs, poss = zip(*(adapter(obs) for obs, _ in steps), strict=True)
-        x = torch.stack(xs).to(dev)
-        pos = torch.stack(poss).to(dev) if poss[0] is not None else None
+        x = _stacked([obs[fkey] for obs, _ in steps]).to(dev)
+        pos = _stacked([obs[pkey] for obs, _ in steps]).to(dev) if pkey is not None else None
         start = torch.from_numpy(np.stack([np.asarray(info["episode_start"], bool)
                                            for _, info in steps])).to(dev)
         logits, _, state = stacked.forward_step(x, pos, state, start)
@@ -66,6 +67,12 @@ def members_positions(actors: Sequence, adapter, panel, env: EnvConfig | None = 
         if done:
             break
     return positions
+
+
+def _stacked(arrays: list[np.ndarray]) -> torch.Tensor:
+    """P arrays (N, ...) as one float32 tensor (P, N, ...), as the adapter reads each."""
+    t = torch.from_numpy(np.stack(arrays))
+    return t if t.dtype == torch.float32 else t.float()
 
 
 __all__ = ["members_positions"]
