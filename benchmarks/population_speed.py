@@ -140,9 +140,9 @@ class Paths:
                "x_reference": self.baseline("reference", lams) / per_agent
                if "reference" in self.alone else math.nan}
         n = len(lams)
-        print(f"  {name:18s} {size:3d}  {per_agent:6.3f} s  (rollout {r['rollout'] / n:.3f}"
-              f" + update {r['update'] / n:.3f} wall)  {gflops:6.1f} GFLOP/s  "
-              f"{100 * out['share']:5.1f} %  {out['x_native']:5.2f}x", flush=True)
+        print(f"  {name:18s} {size:3d} {per_agent:11.3f} {r['rollout'] / n:8.3f} "
+              f"{r['update'] / n:7.3f} {gflops:8.1f} {100 * out['share']:7.1f} "
+              f"{out['x_native']:7.2f}x {out['x_reference']:6.2f}x", flush=True)
         return out
 
 
@@ -154,17 +154,18 @@ def section_paths(args, cfg, panel, limit: Peak) -> tuple[list[dict], Paths]:
     labels = {p: paths.run_alone(p) for p in runnable}
     print(f"\n[3] per path: CPU s per agent-epoch (one epoch after a warm-up epoch, best of "
           f"{args.repeat}), GFLOP/s of the counted FLOPs, % of the {limit.name} limit "
-          f"({limit.gflops:.1f} GFLOP/s), speed against the baseline: the same lambda mix "
-          "run alone native, this run")
-    print(f"  {'path':18s} {'P':>3s}  {'s/agent':>8s}  {'':36s} {'GFLOP/s':>14s} "
-          f"{'peak':>7s} {'x alone':>7s}")
+          f"({limit.gflops:.1f} GFLOP/s), speed against the baselines: the same lambda mix "
+          "run alone, native and reference, this run")
+    print(f"  {'path':18s} {'P':>3s} {'CPU s/agent':>11s} {'rollout':>8s} {'update':>7s} "
+          f"{'GFLOP/s':>8s} {'% peak':>7s} {'x native':>8s} {'x ref':>7s}")
+    print(f"  {'':22s} {'':9s} {'(wall s per agent)':>18s} {'':16s} {'(x the run alone)':>17s}")
     rows = []
     for p in runnable:
         per = paths.alone[p]
         mix = {k: sum(per[lam][k] for lam in GRID_LAMBDAS) for k in ("cpu", "rollout",
                                                                       "update")}
         rows.append(paths.row(f"alone {p}", 1, mix, list(GRID_LAMBDAS)))
-        print(f"  {'':18s}      ({labels[p]}; lambda 0: {per[0.0]['cpu']:.3f} s, lambda 0.3: "
+        print(f"  {'':23s}({labels[p]}; lambda 0: {per[0.0]['cpu']:.3f} s, lambda 0.3: "
               f"{per[0.3]['cpu']:.3f} s)")
     sizes = [int(s) for s in args.sizes.split(",")]
     if "native" in runnable:
@@ -172,7 +173,7 @@ def section_paths(args, cfg, panel, limit: Peak) -> tuple[list[dict], Paths]:
         for size in sizes:
             r, label = paths.population("members", size)
             rows.append(paths.row("population members", size, r, member_lams(size)))
-        print(f"  {'':18s}      ({label})")
+        print(f"  {'':23s}({label})")
     else:
         print("  population members skipped: the native path does not run here")
     batched = [s for s in sizes if s <= args.batched_max]
@@ -184,7 +185,7 @@ def section_paths(args, cfg, panel, limit: Peak) -> tuple[list[dict], Paths]:
         r, label = paths.population("batched", size)
         rows.append(paths.row("population batched", size, r, member_lams(size)))
     if batched:
-        print(f"  {'':18s}      ({label})")
+        print(f"  {'':23s}({label})")
     return rows, paths
 
 
