@@ -179,7 +179,7 @@ def section_paths(args, cfg, panel, limit: Peak) -> tuple[list[dict], Paths]:
     batched = [s for s in sizes if s <= args.batched_max]
     if len(batched) < len(sizes):
         print(f"  (population batched: P <= {args.batched_max} only, --batched-max; each "
-              "larger P costs about 1.5 s x 2 x P here)")
+              "larger P costs about 2 s x 2 epochs x P here)")
     label = ""
     for size in batched:
         r, label = paths.population("batched", size)
@@ -334,7 +334,7 @@ def main(argv: list[str] | None = None) -> None:
                     "--quick 1,4,16)")
     ap.add_argument("--batched-max", type=int, default=None,
                     help="largest P timed on the batched reference (default 16, --quick 4): "
-                    "it costs about 1.5 s x 2 epochs x P here")
+                    "it costs about 2 s x 2 epochs x P here")
     ap.add_argument("--epochs", type=int, default=None,
                     help="epochs of the grid comparison (default 10, --quick 3)")
     ap.add_argument("--repeat", type=int, default=1,
@@ -350,16 +350,23 @@ def main(argv: list[str] | None = None) -> None:
     args.batched_max = args.batched_max or (4 if args.quick else 16)
     args.epochs = args.epochs or (3 if args.quick else 10)
     sections = [s.strip() for s in args.sections.split(",") if s.strip()]
-    bad = [s for s in sections if s not in SECTIONS]
+    problems = []
+    if not sections or any(s not in SECTIONS for s in sections):
+        problems.append(f"--sections {args.sections!r}: use some of {', '.join(SECTIONS)}")
     try:
-        sizes = [int(s) for s in args.sizes.split(",")]
+        if min(int(s) for s in args.sizes.split(",")) < 1:
+            raise ValueError
     except ValueError:
-        sizes = [0]
-    if bad or min(sizes) < 1 or args.epochs < 3 or args.workers < 1 or args.repeat < 1:
-        print(f"population_speed.py: bad option: --sections takes {', '.join(SECTIONS)}; "
-              "--sizes positive integers; --epochs at least 3 (a warm-up epoch, a timed one, "
-              "one with the evaluation); --workers, --repeat at least 1",
-              file=sys.stderr)
+        problems.append(f"--sizes {args.sizes!r}: give positive integers, e.g. 1,4,16")
+    if args.epochs < 3:
+        problems.append(f"--epochs {args.epochs}: give at least 3 (a warm-up epoch, a timed "
+                        "one, one with the evaluation)")
+    for name in ("workers", "repeat", "batched_max"):
+        if getattr(args, name) < 1:
+            problems.append(f"--{name.replace('_', '-')} {getattr(args, name)}: give at "
+                            "least 1")
+    if problems:
+        print(f"population_speed.py: {problems[0]}", file=sys.stderr)
         raise SystemExit(2)
 
     import torch
