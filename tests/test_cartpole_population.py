@@ -20,7 +20,7 @@ from strategies.population import PopulationPPO
 from strategies.population_env import ConcatVectorEnv
 from strategies.ppo import RecurrentPPO
 from tradelab.experiments.cartpole.env import CartPoleConfig
-from tradelab.experiments.cartpole.experiment import CartPoleGrid, member_names, population_jobs
+from tradelab.experiments.cartpole.experiment import CartPoleGrid
 from tradelab.experiments.cartpole.grid import (
     cartpole_protocol,
     run_cartpole,
@@ -28,11 +28,11 @@ from tradelab.experiments.cartpole.grid import (
     training_env,
 )
 from tradelab.experiments.cartpole.population import (
-    POPULATION_TARGET,
     set_population_adam_eps,
     train_cartpole_population,
 )
 from tradelab.experiments.cartpole.protocol import load_protocol
+from tradelab.runner import Population, plan
 
 MEMBERS = [(0, 0.0), (1, 0.3), (2, 0.3)]  # (seed, lam)
 # float32 rounding after a few Adam steps (the weights are O(0.5); LSTM cell states O(5))
@@ -100,8 +100,10 @@ def _check_folders_equal(tmp_path, backend: str, update: str = "members",
     (the members' own networks and updates), to rounding on the faster ones."""
     exact = (update, rollout) == ("members", "members")
     protocol = _protocol(backend)
-    results = train_cartpole_population(tmp_path / "pop", _members(), noise=True,
-                                        protocol=protocol, update=update, rollout=rollout)
+    members = _members()
+    results = train_cartpole_population([tmp_path / "pop" / m["name"] for m in members],
+                                        members, noise=True, protocol=protocol,
+                                        update=update, rollout=rollout)
     stats = []
     for member, mine in zip(_members(), results, strict=True):
         alone_dir = tmp_path / "alone" / member["name"]
@@ -256,30 +258,38 @@ def _grid(tmp_path, workers: int = 2, population: bool = True, sb3_seeds=()) -> 
                         population=population)
 
 
+def _units(grid: CartPoleGrid, done=()) -> list:
+    """What the runner makes of the grid's unfinished jobs: populations (as lists of run
+    names) and jobs alone (names)."""
+    todo = [j for j in grid.run_order() if j.name not in done]
+    return [[j.name for j in u.jobs] if isinstance(u, Population) else u.name
+            for u in plan(todo, grid.root, grid.batching(), grid.n_workers())]
+
+
 def test_the_grid_groups_what_batches_over_the_workers_and_keeps_sb3_runs_alone(tmp_path):
     grid = _grid(tmp_path, workers=2, sb3_seeds=[0])
-    runs = [j for j in grid.jobs() if "sb3" not in j.name]
-    jobs = grid.runner_jobs(lambda job: False)
-    sb3 = [j for j in jobs if j.target != POPULATION_TARGET]
-    assert [j.name for j in sb3] == [j.name for j in grid.jobs() if "sb3" in j.name]
-    pops = [j for j in jobs if j.target == POPULATION_TARGET]
+    runs = [j.name for j in grid.jobs() if "sb3" not in j.name]
+    units = _units(grid)
+    alone = [u for u in units if isinstance(u, str)]
+    assert alone == [j.name for j in grid.jobs() if "sb3" in j.name]  # first, one each
+    pops = [u for u in units if isinstance(u, list)]
     # 2 protocols x 2 noise settings: 4 populations of the 6 runs (3 seeds x 2 lambdas)
-    assert len(pops) == 4 and all(len(member_names(j)) == 6 for j in pops)
-    assert sorted(n for j in pops for n in member_names(j)) == sorted(j.name for j in runs)
-    for job in pops:
-        assert job.name == member_names(job)[0]
-        assert len({n.split("_lam")[0] for n in member_names(job)}) == 1  # one protocol, noise
-    # finished runs are left out; what is left is split so that every worker gets one
-    left = {j.name for j in runs if j.kwargs["protocol"]["protocol"]["name"] == "paper"
-            and not j.kwargs["noise"]}
-    todo = grid.runner_jobs(lambda job: job.name not in left)
-    assert [len(member_names(j)) for j in todo] == [3, 3]
-    assert sorted(n for j in todo for n in member_names(j)) == sorted(left)
-    # --workers 8 over 24 runs: populations of at most 3
-    assert {len(member_names(j)) for j in population_jobs(runs, 8)} == {3}
+    assert len(pops) == 4 and all(len(p) == 6 for p in pops)
+    assert sorted(n for p in pops for n in p) == sorted(runs)
+    for pop in pops:
+        assert len({n.split("_lam")[0] for n in pop}) == 1  # one protocol and noise
+    # finished runs are left out; what is left is split so that every worker gets one,
+    # each with both lambdas
+    left = [n for n in runs if "_paper_clean_" in n]
+    parts = _units(grid, done=set(runs) - set(left) | set(alone))
+    assert [len(p) for p in parts] == [3, 3]
+    assert sorted(n for p in parts for n in p) == sorted(left)
+    assert all({"_lam0_" in n for n in p} == {True, False} for p in parts)
+    # --workers 8 over 24 runs: populations of 3
+    assert {len(p) for p in _units(_grid(tmp_path, workers=8))} == {3}
     # --no-population: one job per run, as before
-    alone = _grid(tmp_path, population=False, sb3_seeds=[0]).runner_jobs(lambda job: False)
-    assert [j.name for j in alone] == [j.name for j in grid.jobs()]
+    assert _units(_grid(tmp_path, population=False, sb3_seeds=[0])) == [
+        j.name for j in grid.run_order()]
     assert grid.trained_at_once() == 24 and _grid(tmp_path, population=False
                                                   ).trained_at_once() == 2
 

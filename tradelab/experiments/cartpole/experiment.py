@@ -4,10 +4,11 @@ folder's ``config.json`` and ``provenance.json``, the runs on a process pool (re
 finished runs are skipped) and the summary tables.
 
 By default our runs train as populations (:mod:`tradelab.experiments.cartpole.population`):
-the unfinished runs of one protocol and train-noise setting are split into populations,
-enough of them to give every worker one, each population one job of the process pool;
-``population=False`` (``--no-population``) keeps one process per run. The sb3-contrib
-reference runs are always one process each.
+the runner (:class:`tradelab.runner.Batching`) splits the unfinished runs of one
+protocol and train-noise setting into populations, enough of them to give every worker
+one, each population one unit of the process pool; ``population=False``
+(``--no-population``) keeps one process per run. The sb3-contrib reference runs are
+always one process each.
 
 Runs of one protocol name with other settings never mix in one folder
 (:func:`merged_protocols`); the zoo protocol of the sb3 reference runs is recorded as
@@ -161,18 +162,31 @@ class CartPoleGrid:
     def trains_populations(self) -> bool:
         return self.population and self.population_unavailable() is None
 
-    def runner_jobs(self, done: Callable[[Job], bool]) -> list[Job]:
-        """What the process pool runs for the jobs not yet ``done``: the sb3-contrib runs
-        one job each (first, as :meth:`jobs`), then ours, one job each or (populations)
-        grouped by :func:`population_jobs`."""
+    def run_order(self) -> list[Job]:
+        """:meth:`jobs` in the order the runner gets them: the sb3-contrib runs first, then
+        ours by protocol, noise and seed, the lambdas of a seed side by side, so that the
+        runner's populations (consecutive runs of one key) each get their share of every
+        lambda (a contractive update costs more than a baseline one)."""
         from tradelab.experiments.cartpole.grid import JOB_TARGET
 
-        todo = [j for j in self.jobs() if not done(j)]
-        if not self.trains_populations():
-            return todo
-        ours = [j for j in todo if j.target == JOB_TARGET]
-        return ([j for j in todo if j.target != JOB_TARGET]
-                + population_jobs(ours, self.n_workers()))
+        jobs = self.jobs()
+        ours = [j for j in jobs if j.target == JOB_TARGET]
+        protos = [p.name for p in self.protocols]
+        ours.sort(key=lambda j: (protos.index(j.kwargs["protocol"]["protocol"]["name"]),
+                                 self.noises.index(j.kwargs["noise"]),
+                                 self.seeds.index(j.kwargs["seed"]),
+                                 self.lambdas.index(j.kwargs["lam"])))
+        return [j for j in jobs if j.target != JOB_TARGET] + ours
+
+    def batching(self):
+        """How the runner groups our runs into populations
+        (:class:`tradelab.runner.Batching` over
+        :mod:`tradelab.experiments.cartpole.population`), or None: one process per run."""
+        from tradelab.experiments.cartpole.population import POPULATION_KEY, POPULATION_TARGET
+        from tradelab.runner import Batching
+
+        return Batching(POPULATION_KEY, POPULATION_TARGET) if self.trains_populations() \
+            else None
 
 
 def check_grid_memory(grid: CartPoleGrid) -> None:
@@ -227,60 +241,6 @@ def run_cartpole_grid(grid: CartPoleGrid,
     done_before = sum(is_done(jobs_dir, j) for j in jobs)
     if on_start is not None:
         on_start(len(jobs), done_before, backend)
-    by_name = {j.name: j for j in jobs}
-
-    def finished(job: Job, result: dict) -> None:  # a population finished all its members
-        if on_done is not None:
-            for name in member_names(job):
-                on_done(by_name[name], read_result(jobs_dir, by_name[name]))
-
-    run_grid(grid.runner_jobs(lambda j: is_done(jobs_dir, j)), jobs_dir,
-             workers=grid.n_workers(), on_done=finished)
+    run_grid(grid.run_order(), jobs_dir, workers=grid.n_workers(), on_done=on_done,
+             batching=grid.batching())
     return write_summary(root, [read_result(jobs_dir, j)["result"] for j in jobs])
-
-
-def population_jobs(runs: list[Job], workers: int) -> list[Job]:
-    """Our runs ``runs`` (one :data:`~tradelab.experiments.cartpole.grid.JOB_TARGET` job
-    each) as population jobs: grouped by protocol, train noise and CartPoleNoVel and, within
-    a group, by :func:`strategies.population.population_groups` (members differ only in
-    seed and lambda), each group split into populations of at most ``ceil(len(runs) /
-    workers)`` runs so that every worker gets one, dealt round-robin so that each
-    population gets its share of every lambda (a contractive update costs more than a
-    baseline one). A population job is named after its first member and trains in that
-    member's folder
-    (:func:`tradelab.experiments.cartpole.population.run_cartpole_population`)."""
-    import math
-
-    from strategies.population import population_groups
-    from tradelab.experiments.cartpole.population import POPULATION_TARGET
-    from tradelab.runner import Job
-
-    max_size = math.ceil(len(runs) / max(1, workers)) if runs else 1
-    groups: dict[str, list[Job]] = {}
-    for job in runs:
-        kw = job.kwargs
-        key = json.dumps([kw["protocol"], kw["noise"], kw["no_velocity"]], sort_keys=True)
-        groups.setdefault(key, []).append(job)
-    out = []
-    for group in groups.values():
-        first = group[0].kwargs
-        proto = CartPoleProtocol.from_dict(first["protocol"])
-        configs = [proto.ppo_config(j.kwargs["lam"], j.kwargs["seed"]) for j in group]
-        for batch in population_groups(configs):
-            parts = math.ceil(len(batch) / max_size)
-            for part in (batch[k::parts] for k in range(parts)):
-                members = [group[i] for i in part]
-                out.append(Job(members[0].name, POPULATION_TARGET, {
-                    "members": [{"name": j.name, "lam": j.kwargs["lam"],
-                                 "seed": j.kwargs["seed"]} for j in members],
-                    "noise": first["noise"], "no_velocity": first["no_velocity"],
-                    "protocol": first["protocol"]}))
-    return out
-
-
-def member_names(job: Job) -> list[str]:
-    """The runs a runner job finishes: a population job's members, else the job itself."""
-    from tradelab.experiments.cartpole.population import POPULATION_TARGET
-
-    members = job.kwargs["members"] if job.target == POPULATION_TARGET else None
-    return [m["name"] for m in members] if members else [job.name]

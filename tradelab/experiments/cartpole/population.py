@@ -30,6 +30,7 @@ See docs/cartpole.md ("Population training").
 
 from __future__ import annotations
 
+import json
 import time
 from functools import partial
 from pathlib import Path
@@ -43,6 +44,7 @@ from tradelab.experiments.cartpole.grid import (
     training_env,
 )
 
+POPULATION_KEY = "tradelab.experiments.cartpole.population:population_key"
 POPULATION_TARGET = "tradelab.experiments.cartpole.population:run_cartpole_population"
 
 
@@ -76,15 +78,15 @@ def save_member(pop, p: int, path: Path) -> None:
     torch.set_rng_state(rng)
 
 
-def train_cartpole_population(root: str | Path | None, members: list[dict],
+def train_cartpole_population(out_dirs: list[Path] | None, members: list[dict],
                               noise: bool = False, no_velocity: bool = False,
                               timesteps: int | None = None, eval_every: int | None = None,
                               eval_episodes: int | None = None,
                               ppo_passes: int | None = None, protocol=None,
                               update: str = "members", rollout: str = "members"
                               ) -> list[dict]:
-    """Train the runs ``members`` (``{"name", "lam", "seed"}`` each) as one population;
-    write each into ``root/<name>`` as :func:`~tradelab.experiments.cartpole.grid
+    """Train the runs ``members`` (``{"lam", "seed"}`` each) as one population; write
+    member p into ``out_dirs[p]`` as :func:`~tradelab.experiments.cartpole.grid
     .run_cartpole` writes a run alone (None: write nothing). The other arguments are
     :func:`run_cartpole`'s; ``update`` and ``rollout`` are
     :class:`strategies.population.PopulationPPO`'s (default: the members' own networks
@@ -110,32 +112,40 @@ def train_cartpole_population(root: str | Path | None, members: list[dict],
         for p, (run, m) in enumerate(zip(runs, rows, strict=True)):
             run.epoch_done(m, share, member_actor(pop, p))
     record = {k: v for k, v in pop.record().items() if k != "members"}
+    record["runs"] = [Path(d).name for d in out_dirs] if out_dirs is not None else None
     results = []
     for p, run in enumerate(runs):
         result = run.result(pop.env_steps, pop.members[p].backend.record())
-        result["population"] = {**record, "member": p,
-                                "runs": [m["name"] for m in members]}
+        result["population"] = {**record, "member": p}
         results.append(result)
-    if root is not None:
-        for p, (run, member) in enumerate(zip(runs, members, strict=True)):
-            run.write(Path(root) / member["name"], partial(save_member, pop, p))
+    if out_dirs is not None:
+        for p, (run, out) in enumerate(zip(runs, out_dirs, strict=True)):
+            run.write(out, partial(save_member, pop, p))
     return results
 
 
-def run_cartpole_population(out_dir: str | Path, members: list[dict], **settings) -> dict:
-    """The runner's job of a population (:func:`tradelab.runner.run_grid`): the job is
-    named after its first member and runs in that member's folder ``out_dir``; it trains
-    every member (:func:`train_cartpole_population`, ``settings`` its keyword arguments),
-    marks the others' folders done and returns the first member's result (the runner
-    marks its folder done last, so a finished first member means a finished
-    population)."""
-    from tradelab.runner import write_done
+def population_key(out_dir: Path, protocol: dict, noise: bool, no_velocity: bool,
+                   lam: float | None = None, seed: int | None = None) -> str | None:
+    """What our runs must share to train as one population (the runner's
+    :class:`tradelab.runner.Batching` key, called with a job's folder and keyword
+    arguments): the protocol, the train noise and CartPoleNoVel or not; they differ in
+    seed and lambda. None (one process each) for a job without a lambda: an sb3-contrib
+    reference run."""
+    if lam is None:
+        return None
+    return json.dumps([protocol, noise, no_velocity], sort_keys=True)
 
-    out_dir = Path(out_dir)
-    if members[0]["name"] != out_dir.name:
-        raise ValueError(f"a population job runs in its first member's folder: "
-                         f"{members[0]['name']!r}, not {out_dir.name!r}")
-    results = train_cartpole_population(out_dir.parent, members, **settings)
-    for member, result in zip(members[1:], results[1:], strict=True):
-        write_done(out_dir.parent / member["name"], member["name"], result)
-    return results[0]
+
+def run_cartpole_population(out_dirs: list[Path], kwargs: list[dict], **options
+                            ) -> list[dict]:
+    """The runner's population target: the runs whose :func:`run_cartpole` keyword
+    arguments are ``kwargs`` (one :func:`population_key`) trained together into their
+    folders ``out_dirs`` (:func:`train_cartpole_population`, ``options`` its ``update``
+    and ``rollout``); one result per run, in order (the runner writes each
+    ``done.json``)."""
+    shared = {k: v for k, v in kwargs[0].items() if k not in ("lam", "seed")}
+    for kw in kwargs[1:]:
+        if {k: v for k, v in kw.items() if k not in ("lam", "seed")} != shared:
+            raise ValueError("a CartPole population's runs may differ only in seed and lam")
+    members = [{"lam": kw["lam"], "seed": kw["seed"]} for kw in kwargs]
+    return train_cartpole_population(list(out_dirs), members, **shared, **options)
