@@ -96,9 +96,10 @@ def cartpole_command(
     workers: int | None = workers_option(),
     population: bool = population_option(
         "Train our runs as populations (default): the runs of one protocol and train-noise "
-        "setting, differing in seed and lambda, several per process as one batched "
-        "computation, each run's folder and numbers those of the run alone; "
-        "--no-population: one process per run. sb3-contrib runs are one process each."),
+        "setting, differing in seed and lambda, several per process (their envs stepped "
+        "together), each run's folder and numbers those of the run alone, bit for bit; "
+        "--no-population: one process per run. sb3-contrib runs are one process each "
+        "(docs/cartpole.md)."),
     out: Path | None = typer.Option(None, "--out", help="Result folder (default: "
                                     "runs/cartpole or runs/cartpole_novel)."),
     yes: bool = typer.Option(False, "--yes", help="Run a grid of more than 1,000 runs (a "
@@ -111,7 +112,7 @@ def cartpole_command(
     --set changes every protocol (e.g. --set run.timesteps=20000 --set
     ppo.lr_schedule=linear; a changed schedule renames the protocol, paper-lrlinear).
     Our runs train as populations (several per process, each run's numbers those of the
-    run alone; --no-population: one process per run). Rerunning with the same --out
+    run alone, bit for bit; --no-population: one process per run). Rerunning with the same --out
     skips finished runs."""
     import time
 
