@@ -35,8 +35,10 @@ See docs/population.md.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import math
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
@@ -46,7 +48,7 @@ import torch
 
 from data_pipeline.errors import ConfigError
 from strategies.config import PPOConfig
-from strategies.contractive import contractive_norms
+from strategies.contractive import cell_norms
 from strategies.networks import LSTMState, NetConfig
 from strategies.ppo import EpochMetrics, RecurrentPPO, single_spaces
 from strategies.ppo_loss import ppo_loss
@@ -92,6 +94,31 @@ def unavailable_reason(net_class: type | None = None) -> str | None:
                 "strategies/stacked.py to match, then record it with python -m "
                 "strategies.accel.mirrors)")
     return None
+
+
+def retain_freed_memory() -> bool:
+    """Have the C library's malloc keep freed memory for reuse instead of handing it back
+    to the system (glibc's trim and mmap thresholds raised to 1 GiB); False where it is
+    not glibc (nothing changes there).
+
+    Why: an update step of a population allocates and frees a few hundred MB of tensors
+    (its autograd graph). glibc returns a freed heap top above 64 MB to the system and
+    maps blocks above 32 MB anew, so every step faulted its pages in again: ~200,000 page
+    faults and 0.5-1 s of system time per epoch of 16 members here, ~10% of the epoch.
+    The peak memory is the same; the process keeps it between steps.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    mallopt = getattr(libc, "mallopt", None)
+    if mallopt is None:
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's malloc.h
+    return bool(mallopt(m_trim_threshold, 1 << 30)) and bool(mallopt(m_mmap_threshold,
+                                                                    1 << 30))
 
 
 def batch_key(config: PPOConfig) -> tuple:
@@ -161,25 +188,22 @@ def member_rollout(ro: PopulationRollout, p: int) -> Rollout:
         z_abs_mean=float(ro.z_abs_mean[p]), entropy=float(ro.entropy[p]))
 
 
-class _Weights:
-    """An LSTM's four weight tensors under the attribute names of ``nn.LSTM``, so that
-    :func:`strategies.contractive.contractive_norms` reads one member's slice of the
-    stacked weights (under ``vmap``) as it reads a network's ``nn.LSTM``."""
-
-    num_layers, bidirectional, batch_first, proj_size, bias = 1, False, False, 0, True
-
-    def __init__(self, w_ih, w_hh, b_ih, b_hh):
-        self.weight_ih_l0, self.weight_hh_l0 = w_ih, w_hh
-        self.bias_ih_l0, self.bias_hh_l0 = b_ih, b_hh
-
-
-def _member_norms(w_ih, w_hh, b_ih, b_hh, x, z, h0, c0, starts):
-    return contractive_norms(_Weights(w_ih, w_hh, b_ih, b_hh), x, z, (h0, c0),  # type: ignore[arg-type]  # duck-typed nn.LSTM weights
-                             starts)
-
-
 _ppo_loss_per_member = torch.func.vmap(ppo_loss, in_dims=(0, 0, 0, 0, 0, 0, None, None, None))
-_norms_per_member = torch.func.vmap(_member_norms)
+_cell_norms_per_member = torch.func.vmap(cell_norms)
+CONTRACTIVE_CHUNK = 1 << 19  # elements per cell tensor in one call of cell_norms
+MEMBER_GROUP = 16  # members whose update step runs as one batch (PopulationPPO.step)
+
+
+def _members_of(mb: Minibatch, members: slice) -> Minibatch:
+    """The fields of a population minibatch (population axis first) of ``members``."""
+    if members == slice(None):
+        return mb
+    state = lambda s: (s[0][members], s[1][members])  # noqa: E731
+    return Minibatch(x=mb.x[members], pos=mb.pos[members] if mb.pos is not None else None,
+                     starts=mb.starts[members], actor_state=state(mb.actor_state),
+                     critic_state=state(mb.critic_state), actions=mb.actions[members],
+                     logp=mb.logp[members], advantages=mb.advantages[members],
+                     returns=mb.returns[members], clip_eps=mb.clip_eps)
 
 
 class _MemberNets:
@@ -280,6 +304,9 @@ class PopulationPPO:
             raise ConfigError("population rollout 'members' (each member's own networks) "
                               "needs update 'members'")
         self.rollout_path = rollout
+        # the batched update allocates and frees its large autograd graph every step
+        if update == "batched" and self.device.type == "cpu" and retain_freed_memory():
+            log.debug("population: malloc keeps freed memory for reuse")
         self.adapter, self.n_actions, self.net_config = (first.adapter, first.n_actions,
                                                          first.net_config)
         self.actor = StackedNet([m.actor for m in self.members], self.device)
@@ -490,36 +517,58 @@ class PopulationPPO:
                          logp=columns(ro.logp), advantages=adv, returns=columns(ro.returns),
                          clip_eps=clip_eps)
 
-    def minibatch_terms(self, mb: Minibatch) -> list[Terms]:
+    def minibatch_terms(self, mb: Minibatch, members: slice = slice(None)) -> list[Terms]:
         """Each member's J and diagnostics on its minibatch, as
         :func:`strategies.update.minibatch_terms` forms them for a run alone: both
         networks replayed, the tree's ``ppo_loss`` and (for members with lam > 0) the mean
-        of its ``contractive_norms``, per member by ``vmap``, summed by ``total_loss``."""
+        of its ``contractive_norms``, per member by ``vmap``, summed by ``total_loss``.
+        ``members``: of these members only (``mb`` is still the whole population's)."""
         cfg = self.config
-        logits, z = self.actor.forward_sequence(mb.x, mb.pos, mb.actor_state, mb.starts)
-        values, _ = self.critic.forward_sequence(mb.x, mb.pos, mb.critic_state, mb.starts)
+        configs = self.configs[members]
+        actor, critic = self.actor.part(members), self.critic.part(members)
+        mb = _members_of(mb, members)
+        penalised = [p for p, c in enumerate(configs) if c.lam != 0]
+        z, cells = actor.lstm_replay(mb.x, mb.actor_state, mb.starts, penalised)
+        logits = actor.head_out(z, mb.pos)
+        values, _ = critic.forward_sequence(mb.x, mb.pos, mb.critic_state, mb.starts)
         loss, stats = _ppo_loss_per_member(logits, values[..., 0], mb.actions, mb.logp,
                                            mb.advantages, mb.returns, mb.clip_eps, cfg.c1,
                                            cfg.c2)
-        contractive = None
-        if any(c.lam != 0 for c in self.configs):
-            w = self.actor.params
-            norms = _norms_per_member(*(w[key] for key in LSTM_KEYS), mb.x, z,  # type: ignore[call-arg]  # vmap keeps the wrapped function's 9 arguments
-                                      *mb.actor_state, mb.starts)   # (P, T, B)
-            contractive = norms.mean(dim=(1, 2))
-        return [total_loss(loss[p], stats[p],
-                           contractive[p] if contractive is not None and c.lam != 0
-                           else None, c.lam)
-                for p, c in enumerate(self.configs)]
+        contractive: dict[int, torch.Tensor] = {}
+        if penalised:
+            # the tree's contractive norms on the cells the replay ran through (the ones
+            # contractive_norms recomputes), for the members with lam != 0 only
+            w_ih = actor.params[LSTM_KEYS[0]]
+            if len(penalised) < actor.size:
+                w_ih = w_ih.index_select(0, torch.as_tensor(penalised, device=z.device))
+            # in time chunks of ~2 MB per tensor: the ~50 elementwise ops of cell_norms
+            # then run on cache-sized tensors (1.5x faster here than on whole tensors);
+            # the norms of each step are the same numbers either way
+            chosen, _, b, hidden = cells["z"].shape
+            steps = max(1, CONTRACTIVE_CHUNK // (chosen * b * hidden))
+            parts = {k: v.split(steps, dim=1) for k, v in cells.items()}
+            norms = torch.cat([_cell_norms_per_member(part, part["z"], w_ih)  # (P', T', B)
+                               for part in (dict(zip(parts, chunk, strict=True))
+                                            for chunk in zip(*parts.values(), strict=True))],
+                              dim=1)
+            contractive = dict(zip(penalised, norms.mean(dim=(1, 2)).unbind(), strict=True))
+        return [total_loss(loss[p], stats[p], contractive.get(p), c.lam)
+                for p, c in enumerate(configs)]
 
     def step(self, mb: Minibatch, epoch: int) -> tuple[list[Terms], torch.Tensor]:
         """One gradient step of every member: backward of the sum of the members' J (each
         member's gradient is its own J's), each member's gradient clipped to its global
         norm (the rule of ``clip_grad_norm_``), then one optimizer step. Nothing is applied
         when any member's loss or gradient norm is not finite."""
-        terms = self.minibatch_terms(mb)
         self.optimizer.zero_grad(set_to_none=False)
-        torch.stack([t.loss for t in terms]).sum().backward()
+        terms: list[Terms] = []
+        # in groups of MEMBER_GROUP members: each group's tensors stay small enough for
+        # the cache (a group of 32 runs slower per member than two of 16 here); each
+        # member's gradient is its own J's either way
+        for start in range(0, self.size, MEMBER_GROUP):
+            group = self.minibatch_terms(mb, slice(start, start + MEMBER_GROUP))
+            torch.stack([t.loss for t in group]).sum().backward()
+            terms.extend(group)
         grads = [p.grad for p in self.params if p.grad is not None]  # backward made each
         norms = torch.stack([g.reshape(self.size, -1).square().sum(1)
                              for g in grads]).sum(0).sqrt()                   # (P,)
