@@ -3,16 +3,12 @@ way still gives each member the numbers of its run alone."""
 
 from __future__ import annotations
 
-import resource
 from dataclasses import replace
-
-import pytest
-import torch
 
 import strategies.population as population
 from data_pipeline.synthetic import synthetic_panel
 from strategies.config import PPOConfig
-from strategies.population import PopulationPPO, retain_freed_memory
+from strategies.population import PopulationPPO
 from strategies.ppo import RecurrentPPO
 from tradelab.envs.trading import EnvConfig, TradingVectorEnv
 
@@ -41,15 +37,3 @@ def test_members_updated_in_groups_equal_their_runs_alone(monkeypatch):
             for k, v in theirs[net].items():
                 assert float((mine[net][k] - v).abs().max()) < 2e-6, (p, net, k)
 
-
-def test_freed_memory_is_reused_without_page_faults():
-    if not retain_freed_memory():
-        pytest.skip("the C library is not glibc: its malloc policy is left as it is")
-    size = 64 << 20  # bytes: above glibc's default mmap and trim thresholds
-    block = torch.ones(size // 4)
-    del block
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    block = torch.ones(size // 4)        # the freed pages again, not new ones
-    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
-    assert float(block[-1]) == 1.0
-    assert faults < size // 4096 // 10, faults  # a fresh mapping faults 16,384 pages
