@@ -66,6 +66,7 @@ __all__ = ["PopulationPPO", "batch_key", "population_groups", "unavailable_reaso
 # PPOConfig fields that may differ between the members of one population.
 MEMBER_FIELDS = ("seed", "lam")
 UPDATES = ("auto", "batched", "members")
+ROLLOUTS = ("batched", "members")
 
 
 def unavailable_reason(net_class: type | None = None) -> str | None:
@@ -210,6 +211,31 @@ def _members_of(mb: Minibatch, members: slice) -> Minibatch:
                      returns=mb.returns[members], clip_eps=mb.clip_eps)
 
 
+class _MemberNets:
+    """The members' own networks behind :class:`StackedNet`'s step interface (rollout
+    'members'): member p's rows through member p's network, the call its run alone's
+    rollout makes."""
+
+    def __init__(self, nets: Sequence):
+        self.nets = list(nets)
+
+    def eval(self) -> _MemberNets:
+        for net in self.nets:
+            net.eval()
+        return self
+
+    def forward_step(self, x: torch.Tensor, pos: torch.Tensor | None, state: LSTMState,
+                     start: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor, LSTMState]:
+        """(P, N, ...) in, (P, N, ...) out, as :meth:`StackedNet.forward_step`."""
+        outs = [net.forward_step(x[p], None if pos is None else pos[p],
+                                 (state[0][p], state[1][p]),
+                                 None if start is None else start[p])
+                for p, net in enumerate(self.nets)]
+        return (torch.stack([o[0] for o in outs]), torch.stack([o[1] for o in outs]),
+                (torch.stack([o[2][0] for o in outs]), torch.stack([o[2][1] for o in outs])))
+
+
 class PopulationPPO:
     """P recurrent PPO agents trained together (see the module docstring).
 
@@ -227,10 +253,17 @@ class PopulationPPO:
             (:mod:`strategies.backend`: the compiled kernels where they run), on its slice
             of the shared rollout. 'auto' (default): 'members' where that backend is the
             native one on the CPU (faster here: docs/population.md), else 'batched'.
+        rollout: how the rollout's network steps run. 'batched' (default): one call of
+            the stacked networks for all members. 'members' (with update 'members'): each
+            member's own networks step its envs, the calls its run alone makes, so that
+            the member's numbers are the run alone's bit for bit, in a population of any
+            size (the envs are still stepped together): where training amplifies float
+            rounding (CartPole's 20 Adam passes per rollout: docs/cartpole.md,
+            "Population training").
     """
 
     def __init__(self, env, configs: Sequence[PPOConfig], net: NetConfig | None = None, *,
-                 device: str = "cpu", update: str = "auto"):
+                 device: str = "cpu", update: str = "auto", rollout: str = "batched"):
         configs = list(configs)
         if not configs:
             raise ConfigError("a population needs at least one member config")
@@ -269,7 +302,15 @@ class PopulationPPO:
             raise ConfigError("the members' own updates run on the CPU: use update "
                               "'batched' with --device cuda")
         self.update_path = update
-        if self.device.type == "cpu" and retain_freed_memory():
+        if rollout not in ROLLOUTS:
+            raise ConfigError(f"population rollout {rollout!r} unknown: use "
+                              f"{', '.join(ROLLOUTS)}")
+        if rollout == "members" and update != "members":
+            raise ConfigError("population rollout 'members' (each member's own networks) "
+                              "needs update 'members'")
+        self.rollout_path = rollout
+        # the batched update allocates and frees its large autograd graph every step
+        if update == "batched" and self.device.type == "cpu" and retain_freed_memory():
             log.debug("population: malloc keeps freed memory for reuse")
         self.adapter, self.n_actions, self.net_config = (first.adapter, first.n_actions,
                                                          first.net_config)
@@ -283,7 +324,7 @@ class PopulationPPO:
         self.lams = torch.tensor([c.lam for c in configs], device=self.device)
         self.epoch = 0
         self.env_steps = 0
-        self.obs = None
+        self.obs: np.ndarray | dict | None = None
         self.start = torch.ones(self.size, n, dtype=torch.bool)
         self.actor_state = self.actor.initial_state(n)
         self.critic_state = self.critic.initial_state(n)
@@ -373,8 +414,9 @@ class PopulationPPO:
         final observation, GAE per member."""
         cfg, k, n, dev = self.config, self.size, self.config.n_envs, self.device
         t_len = cfg.rollout_len
-        self.actor.eval()
-        self.critic.eval()
+        actor, critic = self._rollout_nets()
+        actor.eval()
+        critic.eval()
         a_state0, c_state0 = self.actor_state, self.critic_state
         a_state, c_state, start = a_state0, c_state0, self.start.to(dev)
         u = torch.stack([torch.rand(t_len, n, self.n_actions, generator=m.generator)
@@ -389,8 +431,8 @@ class PopulationPPO:
         member_of = np.repeat(np.arange(k), n)
         for t in range(t_len):
             x, pos = self._split(self.obs)
-            logits, z, a_state = self.actor.forward_step(x, pos, a_state, start)
-            value, _, c_state = self.critic.forward_step(x, pos, c_state, start)
+            logits, z, a_state = actor.forward_step(x, pos, a_state, start)
+            value, _, c_state = critic.forward_step(x, pos, c_state, start)
             action = (logits + gumbel[:, t]).argmax(-1)                # (P, N)
             self.obs, reward, term, trunc, info = self.env.step(action.reshape(-1).cpu()
                                                                 .numpy())
@@ -400,7 +442,7 @@ class PopulationPPO:
             done = term | trunc
             if trunc.any():
                 fx, fpos = self._split(self.adapter.final_obs(info, done))
-                final_value, _, _ = self.critic.forward_step(fx, fpos, c_state)
+                final_value, _, _ = critic.forward_step(fx, fpos, c_state)
                 mask = torch.from_numpy(trunc).to(dev).view(k, n)
                 next_values[t] = torch.where(mask, final_value[..., 0], 0.0)
             rewards[t] = reward * cfg.reward_scale
@@ -423,7 +465,7 @@ class PopulationPPO:
                 else done
             start = torch.from_numpy(start_np).to(dev).view(k, n)
         x, pos = self._split(self.obs)
-        last_value, _, _ = self.critic.forward_step(x, pos, c_state, start)
+        last_value, _, _ = critic.forward_step(x, pos, c_state, start)
         self.actor_state, self.critic_state, self.start = a_state, c_state, start
 
         def time_major(items: list) -> torch.Tensor:     # per-step (P, N, ...) -> (T, P, N, ...)
@@ -610,7 +652,15 @@ class PopulationPPO:
 
     def member_state(self, p: int) -> dict:
         """Member p's training state in the format of
-        :meth:`strategies.ppo.RecurrentPPO.state_dict` (a run alone continues from it)."""
+        :meth:`strategies.ppo.RecurrentPPO.state_dict` (a run alone continues from it),
+        with the carried rollout state (``carry``) where the envs carry across rollouts."""
+        state = self._member_weights_state(p)
+        if not self.config.reset_each_epoch and self.obs is not None:
+            state["carry"] = self.member_carry(p)
+        return state
+
+    def _member_weights_state(self, p: int) -> dict:
+        """:meth:`member_state` without the carried rollout state."""
         shell = self.members[p]
         if self.update_path == "batched":
             shell.actor.load_state_dict(self.actor.member_state_dict(p))
@@ -646,6 +696,8 @@ class PopulationPPO:
             self.critic.load_member_state_dict(p, shell.critic.state_dict())
             self._load_optimizer_slice(p, shell.step.state_dict())
         self.epoch, self.env_steps = shell.epoch, shell.env_steps
+        if "carry" in state:
+            self.load_member_carry(p, state["carry"])
 
     def _load_optimizer_slice(self, p: int, member: dict) -> None:
         """Write member p's per-parameter optimizer state into its slice of the stacked
@@ -669,14 +721,75 @@ class PopulationPPO:
         rng = torch.get_rng_state()
         model = RecurrentPPO(None, self.configs[p], self.net_config,
                              _spaces=single_spaces(self.env))
-        state = self.member_state(p)
+        state = self._member_weights_state(p)
         state["backend"] = model.backend.label  # a copy to evaluate, not a resumption
         model.load_state_dict(state)
         torch.set_rng_state(rng)
         return model
 
+    def _rollout_nets(self) -> tuple:
+        """The networks the rollout steps (``rollout``): the stacked ones, or the
+        members' own behind the stacked step interface."""
+        if self.rollout_path == "batched":
+            return self.actor, self.critic
+        return (_MemberNets([m.actor for m in self.members]),
+                _MemberNets([m.critic for m in self.members]))
+
+    # ------------------------------------------------------------------ carried rollouts
+    # With reset_each_epoch = false (the CartPole protocols, sb3's way) each member's envs,
+    # LSTM states, episode-start flags and running episode returns carry from one rollout
+    # to the next; a member's checkpoint holds its share as RecurrentPPO.state_dict()
+    # writes a run alone's ``carry``, so either continues from the other's.
+    def member_env(self, p: int):
+        """Member p's own vector env (:class:`strategies.population_env.ConcatVectorEnv`'s
+        ``envs[p]``), or None where the population env keeps no env per member."""
+        envs = getattr(self.env, "envs", None)
+        return envs[p] if envs is not None and len(envs) == self.size else None
+
+    def _carrying_env(self, p: int):
+        env = self.member_env(p)
+        if env is None or not hasattr(env, "get_state") or not hasattr(env, "current_obs"):
+            raise NotImplementedError(
+                "checkpointing a population mid-run with reset_each_epoch = false needs a "
+                "ConcatVectorEnv of envs with get_state()/set_state()/current_obs()")
+        return env
+
+    def member_carry(self, p: int) -> dict:
+        """Member p's carried rollout state, the ``carry`` entry of
+        :meth:`strategies.ppo.RecurrentPPO.state_dict`: LSTM states [h, c] each (N, H),
+        ``start`` (N,) bool, its env's ``get_state()``, ``episode_acc`` (N,) float64
+        (copies on the CPU)."""
+        n = self.config.n_envs
+        return {"actor_state": [s[p].detach().cpu().clone() for s in self.actor_state],
+                "critic_state": [s[p].detach().cpu().clone() for s in self.critic_state],
+                "start": self.start[p].cpu().clone(),
+                "env": self._carrying_env(p).get_state(),
+                "episode_acc": torch.from_numpy(self.episode_acc[p * n:(p + 1) * n].copy())}
+
+    def load_member_carry(self, p: int, carry: dict) -> None:
+        """Continue member p's rollouts from ``carry`` (:meth:`member_carry`'s format)."""
+        env, n, dev = self._carrying_env(p), self.config.n_envs, self.device
+        env.set_state(carry["env"])
+
+        def put(stacked: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
+            out = stacked.clone()
+            out[p] = row.to(out.device, out.dtype)
+            return out
+
+        self.actor_state = tuple(put(s, r) for s, r in zip(self.actor_state,  # type: ignore[assignment]  # a pair
+                                                           carry["actor_state"], strict=True))
+        self.critic_state = tuple(put(s, r) for s, r in zip(self.critic_state,  # type: ignore[assignment]  # a pair
+                                                            carry["critic_state"], strict=True))
+        self.start = put(self.start.to(dev), carry["start"])
+        self.episode_acc[p * n:(p + 1) * n] = carry["episode_acc"].numpy()
+        envs = [self._carrying_env(q) for q in range(self.size)]
+        obs = [e.current_obs() for e in envs]
+        self.obs = (np.concatenate(obs) if not isinstance(obs[0], dict) else
+                    {k: np.concatenate([o[k] for o in obs]) for k in obs[0]})
+
     def record(self) -> dict:
         """What a run records of the population it trained in."""
-        return {"size": self.size, "update": self.update_path, "label": self.label,
+        return {"size": self.size, "update": self.update_path,
+                "rollout": self.rollout_path, "label": self.label,
                 "device": str(self.device),
                 "members": [asdict(c) for c in self.configs]}
