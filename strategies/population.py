@@ -321,7 +321,6 @@ class PopulationPPO:
         self.params = [*self.actor.parameters(), *self.critic.parameters()]
         opt = torch.optim.RAdam if self.config.optimizer == "radam" else torch.optim.Adam
         self.optimizer = opt(self.params, lr=self.config.lr)
-        self.lams = torch.tensor([c.lam for c in configs], device=self.device)
         self.epoch = 0
         self.env_steps = 0
         self.obs: np.ndarray | dict | None = None
@@ -428,7 +427,6 @@ class PopulationPPO:
         next_values = torch.zeros(t_len, k, n, device=dev)
         raw_sum = np.zeros(k * n)
         episode_returns: list[list[float]] = [[] for _ in range(k)]
-        member_of = np.repeat(np.arange(k), n)
         for t in range(t_len):
             x, pos = self._split(self.obs)
             logits, z, a_state = actor.forward_step(x, pos, a_state, start)
@@ -449,9 +447,10 @@ class PopulationPPO:
             cont[t] = ~done
             raw_sum += reward
             self.episode_acc += reward
-            if done.any():
-                for p, value_ in zip(member_of[done], self.episode_acc[done], strict=True):
-                    episode_returns[p].append(float(value_))
+            if done.any():  # each member's block of envs, in env order as a run alone
+                for p, (acc, ended) in enumerate(zip(self.episode_acc.reshape(k, n),
+                                                     done.reshape(k, n), strict=True)):
+                    episode_returns[p].extend(acc[ended].tolist())
                 self.episode_acc[done] = 0.0
             xs.append(x)
             poss.append(pos)
