@@ -20,8 +20,9 @@ The Python is the truth: the kernels are registered for the stock reference part
    is :class:`~strategies.networks.RecurrentNet` itself (not a subclass), the loss
    :func:`~strategies.ppo_loss.ppo_loss`, the regularizer
    :func:`~strategies.contractive.contractive_norms`, the minibatch loss
-   ``RecurrentPPO.minibatch_terms`` not overridden, and no function or method of the
-   mirrored modules replaced at run time;
+   ``RecurrentPPO.minibatch_terms`` not overridden, the ``[ppo.regularizer]`` the
+   paper's reading in J, and no function or method of the mirrored modules replaced at
+   run time;
 3. the code of the mirrored reference files is the code the kernels are verified to
    mirror (:data:`strategies.accel.mirrors.VERIFIED`): an edit of
    ``strategies/ppo_loss.py``, before or after a build, runs;
@@ -42,6 +43,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from data_pipeline.errors import ConfigError
+from strategies.config import RegularizerConfig
 
 log = logging.getLogger(__name__)
 
@@ -94,12 +96,15 @@ class Parts:
             that function).
         minibatch_terms: the trainer's minibatch loss, the function on its class (stock:
             ``strategies.ppo.RecurrentPPO.minibatch_terms``, not overridden).
+        regularizer: the run's ``[ppo.regularizer]``
+            (:class:`strategies.config.RegularizerConfig`; stock: the paper's reading).
     """
 
     net_class: type | None = None
     ppo_loss: Callable | None = None
     contractive_norms: Callable | None = None
     minibatch_terms: Callable | None = None
+    regularizer: RegularizerConfig | None = None
 
 
 def requested(config_value: str = "auto") -> str:
@@ -168,6 +173,9 @@ def not_stock(parts: Parts | None = None) -> str | None:
     from strategies.accel import mirrors
 
     p = parts or Parts()
+    if p.regularizer is not None and not p.regularizer.is_paper:
+        return (f"the regularizer {p.regularizer.label} is not the paper's Eq. 4 in J "
+                "(the family runs in PyTorch: docs/regularizers.md)")
     if p.net_class is not None and p.net_class is not networks.RecurrentNet:
         return f"the network {_name(p.net_class)} is not strategies.networks.RecurrentNet"
     for given, module, what in ((p.ppo_loss, loss_module, "ppo_loss"),

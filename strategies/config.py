@@ -6,11 +6,123 @@ The trading run's full config (PPO + network + env + bookkeeping, read from TOML
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 
-from data_pipeline.errors import ConfigError, check_at_least, check_field_types
+from data_pipeline.errors import ConfigError, check_at_least, check_field_types, reject_unknown_keys
 
 OPTIMIZERS = ("radam", "adam")
+# The regularizer family (docs/regularizers.md); each kind's class is named in
+# strategies.regularizers.KINDS.
+REGULARIZER_KINDS = ("contractive", "normalized_jacobian", "policy_sensitivity",
+                     "caps_temporal", "caps_spatial", "sa_ppo", "input_noise",
+                     "weight_decay", "spectral_norm", "custom")
+# The readings of Eq. 4 (kind "contractive"); the first of each is the paper's as the
+# project reads it, the default.
+TARGETS = ("zz", "z", "logpi")
+NORMS = ("frobenius", "squared")
+REDUCTIONS = ("mean", "batch", "sum")
+JACOBIANS = ("step", "history", "last")
+PENALTY_OPTIMIZERS = ("joint", "sgd", "adam")
+
+
+@dataclass(frozen=True)
+class RegularizerConfig:
+    """Which regularizer ``lam`` weighs (the ``[ppo.regularizer]`` table); the default is
+    the paper's Eq. 4 as the project reads it, which keeps its compiled kernel.
+
+    ``ppo.lam`` is the strength of every kind (``coef`` is its name in this table): the
+    weight of the penalty in J, except for ``input_noise`` (lam is the noise's standard
+    deviation, in feature units) and ``spectral_norm`` (the LSTM input weights' largest
+    singular value is held at most 1 / lam). lam = 0 is the baseline PPO for every kind.
+
+    Attributes:
+        kind: one of :data:`REGULARIZER_KINDS` (docs/regularizers.md says what each is).
+        target: kind 'contractive': the output whose Jacobian is penalised: 'zz' (z * z,
+            the paper), 'z' (the LSTM output), 'logpi' (the policy's log-probabilities).
+        norm: kind 'contractive': 'frobenius' (the paper's ||J||_F) or 'squared'
+            (||J||_F^2, the contractive autoencoder's).
+        reduction: kind 'contractive': 'mean' of the per-step norms (the paper as read
+            here), 'batch' (one norm over the minibatch's stacked Jacobians) or 'sum' of
+            the per-step norms.
+        jacobian: kind 'contractive': 'step' (d/dx_t with the past state fixed), 'history'
+            (d/dx_s for every s <= t through the recurrence) or 'last' (only the last
+            step of each sequence).
+        sigma: kinds 'caps_spatial' and 'sa_ppo': the radius of the input perturbation,
+            in feature units.
+        pgd_steps: kind 'sa_ppo': projected-gradient steps that make the perturbation
+            adversarial (0: random only).
+        function: kind 'custom': 'module:function' (a dotted module, or a .py file's path,
+            before the colon), called
+            ``function(actor, minibatch, outputs)`` and returning a 0-d tensor.
+        optimizer: 'joint' (the penalty is in J, one optimizer: the paper), 'sgd' or
+            'adam' (the penalty's gradient is applied to the actor by an optimizer of its
+            own, so that Adam's normalisation of the PPO gradient does not rescale it).
+        lr: the learning rate of the penalty's own optimizer (0: ppo.lr).
+    """
+
+    kind: str = "contractive"
+    target: str = "zz"
+    norm: str = "frobenius"
+    reduction: str = "mean"
+    jacobian: str = "step"
+    sigma: float = 0.1
+    pgd_steps: int = 0
+    function: str = ""
+    optimizer: str = "joint"
+    lr: float = 0.0
+
+    def __post_init__(self) -> None:
+        check_field_types(self, "ppo.regularizer")
+        for name, allowed in (("kind", REGULARIZER_KINDS), ("target", TARGETS),
+                              ("norm", NORMS), ("reduction", REDUCTIONS),
+                              ("jacobian", JACOBIANS), ("optimizer", PENALTY_OPTIMIZERS)):
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"ppo.regularizer.{name} {getattr(self, name)!r} unknown: "
+                                  f"use {', '.join(allowed)}")
+        default = RegularizerConfig.__dataclass_fields__
+        if self.kind != "contractive":
+            for name in ("target", "norm", "reduction", "jacobian"):
+                if getattr(self, name) != default[name].default:
+                    raise ConfigError(f"ppo.regularizer.{name} is a reading of Eq. 4: it "
+                                      "applies to kind 'contractive' only")
+        if self.pgd_steps and self.kind != "sa_ppo":
+            raise ConfigError("ppo.regularizer.pgd_steps applies to kind 'sa_ppo' only")
+        if self.pgd_steps < 0:
+            raise ConfigError(f"ppo.regularizer.pgd_steps must be >= 0, got {self.pgd_steps}")
+        if (self.kind == "custom") != bool(self.function):
+            raise ConfigError("ppo.regularizer.function ('module:function') is needed by, "
+                              "and only by, kind 'custom'")
+        if not self.sigma > 0:
+            raise ConfigError(f"ppo.regularizer.sigma must be > 0, got {self.sigma:g}")
+        if self.lr < 0:
+            raise ConfigError(f"ppo.regularizer.lr must be >= 0, got {self.lr:g}")
+
+    @property
+    def is_paper(self) -> bool:
+        """The paper's Eq. 4 as the project reads it, in J (the default)."""
+        return (self.kind, self.target, self.norm, self.reduction, self.jacobian,
+                self.optimizer) == ("contractive", "zz", "frobenius", "mean", "step",
+                                    "joint")
+
+    @property
+    def label(self) -> str:
+        """A short name for tables, e.g. 'contractive', 'contractive(target=z)',
+        'sa_ppo(pgd_steps=3)'; the options that differ from the defaults in brackets."""
+        default = RegularizerConfig()
+        changed = [f"{k}={v}" for k, v in asdict(self).items()
+                   if k != "kind" and v != getattr(default, k)]
+        return self.kind + (f"({','.join(changed)})" if changed else "")
+
+    @classmethod
+    def from_table(cls, table, source: str = "ppo.regularizer") -> RegularizerConfig:
+        """A TOML ``[ppo.regularizer]`` table (or an instance); unknown keys are an error.
+        ``coef`` (an alias of ``ppo.lam``) must have been taken out by the caller."""
+        if isinstance(table, cls):
+            return table
+        if not isinstance(table, dict):
+            raise ConfigError(f"{source} must be a table, got {table!r}")
+        reject_unknown_keys(cls, table, source)
+        return cls(**table)
 BACKENDS = ("auto", "reference", "native")
 SCHEDULES = ("constant", "linear")
 
@@ -32,7 +144,8 @@ class PPOConfig:
         gamma: discount per step. gae_lambda: GAE lambda.
         clip_eps: PPO clipping epsilon (Eq. 1).
         c1: value-loss weight (mean squared error). c2: entropy-bonus weight.
-        lam: contractive-loss weight lambda (Eq. 5); 0 is the baseline PPO.
+        lam: the regularizer's strength, the contractive-loss weight lambda of Eq. 5 for
+            the default regularizer; 0 is the baseline PPO.
         max_grad_norm: global gradient-norm clip over actor and critic (<= 0 disables).
         normalize_advantages: z-score advantages per minibatch.
         reset_each_epoch: reset every env at the start of each rollout (seeded by seed and
@@ -49,6 +162,8 @@ class PPOConfig:
             'auto' (native where available, else reference). The environment variable
             ``TRADELAB_BACKEND`` overrides it. Both give the same numbers up to float
             rounding; a run is bit-reproducible on one backend.
+        regularizer: which penalty ``lam`` weighs (:class:`RegularizerConfig`; default
+            the paper's Eq. 4). Any other than the default runs on the reference backend.
     """
 
     n_envs: int = 128
@@ -72,8 +187,12 @@ class PPOConfig:
     lr_schedule: str = "constant"
     clip_schedule: str = "constant"
     backend: str = "auto"
+    regularizer: RegularizerConfig = field(default_factory=RegularizerConfig)
 
     def __post_init__(self) -> None:
+        # a saved config (config.json, a checkpoint) holds the table as a dict
+        object.__setattr__(self, "regularizer",
+                           RegularizerConfig.from_table(self.regularizer))
         check_field_types(self, "ppo")  # names the key of e.g. lam = "abc"
         check_at_least(self, "ppo", 1, "n_envs", "rollout_len", "epochs", "ppo_passes",
                        "minibatch_envs")
@@ -102,6 +221,14 @@ class PPOConfig:
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"ppo.{name} must be in [0, 1], got {getattr(self, name)}")
         check_at_least(self, "ppo", 0, "clip_eps", "c1", "c2", "lam")
+
+    def to_dict(self) -> dict:
+        """The TOML-shaped ``[ppo]`` table; ``regularizer`` only when it is not the default,
+        so a paper config's table is what it was before regularizers existed."""
+        out = asdict(self)
+        if self.regularizer == RegularizerConfig():
+            del out["regularizer"]
+        return out
 
     def progress_remaining(self, env_steps: int) -> float:
         """sb3's progress remaining after ``env_steps`` env steps of this run: 1 at the

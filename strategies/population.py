@@ -63,8 +63,9 @@ log = logging.getLogger(__name__)
 
 __all__ = ["PopulationPPO", "batch_key", "population_groups", "unavailable_reason"]
 
-# PPOConfig fields that may differ between the members of one population.
-MEMBER_FIELDS = ("seed", "lam")
+# PPOConfig fields that may differ between the members of one population (a regularizer
+# other than the paper's trains on the members' own updates).
+MEMBER_FIELDS = ("seed", "lam", "regularizer")
 UPDATES = ("auto", "batched", "members")
 ROLLOUTS = ("batched", "members")
 
@@ -125,8 +126,8 @@ def retain_freed_memory() -> bool:
 
 
 def batch_key(config: PPOConfig) -> tuple:
-    """What members must share to train together: every PPO field but ``seed`` and
-    ``lam`` (and ``epochs`` where no schedule reads it)."""
+    """What members must share to train together: every PPO field but ``seed``, ``lam``
+    and ``regularizer`` (and ``epochs`` where no schedule reads it)."""
     free = set(MEMBER_FIELDS)
     if config.lr_schedule == "constant" and config.clip_schedule == "constant":
         free.add("epochs")
@@ -252,7 +253,8 @@ class PopulationPPO:
             each member's own update, by the backend a run alone would pick
             (:mod:`strategies.backend`: the compiled kernels where they run), on its slice
             of the shared rollout. 'auto' (default): 'members' where that backend is the
-            native one on the CPU (faster here: docs/population.md), else 'batched'.
+            native one on the CPU (faster here: docs/population.md), or where a member's
+            regularizer is not the paper's Eq. 4 in J, else 'batched'.
         rollout: how the rollout's network steps run. 'batched' (default): one call of
             the stacked networks for all members. 'members' (with update 'members'): each
             member's own networks step its envs, the calls its run alone makes, so that
@@ -269,8 +271,9 @@ class PopulationPPO:
             raise ConfigError("a population needs at least one member config")
         keys = {batch_key(c) for c in configs}
         if len(keys) > 1:
-            raise ConfigError("population members may differ only in seed and lam: group "
-                              "them with strategies.population.population_groups")
+            raise ConfigError("population members may differ only in seed, lam and "
+                              "regularizer: group them with "
+                              "strategies.population.population_groups")
         self.configs, self.size = configs, len(configs)
         self.config = configs[0]
         self.device = torch.device(device)
@@ -295,8 +298,12 @@ class PopulationPPO:
         if update not in UPDATES:
             raise ConfigError(f"population update {update!r} unknown: use "
                               f"{', '.join(UPDATES)}")
+        others = [c.regularizer.label for c in configs if not c.regularizer.is_paper]
+        if others and update == "batched":
+            raise ConfigError(f"the batched population update computes the paper's Eq. 4 "
+                              f"only; the regularizer {others[0]} needs update 'members'")
         if update == "auto":
-            update = ("members" if first.backend.name == "native"
+            update = ("members" if (first.backend.name == "native" or others)
                       and self.device.type == "cpu" else "batched")
         if update == "members" and self.device.type != "cpu":
             raise ConfigError("the members' own updates run on the CPU: use update "

@@ -35,7 +35,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -46,6 +46,7 @@ from gymnasium.vector import VectorEnv
 
 from data_pipeline.errors import ConfigError
 from strategies import backend as backends
+from strategies import regularizers
 from strategies.config import PPOConfig
 from strategies.envs import as_vector_env, n_actions
 from strategies.networks import NetConfig, RecurrentNet, build_actor_critic
@@ -139,7 +140,9 @@ class RecurrentPPO:
         check_ppo(config, self.net_config, obs_dim, with_env=env is not None)
         self.env = as_vector_env(env, config.n_envs) if env is not None else None
         self.backend = backends.select(config.backend, backends.Parts(
-            net_class, ppo_loss, contractive_norms, type(self).minibatch_terms))
+            net_class, ppo_loss, contractive_norms, type(self).minibatch_terms,
+            config.regularizer))
+        self.regularizer = regularizers.build(config)
         torch.manual_seed(config.seed)  # weight initialisation
         self.actor, self.critic = build_actor_critic(self.net_config, self.n_actions,
                                                      self.backend.net_class)
@@ -238,6 +241,8 @@ class RecurrentPPO:
             for idx in order.split(cfg.minibatch_envs):
                 mb = Minibatch.of(ro, idx, cfg.normalize_advantages, clip_eps)
                 terms, grad_norm = self.step(mb, self.epoch + 1)
+                if cfg.lam != 0:
+                    self.regularizer.after_step(self.actor)
                 rows.append(torch.cat([terms.loss.detach()[None], terms.stats,
                                        terms.contractive[None], terms.contractive_ratio[None],
                                        grad_norm.detach()[None]]))
@@ -254,7 +259,8 @@ class RecurrentPPO:
         (:func:`strategies.update.minibatch_terms`). A subclass that overrides this runs
         on the reference backend (:mod:`strategies.backend`)."""
         return minibatch_terms(self.actor, self.critic, mb, self.config,
-                               self.backend.ppo_loss, self.backend.contractive_norms)
+                               self.backend.ppo_loss, self.backend.contractive_norms,
+                               self.regularizer)
 
     # ------------------------------------------------------------------ inference
     def agent(self):
@@ -265,7 +271,7 @@ class RecurrentPPO:
 
             modes = self.actor.training, self.critic.training
             self._agent = RecurrentAgent(self.actor, self.critic, self.adapter,
-                                         {"ppo": asdict(self.config)}, seed=self.config.seed)
+                                         {"ppo": self.config.to_dict()}, seed=self.config.seed)
             self.actor.train(modes[0])
             self.critic.train(modes[1])
         return self._agent
@@ -298,6 +304,8 @@ class RecurrentPPO:
             "numpy_rng": json.dumps(self.np_rng.bit_generator.state),
             "dropout_rng": json.dumps(self.dropout_rng.bit_generator.state),
         }
+        if not self.config.regularizer.is_paper:  # the paper's draws nothing
+            state["regularizer"] = self.regularizer.state_dict()
         if not self.config.reset_each_epoch and self.worker is not None \
                 and self.worker.obs is not None:
             env = self.worker.env
@@ -328,6 +336,8 @@ class RecurrentPPO:
         self.generator.set_state(state["sample_rng"])
         self.np_rng.bit_generator.state = json.loads(state["numpy_rng"])
         self.dropout_rng.bit_generator.state = json.loads(state["dropout_rng"])
+        if "regularizer" in state:
+            self.regularizer.load_state_dict(state["regularizer"])
         if "carry" in state and self.worker is not None:
             carry = state["carry"]
             self.worker.env.set_state(carry["env"])
@@ -345,7 +355,7 @@ class RecurrentPPO:
         is evaluated in the env it trained in."""
         from strategies.checkpoint import checkpoint_payload, save_checkpoint
 
-        config = {"ppo": asdict(self.config)}
+        config = {"ppo": self.config.to_dict()}
         to_table = getattr(getattr(self.env, "config", None), "to_table", None)
         if callable(to_table):
             config["env"] = to_table()

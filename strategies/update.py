@@ -23,6 +23,7 @@ import torch
 from strategies.config import PPOConfig
 from strategies.networks import LSTMState, RecurrentNet
 from strategies.ppo_loss import STAT_NAMES
+from strategies.regularizers import Outputs, Regularizer
 from strategies.rollout import Rollout
 
 
@@ -78,9 +79,11 @@ def total_loss(ppo_loss: torch.Tensor, stats: torch.Tensor,
 
     Args:
         ppo_loss: the PPO loss (0-d), :func:`strategies.ppo_loss.ppo_loss`'s J.
-        stats: its (5,) diagnostics. contractive: the mean contractive norm (0-d, Eq. 4),
-            None when ``lam == 0`` (the baseline PPO: the penalty is not computed).
-        lam: the contractive weight lambda.
+        stats: its (5,) diagnostics. contractive: the penalty (0-d): the mean contractive
+            norm (Eq. 4) or the configured regularizer's L_reg; None when ``lam == 0``
+            (the baseline PPO: the penalty is not computed) or the regularizer has no
+            penalty term (input noise, spectral normalisation).
+        lam: the penalty's weight lambda.
     Returns: :class:`Terms` (``contractive`` nan and ``contractive_ratio`` 0 without the
         penalty; the ratio lam * L_contractive / |PPO loss| carries no gradient).
     The native direct path (:mod:`strategies.accel.direct`) writes the gradient of this
@@ -96,21 +99,28 @@ def total_loss(ppo_loss: torch.Tensor, stats: torch.Tensor,
 
 
 def minibatch_terms(actor: RecurrentNet, critic: RecurrentNet, mb: Minibatch,
-                    config: PPOConfig, ppo_loss: Callable, contractive_norms: Callable
-                    ) -> Terms:
+                    config: PPOConfig, ppo_loss: Callable, contractive_norms: Callable,
+                    regularizer: Regularizer | None = None) -> Terms:
     """J of one minibatch (:func:`total_loss`): both networks replayed over its sequences,
-    ``ppo_loss`` on their outputs, and, when ``config.lam > 0``, the mean of
+    ``ppo_loss`` on their outputs, and, when ``config.lam > 0``, the penalty: the mean of
     ``contractive_norms`` on the actor LSTM (the functions of the running backend,
-    :class:`strategies.backend.Backend`)."""
+    :class:`strategies.backend.Backend`) for the paper's reading, else the
+    ``regularizer``'s (:mod:`strategies.regularizers`: it may also change the replayed
+    minibatch, :meth:`~strategies.regularizers.Regularizer.augment`)."""
+    other = regularizer is not None and not regularizer.is_paper
+    if other and config.lam != 0:
+        mb = regularizer.augment(mb)  # type: ignore[union-attr]  # other implies not None
     logits, z = actor.forward_sequence(mb.x, mb.pos, mb.actor_state, mb.starts)
     values, _ = critic.forward_sequence(mb.x, mb.pos, mb.critic_state, mb.starts)
     loss, stats = ppo_loss(logits, values[..., 0], mb.actions, mb.logp, mb.advantages,
                            mb.returns, mb.clip_eps, config.c1, config.c2)
-    contractive = None
-    if config.lam != 0:
-        contractive = contractive_norms(actor.lstm, mb.x, z, mb.actor_state,
-                                        mb.starts).mean()
-    return total_loss(loss, stats, contractive, config.lam)
+    penalty = None
+    if config.lam != 0 and other:
+        penalty = regularizer.penalty(  # type: ignore[union-attr]  # as above
+            actor, mb, Outputs(logits, z, values[..., 0]))
+    elif config.lam != 0:
+        penalty = contractive_norms(actor.lstm, mb.x, z, mb.actor_state, mb.starts).mean()
+    return total_loss(loss, stats, penalty, config.lam)
 
 
 class AutogradStep:

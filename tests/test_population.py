@@ -211,7 +211,7 @@ def test_a_population_refuses_what_it_cannot_batch(panel):
     from data_pipeline.errors import ConfigError
 
     configs = _configs("reference")
-    with pytest.raises(ConfigError, match="differ only in seed and lam"):
+    with pytest.raises(ConfigError, match="differ only in seed, lam and regularizer"):
         _population(panel, [*configs[:2], replace(configs[2], lr=1e-2)], "batched")
     env = TradingVectorEnv(panel, num_envs=8, config=ENV, members=1)
     with pytest.raises(ConfigError, match="3 members x ppo.n_envs 8 = 24 expected"):

@@ -19,7 +19,7 @@ from backtests.costs import DEFAULT_RETURNS as DEFAULT_RETURNS  # re-exported
 from backtests.costs import CostModel
 from data_pipeline.errors import ConfigError, check_field_types, reject_unknown_keys
 from data_pipeline.feature_spec import FeatureSpec
-from strategies.config import PPOConfig
+from strategies.config import PPOConfig, RegularizerConfig
 from strategies.networks import NetConfig
 from tradelab.envs.trading import EnvConfig
 
@@ -96,7 +96,7 @@ class TrainConfig:
         """The config as TOML-shaped tables (what config.json and checkpoints hold). The
         [features] table only when it is not the paper's default: a paper config's dict
         is what it was before [features] existed (resumed and recorded folders match)."""
-        out = {"ppo": asdict(self.ppo), "network": asdict(self.network),
+        out = {"ppo": self.ppo.to_dict(), "network": asdict(self.network),
                "env": self.env.to_table(), "run": asdict(self.run)}
         if not self.features.is_paper:
             out["features"] = self.features.to_table()
@@ -121,6 +121,8 @@ class TrainConfig:
             if klass is FeatureSpec:  # a list of kinds, not a table of fields
                 parts[name] = FeatureSpec.from_table(table, source)
                 continue
+            if klass is PPOConfig:
+                table = ppo_table(table, source)
             reject_unknown_keys(klass, table, f"{source} [{name}]")
             try:
                 parts[name] = klass(**table)
@@ -133,6 +135,28 @@ class TrainConfig:
     def replace(self, **ppo_changes) -> TrainConfig:
         """A copy with some PPO fields changed (CLI overrides)."""
         return dataclasses.replace(self, ppo=dataclasses.replace(self.ppo, **ppo_changes))
+
+
+def ppo_table(table: dict, source: str = "config") -> dict:
+    """A ``[ppo]`` table with its ``[ppo.regularizer]`` sub-table checked and its ``coef``
+    (the name of ``ppo.lam`` there) moved to ``lam``; both given must agree."""
+    sub = table.get("regularizer")
+    if sub is None:
+        return table
+    if not isinstance(sub, dict):
+        raise ConfigError(f"{source}: [ppo.regularizer] must be a table")
+    sub, out = dict(sub), dict(table)
+    if "coef" in sub:
+        coef = sub.pop("coef")
+        if "lam" in out and out["lam"] != coef:
+            raise ConfigError(f"{source}: ppo.regularizer.coef = {coef!r} and ppo.lam = "
+                              f"{out['lam']!r} are the same setting: give one")
+        out["lam"] = coef
+    try:
+        out["regularizer"] = RegularizerConfig.from_table(sub, "[ppo.regularizer]")
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    return out
 
 
 def default_config_path() -> Path:

@@ -47,9 +47,12 @@ log = logging.getLogger(__name__)
 
 def member_key(cfg: TrainConfig) -> dict:
     """A config as a dict without what may differ between the members of one population
-    (``ppo.seed``, ``ppo.lam``): configs with one key train together."""
+    (``ppo.seed``, ``ppo.lam``, ``ppo.regularizer``): configs with one key train
+    together."""
+    from strategies.population import MEMBER_FIELDS
+
     doc = cfg.to_dict()
-    doc["ppo"] = {k: v for k, v in doc["ppo"].items() if k not in ("seed", "lam")}
+    doc["ppo"] = {k: v for k, v in doc["ppo"].items() if k not in MEMBER_FIELDS}
     return doc
 
 

@@ -61,11 +61,11 @@ VERIFIED: dict[str, str] = {
     "strategies/networks.py":
         "code:7acae484b2984c1d14ada04e8c043c3567e79470e55966ae5d23cad8d4b7dba1",
     "strategies/ppo.py::RecurrentPPO.minibatch_terms":
-        "code:d8aaa9973e1ffaa45f45c4167ace9024aa3f964824a9fef1e2b0e68d9e748fe0",
+        "code:76a54fadee7355a2726407552e9b68c25a37942fd58c49014d83f8b09783d031",
     "strategies/ppo_loss.py":
         "code:b064771fa62e08090c84fca36204bbe1fbc37e7be314d055f89bb5f23e24d8b0",
     "strategies/update.py":
-        "code:c64e794489994090bc44f953edfc49e49bf5231feb39ec874493556ceeefebe3",
+        "code:1b78282d2f47cedeb94a1fcfe3235a82396a389daa5806736722ce467b13583b",
 }
 
 C_SOURCES = "strategies/accel/src"  # what the build compiles (*.c, *.h)

@@ -387,6 +387,25 @@ def parse_sets(items: list[str] | None, config, fixed: dict[str, str] | None = N
             raise ConfigError(f"{option} {item!r}: no table [{section}]; valid tables: "
                               f"{', '.join(sections)}")
         keys = _table_keys(sections[section])
+        head, sub_dot, sub_key = key.partition(".")
+        if sub_dot and head == "regularizer" and "regularizer" in keys:
+            from strategies.config import RegularizerConfig
+
+            sub_keys = [f.name for f in fields(RegularizerConfig)] + ["coef"]
+            if sub_key not in sub_keys:
+                raise ConfigError(f"{option} {item!r}: [ppo.regularizer] has no key "
+                                  f"{sub_key!r}; valid keys: {', '.join(sub_keys)}")
+            value = _literal(text.strip())
+            if sub_key == "coef":  # the name of ppo.lam in [ppo.regularizer]
+                key, sub_key = "lam", ""
+            if fixed and f"{section}.{key}" in fixed:
+                raise ConfigError(f"{option} {item!r}: {section}.{key} is set by "
+                                  f"{fixed[f'{section}.{key}']}")
+            if sub_key:
+                found.setdefault(section, {}).setdefault("regularizer", {})[sub_key] = value
+            else:
+                found.setdefault(section, {})[key] = value
+            continue
         if key not in keys:
             raise ConfigError(f"{option} {item!r}: [{section}] has no key {key!r}; valid "
                               f"keys: {', '.join(keys)}")
@@ -423,6 +442,9 @@ def apply_sets(config, sets: dict[str, dict], option: str = "--set"):
             part: object
             if isinstance(current, FeatureSpec):  # --set features.kinds=[...]: a new list
                 part = FeatureSpec.from_table(table, option)
+            elif isinstance(table.get("regularizer"), dict):  # merged into the current one
+                sub = {**dataclasses.asdict(current.regularizer), **table["regularizer"]}
+                part = dataclasses.replace(current, **{**table, "regularizer": sub})
             else:
                 part = (current.with_table(table, "") if isinstance(current, EnvConfig)
                         else dataclasses.replace(current, **table))
