@@ -66,3 +66,47 @@ def test_other_kinds_run_on_the_reference_with_the_reason():
     why = backend.not_stock(backend.Parts(regularizer=RegularizerConfig(kind="weight_decay")))
     assert why is not None and "weight_decay" in why
     assert backend.not_stock(backend.Parts(regularizer=RegularizerConfig())) is None
+
+
+def test_step_local_jacobians_equal_autograd_of_one_cell_and_eq4():
+    """The step-local recomputation: z equals the replay's; its per-step Jacobian equals
+    autograd's Jacobian of one LSTM cell in x_t with the past fixed; ||2 z dz/dx||_F is
+    Eq. 4's closed form."""
+    import torch
+
+    from strategies.contractive import contractive_norms
+    from strategies.networks import NetConfig, RecurrentNet
+    from strategies.regularizers.step_local import input_jacobian_columns, step_local
+    from strategies.update import Minibatch
+
+    torch.manual_seed(0)
+    t_len, b, f = 6, 3, 3
+    net = RecurrentNet(NetConfig(obs_dim=f, lstm_hidden=5, mlp_hidden=4), 3)
+    x = torch.randn(t_len, b, f)
+    starts = torch.zeros(t_len, b, dtype=torch.bool)
+    starts[3, 1] = True
+    state = (torch.randn(b, 5) * 0.3, torch.randn(b, 5) * 0.3)
+    pos = torch.eye(3)[torch.randint(0, 3, (t_len, b))]
+    mb = Minibatch(x, pos, starts, state, state, torch.zeros(t_len, b, dtype=torch.long),
+                   torch.zeros(t_len, b), torch.zeros(t_len, b), torch.zeros(t_len, b), 0.2)
+    _, z = net.forward_sequence(x, pos, state, starts)
+    local = step_local(net, mb, z)
+    assert torch.allclose(local.z, z, atol=1e-6)
+    jac = input_jacobian_columns(local.z, local.x)              # (T, B, H, F)
+    cell = torch.nn.LSTMCell(f, 5)
+    cell.load_state_dict({k.replace("_l0", ""): v for k, v in net.lstm.state_dict().items()})
+    t, j = 4, 1
+    h_prev, c_prev = z[t - 1, j].detach(), None
+    # c_{t-1} by stepping the cell from the stored state (no reset in column 1 before 3)
+    h, c = state[0][j], state[1][j]
+    for s in range(t):
+        if starts[s, j]:
+            h, c = torch.zeros(5), torch.zeros(5)
+        h, c = cell(x[s, j][None], (h[None], c[None]))
+        h, c = h[0], c[0]
+    h_prev, c_prev = h.detach(), c.detach()
+    oracle = torch.autograd.functional.jacobian(
+        lambda v: cell(v[None], (h_prev[None], c_prev[None]))[0][0], x[t, j])
+    assert torch.allclose(jac[t, j], oracle, atol=1e-5)
+    eq4 = (2 * local.z[..., None] * jac).flatten(-2).norm(dim=-1)
+    assert torch.allclose(eq4, contractive_norms(net.lstm, x, z, state, starts), atol=1e-5)
