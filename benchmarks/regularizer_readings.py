@@ -2,20 +2,22 @@
 sizes (32 env sequences x 256 steps, LSTM 32, F features), next to the paper's reading.
 
 The shipped trading config (docs/ppo.md) builds the agent on the synthetic 'small' market
-(or on the panel ``--features`` names), optionally trains it ``--train-epochs`` epochs
-with the shipped settings (the paper's reading, lambda 0.3, the running backend), collects
-one rollout and takes its first minibatch. For each of the 54 readings
-(strategies/regularizers/contractive_readings.py) it prints the penalty's value, its ratio
-to the paper's (z * z, Frobenius, mean, step), and the best CPU time of one value and
-gradient w.r.t. the actor's parameters (the LSTM replay, the penalty, its backward; one
-torch thread, ``--repeat`` rounds) and its ratio to the paper's reading on the same
-reference path, measured in the same run. The baselines printed first: the paper's
-reading on the reference path (the named baseline), on the native kernel where it is
-built, and one PPO minibatch at lambda 0 (both networks, forward and backward) for scale.
+(or on the panel ``--features`` names), optionally loads a trained run's networks
+(``--checkpoint``, e.g. a ``runs/<run>/final.pt`` of `tradelab train` on those features)
+or trains it ``--train-epochs`` epochs with the shipped settings (the paper's reading,
+lambda 0.3, the running backend), collects one rollout and takes its first minibatch.
+For each of the 54 readings (strategies/regularizers/contractive_readings.py) it prints
+the penalty's value, its ratio to the paper's (z * z, Frobenius, mean, step), and the
+best CPU time of one value and gradient w.r.t. the actor's parameters (the LSTM replay,
+the penalty, its backward; one torch thread, ``--repeat`` rounds) and its ratio to the
+paper's reading on the same reference path, measured in the same run. The baselines
+printed first: the paper's reading on the reference path (the named baseline), on the
+native kernel where it is built, and one PPO minibatch at lambda 0 (both networks,
+forward and backward) for scale.
 
     python benchmarks/regularizer_readings.py
     python benchmarks/regularizer_readings.py --features data/features/1h_shift+0.npz \
-        --train-epochs 5
+        --checkpoint runs/lambda0.3_seed0/final.pt
 """
 
 from __future__ import annotations
@@ -128,6 +130,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--features", help="a panel .npz or features folder (default: the "
                     "synthetic 'small' market)")
+    ap.add_argument("--checkpoint", help="a training run's checkpoint (final.pt, last.pt): "
+                    "measure its networks instead of the initial ones")
     ap.add_argument("--train-epochs", type=int, default=0,
                     help="epochs of the shipped training before measuring (default 0: "
                     "the initial network)")
@@ -146,6 +150,13 @@ def main() -> None:
     ppo, panel = build(args.features, args.seed)
     print(f"market: {args.features or 'synthetic small'} ({panel.n_pairs} pairs, "
           f"{panel.n_bars} bars); training backend: {ppo.backend.label}")
+    if args.checkpoint:
+        from strategies.checkpoint import load_checkpoint
+
+        trainer = load_checkpoint(args.checkpoint)["trainer"]
+        ppo.actor.load_state_dict(trainer["actor"])
+        ppo.critic.load_state_dict(trainer["critic"])
+        print(f"networks of {args.checkpoint} (epoch {trainer['epoch']})")
     t0 = time.perf_counter()
     for _ in range(args.train_epochs):
         m = ppo.train_epoch()

@@ -46,12 +46,14 @@ from strategies.networks import RecurrentNet
 from strategies.regularizers import Outputs, Regularizer
 from strategies.regularizers.step_local import log_policy
 
-__all__ = ["ContractiveReading", "StateJacobians", "reduce_norms", "squared_norms",
+__all__ = ["PAPER", "ContractiveReading", "StateJacobians", "reduce_norms", "squared_norms",
            "state_jacobians"]
 
 # Where a squared norm is exactly zero, the square root's gradient would be infinite: as
 # strategies.contractive.cell_norms does, clamp first.
 _TINY = 1e-20
+# (target, norm, reduction, jacobian) of the paper's reading
+PAPER = ("zz", "frobenius", "mean", "step")
 
 
 class ContractiveReading(Regularizer):
@@ -59,9 +61,8 @@ class ContractiveReading(Regularizer):
 
     def penalty(self, actor: RecurrentNet, mb, out: Outputs) -> torch.Tensor:
         cfg = self.config
-        if (cfg.target, cfg.jacobian) == ("zz", "step") and cfg.norm == "frobenius" \
-                and cfg.reduction == "mean":
-            # the paper's reading: the backend's reference function, to the bit
+        if (cfg.target, cfg.norm, cfg.reduction, cfg.jacobian) == PAPER:
+            # the backend's reference function, to the bit
             return contractive_norms(actor.lstm, mb.x, out.z, mb.actor_state,
                                      mb.starts).mean()
         if cfg.target in ("zz", "z") and cfg.jacobian in ("step", "last"):
