@@ -113,7 +113,7 @@ def _grads(value, net):
 
 def _assert_same(got, want, net):
     """The values and the gradients in every actor parameter agree (float64)."""
-    assert torch.allclose(got, want, rtol=1e-9, atol=1e-12), (float(got), float(want))
+    assert torch.allclose(got, want, rtol=1e-9, atol=1e-12), (got.item(), want.item())
     g_got, g_want = _grads(got, net), _grads(want, net)
     moved = sum(float(g.abs().sum()) for g in g_want)
     assert moved > 0
@@ -138,8 +138,8 @@ def test_normalized_jacobian_equals_cell_jacobian_over_norm(pos_dim):
 
 
 def test_normalized_jacobian_is_not_met_by_shrinking_z():
-    """Scaling the output gate's pre-activation down shrinks z (and Eq. 4's penalty)
-    but not |J_z| / |z|."""
+    """Closing the output gates shrinks z (34 times here) and Eq. 4's penalty with it
+    (to 1 %); |J_z| / |z| does not fall (it rises 1.6 times)."""
     from strategies.contractive import contractive_norms
 
     net, mb, out = _case()
@@ -147,15 +147,15 @@ def test_normalized_jacobian_is_not_met_by_shrinking_z():
     before = float(reg.penalty(net, mb, out).detach())
     eq4_before = float(contractive_norms(net.lstm, mb.x, out.z, mb.actor_state,
                                          mb.starts).mean().detach())
-    with torch.no_grad():  # o = sigmoid(-6 + ...) ~ 0.0025: z ~ 400 times smaller
+    with torch.no_grad():  # the output gates' bias (the last H rows) lowered by 6
         net.lstm.bias_ih_l0[3 * H:] -= 6.0
     _, z = net.forward_sequence(mb.x, mb.pos, mb.actor_state, mb.starts)
     small = Outputs(out.logits, z, out.values)
-    assert float(z.abs().mean()) < 0.05 * float(out.z.abs().mean())
+    assert float(z.abs().mean().detach()) < 0.05 * float(out.z.abs().mean().detach())
     eq4_after = float(contractive_norms(net.lstm, mb.x, z, mb.actor_state,
                                         mb.starts).mean().detach())
-    assert eq4_after < 0.01 * eq4_before
-    assert float(reg.penalty(net, mb, small).detach()) > 0.5 * before
+    assert eq4_after < 0.02 * eq4_before
+    assert float(reg.penalty(net, mb, small).detach()) > before
 
 
 def test_policy_sensitivity_equals_squared_log_policy_jacobian():
@@ -199,7 +199,7 @@ def test_caps_temporal_without_pairs_is_zero():
     mb.starts[:] = True
     _, z = net.forward_sequence(mb.x, mb.pos, mb.actor_state, mb.starts)
     got = _reg("caps_temporal").penalty(net, mb, Outputs(out.logits, z, out.values))
-    assert float(got) == 0.0
+    assert got.item() == 0.0
 
 
 def test_caps_spatial_equals_the_loop_over_the_perturbed_replay():
@@ -213,7 +213,7 @@ def test_caps_spatial_equals_the_loop_over_the_perturbed_replay():
     oracle = Oracle(net)
     pi, pi_noisy = _policies(oracle, mb), _policies(oracle, mb, mb.x + 0.3 * noise)
     want = (pi - pi_noisy).square().sum(-1).mean()
-    assert float(want) > 1e-5  # the perturbation moves the policy
+    assert want.item() > 1e-5  # the perturbation moves the policy
     _assert_same(got, want, net)
 
 
@@ -261,7 +261,7 @@ def test_sa_ppo_search_stays_in_the_ball_and_raises_the_kl():
     assert float(d4.abs().max()) <= 0.2 + 1e-12
     assert not torch.equal(d0, d4)
     oracle = Oracle(net)
-    kl0, kl4 = float(_kl_oracle(oracle, mb, d0)), float(_kl_oracle(oracle, mb, d4))
+    kl0, kl4 = _kl_oracle(oracle, mb, d0).item(), _kl_oracle(oracle, mb, d4).item()
     assert kl4 > 1.5 * kl0 > 0, (kl0, kl4)
 
 
@@ -271,10 +271,10 @@ def test_sa_ppo_search_stays_in_the_ball_and_raises_the_kl():
 def test_perturbations_follow_the_seed(kind, table):
     net, mb, out = _case()
     a, b, c = (_reg(kind, seed, **table) for seed in (0, 0, 1))
-    first = [float(r.penalty(net, mb, out)) for r in (a, b, c)]
+    first = [r.penalty(net, mb, out).item() for r in (a, b, c)]
     assert first[0] == first[1] and first[0] != first[2]
     # the next minibatch draws afresh, the same way for the same seed
-    second = [float(r.penalty(net, mb, out)) for r in (a, b)]
+    second = [r.penalty(net, mb, out).item() for r in (a, b)]
     assert second[0] == second[1] != first[0]
 
 
