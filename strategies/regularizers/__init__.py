@@ -103,6 +103,13 @@ class Regularizer:
     def after_step(self, actor: RecurrentNet) -> None:
         """Called after each optimizer step (default: nothing)."""
 
+    def record(self) -> dict:
+        """What a run's provenance records of the regularizer that ran: ``kind`` and
+        ``label`` (:attr:`strategies.config.RegularizerConfig.label`); a kind that loads
+        code adds where it came from (kind 'custom': its module, function and source
+        digest)."""
+        return {"kind": self.config.kind, "label": self.config.label}
+
     def state_dict(self) -> dict:
         return {"generator": self.generator.get_state()}
 
