@@ -110,6 +110,7 @@ class PopulationRun:
             folder.backend = {**shell.backend.record(),
                               "population": self.record(p, names)}
             folder.backend_obj = shell.backend
+            folder.regularizer = shell.regularizer.record()
         if resume:
             for p, (folder, payload) in enumerate(zip(self.folders, payloads, strict=True)):
                 state = dict(payload["trainer"])

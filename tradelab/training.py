@@ -7,8 +7,10 @@ Run folder layout::
                            member of a population also ``backend.population``, the
                            population it trained in: :mod:`tradelab.population_training`)
     DIR/provenance.json    versions, git commit, data fingerprint and the backend
-                           (:func:`tradelab.provenance.provenance`); a resumed run adds
-                           ``resumed``: the epoch and backend of each resumption
+                           (:func:`tradelab.provenance.provenance`), and ``regularizer``:
+                           what ran (:meth:`strategies.regularizers.Regularizer.record`);
+                           a resumed run adds ``resumed``: the epoch and backend (and a
+                           regularizer other than the paper's) of each resumption
     DIR/metrics.csv        one row per epoch (see strategies.ppo.EpochMetrics, + eval PnL),
                            its last two columns the reading of every PnL/reward figure
                            in it (:func:`reading_fields`: return_reading, pnl_unit)
@@ -146,6 +148,9 @@ class RunFolder:
             provenance.json's ``backend``). backend_obj: the
             :class:`strategies.backend.Backend` whose provenance is written.
         provenance: extra keys for provenance.json (e.g. the data spec).
+    Attributes:
+        regularizer: the record of the regularizer that trains it (provenance.json's
+            ``regularizer``), set by the trainer as ``backend`` is.
     """
 
     def __init__(self, out_dir: str | Path, cfg: TrainConfig, panel, *,
@@ -167,6 +172,7 @@ class RunFolder:
         self.trained_on = trained_on(panel, returns=cfg.env.cost_model.returns,
                                      feature_stats=json.loads(stats) if stats else None)
         self.backend, self.backend_obj = backend, backend_obj
+        self.regularizer: dict | None = None
         self.extra = provenance or {}
         self.reading = reading_fields(cfg.env.cost_model)  # constant columns of each row
         self.writer: Any = None  # a SummaryWriter while open
@@ -196,6 +202,8 @@ class RunFolder:
         doc = run_provenance(self.panel, self.backend_obj)
         if self.backend is not None:
             doc["backend"] = self.backend
+        if self.regularizer is not None:
+            doc["regularizer"] = self.regularizer
         return {**doc, **self.extra}
 
     def write_config(self, backend: dict | None) -> None:
@@ -266,7 +274,10 @@ class RunFolder:
             doc = json.loads(path.read_text())
         except (OSError, ValueError):
             doc = self._provenance_doc()
-        doc.setdefault("resumed", []).append({"epoch": epoch, "backend": self.backend})
+        entry = {"epoch": epoch, "backend": self.backend}
+        if not self.cfg.ppo.regularizer.is_paper and self.regularizer is not None:
+            entry["regularizer"] = self.regularizer  # e.g. a custom function's digest
+        doc.setdefault("resumed", []).append(entry)
         write_text_atomic(path, json.dumps(doc, indent=2))
 
     # ------------------------------------------------------------------ each epoch
@@ -373,6 +384,7 @@ class TrainingRun:
         self.ppo = build_trading_ppo(panel, cfg)
         self.backend = self.ppo.backend.record()
         self.folder.backend, self.folder.backend_obj = self.backend, self.ppo.backend
+        self.folder.regularizer = self.ppo.regularizer.record()
         if resume:
             payload = self.folder.saved()
             self.ppo.load_state_dict(payload["trainer"])

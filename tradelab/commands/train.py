@@ -19,7 +19,8 @@ from tradelab.commands.checks import seed as seed_option
 from tradelab.commands.hints import print_next
 from tradelab.commands.options import epochs_option, features_option
 
-# Keys that have their own option: --set may not change them.
+# Keys that have their own option: --set may not change them (ppo.lam only when --lambda
+# is given: without it, --set ppo.regularizer.coef=X, the table's name of ppo.lam, sets it).
 OWN_OPTIONS = {"ppo.lam": "--lambda", "ppo.seed": "--seed", "ppo.epochs": "--epochs"}
 
 
@@ -51,12 +52,14 @@ def train_command(
     from tradelab.training import TrainingRun
 
     torch.set_num_threads(1)  # tiny LSTMs: one thread is fastest and deterministic
+    own = OWN_OPTIONS if lam is not None else {
+        k: v for k, v in OWN_OPTIONS.items() if k != "ppo.lam"}
     if resume is not None:
         if config is not None:
             raise ConfigError("--resume continues a run with its saved config; drop --config")
         # what the command line asks must be what the run was trained with
         asked = {k: (f"--set {k}", v) for k, v in _flat(parse_sets(sets, TrainConfig(),
-                                                                   OWN_OPTIONS))}
+                                                                   own))}
         asked.update({k: (option, v) for k, option, v in (
             ("ppo.lam", "--lambda", lam), ("ppo.seed", "--seed", seed)) if v is not None})
         cfg = TrainingRun.resume_config(resume, asked)
@@ -64,7 +67,7 @@ def train_command(
         cfg = cfg if epochs is None else cfg.replace(epochs=epochs)
         out_dir = resume
     else:
-        cfg = train_config(config, sets, OWN_OPTIONS)
+        cfg = train_config(config, sets, own)
         changes = {k: v for k, v in (("lam", lam), ("seed", seed), ("epochs", epochs))
                    if v is not None}
         cfg = cfg.replace(**changes) if changes else cfg
