@@ -110,3 +110,23 @@ def test_step_local_jacobians_equal_autograd_of_one_cell_and_eq4():
     assert torch.allclose(jac[t, j], oracle, atol=1e-5)
     eq4 = (2 * local.z[..., None] * jac).flatten(-2).norm(dim=-1)
     assert torch.allclose(eq4, contractive_norms(net.lstm, x, z, state, starts), atol=1e-5)
+
+
+def test_resume_accepts_the_regularizer_it_was_trained_with(tmp_path):
+    """--resume with --set ppo.regularizer.KEY=VALUE: the saved value passes, another is
+    refused naming the option."""
+    import json
+
+    from tradelab.commands._common import parse_sets
+    from tradelab.commands.train import _flat
+    from tradelab.training import TrainingRun
+
+    cfg = TrainConfig.from_dict({"ppo": {"regularizer": {"kind": "weight_decay"}}})
+    (tmp_path / "config.json").write_text(json.dumps(cfg.to_dict()))
+    ask = {k: (f"--set {k}", v) for k, v in _flat(parse_sets(
+        ["ppo.regularizer.kind=weight_decay"], TrainConfig()))}
+    assert ask == {"ppo.regularizer.kind": ("--set ppo.regularizer.kind", "weight_decay")}
+    assert TrainingRun.resume_config(tmp_path, ask).ppo.regularizer.kind == "weight_decay"
+    other = {"ppo.regularizer.kind": ("--set ppo.regularizer.kind", "input_noise")}
+    with pytest.raises(ConfigError, match="cannot change on --resume"):
+        TrainingRun.resume_config(tmp_path, other)

@@ -83,7 +83,8 @@ class PopulationRun:
         for d, c in zip(out_dirs, cfgs, strict=True):
             if member_key(c) != key:
                 raise ConfigError(f"{d} cannot train in this population: its config differs "
-                                  f"from {out_dirs[0]}'s in more than ppo.seed and ppo.lam")
+                                  f"from {out_dirs[0]}'s in more than ppo.seed, ppo.lam and "
+                                  "ppo.regularizer")
         self.cfgs, self.panel, self.size = cfgs, panel, len(cfgs)
         self.total = cfgs[0].ppo.epochs
         self.folders = [RunFolder(d, c, panel, panel_info=panel_info, provenance=provenance)

@@ -408,8 +408,9 @@ class TrainingRun:
         cfg = TrainConfig.from_dict(with_legacy_returns(read_run_config(saved)),
                                     source=str(saved))
         for key, (option, value) in (asked or {}).items():
-            table, _, name = key.partition(".")
-            was = getattr(getattr(cfg, table), name)
+            was = cfg
+            for name in key.split("."):  # ppo.lam, ppo.regularizer.kind
+                was = getattr(was, name)
             if value != was:
                 raise ConfigError(f"{option} cannot change on --resume (the run was trained "
                                   f"with {key} = {was!r})")

@@ -151,9 +151,14 @@ def _train(out_dir: Path, cfg, panel, ppath: Path, info: dict, resume: Path | No
 
 
 def _flat(sets: dict[str, dict]):
-    """``{'ppo': {'lr': 1e-4}}`` -> ``('ppo.lr', 1e-4)``, ..."""
-    return ((f"{table}.{key}", value) for table, values in sets.items()
-            for key, value in values.items())
+    """``{'ppo': {'lr': 1e-4, 'regularizer': {'kind': 'z'}}}`` -> ``('ppo.lr', 1e-4)``,
+    ``('ppo.regularizer.kind', 'z')``, ..."""
+    for table, values in sets.items():
+        for key, value in values.items():
+            if isinstance(value, dict):  # the [ppo.regularizer] sub-table
+                yield from ((f"{table}.{key}.{k}", v) for k, v in value.items())
+            else:
+                yield f"{table}.{key}", value
 
 
 def _backtest_hint(out_dir: Path, features: Path | None, shift: int, panel) -> str:
