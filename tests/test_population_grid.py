@@ -386,6 +386,6 @@ def test_a_diverging_population_stops_naming_the_member_and_the_checkpoints(tmp_
     assert "non-finite loss at epoch 1" in text and text.endswith("No checkpoint was written "
                                                                   "yet")
     assert not any((d / "last.pt").exists() for d in dirs)
-    with pytest.raises(Exception, match="differs from .* in more than ppo.seed and ppo.lam"):
+    with pytest.raises(Exception, match="differs from .* in more than ppo.seed, ppo.lam and"):
         PopulationRun([tmp_path / "c", tmp_path / "d"], [cfg, cfg.replace(lr=1e-2)],
                       synthetic_panel("tiny", seed=0))
