@@ -64,12 +64,19 @@ class Minibatch:
 @dataclass
 class Terms:
     """One minibatch's loss and diagnostics (0-d tensors; ``stats`` (5,) as
-    :data:`strategies.ppo_loss.STAT_NAMES`)."""
+    :data:`strategies.ppo_loss.STAT_NAMES`).
+
+    ``ppo`` and ``penalty`` are J's two summands, differentiable, for a step that applies
+    their gradients apart (:class:`strategies.regularizers.split_step.SplitStep`): the
+    PPO loss, and lam * L_contractive (None without a penalty term). Where a backend
+    writes the gradient by hand (the compiled direct path) they carry no graph."""
 
     loss: torch.Tensor  # J, differentiable
     stats: torch.Tensor
     contractive: torch.Tensor  # L_contractive (nan when lam = 0)
     contractive_ratio: torch.Tensor
+    ppo: torch.Tensor | None = None  # the PPO loss, differentiable
+    penalty: torch.Tensor | None = None  # lam * L_contractive, differentiable
 
 
 def total_loss(ppo_loss: torch.Tensor, stats: torch.Tensor,
@@ -85,17 +92,21 @@ def total_loss(ppo_loss: torch.Tensor, stats: torch.Tensor,
             penalty term (input noise, spectral normalisation).
         lam: the penalty's weight lambda.
     Returns: :class:`Terms` (``contractive`` nan and ``contractive_ratio`` 0 without the
-        penalty; the ratio lam * L_contractive / |PPO loss| carries no gradient).
+        penalty; the ratio lam * L_contractive / |PPO loss| carries no gradient; ``ppo``
+        and ``penalty`` the two summands of J, differentiable).
     The native direct path (:mod:`strategies.accel.direct`) writes the gradient of this
     sum by hand: d J / d ppo_loss = 1, d J / d contractive = lam (tests/test_accel_direct.py
     checks it against autograd through this function).
     """
     if contractive is None:
         nan = torch.tensor(math.nan, dtype=ppo_loss.dtype)
-        return Terms(ppo_loss, stats, nan, torch.zeros((), dtype=ppo_loss.dtype))
+        return Terms(ppo_loss, stats, nan, torch.zeros((), dtype=ppo_loss.dtype),
+                     ppo=ppo_loss)
     with torch.no_grad():
         ratio = lam * contractive / ppo_loss.abs().clamp_min(1e-12)
-    return Terms(ppo_loss + lam * contractive, stats, contractive.detach(), ratio)
+    penalty = lam * contractive
+    return Terms(ppo_loss + penalty, stats, contractive.detach(), ratio, ppo=ppo_loss,
+                 penalty=penalty)
 
 
 def minibatch_terms(actor: RecurrentNet, critic: RecurrentNet, mb: Minibatch,

@@ -65,7 +65,7 @@ VERIFIED: dict[str, str] = {
     "strategies/ppo_loss.py":
         "code:b064771fa62e08090c84fca36204bbe1fbc37e7be314d055f89bb5f23e24d8b0",
     "strategies/update.py":
-        "code:1b78282d2f47cedeb94a1fcfe3235a82396a389daa5806736722ce467b13583b",
+        "code:4df76a0ad2e1d0c6ddcc8e570596498cc1eb1b5089de0aff7f2433dbfee316ce",
 }
 
 C_SOURCES = "strategies/accel/src"  # what the build compiles (*.c, *.h)
