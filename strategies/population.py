@@ -55,6 +55,7 @@ from strategies.contractive import cell_norms
 from strategies.networks import LSTMState, NetConfig
 from strategies.ppo import EpochMetrics, RecurrentPPO, single_spaces
 from strategies.ppo_loss import ppo_loss
+from strategies.regularizers.calibration import NOT_MEASURED, GradientNorms
 from strategies.rollout import Rollout, compute_gae
 from strategies.stacked import LSTM_KEYS, StackedNet
 from strategies.update import Minibatch, NonFiniteLossError, Terms, check_finite, total_loss
@@ -210,6 +211,19 @@ def _members_of(mb: Minibatch, members: slice) -> Minibatch:
                      critic_state=state(mb.critic_state), actions=mb.actions[members],
                      logp=mb.logp[members], advantages=mb.advantages[members],
                      returns=mb.returns[members], clip_eps=mb.clip_eps)
+
+
+def member_minibatch(mb: Minibatch, p: int) -> Minibatch:
+    """Member p's slice of a population minibatch (population axis first) as the
+    minibatch of a run alone ((T, B, ...), states (B, H)), on the CPU."""
+    def state(s: LSTMState) -> LSTMState:
+        return s[0][p].cpu(), s[1][p].cpu()
+
+    return Minibatch(x=mb.x[p].cpu(), pos=mb.pos[p].cpu() if mb.pos is not None else None,
+                     starts=mb.starts[p].cpu(), actor_state=state(mb.actor_state),
+                     critic_state=state(mb.critic_state), actions=mb.actions[p].cpu(),
+                     logp=mb.logp[p].cpu(), advantages=mb.advantages[p].cpu(),
+                     returns=mb.returns[p].cpu(), clip_eps=mb.clip_eps)
 
 
 class _MemberNets:
@@ -619,12 +633,17 @@ class PopulationPPO:
         self.critic.train()
         n_mb = cfg.n_envs // cfg.minibatch_envs
         rows: list[torch.Tensor] = []
+        calibrated: list[dict] = []
         for _ in range(cfg.ppo_passes):
             order = torch.stack([torch.from_numpy(m.np_rng.permutation(cfg.n_envs))
                                  if n_mb > 1 else torch.arange(cfg.n_envs)
                                  for m in self.members])              # (P, N)
             for idx in order.split(cfg.minibatch_envs, dim=1):
-                terms, norms = self.step(self.minibatch(ro, idx, clip_eps), self.epoch + 1)
+                mb = self.minibatch(ro, idx, clip_eps)
+                if not calibrated:  # the first minibatch, before its step
+                    calibrated = [self.member_gradient_norms(p, mb).as_dict()
+                                  for p in range(self.size)]
+                terms, norms = self.step(mb, self.epoch + 1)
                 rows.append(torch.stack([
                     torch.cat([t.loss.detach()[None], t.stats, t.contractive[None],
                                t.contractive_ratio[None], norms[p].detach()[None]])
@@ -639,8 +658,19 @@ class PopulationPPO:
             var = float(returns.var())
             row["explained_variance"] = (float(1 - (returns - values).var() / var)
                                          if var > 0 else math.nan)
+            row.update(calibrated[p] if calibrated else NOT_MEASURED.as_dict())
             out.append(row)
         return out
+
+    def member_gradient_norms(self, p: int, mb: Minibatch) -> GradientNorms:
+        """Member p's gradient norms (:meth:`strategies.ppo.RecurrentPPO.gradient_norms`)
+        on its share of the population minibatch ``mb`` at the stacked weights as they
+        are, computed on the CPU by the member's own networks (loaded with those
+        weights: in the batched update they hold nothing else)."""
+        shell = self.members[p]
+        shell.actor.load_state_dict(self.actor.member_state_dict(p))
+        shell.critic.load_state_dict(self.critic.member_state_dict(p))
+        return shell.gradient_norms(member_minibatch(mb, p))
 
     # ------------------------------------------------------------------ members
     def _member_optimizer_state(self, p: int) -> dict:

@@ -15,7 +15,9 @@ with L_clip the clipped surrogate (Eq. 1), L_vf the mean squared error of the cr
 against the GAE returns, H the mean policy entropy (:func:`strategies.ppo_loss.ppo_loss`)
 and L_contractive Eq. 4 on the actor LSTM (:mod:`strategies.contractive`), summed in one
 place for every backend (:func:`strategies.update.total_loss`). The gradient of J over both
-networks is clipped to a global norm and applied by RAdam (the paper) or Adam.
+networks is clipped to a global norm and applied by RAdam (the paper) or Adam; with
+``[ppo.regularizer] optimizer = "sgd" | "adam"`` the penalty's gradient is applied apart,
+by an optimizer of its own (:mod:`strategies.regularizers.split_step`).
 
 Dropout: the networks are in ``train()`` mode (dropout on) during the update and in
 ``eval()`` mode (off) during rollouts and evaluation, so the behaviour policy that produced
@@ -50,6 +52,8 @@ from strategies import regularizers
 from strategies.config import PPOConfig
 from strategies.envs import as_vector_env, n_actions
 from strategies.networks import NetConfig, RecurrentNet, build_actor_critic
+from strategies.regularizers import calibration
+from strategies.regularizers.split_step import SplitStep
 from strategies.rollout import ObsAdapter, Rollout, RolloutWorker
 from strategies.sizes import check_ppo
 from strategies.update import Minibatch, NonFiniteLossError, Terms, minibatch_terms
@@ -64,7 +68,16 @@ __all__ = ["EpochMetrics", "NonFiniteLossError", "RecurrentPPO"]
 
 @dataclass
 class EpochMetrics:
-    """What one epoch reports (all floats, CSV/TensorBoard friendly)."""
+    """What one epoch reports (all floats, CSV/TensorBoard friendly).
+
+    ``ppo_grad_norm``, ``penalty_grad_norm`` and ``grad_ratio`` calibrate the strength of
+    the regularizer (:mod:`strategies.regularizers.calibration`): the L2 norms over the
+    actor's parameters of d L_PPO / d theta and of lam * d L_reg / d theta (loss units per
+    unit weight, before the clip) and their ratio, measured on the update's first
+    minibatch at the weights before its first step, with dropout off, by the reference
+    parts; nan where there is no penalty term (lam = 0, input noise, spectral
+    normalisation). The measurement changes nothing the run trains.
+    """
 
     epoch: int
     env_steps: int
@@ -83,6 +96,9 @@ class EpochMetrics:
     clip_fraction: float
     explained_variance: float
     grad_norm: float
+    ppo_grad_norm: float  # ||d L_PPO / d theta_actor||, the update's first minibatch
+    penalty_grad_norm: float  # ||lam d L_reg / d theta_actor|| there (nan: no penalty)
+    grad_ratio: float  # penalty_grad_norm / ppo_grad_norm (nan: no penalty)
     lr: float  # this update's learning rate and clip epsilon (the schedules)
     clip_eps: float
     rollout_seconds: float
@@ -146,8 +162,10 @@ class RecurrentPPO:
         torch.manual_seed(config.seed)  # weight initialisation
         self.actor, self.critic = build_actor_critic(self.net_config, self.n_actions,
                                                      self.backend.net_class)
-        self.step = self.backend.gradient_step(self.actor, self.critic, config,
-                                               self.minibatch_terms)
+        # the penalty on an optimizer of its own: the reference backend (is_paper is False)
+        step_class = (SplitStep if config.regularizer.optimizer != "joint"
+                      else self.backend.gradient_step)
+        self.step = step_class(self.actor, self.critic, config, self.minibatch_terms)
         # Separate generators, all from the one seed: action sampling, minibatch
         # shuffling, dropout masks (the envs get theirs at reset).
         self.generator = torch.Generator().manual_seed(config.seed)
@@ -225,7 +243,8 @@ class RecurrentPPO:
     def update(self, ro: Rollout, lr: float | None = None, clip_eps: float | None = None
                ) -> dict:
         """The PPO passes over one rollout with learning rate ``lr`` and clip epsilon
-        ``clip_eps`` (default: the config's); returns the mean losses and diagnostics."""
+        ``clip_eps`` (default: the config's); returns the mean losses and diagnostics,
+        and the gradient norms of the first minibatch (:meth:`gradient_norms`)."""
         cfg = self.config
         clip_eps = cfg.clip_eps if clip_eps is None else clip_eps
         for group in self.step.optimizer.param_groups:
@@ -234,12 +253,15 @@ class RecurrentPPO:
         self.critic.train()
         n_mb = cfg.n_envs // cfg.minibatch_envs
         rows = []
+        norms = None
         for _ in range(cfg.ppo_passes):
             # One minibatch of all envs needs no shuffle (it would only reorder sums).
             order = (torch.from_numpy(self.np_rng.permutation(cfg.n_envs)) if n_mb > 1
                      else torch.arange(cfg.n_envs))
             for idx in order.split(cfg.minibatch_envs):
                 mb = Minibatch.of(ro, idx, cfg.normalize_advantages, clip_eps)
+                if norms is None:  # the first minibatch, before its step
+                    norms = self.gradient_norms(mb)
                 terms, grad_norm = self.step(mb, self.epoch + 1)
                 if cfg.lam != 0:
                     self.regularizer.after_step(self.actor)
@@ -252,7 +274,20 @@ class RecurrentPPO:
         var = float(ro.returns.var())
         means["explained_variance"] = (float(1 - (ro.returns - ro.values).var() / var)
                                        if var > 0 else math.nan)
+        means.update((norms or calibration.NOT_MEASURED).as_dict())
         return means
+
+    def gradient_norms(self, mb: Minibatch) -> calibration.GradientNorms:
+        """The PPO loss's and the penalty's gradient norms on the actor for the minibatch
+        ``mb`` (:func:`strategies.regularizers.calibration.gradient_norms`): by this
+        run's parts, or by the reference ones where the native backend runs. Changes
+        nothing the run trains."""
+        native = self.backend.name == "native"
+        return calibration.gradient_norms(
+            self.actor, self.critic, mb, self.config, self.regularizer,
+            ppo_loss=None if native else self.backend.ppo_loss,
+            contractive_norms=None if native else self.backend.contractive_norms,
+            stock_networks=native)
 
     def minibatch_terms(self, mb: Minibatch) -> Terms:
         """J = PPO loss + lam * contractive loss of one minibatch, with diagnostics
