@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -153,6 +154,21 @@ def test_norms_equal_autograd_of_the_ppo_loss_and_eq4_on_the_reference(lam, regu
     _check_against_oracle(model, _minibatch(1))
 
 
+def test_weight_decays_penalty_norm_is_2_lam_times_the_weights_norm():
+    """Another kind's penalty (Regularizer.penalty): lam * sum w^2 over the actor's
+    weight matrices has the gradient 2 lam w."""
+    from strategies.regularizers.baselines import decayed_weights
+
+    lam = 1e-3
+    model = _model(replace(SMALL, lam=lam, regularizer=RegularizerConfig(kind="weight_decay")))
+    got = model.gradient_norms(_minibatch(5))
+    weights = math.sqrt(sum(float(p.detach().double().square().sum())
+                            for _, p in decayed_weights(model.actor)))
+    assert got.penalty == pytest.approx(2 * lam * weights, rel=1e-6)
+    assert got.ppo == pytest.approx(oracle_norms(model.actor, _minibatch(5),
+                                                 replace(model.config, lam=0.0))[0], rel=1e-5)
+
+
 def test_norms_equal_autograd_on_the_native_backend(variant):
     """The compiled networks' weights, replayed by the reference parts."""
     model = _model(replace(SMALL, backend="native"))
@@ -172,13 +188,6 @@ class DrawingPenalty(Regularizer):
     def penalty(self, actor, mb, out):
         w = torch.rand(out.z.shape[-1], generator=self.generator) + torch.rand(())
         return (out.z.square() * w).mean()
-
-
-class AugmentOnly(Regularizer):
-    """A kind with no penalty term (as input noise): the norms' penalty is nan."""
-
-    def augment(self, mb):
-        return replace(mb, x=mb.x + torch.randn(mb.x.shape, generator=self.generator))
 
 
 def _train(panel, cfg: PPOConfig, epochs: int = 2) -> tuple[RecurrentPPO, list]:
@@ -210,19 +219,32 @@ UNMEASURED = {"ppo_grad_norm", "penalty_grad_norm", "grad_ratio", "rollout_secon
               "update_seconds"}
 
 
-@pytest.mark.parametrize("case", ["auto-paper", "reference-paper", "own-sgd",
-                                  "drawing-kind", "augment-only"])
+EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "custom_regularizer.py"
+CASES = {
+    "auto-paper": replace(SMALL, backend="auto"),  # the kernels where they are built
+    "reference-paper": replace(SMALL, backend="reference"),
+    "paper-own-sgd": replace(SMALL, regularizer=RegularizerConfig(optimizer="sgd", lr=1e-2)),
+    "input-noise": replace(SMALL, lam=0.1, regularizer=RegularizerConfig(kind="input_noise")),
+    "weight-decay": replace(SMALL, lam=1e-3,
+                            regularizer=RegularizerConfig(kind="weight_decay")),
+    "weight-decay-own-adam": replace(SMALL, lam=1e-3, regularizer=RegularizerConfig(
+        kind="weight_decay", optimizer="adam")),
+    "spectral-norm": replace(SMALL, lam=0.5,
+                             regularizer=RegularizerConfig(kind="spectral_norm")),
+    "custom": replace(SMALL, lam=0.1, regularizer=RegularizerConfig(
+        kind="custom", function=f"{EXAMPLE}:expected_turnover")),
+    # a kind of this file's that draws from its generator and torch's global RNG
+    "drawing-kind": replace(SMALL, regularizer=RegularizerConfig(kind="weight_decay")),
+}
+NO_PENALTY = ("input-noise", "spectral-norm")
+
+
+@pytest.mark.parametrize("case", list(CASES))
 def test_training_is_bit_identical_without_the_measurement(panel, monkeypatch, case):
-    kinds = {"drawing-kind": DrawingPenalty, "augment-only": AugmentOnly}
-    cfg = {"auto-paper": replace(SMALL, backend="auto"),  # the kernels where built
-           "reference-paper": replace(SMALL, backend="reference"),
-           "own-sgd": replace(SMALL, regularizer=RegularizerConfig(optimizer="sgd",
-                                                                   lr=1e-2)),
-           }.get(case, replace(SMALL, regularizer=RegularizerConfig(kind="weight_decay")))
-    if case in kinds:
-        build = kinds[case]
+    cfg = CASES[case]
+    if case == "drawing-kind":
         monkeypatch.setattr(regularizers, "build",
-                            lambda c: build(c.regularizer, c.seed, c.lam))
+                            lambda c: DrawingPenalty(c.regularizer, c.seed, c.lam))
     measured, rows = _train(panel, cfg)
     with monkeypatch.context() as m:
         m.setattr(calibration, "gradient_norms", lambda *a, **k: calibration.NOT_MEASURED)
@@ -233,7 +255,7 @@ def test_training_is_bit_identical_without_the_measurement(panel, monkeypatch, c
         assert {k: v for k, v in a.items() if k not in UNMEASURED} == pytest.approx(
             {k: v for k, v in b.items() if k not in UNMEASURED}, rel=0, abs=0, nan_ok=True)
         assert math.isnan(b["ppo_grad_norm"]) and mine.ppo_grad_norm > 0
-        if case == "augment-only":
+        if case in NO_PENALTY:
             assert math.isnan(mine.penalty_grad_norm) and math.isnan(mine.grad_ratio)
         else:
             assert mine.penalty_grad_norm > 0
