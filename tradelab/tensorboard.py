@@ -8,7 +8,9 @@ Groups (:func:`tag`):
                   env_steps, rollout_seconds;
     ``train/``    the update: loss, policy_loss, value_loss, entropy, contractive,
                   contractive_ratio, approx_kl, clip_fraction, explained_variance,
-                  grad_norm, lr, clip_eps, update_seconds (and any metric not listed);
+                  grad_norm, ppo_grad_norm, penalty_grad_norm, grad_ratio (NaN, and so
+                  not written, without a penalty term), lr, clip_eps, update_seconds
+                  (and any metric not listed);
     ``eval/``     the deterministic policy's Eq. 6 PnL summed over pairs: train_pnl,
                   test_pnl (when evaluated);
     ``hparams/``  the final train_pnl and test_pnl, the HPARAMS tab's metrics.
