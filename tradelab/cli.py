@@ -10,6 +10,7 @@ import typer
 
 from tradelab.commands import (
     backtest,
+    bakeoff,
     cartpole,
     compare,
     data,
@@ -68,6 +69,7 @@ train.register(app)
 cartpole.register(app)
 experiment.register(app)
 robust.register(app)
+bakeoff.register(app)
 compare.register(app)
 
 
