@@ -12,7 +12,6 @@ from pathlib import Path
 import typer
 
 from tradelab.commands._common import (
-    GRID_KEYS,
     EpochCounter,
     GridProgress,
     console,
@@ -36,7 +35,9 @@ from tradelab.commands.options import (
 )
 
 # Keys the bake-off sets per run: --set may not change them.
-FIXED_KEYS = {**GRID_KEYS, "ppo.epochs": "--epochs (the selection's) and the choice",
+FIXED_KEYS = {"ppo.lam": "--member / --strengths (and the choice)",
+              "ppo.seed": "--select-seeds / --seeds",
+              "ppo.epochs": "--epochs (the selection's) and the choice",
               "ppo.regularizer": "--member", "run.eval_every": "--eval-every"}
 # The [env] keys a --costs preset sets.
 COST_KEYS = ("commission", "half_spread_bp", "range_spread", "short_rate", "long_rate")
@@ -129,6 +130,18 @@ def _with_costs(cfg, costs: Costs | None, sets: list[str] | None):
     model = dataclasses.asdict(CostModel.preset(str(costs), cfg.env.cost_model.returns))
     return dataclasses.replace(cfg, env=cfg.env.with_table({k: model[k] for k in COST_KEYS},
                                                            "--costs"))
+
+
+def _refuse_regularizer_sets(sets: list[str] | None) -> None:
+    """The members set ``[ppo.regularizer]``: a ``--set ppo.regularizer.KEY`` would be
+    overwritten by each member's, so it is one line instead."""
+    from tradelab.errors import ConfigError
+
+    for item in sets or ():
+        name = str(item).split("=", 1)[0].strip()
+        if name.startswith("ppo.regularizer.") and name != "ppo.regularizer.coef":
+            raise ConfigError(f"--set {item}: ppo.regularizer is set by --member; write the "
+                              "option into the member, e.g. -m contractive:target=z")
 
 
 def _data(candles: Path | None, synthetic: str | None) -> dict:
@@ -247,6 +260,7 @@ def bakeoff_command(
     sel_list = parse_seeds(select_seeds, "--select-seeds")
     seed_list = parse_seeds(seeds, "--seeds")
     data = _data(candles, synthetic)
+    _refuse_regularizer_sets(sets)
     cfg = _with_costs(train_config(config, sets, fixed=FIXED_KEYS), costs, sets)
     check_device(str(device), population)
     check_writable_folder(out, "--out")

@@ -120,8 +120,10 @@ class Member:
 
     @property
     def slug(self) -> str:
-        """The member's name in run folder names (letters, digits, ``.+-`` and ``_``)."""
-        return _SAFE.sub("_", self.name.split("@")[0]).strip("_")
+        """The member's name in run folder names: ``=`` as ``-``, other characters than
+        letters, digits and ``.+-`` as ``_`` (``contractive:target=z`` ->
+        ``contractive_target-z``)."""
+        return _SAFE.sub("_", self.name.split("@")[0].replace("=", "-")).strip("_")
 
     def to_dict(self) -> dict:
         return {"name": self.name, "regularizer": dict(self.regularizer),
