@@ -361,6 +361,21 @@ def read_walkforward(root: str | Path) -> tuple[dict, pd.DataFrame]:
     return summary, oos
 
 
+# A bake-off folder (tradelab.experiments.trading.bakeoff, `tradelab bakeoff`).
+BAKEOFF_FILE = "bakeoff.json"
+BAKEOFF_SUMMARY_FILE = "bakeoff_summary.json"
+
+
+def is_bakeoff(root: str | Path) -> bool:
+    """A bake-off folder (``tradelab bakeoff --out``) with its tables written."""
+    return (Path(root) / BAKEOFF_FILE).exists() and (Path(root) / BAKEOFF_SUMMARY_FILE).exists()
+
+
+def read_bakeoff_summary(root: str | Path) -> dict:
+    """A bake-off's summary (``bakeoff_summary.json``)."""
+    return json.loads((Path(root) / BAKEOFF_SUMMARY_FILE).read_text())
+
+
 # A comparison folder (tradelab.experiments.trading.compare, `tradelab compare`).
 COMPARE_FILE = "compare.json"
 COMPARE_PNL_FILE = "compare.parquet"

@@ -18,6 +18,8 @@ candlesticks. Then, by folder:
   curves and Table II;
 - a walk-forward folder (``tradelab walkforward``, agents or ``--strategy``): the stitched
   out-of-sample PnL, the test PnL per fold and the table (:mod:`dashboards.walkforward_page`);
+- a bake-off folder (``tradelab bakeoff``): each member minus the baseline, the test PnL
+  per fold, the selection's scores and the tables (:mod:`dashboards.bakeoff_page`);
 - a perturbation suite's own folder (``tradelab robustness --strategy ... --out DIR``) or a
   shift sweep's (``tradelab shift --strategy ... --out DIR``): the suite's or the sweep's
   sections as on an experiment page;
@@ -62,6 +64,7 @@ from dashboards.result_files import (
     experiment_is_synthetic,
     finished_runs,
     is_backtest_folder,
+    is_bakeoff,
     is_cartpole_grid,
     is_compare,
     is_experiment,
@@ -398,7 +401,11 @@ def build_dashboard(run_dir: str | Path, out: str | Path | None = None,
     out_path = Path(out) if out is not None else root / PAGE_NAME
     if out_path.is_dir():
         out_path = out_path / PAGE_NAME
-    if is_walkforward(root):
+    if is_bakeoff(root):
+        from dashboards.bakeoff_page import bakeoff_sections
+
+        sections, title, synthetic = bakeoff_sections(root)
+    elif is_walkforward(root):
         from dashboards.walkforward_page import walkforward_sections
 
         sections, title, synthetic = walkforward_sections(root, max_points)
@@ -423,11 +430,12 @@ def build_dashboard(run_dir: str | Path, out: str | Path | None = None,
     else:
         raise FileNotFoundError(
             f"{root} is neither an experiment folder (experiment.json), a walk-forward "
-            "(walkforward.json), a comparison (compare.json), a train run "
-            "(config.json + metrics.csv), a backtest result (metrics.json), a perturbation "
-            "suite (robustness.json), a shift sweep (shift.json) nor a CartPole "
+            "(walkforward.json), a bake-off (bakeoff.json), a comparison (compare.json), "
+            "a train run (config.json + metrics.csv), a backtest result (metrics.json), a "
+            "perturbation suite (robustness.json), a shift sweep (shift.json) nor a CartPole "
             "grid (evals.csv): point at the --out folder of `tradelab experiment`, `train`, "
-            "`backtest`, `compare`, `robustness`, `shift`, `walkforward` or `cartpole`")
+            "`backtest`, `compare`, `robustness`, `shift`, `walkforward`, `bakeoff` or "
+            "`cartpole`")
     banner = ("SYNTHETIC data: results on the built-in synthetic market, not an exchange."
               if synthetic else "")
     return write_page(sections, out_path, title, banner)

@@ -385,6 +385,19 @@ def test_report_tables_against_the_runs_files(bakeoff):
 
 
 @pytest.mark.slow
+def test_the_page_of_a_bakeoff(bakeoff, tmp_path):
+    from dashboards.run_page import build_dashboard
+
+    _, root, summary = bakeoff
+    html = build_dashboard(root, tmp_path / "b.html").read_text()
+    for title in ("Each member minus the baseline", "Test PnL per fold", "Report",
+                  "Diagnostics", "Selection: validation PnL by epoch",
+                  "Selection: every candidate"):
+        assert title in html, title
+    assert "SYNTHETIC" in html and summary["holdout"] in html
+
+
+@pytest.mark.slow
 def test_rerunning_resumes_and_another_spec_is_refused(bakeoff):
     from tradelab.experiments.trading.bakeoff import run_bakeoff
 
