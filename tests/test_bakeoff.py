@@ -17,17 +17,17 @@ import pytest
 from backtests.stats import compare
 from tests._cli import one_red_line
 from tradelab.errors import ConfigError
-from tradelab.experiments.trading.bakeoff import (
-    BakeoffSpec,
-    load_bars,
-    report_folds,
-    selection_fold,
-)
+from tradelab.experiments.trading.bakeoff import load_bars
 from tradelab.experiments.trading.bakeoff_members import (
     READING_STRENGTHS,
     member_table,
     parse_member,
     parse_members,
+)
+from tradelab.experiments.trading.bakeoff_spec import (
+    BakeoffSpec,
+    report_folds,
+    selection_fold,
 )
 from tradelab.experiments.trading.bakeoff_tables import (
     candidates,

@@ -127,13 +127,13 @@ def selection_scores(root: str | Path) -> pd.DataFrame:
     seed, epoch, val_pnl (its validation.csv: the PnL on the inner validation window) and
     grad_ratio (the mean of its metrics.csv column over the epochs up to that one; NaN
     where not recorded)."""
-    from tradelab.experiments.trading.bakeoff import (
+    from tradelab.experiments.trading.bakeoff_selection import read_validation
+    from tradelab.experiments.trading.bakeoff_spec import (
         RUNS_DIR,
         SELECTION_DIR,
         read_bakeoff,
         selection_name,
     )
-    from tradelab.experiments.trading.bakeoff_selection import read_validation
     from tradelab.runner import DONE
 
     spec, _ = read_bakeoff(root)
@@ -192,7 +192,7 @@ def write_selection(root: str | Path) -> dict[str, dict]:
     """The selection's tables (``bakeoff_selection.parquet``, ``bakeoff_candidates.parquet``)
     from its finished runs; returns the choices (:func:`choose`). Every member must have
     finished runs."""
-    from tradelab.experiments.trading.bakeoff import read_bakeoff
+    from tradelab.experiments.trading.bakeoff_spec import read_bakeoff
 
     root = Path(root)
     spec, _ = read_bakeoff(root)
@@ -213,7 +213,7 @@ def report_rows(root: Path, spec, folds, choices: dict) -> pd.DataFrame:
     """One row per finished report run: member, label, kind, lam, epochs, fold, seed,
     train_pnl, test_pnl, the test split's :data:`TEST_METRICS` (``test_<name>``),
     grad_ratio and the run's diagnostics (:func:`run_diagnostics`)."""
-    from tradelab.experiments.trading.bakeoff import REPORT_DIR, RUNS_DIR, report_jobs
+    from tradelab.experiments.trading.bakeoff_spec import REPORT_DIR, RUNS_DIR, report_jobs
     from tradelab.runner import is_done, read_result
 
     runs = root / REPORT_DIR / RUNS_DIR
@@ -299,7 +299,7 @@ def references(root: Path, spec, folds) -> dict:
     from data_pipeline.panel import load_panel
     from strategies.baselines import baseline_positions
     from tradelab.config import env_cost_model
-    from tradelab.experiments.trading.bakeoff import REPORT_DIR
+    from tradelab.experiments.trading.bakeoff_spec import REPORT_DIR
 
     costs = env_cost_model(spec.config.get("env"))
     per_fold = []
@@ -334,7 +334,7 @@ def tabulate(root: str | Path) -> dict:
     """The bake-off's report tables from its finished runs (also for a partly finished
     one): writes the selection tables, ``bakeoff_runs.parquet``, ``bakeoff_summary.json``
     and ``bakeoff.md``; returns the summary."""
-    from tradelab.experiments.trading.bakeoff import read_bakeoff, windows_of
+    from tradelab.experiments.trading.bakeoff_spec import read_bakeoff, windows_of
 
     root = Path(root)
     spec, doc = read_bakeoff(root)
