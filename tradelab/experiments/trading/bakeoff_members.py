@@ -15,11 +15,10 @@ A member is written ``KIND[:KEY=VALUE[,KEY=VALUE...]][@L1,L2,...]``:
 chooses its epochs the way the members do.
 
 The default strengths are starting points spanning two decades around where each
-penalty's gradient is of the PPO loss's order at initialisation (the scales the issue and
-docs/regularizers.md report: the paper's z * z norm is about 0.036 per step at
-initialisation, the Jacobian of z about 1 / (2 |z|) = 7x that, its square about 1/27 of
-it); the selection records every candidate's score and measured gradient ratio, so a
-table whose best strength sits at an edge says to widen it (``--strengths``).
+penalty's value puts it next to the paper's at the start of training (the values measured
+in docs/regularizers.md); the selection records every candidate's score and measured
+gradient ratio, so a member whose best strength sits at an edge says to widen them
+(``--strengths``).
 """
 
 from __future__ import annotations
@@ -34,13 +33,15 @@ from tradelab.errors import ConfigError
 BASELINE = "baseline"
 
 # Thirteen members: the paper's Eq. 4, four other readings of it, the penalties that
-# shrinking z cannot meet, and the reviewer's baselines (docs/regularizers.md).
+# shrinking z cannot meet, and the reviewer's baselines (docs/regularizers.md). The whole
+# history's Jacobian (contractive:jacobian=history) is left out: 24-35x the paper's reading
+# per minibatch (docs/regularizers.md, the readings' cost), an hour per 150-epoch run.
 DEFAULT_MEMBERS: tuple[str, ...] = (
     "contractive",
     "contractive:target=z",
     "contractive:target=logpi",
     "contractive:norm=squared",
-    "contractive:jacobian=history",
+    "contractive:reduction=batch",
     "normalized_jacobian",
     "policy_sensitivity",
     "caps_temporal",
@@ -53,30 +54,33 @@ DEFAULT_MEMBERS: tuple[str, ...] = (
 
 # Strengths per kind (ppo.lam): a penalty's weight, input_noise's noise std (feature
 # units, the panels are z-scored) and spectral_norm's 1 / bound on the largest singular
-# value of the LSTM input weights.
+# value of the LSTM input weights. Each spans two decades around where lam * L_reg meets
+# the paper's 0.3 x 0.036 at the first epoch of a real-data run (the values of L_reg there:
+# docs/regularizers.md); the policy-based penalties start near 0 on a near-uniform policy
+# and grow as it sharpens, so theirs sit between the two.
 DEFAULT_STRENGTHS: dict[str, tuple[float, ...]] = {
     "contractive": (0.003, 0.03, 0.3),
-    "normalized_jacobian": (0.001, 0.01, 0.1),
-    "policy_sensitivity": (0.001, 0.01, 0.1),
-    "caps_temporal": (0.01, 0.1, 1.0),
-    "caps_spatial": (0.01, 0.1, 1.0),
-    "sa_ppo": (0.01, 0.1, 1.0),
+    "normalized_jacobian": (0.0003, 0.003, 0.03),
+    "policy_sensitivity": (0.1, 1.0, 10.0),
+    "caps_temporal": (0.1, 1.0, 10.0),
+    "caps_spatial": (1.0, 10.0, 100.0),
+    "sa_ppo": (1.0, 10.0, 100.0),
     "input_noise": (0.05, 0.1, 0.3),
     "weight_decay": (1e-5, 1e-4, 1e-3),
-    "spectral_norm": (0.5, 1.0, 2.0),
+    "spectral_norm": (1.0, 2.0, 4.0),
     "custom": (0.01, 0.1, 1.0),
 }
-# The readings of Eq. 4 whose scale differs from the paper's (keyed by the option that
-# changes it; the first that applies wins): the Jacobian of z is ~7x the one of z * z,
-# log pi's ~14x, the squared norm ~1/27, one norm over the minibatch ~92x the mean of the
-# per-step norms and their sum ~8192x, the whole history ~2.6x (docs/regularizers.md).
+# The readings of Eq. 4 whose scale differs from the paper's on a trading minibatch
+# (docs/regularizers.md, "What the readings measure"; keyed by the option that changes it,
+# the first that applies wins): the squared norm ~1/27 of it, one norm over the minibatch
+# 92-114x, the sum 8192x (T x B), the Jacobian of z 4-7x, that of log pi 0.14x at the
+# start and ~1x after training; the history's and the last step's are within 1.3x.
 READING_STRENGTHS: tuple[tuple[str, str, tuple[float, ...]], ...] = (
     ("norm", "squared", (0.1, 1.0, 10.0)),
     ("reduction", "sum", (3e-7, 3e-6, 3e-5)),
     ("reduction", "batch", (3e-5, 3e-4, 3e-3)),
     ("target", "z", (0.0005, 0.005, 0.05)),
-    ("target", "logpi", (0.0003, 0.003, 0.03)),
-    ("jacobian", "history", (0.001, 0.01, 0.1)),
+    ("target", "logpi", (0.01, 0.1, 1.0)),
 )
 
 _MEMBER_FORM = ("KIND[:KEY=VALUE,...][@L1,L2,...], e.g. contractive:target=z@0.001,0.01,0.1 "
