@@ -10,9 +10,12 @@ candlesticks. Then, by folder:
 - an experiment (``tradelab experiment``): the shift-robustness curves (Fig. 1 a and b) and
   the stability figure and table when ``shift/shift.json`` exists, the perturbation
   suite's curves over strength when ``robustness/`` exists, training curves
-  (reward, losses, contractive term, entropy) mean ± std across seeds, Table I;
+  (reward, losses, contractive term, entropy) mean ± std across seeds, Table I and the
+  policy diagnostics of the runs on the test split (|z|, entropy, input sensitivity, the
+  z-zeroed decisions, flip rate, positions under noise and shift, argmax and sampled PnL);
 - a train run (``tradelab train``): its training curves, after the backtest of its
-  checkpoint (``eval/``, which `tradelab dashboard` writes first);
+  checkpoint and the policy diagnostics (``eval/``, which `tradelab dashboard` writes
+  first);
 - a backtest folder (``tradelab backtest --out DIR``): the sections above only;
 - a CartPole grid (``tradelab cartpole``: ``evals.csv`` + ``summary.json``): the Fig. 2
   curves and Table II;
@@ -54,6 +57,12 @@ from dashboards.figures import (
 )
 from dashboards.html_table import sortable_table
 from dashboards.page import Section, write_page
+from dashboards.policy_diagnostics import (
+    DIAGNOSTICS_INFO,
+    policy_diagnostics_note,
+    policy_diagnostics_rows,
+    read_train_run_diagnostics,
+)
 from dashboards.quant_sections import quant_sections
 from dashboards.result_files import (
     EXPERIMENT_FILE,
@@ -294,13 +303,20 @@ def experiment_sections(root: Path, max_points: int = MAX_POINTS, window: tuple 
                                 + " PnL columns: mean ± std across seeds in those units; "
                                 "trades: round trips.",
                                 html=sortable_table(table_one_rows(table), table_id="table-one")))
+        rows = policy_diagnostics_rows(table)
+        if rows:
+            sections.append(Section(
+                "Policy diagnostics (test split)", note=policy_diagnostics_note(
+                    table[DIAGNOSTICS_INFO]),
+                html=sortable_table(rows, table_id="policy-diagnostics")))
     return sections, f"tradelab experiment: {root.name}", synthetic
 
 
 def train_sections(root: Path, max_points: int = MAX_POINTS, window: tuple | None = None
                    ) -> tuple[list[Section], str, bool]:
     """A `tradelab train` run folder: its checkpoint's backtests (``eval/``) with the
-    quant sections, then its training curves."""
+    quant sections, its policy diagnostics (``eval/policy_diagnostics.json``), then its
+    training curves."""
     cfg = read_train_config(root)
     lam, seed = float(cfg["ppo"]["lam"]), int(cfg["ppo"]["seed"])
     evals = train_run_evaluations(root)
@@ -313,6 +329,12 @@ def train_sections(root: Path, max_points: int = MAX_POINTS, window: tuple | Non
         synthetic = any(bool(e.meta.get("synthetic")) for e in evals.values())
     else:
         log.info("%s has no eval/ backtests: only the training curves are shown", root)
+    diag = read_train_run_diagnostics(root)
+    rows = policy_diagnostics_rows(diag) if diag else []
+    if diag and rows:
+        sections.append(Section("Policy diagnostics (test split)",
+                                note=policy_diagnostics_note(diag[DIAGNOSTICS_INFO]),
+                                html=sortable_table(rows, table_id="policy-diagnostics")))
     run = FinishedRun(lam, seed, root, {})
     training = _training([run])
     if training:

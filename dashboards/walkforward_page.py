@@ -1,9 +1,9 @@
 """The page of a walk-forward folder (``tradelab walkforward``, trained agents or
 ``--strategy``): the stitched out-of-sample PnL over time (mean ± std across seeds per
 method, or each strategy's one run; fold boundaries marked), the test PnL per fold as bars
-(with buy-and-hold), and the table with the comparisons (contractive minus baseline, or
-each strategy minus the first). Built from the folder's result files only
-(:func:`dashboards.result_files.read_walkforward`)."""
+(with buy-and-hold), the table with the comparisons (contractive minus baseline, or
+each strategy minus the first) and the agents' policy diagnostics per fold. Built from
+the folder's result files only (:func:`dashboards.result_files.read_walkforward`)."""
 
 from __future__ import annotations
 
@@ -16,6 +16,11 @@ from dashboards.comparisons import ComparisonCells
 from dashboards.figures import MAX_POINTS, band, method_color, summary_unit
 from dashboards.html_table import sortable_table
 from dashboards.page import Section
+from dashboards.policy_diagnostics import (
+    DIAGNOSTICS_INFO,
+    policy_diagnostics_note,
+    walkforward_diagnostics_rows,
+)
 from dashboards.result_files import read_walkforward
 from dashboards.style import apply_layout, rgba
 
@@ -137,6 +142,14 @@ def walkforward_sections(root: Path, max_points: int = MAX_POINTS
                 f"{spread[0].upper()}{spread[1:]}; buy-and-hold on the same bars and costs."),
         Section("Walk-forward table", html=sortable_table(table_rows(summary),
                                                           table_id="walkforward"))]
+    diag = walkforward_diagnostics_rows(summary)
+    if diag:
+        sections.append(Section(
+            "Policy diagnostics per fold", html=sortable_table(
+                diag, table_id="walkforward-diagnostics"),
+            note=policy_diagnostics_note(summary[DIAGNOSTICS_INFO]).replace(
+                "mean ± std across seeds", "per fold mean ± std across seeds, all folds: "
+                "over every fold and seed")))
     rows = comparison_rows(summary)
     if rows and strategies:
         sections.append(Section(f"Each strategy minus {summary['comparisons'][0]['baseline']}",

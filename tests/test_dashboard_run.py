@@ -45,8 +45,10 @@ def test_experiment_dashboard_renders_in_chromium(experiment):
     assert "SYNTHETIC data" in html
     figs = _figure_json(html)
     titles = re.findall(r"<h2>([^<]+)</h2>", html)
-    # + the per-pair table, the shift stability table and Table I (HTML tables, no figure)
-    assert len(figs) == 6 and len(titles) == 9
+    # + the per-pair table, the shift stability table, Table I and the policy diagnostics
+    # (HTML tables, no figure)
+    assert len(figs) == 6 and len(titles) == 10
+    assert titles[-1] == "Policy diagnostics (test split)"
     assert titles[:3] == ["PnL and drawdown", "Metrics per pair", "Price and positions"]
     assert titles[3].startswith("Trades, ")
     assert "Temporal-shift robustness (Fig. 1)" in titles and "Training curves" in titles

@@ -8,10 +8,13 @@ An experiment folder (formats: docs/result-files.md)::
         config.json, metrics.csv, tb/, last.pt, final.pt   (tradelab.training.TrainingRun)
         provenance.json            package versions, git commit, backend, data fingerprint
         eval/train/, eval/test/    backtest result folders (backtests.results.write_result)
-        done.json                  the run's summary; its presence marks the run finished
+        done.json                  the run's summary (with its policy diagnostics on the
+                                   test split); its presence marks the run finished
     OUT/table1.json, OUT/table1.md the table across seeds (backtests.table_one), with the
                                    references (buy-and-hold, one-bar momentum, flat,
-                                   perfect foresight) on the same panel and costs
+                                   perfect foresight) on the same panel and costs, and the
+                                   policy diagnostics' table (tradelab.experiments.trading.
+                                   policy_diagnostics)
     OUT/table1-<returns>.json/.md  the same agents' positions under the other reading of
                                    Eq. 6's return (:func:`retabulate`)
     OUT/market.parquet             close prices of the panel (timestamp + one column per
@@ -40,7 +43,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from backtests.json_safe import json_safe, write_json
-from backtests.table_one import table_one, write_table
+from backtests.table_one import table_one
 from dashboards.result_files import experiment_is_synthetic
 from data_pipeline.atomic import atomic_path
 from tradelab.errors import ConfigError
@@ -50,6 +53,7 @@ from tradelab.experiments.trading.data import (
     experiment_panel,
     require_available,
 )
+from tradelab.experiments.trading.policy_diagnostics import add_to_table, write_experiment_table
 
 log = logging.getLogger(__name__)
 
@@ -90,9 +94,12 @@ def _panel_info(data: dict) -> dict:
     return info
 
 
-def _summary(cfg, epochs: int, overall: dict, out_dir: Path) -> dict:
-    """A run's done.json result (:func:`train_and_evaluate`)."""
+def _summary(cfg, epochs: int, overall: dict, out_dir: Path,
+             policy: dict | None = None) -> dict:
+    """A run's done.json result (:func:`train_and_evaluate`); ``policy``: its policy
+    diagnostics (:mod:`tradelab.experiments.trading.policy_diagnostics`)."""
     from tradelab.experiments.trading.diagnostics import training_diagnostics
+    from tradelab.experiments.trading.policy_diagnostics import KEY
     from tradelab.training import reading_fields
 
     pnl = {split: overall.get(split, {}).get("total_pnl", math.nan)
@@ -101,7 +108,8 @@ def _summary(cfg, epochs: int, overall: dict, out_dir: Path) -> dict:
                       "returns": cfg.env.cost_model.returns, **reading_fields(cfg.env.cost_model),
                       "train_pnl": pnl["train"], "test_pnl": pnl["test"],
                       "train": overall.get("train", {}), "test": overall.get("test", {}),
-                      "diagnostics": training_diagnostics(out_dir / "metrics.csv")})
+                      "diagnostics": training_diagnostics(out_dir / "metrics.csv"),
+                      KEY: policy})
 
 
 def _eval_meta(cfg, epochs: int) -> dict:
@@ -133,6 +141,7 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
     """
     from backtests.evaluation import evaluate_positions
     from strategies.checkpoint import FINAL, LAST
+    from tradelab.experiments.trading.policy_diagnostics import agent_diagnostics, shifted_panel
     from tradelab.policies import agent_positions, load_agent
     from tradelab.training import TrainingRun
 
@@ -149,7 +158,8 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
                                  out_dir / EVAL_DIR, env.cost_model,
                                  _eval_meta(cfg, result.epochs))
     run.write_hparams(_final_pnl(overall))
-    return _summary(cfg, result.epochs, overall, out_dir)
+    policy = agent_diagnostics(agent, panel, env, shifted=shifted_panel(data))
+    return _summary(cfg, result.epochs, overall, out_dir, policy)
 
 
 def population_key(out_dir: Path, config: dict, data: dict, lam: float, seed: int,
@@ -191,6 +201,7 @@ def train_population(out_dirs: list[Path], kwargs: list[dict], device: str = "cp
     :func:`train_and_evaluate`."""
     from backtests.evaluation import evaluate_positions
     from strategies.checkpoint import LAST
+    from tradelab.experiments.trading.policy_diagnostics import members_diagnostics, shifted_panel
     from tradelab.population_training import PopulationRun
 
     out_dirs = [Path(d) for d in out_dirs]
@@ -207,13 +218,16 @@ def train_population(out_dirs: list[Path], kwargs: list[dict], device: str = "cp
                         provenance={"data_spec": data}, resume=resumed[0], device=device,
                         update=update)
     results = run.run(hparams=False)  # written below, from the backtests
+    # every member's diagnostics in one pass (one network call per bar for all of them)
+    policies = members_diagnostics(run.actors(), run.ppo.adapter, panel, cfgs[0].env,
+                                   shifted=shifted_panel(data))
     summaries = []
     for p, (d, cfg, res) in enumerate(zip(out_dirs, cfgs, results, strict=True)):
         overall = evaluate_positions(panel, lambda part, p=p: run.positions(part)[p],
                                      d / EVAL_DIR, cfg.env.cost_model,
                                      _eval_meta(cfg, res.epochs))
         run.folders[p].write_hparams(_final_pnl(overall), res.epochs)
-        summaries.append(_summary(cfg, res.epochs, overall, d))
+        summaries.append(_summary(cfg, res.epochs, overall, d, policies[p]))
     return summaries
 
 
@@ -381,8 +395,8 @@ def run_experiment(spec: ExperimentSpec, root: str | Path, engine: str = "local"
 
     costs = env_cost_model(spec.config["env"])
     refs = reference_metrics(panel if panel is not None else experiment_panel(spec.data), costs)
-    table = table_one(summaries, refs, costs.returns)
-    write_table(table, root, experiment_is_synthetic(root))
+    table = add_to_table(table_one(summaries, refs, costs.returns), summaries)
+    write_experiment_table(table, root, experiment_is_synthetic(root))
     return table
 
 
@@ -391,7 +405,8 @@ def retabulate(root: str | Path, returns: str) -> dict:
     ``eval/<split>/curves.parquet``) backtested under another reading of Eq. 6's return
     (``returns``: "log" or "simple"; same commission), references included; written as
     ``table1-<returns>.json`` and ``.md``. Nothing is retrained or rerun: the agents, their
-    positions and their diagnostics are those of the experiment."""
+    positions and their diagnostics are those of the experiment (the sampled policy's PnL
+    is on the experiment's own reading only: absent here, with the reason)."""
     import dataclasses
 
     import numpy as np
@@ -400,8 +415,6 @@ def retabulate(root: str | Path, returns: str) -> dict:
     from backtests.engine import backtest_panel
     from backtests.metrics import compute_metrics
     from backtests.results import CURVES_FILE
-    from backtests.table_one import table_markdown
-    from data_pipeline.atomic import write_text_atomic
     from tradelab.config import env_cost_model
     from tradelab.runner import is_done, read_result
 
@@ -427,10 +440,9 @@ def retabulate(root: str | Path, returns: str) -> dict:
             summary[split] = compute_metrics(res)["overall"]
             summary[f"{split}_pnl"] = res.total
         summaries.append(json_safe(summary))
-    table = table_one(summaries, reference_metrics(panel, costs), returns)
-    write_json(root / f"table1-{returns}.json", table)
-    write_text_atomic(root / f"table1-{returns}.md",
-                      table_markdown(table, experiment_is_synthetic(root)))
+    table = add_to_table(table_one(summaries, reference_metrics(panel, costs), returns),
+                         summaries, returns)
+    write_experiment_table(table, root, experiment_is_synthetic(root), f"table1-{returns}")
     return table
 
 

@@ -18,10 +18,12 @@ A walk-forward folder::
     WF/runs/foldNN_lambda<L>_seed<S>/   one experiment run per fold and (lambda, seed)
                                    (tradelab.experiments.trading.grid.train_and_evaluate:
                                    checkpoints, eval/train/, eval/test/, done.json)
-    WF/walkforward_folds.parquet   one row per (fold, lambda, seed): train/test PnL, Sharpe
+    WF/walkforward_folds.parquet   one row per (fold, lambda, seed): train/test PnL, Sharpe,
+                                   flip rate and the run's other policy diagnostics
     WF/walkforward_oos.parquet     the stitched out-of-sample series: one row per (lambda,
                                    seed, bar): fold, timestamp, pnl, cum_pnl
-    WF/walkforward_summary.json, WF/walkforward.md   the table and the comparisons
+    WF/walkforward_summary.json, WF/walkforward.md   the table, the comparisons and the
+                                   policy diagnostics per fold and method
 
 Rerunning the same command resumes (finished runs are skipped, an interrupted one continues
 from its last checkpoint); a folder holding another spec is refused. By default each fold's
@@ -329,6 +331,7 @@ def tabulate(root: str | Path) -> dict:
     from data_pipeline.timeframes import periods_per_year
     from strategies.baselines import baseline_positions
     from tradelab.config import env_cost_model
+    from tradelab.experiments.trading import policy_diagnostics as diagnostics
     from tradelab.runner import is_done, read_result
 
     root = Path(root)
@@ -342,16 +345,23 @@ def tabulate(root: str | Path) -> dict:
     oos_parts: list[pd.DataFrame] = []
     refs: list[dict] = []
     costs = env_cost_model(spec.config.get("env"))
+    results: list[dict] = []
+    diag_rows: list[dict] = []    # per run its policy diagnostics (policy_diagnostics.run_row)
     for job in jobs(spec, root, folds):
         if not is_done(root / RUNS_DIR, job):
             continue
         res = read_result(root / RUNS_DIR, job)["result"]
         fold = by_name[job.name.split("_")[0]]
+        results.append(res)
+        diag_rows.append({"fold": fold.index, "lam": float(job.kwargs["lam"]),
+                          **diagnostics.run_row(res)})
         rows.append({"fold": fold.index, "lam": float(job.kwargs["lam"]),
                      "seed": int(job.kwargs["seed"]), "train_pnl": res.get("train_pnl"),
                      "test_pnl": res.get("test_pnl"),
                      "test_sharpe": (res.get("test") or {}).get("sharpe"),
-                     "test_flip_rate": (res.get("test") or {}).get("flip_rate")})
+                     "test_flip_rate": (res.get("test") or {}).get("flip_rate"),
+                     **{k: v for k, v in diag_rows[-1].items()
+                        if k in diagnostics.NAMES and k not in ("test_pnl", "flip_rate")}})
         port = pd.read_parquet(root / RUNS_DIR / job.name / "eval" / "test" /
                                "portfolio.parquet")
         oos_parts.append(pd.DataFrame({"lam": float(job.kwargs["lam"]),
@@ -368,6 +378,7 @@ def tabulate(root: str | Path) -> dict:
     oos = pd.concat(oos_parts, ignore_index=True)
     tf = spec.data.get("timeframe", "1h")
     summary = summarize(runs, oos, folds, periods_per_year(tf), pd.DataFrame(refs))
+    diagnostics.add_to_walkforward(summary, diag_rows, results)
     synthetic = spec.data["kind"] == "synthetic"
     summary.update(synthetic=synthetic, fold_spec=spec.folds, data=spec.data,
                    epochs=spec.epochs, pairs={k: v["pairs"] for k, v in doc["folds"].items()},
@@ -382,5 +393,6 @@ def tabulate(root: str | Path) -> dict:
     with atomic_path(root / WF_OOS) as tmp:
         stitch(oos).to_parquet(tmp, index=False)
     write_json(root / WF_SUMMARY, summary)
-    write_text_atomic(root / WF_MD, walkforward_markdown(summary))
+    write_text_atomic(root / WF_MD, walkforward_markdown(summary)
+                      + diagnostics.walkforward_markdown(summary))
     return summary
