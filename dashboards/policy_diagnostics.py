@@ -8,22 +8,11 @@ See docs/experiments.md ("Policy diagnostics")."""
 
 from __future__ import annotations
 
-import json
 import math
-from pathlib import Path
 
 # Where a result file keeps the diagnostics (each method's, each fold's) and their record.
 DIAGNOSTICS_KEY = "policy_diagnostics"
 DIAGNOSTICS_INFO = DIAGNOSTICS_KEY + "_info"
-# A `tradelab train` run's (tradelab.experiments.trading.train_eval): a one-row table.
-TRAIN_RUN_FILE = Path("eval") / "policy_diagnostics.json"
-
-
-def read_train_run_diagnostics(root: str | Path) -> dict | None:
-    """A train run folder's diagnostics table (``eval/policy_diagnostics.json``), None if
-    it has none."""
-    path = Path(root) / TRAIN_RUN_FILE
-    return json.loads(path.read_text()) if path.exists() else None
 
 
 def _pm(ms: dict | None, digits: int = 3) -> str:

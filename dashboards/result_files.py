@@ -37,6 +37,7 @@ RUNS_DIR = "runs"
 DONE_FILE = "done.json"
 TRAINING_METRICS_FILE = "metrics.csv"
 EVAL_DIR = "eval"
+TRAIN_DIAGNOSTICS_FILE = "policy_diagnostics.json"   # a train run's, under EVAL_DIR
 TABLE_ONE_FILE = "table1.json"
 SHIFT_SUMMARY_FILE = "shift/shift.json"
 # The perturbation suite (tradelab.experiments.trading.robustness) inside an experiment folder.
@@ -215,6 +216,12 @@ def train_run_evaluations(root: str | Path) -> dict[str, ResultFolder]:
         if has_result(folder):
             out[split] = read_result(folder)
     return out
+
+
+def read_train_run_diagnostics(root: str | Path) -> dict | None:
+    """A train run's policy diagnostics, a one-row table (``eval/policy_diagnostics.json``:
+    the layout of ``table1.json``'s), None when they were not written."""
+    return _json_if_exists(Path(root) / EVAL_DIR / TRAIN_DIAGNOSTICS_FILE)
 
 
 def read_references(root: str | Path) -> dict[str, dict[str, ResultFolder]]:

@@ -61,7 +61,6 @@ from dashboards.policy_diagnostics import (
     DIAGNOSTICS_INFO,
     policy_diagnostics_note,
     policy_diagnostics_rows,
-    read_train_run_diagnostics,
 )
 from dashboards.quant_sections import quant_sections
 from dashboards.result_files import (
@@ -89,6 +88,7 @@ from dashboards.result_files import (
     read_shift_summary,
     read_table_one,
     read_train_config,
+    read_train_run_diagnostics,
     run_evaluation,
     train_run_evaluations,
     training_rows,

@@ -371,6 +371,13 @@ def test_experiment_and_walkforward_tables_and_pages_carry_the_diagnostics(tmp_p
         assert 1.0 < d["entropy_eval"] <= math.log(3)     # one epoch: near uniform
     md = (root / "table1.md").read_text()
     assert "abs(d log pi / dx) (per z-score unit)" in md and "PPO-LSTM contractive" in md
+    # recomputed from the checkpoints in one pass (the runs above trained as a population)
+    again = {d["run"]: d for d in pd_.experiment_diagnostics(root)}
+    for m in table["methods"]:
+        run = f"lambda{m['lam']:g}_seed0"
+        done = json.loads((root / "runs" / run / "done.json").read_text())["result"][pd_.KEY]
+        for name in pd_.NAMES:
+            assert again[run][name] == pytest.approx(done[name], rel=1e-6, abs=1e-12), name
     simple = retabulate(root, "simple")
     assert simple["methods"][0][pd_.KEY]["test_pnl_sampled"]["n"] == 0
     page = build_dashboard(root)
@@ -402,3 +409,55 @@ def test_experiment_and_walkforward_tables_and_pages_carry_the_diagnostics(tmp_p
     assert 'id="walkforward-diagnostics"' in page.read_text()
     check = check_page(page)
     assert check.ok, check
+
+
+@pytest.mark.slow
+def test_a_train_runs_page_shows_its_diagnostics(cli, tiny_features, tmp_path):
+    from dashboards.result_files import read_result
+    from dashboards.run_page import train_sections
+    from tests._train import write_small_toml
+    from tradelab.experiments.trading.train_eval import DIAGNOSTICS_FILE, evaluate_train_run
+
+    run = tmp_path / "run"
+    cfg = write_small_toml(tmp_path / "small.toml")
+    assert cli("train", "--config", cfg, "--features", tiny_features, "--out", run
+               ).exit_code == 0
+    evaluate_train_run(run)
+    doc = json.loads((run / "eval" / DIAGNOSTICS_FILE).read_text())
+    (m,) = doc["methods"]
+    test = read_result(run / "eval" / "test").metrics["overall"]
+    assert m[pd_.KEY]["test_pnl"]["mean"] == test["total_pnl"]
+    assert m[pd_.KEY]["flip_rate"]["mean"] == test["flip_rate"]
+    assert "1h_shift+5" in doc[pd_.KEY + "_info"]["absent"]["shift_changed"]
+    sections, _, _ = train_sections(run)
+    titles = [s.title for s in sections]
+    assert titles[-2:] == ["Policy diagnostics (test split)", "Training curves"]
+
+
+def test_the_pages_read_the_names_the_writers_write():
+    from dashboards import policy_diagnostics as page
+    from dashboards import result_files as reader
+    from tradelab.experiments.trading import train_eval
+
+    assert page.DIAGNOSTICS_KEY == pd_.KEY and page.DIAGNOSTICS_INFO == pd_.KEY + "_info"
+    assert reader.TRAIN_DIAGNOSTICS_FILE == train_eval.DIAGNOSTICS_FILE
+    assert set(pd_.info([])) >= {"names", "units", "columns", "digits", "labels", "split",
+                                 "settings", "absent", "runs_with_diagnostics"}
+
+
+def test_a_split_too_short_to_backtest_gives_none_with_the_reason(market):
+    from dataclasses import replace
+
+    panel, _ = market
+    short = replace(panel, train_end=panel.timestamps[-1])      # one test bar
+    (d,) = pd_.members_diagnostics(market_actor(), ObsAdapter.trading(), short)
+    assert d["bars"] == 0 and all(d[n] is None for n in pd_.NAMES)
+    assert d["absent"]["test_pnl"] == "the test split has 1 bar(s)"
+
+
+def test_the_module_entry_refuses_a_folder_that_is_no_experiment(tmp_path, capsys):
+    assert pd_.main([str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "experiment.json" in err[0]
+    assert pd_.main([str(tmp_path), "--samples", "0"]) == 2
+    assert "samples (0)" in capsys.readouterr().err
