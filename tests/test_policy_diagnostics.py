@@ -354,6 +354,7 @@ def test_experiment_and_walkforward_tables_and_pages_carry_the_diagnostics(tmp_p
     from dashboards.browser import check_page
     from dashboards.run_page import build_dashboard
     from tests._train import tiny_config
+    from tradelab.experiments.trading.diagnose_runs import experiment_diagnostics
     from tradelab.experiments.trading.grid import ExperimentSpec, retabulate, run_experiment
     from tradelab.experiments.trading.walkforward import WalkForwardSpec, run_walkforward
 
@@ -372,7 +373,7 @@ def test_experiment_and_walkforward_tables_and_pages_carry_the_diagnostics(tmp_p
     md = (root / "table1.md").read_text()
     assert "abs(d log pi / dx) (per z-score unit)" in md and "PPO-LSTM contractive" in md
     # recomputed from the checkpoints in one pass (the runs above trained as a population)
-    again = {d["run"]: d for d in pd_.experiment_diagnostics(root)}
+    again = {d["run"]: d for d in experiment_diagnostics(root)}
     for m in table["methods"]:
         run = f"lambda{m['lam']:g}_seed0"
         done = json.loads((root / "runs" / run / "done.json").read_text())["result"][pd_.KEY]
@@ -456,8 +457,10 @@ def test_a_split_too_short_to_backtest_gives_none_with_the_reason(market):
 
 
 def test_the_module_entry_refuses_a_folder_that_is_no_experiment(tmp_path, capsys):
-    assert pd_.main([str(tmp_path)]) == 2
+    from tradelab.experiments.trading.diagnose_runs import main
+
+    assert main([str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "experiment.json" in err[0]
-    assert pd_.main([str(tmp_path), "--samples", "0"]) == 2
+    assert main([str(tmp_path), "--samples", "0"]) == 2
     assert "samples (0)" in capsys.readouterr().err
