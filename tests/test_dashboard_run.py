@@ -105,7 +105,7 @@ def test_dashboard_builds_from_a_copied_result_folder_alone(experiment, tmp_path
     html = (copy / "dashboard.html").read_text()
     want = re.findall(r"<h2>([^<]+)</h2>", build_dashboard(experiment,
                                                            tmp_path / "o.html").read_text())
-    assert re.findall(r"<h2>([^<]+)</h2>", html) == want and len(want) == 9
+    assert re.findall(r"<h2>([^<]+)</h2>", html) == want and len(want) == 10  # + diagnostics
     assert "SYNTHETIC data" in html
 
 

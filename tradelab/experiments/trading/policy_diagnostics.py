@@ -27,9 +27,9 @@ the Python API, ``done.json``, the tables and the dashboards):
   :func:`backtests.perturb.observation_variants`).
 - ``shift_changed``: the same for the panel shifted by ``shift_minutes`` (+5: the 5-minute
   candles' shift), where the run's data has shifted panels (synthetic data, or a features
-  folder holding ``1h_shift+5.npz``: :func:`tradelab.experiments.trading.data.
-  shifted_panels`, as the shift sweep finds them); else None, with the reason under
-  ``absent``.
+  folder holding ``1h_shift+5.npz``, as the shift sweep finds them:
+  :func:`tradelab.experiments.trading.data.shifted_panels`); else None, with the reason
+  under ``absent``.
 - ``test_pnl``: the argmax policy's PnL (the tables' test PnL, Eq. 6 summed over pairs);
   ``test_pnl_sampled``: the mean PnL of ``samples`` rollouts of the sampled policy
   (``test_pnl_sampled_std``: their sample std), sample k drawing its actions by inverse
@@ -39,10 +39,10 @@ the Python API, ``done.json``, the tables and the dashboards):
 One pass over the bars computes all of it, every member and every variant in one network
 call per bar: the argmax policy on a stacked panel of the split (unperturbed, noisy,
 shifted: :func:`backtests.perturb.stack_variants`) and the argmax and the K sampled
-policies on K + 1 copies of the split, one trading env per member
-(:func:`tradelab.population_policies.members_positions`' layout); the shares and the PnL
-are the backtester's and the robustness suite's own (:func:`backtests.perturb.suite_metrics`,
-:func:`backtests.engine.backtest_panel`).
+policies on K + 1 copies of the split, each stack one trading env per member as
+:func:`tradelab.population_policies.members_positions` steps them; the shares and the PnL
+are the robustness suite's and the backtester's own
+(:func:`backtests.perturb.suite_metrics`, :func:`backtests.engine.backtest_panel`).
 
 See docs/experiments.md ("Policy diagnostics") and docs/result-files.md.
 """
@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -339,6 +340,7 @@ def members_diagnostics(actors, adapter, panel, env=None, *, shifted=None,
     if copies.panel.n_bars != part.n_bars:  # its rows are the split's bars, one to one
         raise AssertionError("the stacked copies of the split do not keep its bars")
 
+    began = time.perf_counter()
     members = _Members(actors)
     if panel.features.shape[2] != members.config.obs_dim:
         raise ValueError(f"the panel has {panel.features.shape[2]} features per bar but the "
@@ -424,6 +426,8 @@ def members_diagnostics(actors, adapter, panel, env=None, *, shifted=None,
              "test_pnl_sampled_std": float(np.std(pnls, ddof=1)) if k > 1 else None,
              "returns": costs.returns, "settings": config.to_dict(), "absent": dict(absent)}
         out.append({key: _finite(v) for key, v in d.items()})
+    log.info("policy diagnostics of %d member(s) on %d test bars x %d columns: %.1f s", p_n,
+             part.n_bars, sum(widths), time.perf_counter() - began)
     return out
 
 
