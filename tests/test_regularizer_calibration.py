@@ -233,6 +233,12 @@ CASES = {
                              regularizer=RegularizerConfig(kind="spectral_norm")),
     "custom": replace(SMALL, lam=0.1, regularizer=RegularizerConfig(
         kind="custom", function=f"{EXAMPLE}:expected_turnover")),
+    "reading-logpi-history": replace(SMALL, regularizer=RegularizerConfig(
+        target="logpi", jacobian="history", optimizer="sgd")),
+    **{kind: replace(SMALL, lam=0.1, regularizer=RegularizerConfig(kind=kind, **table))
+       for kind, table in (("normalized_jacobian", {}), ("policy_sensitivity", {}),
+                           ("caps_temporal", {}), ("caps_spatial", {}),
+                           ("sa_ppo", {"pgd_steps": 1}))},
     # a kind of this file's that draws from its generator and torch's global RNG
     "drawing-kind": replace(SMALL, regularizer=RegularizerConfig(kind="weight_decay")),
 }
