@@ -434,3 +434,21 @@ def test_a_resumed_selection_run_logs_what_an_uninterrupted_one_does(bakeoff, tm
     assert read_validation(tmp_path / "cut") == read_validation(tmp_path / "whole")
     assert [e for e, _ in read_validation(tmp_path / "whole")] == [1, 2, 3]
     assert resumed["validation"] == whole["validation"]
+
+
+@pytest.mark.slow
+def test_costs_train_and_evaluate_every_run_under_the_preset(cli, tmp_path):
+    from tests._train import write_small_toml
+
+    config = write_small_toml(tmp_path / "small.toml")
+    out = tmp_path / "spot"
+    res = cli("bakeoff", *OPTIONS, "--config", config, "-m", "contractive@0.1",
+              "--select-seeds", "0", "--seeds", "0", "--folds", "1", "--epochs", "1",
+              "--costs", "binance-spot", "--workers", "1", "--out", out)
+    assert res.exit_code == 0, res.stderr
+    for run in [*out.glob("selection/runs/*"), *out.glob("report/runs/*")]:
+        env = json.loads((run / "config.json").read_text())["env"]
+        assert (env["commission"], env["range_spread"]) == (0.001, 0.02), run
+    summary = json.loads((out / "bakeoff_summary.json").read_text())
+    assert "commission 0.001, range spread 0.02" in summary["units"]["test_pnl"]
+    assert "bake-off: out-of-sample test PnL" in res.stdout
