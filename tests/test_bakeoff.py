@@ -231,6 +231,7 @@ def test_no_bar_from_the_holdout_date_is_loaded():
     (["-m", "contractive", "--holdout-from", "2021-02-01"], "after --holdout-from"),
     (["-m", "contractive", "--train", "40D"], "before the data's first bar"),
     (["-m", "contractive", "--test", "10X"], "--test '10X'"),
+    (["-m", "contractive@0.1", "--seeds", "0-999"], "pass --yes to run them all"),
 ])
 def test_bad_input_is_one_red_line_and_exit_2_and_writes_nothing(cli, tmp_path, args,
                                                                  message):
