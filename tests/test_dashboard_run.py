@@ -45,8 +45,10 @@ def test_experiment_dashboard_renders_in_chromium(experiment):
     assert "SYNTHETIC data" in html
     figs = _figure_json(html)
     titles = re.findall(r"<h2>([^<]+)</h2>", html)
-    # + the per-pair table, the shift stability table and Table I (HTML tables, no figure)
-    assert len(figs) == 6 and len(titles) == 9
+    # + the per-pair table, the shift stability table, Table I and the policy diagnostics
+    # (HTML tables, no figure)
+    assert len(figs) == 6 and len(titles) == 10
+    assert titles[-1] == "Policy diagnostics (test split)"
     assert titles[:3] == ["PnL and drawdown", "Metrics per pair", "Price and positions"]
     assert titles[3].startswith("Trades, ")
     assert "Temporal-shift robustness (Fig. 1)" in titles and "Training curves" in titles
@@ -103,7 +105,7 @@ def test_dashboard_builds_from_a_copied_result_folder_alone(experiment, tmp_path
     html = (copy / "dashboard.html").read_text()
     want = re.findall(r"<h2>([^<]+)</h2>", build_dashboard(experiment,
                                                            tmp_path / "o.html").read_text())
-    assert re.findall(r"<h2>([^<]+)</h2>", html) == want and len(want) == 9
+    assert re.findall(r"<h2>([^<]+)</h2>", html) == want and len(want) == 10  # + diagnostics
     assert "SYNTHETIC data" in html
 
 
