@@ -153,7 +153,8 @@ def test_grad_ratio_and_the_diagnostics_are_read_where_recorded():
     assert grad_ratio([{"epoch": "1", "loss": "1"}]) is None
     result = {"test": {"total_pnl": 1.0, "flip_rate": 0.1, "ignores_market": 0.25},
               "diagnostics": {"epochs": 10, "z_abs": 0.05, "entropy": 1.09},
-              "policy_diagnostics": {"test": {"z_abs": 0.04, "pnl_sampled": -0.5},
+              "policy_diagnostics": {"test": {"z_abs": 0.04, "pnl_sampled": -0.5,
+                                              "bars": 100, "test_pnl": 1.0},
                                      "train": {"z_abs": 9.0}}}
     assert run_diagnostics(result) == {"z_abs": 0.05, "entropy": 1.09,
                                        "policy_diagnostics.z_abs": 0.04,
@@ -377,12 +378,44 @@ def test_report_tables_against_the_runs_files(bakeoff):
     for col in ("val_pnl", "test_pnl", "train_pnl", "lam", "epochs", "grad_ratio",
                 "test_turnover", "test_flip_rate", "z_abs", "entropy"):
         assert units[col], col
+    for col in table.columns:
+        if col.startswith("diag_"):
+            assert units[col[len("diag_"):]], col
     md = (root / "bakeoff.md").read_text()
     assert "P(better)" in md and "Units:" in md and summary["holdout"] in md
     assert "sum of log returns" in md
     # this tradelab's metrics.csv may not log the gradient ratio: then it says why
     for m in summary["members"]:
         assert (m["grad_ratio"] is None) == ("grad_ratio_missing" in m)
+    # the gradient ratio is the runs' metrics.csv column, mean over each run's epochs
+    for m in summary["members"]:
+        if m["grad_ratio"] is None:
+            continue
+        ch, means = m["chosen"], []
+        for f in summary["folds"]:
+            for s in spec.seeds:
+                name = (f"{f['name']}_{_slug(m['member'])}_lambda{ch['lam']:g}_epochs"
+                        f"{ch['epochs']}_seed{s}")
+                with open(runs / name / "metrics.csv", newline="") as fh:
+                    vals = [float(r["grad_ratio"]) for r in csv.DictReader(fh)]
+                vals = [v for v in vals if math.isfinite(v)]
+                if vals:
+                    means.append(np.mean(vals))
+        if m["label"] == "baseline":                 # no penalty: no ratio
+            assert means == [] and m["grad_ratio"]["mean"] is None
+        else:
+            assert len(means) == 4 and m["grad_ratio"]["mean"] == pytest.approx(
+                np.mean(means), rel=1e-9)
+    # a diagnostic of the runs' done.json is its column, per run
+    for _, row in table.iterrows():
+        name = (f"fold{int(row['fold']):02d}_{_slug(row['member'])}_lambda{row['lam']:g}"
+                f"_epochs{int(row['epochs'])}_seed{int(row['seed'])}")
+        done = json.loads((runs / name / "done.json").read_text())["result"]
+        assert row["diag_z_abs"] == pytest.approx(done["diagnostics"]["z_abs"])
+        policy = done.get("policy_diagnostics") or {}
+        for key in ("ignores_market", "input_sensitivity"):
+            if policy.get(key) is not None:
+                assert row[f"diag_{key}"] == pytest.approx(policy[key]), key
 
 
 @pytest.mark.slow

@@ -46,6 +46,9 @@ GRAD_RATIO = "grad_ratio"
 # The test split's position statistics in the report (backtests.metrics names and units).
 TEST_METRICS = ("sharpe", "turnover", "n_trades", "flip_rate", "exposure", "long_exposure",
                 "short_exposure", "max_drawdown", "cost_drag")
+# Numbers of a diagnostics dict that are no diagnostic (counts; the run's own test PnL,
+# a column of its own).
+_NOT_DIAGNOSTICS = ("epochs", "bars", "test_pnl")
 # The training diagnostics of done.json (tradelab.experiments.trading.diagnostics).
 TRAINING_UNITS = {
     "z_abs": "mean |z| of the actor LSTM's output over the training rollouts, last 10 epochs",
@@ -105,7 +108,8 @@ def run_diagnostics(result: dict) -> dict[str, float]:
     out: dict[str, float] = {}
 
     def add(name: str, value, prefix: str) -> None:
-        if name == "epochs" or isinstance(value, bool) or not isinstance(value, (int, float)):
+        if name in _NOT_DIAGNOSTICS or isinstance(value, bool) or not isinstance(
+                value, (int, float)):
             return
         out[name if name not in out else f"{prefix}.{name}"] = float(value)
 
@@ -326,7 +330,12 @@ def units(spec) -> dict[str, str]:
            "train_pnl": pnl, "diff": f"{pnl}: member minus baseline, mean over seeds",
            "lam": LAM_UNIT, "epochs": EPOCHS_UNIT, GRAD_RATIO: GRAD_RATIO_UNIT}
     out.update({f"test_{k}": metric[k] for k in TEST_METRICS})
-    out.update({k: v for k, v in TRAINING_UNITS.items()})
+    out.update(TRAINING_UNITS)
+    from tradelab.experiments.trading.policy_diagnostics import SPLIT
+    from tradelab.experiments.trading.policy_diagnostics import UNITS as POLICY_UNITS
+
+    out.update({k: f"{v}, on the {SPLIT} split" for k, v in POLICY_UNITS.items()
+                if k not in out and k not in _NOT_DIAGNOSTICS})
     return out
 
 
@@ -349,6 +358,11 @@ def tabulate(root: str | Path) -> dict:
     members = [_member_entry(m, choices[m.name], runs, base, folds, diag_cols)
                for m in spec.member_list]
     u = units(spec)
+    for col in diag_cols:  # every diagnostic column has a unit, those units() lacks too
+        name = col[len("diag_"):]
+        stem = name[:-len("_std")] if name.endswith("_std") else ""
+        u.setdefault(name, f"{u[stem]}: its std over the samples" if stem in u else
+                     "as the runs' done.json records it (docs/regularizers.md, Diagnostics)")
     summary = json_safe({
         "members": members, "folds": [{**f.to_dict()} for f in folds],
         "selection_window": doc["windows"]["selection"], "dropped_folds": doc["dropped_folds"],
