@@ -359,7 +359,7 @@ def test_sb3_reference_row_through_the_cli(cli, tmp_path):
     (("--lambdas", "0,x"), "--lambdas"), (("--set", "run.timesteps=0"), "run.timesteps"),
     (("--set", "ppo.lrr=1"), "[ppo] has no key 'lrr'; valid keys: n_envs"),
     (("--workers", "0"), "--workers"),
-    (("--protocol", "zoo2"), "use paper, zoo or the path"),
+    (("--protocol", "zoo2"), "use paper, zoo, zoo-ppo or the path"),
     (("--protocol", "paper,paper"), "must be distinct"),
     (("--set", "ppo.lr_schedule=cosine"), "--set ppo.lr_schedule='cosine'"),
     (("--set", "ppo.lam=0.3"), "ppo.lam is set by --lambdas"),

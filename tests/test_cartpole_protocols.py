@@ -131,7 +131,7 @@ def test_bad_protocol_files_name_the_problem(tmp_path, text, msg):
 
 
 def test_unknown_protocol_name():
-    with pytest.raises(ConfigError, match="use paper, zoo or the path"):
+    with pytest.raises(ConfigError, match="use paper, zoo, zoo-ppo or the path"):
         load_protocol("zoo2")
 
 

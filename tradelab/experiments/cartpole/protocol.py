@@ -33,7 +33,7 @@ from strategies.config import PPOConfig
 from strategies.networks import NetConfig
 from tradelab.experiments.cartpole.vec_normalize import NormalizeConfig
 
-SHIPPED = ("paper", "zoo")  # tradelab/configs/cartpole_<name>.toml
+SHIPPED = ("paper", "zoo", "zoo-ppo")  # tradelab/configs/cartpole_<name, - as _>.toml
 
 # The paper's CartPole PPO settings (III-B-2) plus, for what it leaves open, RL Baselines3
 # Zoo's tuned CartPole values (gamma, GAE lambda) and sb3's defaults (module docs of
@@ -214,14 +214,15 @@ def _table(data: dict, name: str, source: str) -> dict:
 
 
 def shipped_path(name: str) -> Path:
-    """The package-data file of a shipped protocol ('paper' or 'zoo')."""
+    """The package-data file of a shipped protocol ('paper', 'zoo' or 'zoo-ppo', whose
+    file is ``cartpole_zoo_ppo.toml``)."""
     from importlib.resources import files
 
-    return Path(str(files("tradelab") / "configs" / f"cartpole_{name}.toml"))
+    return Path(str(files("tradelab") / "configs" / f"cartpole_{name.replace('-', '_')}.toml"))
 
 
 def load_protocol(spec: str | Path) -> CartPoleProtocol:
-    """A shipped protocol by name ('paper', 'zoo') or a TOML file by path; a file without
+    """A shipped protocol by name (:data:`SHIPPED`) or a TOML file by path; a file without
     ``[protocol] name`` is named after its stem."""
     text = str(spec)
     if text in SHIPPED:

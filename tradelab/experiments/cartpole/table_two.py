@@ -47,7 +47,7 @@ SUMMARY_JSON = "summary.json"
 COMPARISONS_JSON = "comparisons.json"
 METHOD_ORDER = ("baseline", "contractive", "sb3-contrib")
 EVAL_ORDER = ("noisy", "clean")
-PROTOCOL_ORDER = ("paper", "zoo")
+PROTOCOL_ORDER = ("paper", "zoo", "zoo-ppo")
 
 
 def method_name(lam: float) -> str:
