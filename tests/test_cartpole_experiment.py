@@ -167,7 +167,7 @@ def test_table_ii_maths_on_known_numbers():
     md = table_markdown(rows, comps)
     assert ("| CartPole-v1 | paper | no | clean | baseline | 0 | 3 | 450 ± 41 | 453 ± 42 "
             "| 1/3 | 2/3 | 50,000 | 13 |") in md
-    assert "| CartPole-v1 | paper | yes | clean | 0.3 | +100 |" in md
+    assert "| CartPole-v1 | paper | yes | clean | contractive | 0.3 | +100 |" in md
     assert "| CartPoleNoVel | paper | no | clean | baseline | 0 | 1 | 123 ± 0 | - | 0/1 |" in md
 
 
@@ -200,7 +200,8 @@ def test_tiny_grid_through_the_cli_writes_everything_and_resumes(cli, tmp_path):
     res = cli(*GRID, "--out", out)
     assert res.exit_code == 0, res.stderr
     for name in ("summary.md", "summary.json", "comparisons.json", "evals.csv",
-                 "evals.json", "config.json", "provenance.json"):
+                 "evals.json", "config.json", "provenance.json", "statistics.md",
+                 "statistics.json"):
         assert (out / name).exists(), name
     jobs = sorted(p.name for p in (out / "jobs").iterdir())
     assert jobs == ["CartPole-v1_paper_clean_lam0.3_seed0", "CartPole-v1_paper_clean_lam0.3_seed1",
@@ -229,7 +230,7 @@ def test_tiny_grid_through_the_cli_writes_everything_and_resumes(cli, tmp_path):
     assert (comp["low"], comp["high"]) == (boot["low"], boot["high"])
     assert len(json.loads((out / "evals.json").read_text())) == 8
     assert "baseline" in res.stdout and "453 ± 42" in res.stdout
-    assert "contractive − baseline" in res.stdout
+    assert "method − baseline" in res.stdout and "arm − baseline" in res.stdout
     prov = json.loads((out / "provenance.json").read_text())
     assert prov["git_commit"]
     ran = select("auto").record()  # the paper protocol's backend, as its runs resolve it

@@ -1,6 +1,7 @@
-"""CartPole protocols (tradelab/configs/cartpole_{paper,zoo}.toml): the paper's literal
-settings, RL Baselines3 Zoo's ppo_lstm CartPoleNoVel-v1 entry exactly (checked against the
-installed sb3 / sb3-contrib defaults for what the entry leaves out), and bad files."""
+"""CartPole protocols (tradelab/configs/cartpole_{paper,zoo,zoo_ppo}.toml): the paper's
+literal settings, RL Baselines3 Zoo's ppo_lstm CartPoleNoVel-v1 entry exactly (checked
+against the installed sb3 / sb3-contrib defaults for what the entry leaves out), the zoo's
+ppo.yml CartPole-v1 entry, and bad files."""
 
 from __future__ import annotations
 
@@ -91,6 +92,41 @@ def test_paper_protocol_is_the_paper_read_literally():
     assert CartPoleProtocol.from_dict(zoo.to_dict()) == zoo
 
 
+# hyperparams/ppo.yml of rl-baselines3-zoo, CartPole-v1 (policy 'MlpPolicy', no normalize
+# key, no policy_kwargs).
+ZOO_PPO_ENTRY = {"n_envs": 8, "n_timesteps": 100_000, "n_steps": 32, "batch_size": 256,
+                 "gae_lambda": 0.8, "gamma": 0.98, "n_epochs": 20, "ent_coef": 0.0,
+                 "learning_rate": ("lin", 0.001), "clip_range": ("lin", 0.2)}
+
+
+def test_zoo_ppo_protocol_is_the_zoo_cartpole_entry_without_vecnormalize():
+    zoo_ppo = load_protocol("zoo-ppo")
+    assert zoo_ppo.name == "zoo-ppo" and shipped_path("zoo-ppo").name == \
+        "cartpole_zoo_ppo.toml"
+    p, e = zoo_ppo.ppo, ZOO_PPO_ENTRY
+    assert (p.n_envs, p.rollout_len, p.minibatch_envs * p.rollout_len, p.ppo_passes) == (
+        e["n_envs"], e["n_steps"], e["batch_size"], e["n_epochs"])
+    assert (p.gamma, p.gae_lambda, p.c2) == (e["gamma"], e["gae_lambda"], e["ent_coef"])
+    assert ("lin", p.lr) == e["learning_rate"] and p.lr_schedule == "linear"
+    assert ("lin", p.clip_eps) == e["clip_range"] and p.clip_schedule == "linear"
+    assert zoo_ppo.run.timesteps == e["n_timesteps"]
+    assert not zoo_ppo.normalize.active  # the entry has no normalize key
+    assert zoo_ppo.network == load_protocol("zoo").network  # our recurrent networks
+    assert zoo_ppo.ppo.regularizer.is_paper
+    # sb3's defaults for what the entry leaves out, as the zoo protocol takes them
+    zoo = load_protocol("zoo")
+    assert (p.c1, p.max_grad_norm, p.normalize_advantages, p.reset_each_epoch) == (
+        zoo.ppo.c1, zoo.ppo.max_grad_norm, zoo.ppo.normalize_advantages,
+        zoo.ppo.reset_each_epoch)
+    assert zoo_ppo.optimizer == zoo.optimizer
+    # With the same keys, the paper protocol differs from it only in the schedules.
+    a, b = load_protocol("paper").to_dict(), zoo_ppo.to_dict()
+    diff = {(t, k) for t in a for k in a[t] if a[t][k] != b[t][k]}
+    assert diff == {("protocol", "name"), ("protocol", "description"),
+                    ("ppo", "lr_schedule"), ("ppo", "clip_schedule")}
+    assert CartPoleProtocol.from_dict(zoo_ppo.to_dict()) == zoo_ppo
+
+
 def test_overrides_rename_and_a_file_with_one_key_is_the_paper_plus_that_key(tmp_path):
     paper = load_protocol("paper")
     lin = paper.with_settings({"ppo": {"lr_schedule": "linear"}, "run": {"timesteps": 2048}})
@@ -112,6 +148,8 @@ def test_overrides_rename_and_a_file_with_one_key_is_the_paper_plus_that_key(tmp
 
 @pytest.mark.parametrize("text,msg", [
     ('[ppo]\nlam = 0.3\n', r"\['lam'\] are set per run"),
+    ('[ppo.regularizer]\ncoef = 0.3\n', r"regularizer.coef \(= lam\)'\] are set per run"),
+    ('[ppo.regularizer]\nkind = "nope"\n', "ppo.regularizer.kind 'nope' unknown"),
     ('[ppo]\nlr_shedule = "linear"\n', r"unknown key\(s\) \['lr_shedule'\]"),
     ('[ppo]\nlr_schedule = "cosine"\n', "ppo.lr_schedule 'cosine' unknown"),
     ('[normalize]\nobs = "yes"\n', "normalize.obs must be true or false"),

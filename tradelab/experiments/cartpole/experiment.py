@@ -17,14 +17,17 @@ Runs of one protocol name with other settings never mix in one folder
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from strategies.config import RegularizerConfig
 from tradelab.errors import ConfigError
 from tradelab.experiments.cartpole.protocol import CartPoleProtocol, load_protocol
 
@@ -36,9 +39,20 @@ log = logging.getLogger(__name__)
 JOBS_DIR = "jobs"
 
 
-def job_name(env_id: str, noise: bool, lam: float, seed: int, protocol: str = "paper") -> str:
-    """The folder of one of our runs: ``CartPole-v1_paper_clean_lam0.3_seed2``."""
-    return f"{env_id}_{protocol}_{'noise' if noise else 'clean'}_lam{lam:g}_seed{seed}"
+def job_name(env_id: str, noise: bool, lam: float, seed: int, protocol: str = "paper",
+             regularizer: RegularizerConfig | None = None) -> str:
+    """The folder of one of our runs: ``CartPole-v1_paper_clean_lam0.3_seed2``; a
+    regularizer other than the default (the paper's Eq. 4) is named before the lambda:
+    ``CartPole-v1_zoo_clean_weight_decay_lam0.3_seed2`` (:func:`regularizer_slug`)."""
+    reg = "" if regularizer is None or regularizer == RegularizerConfig() else \
+        f"_{regularizer_slug(regularizer)}"
+    return f"{env_id}_{protocol}_{'noise' if noise else 'clean'}{reg}_lam{lam:g}_seed{seed}"
+
+
+def regularizer_slug(regularizer: RegularizerConfig) -> str:
+    """The regularizer's label as a folder name part: ``contractive(optimizer=sgd)`` ->
+    ``contractive-optimizer-sgd`` (letters, digits, '.', '_' and '-' only)."""
+    return re.sub(r"[^A-Za-z0-9._]+", "-", regularizer.label).strip("-")
 
 
 def sb3_job_name(env_id: str, noise: bool, seed: int, protocol: str = "zoo") -> str:
@@ -94,7 +108,10 @@ class CartPoleGrid:
         sb3_seeds: seeds of the sb3-contrib reference runs (zoo protocol, :attr:`sb3`).
         no_velocity: CartPoleNoVel (position and angle only). workers: processes (default
         the CPU count). population: train our runs as populations (False: one process
-        per run).
+        per run). regularizers: what each lambda > 0 weighs, one run per regularizer
+        (``--regularizers``; empty: each protocol's own ``ppo.regularizer``); lambda 0
+        runs once, the baseline of every regularizer
+        (:meth:`~tradelab.experiments.cartpole.protocol.CartPoleProtocol.run_regularizer`).
     """
 
     root: Path
@@ -107,6 +124,24 @@ class CartPoleGrid:
     no_velocity: bool = False
     workers: int | None = None
     population: bool = True
+    regularizers: list[RegularizerConfig] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        slugs = [regularizer_slug(r) for r in self.regularizers]
+        if len(set(slugs)) != len(slugs):
+            raise ConfigError(f"--regularizers {', '.join(r.label for r in self.regularizers)}:"
+                              " the regularizers must be distinct (their folder names are "
+                              f"{slugs})")
+
+    def runs_of(self, proto: CartPoleProtocol) -> list[tuple[float, RegularizerConfig]]:
+        """(lambda, regularizer) of the runs of one seed of ``proto``: lambda 0 once (the
+        baseline), every other lambda once per regularizer."""
+        regs = self.regularizers or [proto.ppo.regularizer]
+        out: list[tuple[float, RegularizerConfig]] = []
+        for lam in self.lambdas:
+            for reg in ([None] if lam == 0 else regs):
+                out.append((lam, proto.run_regularizer(lam, reg)))
+        return out
 
     @property
     def env_id(self) -> str:
@@ -130,16 +165,21 @@ class CartPoleGrid:
                     {"seed": s, "noise": nz, "no_velocity": self.no_velocity,
                      "protocol": self.sb3.to_dict()})
                 for nz in self.noises for s in self.sb3_seeds] if self.sb3 else []
-        jobs += [Job(job_name(self.env_id, nz, lm, s, p.name), JOB_TARGET,
+        jobs += [Job(job_name(self.env_id, nz, lm, s, p.name, reg), JOB_TARGET,
                      {"lam": lm, "seed": s, "noise": nz, "no_velocity": self.no_velocity,
-                      "protocol": p.to_dict()})
-                 for p in self.protocols for nz in self.noises for lm in self.lambdas
-                 for s in self.seeds]
+                      "protocol": p.to_dict(),
+                      # only where it is not the protocol's own: the kwargs (and done.json)
+                      # of a grid without --regularizers are those of earlier grids
+                      **({} if reg == p.ppo.regularizer
+                         else {"regularizer": dataclasses.asdict(reg)})})
+                 for p in self.protocols for nz in self.noises
+                 for lm, reg in self.runs_of(p) for s in self.seeds]
         return jobs
 
     def n_runs(self) -> int:
         """Our runs (the sb3-contrib reference runs not counted)."""
-        return len(self.protocols) * len(self.noises) * len(self.lambdas) * len(self.seeds)
+        return len(self.noises) * len(self.seeds) * sum(len(self.runs_of(p))
+                                                        for p in self.protocols)
 
     def n_workers(self) -> int:
         return self.workers or os.cpu_count() or 1
@@ -172,10 +212,11 @@ class CartPoleGrid:
         jobs = self.jobs()
         ours = [j for j in jobs if j.target == JOB_TARGET]
         protos = [p.name for p in self.protocols]
+        order = {j.name: i for i, j in enumerate(ours)}  # regularizers as listed
         ours.sort(key=lambda j: (protos.index(j.kwargs["protocol"]["protocol"]["name"]),
                                  self.noises.index(j.kwargs["noise"]),
                                  self.seeds.index(j.kwargs["seed"]),
-                                 self.lambdas.index(j.kwargs["lam"])))
+                                 self.lambdas.index(j.kwargs["lam"]), order[j.name]))
         return [j for j in jobs if j.target != JOB_TARGET] + ours
 
     def batching(self):
@@ -213,10 +254,13 @@ def run_cartpole_grid(grid: CartPoleGrid,
 
     ``on_start(n_jobs, n_done, backend)`` is called once the folder is set up (``backend``:
     the record of the backend the runs resolve, :func:`tradelab.provenance.backend_record`),
-    ``on_done(job, result)`` per finished run (the runner's callback). Returns the summary
-    rows and the contractive-minus-baseline comparisons
-    (:func:`~tradelab.experiments.cartpole.table_two.write_summary`)."""
+    ``on_done(job, result)`` per finished run (the runner's callback). Also writes
+    statistics.md/.json (:func:`~tradelab.experiments.cartpole.statistics
+    .write_statistics`). Returns the summary rows, the method-minus-baseline comparisons of
+    the final scores (:func:`~tradelab.experiments.cartpole.table_two.write_summary`) and
+    the per-statistic comparisons of every arm with its baseline."""
     from data_pipeline.atomic import write_text_atomic
+    from tradelab.experiments.cartpole.statistics import write_statistics
     from tradelab.experiments.cartpole.table_two import write_summary
     from tradelab.provenance import backend_record, provenance
     from tradelab.runner import is_done, read_result, run_grid
@@ -229,6 +273,7 @@ def run_cartpole_grid(grid: CartPoleGrid,
     ran = {name: backend_record(value) for name, value in wanted.items()}
     backend = next(iter(ran.values()), backend_record())
     config = {"env": grid.env_id, "noises": grid.noises, "lambdas": grid.lambdas,
+              "regularizers": [r.label for r in grid.regularizers],
               "seeds": grid.seeds, "sb3_seeds": grid.sb3_seeds,
               "protocol_names": [p.name for p in grid.protocols], "protocols": known,
               "backend": backend}
@@ -243,4 +288,7 @@ def run_cartpole_grid(grid: CartPoleGrid,
         on_start(len(jobs), done_before, backend)
     run_grid(grid.run_order(), jobs_dir, workers=grid.n_workers(), on_done=on_done,
              batching=grid.batching())
-    return write_summary(root, [read_result(jobs_dir, j)["result"] for j in jobs])
+    results = [read_result(jobs_dir, j)["result"] for j in jobs]
+    rows, comparisons = write_summary(root, results)
+    _, arm_comparisons = write_statistics(root, results)
+    return rows, comparisons, arm_comparisons

@@ -239,7 +239,8 @@ class RunLog:
             while self.next_eval <= m.env_steps:
                 self.next_eval += self.proto.run.eval_every
             log.debug("%s %s seed %d: %d steps, eval %s", self.proto.name,
-                      method_name(self.cfg.lam), self.cfg.seed, m.env_steps,
+                      method_name(self.cfg.lam, self.cfg.regularizer), self.cfg.seed,
+                      m.env_steps,
                       [round(e.mean) for e in self.evals[-len(self.targets):]])
 
     def result(self, env_steps: int, backend: dict) -> dict:
@@ -250,8 +251,9 @@ class RunLog:
         by_env = {name: summarize_evals(self.evals, name) for name in self.targets}
         own = by_env["noisy" if env_cfg.noise else "clean"]
         return {
-            "env": env_cfg.env_id, "protocol": self.proto.name, "method": method_name(cfg.lam),
-            "lam": cfg.lam, "seed": cfg.seed, "noise": env_cfg.noise,
+            "env": env_cfg.env_id, "protocol": self.proto.name,
+            "method": method_name(cfg.lam, cfg.regularizer), "lam": cfg.lam,
+            "regularizer": cfg.regularizer.label, "seed": cfg.seed, "noise": env_cfg.noise,
             "no_velocity": env_cfg.no_velocity, "timesteps": run.timesteps,
             "eval_every": run.eval_every, "eval_episodes": run.eval_episodes,
             "ppo_passes": cfg.ppo_passes, "epochs": cfg.epochs, "env_steps": env_steps, **own,
@@ -280,9 +282,12 @@ class RunLog:
 def run_cartpole(out_dir: str | Path | None, lam: float, seed: int, noise: bool = False,
                  no_velocity: bool = False, timesteps: int | None = None,
                  eval_every: int | None = None, eval_episodes: int | None = None,
-                 ppo_passes: int | None = None, protocol=None) -> dict:
+                 ppo_passes: int | None = None, protocol=None,
+                 regularizer: dict | None = None) -> dict:
     """Train one agent with ``protocol`` (default: the paper's); evaluate every
     ``run.eval_every`` steps on the clean env and, for noisy training, the noisy one.
+    ``regularizer`` is the ``[ppo.regularizer]`` table that ``lam`` weighs (None: the
+    protocol's own).
 
     ``timesteps``, ``eval_every``, ``eval_episodes`` and ``ppo_passes`` override the
     protocol's values. Writes ``evals.csv`` (one row per evaluation and eval env),
@@ -291,8 +296,10 @@ def run_cartpole(out_dir: str | Path | None, lam: float, seed: int, noise: bool 
     statistics the evaluations used, frozen) into ``out_dir`` (None: write nothing).
 
     Returns a JSON-able dict: the settings (``protocol`` by name, ``protocol_config`` in
-    full), the evaluations, per evaluation env ``by_eval_env[env]`` = ``final_score``
-    (mean reward of the last evaluation, always made at the end of training),
+    full, ``method`` and ``regularizer``: :func:`~tradelab.experiments.cartpole.table_two
+    .method_name` and the regularizer's label), the evaluations, per evaluation env
+    ``by_eval_env[env]`` = ``final_score`` (mean reward of the last evaluation, always
+    made at the end of training),
     ``final_std``, ``best_score``, ``time_to_475_s`` / ``steps_to_475`` (None if never
     reached); the same keys at the top level for the training env's observation config;
     the wall-time split (``rollout_seconds``, ``update_seconds``, ``eval_seconds``); and
@@ -303,7 +310,7 @@ def run_cartpole(out_dir: str | Path | None, lam: float, seed: int, noise: bool 
 
     proto = cartpole_protocol(protocol, timesteps, eval_every, eval_episodes, ppo_passes)
     env_cfg = CartPoleConfig(noise=noise, no_velocity=no_velocity)
-    cfg = proto.ppo_config(lam, seed)
+    cfg = proto.ppo_config(lam, seed, regularizer=regularizer)
     env, normalizer = training_env(proto, cfg, env_cfg)
     ppo = RecurrentPPO(env, cfg, proto.network)
     set_adam_eps(ppo, proto.optimizer.adam_eps)

@@ -2,7 +2,7 @@
 the default of ``tradelab cartpole`` (``--no-population`` trains one run per process).
 
 The members share a protocol, the train-noise setting and CartPoleNoVel or not, and differ
-in seed and lambda. Each member keeps what it has alone
+in seed, lambda and regularizer. Each member keeps what it has alone
 (:func:`tradelab.experiments.cartpole.grid.run_cartpole`): its own
 :class:`~tradelab.experiments.cartpole.env.BatchedCartPole` seeded with its seed, its own
 :class:`~tradelab.experiments.cartpole.vec_normalize.VecNormalize` (statistics of its own
@@ -85,7 +85,9 @@ def train_cartpole_population(out_dirs: list[Path] | None, members: list[dict],
                               ppo_passes: int | None = None, protocol=None,
                               update: str = "members", rollout: str = "members"
                               ) -> list[dict]:
-    """Train the runs ``members`` (``{"lam", "seed"}`` each) as one population; write
+    """Train the runs ``members`` (``{"lam", "seed"}`` each, and ``"regularizer"``, the
+    ``[ppo.regularizer]`` table of a run whose regularizer is not the protocol's) as one
+    population; write
     member p into ``out_dirs[p]`` as :func:`~tradelab.experiments.cartpole.grid
     .run_cartpole` writes a run alone (None: write nothing). The other arguments are
     :func:`run_cartpole`'s; ``update`` and ``rollout`` are
@@ -98,7 +100,8 @@ def train_cartpole_population(out_dirs: list[Path] | None, members: list[dict],
 
     proto = cartpole_protocol(protocol, timesteps, eval_every, eval_episodes, ppo_passes)
     env_cfg = CartPoleConfig(noise=noise, no_velocity=no_velocity)
-    configs = [proto.ppo_config(m["lam"], m["seed"]) for m in members]
+    configs = [proto.ppo_config(m["lam"], m["seed"], regularizer=m.get("regularizer"))
+               for m in members]
     envs = [training_env(proto, cfg, env_cfg) for cfg in configs]
     pop = PopulationPPO(ConcatVectorEnv([env for env, _ in envs]), configs, proto.network,
                         update=update, rollout=rollout)
@@ -125,11 +128,13 @@ def train_cartpole_population(out_dirs: list[Path] | None, members: list[dict],
 
 
 def population_key(out_dir: Path, protocol: dict, noise: bool, no_velocity: bool,
-                   lam: float | None = None, seed: int | None = None) -> str | None:
+                   lam: float | None = None, seed: int | None = None,
+                   regularizer: dict | None = None) -> str | None:
     """What our runs must share to train as one population (the runner's
     :class:`tradelab.runner.Batching` key, called with a job's folder and keyword
     arguments): the protocol, the train noise and CartPoleNoVel or not; they differ in
-    seed and lambda. None (one process each) for a job without a lambda: an sb3-contrib
+    seed, lambda and regularizer (each member's own update runs its regularizer). None
+    (one process each) for a job without a lambda: an sb3-contrib
     reference run."""
     if lam is None:
         return None
@@ -143,9 +148,11 @@ def run_cartpole_population(out_dirs: list[Path], kwargs: list[dict], **options
     folders ``out_dirs`` (:func:`train_cartpole_population`, ``options`` its ``update``
     and ``rollout``); one result per run, in order (the runner writes each
     ``done.json``)."""
-    shared = {k: v for k, v in kwargs[0].items() if k not in ("lam", "seed")}
+    own = ("lam", "seed", "regularizer")
+    shared = {k: v for k, v in kwargs[0].items() if k not in own}
     for kw in kwargs[1:]:
-        if {k: v for k, v in kw.items() if k not in ("lam", "seed")} != shared:
-            raise ValueError("a CartPole population's runs may differ only in seed and lam")
-    members = [{"lam": kw["lam"], "seed": kw["seed"]} for kw in kwargs]
+        if {k: v for k, v in kw.items() if k not in own} != shared:
+            raise ValueError("a CartPole population's runs may differ only in seed, lam "
+                             "and regularizer")
+    members = [{k: kw[k] for k in own if k in kw} for kw in kwargs]
     return train_cartpole_population(list(out_dirs), members, **shared, **options)

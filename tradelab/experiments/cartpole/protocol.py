@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from data_pipeline.errors import ConfigError, check_field_types, reject_unknown_keys
-from strategies.config import PPOConfig
+from strategies.config import PPOConfig, RegularizerConfig
 from strategies.networks import NetConfig
 from tradelab.experiments.cartpole.vec_normalize import NormalizeConfig
 
@@ -129,10 +129,26 @@ class CartPoleProtocol:
         steps = self.run.timesteps if timesteps is None else timesteps
         return max(1, math.ceil(steps / self.rollout_steps))
 
-    def ppo_config(self, lam: float, seed: int, timesteps: int | None = None) -> PPOConfig:
-        """The PPO config of one run: contractive weight ``lam``, ``seed``, and as many
-        epochs as ``timesteps`` (default ``run.timesteps``) needs."""
-        return dataclasses.replace(self.ppo, lam=lam, seed=seed, epochs=self.epochs(timesteps))
+    def ppo_config(self, lam: float, seed: int, timesteps: int | None = None,
+                   regularizer: RegularizerConfig | dict | None = None) -> PPOConfig:
+        """The PPO config of one run: strength ``lam``, ``seed``, as many epochs as
+        ``timesteps`` (default ``run.timesteps``) needs, and the regularizer ``lam``
+        weighs (a :class:`RegularizerConfig` or its table; None: the protocol's own
+        ``ppo.regularizer``)."""
+        reg = self.ppo.regularizer if regularizer is None else \
+            RegularizerConfig.from_table(regularizer)
+        return dataclasses.replace(self.ppo, lam=lam, seed=seed, epochs=self.epochs(timesteps),
+                                   regularizer=reg)
+
+    def run_regularizer(self, lam: float, regularizer: RegularizerConfig | None = None
+                        ) -> RegularizerConfig:
+        """The regularizer a run of strength ``lam`` trains with: ``regularizer`` (None:
+        the protocol's own); at lam 0 the default, since lam 0 is the baseline PPO for
+        every kind, so one baseline serves every regularizer of a grid (and keeps the
+        compiled kernels)."""
+        if lam == 0:
+            return RegularizerConfig()
+        return self.ppo.regularizer if regularizer is None else regularizer
 
     def with_settings(self, changes: dict[str, dict]) -> CartPoleProtocol:
         """A copy with ``{table: {key: value}}`` changed (the command line's ``--set``),
@@ -183,6 +199,8 @@ class CartPoleProtocol:
         ppo_table = _table(data, "ppo", source)
         reject_unknown_keys(PPOConfig, ppo_table, f"{source} [ppo]")
         fixed = sorted(set(ppo_table) & set(PER_RUN_KEYS))
+        if isinstance(ppo_table.get("regularizer"), dict) and "coef" in ppo_table["regularizer"]:
+            fixed.append("regularizer.coef (= lam)")
         if fixed:
             raise ConfigError(f"{source} [ppo]: {fixed} are set per run by the grid "
                               "(--lambdas, --seeds, run.timesteps); leave them out")

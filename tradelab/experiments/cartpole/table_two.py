@@ -13,9 +13,14 @@ and on the clean one (the paper does not say which it reports), so it appears in
 The standard deviation is the population one (``ddof = 0``, numpy's default): the paper
 does not say.
 
-One comparison per (env, protocol, training noise, evaluation env, contractive lambda):
-mean(contractive) - mean(baseline) of the final scores, a 95 % percentile bootstrap
-interval resampling the seeds of each group, and Welch's t-test (:mod:`backtests.stats`).
+One comparison per (env, protocol, training noise, evaluation env, method, lambda) other
+than the baseline and sb3-contrib: mean(method) - mean(baseline) of the final scores, a
+95 % percentile bootstrap interval resampling the seeds of each group, and Welch's t-test
+(:mod:`backtests.stats`). The method of a run at lambda > 0 is its regularizer's label
+(:func:`method_name`: 'contractive' for the paper's Eq. 4).
+
+Per-seed final, best, last-3 and area-under-curve statistics of every arm, with
+P(better), are :mod:`tradelab.experiments.cartpole.statistics` (``statistics.md``).
 
 See docs/cartpole.md.
 """
@@ -45,14 +50,20 @@ EVALS_JSON = "evals.json"
 SUMMARY_MD = "summary.md"
 SUMMARY_JSON = "summary.json"
 COMPARISONS_JSON = "comparisons.json"
-METHOD_ORDER = ("baseline", "contractive", "sb3-contrib")
+SB3_METHOD = "sb3-contrib"
+METHOD_ORDER = ("baseline", "contractive", SB3_METHOD)
 EVAL_ORDER = ("noisy", "clean")
 PROTOCOL_ORDER = ("paper", "zoo", "zoo-ppo")
 
 
-def method_name(lam: float) -> str:
-    """The table's method name of contractive weight ``lam`` (0: the baseline)."""
-    return "baseline" if lam == 0 else "contractive"
+def method_name(lam: float, regularizer=None) -> str:
+    """The table's method name of a run of strength ``lam`` (0: the baseline) with
+    ``regularizer`` (a :class:`strategies.config.RegularizerConfig`; None: the paper's
+    Eq. 4): its label, 'contractive' for the paper's reading, e.g. 'weight_decay' or
+    'contractive(optimizer=sgd)' for others."""
+    if lam == 0:
+        return "baseline"
+    return "contractive" if regularizer is None else regularizer.label
 
 
 def csv_text(rows: list[dict]) -> str:
@@ -106,8 +117,9 @@ class SummaryRow:
 
 @dataclass(frozen=True)
 class Comparison:
-    """Contractive minus baseline of the final scores in one (env, protocol, noise,
-    eval_env) group: ``diff`` = mean difference, ``low``/``high`` its percentile bootstrap
+    """A method (``method``: 'contractive' or another regularizer's label) minus the
+    baseline of the final scores in one (env, protocol, noise, eval_env) group: ``diff`` =
+    mean difference, ``low``/``high`` its percentile bootstrap
     interval at ``level``, Welch's ``t``, ``df`` and two-sided ``p_value`` (None when both
     groups have no spread or fewer than two seeds)."""
 
@@ -117,7 +129,7 @@ class Comparison:
     eval_env: str
     lam: float
     n_baseline: int
-    n_contractive: int
+    n_contractive: int  # runs of the method (the name of the paper's method kept)
     diff: float
     low: float | None
     high: float | None
@@ -125,6 +137,7 @@ class Comparison:
     t: float | None
     df: float | None
     p_value: float | None
+    method: str = "contractive"
 
 
 def _eval_summaries(r: dict) -> dict:
@@ -135,11 +148,14 @@ def _eval_summaries(r: dict) -> dict:
         "final_score", "time_to_475_s", "steps_to_475")}}
 
 
-def _order(key: tuple) -> tuple:
+def group_order(key: tuple) -> tuple:
+    """The sort key of a group (env, protocol, noise, eval_env, method, lam): env,
+    protocol (paper, zoo, zoo-ppo, others), noise, eval env (noisy, clean), method
+    (baseline, contractive, sb3-contrib, others), lambda."""
     env, protocol, noise, eval_env, method, lam = key
     p = PROTOCOL_ORDER.index(protocol) if protocol in PROTOCOL_ORDER else len(PROTOCOL_ORDER)
     m = METHOD_ORDER.index(method) if method in METHOD_ORDER else len(METHOD_ORDER)
-    return (env, p, protocol, noise, EVAL_ORDER.index(eval_env), m, lam)
+    return (env, p, protocol, noise, EVAL_ORDER.index(eval_env), m, method, lam)
 
 
 def _groups(results: Iterable[dict]) -> dict[tuple, list[tuple[int, dict]]]:
@@ -152,8 +168,8 @@ def _groups(results: Iterable[dict]) -> dict[tuple, list[tuple[int, dict]]]:
                    float(r["lam"]))
             groups.setdefault(key, []).append((int(r["seed"]), {**s, "train_seconds":
                                                                 r.get("train_seconds")}))
-    return {k: sorted(v, key=lambda sv: sv[0]) for k, v in sorted(groups.items(),
-                                                                  key=lambda kv: _order(kv[0]))}
+    ordered = sorted(groups.items(), key=lambda kv: group_order(kv[0]))
+    return {k: sorted(v, key=lambda sv: sv[0]) for k, v in ordered}
 
 
 def summarize(results: Iterable[dict]) -> list[SummaryRow]:
@@ -181,14 +197,15 @@ def summarize(results: Iterable[dict]) -> list[SummaryRow]:
 
 def compare(rows: list[SummaryRow], n_boot: int = 10_000, level: float = 0.95,
             seed: int = 0) -> list[Comparison]:
-    """Each contractive row against the baseline row of its (env, protocol, noise,
-    eval_env) group (module docstring); groups without both are skipped."""
+    """Each row of a regularized method (not the baseline, not sb3-contrib) against the
+    baseline row of its (env, protocol, noise, eval_env) group (module docstring); groups
+    without both are skipped."""
     base = {(r.env, r.protocol, r.noise, r.eval_env): r for r in rows
             if r.method == "baseline"}
     out = []
     for r in rows:
         b = base.get((r.env, r.protocol, r.noise, r.eval_env))
-        if r.method != "contractive" or b is None:
+        if r.method in ("baseline", SB3_METHOD) or b is None:
             continue
         boot = bootstrap_diff(b.finals, r.finals, n_boot=n_boot, level=level, seed=seed)
         with warnings.catch_warnings():  # a group of equal scores (all 500) is no error
@@ -198,7 +215,7 @@ def compare(rows: list[SummaryRow], n_boot: int = 10_000, level: float = 0.95,
             env=r.env, protocol=r.protocol, noise=r.noise, eval_env=r.eval_env, lam=r.lam,
             n_baseline=b.seeds, n_contractive=r.seeds, diff=r.mean - b.mean,
             low=boot["low"], high=boot["high"], level=level, t=welch["t"], df=welch["df"],
-            p_value=welch["p_value"]))
+            p_value=welch["p_value"], method=r.method))
     return out
 
 
@@ -227,14 +244,14 @@ def table_markdown(rows: list[SummaryRow], comparisons: list[Comparison] | None 
             f"| {r.reached}/{r.seeds} | {_num(r.steps_to_475, ',.0f')} "
             f"| {_num(r.train_seconds, '.0f')} |")
     if comparisons:
-        lines += ["", "| Env | Protocol | Train noise | Eval env | λ | Contractive − baseline "
-                  "| 95% bootstrap interval | Welch t | p |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+        lines += ["", "| Env | Protocol | Train noise | Eval env | Method | λ "
+                  "| Method − baseline | 95% bootstrap interval | Welch t | p |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for c in comparisons:
             ci = "-" if c.low is None else f"[{c.low:+.0f}, {c.high:+.0f}]"
             lines.append(
                 f"| {c.env} | {c.protocol} | {'yes' if c.noise else 'no'} | {c.eval_env} "
-                f"| {c.lam:g} | {c.diff:+.0f} | {ci} | {_num(c.t, '.2f')} "
+                f"| {c.method} | {c.lam:g} | {c.diff:+.0f} | {ci} | {_num(c.t, '.2f')} "
                 f"| {_num(c.p_value, '.3f')} |")
     return "\n".join(lines) + "\n"
 
