@@ -29,11 +29,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from data_pipeline.errors import ConfigError, check_field_types, reject_unknown_keys
-from strategies.config import PPOConfig
+from strategies.config import PPOConfig, RegularizerConfig
 from strategies.networks import NetConfig
 from tradelab.experiments.cartpole.vec_normalize import NormalizeConfig
 
-SHIPPED = ("paper", "zoo")  # tradelab/configs/cartpole_<name>.toml
+SHIPPED = ("paper", "zoo", "zoo-ppo")  # tradelab/configs/cartpole_<name, - as _>.toml
 
 # The paper's CartPole PPO settings (III-B-2) plus, for what it leaves open, RL Baselines3
 # Zoo's tuned CartPole values (gamma, GAE lambda) and sb3's defaults (module docs of
@@ -129,10 +129,26 @@ class CartPoleProtocol:
         steps = self.run.timesteps if timesteps is None else timesteps
         return max(1, math.ceil(steps / self.rollout_steps))
 
-    def ppo_config(self, lam: float, seed: int, timesteps: int | None = None) -> PPOConfig:
-        """The PPO config of one run: contractive weight ``lam``, ``seed``, and as many
-        epochs as ``timesteps`` (default ``run.timesteps``) needs."""
-        return dataclasses.replace(self.ppo, lam=lam, seed=seed, epochs=self.epochs(timesteps))
+    def ppo_config(self, lam: float, seed: int, timesteps: int | None = None,
+                   regularizer: RegularizerConfig | dict | None = None) -> PPOConfig:
+        """The PPO config of one run: strength ``lam``, ``seed``, as many epochs as
+        ``timesteps`` (default ``run.timesteps``) needs, and the regularizer ``lam``
+        weighs (a :class:`RegularizerConfig` or its table; None: the protocol's own
+        ``ppo.regularizer``)."""
+        reg = self.ppo.regularizer if regularizer is None else \
+            RegularizerConfig.from_table(regularizer)
+        return dataclasses.replace(self.ppo, lam=lam, seed=seed, epochs=self.epochs(timesteps),
+                                   regularizer=reg)
+
+    def run_regularizer(self, lam: float, regularizer: RegularizerConfig | None = None
+                        ) -> RegularizerConfig:
+        """The regularizer a run of strength ``lam`` trains with: ``regularizer`` (None:
+        the protocol's own); at lam 0 the default, since lam 0 is the baseline PPO for
+        every kind, so one baseline serves every regularizer of a grid (and keeps the
+        compiled kernels)."""
+        if lam == 0:
+            return RegularizerConfig()
+        return self.ppo.regularizer if regularizer is None else regularizer
 
     def with_settings(self, changes: dict[str, dict]) -> CartPoleProtocol:
         """A copy with ``{table: {key: value}}`` changed (the command line's ``--set``),
@@ -183,6 +199,8 @@ class CartPoleProtocol:
         ppo_table = _table(data, "ppo", source)
         reject_unknown_keys(PPOConfig, ppo_table, f"{source} [ppo]")
         fixed = sorted(set(ppo_table) & set(PER_RUN_KEYS))
+        if isinstance(ppo_table.get("regularizer"), dict) and "coef" in ppo_table["regularizer"]:
+            fixed.append("regularizer.coef (= lam)")
         if fixed:
             raise ConfigError(f"{source} [ppo]: {fixed} are set per run by the grid "
                               "(--lambdas, --seeds, run.timesteps); leave them out")
@@ -214,14 +232,15 @@ def _table(data: dict, name: str, source: str) -> dict:
 
 
 def shipped_path(name: str) -> Path:
-    """The package-data file of a shipped protocol ('paper' or 'zoo')."""
+    """The package-data file of a shipped protocol ('paper', 'zoo' or 'zoo-ppo', whose
+    file is ``cartpole_zoo_ppo.toml``)."""
     from importlib.resources import files
 
-    return Path(str(files("tradelab") / "configs" / f"cartpole_{name}.toml"))
+    return Path(str(files("tradelab") / "configs" / f"cartpole_{name.replace('-', '_')}.toml"))
 
 
 def load_protocol(spec: str | Path) -> CartPoleProtocol:
-    """A shipped protocol by name ('paper', 'zoo') or a TOML file by path; a file without
+    """A shipped protocol by name (:data:`SHIPPED`) or a TOML file by path; a file without
     ``[protocol] name`` is named after its stem."""
     text = str(spec)
     if text in SHIPPED:
