@@ -9,7 +9,7 @@ arms, one per evaluation env.
 
 Per run (seed), from its deterministic evaluations (``run.eval_episodes`` episodes every
 ``run.eval_every`` env steps and at the end; each evaluation's score is the mean episode
-reward, 0-500 on CartPole-v1), all in episode-reward units:
+reward, 0-500 on CartPole-v1 and CartPoleNoVel), all in episode-reward units:
 
 * ``final``: the last evaluation's score (Table II's number);
 * ``best``: the highest score of any evaluation;
@@ -199,11 +199,11 @@ def statistics_markdown(arms: list[ArmStatistics], comparisons: list[ArmComparis
         "# Statistics per arm",
         "",
         "Episode reward of the deterministic evaluations (mean over the evaluation's "
-        "episodes; CartPole-v1: 0-500). Per seed: final = the last evaluation, best = "
-        f"the highest, last {LAST_N} = the mean of the last {LAST_N}, AUC = the trapezoid "
-        "area under the evaluation curve over env steps, from the first evaluation to the "
-        "last, divided by those env steps (the curve's mean, in reward units). Per arm: "
-        "mean ± sample std (ddof 1) over seeds.",
+        "episodes; 0-500 on CartPole-v1 and CartPoleNoVel). Per seed: final = the last "
+        f"evaluation, best = the highest, last {LAST_N} = the mean of the last {LAST_N}, "
+        "AUC = the trapezoid area under the evaluation curve over env steps, from the "
+        "first evaluation to the last, divided by those env steps (the curve's mean, in "
+        "reward units). Per arm: mean ± sample std (ddof 1) over seeds.",
         "",
         "| Env | Protocol | Train noise | Eval env | Method | λ | Seeds | Final | Best "
         f"| Last {LAST_N} | AUC |",
