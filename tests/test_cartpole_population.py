@@ -325,7 +325,8 @@ def test_the_cli_gives_the_same_table_with_and_without_populations_and_resumes(c
     assert alone.exit_code == 0, alone.stderr
     assert "one process per run (--no-population)" in alone.stderr
     assert _table(pop.stdout) == _table(alone.stdout)
-    assert sum("│ zoo " in row or "│ paper " in row for row in _table(pop.stdout)) == 8 + 4
+    # the main table's 8 arms, the comparisons' 4 and the statistics' comparisons' 4
+    assert sum("│ zoo " in row or "│ paper " in row for row in _table(pop.stdout)) == 8 + 4 + 4
     assert "contractive − baseline" in pop.stdout
     names = sorted(p.name for p in (tmp_path / "pop" / "jobs").iterdir())
     assert names == sorted(p.name for p in (tmp_path / "alone" / "jobs").iterdir())
