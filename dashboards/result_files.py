@@ -37,6 +37,7 @@ RUNS_DIR = "runs"
 DONE_FILE = "done.json"
 TRAINING_METRICS_FILE = "metrics.csv"
 EVAL_DIR = "eval"
+TRAIN_DIAGNOSTICS_FILE = "policy_diagnostics.json"   # a train run's, under EVAL_DIR
 TABLE_ONE_FILE = "table1.json"
 SHIFT_SUMMARY_FILE = "shift/shift.json"
 # The perturbation suite (tradelab.experiments.trading.robustness) inside an experiment folder.
@@ -217,6 +218,12 @@ def train_run_evaluations(root: str | Path) -> dict[str, ResultFolder]:
     return out
 
 
+def read_train_run_diagnostics(root: str | Path) -> dict | None:
+    """A train run's policy diagnostics, a one-row table (``eval/policy_diagnostics.json``:
+    the layout of ``table1.json``'s), None when they were not written."""
+    return _json_if_exists(Path(root) / EVAL_DIR / TRAIN_DIAGNOSTICS_FILE)
+
+
 def read_references(root: str | Path) -> dict[str, dict[str, ResultFolder]]:
     """The reference backtests written next to a result (``reference/<name>/<split>/``):
     ``{name: {split: ResultFolder}}``, only those present."""
@@ -359,6 +366,21 @@ def read_walkforward(root: str | Path) -> tuple[dict, pd.DataFrame]:
     oos = pd.read_parquet(Path(root) / WALKFORWARD_OOS_FILE)
     oos["timestamp"] = utc_index(oos["timestamp"])
     return summary, oos
+
+
+# A bake-off folder (tradelab.experiments.trading.bakeoff, `tradelab bakeoff`).
+BAKEOFF_FILE = "bakeoff.json"
+BAKEOFF_SUMMARY_FILE = "bakeoff_summary.json"
+
+
+def is_bakeoff(root: str | Path) -> bool:
+    """A bake-off folder (``tradelab bakeoff --out``) with its tables written."""
+    return (Path(root) / BAKEOFF_FILE).exists() and (Path(root) / BAKEOFF_SUMMARY_FILE).exists()
+
+
+def read_bakeoff_summary(root: str | Path) -> dict:
+    """A bake-off's summary (``bakeoff_summary.json``)."""
+    return json.loads((Path(root) / BAKEOFF_SUMMARY_FILE).read_text())
 
 
 # A comparison folder (tradelab.experiments.trading.compare, `tradelab compare`).

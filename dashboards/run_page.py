@@ -10,14 +10,19 @@ candlesticks. Then, by folder:
 - an experiment (``tradelab experiment``): the shift-robustness curves (Fig. 1 a and b) and
   the stability figure and table when ``shift/shift.json`` exists, the perturbation
   suite's curves over strength when ``robustness/`` exists, training curves
-  (reward, losses, contractive term, entropy) mean ± std across seeds, Table I;
+  (reward, losses, contractive term, entropy) mean ± std across seeds, Table I and the
+  policy diagnostics of the runs on the test split (|z|, entropy, input sensitivity, the
+  z-zeroed decisions, flip rate, positions under noise and shift, argmax and sampled PnL);
 - a train run (``tradelab train``): its training curves, after the backtest of its
-  checkpoint (``eval/``, which `tradelab dashboard` writes first);
+  checkpoint and the policy diagnostics (``eval/``, which `tradelab dashboard` writes
+  first);
 - a backtest folder (``tradelab backtest --out DIR``): the sections above only;
 - a CartPole grid (``tradelab cartpole``: ``evals.csv`` + ``summary.json``): the Fig. 2
   curves and Table II;
 - a walk-forward folder (``tradelab walkforward``, agents or ``--strategy``): the stitched
   out-of-sample PnL, the test PnL per fold and the table (:mod:`dashboards.walkforward_page`);
+- a bake-off folder (``tradelab bakeoff``): each member minus the baseline, the test PnL
+  per fold, the selection's scores and the tables (:mod:`dashboards.bakeoff_page`);
 - a perturbation suite's own folder (``tradelab robustness --strategy ... --out DIR``) or a
   shift sweep's (``tradelab shift --strategy ... --out DIR``): the suite's or the sweep's
   sections as on an experiment page;
@@ -54,6 +59,11 @@ from dashboards.figures import (
 )
 from dashboards.html_table import sortable_table
 from dashboards.page import Section, write_page
+from dashboards.policy_diagnostics import (
+    DIAGNOSTICS_INFO,
+    policy_diagnostics_note,
+    policy_diagnostics_rows,
+)
 from dashboards.quant_sections import quant_sections
 from dashboards.result_files import (
     EXPERIMENT_FILE,
@@ -62,6 +72,7 @@ from dashboards.result_files import (
     experiment_is_synthetic,
     finished_runs,
     is_backtest_folder,
+    is_bakeoff,
     is_cartpole_grid,
     is_compare,
     is_experiment,
@@ -80,6 +91,7 @@ from dashboards.result_files import (
     read_shift_summary,
     read_table_one,
     read_train_config,
+    read_train_run_diagnostics,
     run_evaluation,
     train_run_evaluations,
     training_rows,
@@ -294,13 +306,20 @@ def experiment_sections(root: Path, max_points: int = MAX_POINTS, window: tuple 
                                 + " PnL columns: mean ± std across seeds in those units; "
                                 "trades: round trips.",
                                 html=sortable_table(table_one_rows(table), table_id="table-one")))
+        rows = policy_diagnostics_rows(table)
+        if rows:
+            sections.append(Section(
+                "Policy diagnostics (test split)", note=policy_diagnostics_note(
+                    table[DIAGNOSTICS_INFO]),
+                html=sortable_table(rows, table_id="policy-diagnostics")))
     return sections, f"tradelab experiment: {root.name}", synthetic
 
 
 def train_sections(root: Path, max_points: int = MAX_POINTS, window: tuple | None = None
                    ) -> tuple[list[Section], str, bool]:
     """A `tradelab train` run folder: its checkpoint's backtests (``eval/``) with the
-    quant sections, then its training curves."""
+    quant sections, its policy diagnostics (``eval/policy_diagnostics.json``), then its
+    training curves."""
     cfg = read_train_config(root)
     lam, seed = float(cfg["ppo"]["lam"]), int(cfg["ppo"]["seed"])
     evals = train_run_evaluations(root)
@@ -313,6 +332,12 @@ def train_sections(root: Path, max_points: int = MAX_POINTS, window: tuple | Non
         synthetic = any(bool(e.meta.get("synthetic")) for e in evals.values())
     else:
         log.info("%s has no eval/ backtests: only the training curves are shown", root)
+    diag = read_train_run_diagnostics(root)
+    rows = policy_diagnostics_rows(diag) if diag else []
+    if diag and rows:
+        sections.append(Section("Policy diagnostics (test split)",
+                                note=policy_diagnostics_note(diag[DIAGNOSTICS_INFO]),
+                                html=sortable_table(rows, table_id="policy-diagnostics")))
     run = FinishedRun(lam, seed, root, {})
     training = _training([run])
     if training:
@@ -398,7 +423,11 @@ def build_dashboard(run_dir: str | Path, out: str | Path | None = None,
     out_path = Path(out) if out is not None else root / PAGE_NAME
     if out_path.is_dir():
         out_path = out_path / PAGE_NAME
-    if is_walkforward(root):
+    if is_bakeoff(root):
+        from dashboards.bakeoff_page import bakeoff_sections
+
+        sections, title, synthetic = bakeoff_sections(root)
+    elif is_walkforward(root):
         from dashboards.walkforward_page import walkforward_sections
 
         sections, title, synthetic = walkforward_sections(root, max_points)
@@ -423,11 +452,12 @@ def build_dashboard(run_dir: str | Path, out: str | Path | None = None,
     else:
         raise FileNotFoundError(
             f"{root} is neither an experiment folder (experiment.json), a walk-forward "
-            "(walkforward.json), a comparison (compare.json), a train run "
-            "(config.json + metrics.csv), a backtest result (metrics.json), a perturbation "
-            "suite (robustness.json), a shift sweep (shift.json) nor a CartPole "
+            "(walkforward.json), a bake-off (bakeoff.json), a comparison (compare.json), "
+            "a train run (config.json + metrics.csv), a backtest result (metrics.json), a "
+            "perturbation suite (robustness.json), a shift sweep (shift.json) nor a CartPole "
             "grid (evals.csv): point at the --out folder of `tradelab experiment`, `train`, "
-            "`backtest`, `compare`, `robustness`, `shift`, `walkforward` or `cartpole`")
+            "`backtest`, `compare`, `robustness`, `shift`, `walkforward`, `bakeoff` or "
+            "`cartpole`")
     banner = ("SYNTHETIC data: results on the built-in synthetic market, not an exchange."
               if synthetic else "")
     return write_page(sections, out_path, title, banner)
