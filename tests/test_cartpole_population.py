@@ -327,7 +327,7 @@ def test_the_cli_gives_the_same_table_with_and_without_populations_and_resumes(c
     assert _table(pop.stdout) == _table(alone.stdout)
     # the main table's 8 arms, the comparisons' 4 and the statistics' comparisons' 4
     assert sum("│ zoo " in row or "│ paper " in row for row in _table(pop.stdout)) == 8 + 4 + 4
-    assert "contractive − baseline" in pop.stdout
+    assert "method − baseline" in pop.stdout and "arm − baseline" in pop.stdout
     names = sorted(p.name for p in (tmp_path / "pop" / "jobs").iterdir())
     assert names == sorted(p.name for p in (tmp_path / "alone" / "jobs").iterdir())
     assert len(names) == 8
