@@ -224,6 +224,10 @@ def test_dropout_on_in_update_off_in_rollout(monkeypatch):
                         or seq(self, *a, **k))
     monkeypatch.setattr(ppo, "update", lambda ro, *a: phase.__setitem__(0, "update")
                         or update(ro, *a))
+    # the gradient-norm measurement replays with dropout off on purpose (it draws no
+    # masks: strategies/regularizers/calibration.py); this test is about the training
+    from strategies.regularizers import calibration
+    monkeypatch.setattr(ppo, "gradient_norms", lambda mb: calibration.NOT_MEASURED)
     ppo.train_epoch()
     modes = {(ph, net is ppo.actor, m) for ph, net, m in seen}
     # Rollout: both networks in eval mode; update: both in train mode.
