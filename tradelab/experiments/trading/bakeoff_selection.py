@@ -19,7 +19,6 @@ folder: the run folder of :mod:`tradelab.training` plus ``validation.csv`` and
 from __future__ import annotations
 
 import csv
-import json
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -102,6 +101,7 @@ def select_run(out_dir: Path, config: dict, data: dict, lam: float, seed: int,
     from strategies.agent import RecurrentAgent
     from strategies.checkpoint import LAST
     from tradelab.experiments.trading.data import experiment_panel
+    from tradelab.experiments.trading.grid import panel_info, run_config
     from tradelab.policies import agent_positions
     from tradelab.training import TrainingRun
 
@@ -109,7 +109,7 @@ def select_run(out_dir: Path, config: dict, data: dict, lam: float, seed: int,
     cfg = run_config(out_dir, config, lam, seed, epochs)
     panel = experiment_panel(data)
     out_dir.mkdir(parents=True, exist_ok=True)
-    run = TrainingRun(out_dir, cfg, panel, panel_info=_panel_info(data),
+    run = TrainingRun(out_dir, cfg, panel, panel_info=panel_info(data),
                       resume=(out_dir / LAST).exists(), provenance={"data_spec": data})
     log = _Log(out_dir, run.ppo.epoch)
     total = cfg.ppo.epochs
@@ -133,23 +133,11 @@ def select_population(out_dirs: list[Path], kwargs: list[dict], device: str = "c
     """:func:`select_run` for several runs of one :func:`select_key` at once, trained as
     one population (:class:`tradelab.population_training.PopulationRun`), the members'
     validation positions computed all at once."""
-    from strategies.checkpoint import LAST
-    from tradelab.experiments.trading.data import experiment_panel
-    from tradelab.population_training import PopulationRun
+    from tradelab.experiments.trading.grid import open_population
 
     out_dirs = [Path(d) for d in out_dirs]
-    data, every = kwargs[0]["data"], int(kwargs[0].get("every", 1))
-    cfgs = [run_config(d, kw["config"], kw["lam"], kw["seed"], kw.get("epochs"))
-            for d, kw in zip(out_dirs, kwargs, strict=True)]
-    panel = experiment_panel(data)
-    resumed = [(d / LAST).exists() for d in out_dirs]
-    if len(set(resumed)) > 1:
-        raise ValueError("a population resumes all its members or none: "
-                         f"{[str(d) for d, r in zip(out_dirs, resumed, strict=True) if r]} "
-                         "hold a last.pt, the others not")
-    run = PopulationRun(out_dirs, cfgs, panel, panel_info=_panel_info(data),
-                        provenance={"data_spec": data}, resume=resumed[0], device=device,
-                        update=update)
+    every = int(kwargs[0].get("every", 1))
+    run, cfgs, panel = open_population(out_dirs, kwargs, device, update)
     logs = [_Log(d, run.epoch) for d in out_dirs]
     total, env = cfgs[0].ppo.epochs, cfgs[0].env
 
@@ -163,28 +151,6 @@ def select_population(out_dirs: list[Path], kwargs: list[dict], device: str = "c
     results = run.run(on_epoch=on_epoch, hparams=False)
     return [_result(cfg, res.epochs, log.rows, d)
             for cfg, res, log, d in zip(cfgs, results, logs, out_dirs, strict=True)]
-
-
-def run_config(out_dir: Path, config: dict, lam: float, seed: int, epochs: int | None = None):
-    """The TrainConfig of one selection run (the trading grid's rule: ``config`` with
-    ``ppo.lam``, ``ppo.seed`` and ``ppo.epochs`` set)."""
-    from tradelab.config import TrainConfig
-
-    cfg = TrainConfig.from_dict(config, source=f"{out_dir}/config").replace(
-        lam=float(lam), seed=int(seed))
-    return cfg if epochs is None else cfg.replace(epochs=int(epochs))
-
-
-def _panel_info(data: dict) -> dict:
-    """What a run's checkpoints record of its panel (the trading grid's: the data spec and
-    the feature statistics)."""
-    from tradelab.experiments.trading.data import data_stats
-
-    info: dict[str, object] = {"data_spec": data}
-    stats = data_stats(data)
-    if stats is not None:
-        info["feature_stats_json"] = json.dumps(stats.to_dict())
-    return info
 
 
 def selection_batching(population: bool = True, device: str = "cpu"):

@@ -72,7 +72,7 @@ def run_name(lam: float, seed: int) -> str:
     return f"lambda{lam:g}_seed{seed}"
 
 
-def _run_config(out_dir: Path, config: dict, lam: float, seed: int,
+def run_config(out_dir: Path, config: dict, lam: float, seed: int,
                 epochs: int | None = None):
     """The TrainConfig of one (lambda, seed) run."""
     from tradelab.config import TrainConfig
@@ -82,7 +82,7 @@ def _run_config(out_dir: Path, config: dict, lam: float, seed: int,
     return cfg if epochs is None else cfg.replace(epochs=int(epochs))
 
 
-def _panel_info(data: dict) -> dict:
+def panel_info(data: dict) -> dict:
     """What every checkpoint of a run on ``data`` records of its panel: the data spec and
     the feature statistics (what the shift sweep normalises with)."""
     from tradelab.experiments.trading.data import data_stats
@@ -146,11 +146,11 @@ def train_and_evaluate(out_dir: Path, config: dict, data: dict, lam: float, seed
     from tradelab.training import TrainingRun
 
     out_dir = Path(out_dir)
-    cfg = _run_config(out_dir, config, lam, seed, epochs)
+    cfg = run_config(out_dir, config, lam, seed, epochs)
     panel = experiment_panel(data)
     out_dir.mkdir(parents=True, exist_ok=True)
     resume = (out_dir / LAST).exists()
-    run = TrainingRun(out_dir, cfg, panel, panel_info=_panel_info(data), resume=resume,
+    run = TrainingRun(out_dir, cfg, panel, panel_info=panel_info(data), resume=resume,
                       provenance={"data_spec": data})
     result = run.run(cfg.ppo.epochs, hparams=False)  # written below, from the backtests
     agent, env = load_agent(out_dir / FINAL)
@@ -178,7 +178,7 @@ def population_key(out_dir: Path, config: dict, data: dict, lam: float, seed: in
     from tradelab.population_training import member_key
 
     out_dir = Path(out_dir)
-    cfg = _run_config(out_dir, config, lam, seed, epochs)
+    cfg = run_config(out_dir, config, lam, seed, epochs)
     if not cfg.ppo.reset_each_epoch:
         return None
     start = 0
@@ -192,6 +192,30 @@ def population_key(out_dir: Path, config: dict, data: dict, lam: float, seed: in
             json.dumps(data, sort_keys=True, default=str), start)
 
 
+def open_population(out_dirs: list[Path], kwargs: list[dict], device: str = "cpu",
+                    update: str = "auto"):
+    """The :class:`tradelab.population_training.PopulationRun` of the runs ``out_dirs``
+    (each run's keyword arguments of :func:`train_and_evaluate` in ``kwargs``, one data
+    spec), fresh or resumed (all members or none), with their configs and panel:
+    ``(run, cfgs, panel)``."""
+    from strategies.checkpoint import LAST
+    from tradelab.population_training import PopulationRun
+
+    data = kwargs[0]["data"]
+    cfgs = [run_config(d, kw["config"], kw["lam"], kw["seed"], kw.get("epochs"))
+            for d, kw in zip(out_dirs, kwargs, strict=True)]
+    panel = experiment_panel(data)
+    resumed = [(d / LAST).exists() for d in out_dirs]
+    if len(set(resumed)) > 1:
+        raise ValueError("a population resumes all its members or none: "
+                         f"{[str(d) for d, r in zip(out_dirs, resumed, strict=True) if r]} "
+                         "hold a last.pt, the others not")
+    run = PopulationRun(out_dirs, cfgs, panel, panel_info=panel_info(data),
+                        provenance={"data_spec": data}, resume=resumed[0], device=device,
+                        update=update)
+    return run, cfgs, panel
+
+
 def train_population(out_dirs: list[Path], kwargs: list[dict], device: str = "cpu",
                      update: str = "auto") -> list[dict]:
     """:func:`train_and_evaluate` for several runs of one :func:`population_key` at once:
@@ -200,23 +224,11 @@ def train_population(out_dirs: list[Path], kwargs: list[dict], device: str = "cp
     backtests run all at once. ``kwargs``: each run's keyword arguments of
     :func:`train_and_evaluate`."""
     from backtests.evaluation import evaluate_positions
-    from strategies.checkpoint import LAST
     from tradelab.experiments.trading.policy_diagnostics import members_diagnostics, shifted_panel
-    from tradelab.population_training import PopulationRun
 
     out_dirs = [Path(d) for d in out_dirs]
     data = kwargs[0]["data"]
-    cfgs = [_run_config(d, kw["config"], kw["lam"], kw["seed"], kw.get("epochs"))
-            for d, kw in zip(out_dirs, kwargs, strict=True)]
-    panel = experiment_panel(data)
-    resumed = [(d / LAST).exists() for d in out_dirs]
-    if len(set(resumed)) > 1:
-        raise ValueError("a population resumes all its members or none: "
-                         f"{[str(d) for d, r in zip(out_dirs, resumed, strict=True) if r]} "
-                         "hold a last.pt, the others not")
-    run = PopulationRun(out_dirs, cfgs, panel, panel_info=_panel_info(data),
-                        provenance={"data_spec": data}, resume=resumed[0], device=device,
-                        update=update)
+    run, cfgs, panel = open_population(out_dirs, kwargs, device, update)
     results = run.run(hparams=False)  # written below, from the backtests
     # every member's diagnostics in one pass (one network call per bar for all of them)
     policies = members_diagnostics(run.actors(), run.ppo.adapter, panel, cfgs[0].env,
