@@ -72,7 +72,8 @@ def test_a_member_is_a_kind_its_options_and_its_strengths():
     assert parse_member("contractive", {"contractive": (1.0, 2.0)}).strengths == (1.0, 2.0)
     # a reading whose scale differs has its own defaults
     assert dict(((k, v), s) for k, v, s in READING_STRENGTHS)[("target", "z")] == (
-        0.0005, 0.005, 0.05)
+        0.001, 0.01, 0.1)
+    assert parse_member("contractive:target=z").strengths == (0.001, 0.01, 0.1)
     # the baseline is always first, added where not written
     names = [x.name for x in parse_members(["contractive", "baseline"])]
     assert names == ["baseline", "contractive"]

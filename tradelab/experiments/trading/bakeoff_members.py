@@ -54,17 +54,17 @@ DEFAULT_MEMBERS: tuple[str, ...] = (
 
 # Strengths per kind (ppo.lam): a penalty's weight, input_noise's noise std (feature
 # units, the panels are z-scored) and spectral_norm's 1 / bound on the largest singular
-# value of the LSTM input weights. Each spans two decades around where lam * L_reg meets
-# the paper's 0.3 x 0.036 at the first epoch of a real-data run (the values of L_reg there:
-# docs/regularizers.md); the policy-based penalties start near 0 on a near-uniform policy
-# and grow as it sharpens, so theirs sit between the two.
+# value of the LSTM input weights. The penalties' span two decades of the measured
+# gradient ratio (penalty over PPO loss on the actor, linear in lam) around the paper's
+# 1.13 at lam 0.3, as the 20-epoch development bake-off measured them
+# (docs/regularizers.md, "Members and their strengths").
 DEFAULT_STRENGTHS: dict[str, tuple[float, ...]] = {
     "contractive": (0.003, 0.03, 0.3),
     "normalized_jacobian": (0.0003, 0.003, 0.03),
-    "policy_sensitivity": (0.1, 1.0, 10.0),
-    "caps_temporal": (0.1, 1.0, 10.0),
-    "caps_spatial": (1.0, 10.0, 100.0),
-    "sa_ppo": (1.0, 10.0, 100.0),
+    "policy_sensitivity": (1.0, 10.0, 100.0),
+    "caps_temporal": (1.0, 10.0, 100.0),
+    "caps_spatial": (1e3, 1e4, 1e5),
+    "sa_ppo": (2e3, 2e4, 2e5),
     "input_noise": (0.05, 0.1, 0.3),
     "weight_decay": (1e-5, 1e-4, 1e-3),
     "spectral_norm": (1.0, 2.0, 4.0),
@@ -78,8 +78,8 @@ DEFAULT_STRENGTHS: dict[str, tuple[float, ...]] = {
 READING_STRENGTHS: tuple[tuple[str, str, tuple[float, ...]], ...] = (
     ("norm", "squared", (0.1, 1.0, 10.0)),
     ("reduction", "sum", (3e-7, 3e-6, 3e-5)),
-    ("reduction", "batch", (3e-5, 3e-4, 3e-3)),
-    ("target", "z", (0.0005, 0.005, 0.05)),
+    ("reduction", "batch", (3e-4, 3e-3, 3e-2)),
+    ("target", "z", (0.001, 0.01, 0.1)),
     ("target", "logpi", (0.01, 0.1, 1.0)),
 )
 
