@@ -29,3 +29,18 @@ def square_population(out_dirs: list[Path], kwargs: list[dict], tag: str = "") -
     for out, x in zip(out_dirs, xs, strict=True):
         (out / "value.txt").write_text(str(x * x))
     return [{"square": x * x, "pid": os.getpid(), "members": len(xs)} for x in xs]
+
+
+def heartbeat(out_dir: Path, x: int, seconds: float = 60.0,
+              fail_after: float | None = None) -> dict:
+    """Write the time to ``out_dir/beat.txt`` every 20 ms for ``seconds`` (a long job that
+    shows whether it still runs); raise after ``fail_after`` seconds if given."""
+    import time
+
+    start = time.monotonic()
+    while time.monotonic() - start < seconds:
+        (out_dir / "beat.txt").write_text(repr(time.time()))
+        if fail_after is not None and time.monotonic() - start > fail_after:
+            raise RuntimeError(f"job {x} failed on purpose")
+        time.sleep(0.02)
+    return {"x": x}

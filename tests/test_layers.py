@@ -264,7 +264,7 @@ def test_the_command_rule_sees_the_command_modules():
 ROOMS = ("cli", "commands", "experiments", "core", "envs", "utilities")
 CORE = {"training", "population_training", "runner", "policies", "population_policies",
         "provenance", "config", "tensorboard", "strategy_loading", "strategy_adapters"}
-UTILITIES = {"errors", "paths", "logs", "items", "sizes", "cleanup"}
+UTILITIES = {"errors", "paths", "logs", "items", "sizes", "cleanup", "folder_lock"}
 
 
 def _room(module: str) -> str | None:

@@ -27,10 +27,11 @@ import os
 from collections.abc import Callable, Hashable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
-from multiprocessing import get_context
+from multiprocessing import active_children, get_context
 from pathlib import Path
 
 from data_pipeline.atomic import write_text_atomic
+from tradelab.folder_lock import claim_folder, claim_folders
 from tradelab.sizes import MAX_POPULATION, population_size
 
 log = logging.getLogger(__name__)
@@ -103,14 +104,36 @@ def _one_thread() -> None:
         pass
 
 
+# prctl(2)'s PR_SET_PDEATHSIG, from the Linux headers
+_PR_SET_PDEATHSIG = 1
+
+
+def end_with_parent(parent: int) -> None:
+    """A pool worker's first act (``parent``: the pid that started it): end with it. On
+    Linux the kernel sends SIGTERM when the parent dies (SIGTERM, kill -9 or a crash), so
+    no worker of a stopped grid goes on writing into its run folders; elsewhere the pool's
+    own shutdown ends it."""
+    import ctypes
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        except (OSError, AttributeError):  # pragma: no cover - no prctl
+            pass
+    if os.getppid() != parent:  # the parent died before the request took effect
+        os._exit(1)
+
+
 def execute(job: Job, root: str) -> dict:
     """Run one job in this process and mark it done (atomically)."""
     _one_thread()
-    out = job_dir(Path(root), job)
-    out.mkdir(parents=True, exist_ok=True)
-    result = _resolve(job.target)(out_dir=out, **job.kwargs)
-    result = {"job": job.name, "result": result}
-    write_text_atomic(out / DONE, json.dumps(result, indent=2, default=str))
+    with claim_folder(job_dir(Path(root), job), f"the run {job.name}") as out:
+        result = _resolve(job.target)(out_dir=out, **job.kwargs)
+        result = {"job": job.name, "result": result}
+        write_text_atomic(out / DONE, json.dumps(result, indent=2, default=str))
     return result
 
 
@@ -119,19 +142,19 @@ def execute_population(batching: Batching, jobs: tuple[Job, ...], root: str
     """Run a population of jobs in this process (``batching.target``) and mark each member
     done (atomically); one result per job, as :func:`execute` returns it."""
     _one_thread()
-    outs = [job_dir(Path(root), job) for job in jobs]
-    for out in outs:
-        out.mkdir(parents=True, exist_ok=True)
-    found = _resolve(batching.target)(out_dirs=outs, kwargs=[dict(j.kwargs) for j in jobs],
-                                      **batching.options)
-    if len(found) != len(jobs):
-        raise RuntimeError(f"{batching.target} returned {len(found)} results for "
-                           f"{len(jobs)} jobs")
-    results = []
-    for job, out, result in zip(jobs, outs, found, strict=True):
-        result = {"job": job.name, "result": result}
-        write_text_atomic(out / DONE, json.dumps(result, indent=2, default=str))
-        results.append(result)
+    with claim_folders([job_dir(Path(root), job) for job in jobs],
+                       f"the population of {jobs[0].name}") as outs:
+        found = _resolve(batching.target)(out_dirs=outs,
+                                          kwargs=[dict(j.kwargs) for j in jobs],
+                                          **batching.options)
+        if len(found) != len(jobs):
+            raise RuntimeError(f"{batching.target} returned {len(found)} results for "
+                               f"{len(jobs)} jobs")
+        results = []
+        for job, out, result in zip(jobs, outs, found, strict=True):
+            result = {"job": job.name, "result": result}
+            write_text_atomic(out / DONE, json.dumps(result, indent=2, default=str))
+            results.append(result)
     return results
 
 
@@ -210,10 +233,11 @@ def run_grid(jobs: Iterable[Job], root: str | Path, engine: str = "local",
         log.info("%d jobs as %d populations of %s members%s", sum(sizes), len(sizes),
                  "/".join(map(str, sorted(set(sizes), reverse=True))),
                  f", {len(units) - len(sizes)} alone" if len(units) > len(sizes) else "")
-    if engine == "local":
-        _run_local(units, root, n_workers, on_done, batching)
-    else:
-        _run_ray(units, root, address, on_done, batching)
+    with claim_folder(root, "a grid"):  # a second grid on this folder stops here
+        if engine == "local":
+            _run_local(units, root, n_workers, on_done, batching)
+        else:
+            _run_ray(units, root, address, on_done, batching)
     return {j.name: read_result(root, j) for j in jobs}
 
 
@@ -244,8 +268,11 @@ def _run_local(units: list[Job | Population], root: Path, workers: int, on_done,
             _report(unit, fn(*args), on_done)
         return
     # spawn: a fresh interpreter per worker, no inherited torch threads or locks.
-    with ProcessPoolExecutor(max_workers=min(workers, len(units)),
-                             mp_context=get_context("spawn")) as pool:
+    context = get_context("spawn")
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(units)), mp_context=context,
+                               initializer=end_with_parent, initargs=(os.getpid(),))
+    before = set(active_children())
+    try:
         pending = {}
         for unit in units:
             fn, args = _call(unit, str(root), batching)
@@ -255,6 +282,17 @@ def _run_local(units: list[Job | Population], root: Path, workers: int, on_done,
             for fut in finished:
                 unit = pending.pop(fut)
                 _report(unit, fut.result(), on_done)
+    except BaseException:
+        # a failed job, Ctrl-C or SIGTERM: end the other workers now rather than wait for
+        # them (their checkpoints are written atomically; rerunning the grid resumes them)
+        pool.shutdown(wait=False, cancel_futures=True)
+        workers_left = [p for p in active_children() if p not in before]
+        for process in workers_left:
+            process.terminate()
+        for process in workers_left:
+            process.join(timeout=10)
+        raise
+    pool.shutdown(wait=True)
 
 
 def _run_ray(units: list[Job | Population], root: Path, address: str | None, on_done,
@@ -273,11 +311,16 @@ def _run_ray(units: list[Job | Population], root: Path, address: str | None, on_
         for unit in units:
             fn, args = _call(unit, str(root.resolve()), batching)
             refs[remotes[fn].remote(*args)] = unit
-        while refs:
-            ready, _ = ray.wait(list(refs), num_returns=1)
-            for ref in ready:
-                unit = refs.pop(ref)
-                _report(unit, ray.get(ref), on_done)
+        try:
+            while refs:
+                ready, _ = ray.wait(list(refs), num_returns=1)
+                for ref in ready:
+                    unit = refs.pop(ref)
+                    _report(unit, ray.get(ref), on_done)
+        except BaseException:  # as _run_local: end the other tasks rather than wait
+            for ref in refs:
+                ray.cancel(ref, force=True)
+            raise
     finally:
         if started:
             ray.shutdown()

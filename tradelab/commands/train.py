@@ -104,10 +104,13 @@ def train_command(
         pass
 
     from tradelab.cleanup import removed_on_failure
+    from tradelab.folder_lock import claim_folder
 
     # A fresh run that fails before its first checkpoint (a config that diverges at the
-    # first update, Ctrl-C) leaves no folder with a config.json of a run that never was.
-    with removed_on_failure(None if resume is not None else out_dir):
+    # first update, Ctrl-C) leaves no folder with a config.json of a run that never was;
+    # the claim stops a second process training into the same folder.
+    with removed_on_failure(None if resume is not None else out_dir), \
+            claim_folder(out_dir, "a training run"):
         _train(out_dir, cfg, panel, ppath, info, resume, features, saved_total)
 
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
@@ -133,11 +134,15 @@ def _sweep_panels(source: dict, shifts: list[int]) -> tuple[dict, dict]:
 _WORKER_BATCH: ShiftBatch | None = None
 
 
-def _init_worker(source: dict, shifts: list[int], period: str | None) -> None:
-    """Process-pool initializer: build the stacked batch once per worker process."""
+def _init_worker(parent: int, source: dict, shifts: list[int], period: str | None) -> None:
+    """Process-pool initializer: end with the sweep's process (``parent``), build the
+    stacked batch once per worker process."""
     global _WORKER_BATCH
     import torch
 
+    from tradelab.runner import end_with_parent
+
+    end_with_parent(parent)
     torch.set_num_threads(1)
     _WORKER_BATCH = stack_shifts(_sweep_panels(source, shifts)[0], SPLITS,
                                  parse_period(period))
@@ -230,7 +235,8 @@ def run_shift_sweep(root: str | Path, shifts: Iterable[int] = range(-15, 16),
             with ProcessPoolExecutor(max_workers=min(workers, len(jobs)),
                                      mp_context=get_context("spawn"),
                                      initializer=_init_worker,
-                                     initargs=(source, shifts, period)) as pool:
+                                     initargs=(os.getpid(), source, shifts,
+                                               period)) as pool:
                 futures = {pool.submit(_worker_pnl, str(runs_dir / j.name)): j for j in jobs}
                 for fut in as_completed(futures):
                     values, change, cost_model = fut.result()
