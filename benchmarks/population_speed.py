@@ -283,8 +283,26 @@ def _hms(seconds: float) -> str:
     return f"{h} h {m:02d} min" if h else f"{m} min {s:02d} s" if m else f"{s} s"
 
 
-def section_targets(limit: Peak | None, rows: list[dict], grid: dict | None) -> None:
+def section_targets(limit: Peak | None, rows: list[dict], grid: dict | None,
+                    epoch_matmul: float | None = None, workers: int = 2) -> None:
     print("\n[5] the issue's targets on this machine:")
+    if limit is not None and epoch_matmul:
+        # what each time target asks of the machine, before any code: the grid's matmul
+        # FLOPs over (target seconds x cores x the measured limit)
+        runs = len(GRID_LAMBDAS) * len(GRID_SEEDS)
+        need = runs * PROTOCOL_EPOCHS * epoch_matmul / (1800 * workers * limit.gflops * 1e9)
+        print(f"  what the 30-min target asks: {runs} runs x {PROTOCOL_EPOCHS} epochs x "
+              f"{epoch_matmul / 1e9:.2f} GFLOP of matmul work in 1800 s on {workers} cores is "
+              f"{100 * need:.0f} % of the FLOP limit, sustained, training alone (no "
+              f"evaluation, no elementwise work); at the 3x-of-the-limit target it takes "
+              f"{_hms(3 * need * 1800)}")
+        if grid:
+            alone = grid[TABLE_EPOCHS]["cpu"][0]
+            need4 = runs * TABLE_EPOCHS * epoch_matmul / (alone / 4 * workers
+                                                         * limit.gflops * 1e9)
+            print(f"  what the 4x target asks: Table I in {_hms(alone / 4)} (a quarter of "
+                  f"the runs alone's {_hms(alone)}) is {100 * need4:.0f} % of the FLOP limit, "
+                  "sustained, evaluations included")
 
     def verdict(ok: bool) -> str:
         return "holds" if ok else "does NOT hold"
@@ -395,6 +413,7 @@ def main(argv: list[str] | None = None) -> None:
             print("  " + note)
         print(f"  limit used below: {limit.name}, {limit.gflops:.1f} GFLOP/s")
     panel = synthetic_panel(args.preset, 0) if {"flops", "paths"} & set(sections) else None
+    matmuls: list[float] = []
     if "flops" in sections:
         from tradelab.training import build_trading_ppo
 
@@ -404,8 +423,10 @@ def main(argv: list[str] | None = None) -> None:
               f"docs/population.md, 'Measured against the machine'): F = {net.obs_dim} "
               f"features, position one-hot {net.pos_dim}, {shape.n_actions} actions, H "
               f"{net.lstm_hidden}, MLP {net.mlp_hidden}:")
+        matmuls = []
         for lam in GRID_LAMBDAS:
             e = epoch_flops(replace(p, lam=lam), net, shape.n_actions, cfg.env.episode_length)
+            matmuls.append(e.matmul)
             print(f"  lambda {lam:g}:")
             for line in e.lines():
                 print("    " + line)
@@ -420,7 +441,8 @@ def main(argv: list[str] | None = None) -> None:
     if "paths" in sections and limit is not None:
         rows, _ = section_paths(args, cfg, panel, limit)
     grid = section_grid(args, cfg) if "grid" in sections else None
-    section_targets(limit, rows, grid)
+    section_targets(limit, rows, grid, sum(matmuls) / len(matmuls) if matmuls else None,
+                    args.workers)
     print(f"\n(benchmark wall time {_hms(time.perf_counter() - t_start)})")
 
 
