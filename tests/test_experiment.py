@@ -162,3 +162,32 @@ def test_experiment_on_local_ray(tmp_path):
     assert got["seeds"] == [0]
     assert np.isfinite(got["test_pnl"]["mean"])
     assert got["test_pnl"] == want["test_pnl"]  # same seed, same numbers on either engine
+
+
+def test_the_synthetic_market_is_generated_once_per_process_and_handed_out_as_copies(
+        monkeypatch):
+    import data_pipeline.synthetic as synthetic
+    from tradelab.experiments.trading import data as trading_data
+
+    calls = []
+    real = synthetic.synthetic_shifted_panels
+    expected = synthetic.synthetic_panel("tiny", 3)
+
+    def counted(*args, **kwargs):
+        calls.append(args[1:3])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(synthetic, "synthetic_shifted_panels", counted)
+    trading_data._synthetic_market.cache_clear()
+    spec = {"kind": "synthetic", "preset": "tiny", "seed": 3}
+    first = trading_data.experiment_panel(spec)
+    stats = trading_data.data_stats(spec)
+    again = trading_data.experiment_panel(spec)
+    assert len(calls) == 1
+    assert first.fingerprint() == again.fingerprint() == expected.fingerprint()
+    assert stats.to_dict() == real(synthetic.preset_config("tiny"), 3, [0]).stats.to_dict()
+    first.features[...] = 0.0  # a caller's change stays in its copy
+    assert trading_data.experiment_panel(spec).fingerprint() == expected.fingerprint()
+    trading_data.experiment_panel(spec, 5)  # another shift is another market
+    assert len(calls) == 2
+    trading_data._synthetic_market.cache_clear()

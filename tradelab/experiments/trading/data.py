@@ -9,6 +9,9 @@ See docs/experiments.md.
 
 from __future__ import annotations
 
+import copy
+import functools
+import json
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, replace
 
@@ -112,18 +115,33 @@ def _spec(data: DataSpec | dict) -> DataSpec:
     return data if isinstance(data, DataSpec) else DataSpec.from_dict(data)
 
 
+@functools.lru_cache(maxsize=2)
+def _synthetic_market(spec_json: str, shift_minutes: int):
+    """The synthetic market of a spec (its JSON) at one shift, generated once per process:
+    a grid's parent and each of its workers ask for the panel and its statistics several
+    times, and the 'full' preset takes about half a minute to generate."""
+    from data_pipeline.synthetic import preset_config, synthetic_shifted_panels
+
+    spec = DataSpec.from_dict(json.loads(spec_json))
+    cfg = preset_config(spec.preset, signal=spec.signal)
+    return synthetic_shifted_panels(cfg, spec.seed, [shift_minutes], spec.timeframe,
+                                    spec.spec)
+
+
+def _synthetic(spec: DataSpec, shift_minutes: int):
+    return _synthetic_market(json.dumps(spec.to_dict(), sort_keys=True), int(shift_minutes))
+
+
 def experiment_panel(data: DataSpec | dict, shift_minutes: int = 0) -> MarketPanel:
     """The experiment's :class:`~data_pipeline.panel.MarketPanel` (unshifted by default):
-    the synthetic market it names, built with its feature spec, or its features folder's
-    panel (:func:`data_pipeline.panel.load_panel`), checked to carry that spec."""
+    the synthetic market it names, built with its feature spec (a copy of this process's
+    one generation of it), or its features folder's panel
+    (:func:`data_pipeline.panel.load_panel`), checked to carry that spec."""
     from data_pipeline.panel import load_panel, panel_path
 
     spec = _spec(data)
     if spec.kind == "synthetic":
-        from data_pipeline.synthetic import synthetic_panel
-
-        return synthetic_panel(spec.preset, spec.seed, spec.signal, timeframe=spec.timeframe,
-                               shift_minutes=shift_minutes, features=spec.spec)
+        return copy.deepcopy(_synthetic(spec, shift_minutes).panel(shift_minutes))
     panel = load_panel(spec.features, spec.timeframe, shift_minutes)  # type: ignore[arg-type]  # kind 'features' has its folder (DataSpec)
     check_panel_features(panel, spec.spec, panel_path(spec.features,  # type: ignore[arg-type]  # as above
                                                       spec.timeframe, shift_minutes),
@@ -171,10 +189,7 @@ def data_stats(data: DataSpec | dict) -> FeatureStats | None:
     if spec.kind == "features":
         path = stats_path(panel_path(spec.features, spec.timeframe, 0))  # type: ignore[arg-type]  # as in load_panel
         return FeatureStats.load(path) if path.exists() else None
-    from data_pipeline.synthetic import preset_config, synthetic_shifted_panels
-
-    cfg = preset_config(spec.preset, signal=spec.signal)
-    return synthetic_shifted_panels(cfg, spec.seed, [0], spec.timeframe, spec.spec).stats
+    return copy.deepcopy(_synthetic(spec, 0).stats)
 
 
 @dataclass(frozen=True)
