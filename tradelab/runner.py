@@ -283,7 +283,7 @@ def _run_local(units: list[Job | Population], root: Path, workers: int, on_done,
                 unit = pending.pop(fut)
                 _report(unit, fut.result(), on_done)
     except BaseException:
-        # a failed job, Ctrl-C or SIGTERM: end the other workers now rather than wait for
+        # a failed job or Ctrl-C: end the other workers now rather than wait for
         # them (their checkpoints are written atomically; rerunning the grid resumes them)
         pool.shutdown(wait=False, cancel_futures=True)
         workers_left = [p for p in active_children() if p not in before]
