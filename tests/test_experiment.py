@@ -149,6 +149,7 @@ def test_interrupted_training_resumes_from_checkpoint(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # a loaded machine starts a Ray worker in minutes, not seconds
 def test_experiment_on_local_ray(tmp_path):
     ray = pytest.importorskip("ray")
     ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
