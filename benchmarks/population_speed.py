@@ -423,7 +423,6 @@ def main(argv: list[str] | None = None) -> None:
               f"docs/population.md, 'Measured against the machine'): F = {net.obs_dim} "
               f"features, position one-hot {net.pos_dim}, {shape.n_actions} actions, H "
               f"{net.lstm_hidden}, MLP {net.mlp_hidden}:")
-        matmuls = []
         for lam in GRID_LAMBDAS:
             e = epoch_flops(replace(p, lam=lam), net, shape.n_actions, cfg.env.episode_length)
             matmuls.append(e.matmul)

@@ -54,7 +54,7 @@ DEFAULT_MEMBERS: tuple[str, ...] = (
 
 # Strengths per kind (ppo.lam): a penalty's weight, input_noise's noise std (feature
 # units, the panels are z-scored) and spectral_norm's 1 / bound on the largest singular
-# value of the LSTM input weights. The penalties' span two decades of the measured
+# value of the LSTM input weights. The penalties' strengths span two decades of the measured
 # gradient ratio (penalty over PPO loss on the actor, linear in lam) around the paper's
 # 1.13 at lam 0.3, as the 20-epoch development bake-off measured them
 # (docs/regularizers.md, "Members and their strengths").

@@ -73,7 +73,7 @@ def run_name(lam: float, seed: int) -> str:
 
 
 def run_config(out_dir: Path, config: dict, lam: float, seed: int,
-                epochs: int | None = None):
+               epochs: int | None = None):
     """The TrainConfig of one (lambda, seed) run."""
     from tradelab.config import TrainConfig
 
