@@ -265,6 +265,62 @@ def test_fractional_positions_scale_every_row(rules, tiny_features, tmp_path):
                                rtol=1e-12, atol=1e-12)
 
 
+
+def _whole_split(panel, split: str) -> str:
+    """--period text holding every bar of ``split`` of an hourly ``panel`` and no other."""
+    part = panel.split(split)
+    end = part.timestamps[-1] + np.timedelta64(1, "h")
+    return "..".join(np.datetime_as_string(t, "m") for t in (part.timestamps[0], end))
+
+
+def test_a_period_inside_the_test_split_decides_on_that_split_only(suite, rules,
+                                                                  tiny_features, tmp_path):
+    """--period that holds no training bar: no strategy is run on the training split (its
+    rollout would be thrown away), and every test-split number equals the suite's without
+    --period, whose test split is the same bars. The shift sweep skips it the same way."""
+    from data_pipeline.panel import load_panel
+    from tradelab.experiments.trading.data import shifted_panels
+
+    test = load_panel(tiny_features, "1h", 0).split("test")
+    calls = _module_of(rules).Recorder.calls
+    calls.clear()
+    out = tmp_path / "rob"
+    assert main_exit_code("robustness", "--strategy", f"{rules}:cross", "--param", "fast=4",
+                          "--strategy", f"{rules}:Recorder", "--strategy",
+                          f"{rules}:always_long", *SUITE, "--features", tiny_features,
+                          "--period", _whole_split(load_panel(tiny_features, "1h", 0),
+                                                   "test"), "--out", out) == 0
+    seen = [c for c in calls if c[0] == "positions"]
+    # 4 variants x the test split, each decided on (the model sees the training bars before
+    # the split as history); without --period there are 4 more calls ending at the train end
+    assert len(seen) == 4 and all(c[2] == test.timestamps[-1] for c in seen)
+    cut, full = (pd.read_parquet(f / "robustness.parquet") for f in (out, suite))
+    assert cut[cut.split == "train"]["pnl"].isna().all()          # no bar of it in the period
+
+    def test_rows(frame):
+        return frame[frame.split == "test"].set_index(["method", "label"]).sort_index()
+
+    np.testing.assert_allclose(test_rows(cut)["pnl"], test_rows(full)["pnl"], rtol=0,
+                               atol=1e-12)
+    np.testing.assert_array_equal(test_rows(cut)["position_change"],
+                                  test_rows(full)["position_change"])
+
+    tiny = shifted_panels({"kind": "synthetic", "preset": "tiny", "seed": 0, "signal": None},
+                          [-10, 0, 10])
+    means = {}
+    for name, extra in (("all", ()), ("test", ("--period", _whole_split(tiny[0], "test")))):
+        calls.clear()
+        assert main_exit_code("shift", "--strategy", f"{rules}:Recorder", "--synthetic",
+                              "tiny", "--shifts", "-10,10", *extra,
+                              "--out", tmp_path / f"sh_{name}") == 0
+        ends = sorted(c[2] for c in calls if c[0] == "positions")
+        splits = ("test",) if name == "test" else ("train", "test")
+        assert ends == sorted(tiny[k].split(s).timestamps[-1] for k in tiny for s in splits)
+        summary = json.loads((tmp_path / f"sh_{name}" / "shift.json").read_text())
+        means[name] = summary["methods"]["recorder"]["test"]["mean"]
+    np.testing.assert_allclose(means["test"], means["all"], rtol=0, atol=1e-12)
+
+
 # --- tradelab shift --strategy ---------------------------------------------------------------
 
 def test_shift_sweep_of_a_signal_and_a_model(rules, tmp_path):

@@ -159,18 +159,20 @@ def fit_once(strategy: Strategy, panel: MarketPanel) -> None:
         strategy.fit(train)
 
 
-def panel_positions(strategy: Strategy, panel: MarketPanel) -> np.ndarray:
+def panel_positions(strategy: Strategy, panel: MarketPanel,
+                    splits: tuple[str, ...] = ("train", "test")) -> np.ndarray:
     """(T, P) ``strategy``'s positions over every bar of ``panel``: each split's rows from
     :func:`strategies.protocol.split_positions` of that split (a history strategy decides
     on the test split with the training bars before it; nothing after a split's end is
-    seen), int8 when all are -1, 0 or 1."""
+    seen), int8 when all are -1, 0 or 1. A split not in ``splits`` is not decided on
+    (its rows stay 0): a suite whose period holds none of its bars skips its rollout."""
     from backtests.perturb import as_positions
     from strategies.protocol import split_positions
 
     out = np.zeros((panel.n_bars, panel.n_pairs), np.float64)
     train = panel.train_mask
     for split, rows in (("train", train), ("test", ~train)):
-        if rows.any():
+        if split in splits and rows.any():
             out[rows] = split_positions(strategy, panel, split)
     return as_positions(out)
 

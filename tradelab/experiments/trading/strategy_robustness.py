@@ -138,10 +138,12 @@ def run_strategy_robustness(strategies: list[Strategy], spec: SuiteSpec, out: st
     log.info("robustness suite: %d strategies x %d perturbations (%d observation variants "
              "x %d pairs x 2 splits)", len(strategies), len(spec.perturbations()),
              len(variants), len(batch.pairs))
+    # a split without a bar in --period is never backtested, so nothing decides on it
+    needed = tuple(s for i, s in enumerate(SPLITS) if batch.bars[i].any())
     rows, pair_rows, books = [], [], {}
     for i, (strat, name) in enumerate(zip(strategies, names, strict=True)):
         fit_once(strat, panel)
-        per_variant = {v: panel_positions(strat, seen[v]) for v in variants}
+        per_variant = {v: panel_positions(strat, seen[v], needed) for v in variants}
         positions = stacked_positions(variants, per_variant, SPLITS, shift_of, rng)
         for rec in suite_metrics(batch, positions, spec, costs[i], ppy, books=True):
             per_pair = rec.pop("pnl_per_pair")

@@ -118,9 +118,11 @@ def run_strategy_shift(strategies: list[Strategy], shifts: Iterable[int], out: s
     pnl: dict[tuple[float, int], np.ndarray] = {}
     changes: dict[tuple[float, int], np.ndarray] = {}
     rows = []
+    # a split without a bar in --period is never backtested, so nothing decides on it
+    needed = tuple(s for i, s in enumerate(SPLITS) if batch.bars[i].any())
     for i, (strat, name) in enumerate(zip(strategies, names, strict=True)):
         fit_once(strat, panels[0])
-        per_shift = {k: panel_positions(strat, members[k]) for k in ks}
+        per_shift = {k: panel_positions(strat, members[k], needed) for k in ks}
         positions = stacked_positions(members, per_shift, SPLITS, {k: k for k in ks}, rng)
         pnl[float(i), 0] = batch_pnl(batch, positions, costs[i])
         changes[float(i), 0] = position_change(batch, positions)
