@@ -209,3 +209,35 @@ def test_data_build_stats_option(cli, tmp_path, minutes, trained):
     both = zero.available & base.available[rows][:, cols]
     assert both.sum() > 0.9 * zero.available.size
     np.testing.assert_array_equal(zero.features[both], base.features[rows][:, cols][both])
+
+
+def test_a_candle_window_that_covers_part_of_the_period_is_named(minutes, tiny_features,
+                                                                 tmp_path, cli):
+    """`robustness --strategy --candles` and `shift --strategy --candles` from a store whose
+    1m candles cover only a window of the test split: the suite warns that the rest of
+    the data's bars are evaluated as missing, names the window, and records the coverage;
+    with --period inside the window it does not warn."""
+    store = CandleStore(tmp_path / "window")
+    for p, df in minutes.items():
+        store.write(p, "1m", _window(df))
+    suite = ("--noise", "none", "--dropout", "0.05", "--delay", "1", "--commission", "1",
+             "--presets", "zero")
+    runs = {"robustness": ("robustness", "-s", "buy_and_hold", *suite, "--shifts", "-5,5"),
+            "shift": ("shift", "-s", "buy_and_hold", "--shifts", "-5,5")}
+    for name, args in runs.items():
+        res = cli(*args, "--features", tiny_features, "--candles", store.root,
+                  "--out", tmp_path / name)
+        assert res.exit_code == 0, res.stdout + res.stderr
+        said = " ".join(res.stderr.split())
+        assert "of the test split's (bar, pair) cells" in said and "2021-02-1" in said
+        cov = json.loads((tmp_path / name / f"{name}.json").read_text())["candle_coverage"]
+        test, train = cov["test"], cov["train"]
+        assert train["data_bars"] > 0 and train["built_bars"] == 0 and train["share"] == 0
+        assert 0.3 < test["share"] < 0.8 and test["first"].startswith("2021-02-18")
+        assert test["last"].startswith("2021-02-25")
+        res = cli(*args, "--features", tiny_features, "--candles", store.root,
+                  "--period", "2021-02-18T01:00..2021-02-25T23:00",
+                  "--out", tmp_path / f"{name}_in")
+        assert res.exit_code == 0 and "cells the data has" not in res.stderr, res.stderr
+        cov = json.loads((tmp_path / f"{name}_in" / f"{name}.json").read_text())
+        assert cov["candle_coverage"]["test"]["share"] >= 0.99

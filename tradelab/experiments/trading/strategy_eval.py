@@ -177,6 +177,51 @@ def panel_positions(strategy: Strategy, panel: MarketPanel,
     return as_positions(out)
 
 
+def candle_coverage(built: MarketPanel, data: dict | None, period=None,
+                    what: str = "robustness suite") -> dict | None:
+    """How much of ``data``'s own panel (a features folder or the synthetic market) the
+    unshifted panel ``built`` from a candle store covers, per split, inside ``period``
+    ((start, end) or None): ``{split: {"data_bars", "built_bars", "share", "first",
+    "last"}}`` in (bar, pair) cells, ``first``/``last`` the built bars' span there. A finer
+    timeframe stored only for a window (5m or 15m candles for two months) leaves the other
+    bars missing, which a suite evaluates as outages; that is logged as a warning naming
+    the window. None without ``data``."""
+    from tradelab.experiments.trading.data import experiment_panel
+
+    if data is None:
+        return None
+    ref = experiment_panel(data)
+    col = {p: j for j, p in enumerate(built.pairs)}
+    out = {}
+    for split in ("train", "test"):
+        r, b = ref.split(split), built    # matched by open time: the splits may differ
+        keep = np.ones(r.n_bars, bool) if period is None else (
+            (r.timestamps >= period[0]) & (r.timestamps < period[1]))
+        ts = r.timestamps[keep]
+        pairs = [j for j, p in enumerate(r.pairs) if p in col]
+        want = r.available[keep][:, pairs]
+        row = np.searchsorted(b.timestamps, ts)
+        same = row < b.n_bars
+        same[same] = b.timestamps[row[same]] == ts[same]
+        have = np.zeros_like(want)
+        have[same] = b.available[row[same]][:, [col[r.pairs[j]] for j in pairs]]
+        both = want & have
+        rows = np.flatnonzero(both.any(axis=1))
+        n = int(want.sum())
+        out[split] = {"data_bars": n, "built_bars": int(both.sum()),
+                      "share": float(both.sum() / n) if n else None,
+                      "first": str(ts[rows[0]]) if len(rows) else None,
+                      "last": str(ts[rows[-1]]) if len(rows) else None}
+        if n and both.sum() < 0.99 * n:
+            log.warning("%s: the candle store holds bars for %.0f %% of the %s split's "
+                        "(bar, pair) cells the data has%s (built %s .. %s); the others are "
+                        "evaluated as missing bars: choose a --period inside that span",
+                        what, 100 * both.sum() / n, split,
+                        "" if period is None else " in --period", out[split]["first"],
+                        out[split]["last"])
+    return out
+
+
 def fitted_candle_panels(store_dir: str | Path, shifts, timeframe: str = "1h"
                          ) -> tuple[dict[int, MarketPanel], dict]:
     """``{k: panel}`` at shift 0 and every shift of ``shifts``, built from a candle store's

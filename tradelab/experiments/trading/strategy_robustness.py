@@ -114,6 +114,7 @@ def run_strategy_robustness(strategies: list[Strategy], spec: SuiteSpec, out: st
 
     from data_pipeline.timeframes import periods_per_year
     from tradelab.experiments.trading.strategy_eval import (
+        candle_coverage,
         cost_models,
         fit_once,
         method_names,
@@ -127,6 +128,7 @@ def run_strategy_robustness(strategies: list[Strategy], spec: SuiteSpec, out: st
         raise ValueError("the suite needs at least one strategy")
     rng = parse_period(period)
     panel, shifted, source = suite_panels(spec, data, candles)
+    coverage = candle_coverage(panel, data, rng) if candles is not None else None
     variants, shift_of = observation_variants(panel, spec, shifted)
     batch = stack_variants(variants, shift_of, SPLITS, rng)
     if int(batch.bars.sum()) == 0:
@@ -166,6 +168,7 @@ def run_strategy_robustness(strategies: list[Strategy], spec: SuiteSpec, out: st
                    nominal_range={s: [batch.start[i], batch.end[i]]
                                   for i, s in enumerate(SPLITS)},
                    synthetic=bool(panel.synthetic), returns=reading, strategies=records,
+                   candle_coverage=coverage,
                    units=f"Eq. 6 PnL on {reading} returns summed over pairs "
                          "(additive, one unit of notional per pair)")
     out = Path(out)

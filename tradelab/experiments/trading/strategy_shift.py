@@ -96,6 +96,7 @@ def run_strategy_shift(strategies: list[Strategy], shifts: Iterable[int], out: s
 
     from strategies.baselines import baseline_positions
     from tradelab.experiments.trading.strategy_eval import (
+        candle_coverage,
         cost_models,
         fit_once,
         method_names,
@@ -108,6 +109,8 @@ def run_strategy_shift(strategies: list[Strategy], shifts: Iterable[int], out: s
     ks = sorted({0, *(int(k) for k in shifts)})   # shift 0: the reference of the changes
     rng = parse_period(period)
     panels, origin = sweep_panels(ks, data, candles)
+    coverage = (candle_coverage(panels[0], data, rng, "shift sweep")
+                if candles is not None else None)
     members = {k: panels[k] for k in ks}
     batch = stack_shifts(members, SPLITS, rng)
     if int(batch.bars.sum()) == 0:
@@ -137,6 +140,7 @@ def run_strategy_shift(strategies: list[Strategy], shifts: Iterable[int], out: s
         ref[base] = {s: b[si].tolist() for si, s in enumerate(SPLITS)}
     stats_end = panels[0].meta.get("stats_train_end")
     summary.update(period=period, baselines=ref, pairs=list(batch.pairs),
+                   candle_coverage=coverage,
                    bars={s: batch.bars[si].tolist() for si, s in enumerate(SPLITS)},
                    nominal_range={s: [batch.start[si], batch.end[si]]
                                   for si, s in enumerate(SPLITS)},
