@@ -14,6 +14,7 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -99,31 +100,45 @@ def test_simultaneous_downloads_equal_one_clean_run(tmp_path, clean, n):
 
 
 _HOLD_DOWNLOAD_LOCK = """
-import sys, time
+import sys
 sys.path.insert(0, sys.argv[1])
 from data_pipeline.locks import exclusive_lock, lock_path
 with exclusive_lock(lock_path(sys.argv[2], "1m-XRP-USDT.download.lock"), "XRP"):
     print("locked", flush=True)
-    time.sleep(float(sys.argv[3]))
+    sys.stdin.readline()          # held until the test says so (or closes stdin)
 """
+
+WAITING = "another tradelab process is downloading it; waiting until it is done"
 
 
 @pytest.mark.slow
 def test_a_second_download_waits_for_the_first_and_says_so(tmp_path):
+    """Another process holds XRP's download lock: the download says that it waits, and
+    finishes once the lock is released. The holder lets go only after the download has
+    said so, so a slow start of the second process (a loaded machine) cannot let it find
+    the lock free."""
     with make_server() as srv:
         holder = subprocess.Popen([sys.executable, "-c", _HOLD_DOWNLOAD_LOCK, str(ROOT),
-                                   str(tmp_path / "store"), "5"], stdout=subprocess.PIPE,
-                                  text=True)
+                                   str(tmp_path / "store")], stdin=subprocess.PIPE,
+                                  stdout=subprocess.PIPE, text=True)
         assert holder.stdout.readline().strip() == "locked"
-        t0 = time.perf_counter()
         cmd = command(tmp_path / "store", config_file(tmp_path / "c.toml", srv))
-        ((code, out),) = run_processes([[*cmd[:6], "XRP/USDT", *cmd[7:]]])
-        holder.wait(timeout=30)
-        assert code == 0, out
-        assert time.perf_counter() - t0 > 5
-        text = " ".join(out.split())
-        assert "XRP/USDT 1m in" in text and "another tradelab process is downloading it; " \
-            "waiting until it is done" in text
+        download = subprocess.Popen([*cmd[:6], "XRP/USDT", *cmd[7:]], cwd=ROOT, text=True,
+                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                    env={**os.environ, "PYTHONPATH": str(ROOT)})
+        said: list[str] = []
+        reader = threading.Thread(target=lambda: said.extend(download.stdout), daemon=True)
+        reader.start()
+        deadline = time.monotonic() + 240
+        while WAITING not in " ".join("".join(said).split()) and time.monotonic() < deadline \
+                and download.poll() is None:
+            time.sleep(0.1)
+        waited = WAITING in " ".join("".join(said).split())
+        holder.communicate("release\n", timeout=30)
+        assert download.wait(timeout=240) == 0, "".join(said)
+        reader.join(timeout=30)
+        text = " ".join("".join(said).split())
+        assert waited and "XRP/USDT 1m in" in text, text
         pd.testing.assert_frame_equal(CandleStore(tmp_path / "store").read("XRP/USDT", "1m"),
                                       srv.truth("XRP/USDT", SINCE, "2030-01-01"))
 
