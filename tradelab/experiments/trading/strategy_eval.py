@@ -177,6 +177,13 @@ def panel_positions(strategy: Strategy, panel: MarketPanel,
     return as_positions(out)
 
 
+def splits_with_bars(bars: np.ndarray, splits: tuple[str, ...]) -> tuple[str, ...]:
+    """The names in ``splits`` whose rows of ``bars`` (a stacked batch's bar mask, its
+    first axis the splits in that order) hold a bar: a split without a bar in the period is
+    never backtested, so no strategy needs to decide on it."""
+    return tuple(s for i, s in enumerate(splits) if bars[i].any())
+
+
 def candle_coverage(built: MarketPanel, data: dict | None, period=None,
                     what: str = "robustness suite") -> dict | None:
     """How much of ``data``'s own panel (a features folder or the synthetic market) the

@@ -119,6 +119,7 @@ def run_strategy_robustness(strategies: list[Strategy], spec: SuiteSpec, out: st
         fit_once,
         method_names,
         panel_positions,
+        splits_with_bars,
         strategies_provenance,
     )
     from tradelab.items import parse_period
@@ -140,8 +141,7 @@ def run_strategy_robustness(strategies: list[Strategy], spec: SuiteSpec, out: st
     log.info("robustness suite: %d strategies x %d perturbations (%d observation variants "
              "x %d pairs x 2 splits)", len(strategies), len(spec.perturbations()),
              len(variants), len(batch.pairs))
-    # a split without a bar in --period is never backtested, so nothing decides on it
-    needed = tuple(s for i, s in enumerate(SPLITS) if batch.bars[i].any())
+    needed = splits_with_bars(batch.bars, SPLITS)
     rows, pair_rows, books = [], [], {}
     for i, (strat, name) in enumerate(zip(strategies, names, strict=True)):
         fit_once(strat, panel)

@@ -101,6 +101,7 @@ def run_strategy_shift(strategies: list[Strategy], shifts: Iterable[int], out: s
         fit_once,
         method_names,
         panel_positions,
+        splits_with_bars,
         strategies_provenance,
     )
     from tradelab.items import parse_period
@@ -121,8 +122,7 @@ def run_strategy_shift(strategies: list[Strategy], shifts: Iterable[int], out: s
     pnl: dict[tuple[float, int], np.ndarray] = {}
     changes: dict[tuple[float, int], np.ndarray] = {}
     rows = []
-    # a split without a bar in --period is never backtested, so nothing decides on it
-    needed = tuple(s for i, s in enumerate(SPLITS) if batch.bars[i].any())
+    needed = splits_with_bars(batch.bars, SPLITS)
     for i, (strat, name) in enumerate(zip(strategies, names, strict=True)):
         fit_once(strat, panels[0])
         per_shift = {k: panel_positions(strat, members[k], needed) for k in ks}
