@@ -2,7 +2,9 @@
 percentile bootstrap interval of a difference of means, and rliable's probability of
 improvement P(X > Y) with its bootstrap interval; :func:`compare` gives all of them for one
 comparison of two methods. Inputs are one value per run (seed), e.g. each run's summed test
-PnL; nothing here knows where they came from.
+PnL; nothing here knows where they came from. Where the same seed means the same start for
+both methods (one initial network, one data order), :func:`compare_paired` compares them
+seed by seed.
 
 See docs/robustness.md."""
 
@@ -112,6 +114,43 @@ def compare(a, b, n_boot: int = 10_000, level: float = 0.95, seed: int = 0) -> d
             "welch": welch_t(a, b)}
 
 
+def compare_paired(a: dict, b: dict, n_boot: int = 10_000, level: float = 0.95,
+                   seed: int = 0) -> dict:
+    """Method ``b`` against baseline ``a`` seed by seed (``{seed: value}`` each; only the
+    seeds both have, None and NaN dropped): ``n``, ``seeds``, ``mean_diff`` (the mean of b -
+    a over the shared seeds), ``bootstrap`` (the seeded percentile interval of that mean,
+    resampling the seeds' differences), ``n_better`` / ``n_worse`` / ``n_tied`` (seeds where
+    b is above, below or equal to a) and ``t_test`` (the paired t-test; None with fewer
+    than 2 seeds or differences all equal). JSON-able. Pairing removes the spread that both
+    methods share through their seed, which the unpaired :func:`compare` counts as noise."""
+    from scipy import stats
+
+    def ok(x) -> bool:
+        return x is not None and bool(np.isfinite(x))
+
+    keys = sorted(k for k in a if k in b and ok(a[k]) and ok(b[k]))
+    d = np.asarray([float(b[k]) - float(a[k]) for k in keys], np.float64)
+    out = {"n": int(len(d)), "seeds": [str(k) for k in keys],
+           "mean_diff": float(d.mean()) if len(d) else None,
+           "n_better": int((d > 0).sum()), "n_worse": int((d < 0).sum()),
+           "n_tied": int((d == 0).sum())}
+    if len(d):
+        rng = np.random.default_rng(seed)
+        means = d[rng.integers(0, len(d), (n_boot, len(d)))].mean(axis=1)
+        lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+        out["bootstrap"] = {"low": float(lo), "high": float(hi), "level": level,
+                            "n_boot": n_boot}
+    else:
+        out["bootstrap"] = {"low": None, "high": None, "level": level, "n_boot": n_boot}
+    if len(d) >= 2 and d.var() > 0:
+        res = stats.ttest_1samp(d, 0.0)
+        out["t_test"] = {"t": float(res.statistic), "df": int(len(d) - 1),
+                         "p_value": float(res.pvalue)}
+    else:
+        out["t_test"] = {"t": None, "df": None, "p_value": None}
+    return out
+
+
 def comparison_text(c: dict, digits: int = 3) -> str:
     """One line of :func:`compare`'s numbers: difference, interval, P(b > a), Welch p."""
     if c["diff_of_means"] is None:
@@ -121,3 +160,14 @@ def comparison_text(c: dict, digits: int = 3) -> str:
     return (f"{c['diff_of_means']:+.{digits}f} [{bs['low']:+.{digits}f}, "
             f"{bs['high']:+.{digits}f}], P(better) {c['prob_improvement']:.2f} "
             f"[{pi['low']:.2f}, {pi['high']:.2f}], Welch p {p}")
+
+
+def paired_text(c: dict | None, digits: int = 3) -> str:
+    """:func:`compare_paired`'s numbers as ``"+0.123 [-0.010, +0.250] (3/1/1)"``: the mean
+    per-seed difference, its interval and the seeds above / below / equal to the
+    baseline; ``"n/a"`` without a shared seed."""
+    if not c or c.get("mean_diff") is None:
+        return "n/a"
+    bs = c["bootstrap"]
+    return (f"{c['mean_diff']:+.{digits}f} [{bs['low']:+.{digits}f}, "
+            f"{bs['high']:+.{digits}f}] ({c['n_better']}/{c['n_worse']}/{c['n_tied']})")

@@ -27,27 +27,45 @@ def _pm(ms: dict | None, digits: int = 3) -> str:
     return f"{ms['mean']:.{digits}f} ± {ms['std']:.{digits}f}"
 
 
+def paired_cell(c: dict | None) -> str:
+    """A seed-by-seed comparison (``vs_baseline_paired``) as ``"+0.123 [-0.010, +0.250]
+    (3/1/1)"``: the mean per-seed difference, its interval and the seeds above / below /
+    equal to the baseline; ``"n/a"`` without one."""
+    if not c or c.get("mean_diff") is None:
+        return "n/a"
+    bs = c["bootstrap"]
+    return (f"{c['mean_diff']:+.3f} [{bs['low']:+.3f}, {bs['high']:+.3f}] "
+            f"({c['n_better']}/{c['n_worse']}/{c['n_tied']})")
+
+
 def difference_figure(summary: dict) -> go.Figure:
-    """Per member (not the baseline) the difference of its mean stitched test PnL to the
-    baseline's, with the 95 % bootstrap interval as whiskers; 0 dotted."""
+    """Per member (not the baseline) its stitched test PnL minus the baseline's with the 95 %
+    bootstrap interval as whiskers, twice: the difference of the means over seeds, and the
+    mean of the per-seed differences (the same seed starts both from one network); 0
+    dotted."""
     members = [m for m in summary["members"] if m["label"] != "baseline"]
-    labels, diff, lo, hi = [], [], [], []
-    for m in members:
-        c = m["stitched"].get("vs_baseline") or {}
-        d, bs = c.get("diff_of_means"), c.get("bootstrap") or {}
-        labels.append(f"{m['label']} (lam {m['chosen']['lam']:g}, "
-                      f"{m['chosen']['epochs']} ep.)")
-        diff.append(np.nan if d is None else d)
-        lo.append(0.0 if d is None or bs.get("low") is None else d - bs["low"])
-        hi.append(0.0 if d is None or bs.get("high") is None else bs["high"] - d)
-    fig = go.Figure(go.Scatter(
-        x=np.asarray(diff, np.float64), y=labels, mode="markers",
-        marker={"size": 9, "color": method_color(0)},
-        error_x={"type": "data", "symmetric": False, "array": hi, "arrayminus": lo},
-        name="member - baseline"))
+    labels = [f"{m['label']} (lam {m['chosen']['lam']:g}, {m['chosen']['epochs']} ep.)"
+              for m in members]
+    fig = go.Figure()
+    for i, (key, mean_key, name) in enumerate((
+            ("vs_baseline", "diff_of_means", "difference of the means"),
+            ("vs_baseline_paired", "mean_diff", "paired: mean per-seed difference"))):
+        diff, lo, hi = [], [], []
+        for m in members:
+            c = m["stitched"].get(key) or {}
+            d, bs = c.get(mean_key), c.get("bootstrap") or {}
+            diff.append(np.nan if d is None else d)
+            lo.append(0.0 if d is None or bs.get("low") is None else d - bs["low"])
+            hi.append(0.0 if d is None or bs.get("high") is None else bs["high"] - d)
+        if all(np.isnan(diff)):
+            continue
+        fig.add_trace(go.Scatter(
+            x=np.asarray(diff, np.float64), y=labels, mode="markers", name=name,
+            marker={"size": 9, "color": method_color(i), "symbol": ("circle", "diamond")[i]},
+            error_x={"type": "data", "symmetric": False, "array": hi, "arrayminus": lo}))
     fig.add_vline(x=0.0, line={"color": "#999", "dash": "dot", "width": 1})
     apply_layout(fig, 120 + 32 * max(1, len(members)), hovermode="closest")
-    fig.update_xaxes(title_text="stitched test PnL, member minus baseline (mean over seeds)")
+    fig.update_xaxes(title_text="stitched test PnL, member minus baseline (PnL unit below)")
     fig.update_yaxes(autorange="reversed")
     return fig
 
@@ -114,7 +132,10 @@ def report_rows(summary: dict) -> list[dict]:
         row["stitched"] = _pm(m["stitched"]["test_pnl"])
         cells = ComparisonCells.of(m["stitched"].get("vs_baseline") or {})
         row.update({"- baseline": cells.diff, "95% bootstrap": cells.interval,
-                    "P(better)": cells.p_better})
+                    "P(better)": cells.p_better,
+                    "paired - baseline [95%] (seeds +/-/=)":
+                        "" if m["label"] == "baseline"
+                        else paired_cell(m["stitched"].get("vs_baseline_paired"))})
         row["grad ratio"] = _pm(m.get("grad_ratio"))
         rows.append(row)
     return rows
@@ -146,12 +167,15 @@ def bakeoff_sections(root: Path) -> tuple[list[Section], str, bool]:
                 f"{units['test_pnl']}.")
     sections = [
         Section("Each member minus the baseline", difference_figure(summary),
-                "Stitched out-of-sample test PnL over the report folds: difference of the "
-                "means over seeds, whiskers the 95 % bootstrap interval. " + protocol),
+                "Stitched out-of-sample test PnL over the report folds: the difference of "
+                "the means over seeds (circles) and the mean of the per-seed differences "
+                "(diamonds: each report seed starts every member from the same network), "
+                "whiskers the 95 % bootstrap intervals. " + protocol),
         Section("Test PnL per fold", fold_figure(summary),
                 "Mean ± std over the report seeds; buy-and-hold on the same bars and costs."),
         Section("Report", html=sortable_table(report_rows(summary), table_id="bakeoff"),
-                note=f"lam: {units['lam']}. grad ratio: {units['grad_ratio']}."),
+                note=f"lam: {units['lam']}. grad ratio: {units['grad_ratio']}. paired: "
+                     f"{units.get('paired_diff', 'n/a')}."),
         Section("Diagnostics", html=sortable_table(diagnostic_rows(summary),
                                                    table_id="bakeoff-diagnostics"),
                 note="Mean over folds and seeds. " + "; ".join(

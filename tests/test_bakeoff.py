@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from backtests.stats import compare
+from backtests.stats import compare, compare_paired
 from tests._cli import one_red_line
 from tradelab.errors import ConfigError
 from tradelab.experiments.trading.bakeoff import load_bars
@@ -369,6 +369,16 @@ def test_report_tables_against_the_runs_files(bakeoff):
             for part in ("bootstrap", "prob_improvement_ci"):
                 assert (got[part]["low"], got[part]["high"]) == pytest.approx(
                     (want[part]["low"], want[part]["high"]), abs=1e-12)
+    # seed by seed: the same seeds' differences
+    for m in summary["members"][1:]:
+        for got, key in ((m["stitched"]["vs_baseline_paired"], "stitched"),
+                         (m["folds"][1]["vs_baseline_paired"], 1)):
+            want = compare_paired(dict(enumerate(per["baseline", key])),
+                                  dict(enumerate(per[m["member"], key])))
+            assert got["mean_diff"] == pytest.approx(want["mean_diff"], abs=1e-12)
+            assert got["n"] == 2 and got["n_better"] + got["n_worse"] + got["n_tied"] == 2
+            assert (got["bootstrap"]["low"], got["bootstrap"]["high"]) == pytest.approx(
+                (want["bootstrap"]["low"], want["bootstrap"]["high"]), abs=1e-12)
     table = pd.read_parquet(root / "bakeoff_runs.parquet")
     assert len(table) == 3 * 2 * 2
     for col in ("member", "lam", "epochs", "fold", "seed", "test_pnl", "train_pnl",
@@ -384,6 +394,7 @@ def test_report_tables_against_the_runs_files(bakeoff):
             assert units[col[len("diag_"):]], col
     md = (root / "bakeoff.md").read_text()
     assert "P(better)" in md and "Units:" in md and summary["holdout"] in md
+    assert "paired - baseline" in md and units["paired_diff"] in md
     assert "sum of log returns" in md
     # this tradelab's metrics.csv may not log the gradient ratio: then it says why
     for m in summary["members"]:
@@ -430,6 +441,8 @@ def test_the_page_of_a_bakeoff(bakeoff, tmp_path):
                   "Selection: every candidate"):
         assert title in html, title
     assert "SYNTHETIC" in html and summary["holdout"] in html
+    assert "paired - baseline [95%] (seeds +/-/=)" in html        # the report's column
+    assert "paired: mean per-seed difference" in html             # the figure's trace
 
 
 @pytest.mark.slow

@@ -1,5 +1,5 @@
-"""backtests.stats: the probability of improvement and its bootstrap on hand examples, and
-the comparison every robustness and walk-forward report prints."""
+"""backtests.stats: the probability of improvement and its bootstrap on hand examples, the
+comparison every robustness and walk-forward report prints, and the seed-by-seed one."""
 
 from __future__ import annotations
 
@@ -11,7 +11,9 @@ from backtests.stats import (
     bootstrap_diff,
     bootstrap_prob_improvement,
     compare,
+    compare_paired,
     comparison_text,
+    paired_text,
     prob_improvement,
 )
 
@@ -63,3 +65,44 @@ def test_compare_reports_everything_and_drops_missing_values():
     empty = compare([], [1.0])
     assert empty["diff_of_means"] is None and empty["prob_improvement"] is None
     assert comparison_text(empty).startswith("n/a")
+
+
+def test_the_paired_comparison_by_hand():
+    # Seeds 0-4 share a start: the baseline spreads 0 .. 15 with the seed, the method is
+    # the baseline plus 1 on every seed but one. Unpaired, the seed's spread hides the
+    # shift; paired, every difference is 1 or 0.
+    base = {0: 0.0, 1: 15.0, 2: 6.0, 3: 3.0, 4: 9.0}
+    meth = {0: 1.0, 1: 16.0, 2: 7.0, 3: 3.0, 4: 10.0, 5: 99.0}    # seed 5: no pair
+    c = compare_paired(base, meth)
+    assert c["n"] == 5 and c["seeds"] == ["0", "1", "2", "3", "4"]
+    assert c["mean_diff"] == pytest.approx(0.8)
+    assert (c["n_better"], c["n_worse"], c["n_tied"]) == (4, 0, 1)
+    # a resample of the differences {1, 1, 1, 0, 1} has a mean in [0, 1]; 0.8 is inside
+    assert 0.0 <= c["bootstrap"]["low"] <= 0.8 <= c["bootstrap"]["high"] <= 1.0
+    assert c["bootstrap"]["low"] > 0.0                    # P(all five 0) is 0.2^5 per draw
+    unpaired = compare(list(base.values()), [meth[k] for k in base])
+    assert unpaired["bootstrap"]["low"] < 0.0 < unpaired["bootstrap"]["high"]
+    # the paired t-test on the differences, as scipy's ttest_rel
+    from scipy.stats import ttest_rel
+
+    ref = ttest_rel([meth[k] for k in base], list(base.values()))
+    assert c["t_test"]["p_value"] == pytest.approx(ref.pvalue)
+    assert c["t_test"]["t"] == pytest.approx(ref.statistic) and c["t_test"]["df"] == 4
+    # the bootstrap by hand: the same generator, the same draws
+    d = np.asarray([1.0, 1.0, 1.0, 0.0, 1.0])
+    means = d[np.random.default_rng(0).integers(0, 5, (10_000, 5))].mean(axis=1)
+    assert c["bootstrap"]["low"] == pytest.approx(np.quantile(means, 0.025))
+    assert c["bootstrap"]["high"] == pytest.approx(np.quantile(means, 0.975))
+    assert paired_text(c) == (f"+0.800 [{c['bootstrap']['low']:+.3f}, "
+                              f"{c['bootstrap']['high']:+.3f}] (4/0/1)")
+
+
+def test_the_paired_comparison_drops_missing_and_equal_values():
+    c = compare_paired({0: 1.0, 1: None, 2: float("nan"), 3: 2.0}, {0: 1.0, 1: 3.0, 2: 0.0,
+                                                                      3: 2.0})
+    assert c["n"] == 2 and c["mean_diff"] == 0.0 and c["n_tied"] == 2
+    assert c["t_test"]["p_value"] is None                    # no spread: no test
+    assert c["bootstrap"]["low"] == c["bootstrap"]["high"] == 0.0
+    empty = compare_paired({0: 1.0}, {1: 2.0})
+    assert empty["n"] == 0 and empty["mean_diff"] is None and paired_text(empty) == "n/a"
+    assert empty["bootstrap"]["low"] is None

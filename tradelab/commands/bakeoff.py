@@ -156,13 +156,14 @@ def print_bakeoff(summary: dict, out: Path) -> None:
     from rich.table import Table
 
     from backtests.stats import format_mean_std as _pm
+    from backtests.stats import paired_text
 
     con = result_console()
     t = Table(title=("SYNTHETIC data - " if summary.get("synthetic") else "")
               + "bake-off: out-of-sample test PnL (mean ± std over seeds)")
     heads = [f["name"] for f in summary["folds"]]
     for col in ("member", "lam", "epochs", *heads, "stitched", "- baseline [95 % CI]",
-                "P(better)"):
+                "P(better)", "paired [95 % CI] (+/-/=)"):
         t.add_column(col, justify="left" if col == "member" else "right")
     for m in summary["members"]:
         st = m["stitched"]
@@ -172,9 +173,11 @@ def print_bakeoff(summary: dict, out: Path) -> None:
                 f"{c['bootstrap']['high']:+.3f}]")
         pb = "" if c.get("prob_improvement") is None else f"{c['prob_improvement']:.2f}"
         t.add_row(m["label"], f"{m['chosen']['lam']:g}", str(m["chosen"]["epochs"]),
-                  *(_pm(f["test_pnl"]) for f in m["folds"]), _pm(st["test_pnl"]), diff, pb)
+                  *(_pm(f["test_pnl"]) for f in m["folds"]), _pm(st["test_pnl"]), diff, pb,
+                  "" if "vs_baseline_paired" not in st else paired_text(st["vs_baseline_paired"]))
     con.print(t)
-    con.print(f"{summary['units']['test_pnl']}. {summary['holdout']}. Files: "
+    con.print(f"{summary['units']['test_pnl']}. paired: "
+              f"{summary['units'].get('paired_diff', 'n/a')}. {summary['holdout']}. Files: "
               f"{out}/bakeoff.md, bakeoff_summary.json, bakeoff_runs.parquet, "
               "bakeoff_candidates.parquet, bakeoff_selection.parquet")
 

@@ -12,8 +12,10 @@ Report: per member and fold the test PnL across the report seeds (mean ± sample
 stitched over the folds (each seed's sum over the folds; seeds missing a fold left out),
 and against the baseline per fold and stitched :func:`backtests.stats.compare` (difference
 of means with its seeded bootstrap interval, P(better) with its interval, Welch's t-test;
-the seeds are the replicates). Beside them: the choice, the measured gradient ratio (the
-``grad_ratio`` column of the runs' metrics.csv, mean over each run's epochs; omitted with
+the seeds are the replicates), and seed by seed (:func:`backtests.stats.compare_paired`: a
+report seed starts every member from the same initial network, so the per-seed difference
+removes what the seed alone decides). Beside them: the choice, the measured gradient ratio
+(the ``grad_ratio`` column of the runs' metrics.csv, mean over each run's epochs; omitted with
 the reason where the runs do not record it) and the diagnostics the runs' done.json
 records (the training diagnostics, the test split's position statistics and any
 diagnostics of the evaluation).
@@ -33,7 +35,7 @@ import numpy as np
 import pandas as pd
 
 from backtests.json_safe import json_safe, write_json
-from backtests.stats import compare, mean_std
+from backtests.stats import compare, compare_paired, mean_std, paired_text
 from backtests.stats import format_mean_std as _pm
 from data_pipeline.atomic import atomic_path, write_text_atomic
 
@@ -275,16 +277,18 @@ def _member_entry(m, choice: dict, runs: pd.DataFrame, base: pd.DataFrame, folds
             col = f"test_{k}"
             fold[col] = mean_std(fr[col]) if len(fr) and col in fr else mean_std([])
         if not m.is_baseline:
-            fold["vs_baseline"] = compare(list(_per_seed(br).values()) if len(br) else [],
-                                          list(per_seed.values()))
+            base_seeds = _per_seed(br) if len(br) else {}
+            fold["vs_baseline"] = compare(list(base_seeds.values()), list(per_seed.values()))
+            fold["vs_baseline_paired"] = compare_paired(base_seeds, per_seed)
         entry["folds"].append(fold)
     stitched = _stitched(r, len(folds)) if len(r) else {}
     entry["stitched"] = {"test_pnl": mean_std(stitched.values()),
                          "per_seed": {str(k): v for k, v in stitched.items()}}
     if not m.is_baseline:
-        entry["stitched"]["vs_baseline"] = compare(
-            list(_stitched(base, len(folds)).values()) if len(base) else [],
-            list(stitched.values()))
+        base_stitched = _stitched(base, len(folds)) if len(base) else {}
+        entry["stitched"]["vs_baseline"] = compare(list(base_stitched.values()),
+                                                   list(stitched.values()))
+        entry["stitched"]["vs_baseline_paired"] = compare_paired(base_stitched, stitched)
     recorded = bool(len(r)) and bool(r["has_grad_ratio"].all())
     entry["grad_ratio"] = mean_std(r[GRAD_RATIO]) if recorded else None
     if not recorded:
@@ -328,6 +332,8 @@ def units(spec) -> dict[str, str]:
     metric = metric_units(costs.returns)
     out = {"val_pnl": f"{pnl}, on the inner validation window", "test_pnl": pnl,
            "train_pnl": pnl, "diff": f"{pnl}: member minus baseline, mean over seeds",
+           "paired_diff": f"{pnl}: member minus baseline on the same seed, mean over the "
+                          "seeds both have (seeds +/-/=: how many are above, below, equal)",
            "lam": LAM_UNIT, "epochs": EPOCHS_UNIT, GRAD_RATIO: GRAD_RATIO_UNIT}
     out.update({f"test_{k}": metric[k] for k in TEST_METRICS})
     out.update(TRAINING_UNITS)
@@ -417,13 +423,14 @@ def markdown(summary: dict) -> str:
                     f"test {f['test_start'][:10]} .. {f['test_end'][:10]})"
                     for f in summary["folds"]) + ".",
         f"Holdout: {summary['holdout']}.", "",
-        f"PnL: {u['test_pnl']}. lam: {u['lam']}. Gradient ratio: {u['grad_ratio']}.", "",
+        f"PnL: {u['test_pnl']}. lam: {u['lam']}. Gradient ratio: {u['grad_ratio']}. "
+        f"Paired: {u.get('paired_diff', 'n/a')}.", "",
         "## Report: test PnL per fold (mean ± std over seeds) and against the baseline", ""]
     heads = [f"{f['name']} test PnL" for f in summary["folds"]]
     lines += ["| member | lam | epochs | val PnL | " + " | ".join(heads)
               + " | stitched | stitched - baseline [95 % CI] | P(better) [95 % CI] "
-              "| grad ratio |",
-              "|---" * (8 + len(heads)) + "|"]
+              "| paired - baseline [95 % CI] (seeds +/-/=) | grad ratio |",
+              "|---" * (9 + len(heads)) + "|"]
     for m in summary["members"]:
         ch = m["chosen"]
         cells = [_pm(f["test_pnl"]) for f in m["folds"]]
@@ -432,22 +439,25 @@ def markdown(summary: dict) -> str:
         lines.append(f"| {m['label']} | {ch['lam']:g} | {ch['epochs']} | "
                      f"{_num(ch['score'])} | " + " | ".join(cells)
                      + f" | {_pm(st['test_pnl'])} | {_diff(st.get('vs_baseline'))} | "
-                     f"{_pbetter(st.get('vs_baseline'))} | {gr} |")
+                     f"{_pbetter(st.get('vs_baseline'))} | "
+                     f"{paired_text(st.get('vs_baseline_paired'))} | {gr} |")
     for name, r in summary.get("references", {}).items():
         lines.append(f"| {name} | | | | " + " | ".join(_num(v) for v in r["per_fold"])
-                     + f" | {_num(r['stitched'])} | | | |")
+                     + f" | {_num(r['stitched'])} | | | | |")
     missing = {m["label"]: m["grad_ratio_missing"] for m in summary["members"]
                if m.get("grad_ratio_missing")}
     if missing:
         lines += ["", "Gradient ratio not shown: " + "; ".join(
             f"{k}: {v}" for k, v in missing.items()) + "."]
     lines += ["", "Per fold, member minus baseline (difference of means [95 % bootstrap "
-              "interval], P(better) [interval]):", ""]
+              "interval], P(better) [interval]; paired: the mean per-seed difference "
+              "[interval] (seeds +/-/=)):", ""]
     for m in summary["members"]:
         if m["label"] == "baseline":
             continue
         folds = "; ".join(f"fold{f['fold']:02d} {_diff(f.get('vs_baseline'))}, P(better) "
-                          f"{_pbetter(f.get('vs_baseline'))}" for f in m["folds"])
+                          f"{_pbetter(f.get('vs_baseline'))}, paired "
+                          f"{paired_text(f.get('vs_baseline_paired'))}" for f in m["folds"])
         lines.append(f"- {m['label']}: {folds}")
     lines += ["", "## Diagnostics (report runs, mean ± std over folds and seeds)", ""]
     tm = [f"test_{k}" for k in ("turnover", "flip_rate", "exposure", "n_trades")]
