@@ -176,8 +176,9 @@ def print_bakeoff(summary: dict, out: Path) -> None:
                   *(_pm(f["test_pnl"]) for f in m["folds"]), _pm(st["test_pnl"]), diff, pb,
                   "" if "vs_baseline_paired" not in st else paired_text(st["vs_baseline_paired"]))
     con.print(t)
-    con.print(f"{summary['units']['test_pnl']}. paired: "
-              f"{summary['units'].get('paired_diff', 'n/a')}. {summary['holdout']}. Files: "
+    con.print(f"{summary['units']['test_pnl']}. paired: the member minus the baseline on "
+              "the same seed, mean over the seeds (+/-/=: seeds above, below, equal). "
+              f"{summary['holdout']}. Files: "
               f"{out}/bakeoff.md, bakeoff_summary.json, bakeoff_runs.parquet, "
               "bakeoff_candidates.parquet, bakeoff_selection.parquet")
 
