@@ -3,7 +3,7 @@ percentile bootstrap interval of a difference of means, and rliable's probabilit
 improvement P(X > Y) with its bootstrap interval; :func:`compare` gives all of them for one
 comparison of two methods. Inputs are one value per run (seed), e.g. each run's summed test
 PnL; nothing here knows where they came from. Where the same seed means the same start for
-both methods (one initial network, one data order), :func:`compare_paired` compares them
+both methods (e.g. one initial network), :func:`compare_paired` compares them
 seed by seed.
 
 See docs/robustness.md."""
